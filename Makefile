@@ -1,0 +1,33 @@
+# Fresh machine: `make test` or `make demo` installs everything into .venv first.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: test test-quick lint demo bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+lint: $(STAMP)
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff format --check src tests benchmarks
+
+test: lint
+	$(BIN)/python -m pytest
+
+test-quick: lint
+	$(BIN)/python -m pytest -m "not slow"
+
+demo: $(STAMP)
+	$(BIN)/python benchmarks/synthetic_five.py
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/synthetic_five.py
+	$(BIN)/python benchmarks/lm_throughput.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info src/*.egg-info

@@ -1,0 +1,18 @@
+"""BRDF models (one module per model, each with its parameter table at the top)."""
+
+from __future__ import annotations
+
+from ..errors import InputError
+from .lafortune import Lafortune
+
+MODELS = {"lafortune": Lafortune}
+
+__all__ = ["Lafortune", "MODELS", "from_json"]
+
+
+def from_json(obj, where: str = "brdf"):
+    """Build a BRDF from its JSON form, dispatching on ``obj["model"]``."""
+    if not isinstance(obj, dict) or obj.get("model") not in MODELS:
+        model = obj.get("model") if isinstance(obj, dict) else None
+        raise InputError(f"{where}.model: unknown BRDF model {model!r} (known: {sorted(MODELS)})")
+    return MODELS[obj["model"]].from_json(obj, where)
