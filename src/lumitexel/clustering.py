@@ -1,0 +1,493 @@
+"""Split–recluster–fit clustering of lumitexels into materials (paper §7, Eq. 8–10).
+
+Algorithm (Fig. 6 and 7 of the paper):
+
+1. *Selection* (§7.1): fit on a subset of a few thousand lumitexels, drawn with
+   probability growing with the chance of a highlight (a broad synthetic Phong lobe
+   around each sample's mirror direction), see :func:`select_lumitexels`.
+2. Fit one BRDF to the whole subset (the average BRDF start of §6.2).
+3. *Split* (§7.2): take the cluster with the largest ``E(C) = sum_L E_f(L)`` (Eq. 8)
+   and build ``f_1,2 = f(a +- tau lambda e)`` (Eq. 9) from the principal eigenvector
+   ``e`` of its parameter covariance, see :func:`split_brdf` for the rule for
+   ``tau``; distribute its lumitexels to the BRDF with the lower error, refit both and
+   repeat until the assignment no longer changes (*recluster–fit*, §7.3).  The
+   ``split_candidates`` leading eigenvectors are tried and the split with the lowest
+   error is kept.
+4. *Global reclustering* (Eq. 10): distribute all subset lumitexels to their best
+   cluster, refit the clusters that changed, repeat until fewer than ``epsilon`` of
+   the lumitexels change or ``max_global_rounds`` is reached.
+5. Repeat 3–4 until ``materials`` (+ ``extra_clusters``) clusters exist (§7.4).
+6. *Growth*: assign all lumitexels, refit every cluster on all of its lumitexels and
+   run the global reclustering on the full set.
+
+Deterministic for a given ``seed`` (the only random choice is the subset).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .brdf import from_json
+from .brdf.lafortune import Lafortune
+from .errors import InputError
+from .fitting import FitResult, _project, fit_brdf, lumitexel_errors
+from .lumitexels import LumitexelSet
+
+__all__ = ["Clustering", "cluster", "select_lumitexels", "split_brdf"]
+
+FORMAT = "lumitexel-clusters"
+VERSION = 1
+
+
+@dataclass
+class Clustering:
+    """Result of :func:`cluster`.
+
+    Attributes
+    ----------
+    labels : (n,) int32
+        Cluster of every lumitexel, indexing ``brdfs``.
+    brdfs : list of Lafortune
+        One BRDF per cluster.
+    errors : (K,) float64
+        ``E(C_j)`` of Eq. 8: sum over the cluster's lumitexels of Eq. 6.
+    counts : (K,) int64
+        Lumitexels per cluster.
+    history : list of dict
+        One entry per split / reclustering round (clusters, error, changed, seconds).
+    parameters : dict
+        The parameters the clustering ran with.
+    """
+
+    labels: np.ndarray
+    brdfs: list
+    errors: np.ndarray
+    counts: np.ndarray
+    history: list = field(default_factory=list)
+    parameters: dict = field(default_factory=dict)
+
+    @property
+    def n_clusters(self) -> int:
+        return len(self.brdfs)
+
+    def to_json(self) -> dict:
+        """``{"clusters": [{"brdf", "count", "error"}], ...}`` (labels go to labels.npy)."""
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "clusters": [
+                {"brdf": b.to_json(), "count": int(c), "error": float(e)}
+                for b, c, e in zip(self.brdfs, self.counts, self.errors, strict=True)
+            ],
+            "parameters": self.parameters,
+            "history": self.history,
+        }
+
+    def save(self, out_dir) -> Path:
+        """Write ``clusters.json`` and ``labels.npy`` (int32) into ``out_dir`` atomically."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        _atomic_write(out / "labels.npy", lambda fh: np.save(fh, self.labels.astype(np.int32)))
+        text = json.dumps(self.to_json(), indent=2).encode()
+        _atomic_write(out / "clusters.json", lambda fh: fh.write(text))
+        return out
+
+    @classmethod
+    def load(cls, out_dir) -> Clustering:
+        """Read a directory written by :meth:`save`, validating labels against clusters."""
+        out = Path(out_dir)
+        path = out / "clusters.json"
+        try:
+            obj = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputError(f"{path}: not found") from None
+        except (OSError, json.JSONDecodeError) as exc:
+            raise InputError(f"{path}: not valid JSON ({exc})") from None
+        clusters = obj.get("clusters") if isinstance(obj, dict) else None
+        if not isinstance(clusters, list) or not clusters:
+            raise InputError(f"{path}: 'clusters' must be a non-empty list")
+        brdfs, counts, errors = [], [], []
+        for i, c in enumerate(clusters):
+            where = f"{path}: clusters[{i}]"
+            if not isinstance(c, dict):
+                raise InputError(f"{where}: expected an object")
+            brdfs.append(from_json(c.get("brdf"), f"{where}.brdf"))
+            counts.append(int(c.get("count", 0)))
+            errors.append(float(c.get("error", float("nan"))))
+        lpath = out / "labels.npy"
+        try:
+            labels = np.load(lpath, allow_pickle=False)
+        except FileNotFoundError:
+            raise InputError(f"{lpath}: not found") from None
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{lpath}: not a readable .npy file ({exc})") from None
+        if labels.ndim != 1 or labels.dtype.kind not in "iu":
+            raise InputError(f"{lpath}: expected a 1-D integer array, got {labels.dtype}{labels.shape}")
+        bad = (labels < 0) | (labels >= len(brdfs))
+        if np.any(bad):
+            i = int(np.flatnonzero(bad)[0])
+            raise InputError(f"{lpath}: labels[{i}] = {int(labels[i])} indexes no cluster")
+        return cls(
+            labels.astype(np.int32),
+            brdfs,
+            np.array(errors),
+            np.array(counts, dtype=np.int64),
+            obj.get("history", []),
+            obj.get("parameters", {}),
+        )
+
+
+def _atomic_write(path: Path, write: Callable) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+# ------------------------------------------------------------------------- selection
+def highlight_scores(lumitexels: LumitexelSet, exponent: float = 8.0) -> np.ndarray:
+    """Per lumitexel, the largest value of a broad Phong lobe ``cos^p`` over its samples.
+
+    ``cos`` is taken between the light and the view mirrored at the normal, i.e. the
+    score is near 1 where some sample lies in a highlight (§7.1).
+
+    Returns
+    -------
+    scores : (n,) float64 in [0, 1]
+    """
+    lt = lumitexels
+    nrm = np.repeat(lt.normal.astype(np.float64), lt.counts, axis=0)
+    light = lt.light.astype(np.float64)
+    view = lt.view.astype(np.float64)
+    uz = np.einsum("ij,ij->i", light, nrm)
+    vz = np.einsum("ij,ij->i", view, nrm)
+    uv = np.einsum("ij,ij->i", light, view)
+    cr = np.clip(2.0 * uz * vz - uv, 0.0, 1.0)
+    return np.maximum.reduceat(cr**exponent, lt.offsets[:-1])
+
+
+def select_lumitexels(
+    lumitexels: LumitexelSet,
+    size: int,
+    seed: int = 0,
+    exponent: float = 8.0,
+    uniform_share: float = 0.25,
+) -> np.ndarray:
+    """Choose a subset of lumitexels, preferring likely highlights (§7.1).
+
+    Weighted sampling without replacement (Efraimidis–Spirakis keys) with weight
+    ``uniform_share + highlight_scores(...)``, so every lumitexel can be chosen but
+    those with a sample near their mirror direction are up to ``1 + 1/uniform_share``
+    times more likely.
+
+    Returns
+    -------
+    indices : (min(size, n),) int64, sorted
+    """
+    n = lumitexels.n_lumitexels
+    if size >= n:
+        return np.arange(n, dtype=np.int64)
+    if size < 1:
+        raise InputError(f"subset size must be >= 1, got {size}")
+    w = uniform_share + highlight_scores(lumitexels, exponent)
+    rng = np.random.default_rng(seed)
+    keys = np.log(rng.random(n)) / w
+    return np.sort(np.argpartition(-keys, size - 1)[:size]).astype(np.int64)
+
+
+# --------------------------------------------------------------------------- splitting
+def _relative_scale(params):
+    """Per-parameter magnitude used to make the covariance unit-free (flat order)."""
+    p = np.abs(params)
+    kind_mean = p.mean(axis=0, keepdims=True)  # same parameter across the 3 channels
+    return (p + 0.01 * kind_mean + 1e-8).ravel()
+
+
+def split_brdf(fit: FitResult, step: float = 0.2, which: int = 0, covariance: str = "robust"):
+    """The two BRDFs of Eq. 9 from a fit's covariance.
+
+    The covariance is first made unit-free by dividing each parameter by its magnitude
+    (``C_rel = D^-1 C D^-1``, ``D = diag(|a| + small)``): raw parameter variances mix
+    units (``N`` ~ 10^2 against ``rho_d`` ~ 10^-1).  With ``e`` the ``which``-th
+    eigenvector of ``C_rel`` (by decreasing eigenvalue ``lambda``), the split is
+    ``a +- tau lambda D e`` with ``tau = step / (lambda max|e|)``, i.e. the parameter
+    that moves most moves by ``step`` (default 20 %) of its own magnitude.  The
+    result is projected back into the physical range.
+
+    Parameters
+    ----------
+    fit : FitResult
+    step : float
+        Largest relative parameter change of the split.
+    which : int
+        Eigenvector index (0 = principal).
+    covariance : {"robust", "classic"}
+        Use the sandwich covariance (default; it grows along the directions in which
+        the cluster's lumitexels disagree) or ``sigma^2 (J^T J)^-1``.
+
+    Returns
+    -------
+    f1, f2 : Lafortune
+    """
+    a = fit.brdf.to_params()
+    if covariance == "robust" and fit.robust_covariance is not None:
+        cov = fit.robust_covariance
+    elif covariance in ("robust", "classic"):
+        cov = fit.covariance
+    else:
+        raise InputError(f"covariance must be 'robust' or 'classic', got {covariance!r}")
+    scale = _relative_scale(a)
+    crel = cov / np.outer(scale, scale)
+    crel = 0.5 * (crel + crel.T)
+    w, vecs = np.linalg.eigh(crel)
+    order = np.argsort(w)[::-1]
+    e = vecs[:, order[which]]
+    e = e * np.sign(e[np.argmax(np.abs(e))])  # deterministic sign
+    d = (step * scale * e / np.max(np.abs(e))).reshape(a.shape)
+    return Lafortune.from_params(_project(a + d)), Lafortune.from_params(_project(a - d))
+
+
+# -------------------------------------------------------------------------- clustering
+def cluster(
+    lumitexels: LumitexelSet,
+    materials: int,
+    *,
+    lobes: int = 1,
+    seed: int = 0,
+    s: float = 1.0,
+    weighting: str = "uniform",
+    extra_clusters: int = 0,
+    subset: int = 4000,
+    split_step: float = 0.2,
+    split_candidates: int = 2,
+    covariance: str = "robust",
+    max_local_iterations: int = 20,
+    max_global_rounds: int = 10,
+    epsilon: float = 1e-3,
+    min_cluster_size: int = 10,
+    fit_options: dict | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Clustering:
+    """Cluster lumitexels into materials by split–recluster–fit (§7).
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+    materials : int
+        Number of materials ``|M|`` (§7.4): splitting stops once this many clusters exist.
+    lobes : int
+        Lafortune lobes per BRDF.
+    seed : int
+        Seed of the subset selection (the only random choice).
+    s : float
+        Intensity weight of Eq. 6 (``s <= 1`` stresses colour).
+    weighting : {"uniform", "relative"}
+        Sample weighting of the fits (see :func:`lumitexel.fitting.fit_brdf`).
+    extra_clusters : int
+        Additional splits beyond ``materials`` (§7.4, to absorb noise).
+    subset : int
+        Lumitexels used while splitting (§7.1); all are used for the final fits.
+    split_step, split_candidates, covariance
+        See :func:`split_brdf`; the ``split_candidates`` leading eigenvectors are tried.
+    max_local_iterations : int
+        Recluster–fit iterations after a split (§7.3).
+    max_global_rounds, epsilon
+        Global reclustering (Eq. 10) stops when fewer than ``epsilon`` of the
+        lumitexels change cluster or after this many rounds.
+    min_cluster_size : int
+        Clusters smaller than this are dissolved; splits creating one are rejected.
+    fit_options : dict, optional
+        Extra keyword arguments of :func:`~lumitexel.fitting.fit_brdf`.
+    progress : callable, optional
+        Called with a one-line message after each step.
+
+    Returns
+    -------
+    Clustering
+    """
+    if not isinstance(lumitexels, LumitexelSet):
+        raise InputError(f"expected a LumitexelSet, got {type(lumitexels).__name__}")
+    if int(materials) != materials or materials < 1:
+        raise InputError(f"materials must be a positive integer, got {materials!r}")
+    if extra_clusters < 0:
+        raise InputError(f"extra_clusters must be >= 0, got {extra_clusters}")
+    target = int(materials) + int(extra_clusters)
+    if target * min_cluster_size > lumitexels.n_lumitexels:
+        raise InputError(
+            f"{lumitexels.n_lumitexels} lumitexels cannot form {target} clusters of at least "
+            f"{min_cluster_size} lumitexels (min_cluster_size)"
+        )
+    params = {
+        "materials": int(materials), "lobes": int(lobes), "seed": int(seed), "s": float(s),
+        "weighting": weighting, "extra_clusters": int(extra_clusters), "subset": int(subset),
+        "split_step": split_step, "split_candidates": int(split_candidates),
+        "covariance": covariance, "max_local_iterations": int(max_local_iterations),
+        "max_global_rounds": int(max_global_rounds), "epsilon": epsilon,
+        "min_cluster_size": int(min_cluster_size),
+    }  # fmt: skip
+    run = _Run(lumitexels, s, weighting, dict(fit_options or {}), covariance, progress)
+    t0 = time.perf_counter()
+    sub = select_lumitexels(lumitexels, subset, seed)
+    first = run.fit(sub, None, lobes)
+    fits = [first]
+    labels = np.zeros(sub.size, dtype=np.int64)
+    run.log(sub, labels, fits, "initial fit", t0)
+    unsplittable: set[int] = set()
+    guard = 0
+    while len(fits) < target and guard < 4 * target:
+        guard += 1
+        err = run.errors(sub, fits)
+        own = err[np.arange(sub.size), labels]
+        e_c = np.bincount(labels, weights=own, minlength=len(fits))
+        cand = [
+            j for j in np.argsort(-e_c)
+            if j not in unsplittable and np.sum(labels == j) >= 2 * min_cluster_size
+        ]  # fmt: skip
+        if not cand:
+            run.say(f"no cluster can be split further; stopping at {len(fits)} clusters")
+            break
+        j = int(cand[0])
+        members = np.flatnonzero(labels == j)
+        best = None
+        for which in range(max(1, split_candidates)):
+            res = run.split(sub, members, fits[j], which, split_step, max_local_iterations,
+                            min_cluster_size)  # fmt: skip
+            if res is not None and (best is None or res[0] < best[0]):
+                best = res
+        if best is None:
+            unsplittable.add(j)
+            run.say(f"cluster {j} could not be split (a side fell below {min_cluster_size})")
+            continue
+        _, assign, f1, f2 = best
+        fits[j] = f1
+        fits.append(f2)
+        labels[members[assign == 1]] = len(fits) - 1
+        unsplittable.clear()
+        run.log(sub, labels, fits, f"split cluster {j}", t0)
+        labels, fits = run.recluster(sub, labels, fits, max_global_rounds, epsilon,
+                                     min_cluster_size, t0)  # fmt: skip
+    # growth: all lumitexels, refit, global reclustering on the full set
+    everything = np.arange(lumitexels.n_lumitexels, dtype=np.int64)
+    if sub.size < everything.size:
+        all_labels = np.argmin(run.errors(everything, fits), axis=1)
+        fits = [run.fit(everything[all_labels == j], f.brdf, lobes) for j, f in enumerate(fits)]
+        run.log(everything, all_labels, fits, "grown to all lumitexels", t0)
+        all_labels, fits = run.recluster(everything, all_labels, fits, max_global_rounds,
+                                         epsilon, min_cluster_size, t0)  # fmt: skip
+    else:
+        all_labels = labels
+    err = run.errors(everything, fits)
+    own = err[everything, all_labels]
+    k = len(fits)
+    return Clustering(
+        labels=all_labels.astype(np.int32),
+        brdfs=[f.brdf for f in fits],
+        errors=np.bincount(all_labels, weights=own, minlength=k),
+        counts=np.bincount(all_labels, minlength=k).astype(np.int64),
+        history=run.history,
+        parameters=params,
+    )
+
+
+class _Run:
+    """State shared by the steps of one clustering run."""
+
+    def __init__(self, lt, s, weighting, fit_options, covariance, progress):
+        self.lt, self.s, self.weighting = lt, s, weighting
+        self.fit_options = fit_options
+        self.covariance = covariance
+        self.progress = progress
+        self.history: list[dict] = []
+
+    def say(self, msg):
+        if self.progress is not None:
+            self.progress(msg)
+
+    def fit(self, idx, init, lobes=1):
+        return fit_brdf(
+            self.lt, idx, lobes=lobes, init=init, s=self.s, weighting=self.weighting,
+            robust_covariance=self.covariance == "robust", **self.fit_options,
+        )  # fmt: skip
+
+    def errors(self, idx, fits):
+        return lumitexel_errors(self.lt, [f.brdf for f in fits], idx, self.s)
+
+    def log(self, idx, labels, fits, step, t0, changed=None):
+        err = self.errors(idx, fits)
+        total = float(err[np.arange(idx.size), labels].sum())
+        entry = {
+            "step": step, "clusters": len(fits), "lumitexels": int(idx.size),
+            "error": total, "seconds": round(time.perf_counter() - t0, 3),
+        }  # fmt: skip
+        if changed is not None:
+            entry["changed"] = float(changed)
+        self.history.append(entry)
+        extra = f", changed {changed:.2%}" if changed is not None else ""
+        self.say(f"{step}: {len(fits)} clusters, E = {total:.6g}{extra}")
+
+    def split(self, sub, members, fit, which, step, max_iter, min_size):
+        """Split + recluster–fit of one cluster; (error, assignment, fit1, fit2) or None."""
+        try:
+            f1, f2 = split_brdf(fit, step, which, self.covariance)
+        except np.linalg.LinAlgError:
+            return None
+        idx = sub[members]
+        assign = np.argmin(lumitexel_errors(self.lt, [f1, f2], idx, self.s), axis=1)
+        fit1 = fit2 = None
+        for _ in range(max_iter):
+            if min(np.sum(assign == 0), np.sum(assign == 1)) < min_size:
+                return None
+            fit1 = self.fit(idx[assign == 0], f1 if fit1 is None else fit1.brdf)
+            fit2 = self.fit(idx[assign == 1], f2 if fit2 is None else fit2.brdf)
+            err = lumitexel_errors(self.lt, [fit1.brdf, fit2.brdf], idx, self.s)
+            new = np.argmin(err, axis=1)
+            if np.array_equal(new, assign):
+                break
+            assign = new
+        if min(np.sum(assign == 0), np.sum(assign == 1)) < min_size:
+            return None
+        total = float(err[np.arange(idx.size), assign].sum())
+        return total, assign, fit1, fit2
+
+    def recluster(self, idx, labels, fits, rounds, epsilon, min_size, t0):
+        """Global reclustering (Eq. 10) with refits of the clusters that changed."""
+        for _ in range(rounds):
+            err = self.errors(idx, fits)
+            new = np.argmin(err, axis=1)
+            # dissolve clusters that became too small, smallest first
+            while len(fits) > 1:
+                counts = np.bincount(new, minlength=len(fits))
+                j = int(np.argmin(counts))
+                if counts[j] >= min_size:
+                    break
+                keep = [k for k in range(len(fits)) if k != j]
+                fits = [fits[k] for k in keep]
+                err = err[:, keep]
+                remap = np.full(len(keep) + 1, -1)
+                remap[keep] = np.arange(len(keep))
+                labels = np.where(labels >= 0, remap[np.maximum(labels, 0)], -1)
+                new = np.argmin(err, axis=1)
+                self.say(f"dissolved a cluster with {counts[j]} lumitexels")
+            changed = float(np.mean(new != labels))
+            moved = new != labels
+            touched = np.unique(np.concatenate([new[moved], labels[moved & (labels >= 0)]]))
+            labels = new
+            for j in touched:
+                fits[j] = self.fit(idx[labels == j], fits[j].brdf)
+            self.log(idx, labels, fits, "global reclustering", t0, changed)
+            if changed < epsilon:
+                break
+        return labels, fits
