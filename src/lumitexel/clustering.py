@@ -158,7 +158,7 @@ def _atomic_write(path: Path, write: Callable) -> None:
 
 
 # ------------------------------------------------------------------------- selection
-def highlight_scores(lumitexels: LumitexelSet, exponent: float = 8.0) -> np.ndarray:
+def highlight_scores(lumitexels: LumitexelSet, exponent: float = 20.0) -> np.ndarray:
     """Per lumitexel, the largest value of a broad Phong lobe ``cos^p`` over its samples.
 
     ``cos`` is taken between the light and the view mirrored at the normal, i.e. the
@@ -183,8 +183,8 @@ def select_lumitexels(
     lumitexels: LumitexelSet,
     size: int,
     seed: int = 0,
-    exponent: float = 8.0,
-    uniform_share: float = 0.25,
+    exponent: float = 20.0,
+    uniform_share: float = 0.1,
 ) -> np.ndarray:
     """Choose a subset of lumitexels, preferring likely highlights (§7.1).
 

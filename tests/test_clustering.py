@@ -1,0 +1,135 @@
+import numpy as np
+import pytest
+
+from lumitexel import InputError, Lafortune
+from lumitexel.clustering import Clustering, cluster, highlight_scores, select_lumitexels, split_brdf
+from lumitexel.fitting import fit_brdf
+from lumitexel.synthetic import synthetic_lumitexels
+
+
+def _match(labels, truth, k):
+    """Fraction of lumitexels whose cluster's majority material is their own."""
+    conf = np.zeros((labels.max() + 1, k), dtype=int)
+    np.add.at(conf, (labels, truth), 1)
+    return conf.max(axis=1).sum() / labels.size, conf.argmax(axis=1)
+
+
+def test_two_distinct_colours():
+    brdfs = [
+        Lafortune.modified_phong([0.6, 0.1, 0.1], [30.0]),
+        Lafortune.modified_phong([0.1, 0.1, 0.6], [30.0]),
+    ]
+    syn = synthetic_lumitexels(brdfs, n_lumitexels=1000, noise=0.03, seed=1)
+    c = cluster(syn.lumitexels, 2, seed=0)
+    assert c.n_clusters == 2
+    acc, owner = _match(c.labels, syn.labels, 2)
+    assert acc == 1.0 and sorted(owner) == [0, 1]
+    for j, b in enumerate(c.brdfs):
+        np.testing.assert_allclose(b.rho_d, brdfs[owner[j]].rho_d, rtol=0.01)
+        np.testing.assert_allclose(b.n, brdfs[owner[j]].n, rtol=0.03)
+    assert np.sum(c.counts) == 1000
+    np.testing.assert_array_equal(c.counts, np.bincount(c.labels, minlength=2))
+
+
+def test_three_materials_same_colour_different_exponents():
+    exps = [10.0, 40.0, 160.0]
+    brdfs = [Lafortune.modified_phong([0.2, 0.2, 0.2], [n]) for n in exps]
+    syn = synthetic_lumitexels(brdfs, n_lumitexels=1500, noise=0.02, seed=2)
+    c = cluster(syn.lumitexels, 3, seed=0)
+    acc, owner = _match(c.labels, syn.labels, 3)
+    assert acc >= 0.99 and sorted(owner) == [0, 1, 2]
+    for j, b in enumerate(c.brdfs):
+        np.testing.assert_allclose(b.n.mean(), exps[owner[j]], rtol=0.03)
+
+
+def test_three_colours_on_a_subset_then_grown():
+    brdfs = [
+        Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0]),
+        Lafortune.modified_phong([0.1, 0.5, 0.1], [50.0]),
+        Lafortune.modified_phong([0.1, 0.1, 0.5], [100.0]),
+    ]
+    syn = synthetic_lumitexels(brdfs, n_lumitexels=3000, noise=0.03, seed=3, layout="random")
+    c = cluster(syn.lumitexels, 3, seed=4, subset=600)
+    acc, owner = _match(c.labels, syn.labels, 3)
+    assert acc >= 0.995 and sorted(owner) == [0, 1, 2]
+    assert any(h["step"] == "grown to all lumitexels" for h in c.history)
+
+
+def test_deterministic_for_a_seed():
+    brdfs = [Lafortune.modified_phong([0.3, 0.2, 0.1], [n]) for n in (15.0, 60.0)]
+    syn = synthetic_lumitexels(brdfs, n_lumitexels=800, noise=0.05, seed=5)
+    a = cluster(syn.lumitexels, 2, seed=9, subset=300)
+    b = cluster(syn.lumitexels, 2, seed=9, subset=300)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    for x, y in zip(a.brdfs, b.brdfs, strict=True):
+        np.testing.assert_array_equal(x.to_params(), y.to_params())
+
+
+def test_extra_clusters():
+    brdfs = [Lafortune.modified_phong([0.3, 0.2, 0.1], [n]) for n in (15.0, 60.0)]
+    syn = synthetic_lumitexels(brdfs, n_lumitexels=800, noise=0.05, seed=5)
+    c = cluster(syn.lumitexels, 2, extra_clusters=1)
+    assert c.n_clusters == 3
+
+
+def test_selection_prefers_highlights():
+    brdfs = [Lafortune.modified_phong([0.3, 0.2, 0.1], [30.0])]
+    syn = synthetic_lumitexels(brdfs, n_lumitexels=2000, highlight_samples=0, seed=6)
+    lt = syn.lumitexels
+    scores = highlight_scores(lt)
+    # independent check of the score of one lumitexel
+    i = 17
+    a, b = lt.offsets[i], lt.offsets[i + 1]
+    n = lt.normal[i].astype(np.float64)
+    mirror = 2 * (lt.view[a:b] @ n)[:, None] * n - lt.view[a:b]
+    ref = np.max(np.clip(np.einsum("ij,ij->i", lt.light[a:b], mirror), 0, 1) ** 20)
+    np.testing.assert_allclose(scores[i], ref, rtol=1e-5)
+    sel = select_lumitexels(lt, 300, seed=1)
+    assert sel.size == 300 and np.unique(sel).size == 300 and np.all(np.diff(sel) > 0)
+    assert scores[sel].mean() > 1.3 * scores.mean()
+    assert np.mean(scores[sel] > np.median(scores)) > 0.65
+    np.testing.assert_array_equal(sel, select_lumitexels(lt, 300, seed=1))
+    assert not np.array_equal(sel, select_lumitexels(lt, 300, seed=2))
+    np.testing.assert_array_equal(select_lumitexels(lt, 5000), np.arange(2000))
+
+
+def test_split_step_rule():
+    brdfs = [Lafortune.modified_phong([0.3, 0.2, 0.1], [n]) for n in (15.0, 60.0)]
+    syn = synthetic_lumitexels(brdfs, n_lumitexels=500, noise=0.05, seed=7)
+    fit = fit_brdf(syn.lumitexels, robust_covariance=True)
+    a = fit.brdf.to_params()
+    for cov in ("robust", "classic"):
+        f1, f2 = split_brdf(fit, step=0.1, covariance=cov)
+        d1, d2 = f1.to_params() - a, f2.to_params() - a
+        np.testing.assert_allclose(d1, -d2, atol=1e-12)  # symmetric (nothing hit a bound)
+        rel = np.abs(d1) / (np.abs(a) + 0.01 * np.abs(a).mean(0, keepdims=True) + 1e-8)
+        np.testing.assert_allclose(rel.max(), 0.1, rtol=1e-9)
+    with pytest.raises(InputError, match="covariance"):
+        split_brdf(fit, covariance="magic")
+
+
+def test_save_load_roundtrip(tmp_path):
+    brdfs = [Lafortune.modified_phong([0.6, 0.1, 0.1], [20.0]), Lafortune.modified_phong([0.1, 0.1, 0.6], [20.0])]
+    syn = synthetic_lumitexels(brdfs, n_lumitexels=400, noise=0.02, seed=8)
+    c = cluster(syn.lumitexels, 2)
+    c.save(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clusters.json", "labels.npy"]
+    d = Clustering.load(tmp_path)
+    np.testing.assert_array_equal(d.labels, c.labels)
+    assert np.load(tmp_path / "labels.npy").dtype == np.int32
+    for x, y in zip(c.brdfs, d.brdfs, strict=True):
+        np.testing.assert_array_equal(x.to_params(), y.to_params())
+    np.save(tmp_path / "labels.npy", np.full(400, 5, dtype=np.int32))
+    with pytest.raises(InputError, match=r"labels\[0\] = 5 indexes no cluster"):
+        Clustering.load(tmp_path)
+
+
+def test_bad_arguments():
+    brdfs = [Lafortune.modified_phong([0.3, 0.2, 0.1], [30.0])]
+    lt = synthetic_lumitexels(brdfs, n_lumitexels=50, seed=0).lumitexels
+    with pytest.raises(InputError, match="materials must be a positive integer"):
+        cluster(lt, 0)
+    with pytest.raises(InputError, match="cannot form 6 clusters"):
+        cluster(lt, 6)
+    with pytest.raises(InputError, match="LumitexelSet"):
+        cluster(np.zeros(3), 2)
