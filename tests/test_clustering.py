@@ -2,7 +2,13 @@ import numpy as np
 import pytest
 
 from lumitexel import InputError, Lafortune
-from lumitexel.clustering import Clustering, cluster, highlight_scores, select_lumitexels, split_brdf
+from lumitexel.clustering import (
+    Clustering,
+    cluster,
+    highlight_scores,
+    select_lumitexels,
+    split_brdf,
+)
 from lumitexel.fitting import fit_brdf
 from lumitexel.synthetic import synthetic_lumitexels
 
@@ -109,7 +115,10 @@ def test_split_step_rule():
 
 
 def test_save_load_roundtrip(tmp_path):
-    brdfs = [Lafortune.modified_phong([0.6, 0.1, 0.1], [20.0]), Lafortune.modified_phong([0.1, 0.1, 0.6], [20.0])]
+    brdfs = [
+        Lafortune.modified_phong([0.6, 0.1, 0.1], [20.0]),
+        Lafortune.modified_phong([0.1, 0.1, 0.6], [20.0]),
+    ]
     syn = synthetic_lumitexels(brdfs, n_lumitexels=400, noise=0.02, seed=8)
     c = cluster(syn.lumitexels, 2)
     c.save(tmp_path)

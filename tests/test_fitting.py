@@ -5,7 +5,14 @@ from scipy.optimize import least_squares
 
 from lumitexel import InputError, Lafortune
 from lumitexel.brdf.lafortune import param_jacobian, predict
-from lumitexel.fitting import _Problem, _prepare, fit_brdf, initial_brdf, lumitexel_errors, rms_error
+from lumitexel.fitting import (
+    _prepare,
+    _Problem,
+    fit_brdf,
+    initial_brdf,
+    lumitexel_errors,
+    rms_error,
+)
 
 
 def _dense(lt):
@@ -116,7 +123,9 @@ def test_matches_scipy_least_squares_on_noisy_data(phong20):
     # covariance sigma^2 (J^T J)^-1 from scipy's Jacobian at its optimum
     jr = jac(ref.x)
     cov_ref = chi_ref / (resid(ref.x).size - ref.x.size) * np.linalg.inv(jr.T @ jr)
-    np.testing.assert_allclose(res.covariance, cov_ref, rtol=1e-3, atol=1e-9 * np.abs(cov_ref).max())
+    np.testing.assert_allclose(
+        res.covariance, cov_ref, rtol=1e-3, atol=1e-9 * np.abs(cov_ref).max()
+    )
 
 
 def test_chunking_does_not_change_result(phong20):

@@ -130,7 +130,9 @@ class Clustering:
         except (OSError, ValueError) as exc:
             raise InputError(f"{lpath}: not a readable .npy file ({exc})") from None
         if labels.ndim != 1 or labels.dtype.kind not in "iu":
-            raise InputError(f"{lpath}: expected a 1-D integer array, got {labels.dtype}{labels.shape}")
+            raise InputError(
+                f"{lpath}: expected a 1-D integer array, got {labels.dtype}{labels.shape}"
+            )
         bad = (labels < 0) | (labels >= len(brdfs))
         if np.any(bad):
             i = int(np.flatnonzero(bad)[0])

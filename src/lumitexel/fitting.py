@@ -461,7 +461,9 @@ def fit_brdf(
     total_iter += it
     if weighting == "relative":
         mean_obs = float(
-            np.einsum("ij->", lumitexels.reflectance[_sample_index(lumitexels, lum)], dtype=np.float64)
+            np.einsum(
+                "ij->", lumitexels.reflectance[_sample_index(lumitexels, lum)], dtype=np.float64
+            )
         ) / (3.0 * prob.n_samples)
         prob.floor = max(relative_floor * mean_obs, 1e-12)
         for _ in range(reweight_rounds):

@@ -61,7 +61,8 @@ def _cone(axis, half_angle, rng):
     t = _unit(np.cross(axis, helper))
     b = np.cross(axis, t)
     return _unit(
-        cos_t[:, None] * axis + sin_t[:, None] * (np.cos(phi)[:, None] * t + np.sin(phi)[:, None] * b)
+        cos_t[:, None] * axis
+        + sin_t[:, None] * (np.cos(phi)[:, None] * t + np.sin(phi)[:, None] * b)
     )
 
 
@@ -129,7 +130,9 @@ def synthetic_lumitexels(
     views = [np.array([0.0, 0.0, 1.0])]
     for j in range(n_views - 1):
         a = 2.0 * math.pi * j / max(n_views - 1, 1)
-        views.append(np.array([math.sin(0.6) * math.cos(a), math.sin(0.6) * math.sin(a), math.cos(0.6)]))
+        views.append(
+            np.array([math.sin(0.6) * math.cos(a), math.sin(0.6) * math.sin(a), math.cos(0.6)])
+        )
     views = np.array(views)
     counts = rng.integers(lo, hi + 1, n)
     offsets = np.zeros(n + 1, dtype=np.int64)

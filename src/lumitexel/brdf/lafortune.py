@@ -2,7 +2,8 @@
 
 .. math::
 
-    f(u, v) = \\rho_d + \\sum_i \\max\\bigl(0,\\; C_{x,i}(u_x v_x + u_y v_y) + C_{z,i} u_z v_z\\bigr)^{N_i}
+    f(u, v) = \\rho_d
+        + \\sum_i \\max\\bigl(0, C_{x,i}(u_x v_x + u_y v_y) + C_{z,i} u_z v_z\\bigr)^{N_i}
 
 =========  ==================  ==========================================================
 parameter  range               meaning

@@ -1,0 +1,145 @@
+"""Command-line interface (thin: parsing, progress and error reporting only)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from . import __version__
+from .errors import InputError
+
+
+@contextmanager
+def _progress(quiet: bool):
+    """Yield a ``say(msg)`` callback: a live status line on a terminal, lines otherwise."""
+    if quiet:
+        yield lambda msg: None
+        return
+    if sys.stderr.isatty():
+        from rich.console import Console
+
+        console = Console(stderr=True)
+        with console.status("starting") as status:
+
+            def say(msg):
+                status.update(msg)
+                console.log(msg)
+
+            yield say
+    else:
+
+        def say(msg):
+            print(msg, file=sys.stderr, flush=True)
+
+        yield say
+
+
+def _cmd_cluster(args) -> int:
+    from .clustering import cluster
+    from .lumitexels import LumitexelSet
+
+    lt = LumitexelSet.load(args.lumitexels)
+    t0 = time.perf_counter()
+    with _progress(args.quiet) as say:
+        say(f"loaded {lt!r}")
+        result = cluster(
+            lt,
+            args.materials,
+            lobes=args.lobes,
+            seed=args.seed,
+            s=args.s,
+            weighting=args.weighting,
+            extra_clusters=args.extra_clusters,
+            subset=args.subset,
+            progress=say,
+        )
+    out = result.save(args.output)
+    if not args.quiet:
+        print(
+            f"{result.n_clusters} clusters from {lt.n_lumitexels} lumitexels in "
+            f"{time.perf_counter() - t0:.1f} s -> {out / 'clusters.json'}, {out / 'labels.npy'}"
+        )
+    return 0
+
+
+def _cmd_synthetic(args) -> int:
+    from .clustering import Clustering
+    from .synthetic import paper_five_materials
+
+    syn = paper_five_materials(seed=args.seed, noise=args.noise, n_lumitexels=args.lumitexels)
+    path = syn.lumitexels.save(args.output)
+    if args.truth:
+        import numpy as np
+
+        truth = Clustering(
+            labels=syn.labels,
+            brdfs=syn.brdfs,
+            errors=np.zeros(len(syn.brdfs)),
+            counts=np.bincount(syn.labels, minlength=len(syn.brdfs)),
+            parameters={"source": "lumitexel synthetic (paper §11)", "seed": args.seed},
+        )
+        truth.save(args.truth)
+    if not args.quiet:
+        print(f"wrote {syn.lumitexels!r} to {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="lumitexel",
+        description="Reconstruct spatially varying BRDFs from photographs (Lensch et al. 2003).",
+    )
+    p.add_argument("--version", action="version", version=f"lumitexel {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("cluster", help="cluster lumitexels into materials (§7)")
+    c.add_argument("lumitexels", type=Path, help="lumitexel set (.npz)")
+    c.add_argument("--materials", "-k", type=int, required=True, help="number of materials |M|")
+    c.add_argument("-o", "--output", type=Path, required=True, help="output directory")
+    c.add_argument("--lobes", type=int, default=1, help="Lafortune lobes per BRDF (default 1)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the subset selection")
+    c.add_argument("--s", type=float, default=1.0, help="intensity weight of Eq. 6 (<= 1)")
+    c.add_argument(
+        "--weighting",
+        choices=("uniform", "relative"),
+        default="uniform",
+        help="sample weighting of the fits (relative: residual / predicted intensity)",
+    )
+    c.add_argument("--extra-clusters", type=int, default=0, help="splits beyond --materials")
+    c.add_argument("--subset", type=int, default=4000, help="lumitexels used while splitting")
+    c.add_argument("--quiet", "-q", action="store_true", help="no progress output")
+    c.set_defaults(func=_cmd_cluster)
+
+    s = sub.add_parser("synthetic", help="write the paper's five-material synthetic set (§11)")
+    s.add_argument("-o", "--output", type=Path, required=True, help="output .npz")
+    s.add_argument("--truth", type=Path, help="also write the ground truth clustering here")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--noise", type=float, default=0.05, help="multiplicative noise bound")
+    s.add_argument("--lumitexels", type=int, default=4200)
+    s.add_argument("--quiet", "-q", action="store_true")
+    s.set_defaults(func=_cmd_synthetic)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except InputError as exc:
+        print(f"lumitexel: error: {exc}", file=sys.stderr)
+        return 2
+    except (OSError, json.JSONDecodeError) as exc:
+        print(f"lumitexel: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("lumitexel: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,57 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from lumitexel import LumitexelSet
+from lumitexel.cli import main
+
+
+def test_synthetic_then_cluster(tmp_path, capsys):
+    data = tmp_path / "five.npz"
+    assert main(["synthetic", "-o", str(data), "--truth", str(tmp_path / "truth"),
+                 "--lumitexels", "600", "--seed", "3"]) == 0  # fmt: skip
+    lt = LumitexelSet.load(data)
+    assert lt.n_lumitexels == 600
+    assert "wrote LumitexelSet(n_lumitexels=600" in capsys.readouterr().out
+    out = tmp_path / "clusters"
+    assert main(["cluster", str(data), "--materials", "5", "-o", str(out), "--quiet"]) == 0
+    assert capsys.readouterr().out == ""  # --quiet silences everything
+    obj = json.loads((out / "clusters.json").read_text())
+    assert len(obj["clusters"]) == 5
+    labels = np.load(out / "labels.npy")
+    assert labels.dtype == np.int32 and labels.shape == (600,)
+    counts = [c["count"] for c in obj["clusters"]]
+    np.testing.assert_array_equal(counts, np.bincount(labels, minlength=5))
+    for c in obj["clusters"]:
+        assert c["brdf"]["model"] == "lafortune" and c["error"] >= 0
+    truth = np.load(tmp_path / "truth" / "labels.npy")
+    # every cluster is dominated by one true material
+    conf = np.zeros((5, 5))
+    np.add.at(conf, (labels, truth), 1)
+    assert conf.max(axis=1).sum() / 600 > 0.95
+
+
+def test_bad_input_gives_clear_error(tmp_path, capsys):
+    bad = tmp_path / "bad.npz"
+    bad.write_text("nope")
+    assert main(["cluster", str(bad), "-k", "2", "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.npz: not a readable .npz" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_console_script_runs(tmp_path):
+    data = tmp_path / "s.npz"
+    r = subprocess.run(
+        [sys.executable, "-m", "lumitexel", "synthetic", "-o", str(data), "--lumitexels", "100"],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run(
+        [sys.executable, "-m", "lumitexel", "cluster", str(data), "-k", "99", "-o", str(tmp_path)],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert r.returncode == 2
+    assert "cannot form 99 clusters" in r.stderr and "Traceback" not in r.stderr
