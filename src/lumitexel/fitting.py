@@ -33,7 +33,8 @@ import numba as nb
 import numpy as np
 from scipy.optimize import nnls
 
-from .brdf.lafortune import Lafortune, channel_jacobian, channel_predict
+from ._vecmath import vexp, vlog
+from .brdf.lafortune import Lafortune, channel_predict
 from .constants import tol
 from .errors import InputError
 from .lumitexels import LumitexelSet
@@ -42,6 +43,11 @@ __all__ = ["FitResult", "fit_brdf", "initial_brdf", "lumitexel_errors", "rms_err
 
 #: Lumitexels per kernel block: fixed so that float sums are independent of threads.
 BLOCK = 128
+#: Samples per SIMD batch inside a block.
+BATCH = 128
+#: Lobe bases below this count as zero (keeps ``log`` on normal numbers).
+_B_MIN = 1e-300
+_EXP_MAX = tol.exp_max
 #: Lumitexels per Python-level chunk (memory of the per-block partial sums).
 CHUNK = 1 << 16
 #: Exponents of the synthetic lobes tried when building the average start BRDF.
@@ -66,6 +72,97 @@ def _geometry(light, view, normal, i, l):
     return uz, vz, uv
 
 
+@nb.njit(cache=True, fastmath=True)
+def _batch_channel(params, c, m, uz, dxy, zz, hm, pred, jac, row0, want_j, bb, lb, xx, vob, s1, s2):
+    """Predicted samples ``f u_z`` of channel ``c`` for a batch; optionally d/dparams[c].
+
+    Vectorized over the batch: the lobe powers use :mod:`lumitexel._vecmath`.
+    ``b^N`` is computed as ``b^(N-1) b`` so that ``dl/dCx = N b^(N-1) dxy`` needs no
+    division.  Rows ``row0 .. row0 + pc - 1`` of ``jac`` receive the derivatives.
+    """
+    rho = params[c, 0]
+    nl = (params.shape[1] - 1) // 3
+    for i in range(m):
+        pred[i] = rho
+    if want_j:
+        for i in range(m):
+            jac[row0, i] = uz[i] * hm[i]
+    for k in range(nl):
+        cx = params[c, 1 + 3 * k]
+        cz = params[c, 2 + 3 * k]
+        ne = params[c, 3 + 3 * k]
+        for i in range(m):
+            b = cx * dxy[i] + cz * zz[i]
+            bb[i] = b if b > _B_MIN else 1.0
+        vlog(bb, lb, s1, s2, m)
+        for i in range(m):
+            xx[i] = min((ne - 1.0) * lb[i], _EXP_MAX)
+        vexp(xx, vob, s1, m)
+        for i in range(m):
+            b = cx * dxy[i] + cz * zz[i]
+            v1 = vob[i] if b > _B_MIN else 0.0  # b^(N-1)
+            val = v1 * bb[i]
+            pred[i] += val
+            if want_j:
+                t = uz[i] * hm[i]
+                jac[row0 + 1 + 3 * k, i] = ne * v1 * dxy[i] * t
+                jac[row0 + 2 + 3 * k, i] = ne * v1 * zz[i] * t
+                jac[row0 + 3 + 3 * k, i] = val * lb[i] * t
+    for i in range(m):
+        pred[i] *= uz[i] * hm[i]
+
+
+@nb.njit(cache=True, fastmath=True)
+def _batch_sums(params, wparams, floor, alpha, mode, m, uz, dxy, zz, hm, obs, w, owner, bufs,
+                jac, wjac, pred, me, hb, gb, glb):  # fmt: skip
+    """chi, g, h (and per-lumitexel gradients) of one batch of ``m`` samples."""
+    pc = params.shape[1]
+    p = 3 * pc
+    bb, lb, xx, vob, s1, s2 = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4], bufs[5]
+    if wparams.shape[1] > 0:
+        for c in range(3):
+            _batch_channel(wparams, c, m, uz, dxy, zz, hm, pred[c], jac, 0, False,
+                           bb, lb, xx, vob, s1, s2)  # fmt: skip
+        for i in range(m):
+            ym = max((pred[0, i] + pred[1, i] + pred[2, i]) / 3.0, floor)
+            w[i] = w[i] / (ym * ym)
+    for c in range(3):
+        _batch_channel(params, c, m, uz, dxy, zz, hm, pred[c], jac, c * pc, mode > 0,
+                       bb, lb, xx, vob, s1, s2)  # fmt: skip
+    chi = 0.0
+    for i in range(m):
+        e0 = pred[0, i] - obs[0, i]
+        e1 = pred[1, i] - obs[1, i]
+        e2 = pred[2, i] - obs[2, i]
+        t = alpha * (e0 + e1 + e2)
+        me[0, i] = e0 - t
+        me[1, i] = e1 - t
+        me[2, i] = e2 - t
+        chi += w[i] * (e0 * me[0, i] + e1 * me[1, i] + e2 * me[2, i])
+    if mode == 0:
+        return chi
+    for a in range(p):
+        c = a // pc
+        acc = 0.0
+        for i in range(m):
+            wj = w[i] * jac[a, i]
+            wjac[a, i] = wj
+            acc += wj * me[c, i]
+        gb[a] += acc
+    for a in range(p):
+        for b in range(a, p):
+            acc = 0.0
+            for i in range(m):
+                acc += wjac[a, i] * jac[b, i]
+            hb[a, b] += acc
+    if mode == 2:
+        for a in range(p):
+            c = a // pc
+            for i in range(m):
+                glb[owner[i], a] += wjac[a, i] * me[c, i]
+    return chi
+
+
 @nb.njit(cache=True, parallel=True)
 def _accumulate(
     offsets, normal, light, view, refl, lum, lum_w, params, wparams, floor, s, mode, h, g, meat, chi
@@ -74,73 +171,65 @@ def _accumulate(
 
     mode 0: chi only; 1: chi, g, h; 2: also the per-lumitexel gradient outer products
     (``meat``, for the sandwich covariance).  ``wparams.shape[1] == 0`` means uniform
-    sample weights, otherwise ``1 / max(ybar_pred(wparams), floor)^2``.
+    sample weights, otherwise ``1 / max(ybar_pred(wparams), floor)^2``.  Samples are
+    gathered into batches of :data:`BATCH` so that the arithmetic runs in SIMD lanes.
     """
     pc = params.shape[1]
     p = 3 * pc
     nblocks = chi.shape[0]
     k = lum.shape[0]
-    hetero = wparams.shape[1] > 0
     alpha = (1.0 - s) / 3.0
     for blk in nb.prange(nblocks):
-        jac = np.empty((3, pc))
-        jf = np.empty(p)
-        gl = np.zeros(p)
-        me = np.empty(3)
+        uz = np.empty(BATCH)
+        dxy = np.empty(BATCH)
+        zz = np.empty(BATCH)
+        hm = np.empty(BATCH)
+        obs = np.empty((3, BATCH))
+        w = np.empty(BATCH)
+        owner = np.empty(BATCH, dtype=np.int64)
+        bufs = np.empty((6, BATCH))
+        jac = np.zeros((p, BATCH))
+        wjac = np.empty((p, BATCH))
+        pred = np.empty((3, BATCH))
+        me = np.empty((3, BATCH))
         hb = np.zeros((p, p))
         gb = np.zeros(p)
+        glb = np.zeros((BLOCK if mode == 2 else 1, p))
         cb = 0.0
+        t = 0
         start = blk * BLOCK
         stop = min(start + BLOCK, k)
         for ii in range(start, stop):
             l = lum[ii]
-            wl = lum_w[ii]
-            if mode == 2:
-                gl[:] = 0.0
             for i in range(offsets[l], offsets[l + 1]):
-                uz, vz, uv = _geometry(light, view, normal, i, l)
-                w = wl
-                if hetero:
-                    ym = 0.0
-                    for c in range(3):
-                        ym += channel_predict(wparams, c, uz, vz, uv)
-                    ym = max(ym / 3.0, floor)
-                    w = wl / (ym * ym)
-                esum = 0.0
+                a_z, b_z, ab = _geometry(light, view, normal, i, l)
+                uz[t] = a_z
+                zz[t] = a_z * b_z
+                dxy[t] = ab - a_z * b_z
+                hm[t] = 1.0 if (a_z > 0.0 and b_z > 0.0) else 0.0
                 for c in range(3):
-                    pred = channel_jacobian(params, c, uz, vz, uv, jac[c])
-                    me[c] = pred - refl[i, c]
-                    esum += me[c]
-                q = 0.0
-                for c in range(3):
-                    ec = me[c]
-                    me[c] = ec - alpha * esum
-                    q += ec * me[c]
-                cb += w * q
-                if mode == 0:
-                    continue
-                for c in range(3):
-                    wm = w * me[c]
-                    for kk in range(pc):
-                        jf[c * pc + kk] = jac[c, kk]
-                        gb[c * pc + kk] += wm * jac[c, kk]
-                        if mode == 2:
-                            gl[c * pc + kk] += wm * jac[c, kk]
-                for a in range(p):
-                    wa = w * jf[a]
-                    if wa != 0.0:
-                        for b in range(a, p):
-                            hb[a, b] += wa * jf[b]
-            if mode == 2:
-                for a in range(p):
-                    for b in range(a, p):
-                        meat[blk, a, b] += gl[a] * gl[b]
+                    obs[c, t] = refl[i, c]
+                w[t] = lum_w[ii]
+                owner[t] = ii - start
+                t += 1
+                if t == BATCH:
+                    cb += _batch_sums(params, wparams, floor, alpha, mode, t, uz, dxy, zz, hm,
+                                      obs, w, owner, bufs, jac, wjac, pred, me, hb, gb, glb)  # fmt: skip
+                    t = 0
+        if t > 0:
+            cb += _batch_sums(params, wparams, floor, alpha, mode, t, uz, dxy, zz, hm,
+                              obs, w, owner, bufs, jac, wjac, pred, me, hb, gb, glb)  # fmt: skip
         chi[blk] = cb
         if mode > 0:
             for a in range(p):
                 g[blk, a] = gb[a]
                 for b in range(a, p):
                     h[blk, a, b] = hb[a, b]
+        if mode == 2:
+            for j in range(stop - start):
+                for a in range(p):
+                    for b in range(a, p):
+                        meat[blk, a, b] += glb[j, a] * glb[j, b]
 
 
 @nb.njit(cache=True, parallel=True)
