@@ -213,12 +213,16 @@ def _accumulate(
                 owner[t] = ii - start
                 t += 1
                 if t == BATCH:
-                    cb += _batch_sums(params, wparams, floor, alpha, mode, t, uz, dxy, zz, hm,
-                                      obs, w, owner, bufs, jac, wjac, pred, me, hb, gb, glb)  # fmt: skip
+                    cb += _batch_sums(
+                        params, wparams, floor, alpha, mode, t, uz, dxy, zz, hm,
+                        obs, w, owner, bufs, jac, wjac, pred, me, hb, gb, glb,
+                    )  # fmt: skip
                     t = 0
         if t > 0:
-            cb += _batch_sums(params, wparams, floor, alpha, mode, t, uz, dxy, zz, hm,
-                              obs, w, owner, bufs, jac, wjac, pred, me, hb, gb, glb)  # fmt: skip
+            cb += _batch_sums(
+                params, wparams, floor, alpha, mode, t, uz, dxy, zz, hm,
+                obs, w, owner, bufs, jac, wjac, pred, me, hb, gb, glb,
+            )  # fmt: skip
         chi[blk] = cb
         if mode > 0:
             for a in range(p):
