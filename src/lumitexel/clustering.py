@@ -65,6 +65,8 @@ class Clustering:
         One entry per split / reclustering round (clusters, error, changed, seconds).
     parameters : dict
         The parameters the clustering ran with.
+    covariances : list of (P, P) float64
+        Covariance ``sigma^2 (J^T J)^-1`` of each cluster's final fit (not serialized).
     """
 
     labels: np.ndarray
@@ -73,6 +75,7 @@ class Clustering:
     counts: np.ndarray
     history: list = field(default_factory=list)
     parameters: dict = field(default_factory=dict)
+    covariances: list = field(default_factory=list)
 
     @property
     def n_clusters(self) -> int:
@@ -401,6 +404,7 @@ def cluster(
         counts=np.bincount(all_labels, minlength=k).astype(np.int64),
         history=run.history,
         parameters=params,
+        covariances=[f.covariance for f in fits],
     )
 
 
