@@ -87,8 +87,8 @@ def main():
                 f"  [{weighting:>8}] {res.n_clusters} clusters, {correct:.2%} correct labels, "
                 f"C-RMS {c_rms:.5f}, {dt:.2f} s"
             )
-            print(f"    {'N true':>7} {'rho_d err':>10} {'(1 sigma)':>10} {'N err':>9} {'(1 sigma)':>10}"
-                  f"   N per channel")  # fmt: skip
+            head = ("N true", "rho_d err", "(1 sigma)", "N err", "(1 sigma)")
+            print("    {:>7} {:>10} {:>10} {:>9} {:>10}   N per channel".format(*head))
             for m in per:
                 print(
                     f"    {m['N_true']:7.1f} {m['rho_err']:10.4%} {m['rho_sigma']:10.4%} "
