@@ -34,7 +34,7 @@ import numpy as np
 from scipy.optimize import nnls
 
 from ._vecmath import vexp, vlog
-from .brdf.lafortune import Lafortune, channel_predict
+from .brdf.lafortune import Lafortune
 from .constants import tol
 from .errors import InputError
 from .lumitexels import LumitexelSet
@@ -70,6 +70,19 @@ def _geometry(light, view, normal, i, l):
         vz += b * n
         uv += a * b
     return uz, vz, uv
+
+
+@nb.njit(cache=True, inline="always")
+def _gather(light, view, normal, refl, i, l, t, uz, dxy, zz, hm, obs):
+    """Put sample ``i`` of lumitexel ``l`` into batch slot ``t``; returns ``t + 1``."""
+    a_z, b_z, ab = _geometry(light, view, normal, i, l)
+    uz[t] = a_z
+    zz[t] = a_z * b_z
+    dxy[t] = ab - a_z * b_z
+    hm[t] = 1.0 if (a_z > 0.0 and b_z > 0.0) else 0.0
+    for c in range(3):
+        obs[c, t] = refl[i, c]
+    return t + 1
 
 
 @nb.njit(cache=True, fastmath=True)
@@ -202,16 +215,9 @@ def _accumulate(
         for ii in range(start, stop):
             l = lum[ii]
             for i in range(offsets[l], offsets[l + 1]):
-                a_z, b_z, ab = _geometry(light, view, normal, i, l)
-                uz[t] = a_z
-                zz[t] = a_z * b_z
-                dxy[t] = ab - a_z * b_z
-                hm[t] = 1.0 if (a_z > 0.0 and b_z > 0.0) else 0.0
-                for c in range(3):
-                    obs[c, t] = refl[i, c]
                 w[t] = lum_w[ii]
                 owner[t] = ii - start
-                t += 1
+                t = _gather(light, view, normal, refl, i, l, t, uz, dxy, zz, hm, obs)
                 if t == BATCH:
                     cb += _batch_sums(
                         params, wparams, floor, alpha, mode, t, uz, dxy, zz, hm,
@@ -236,25 +242,58 @@ def _accumulate(
                         meat[blk, a, b] += glb[j, a] * glb[j, b]
 
 
+@nb.njit(cache=True, fastmath=True)
+def _batch_errors(params, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, pred, acc):
+    """Add ``s I + D`` of each batch sample under each BRDF to ``acc[owner, j]``."""
+    bb, lb, xx, vob, s1, s2 = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4], bufs[5]
+    for j in range(params.shape[0]):
+        pj = params[j]
+        for c in range(3):
+            _batch_channel(pj, c, m, uz, dxy, zz, hm, pred[c], pred, 0, False,
+                           bb, lb, xx, vob, s1, s2)  # fmt: skip
+        for i in range(m):
+            e0 = pred[0, i] - obs[0, i]
+            e1 = pred[1, i] - obs[1, i]
+            e2 = pred[2, i] - obs[2, i]
+            es = e0 + e1 + e2
+            acc[owner[i], j] += e0 * e0 + e1 * e1 + e2 * e2 - alpha * es * es
+
+
 @nb.njit(cache=True, parallel=True)
 def _lumitexel_errors(offsets, normal, light, view, refl, lum, params, s, out):
     """``out[ii, j] = E_{f_j}(L_{lum[ii]})`` (Eq. 6) for a stack of BRDFs ``params``."""
     alpha = (1.0 - s) / 3.0
-    nb_ = params.shape[0]
-    for ii in nb.prange(lum.shape[0]):
-        l = lum[ii]
-        n_s = offsets[l + 1] - offsets[l]
-        for j in range(nb_):
-            pj = params[j]
-            acc = 0.0
+    nbrdf = params.shape[0]
+    k = lum.shape[0]
+    nblocks = (k + BLOCK - 1) // BLOCK
+    for blk in nb.prange(nblocks):
+        uz = np.empty(BATCH)
+        dxy = np.empty(BATCH)
+        zz = np.empty(BATCH)
+        hm = np.empty(BATCH)
+        obs = np.empty((3, BATCH))
+        owner = np.empty(BATCH, dtype=np.int64)
+        bufs = np.empty((6, BATCH))
+        pred = np.empty((3, BATCH))
+        acc = np.zeros((BLOCK, nbrdf))
+        t = 0
+        start = blk * BLOCK
+        stop = min(start + BLOCK, k)
+        for ii in range(start, stop):
+            l = lum[ii]
             for i in range(offsets[l], offsets[l + 1]):
-                uz, vz, uv = _geometry(light, view, normal, i, l)
-                e0 = channel_predict(pj, 0, uz, vz, uv) - refl[i, 0]
-                e1 = channel_predict(pj, 1, uz, vz, uv) - refl[i, 1]
-                e2 = channel_predict(pj, 2, uz, vz, uv) - refl[i, 2]
-                esum = e0 + e1 + e2
-                acc += e0 * e0 + e1 * e1 + e2 * e2 - alpha * esum * esum
-            out[ii, j] = acc / n_s
+                t = _gather(light, view, normal, refl, i, l, t, uz, dxy, zz, hm, obs)
+                owner[t - 1] = ii - start
+                if t == BATCH:
+                    _batch_errors(params, alpha, t, uz, dxy, zz, hm, obs, owner, bufs, pred, acc)
+                    t = 0
+        if t > 0:
+            _batch_errors(params, alpha, t, uz, dxy, zz, hm, obs, owner, bufs, pred, acc)
+        for ii in range(start, stop):
+            l = lum[ii]
+            n_s = offsets[l + 1] - offsets[l]
+            for j in range(nbrdf):
+                out[ii, j] = acc[ii - start, j] / n_s
 
 
 @nb.njit(cache=True, parallel=True)
