@@ -142,3 +142,27 @@ def test_bad_arguments():
         cluster(lt, 6)
     with pytest.raises(InputError, match="LumitexelSet"):
         cluster(np.zeros(3), 2)
+
+
+@pytest.mark.slow
+def test_paper_five_materials():
+    """§11: five materials of the same colour, N = 36.2 ... 60.2, 5 % noise."""
+    from scipy.optimize import linear_sum_assignment
+
+    from lumitexel.fitting import lumitexel_errors
+    from lumitexel.synthetic import paper_five_materials
+
+    syn = paper_five_materials(seed=0)
+    lt = syn.lumitexels
+    assert 45000 < lt.n_samples < 47000
+    c = cluster(lt, 5, weighting="relative")
+    conf = np.zeros((5, 5), dtype=int)
+    np.add.at(conf, (c.labels, syn.labels), 1)
+    rows, cols = linear_sum_assignment(-conf)
+    correct = conf[rows, cols].sum() / lt.n_lumitexels
+    oracle = np.mean(np.argmin(lumitexel_errors(lt, syn.brdfs), axis=1) == syn.labels)
+    assert correct >= oracle - 0.002  # as good as the true BRDFs, up to 8 lumitexels
+    for r, k in zip(rows, cols, strict=True):
+        # the paper reports < 0.2 % error; the 1-sigma uncertainty here is ~0.07 %
+        np.testing.assert_allclose(c.brdfs[r].rho_d, syn.brdfs[k].rho_d, rtol=2e-3)
+        np.testing.assert_allclose(c.brdfs[r].n.mean(), syn.brdfs[k].n.mean(), rtol=2e-3)

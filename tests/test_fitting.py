@@ -61,12 +61,20 @@ def test_accumulated_normal_equations_match_dense(small_set, s):
     h_ref = np.einsum("s,sci,cd,sdj->ij", w, big, m, big)
     g_ref = np.einsum("s,sci,cd,sd->i", w, big, m, e)
     chi_ref = np.einsum("s,sc,cd,sd->", w, e, m, e)
+    # per-lumitexel gradients g_L and the sandwich "meat" sum_L g_L g_L^T
+    per_sample = np.einsum("s,sci,cd,sd->si", w, big, m, e)
+    g_l = np.zeros((lt.n_lumitexels, 3 * pc))
+    np.add.at(g_l, lt.sample_lumitexel(), per_sample)
+    meat_ref = g_l.T @ g_l
     lum, lum_w = _prepare(lt, None)
     for chunk in (7, 1 << 16):
-        chi, g, h, _ = _Problem(lt, lum, lum_w, s, chunk).evaluate(p, 1)
+        chi, g, h, meat = _Problem(lt, lum, lum_w, s, chunk).evaluate(p, 2)
         np.testing.assert_allclose(chi, chi_ref, rtol=1e-10)
         np.testing.assert_allclose(g, g_ref, rtol=1e-9, atol=1e-12 * np.abs(g_ref).max())
         np.testing.assert_allclose(h, h_ref, rtol=1e-9, atol=1e-12 * np.abs(h_ref).max())
+        np.testing.assert_allclose(meat, meat_ref, rtol=1e-9, atol=1e-12 * np.abs(meat_ref).max())
+        chi0, *_ = _Problem(lt, lum, lum_w, s, chunk).evaluate(p, 0)
+        np.testing.assert_allclose(chi0, chi_ref, rtol=1e-10)
 
 
 def test_recovers_single_brdf_noise_free(small_set, phong20):

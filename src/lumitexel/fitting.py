@@ -44,7 +44,7 @@ __all__ = ["FitResult", "fit_brdf", "initial_brdf", "lumitexel_errors", "rms_err
 #: Lumitexels per kernel block: fixed so that float sums are independent of threads.
 BLOCK = 128
 #: Samples per SIMD batch inside a block.
-BATCH = 128
+BATCH = 512
 #: Lobe bases below this count as zero (keeps ``log`` on normal numbers).
 _B_MIN = 1e-300
 _EXP_MAX = tol.exp_max
