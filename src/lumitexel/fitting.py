@@ -34,7 +34,7 @@ import numpy as np
 from scipy.optimize import nnls
 
 from ._vecmath import vexp, vlog
-from .brdf.lafortune import Lafortune
+from .brdf.lafortune import Lafortune, geometry
 from .constants import tol
 from .errors import InputError
 from .lumitexels import LumitexelSet
@@ -58,24 +58,24 @@ INIT_KS_MIN = 1e-3
 
 # ----------------------------------------------------------------------------- kernels
 @nb.njit(cache=True, inline="always")
-def _geometry(light, view, normal, i, l):
-    uz = 0.0
-    vz = 0.0
-    uv = 0.0
-    for d in range(3):
-        a = np.float64(light[i, d])
-        b = np.float64(view[i, d])
-        n = np.float64(normal[l, d])
-        uz += a * n
-        vz += b * n
-        uv += a * b
-    return uz, vz, uv
+def _batch_buffers():
+    """Per-thread batch arrays: uz, dxy, zz, horizon mask, obs, owner, work, pred."""
+    return (
+        np.empty(BATCH),
+        np.empty(BATCH),
+        np.empty(BATCH),
+        np.empty(BATCH),
+        np.empty((3, BATCH)),
+        np.empty(BATCH, dtype=np.int64),
+        np.empty((6, BATCH)),
+        np.empty((3, BATCH)),
+    )
 
 
 @nb.njit(cache=True, inline="always")
 def _gather(light, view, normal, refl, i, l, t, uz, dxy, zz, hm, obs):
     """Put sample ``i`` of lumitexel ``l`` into batch slot ``t``; returns ``t + 1``."""
-    a_z, b_z, ab = _geometry(light, view, normal, i, l)
+    a_z, b_z, ab = geometry(light, view, normal, i, l)
     uz[t] = a_z
     zz[t] = a_z * b_z
     dxy[t] = ab - a_z * b_z
@@ -193,17 +193,10 @@ def _accumulate(
     k = lum.shape[0]
     alpha = (1.0 - s) / 3.0
     for blk in nb.prange(nblocks):
-        uz = np.empty(BATCH)
-        dxy = np.empty(BATCH)
-        zz = np.empty(BATCH)
-        hm = np.empty(BATCH)
-        obs = np.empty((3, BATCH))
+        uz, dxy, zz, hm, obs, owner, bufs, pred = _batch_buffers()
         w = np.empty(BATCH)
-        owner = np.empty(BATCH, dtype=np.int64)
-        bufs = np.empty((6, BATCH))
         jac = np.zeros((p, BATCH))
         wjac = np.empty((p, BATCH))
-        pred = np.empty((3, BATCH))
         me = np.empty((3, BATCH))
         hb = np.zeros((p, p))
         gb = np.zeros(p)
@@ -267,14 +260,7 @@ def _lumitexel_errors(offsets, normal, light, view, refl, lum, params, s, out):
     k = lum.shape[0]
     nblocks = (k + BLOCK - 1) // BLOCK
     for blk in nb.prange(nblocks):
-        uz = np.empty(BATCH)
-        dxy = np.empty(BATCH)
-        zz = np.empty(BATCH)
-        hm = np.empty(BATCH)
-        obs = np.empty((3, BATCH))
-        owner = np.empty(BATCH, dtype=np.int64)
-        bufs = np.empty((6, BATCH))
-        pred = np.empty((3, BATCH))
+        uz, dxy, zz, hm, obs, owner, bufs, pred = _batch_buffers()
         acc = np.zeros((BLOCK, nbrdf))
         t = 0
         start = blk * BLOCK
@@ -309,7 +295,7 @@ def _init_gram(offsets, normal, light, view, refl, lum, lum_w, exps, gram, rhs, 
             l = lum[ii]
             w = lum_w[ii]
             for i in range(offsets[l], offsets[l + 1]):
-                uz, vz, uv = _geometry(light, view, normal, i, l)
+                uz, vz, uv = geometry(light, view, normal, i, l)
                 if uz <= 0.0 or vz <= 0.0:
                     basis[:] = 0.0
                 else:

@@ -213,6 +213,22 @@ class Lafortune:
 
 # --------------------------------------------------------------------------- kernels
 @nb.njit(cache=True, inline="always")
+def geometry(light, view, normal, i, l):
+    """Frame-free quantities ``(u.n, v.n, u.v)`` of sample ``i`` with normal row ``l``."""
+    uz = 0.0
+    vz = 0.0
+    uv = 0.0
+    for d in range(3):
+        a = np.float64(light[i, d])
+        b = np.float64(view[i, d])
+        n = np.float64(normal[l, d])
+        uz += a * n
+        vz += b * n
+        uv += a * b
+    return uz, vz, uv
+
+
+@nb.njit(cache=True, inline="always")
 def lobe_terms(cx, cz, n, uz, vz, uv):
     """Lobe value and its partials ``(l, dl/dCx, dl/dCz, dl/dN)`` for one channel."""
     dxy = uv - uz * vz
@@ -284,13 +300,7 @@ def _evaluate_local_kernel(params, u, v, out):
 @nb.njit(cache=True, parallel=True)
 def _predict_kernel(params, light, view, normal, out):
     for i in nb.prange(light.shape[0]):
-        uz = 0.0
-        vz = 0.0
-        uv = 0.0
-        for d in range(3):
-            uz += np.float64(light[i, d]) * normal[i, d]
-            vz += np.float64(view[i, d]) * normal[i, d]
-            uv += np.float64(light[i, d]) * view[i, d]
+        uz, vz, uv = geometry(light, view, normal, i, i)
         for c in range(3):
             out[i, c] = channel_predict(params, c, uz, vz, uv)
 
@@ -300,13 +310,7 @@ def _param_jacobian_kernel(params, light, view, normal, out):
     pc = params.shape[1]
     for i in nb.prange(light.shape[0]):
         jac = np.empty(pc)
-        uz = 0.0
-        vz = 0.0
-        uv = 0.0
-        for d in range(3):
-            uz += np.float64(light[i, d]) * normal[i, d]
-            vz += np.float64(view[i, d]) * normal[i, d]
-            uv += np.float64(light[i, d]) * view[i, d]
+        uz, vz, uv = geometry(light, view, normal, i, i)
         for c in range(3):
             channel_jacobian(params, c, uz, vz, uv, jac)
             for k in range(pc):
