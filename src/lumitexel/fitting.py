@@ -126,22 +126,54 @@ def _batch_channel(params, c, m, uz, dxy, zz, hm, pred, jac, row0, want_j, bb, l
 
 
 @nb.njit(cache=True, fastmath=True)
-def _batch_sums(params, wparams, floor, alpha, mode, m, uz, dxy, zz, hm, obs, w, owner, bufs,
-                jac, wjac, pred, me, hb, gb, glb):  # fmt: skip
-    """chi, g, h (and per-lumitexel gradients) of one batch of ``m`` samples."""
-    pc = params.shape[1]
-    p = 3 * pc
+def _batch_blend(params, blend, owner, m, uz, dxy, zz, hm, pred, predq, tq, jac, want_j, bufs):
+    """``pred = sum_q t_q f~_q`` over the basis stack ``params`` (nb, 3, pc).
+
+    ``t_q`` is ``blend[owner, q]`` (one weight per lumitexel and basis BRDF; an empty
+    ``blend`` means one BRDF with weight 1); with ``want_j`` the rows
+    ``q p .. (q + 1) p - 1`` of ``jac`` get ``t_q d f~_q / d params_q``.
+    """
+    nbas = params.shape[0]
+    p = 3 * params.shape[2]
+    pc = params.shape[2]
     bb, lb, xx, vob, s1, s2 = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4], bufs[5]
-    if wparams.shape[1] > 0:
+    if blend.shape[0] == 0:  # a single BRDF with weight 1
         for c in range(3):
-            _batch_channel(wparams, c, m, uz, dxy, zz, hm, pred[c], jac, 0, False,
+            _batch_channel(params[0], c, m, uz, dxy, zz, hm, pred[c], jac, c * pc, want_j,
                            bb, lb, xx, vob, s1, s2)  # fmt: skip
+        return
+    for c in range(3):
+        for i in range(m):
+            pred[c, i] = 0.0
+    for q in range(nbas):
+        pq = params[q]
+        for c in range(3):
+            _batch_channel(pq, c, m, uz, dxy, zz, hm, predq[c], jac, q * p + c * pc, want_j,
+                           bb, lb, xx, vob, s1, s2)  # fmt: skip
+        for i in range(m):
+            tq[i] = blend[owner[i], q]
+        for c in range(3):
+            for i in range(m):
+                pred[c, i] += tq[i] * predq[c, i]
+        if want_j:
+            for r in range(q * p, (q + 1) * p):
+                for i in range(m):
+                    jac[r, i] *= tq[i]
+
+
+@nb.njit(cache=True, fastmath=True)
+def _batch_sums(params, blend, hetero, wparams, floor, alpha, mode, m, uz, dxy, zz, hm, obs, w,
+                owner, bufs, jac, wjac, pred, predq, tq, me, hb, gb, glb):  # fmt: skip
+    """chi, g, h (and per-lumitexel gradients) of one batch of ``m`` samples."""
+    pc = params.shape[2]
+    p = 3 * pc
+    ptot = params.shape[0] * p
+    if hetero:
+        _batch_blend(wparams, blend, owner, m, uz, dxy, zz, hm, pred, predq, tq, jac, False, bufs)
         for i in range(m):
             ym = max((pred[0, i] + pred[1, i] + pred[2, i]) / 3.0, floor)
             w[i] = w[i] / (ym * ym)
-    for c in range(3):
-        _batch_channel(params, c, m, uz, dxy, zz, hm, pred[c], jac, c * pc, mode > 0,
-                       bb, lb, xx, vob, s1, s2)  # fmt: skip
+    _batch_blend(params, blend, owner, m, uz, dxy, zz, hm, pred, predq, tq, jac, mode > 0, bufs)
     chi = 0.0
     for i in range(m):
         e0 = pred[0, i] - obs[0, i]
@@ -154,84 +186,82 @@ def _batch_sums(params, wparams, floor, alpha, mode, m, uz, dxy, zz, hm, obs, w,
         chi += w[i] * (e0 * me[0, i] + e1 * me[1, i] + e2 * me[2, i])
     if mode == 0:
         return chi
-    for a in range(p):
-        c = a // pc
+    for a in range(ptot):
+        c = (a % p) // pc
         acc = 0.0
         for i in range(m):
             wj = w[i] * jac[a, i]
             wjac[a, i] = wj
             acc += wj * me[c, i]
         gb[a] += acc
-    for a in range(p):
-        for b in range(a, p):
+    for a in range(ptot):
+        for b in range(a, ptot):
             acc = 0.0
             for i in range(m):
                 acc += wjac[a, i] * jac[b, i]
             hb[a, b] += acc
     if mode == 2:
-        for a in range(p):
-            c = a // pc
+        for a in range(ptot):
+            c = (a % p) // pc
             for i in range(m):
                 glb[owner[i], a] += wjac[a, i] * me[c, i]
     return chi
 
 
 @nb.njit(cache=True, parallel=True)
-def _accumulate(
-    offsets, normal, light, view, refl, lum, lum_w, params, wparams, floor, s, mode, h, g, meat, chi
-):
+def _accumulate(offsets, normal, light, view, refl, lum, lum_w, params, blend, hetero, wparams,
+                floor, s, mode, h, g, meat, chi):  # fmt: skip
     """Per-block sums over the lumitexels ``lum`` (see module docstring).
 
+    ``params`` is a stack of basis BRDFs (nb, 3, pc) blended per lumitexel with the
+    weights ``blend`` (k, nb) (a single BRDF: nb = 1 and weights 1).
     mode 0: chi only; 1: chi, g, h; 2: also the per-lumitexel gradient outer products
-    (``meat``, for the sandwich covariance).  ``wparams.shape[1] == 0`` means uniform
-    sample weights, otherwise ``1 / max(ybar_pred(wparams), floor)^2``.  Samples are
-    gathered into batches of :data:`BATCH` so that the arithmetic runs in SIMD lanes.
+    (``meat``, for the sandwich covariance).  With ``hetero`` each sample is weighted by
+    ``1 / max(ybar_pred(wparams), floor)^2``.  Samples are gathered into batches of
+    :data:`BATCH` so that the arithmetic runs in SIMD lanes.
     """
-    pc = params.shape[1]
-    p = 3 * pc
+    ptot = params.shape[0] * 3 * params.shape[2]
     nblocks = chi.shape[0]
     k = lum.shape[0]
     alpha = (1.0 - s) / 3.0
     for blk in nb.prange(nblocks):
         uz, dxy, zz, hm, obs, owner, bufs, pred = _batch_buffers()
         w = np.empty(BATCH)
-        jac = np.zeros((p, BATCH))
-        wjac = np.empty((p, BATCH))
+        predq = np.empty((3, BATCH))
+        tq = np.empty(BATCH)
+        jac = np.zeros((ptot, BATCH))
+        wjac = np.empty((ptot, BATCH))
         me = np.empty((3, BATCH))
-        hb = np.zeros((p, p))
-        gb = np.zeros(p)
-        glb = np.zeros((BLOCK if mode == 2 else 1, p))
+        hb = np.zeros((ptot, ptot))
+        gb = np.zeros(ptot)
+        glb = np.zeros((BLOCK if mode == 2 else 1, ptot))
         cb = 0.0
         t = 0
         start = blk * BLOCK
         stop = min(start + BLOCK, k)
+        bl = blend[start:stop] if blend.shape[1] > 0 else blend[0:0]
         for ii in range(start, stop):
             l = lum[ii]
             for i in range(offsets[l], offsets[l + 1]):
                 w[t] = lum_w[ii]
                 owner[t] = ii - start
                 t = _gather(light, view, normal, refl, i, l, t, uz, dxy, zz, hm, obs)
-                if t == BATCH:
+                if t == BATCH or (i == offsets[l + 1] - 1 and ii == stop - 1):
                     cb += _batch_sums(
-                        params, wparams, floor, alpha, mode, t, uz, dxy, zz, hm,
-                        obs, w, owner, bufs, jac, wjac, pred, me, hb, gb, glb,
+                        params, bl, hetero, wparams, floor, alpha, mode, t, uz, dxy, zz, hm,
+                        obs, w, owner, bufs, jac, wjac, pred, predq, tq, me, hb, gb, glb,
                     )  # fmt: skip
                     t = 0
-        if t > 0:
-            cb += _batch_sums(
-                params, wparams, floor, alpha, mode, t, uz, dxy, zz, hm,
-                obs, w, owner, bufs, jac, wjac, pred, me, hb, gb, glb,
-            )  # fmt: skip
         chi[blk] = cb
         if mode > 0:
-            for a in range(p):
+            for a in range(ptot):
                 g[blk, a] = gb[a]
-                for b in range(a, p):
+                for b in range(a, ptot):
                     h[blk, a, b] = hb[a, b]
         if mode == 2:
             for j in range(stop - start):
-                for a in range(p):
-                    for b in range(a, p):
+                for a in range(ptot):
+                    for b in range(a, ptot):
                         meat[blk, a, b] += glb[j, a] * glb[j, b]
 
 
@@ -342,22 +372,32 @@ def _chunks(k, chunk):
 
 
 class _Problem:
-    """Chunked evaluation of chi^2, gradient and Gauss–Newton matrix for one fit."""
+    """Chunked evaluation of chi^2, gradient and Gauss–Newton matrix for one fit.
 
-    def __init__(self, lt, lum, lum_w, s, chunk):
+    The model of lumitexel ``lum[i]`` is ``sum_q blend[i, q] f_q`` over a stack of basis
+    BRDFs (a single BRDF: one basis function with weight 1).
+    """
+
+    def __init__(self, lt, lum, lum_w, s, chunk, blend=None):
         self.lt, self.lum, self.lum_w, self.s, self.chunk = lt, lum, lum_w, float(s), int(chunk)
-        self.wparams = np.zeros((3, 0))
+        self.blend = np.zeros((lum.size, 0)) if blend is None else blend
+        self.hetero = False
+        self.wparams = None
         self.floor = 1.0
         self.n_samples = int(lt.counts[lum].sum())
 
     def evaluate(self, params, mode):
+        """chi^2, g, H (and the sandwich meat in mode 2) for ``params`` (nb, 3, pc)."""
         lt = self.lt
-        pc = params.shape[1]
-        p = 3 * pc
+        params = np.ascontiguousarray(params.reshape(-1, 3, params.shape[-1]))
+        pc = params.shape[2]
+        p = params.shape[0] * 3 * pc
         h_tot = np.zeros((p, p))
         g_tot = np.zeros(p)
         m_tot = np.zeros((p, p))
         chi_tot = 0.0
+        wparams = self.wparams if self.hetero else params
+        blend = np.ascontiguousarray(self.blend, dtype=np.float64)
         for a, b in _chunks(self.lum.size, self.chunk):
             nblk = -(-(b - a) // BLOCK)
             h = np.zeros((nblk, p, p)) if mode else np.zeros((1, 1, 1))
@@ -366,8 +406,8 @@ class _Problem:
             chi = np.zeros(nblk)
             _accumulate(
                 lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance,
-                self.lum[a:b], self.lum_w[a:b], params, self.wparams, self.floor, self.s,
-                mode, h, g, meat, chi,
+                self.lum[a:b], self.lum_w[a:b], params, blend[a:b], self.hetero, wparams,
+                self.floor, self.s, mode, h, g, meat, chi,
             )  # fmt: skip
             chi_tot += chi.sum()
             if mode:
@@ -377,7 +417,7 @@ class _Problem:
                 m_tot += meat.sum(axis=0)
         if not mode:
             return chi_tot, None, None, None
-        h_tot = _symmetrize(h_tot) * _coupling(pc, self.s)
+        h_tot = _symmetrize(h_tot) * _coupling(params.shape[0], pc, self.s)
         # The per-lumitexel gradients already hold M e: no coupling factor on the meat.
         m_tot = _symmetrize(m_tot) if mode == 2 else None
         return chi_tot, g_tot, h_tot, m_tot
@@ -387,18 +427,21 @@ def _symmetrize(upper):
     return np.triu(upper) + np.triu(upper, 1).T
 
 
-def _coupling(pc, s):
+def _coupling(nbas, pc, s):
     """``M[c(p), c(q)]`` expanded to parameter pairs: ``delta_cc' - (1 - s)/3``."""
-    ch = np.repeat(np.arange(3), pc)
+    ch = np.tile(np.repeat(np.arange(3), pc), nbas)
     return (ch[:, None] == ch[None, :]).astype(np.float64) - (1.0 - s) / 3.0
 
 
 def _project(params):
-    """Keep parameters physical: rho_d >= 0, Cz >= cz_min, N in [n_min, n_max]."""
+    """Keep parameters physical: rho_d >= 0, Cz >= cz_min, N in [n_min, n_max].
+
+    ``params`` is (..., 3, 1 + 3L): one BRDF or a stack of them.
+    """
     p = params.copy()
-    np.maximum(p[:, 0], 0.0, out=p[:, 0])
-    np.maximum(p[:, 2::3], tol.cz_min, out=p[:, 2::3])
-    np.clip(p[:, 3::3], tol.n_min, tol.n_max, out=p[:, 3::3])
+    np.maximum(p[..., 0], 0.0, out=p[..., 0])
+    np.maximum(p[..., 2::3], tol.cz_min, out=p[..., 2::3])
+    np.clip(p[..., 3::3], tol.n_min, tol.n_max, out=p[..., 3::3])
     return p
 
 
@@ -572,7 +615,7 @@ def fit_brdf(
     lum, lum_w = _prepare(lumitexels, indices)
     brdf = init.copy() if init is not None else initial_brdf(lumitexels, lum, lobes, chunk)
     prob = _Problem(lumitexels, lum, lum_w, s, chunk)
-    params = _project(brdf.to_params())
+    params = _project(brdf.to_params()[None])
     total_iter = 0
     history = []
     params, chi, g, h, it, conv = _lm(prob, params, max_iter, ftol, xtol, history)
@@ -584,6 +627,7 @@ def fit_brdf(
             )
         ) / (3.0 * prob.n_samples)
         prob.floor = max(relative_floor * mean_obs, 1e-12)
+        prob.hetero = True
         for _ in range(reweight_rounds):
             prob.wparams = params.copy()
             params, chi, g, h, it, conv = _lm(prob, params, max_iter, ftol, xtol, history)
@@ -596,7 +640,7 @@ def fit_brdf(
     cov = chi / dof * hinv
     robust = hinv @ meat @ hinv if robust_covariance else None
     return FitResult(
-        brdf=Lafortune.from_params(params),
+        brdf=Lafortune.from_params(params[0]),
         covariance=cov,
         error=float(chi),
         mean_error=float(chi) / lum.size,
