@@ -660,8 +660,15 @@ def _sample_index(lt, lum):
     return first + np.arange(counts.sum())
 
 
-def _lm(prob, params, max_iter, ftol, xtol, history):
-    """Projected Levenberg–Marquardt with Marquardt scaling and Nielsen's damping update."""
+def _lm(prob, params, max_iter, ftol, xtol, history, reproject=None):
+    """Projected Levenberg–Marquardt with Marquardt scaling and Nielsen's damping update.
+
+    ``reproject(params)``, if given, recomputes ``prob.blend`` for trial parameters
+    before they are scored (principal function analysis, §8.1); a rejected trial
+    restores the previous blend.
+    """
+    if reproject is not None:
+        reproject(params)
     chi, g, h, _ = prob.evaluate(params, 1)
     lam = 1e-3
     nu = 2.0
@@ -682,6 +689,9 @@ def _lm(prob, params, max_iter, ftol, xtol, history):
             lam *= nu
             nu *= 2.0
             continue
+        saved = prob.blend
+        if reproject is not None:
+            reproject(trial)
         chi_t, g_t, h_t, _ = prob.evaluate(trial, 1)
         predicted = -(2.0 * delta @ g + delta @ h @ delta)
         actual = chi - chi_t
@@ -696,6 +706,7 @@ def _lm(prob, params, max_iter, ftol, xtol, history):
                 converged = True
                 break
         else:
+            prob.blend = saved
             lam *= nu
             nu *= 2.0
             if lam > 1e16:

@@ -443,3 +443,28 @@ def directional_albedo(brdf: Lafortune, theta, n_theta: int = 256, n_phi: int = 
     f = evaluate_local(brdf.to_params(), np.broadcast_to(u, v.shape), v)
     w = (1.0 / n_theta) * (2.0 * math.pi / n_phi)
     return (f * v[:, 2:3]).sum(axis=0) * w
+
+
+def predict_each(params, light, view, normal) -> np.ndarray:
+    """``f u_z`` (m, 3) with a different BRDF per row: ``params`` is (m, 3, 1 + 3L).
+
+    Vectorized numpy (no kernel): meant for ground truth and checks, not hot loops.
+    """
+    p = np.asarray(params, dtype=np.float64)
+    light = np.asarray(light, dtype=np.float64).reshape(-1, 3)
+    view = np.asarray(view, dtype=np.float64).reshape(-1, 3)
+    normal = np.broadcast_to(np.asarray(normal, dtype=np.float64).reshape(-1, 3), light.shape)
+    uz = np.einsum("ij,ij->i", light, normal)
+    vz = np.einsum("ij,ij->i", view, normal)
+    uv = np.einsum("ij,ij->i", light, view)
+    dxy = (uv - uz * vz)[:, None]
+    zz = (uz * vz)[:, None]
+    f = p[:, :, 0].copy()
+    for k in range((p.shape[2] - 1) // 3):
+        b = p[:, :, 1 + 3 * k] * dxy + p[:, :, 2 + 3 * k] * zz
+        pos = b > 0
+        with np.errstate(divide="ignore"):
+            lb = np.log(np.where(pos, b, 1.0))
+        f += np.where(pos, np.exp(np.minimum(p[:, :, 3 + 3 * k] * lb, _EXP_MAX)), 0.0)
+    visible = ((uz > 0) & (vz > 0))[:, None]
+    return np.where(visible, f * uz[:, None], 0.0)

@@ -1,0 +1,740 @@
+"""Per-lumitexel projection into basis BRDFs and principal function analysis (paper §8).
+
+Every lumitexel ``L`` of cluster ``C`` gets its own BRDF as a non-negative blend of the
+cluster's basis BRDFs, ``f_pi = t_1 f_1 + ... + t_m f_m`` (Eq. 11), with weights shared
+by the three colour channels.  The weights solve the stacked system of Eq. 12 in the
+least-squares sense of Eq. 6 (``min (A t - r)^T M (A t - r)``, ``t >= 0``; plain least
+squares for ``s = 1``) by an exact Lawson–Hanson active-set NNLS on the ``m x m``
+normal equations, in one numba kernel over all lumitexels of a cluster.
+
+Fallback: a lumitexel with fewer samples than basis BRDFs, or whose system is rank
+deficient (a column of ``A`` at an angle below ``1e-5`` rad to the span of the
+previous ones: a Cholesky pivot of ``G = A^T M A`` below ``1e-10 G_kk``; or an active
+subsystem of the NNLS that became singular), keeps the cluster BRDF alone with its
+weight fitted by least squares (``t_1 = max(0, h_1 / G_11)``, other weights 0).  Both
+cases are counted.
+
+The initial basis of each cluster (§8.1, :func:`initial_bases`) holds, in this order
+and truncated to ``basis_size`` BRDFs:
+
+1. ``f_C``, the cluster BRDF;
+2. ``f_C`` with ``rho_d`` and ``N`` multiplied by ``1 + variant``, and
+3. by ``1 - variant`` (``variant = 0.2``);
+4. then, alternating, the BRDFs of the spatially neighbouring clusters (clusters owning
+   many of the ``neighbours`` nearest lumitexels, in 3-D position, of C's lumitexels;
+   most shared neighbour pairs first) and of the clusters most similar in material
+   (smallest sampled-BRDF distance :func:`brdf_distance`), each cluster at most once.
+
+Principal function analysis (Eq. 13) then optimizes the basis of each cluster with
+Levenberg–Marquardt, re-projecting every lumitexel into the trial basis before it is
+scored (the accumulation kernel of :mod:`lumitexel.fitting` with per-lumitexel blend
+weights).
+
+Error chain (Table II), all as ``RMS = sqrt(sum over samples and channels of
+(pred - obs)^2 / (3 S))``: ``1`` one average BRDF, ``C`` per-cluster BRDFs, ``P``
+projection into the initial bases, ``F`` after PFA and re-projection.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numba as nb
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .brdf import from_json
+from .brdf.lafortune import Lafortune, predict
+from .clustering import Clustering, _atomic_write, select_lumitexels
+from .errors import InputError
+from .fitting import (
+    BATCH,
+    CHUNK,
+    _batch_buffers,
+    _batch_channel,
+    _chunks,
+    _gather,
+    _lm,
+    _prepare,
+    _Problem,
+    _project,
+    fit_brdf,
+)
+from .lumitexels import LumitexelSet
+
+__all__ = ["SVBRDF", "brdf_distance", "initial_bases", "nnls", "project", "project_weights"]
+
+FORMAT = "lumitexel-svbrdf"
+VERSION = 1
+#: Lumitexels per block of the projection kernel.
+PBLOCK = 128
+#: Relative pivot below which an active NNLS subsystem counts as rank deficient.
+PIVOT_RTOL = 1e-10
+#: Status codes of the projection kernel.
+OK, FEW_SAMPLES, RANK_DEFICIENT = 0, 1, 2
+
+
+# ------------------------------------------------------------------------------ NNLS
+@nb.njit(cache=True)
+def _solve_passive(g, h, passive, z, chol, idx):
+    """Solve ``G_PP z_P = h_P`` by Cholesky; False when a pivot is too small."""
+    m = g.shape[0]
+    npas = 0
+    gmax = 0.0
+    for i in range(m):
+        gmax = max(gmax, g[i, i])
+        if passive[i]:
+            idx[npas] = i
+            npas += 1
+    for a in range(npas):
+        for b in range(a + 1):
+            acc = g[idx[a], idx[b]]
+            for k in range(b):
+                acc -= chol[a, k] * chol[b, k]
+            if a == b:
+                if acc <= PIVOT_RTOL * gmax:
+                    return False
+                chol[a, a] = math.sqrt(acc)
+            else:
+                chol[a, b] = acc / chol[b, b]
+    y = np.empty(npas)
+    for a in range(npas):
+        acc = h[idx[a]]
+        for k in range(a):
+            acc -= chol[a, k] * y[k]
+        y[a] = acc / chol[a, a]
+    for i in range(m):
+        z[i] = 0.0
+    for a in range(npas - 1, -1, -1):
+        acc = y[a]
+        for k in range(a + 1, npas):
+            acc -= chol[k, a] * z[idx[k]]
+        z[idx[a]] = acc / chol[a, a]
+    return True
+
+
+@nb.njit(cache=True)
+def _full_rank(g, chol):
+    """Cholesky of the whole normal matrix; False if a column is (nearly) dependent.
+
+    Column ``k`` counts as dependent when its pivot is below :data:`PIVOT_RTOL` times
+    ``G_kk``, i.e. the sine of its angle to the span of the previous columns is below
+    ``1e-5``, or when it is zero.
+    """
+    m = g.shape[0]
+    for a in range(m):
+        for b in range(a + 1):
+            acc = g[a, b]
+            for k in range(b):
+                acc -= chol[a, k] * chol[b, k]
+            if a == b:
+                if acc <= PIVOT_RTOL * g[a, a] or g[a, a] <= 0.0:
+                    return False
+                chol[a, a] = math.sqrt(acc)
+            else:
+                chol[a, b] = acc / chol[b, b]
+    return True
+
+
+@nb.njit(cache=True)
+def _nnls_normal(g, h, x, tol):
+    """Lawson–Hanson NNLS on the normal equations: min x^T G x - 2 h^T x, x >= 0.
+
+    Returns False when the active subsystem became rank deficient.
+    """
+    m = g.shape[0]
+    passive = np.zeros(m, dtype=np.bool_)
+    z = np.zeros(m)
+    w = np.empty(m)
+    chol = np.zeros((m, m))
+    idx = np.empty(m, dtype=np.int64)
+    for i in range(m):
+        x[i] = 0.0
+    for _outer in range(3 * m + 3):
+        # w = h - G x: the negative gradient
+        best = -1
+        wbest = tol
+        for i in range(m):
+            acc = h[i]
+            for k in range(m):
+                acc -= g[i, k] * x[k]
+            w[i] = acc
+            if not passive[i] and acc > wbest:
+                wbest = acc
+                best = i
+        if best < 0:
+            return True
+        passive[best] = True
+        for _inner in range(3 * m + 3):
+            if not _solve_passive(g, h, passive, z, chol, idx):
+                return False
+            feasible = True
+            for i in range(m):
+                if passive[i] and z[i] <= 0.0:
+                    feasible = False
+            if feasible:
+                for i in range(m):
+                    x[i] = z[i]
+                break
+            alpha = 1.0
+            for i in range(m):
+                if passive[i] and z[i] <= 0.0:
+                    a = x[i] / (x[i] - z[i])
+                    if a < alpha:
+                        alpha = a
+            for i in range(m):
+                x[i] += alpha * (z[i] - x[i])
+                if passive[i] and x[i] <= 1e-15 * (abs(z[i]) + 1e-300):
+                    passive[i] = False
+                    x[i] = 0.0
+            any_p = False
+            for i in range(m):
+                any_p = any_p or passive[i]
+            if not any_p:
+                break
+    return True
+
+
+@nb.njit(cache=True, parallel=True)
+def _nnls_many(a, b, x, status):
+    for j in nb.prange(a.shape[0]):
+        aj = a[j]
+        m = aj.shape[1]
+        g = aj.T @ aj
+        h = aj.T @ b[j]
+        gmax = 0.0
+        for i in range(m):
+            gmax = max(gmax, g[i, i])
+        bb = 0.0
+        for i in range(b.shape[1]):
+            bb += b[j, i] * b[j, i]
+        xj = np.empty(m)
+        status[j] = 0 if _nnls_normal(g, h, xj, 1e-13 * math.sqrt(gmax * bb)) else 1
+        x[j] = xj
+
+
+def nnls(a, b):
+    """Non-negative least squares ``min |A x - b|, x >= 0`` by the projection kernel's NNLS.
+
+    Parameters
+    ----------
+    a : (k, rows, m) or (rows, m) float
+    b : (k, rows) or (rows,) float
+
+    Returns
+    -------
+    x : (k, m) or (m,) float64
+    ok : (k,) or () bool
+        False where the active subsystem was rank deficient.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    single = a.ndim == 2
+    if single:
+        a, b = a[None], b[None]
+    if a.ndim != 3 or b.shape != a.shape[:2]:
+        raise InputError(f"nnls: shapes {a.shape} and {b.shape} do not match")
+    x = np.empty((a.shape[0], a.shape[2]))
+    status = np.empty(a.shape[0], dtype=np.int8)
+    _nnls_many(np.ascontiguousarray(a), np.ascontiguousarray(b), x, status)
+    ok = status == 0
+    return (x[0], bool(ok[0])) if single else (x, ok)
+
+
+# ----------------------------------------------------------------------- projection
+@nb.njit(cache=True, fastmath=True)
+def _batch_normal_eqs(
+    basis, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, predall, gacc, hacc, racc
+):
+    """Accumulate the per-lumitexel normal equations of one batch (M-weighted)."""
+    nbas = basis.shape[0]
+    bb, lb, xx, vob, s1, s2 = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4], bufs[5]
+    for q in range(nbas):
+        for c in range(3):
+            _batch_channel(basis[q], c, m, uz, dxy, zz, hm, predall[q, c], predall[q], 0, False,
+                           bb, lb, xx, vob, s1, s2)  # fmt: skip
+    for i in range(m):
+        o = owner[i]
+        so = obs[0, i] + obs[1, i] + obs[2, i]
+        racc[o] += obs[0, i] ** 2 + obs[1, i] ** 2 + obs[2, i] ** 2 - alpha * so * so
+        for q in range(nbas):
+            sq = predall[q, 0, i] + predall[q, 1, i] + predall[q, 2, i]
+            hacc[o, q] += (
+                predall[q, 0, i] * obs[0, i]
+                + predall[q, 1, i] * obs[1, i]
+                + predall[q, 2, i] * obs[2, i]
+                - alpha * sq * so
+            )
+            for r in range(q, nbas):
+                sr = predall[r, 0, i] + predall[r, 1, i] + predall[r, 2, i]
+                gacc[o, q, r] += (
+                    predall[q, 0, i] * predall[r, 0, i]
+                    + predall[q, 1, i] * predall[r, 1, i]
+                    + predall[q, 2, i] * predall[r, 2, i]
+                    - alpha * sq * sr
+                )
+
+
+@nb.njit(cache=True, parallel=True)
+def _project_kernel(offsets, normal, light, view, refl, lum, basis, s, weights, err, status):
+    """NNLS weights (k, nb), Eq. 6 error (k,) and status (k,) of lumitexels ``lum``."""
+    alpha = (1.0 - s) / 3.0
+    nbas = basis.shape[0]
+    k = lum.shape[0]
+    nblocks = (k + PBLOCK - 1) // PBLOCK
+    for blk in nb.prange(nblocks):
+        uz, dxy, zz, hm, obs, owner, bufs, _pred = _batch_buffers()
+        predall = np.empty((nbas, 3, BATCH))
+        gacc = np.zeros((PBLOCK, nbas, nbas))
+        hacc = np.zeros((PBLOCK, nbas))
+        racc = np.zeros(PBLOCK)
+        g = np.empty((nbas, nbas))
+        chol = np.empty((nbas, nbas))
+        x = np.empty(nbas)
+        t = 0
+        start = blk * PBLOCK
+        stop = min(start + PBLOCK, k)
+        for ii in range(start, stop):
+            l = lum[ii]
+            for i in range(offsets[l], offsets[l + 1]):
+                owner[t] = ii - start
+                t = _gather(light, view, normal, refl, i, l, t, uz, dxy, zz, hm, obs)
+                if t == BATCH or (i == offsets[l + 1] - 1 and ii == stop - 1):
+                    _batch_normal_eqs(basis, alpha, t, uz, dxy, zz, hm, obs, owner, bufs,
+                                      predall, gacc, hacc, racc)  # fmt: skip
+                    t = 0
+        for ii in range(start, stop):
+            o = ii - start
+            l = lum[ii]
+            n_s = offsets[l + 1] - offsets[l]
+            gmax = 0.0
+            for q in range(nbas):
+                for r in range(q, nbas):
+                    g[q, r] = gacc[o, q, r]
+                    g[r, q] = gacc[o, q, r]
+                gmax = max(gmax, g[q, q])
+            hv = hacc[o]
+            st = OK
+            if n_s < nbas:
+                st = FEW_SAMPLES
+            elif not _full_rank(g, chol):
+                st = RANK_DEFICIENT
+            elif not _nnls_normal(g, hv, x, 1e-13 * math.sqrt(gmax * max(racc[o], 0.0))):
+                st = RANK_DEFICIENT
+            if st != OK:
+                for q in range(nbas):
+                    x[q] = 0.0
+                if g[0, 0] > 0.0:
+                    x[0] = max(hv[0] / g[0, 0], 0.0)
+            e = racc[o]
+            for q in range(nbas):
+                e -= 2.0 * hv[q] * x[q]
+                for r in range(nbas):
+                    e += x[q] * g[q, r] * x[r]
+            for q in range(nbas):
+                weights[ii, q] = x[q]
+            err[ii] = max(e, 0.0) / n_s
+            status[ii] = st
+
+
+def _stack(basis):
+    basis = list(basis)
+    if not basis:
+        raise InputError("empty basis")
+    if len({b.lobes for b in basis}) != 1:
+        raise InputError("all basis BRDFs need the same number of lobes")
+    return np.ascontiguousarray(np.stack([b.to_params() for b in basis]))
+
+
+def project_weights(lumitexels: LumitexelSet, basis, indices=None, s: float = 1.0):
+    """Non-negative projection of lumitexels into one basis of BRDFs (Eq. 11–12).
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+    basis : list of Lafortune, or (m, 3, pc) float array
+    indices : (k,) int, optional
+        Lumitexels to project (default all).
+    s : float
+        Intensity weight of Eq. 6.
+
+    Returns
+    -------
+    weights : (k, m) float64
+    errors : (k,) float64
+        ``E_{f_pi}(L)`` (Eq. 6) of every projected lumitexel.
+    status : (k,) int8
+        0 solved, 1 fallback (fewer samples than basis BRDFs), 2 fallback (rank deficient).
+    """
+    lum, _ = _prepare(lumitexels, indices)
+    params = basis if isinstance(basis, np.ndarray) else _stack(basis)
+    params = np.ascontiguousarray(params, dtype=np.float64)
+    k, m = lum.size, params.shape[0]
+    weights = np.empty((k, m))
+    err = np.empty(k)
+    status = np.empty(k, dtype=np.int8)
+    lt = lumitexels
+    for a, b in _chunks(k, CHUNK):
+        _project_kernel(
+            lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, lum[a:b], params,
+            float(s), weights[a:b], err[a:b], status[a:b],
+        )  # fmt: skip
+    return weights, err, status
+
+
+# ---------------------------------------------------------------------------- bases
+def _direction_set(n: int = 24, min_cos: float = 0.1):
+    """Fixed (light, view) pairs in the local upper hemisphere: all pairs of ``n`` dirs."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - i / n * (1.0 - min_cos)
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    r = np.sqrt(1.0 - z * z)
+    d = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    a, b = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    return d[a.ravel()], d[b.ravel()]
+
+
+def brdf_distance(brdfs) -> np.ndarray:
+    """Sampled-BRDF distance between BRDFs (K, K).
+
+    RMS over a fixed set of 576 local (light, view) pairs (24 Fibonacci directions
+    with ``cos >= 0.1``, all pairs) and the three channels of the difference of the
+    cosine-weighted values ``f u_z``, i.e. in reflectance-sample units.
+    """
+    u, v = _direction_set()
+    z = np.tile([0.0, 0.0, 1.0], (u.shape[0], 1))
+    vals = np.stack([predict(b.to_params(), u, v, z).ravel() for b in brdfs])
+    diff = vals[:, None, :] - vals[None, :, :]
+    return np.sqrt(np.mean(diff**2, axis=2))
+
+
+def cluster_adjacency(lumitexels: LumitexelSet, labels, neighbours: int = 6) -> np.ndarray:
+    """(K, K) counts of neighbouring lumitexel pairs with labels (i, j), i != j.
+
+    Neighbours are the ``neighbours`` nearest lumitexels in 3-D position (scipy's
+    cKDTree); the matrix is symmetric with a zero diagonal.
+    """
+    labels = np.asarray(labels)
+    k = int(labels.max()) + 1
+    n = lumitexels.n_lumitexels
+    kk = min(neighbours + 1, n)
+    tree = cKDTree(lumitexels.position.astype(np.float64))
+    _, nb_idx = tree.query(lumitexels.position.astype(np.float64), k=kk)
+    nb_idx = np.asarray(nb_idx).reshape(n, kk)[:, 1:]
+    a = np.repeat(labels, kk - 1)
+    b = labels[nb_idx.ravel()]
+    adj = np.zeros((k, k), dtype=np.int64)
+    np.add.at(adj, (a, b), 1)
+    adj = adj + adj.T
+    np.fill_diagonal(adj, 0)
+    return adj
+
+
+def _variant(brdf: Lafortune, factor: float) -> Lafortune:
+    p = brdf.to_params()
+    p[:, 0] *= factor
+    p[:, 3::3] *= factor
+    return Lafortune.from_params(_project(p))
+
+
+def initial_bases(
+    lumitexels: LumitexelSet,
+    clustering: Clustering,
+    basis_size: int = 4,
+    variant: float = 0.2,
+    neighbours: int = 6,
+) -> list[list[Lafortune]]:
+    """The initial basis BRDFs of every cluster (§8.1; order in the module docstring)."""
+    if basis_size < 1:
+        raise InputError(f"basis_size must be >= 1, got {basis_size}")
+    brdfs = clustering.brdfs
+    k = len(brdfs)
+    adj = cluster_adjacency(lumitexels, clustering.labels, neighbours) if k > 1 else None
+    dist = brdf_distance(brdfs) if k > 1 else None
+    bases = []
+    for c in range(k):
+        basis = [brdfs[c], _variant(brdfs[c], 1.0 + variant), _variant(brdfs[c], 1.0 - variant)]
+        if k > 1:
+            near = [j for j in np.argsort(-adj[c], kind="stable") if j != c and adj[c, j] > 0]
+            similar = [j for j in np.argsort(dist[c], kind="stable") if j != c]
+            used = set()
+            order = []
+            for pair in itertools.zip_longest(near, similar):
+                for j in pair:
+                    if j is not None and j not in used:
+                        used.add(j)
+                        order.append(j)
+            basis += [brdfs[j] for j in order]
+        bases.append(basis[:basis_size])
+    return bases
+
+
+# --------------------------------------------------------------------------- SVBRDF
+@dataclass
+class SVBRDF:
+    """A spatially varying BRDF: per lumitexel a blend of its cluster's basis BRDFs.
+
+    Attributes
+    ----------
+    labels : (n,) int32
+        Cluster of each lumitexel.
+    bases : list of list of Lafortune
+        Basis BRDFs per cluster (at most ``basis_size`` each).
+    weights : (n, m) float32
+        Blend weights into the lumitexel's own cluster's basis; unused slots are 0.
+    rms : dict
+        Error chain of Table II: keys ``"1"``, ``"C"``, ``"P"``, ``"F"`` (when run).
+    fallback : dict
+        Lumitexels projected with the fallback: ``{"few_samples": .., "rank_deficient": ..}``.
+    normals : (n, 3) float32 or None
+        Fitted normals (added by the normal-map stage).
+    parameters : dict
+    """
+
+    labels: np.ndarray
+    bases: list
+    weights: np.ndarray
+    rms: dict = field(default_factory=dict)
+    fallback: dict = field(default_factory=dict)
+    normals: np.ndarray | None = None
+    parameters: dict = field(default_factory=dict)
+
+    @property
+    def basis_size(self) -> int:
+        return int(self.weights.shape[1])
+
+    def to_json(self) -> dict:
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "clusters": [
+                {"basis": [b.to_json() for b in basis], "count": int(np.sum(self.labels == c))}
+                for c, basis in enumerate(self.bases)
+            ],
+            "rms": {k: float(v) for k, v in self.rms.items()},
+            "fallback": {k: int(v) for k, v in self.fallback.items()},
+            "parameters": self.parameters,
+        }
+
+    def save(self, out_dir) -> Path:
+        """Write ``svbrdf.json``, ``labels.npy`` (int32), ``weights.npy`` (float32)."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        _atomic_write(out / "labels.npy", lambda fh: np.save(fh, self.labels.astype(np.int32)))
+        _atomic_write(out / "weights.npy", lambda fh: np.save(fh, self.weights.astype(np.float32)))
+        if self.normals is not None:
+            normals = self.normals.astype(np.float32)
+            _atomic_write(out / "normals.npy", lambda fh: np.save(fh, normals))
+        text = json.dumps(self.to_json(), indent=2).encode()
+        _atomic_write(out / "svbrdf.json", lambda fh: fh.write(text))
+        return out
+
+    @classmethod
+    def load(cls, out_dir) -> SVBRDF:
+        """Read a directory written by :meth:`save` (validating labels and weights)."""
+        out = Path(out_dir)
+        path = out / "svbrdf.json"
+        try:
+            obj = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputError(f"{path}: not found") from None
+        except (OSError, json.JSONDecodeError) as exc:
+            raise InputError(f"{path}: not valid JSON ({exc})") from None
+        clusters = obj.get("clusters") if isinstance(obj, dict) else None
+        if not isinstance(clusters, list) or not clusters:
+            raise InputError(f"{path}: 'clusters' must be a non-empty list")
+        bases = []
+        for i, c in enumerate(clusters):
+            basis = c.get("basis") if isinstance(c, dict) else None
+            if not isinstance(basis, list) or not basis:
+                raise InputError(f"{path}: clusters[{i}].basis must be a non-empty list")
+            bases.append(
+                [from_json(b, f"{path}: clusters[{i}].basis[{j}]") for j, b in enumerate(basis)]
+            )
+        labels = _load_npy(out / "labels.npy")
+        weights = _load_npy(out / "weights.npy")
+        if labels.ndim != 1 or labels.dtype.kind not in "iu":
+            raise InputError(f"{out / 'labels.npy'}: expected a 1-D integer array")
+        if weights.shape != (labels.size, weights.shape[-1]) or weights.ndim != 2:
+            raise InputError(
+                f"{out / 'weights.npy'}: shape {weights.shape} does not match {labels.size} labels"
+            )
+        bad = (labels < 0) | (labels >= len(bases))
+        if np.any(bad):
+            i = int(np.flatnonzero(bad)[0])
+            raise InputError(f"{out / 'labels.npy'}: labels[{i}] = {labels[i]} indexes no cluster")
+        normals = _load_npy(out / "normals.npy") if (out / "normals.npy").exists() else None
+        return cls(
+            labels.astype(np.int32),
+            bases,
+            weights.astype(np.float32),
+            obj.get("rms", {}),
+            obj.get("fallback", {}),
+            normals,
+            obj.get("parameters", {}),
+        )
+
+    def lumitexel_brdfs(self, i: int) -> tuple[list, np.ndarray]:
+        """Basis BRDFs and weights of lumitexel ``i``: ``f_pi = sum_k w_k f_k``."""
+        basis = self.bases[int(self.labels[i])]
+        return basis, self.weights[i, : len(basis)].astype(np.float64)
+
+    def rms_error(self, lumitexels: LumitexelSet) -> float:
+        """Plain RMS over all samples and channels of the blended prediction."""
+        if lumitexels.n_lumitexels != self.labels.size:
+            raise InputError(
+                f"the set has {lumitexels.n_lumitexels} lumitexels, the SVBRDF {self.labels.size}"
+            )
+        sse = 0.0
+        for c, basis in enumerate(self.bases):
+            idx = np.flatnonzero(self.labels == c)
+            if idx.size:
+                sse += _blend_sse(lumitexels, idx, _stack(basis), self.weights[idx, : len(basis)])
+        return math.sqrt(sse / (3.0 * lumitexels.n_samples))
+
+
+def _load_npy(path):
+    try:
+        return np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise InputError(f"{path}: not found") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: not a readable .npy file ({exc})") from None
+
+
+def _blend_sse(lt, idx, params, weights):
+    """Sum over samples and channels of squared errors of blended predictions (s = 1)."""
+    lum = np.ascontiguousarray(idx, dtype=np.int64)
+    prob = _Problem(lt, lum, np.ones(lum.size), 1.0, CHUNK, blend=np.asarray(weights, float))
+    chi, *_ = prob.evaluate(params, 0)
+    return chi
+
+
+# ---------------------------------------------------------------------------- driver
+def _pfa(lt, idx, basis, s, max_iter):
+    """Principal function analysis of one cluster: LM on all basis BRDFs at once."""
+    lum, lum_w = _prepare(lt, idx)
+    params = _project(_stack(basis))
+    prob = _Problem(lt, lum, lum_w, s, CHUNK, blend=np.zeros((lum.size, params.shape[0])))
+
+    def reproject(p):
+        prob.blend = project_weights(lt, p, lum, s)[0]
+
+    history = []
+    params, *_ = _lm(prob, params, max_iter, 1e-9, 1e-8, history, reproject)
+    return [Lafortune.from_params(p) for p in params], history
+
+
+def project(
+    lumitexels: LumitexelSet,
+    clustering: Clustering,
+    basis_size: int = 4,
+    pfa: bool = True,
+    *,
+    s: float = 1.0,
+    variant: float = 0.2,
+    neighbours: int = 6,
+    pfa_iterations: int = 30,
+    pfa_lumitexels: int = 20000,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> SVBRDF:
+    """Give every lumitexel its own BRDF as a blend of basis BRDFs (§8).
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+    clustering : Clustering
+        Result of :func:`lumitexel.cluster` on the same set.
+    basis_size : int
+        Maximum number of basis BRDFs per cluster ``m`` (the paper uses 4–6).
+    pfa : bool
+        Optimize the bases by principal function analysis (Eq. 13) and re-project.
+    s : float
+        Intensity weight of Eq. 6 used by projection and PFA.
+    variant : float
+        Relative change of ``rho_d`` and ``N`` of the two variants of ``f_C``.
+    neighbours : int
+        Nearest lumitexels examined for cluster adjacency.
+    pfa_iterations : int
+        LM iterations of the PFA per cluster.
+    pfa_lumitexels : int
+        PFA runs on at most this many lumitexels per cluster (highlight-preferring
+        selection as in §7.1, drawn from ``seed``); projection always uses all.
+    progress : callable, optional
+
+    Returns
+    -------
+    SVBRDF
+        With the error chain ``rms = {"1", "C", "P", "F"}``.
+    """
+    lt = lumitexels
+    labels = np.asarray(clustering.labels)
+    if labels.shape != (lt.n_lumitexels,):
+        raise InputError(
+            f"clustering has {labels.size} labels, the lumitexel set {lt.n_lumitexels} lumitexels"
+        )
+    say = progress or (lambda msg: None)
+    rms = {"1": _one_rms(lt), "C": _cluster_rms(lt, clustering)}
+    say(f"1-RMS {rms['1']:.5g}, C-RMS {rms['C']:.5g}")
+    bases = initial_bases(lt, clustering, basis_size, variant, neighbours)
+    weights, fallback = _project_all(lt, labels, bases, basis_size, s)
+    result = SVBRDF(labels.astype(np.int32), bases, weights, rms, fallback)
+    rms["P"] = result.rms_error(lt)
+    say(
+        f"P-RMS {rms['P']:.5g} ({fallback['few_samples']} + {fallback['rank_deficient']} fallbacks)"
+    )
+    if pfa:
+        new_bases = []
+        for c, basis in enumerate(bases):
+            idx = np.flatnonzero(labels == c)
+            if idx.size > pfa_lumitexels:
+                sub = select_lumitexels(lt.subset(idx), pfa_lumitexels, seed)
+                idx = idx[sub]
+            opt, _ = _pfa(lt, idx, basis, s, pfa_iterations)
+            new_bases.append(opt)
+            say(f"PFA cluster {c}: {len(basis)} basis BRDFs on {idx.size} lumitexels")
+        weights, fallback = _project_all(lt, labels, new_bases, basis_size, s)
+        result = SVBRDF(labels.astype(np.int32), new_bases, weights, rms, fallback)
+        rms["F"] = result.rms_error(lt)
+        say(f"F-RMS {rms['F']:.5g}")
+    result.parameters = {
+        "basis_size": int(basis_size), "pfa": bool(pfa), "s": float(s), "variant": variant,
+        "neighbours": int(neighbours), "pfa_iterations": int(pfa_iterations),
+        "pfa_lumitexels": int(pfa_lumitexels), "seed": int(seed),
+    }  # fmt: skip
+    return result
+
+
+def _one_rms(lt):
+    one = fit_brdf(lt)
+    return math.sqrt(_blend_sse(lt, np.arange(lt.n_lumitexels), one.brdf.to_params()[None],
+                                np.ones((lt.n_lumitexels, 1))) / (3.0 * lt.n_samples))  # fmt: skip
+
+
+def _cluster_rms(lt, clustering):
+    sse = 0.0
+    for c, b in enumerate(clustering.brdfs):
+        idx = np.flatnonzero(clustering.labels == c)
+        if idx.size:
+            sse += _blend_sse(lt, idx, b.to_params()[None], np.ones((idx.size, 1)))
+    return math.sqrt(sse / (3.0 * lt.n_samples))
+
+
+def _project_all(lt, labels, bases, basis_size, s):
+    weights = np.zeros((lt.n_lumitexels, basis_size), dtype=np.float32)
+    fallback = {"few_samples": 0, "rank_deficient": 0}
+    for c, basis in enumerate(bases):
+        idx = np.flatnonzero(labels == c)
+        if idx.size == 0:
+            continue
+        w, _, status = project_weights(lt, basis, idx, s)
+        weights[idx, : len(basis)] = w
+        fallback["few_samples"] += int(np.sum(status == FEW_SAMPLES))
+        fallback["rank_deficient"] += int(np.sum(status == RANK_DEFICIENT))
+    return weights, fallback

@@ -1,0 +1,217 @@
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import nnls as scipy_nnls
+
+from lumitexel import InputError, Lafortune
+from lumitexel.clustering import Clustering, cluster
+from lumitexel.projection import (
+    FEW_SAMPLES,
+    OK,
+    RANK_DEFICIENT,
+    SVBRDF,
+    brdf_distance,
+    cluster_adjacency,
+    initial_bases,
+    nnls,
+    project,
+    project_weights,
+)
+from lumitexel.synthetic import heldout_directions, synthetic_lumitexels, varying_lumitexels
+
+
+def test_nnls_matches_scipy():
+    rng = np.random.default_rng(0)
+    for rows, m in ((30, 4), (12, 6), (8, 8), (50, 3)):
+        a = rng.normal(size=(300, rows, m))
+        b = rng.normal(size=(300, rows)) + a @ rng.uniform(-1, 1, m)
+        x, ok = nnls(a, b)
+        assert ok.all() and np.all(x >= 0)
+        ref = np.array([scipy_nnls(a[i], b[i])[0] for i in range(300)])
+        np.testing.assert_allclose(x, ref, atol=1e-9)
+    # single system form
+    x1, ok1 = nnls(a[0], b[0])
+    np.testing.assert_allclose(x1, ref[0], atol=1e-9)
+    assert ok1
+
+
+def test_nnls_with_dependent_columns_is_still_optimal():
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(20, 3))
+    a = np.column_stack([a, a[:, 0] + a[:, 1]])  # 4th column dependent
+    b = a @ np.array([1.0, 1.0, 0.5, 1.0]) + 0.1 * rng.normal(size=20)
+    x, _ = nnls(a, b)
+    ref, res = scipy_nnls(a, b)
+    assert np.all(x >= 0)
+    np.testing.assert_allclose(np.linalg.norm(a @ x - b), res, rtol=1e-9)
+
+
+def _materials():
+    return [
+        Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0]),
+        Lafortune.modified_phong([0.1, 0.4, 0.1], [60.0]),
+        Lafortune.modified_phong([0.1, 0.1, 0.5], [8.0]),
+    ]
+
+
+def test_recovers_known_weights_of_noise_free_blends():
+    basis = _materials()
+    syn = synthetic_lumitexels([basis[0]], n_lumitexels=500, noise=0.0, seed=3)
+    lt = syn.lumitexels
+    rng = np.random.default_rng(4)
+    true_w = rng.uniform(0.0, 1.0, (500, 3))
+    true_w[rng.random((500, 3)) < 0.3] = 0.0  # some weights exactly zero
+    nrm = np.repeat(lt.normal, lt.counts, axis=0)
+    owner = lt.sample_lumitexel()
+    refl = sum(
+        true_w[owner, k : k + 1] * b.predict(lt.light, lt.view, nrm) for k, b in enumerate(basis)
+    )
+    lt.reflectance = refl.astype(np.float32)
+    w, err, status = project_weights(lt, basis)
+    assert np.all(status == OK)
+    assert np.all(w >= 0)
+    np.testing.assert_allclose(w, true_w, atol=2e-5)
+    assert err.max() < 1e-9
+
+
+def test_projection_equals_scipy_on_the_stacked_system():
+    basis = _materials()
+    syn = synthetic_lumitexels([basis[1]], n_lumitexels=200, noise=0.1, seed=5)
+    lt = syn.lumitexels
+    nrm = np.repeat(lt.normal, lt.counts, axis=0)
+    cols = np.stack([b.predict(lt.light, lt.view, nrm) for b in basis], axis=-1)  # (S, 3, m)
+    for s in (1.0, 0.3):
+        w, err, status = project_weights(lt, basis, s=s)
+        wmat = np.eye(3) - (1 - math.sqrt(s)) / 3 * np.ones((3, 3))  # W^T W = M
+        for i in range(0, 200, 17):
+            a, b = lt.offsets[i], lt.offsets[i + 1]
+            am = np.einsum("cd,sdk->sck", wmat, cols[a:b]).reshape(-1, 3)
+            bm = (lt.reflectance[a:b].astype(np.float64) @ wmat.T).ravel()
+            ref, res = scipy_nnls(am, bm)
+            np.testing.assert_allclose(w[i], ref, atol=1e-8)
+            np.testing.assert_allclose(err[i], res**2 / (b - a), rtol=1e-6, atol=1e-12)
+
+
+def test_fallback_for_few_samples_and_rank_deficiency():
+    basis = _materials()
+    syn = synthetic_lumitexels([basis[0]], n_lumitexels=100, samples=(2, 5), noise=0.02, seed=6)
+    lt = syn.lumitexels
+    w, _, status = project_weights(lt, basis)
+    few = lt.counts < 3
+    assert few.any() and np.all(status[few] == FEW_SAMPLES)
+    # the fallback is the cluster BRDF alone with its least-squares weight
+    for i in np.flatnonzero(few)[:5]:
+        a, b = lt.offsets[i], lt.offsets[i + 1]
+        col = basis[0].predict(lt.light[a:b], lt.view[a:b], lt.normal[i]).ravel()
+        obs = lt.reflectance[a:b].astype(np.float64).ravel()
+        np.testing.assert_allclose(w[i, 0], max(col @ obs / (col @ col), 0.0), rtol=1e-6)
+        assert np.all(w[i, 1:] == 0)
+    # duplicated basis BRDFs make every system rank deficient once both are needed
+    dup = [basis[0], basis[1], basis[1].copy()]
+    lt2 = synthetic_lumitexels([basis[0]], n_lumitexels=50, noise=0.0, seed=7).lumitexels
+    nrm = np.repeat(lt2.normal, lt2.counts, axis=0)
+    lt2.reflectance = (
+        0.5 * basis[0].predict(lt2.light, lt2.view, nrm)
+        + basis[1].predict(lt2.light, lt2.view, nrm)
+    ).astype(np.float32)
+    w2, _, st2 = project_weights(lt2, dup)
+    assert np.all(st2 == RANK_DEFICIENT)
+    nrm2 = np.repeat(lt2.normal, lt2.counts, axis=0)
+    col = basis[0].predict(lt2.light, lt2.view, nrm2)
+    owner = lt2.sample_lumitexel()
+    ref = np.bincount(owner, np.sum(col * lt2.reflectance, 1)) / np.bincount(
+        owner, np.sum(col**2, 1)
+    )
+    np.testing.assert_allclose(w2[:, 0], ref, rtol=1e-6)
+    assert np.all(w2[:, 1:] == 0)
+
+
+def test_initial_bases_order_and_contents():
+    mats = _materials()
+    syn = synthetic_lumitexels(mats, n_lumitexels=900, noise=0.02, seed=8)
+    c = cluster(syn.lumitexels, 3)
+    bases = initial_bases(syn.lumitexels, c, basis_size=5, variant=0.2)
+    assert len(bases) == 3
+    adj = cluster_adjacency(syn.lumitexels, c.labels)
+    assert np.all(adj == adj.T) and np.all(np.diag(adj) == 0)
+    for j, basis in enumerate(bases):
+        assert len(basis) == 5
+        f = c.brdfs[j]
+        np.testing.assert_array_equal(basis[0].to_params(), f.to_params())
+        np.testing.assert_allclose(basis[1].rho_d, 1.2 * f.rho_d)
+        np.testing.assert_allclose(basis[1].n, 1.2 * f.n)
+        np.testing.assert_allclose(basis[2].rho_d, 0.8 * f.rho_d)
+        np.testing.assert_array_equal(basis[2].cz, f.cz)
+        others = {tuple(b.to_params().ravel()) for b in basis[3:]}
+        expected = {tuple(c.brdfs[k].to_params().ravel()) for k in range(3) if k != j}
+        assert others == expected  # the two other clusters: neighbours / similar
+    assert len(initial_bases(syn.lumitexels, c, basis_size=2)[0]) == 2
+    d = brdf_distance(c.brdfs)
+    assert np.allclose(np.diag(d), 0) and np.all(d[~np.eye(3, dtype=bool)] > 0)
+
+
+@pytest.fixture(scope="module")
+def varying():
+    vs = varying_lumitexels(n_lumitexels=2500, seed=1)
+    c = cluster(vs.lumitexels, 4)
+    return vs, c
+
+
+def test_error_chain_and_heldout(varying):
+    vs, c = varying
+    lt = vs.lumitexels
+    sv = project(lt, c, basis_size=4, pfa=True)
+    r = sv.rms
+    assert r["1"] > r["C"] > r["P"] >= r["F"]
+    assert r["P"] < 0.6 * r["C"]  # projection explains within-material variation
+    assert sv.weights.shape == (2500, 4) and sv.weights.dtype == np.float32
+    assert np.all(sv.weights >= 0)
+    # held-out directions: the blended BRDFs approach the true ones better than clusters
+    ho = heldout_directions(lt)
+    ho.reflectance = vs.true_reflectance(ho).astype(np.float32)
+    c_only = SVBRDF(c.labels, [[b] for b in c.brdfs], np.ones((2500, 1), np.float32))
+    assert sv.rms_error(ho) < 0.6 * c_only.rms_error(ho)
+    # rms_error reproduces the chain's P/F figure on the measured samples
+    np.testing.assert_allclose(sv.rms_error(lt), r["F"], rtol=1e-10)
+
+
+def test_pfa_repairs_a_poor_basis(varying):
+    vs, c = varying
+    lt = vs.lumitexels
+    # deliberately poor cluster BRDFs: wrong exponent and colour
+    poor = Clustering(
+        c.labels,
+        [Lafortune.modified_phong(0.6 * b.rho_d[::-1], b.n.mean() * 0.4) for b in c.brdfs],
+        c.errors,
+        c.counts,
+    )
+    sv = project(lt, poor, basis_size=3, pfa=True, pfa_iterations=40)
+    assert sv.rms["F"] < 0.5 * sv.rms["P"]
+
+
+def test_deterministic_and_roundtrip(tmp_path, varying):
+    vs, c = varying
+    a = project(vs.lumitexels, c, basis_size=4, pfa=True, pfa_lumitexels=300, seed=3)
+    b = project(vs.lumitexels, c, basis_size=4, pfa=True, pfa_lumitexels=300, seed=3)
+    np.testing.assert_array_equal(a.weights, b.weights)
+    a.save(tmp_path)
+    assert {p.name for p in tmp_path.iterdir()} == {"svbrdf.json", "labels.npy", "weights.npy"}
+    d = SVBRDF.load(tmp_path)
+    np.testing.assert_array_equal(d.weights, a.weights)
+    np.testing.assert_array_equal(d.labels, a.labels)
+    assert d.rms == pytest.approx(a.rms)
+    for x, y in zip(a.bases, d.bases, strict=True):
+        for f, g in zip(x, y, strict=True):
+            np.testing.assert_array_equal(f.to_params(), g.to_params())
+    np.save(tmp_path / "weights.npy", np.zeros((10, 4), np.float32))
+    with pytest.raises(InputError, match="weights.npy"):
+        SVBRDF.load(tmp_path)
+
+
+def test_bad_arguments(varying):
+    vs, c = varying
+    with pytest.raises(InputError, match="labels"):
+        project(vs.lumitexels.subset(np.arange(10)), c)
+    with pytest.raises(InputError, match="basis_size"):
+        project(vs.lumitexels, c, basis_size=0)
