@@ -55,3 +55,22 @@ def test_console_script_runs(tmp_path):
     )  # fmt: skip
     assert r.returncode == 2
     assert "cannot form 99 clusters" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_fit_writes_svbrdf(tmp_path, capsys):
+    data = tmp_path / "five.npz"
+    assert main(["synthetic", "-o", str(data), "--lumitexels", "500", "-q"]) == 0
+    out = tmp_path / "fit"
+    assert main(["fit", str(data), "-k", "3", "--basis", "4", "-o", str(out)]) == 0
+    assert "P-RMS" in capsys.readouterr().out
+    obj = json.loads((out / "svbrdf.json").read_text())
+    assert len(obj["clusters"]) == 3
+    assert all(1 <= len(c["basis"]) <= 4 for c in obj["clusters"])
+    assert set(obj["rms"]) == {"1", "C", "P", "F"}
+    assert obj["rms"]["1"] > obj["rms"]["C"] > obj["rms"]["P"] >= obj["rms"]["F"]
+    w = np.load(out / "weights.npy")
+    labels = np.load(out / "labels.npy")
+    assert w.shape == (500, 4) and w.dtype == np.float32 and labels.dtype == np.int32
+    out2 = tmp_path / "fit2"
+    assert main(["fit", str(data), "-k", "3", "--no-pfa", "-q", "-o", str(out2)]) == 0
+    assert set(json.loads((out2 / "svbrdf.json").read_text())["rms"]) == {"1", "C", "P"}

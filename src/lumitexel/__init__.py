@@ -3,9 +3,24 @@
 from __future__ import annotations
 
 from .brdf import Lafortune
+from .clustering import Clustering, cluster
 from .errors import InputError
+from .fitting import fit_brdf
 from .lumitexels import LumitexelSet, tangent_frame, to_local
+from .projection import SVBRDF, project
 
 __version__ = "0.1.0"
 
-__all__ = ["InputError", "Lafortune", "LumitexelSet", "tangent_frame", "to_local", "__version__"]
+__all__ = [
+    "SVBRDF",
+    "Clustering",
+    "InputError",
+    "Lafortune",
+    "LumitexelSet",
+    "__version__",
+    "cluster",
+    "fit_brdf",
+    "project",
+    "tangent_frame",
+    "to_local",
+]

@@ -66,6 +66,59 @@ def _cmd_cluster(args) -> int:
     return 0
 
 
+def _cmd_fit(args) -> int:
+    from .clustering import cluster
+    from .lumitexels import LumitexelSet
+    from .projection import project
+
+    lt = LumitexelSet.load(args.lumitexels)
+    t0 = time.perf_counter()
+    with _progress(args.quiet) as say:
+        say(f"loaded {lt!r}")
+        clusters = cluster(
+            lt,
+            args.materials,
+            lobes=args.lobes,
+            seed=args.seed,
+            s=args.s,
+            weighting=args.weighting,
+            extra_clusters=args.extra_clusters,
+            subset=args.subset,
+            progress=say,
+        )
+        svbrdf = project(
+            lt, clusters, basis_size=args.basis, pfa=not args.no_pfa, s=args.s, seed=args.seed,
+            progress=say,
+        )  # fmt: skip
+    svbrdf.parameters["clustering"] = clusters.parameters
+    out = svbrdf.save(args.output)
+    if not args.quiet:
+        chain = ", ".join(f"{k}-RMS {v:.5f}" for k, v in svbrdf.rms.items())
+        print(
+            f"{len(svbrdf.bases)} clusters, basis {args.basis}: {chain}; "
+            f"{time.perf_counter() - t0:.1f} s -> {out / 'svbrdf.json'}"
+        )
+    return 0
+
+
+def _add_cluster_options(c):
+    c.add_argument("lumitexels", type=Path, help="lumitexel set (.npz)")
+    c.add_argument("--materials", "-k", type=int, required=True, help="number of materials |M|")
+    c.add_argument("-o", "--output", type=Path, required=True, help="output directory")
+    c.add_argument("--lobes", type=int, default=1, help="Lafortune lobes per BRDF (default 1)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the subset selection")
+    c.add_argument("--s", type=float, default=1.0, help="intensity weight of Eq. 6 (<= 1)")
+    c.add_argument(
+        "--weighting",
+        choices=("uniform", "relative"),
+        default="uniform",
+        help="sample weighting of the fits (relative: residual / predicted intensity)",
+    )
+    c.add_argument("--extra-clusters", type=int, default=0, help="splits beyond --materials")
+    c.add_argument("--subset", type=int, default=4000, help="lumitexels used while splitting")
+    c.add_argument("--quiet", "-q", action="store_true", help="no progress output")
+
+
 def _cmd_synthetic(args) -> int:
     from .clustering import Clustering
     from .synthetic import paper_five_materials
@@ -97,22 +150,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     c = sub.add_parser("cluster", help="cluster lumitexels into materials (§7)")
-    c.add_argument("lumitexels", type=Path, help="lumitexel set (.npz)")
-    c.add_argument("--materials", "-k", type=int, required=True, help="number of materials |M|")
-    c.add_argument("-o", "--output", type=Path, required=True, help="output directory")
-    c.add_argument("--lobes", type=int, default=1, help="Lafortune lobes per BRDF (default 1)")
-    c.add_argument("--seed", type=int, default=0, help="seed of the subset selection")
-    c.add_argument("--s", type=float, default=1.0, help="intensity weight of Eq. 6 (<= 1)")
-    c.add_argument(
-        "--weighting",
-        choices=("uniform", "relative"),
-        default="uniform",
-        help="sample weighting of the fits (relative: residual / predicted intensity)",
-    )
-    c.add_argument("--extra-clusters", type=int, default=0, help="splits beyond --materials")
-    c.add_argument("--subset", type=int, default=4000, help="lumitexels used while splitting")
-    c.add_argument("--quiet", "-q", action="store_true", help="no progress output")
+    _add_cluster_options(c)
     c.set_defaults(func=_cmd_cluster)
+
+    f = sub.add_parser("fit", help="cluster, project into basis BRDFs and run PFA (§7, §8)")
+    _add_cluster_options(f)
+    f.add_argument("--basis", "-m", type=int, default=4, help="basis BRDFs per cluster (4-6)")
+    f.add_argument("--no-pfa", action="store_true", help="skip principal function analysis")
+    f.set_defaults(func=_cmd_fit)
 
     s = sub.add_parser("synthetic", help="write the paper's five-material synthetic set (§11)")
     s.add_argument("-o", "--output", type=Path, required=True, help="output .npz")
