@@ -80,122 +80,150 @@ OK, FEW_SAMPLES, RANK_DEFICIENT = 0, 1, 2
 
 
 # ------------------------------------------------------------------------------ NNLS
-@nb.njit(cache=True)
-def _solve_passive(g, h, passive, z, chol, idx):
-    """Solve ``G_PP z_P = h_P`` by Cholesky; False when a pivot is too small."""
-    m = g.shape[0]
-    npas = 0
-    gmax = 0.0
-    for i in range(m):
-        gmax = max(gmax, g[i, i])
-        if passive[i]:
-            idx[npas] = i
-            npas += 1
-    for a in range(npas):
-        for b in range(a + 1):
-            acc = g[idx[a], idx[b]]
-            for k in range(b):
-                acc -= chol[a, k] * chol[b, k]
-            if a == b:
-                if acc <= PIVOT_RTOL * gmax:
-                    return False
-                chol[a, a] = math.sqrt(acc)
-            else:
-                chol[a, b] = acc / chol[b, b]
-    y = np.empty(npas)
+@nb.njit(cache=True, inline="always")
+def _chol_append(g, idx, npas, chol, invd, rtol_abs):
+    """Extend the Cholesky factor of ``G[idx[:npas], idx[:npas]]`` by ``idx[npas]``.
+
+    Returns False (factor unchanged) when the new pivot is at most ``rtol_abs``.
+    """
+    j = idx[npas]
+    d = g[j, j]
+    for k in range(npas):
+        acc = g[j, idx[k]]
+        for l in range(k):
+            acc -= chol[npas, l] * chol[k, l]
+        acc *= invd[k]
+        chol[npas, k] = acc
+        d -= acc * acc
+    if d <= rtol_abs:
+        return False
+    r = math.sqrt(d)
+    chol[npas, npas] = r
+    invd[npas] = 1.0 / r
+    return True
+
+
+@nb.njit(cache=True, inline="always")
+def _chol_solve(h, idx, npas, chol, invd, y, z):
+    """``z[idx[:npas]] = G_PP^-1 h_P`` from the factor (other entries of z untouched)."""
     for a in range(npas):
         acc = h[idx[a]]
         for k in range(a):
             acc -= chol[a, k] * y[k]
-        y[a] = acc / chol[a, a]
-    for i in range(m):
-        z[i] = 0.0
+        y[a] = acc * invd[a]
     for a in range(npas - 1, -1, -1):
         acc = y[a]
         for k in range(a + 1, npas):
-            acc -= chol[k, a] * z[idx[k]]
-        z[idx[a]] = acc / chol[a, a]
-    return True
+            acc -= chol[k, a] * y[k]
+        y[a] = acc * invd[a]
+    for a in range(npas):
+        z[idx[a]] = y[a]
 
 
 @nb.njit(cache=True)
-def _full_rank(g, chol):
+def _full_rank(g, chol, invd, idx):
     """Cholesky of the whole normal matrix; False if a column is (nearly) dependent.
 
     Column ``k`` counts as dependent when its pivot is below :data:`PIVOT_RTOL` times
     ``G_kk``, i.e. the sine of its angle to the span of the previous columns is below
-    ``1e-5``, or when it is zero.
+    ``1e-5``, or when it is zero.  On success ``chol``/``invd`` hold the factor of G
+    (``idx`` = 0..m-1), ready for :func:`_chol_solve`.
     """
     m = g.shape[0]
-    for a in range(m):
-        for b in range(a + 1):
-            acc = g[a, b]
-            for k in range(b):
-                acc -= chol[a, k] * chol[b, k]
-            if a == b:
-                if acc <= PIVOT_RTOL * g[a, a] or g[a, a] <= 0.0:
-                    return False
-                chol[a, a] = math.sqrt(acc)
-            else:
-                chol[a, b] = acc / chol[b, b]
+    for k in range(m):
+        idx[k] = k
+    for k in range(m):
+        if g[k, k] <= 0.0 or not _chol_append(g, idx, k, chol, invd, PIVOT_RTOL * g[k, k]):
+            return False
     return True
 
 
 @nb.njit(cache=True)
-def _nnls_normal(g, h, x, tol):
+def _nnls_work(m):
+    """Work arrays of :func:`_nnls_normal` (allocate once per thread, not per call)."""
+    return (
+        np.zeros(m, dtype=np.bool_),
+        np.zeros(m),
+        np.empty(m),
+        np.zeros((m, m)),
+        np.empty(m, dtype=np.int64),
+        np.empty(m),
+        np.empty(m),
+    )
+
+
+@nb.njit(cache=True)
+def _nnls_normal(g, h, x, tol, work):
     """Lawson–Hanson NNLS on the normal equations: min x^T G x - 2 h^T x, x >= 0.
 
-    Returns False when the active subsystem became rank deficient.
+    The Cholesky factor of the passive block is extended by one row when a variable
+    enters and rebuilt when variables leave.  ``work`` comes from :func:`_nnls_work`.
+    Returns False when the passive subsystem became rank deficient (a pivot below
+    :data:`PIVOT_RTOL` times the largest diagonal entry of G).
     """
     m = g.shape[0]
-    passive = np.zeros(m, dtype=np.bool_)
-    z = np.zeros(m)
-    w = np.empty(m)
-    chol = np.zeros((m, m))
-    idx = np.empty(m, dtype=np.int64)
+    passive, z, w, chol, idx, y, invd = work
+    gmax = 0.0
     for i in range(m):
         x[i] = 0.0
+        z[i] = 0.0
+        passive[i] = False
+        gmax = max(gmax, g[i, i])
+    rtol_abs = PIVOT_RTOL * gmax
+    npas = 0
     for _outer in range(3 * m + 3):
         # w = h - G x: the negative gradient
         best = -1
         wbest = tol
         for i in range(m):
+            if passive[i]:
+                continue
             acc = h[i]
             for k in range(m):
                 acc -= g[i, k] * x[k]
-            w[i] = acc
-            if not passive[i] and acc > wbest:
+            if acc > wbest:
                 wbest = acc
                 best = i
         if best < 0:
             return True
         passive[best] = True
+        idx[npas] = best
+        if not _chol_append(g, idx, npas, chol, invd, rtol_abs):
+            return False
+        npas += 1
         for _inner in range(3 * m + 3):
-            if not _solve_passive(g, h, passive, z, chol, idx):
-                return False
+            _chol_solve(h, idx, npas, chol, invd, y, z)
             feasible = True
-            for i in range(m):
-                if passive[i] and z[i] <= 0.0:
-                    feasible = False
-            if feasible:
-                for i in range(m):
-                    x[i] = z[i]
-                break
             alpha = 1.0
-            for i in range(m):
-                if passive[i] and z[i] <= 0.0:
-                    a = x[i] / (x[i] - z[i])
-                    if a < alpha:
-                        alpha = a
-            for i in range(m):
+            for a in range(npas):
+                i = idx[a]
+                if z[i] <= 0.0:
+                    feasible = False
+                    t = x[i] / (x[i] - z[i])
+                    if t < alpha:
+                        alpha = t
+            if feasible:
+                for a in range(npas):
+                    x[idx[a]] = z[idx[a]]
+                break
+            # step towards z, drop the variables that reach zero, refactor
+            kept = 0
+            for a in range(npas):
+                i = idx[a]
                 x[i] += alpha * (z[i] - x[i])
-                if passive[i] and x[i] <= 1e-15 * (abs(z[i]) + 1e-300):
-                    passive[i] = False
+                if x[i] <= 1e-15 * (abs(z[i]) + 1e-300):
                     x[i] = 0.0
-            any_p = False
-            for i in range(m):
-                any_p = any_p or passive[i]
-            if not any_p:
+                    z[i] = 0.0
+                    passive[i] = False
+                else:
+                    idx[kept] = i
+                    kept += 1
+            npas = 0
+            for _a in range(kept):
+                if not _chol_append(g, idx, npas, chol, invd, rtol_abs):
+                    return False
+                npas += 1
+            if npas == 0:
                 break
     return True
 
@@ -214,7 +242,8 @@ def _nnls_many(a, b, x, status):
         for i in range(b.shape[1]):
             bb += b[j, i] * b[j, i]
         xj = np.empty(m)
-        status[j] = 0 if _nnls_normal(g, h, xj, 1e-13 * math.sqrt(gmax * bb)) else 1
+        ok = _nnls_normal(g, h, xj, 1e-13 * math.sqrt(gmax * bb), _nnls_work(m))
+        status[j] = 0 if ok else 1
         x[j] = xj
 
 
@@ -248,36 +277,46 @@ def nnls(a, b):
 
 # ----------------------------------------------------------------------- projection
 @nb.njit(cache=True, fastmath=True)
-def _batch_normal_eqs(
-    basis, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, predall, gacc, hacc, racc
-):
-    """Accumulate the per-lumitexel normal equations of one batch (M-weighted)."""
+def _batch_normal_eqs(basis, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, predall, sums, tmp,
+                      gacc, hacc, racc):  # fmt: skip
+    """Accumulate the per-lumitexel normal equations of one batch (M-weighted).
+
+    The products are formed in SIMD loops over the batch, then added per owner.
+    """
     nbas = basis.shape[0]
     bb, lb, xx, vob, s1, s2 = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4], bufs[5]
     for q in range(nbas):
         for c in range(3):
             _batch_channel(basis[q], c, m, uz, dxy, zz, hm, predall[q, c], predall[q], 0, False,
                            bb, lb, xx, vob, s1, s2)  # fmt: skip
+        for i in range(m):
+            sums[q, i] = predall[q, 0, i] + predall[q, 1, i] + predall[q, 2, i]
     for i in range(m):
-        o = owner[i]
         so = obs[0, i] + obs[1, i] + obs[2, i]
-        racc[o] += obs[0, i] ** 2 + obs[1, i] ** 2 + obs[2, i] ** 2 - alpha * so * so
-        for q in range(nbas):
-            sq = predall[q, 0, i] + predall[q, 1, i] + predall[q, 2, i]
-            hacc[o, q] += (
+        sums[nbas, i] = so
+        tmp[i] = obs[0, i] ** 2 + obs[1, i] ** 2 + obs[2, i] ** 2 - alpha * so * so
+    for i in range(m):
+        racc[owner[i]] += tmp[i]
+    for q in range(nbas):
+        for i in range(m):
+            tmp[i] = (
                 predall[q, 0, i] * obs[0, i]
                 + predall[q, 1, i] * obs[1, i]
                 + predall[q, 2, i] * obs[2, i]
-                - alpha * sq * so
+                - alpha * sums[q, i] * sums[nbas, i]
             )
-            for r in range(q, nbas):
-                sr = predall[r, 0, i] + predall[r, 1, i] + predall[r, 2, i]
-                gacc[o, q, r] += (
+        for i in range(m):
+            hacc[owner[i], q] += tmp[i]
+        for r in range(q, nbas):
+            for i in range(m):
+                tmp[i] = (
                     predall[q, 0, i] * predall[r, 0, i]
                     + predall[q, 1, i] * predall[r, 1, i]
                     + predall[q, 2, i] * predall[r, 2, i]
-                    - alpha * sq * sr
+                    - alpha * sums[q, i] * sums[r, i]
                 )
+            for i in range(m):
+                gacc[owner[i], q, r] += tmp[i]
 
 
 @nb.njit(cache=True, parallel=True)
@@ -290,12 +329,18 @@ def _project_kernel(offsets, normal, light, view, refl, lum, basis, s, weights, 
     for blk in nb.prange(nblocks):
         uz, dxy, zz, hm, obs, owner, bufs, _pred = _batch_buffers()
         predall = np.empty((nbas, 3, BATCH))
+        sums = np.empty((nbas + 1, BATCH))
+        tmp = np.empty(BATCH)
         gacc = np.zeros((PBLOCK, nbas, nbas))
         hacc = np.zeros((PBLOCK, nbas))
         racc = np.zeros(PBLOCK)
         g = np.empty((nbas, nbas))
         chol = np.empty((nbas, nbas))
+        invd = np.empty(nbas)
+        ident = np.empty(nbas, dtype=np.int64)
+        yv = np.empty(nbas)
         x = np.empty(nbas)
+        work = _nnls_work(nbas)
         t = 0
         start = blk * PBLOCK
         stop = min(start + PBLOCK, k)
@@ -306,7 +351,7 @@ def _project_kernel(offsets, normal, light, view, refl, lum, basis, s, weights, 
                 t = _gather(light, view, normal, refl, i, l, t, uz, dxy, zz, hm, obs)
                 if t == BATCH or (i == offsets[l + 1] - 1 and ii == stop - 1):
                     _batch_normal_eqs(basis, alpha, t, uz, dxy, zz, hm, obs, owner, bufs,
-                                      predall, gacc, hacc, racc)  # fmt: skip
+                                      predall, sums, tmp, gacc, hacc, racc)  # fmt: skip
                     t = 0
         for ii in range(start, stop):
             o = ii - start
@@ -322,10 +367,18 @@ def _project_kernel(offsets, normal, light, view, refl, lum, basis, s, weights, 
             st = OK
             if n_s < nbas:
                 st = FEW_SAMPLES
-            elif not _full_rank(g, chol):
+            elif not _full_rank(g, chol, invd, ident):
                 st = RANK_DEFICIENT
-            elif not _nnls_normal(g, hv, x, 1e-13 * math.sqrt(gmax * max(racc[o], 0.0))):
-                st = RANK_DEFICIENT
+            else:
+                # fast path: the unconstrained solution, when positive, is the NNLS one
+                _chol_solve(hv, ident, nbas, chol, invd, yv, x)
+                positive = True
+                for q in range(nbas):
+                    positive = positive and x[q] > 0.0
+                if not positive and not _nnls_normal(
+                    g, hv, x, 1e-13 * math.sqrt(gmax * max(racc[o], 0.0)), work
+                ):
+                    st = RANK_DEFICIENT
             if st != OK:
                 for q in range(nbas):
                     x[q] = 0.0
