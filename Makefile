@@ -24,10 +24,13 @@ test-quick: lint
 
 demo: $(STAMP)
 	$(BIN)/python benchmarks/synthetic_five.py
+	$(BIN)/python benchmarks/svbrdf_synthetic.py
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/synthetic_five.py
+	$(BIN)/python benchmarks/svbrdf_synthetic.py
 	$(BIN)/python benchmarks/lm_throughput.py
+	$(BIN)/python benchmarks/projection_throughput.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info src/*.egg-info
