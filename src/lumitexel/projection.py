@@ -547,6 +547,8 @@ class SVBRDF:
     normals : (n, 3) float32 or None
         Fitted normals (added by the normal-map stage).
     parameters : dict
+    cluster_brdfs : list of Lafortune or None
+        The per-cluster BRDFs the bases were built from (refitted after normal fitting).
     """
 
     labels: np.ndarray
@@ -556,6 +558,7 @@ class SVBRDF:
     fallback: dict = field(default_factory=dict)
     normals: np.ndarray | None = None
     parameters: dict = field(default_factory=dict)
+    cluster_brdfs: list | None = None
 
     @property
     def basis_size(self) -> int:
@@ -566,7 +569,11 @@ class SVBRDF:
             "format": FORMAT,
             "version": VERSION,
             "clusters": [
-                {"basis": [b.to_json() for b in basis], "count": int(np.sum(self.labels == c))}
+                {
+                    "basis": [b.to_json() for b in basis],
+                    "count": int(np.sum(self.labels == c)),
+                    **({"brdf": self.cluster_brdfs[c].to_json()} if self.cluster_brdfs else {}),
+                }
                 for c, basis in enumerate(self.bases)
             ],
             "rms": {k: float(v) for k, v in self.rms.items()},
@@ -602,6 +609,7 @@ class SVBRDF:
         if not isinstance(clusters, list) or not clusters:
             raise InputError(f"{path}: 'clusters' must be a non-empty list")
         bases = []
+        cluster_brdfs = []
         for i, c in enumerate(clusters):
             basis = c.get("basis") if isinstance(c, dict) else None
             if not isinstance(basis, list) or not basis:
@@ -609,6 +617,8 @@ class SVBRDF:
             bases.append(
                 [from_json(b, f"{path}: clusters[{i}].basis[{j}]") for j, b in enumerate(basis)]
             )
+            if "brdf" in c:
+                cluster_brdfs.append(from_json(c["brdf"], f"{path}: clusters[{i}].brdf"))
         labels = _load_npy(out / "labels.npy")
         weights = _load_npy(out / "weights.npy")
         if labels.ndim != 1 or labels.dtype.kind not in "iu":
@@ -622,6 +632,10 @@ class SVBRDF:
             i = int(np.flatnonzero(bad)[0])
             raise InputError(f"{out / 'labels.npy'}: labels[{i}] = {labels[i]} indexes no cluster")
         normals = _load_npy(out / "normals.npy") if (out / "normals.npy").exists() else None
+        if normals is not None and normals.shape != (labels.size, 3):
+            raise InputError(
+                f"{out / 'normals.npy'}: shape {normals.shape}, expected ({labels.size}, 3)"
+            )
         return cls(
             labels.astype(np.int32),
             bases,
@@ -630,6 +644,7 @@ class SVBRDF:
             obj.get("fallback", {}),
             normals,
             obj.get("parameters", {}),
+            cluster_brdfs if len(cluster_brdfs) == len(bases) else None,
         )
 
     def lumitexel_brdfs(self, i: int) -> tuple[list, np.ndarray]:
@@ -738,6 +753,7 @@ def project(
     bases = initial_bases(lt, clustering, basis_size, variant, neighbours)
     weights, fallback = _project_all(lt, labels, bases, basis_size, s)
     result = SVBRDF(labels.astype(np.int32), bases, weights, rms, fallback)
+    result.cluster_brdfs = list(clustering.brdfs)
     rms["P"] = result.rms_error(lt)
     say(
         f"P-RMS {rms['P']:.5g} ({fallback['few_samples']} + {fallback['rank_deficient']} fallbacks)"
@@ -754,6 +770,7 @@ def project(
             say(f"PFA cluster {c}: {len(basis)} basis BRDFs on {idx.size} lumitexels")
         weights, fallback = _project_all(lt, labels, new_bases, basis_size, s)
         result = SVBRDF(labels.astype(np.int32), new_bases, weights, rms, fallback)
+        result.cluster_brdfs = list(clustering.brdfs)
         rms["F"] = result.rms_error(lt)
         say(f"F-RMS {rms['F']:.5g}")
     result.parameters = {
