@@ -417,6 +417,10 @@ class _Run:
         self.covariance = covariance
         self.progress = progress
         self.history: list[dict] = []
+        # relative weighting: assignment errors divided by the predicted intensity^2
+        mean_obs = float(np.mean(lt.reflectance, dtype=np.float64))
+        rel = fit_options.get("relative_floor", 0.05)
+        self.floor = max(rel * mean_obs, 1e-12) if weighting == "relative" else 0.0
 
     def say(self, msg):
         if self.progress is not None:
@@ -429,7 +433,11 @@ class _Run:
         )  # fmt: skip
 
     def errors(self, idx, fits):
-        return lumitexel_errors(self.lt, [f.brdf for f in fits], idx, self.s)
+        return self.brdf_errors(idx, [f.brdf for f in fits])
+
+    def brdf_errors(self, idx, brdfs):
+        """Eq. 6 errors used for assignment (relative when ``weighting="relative"``)."""
+        return lumitexel_errors(self.lt, brdfs, idx, self.s, self.floor)
 
     def log(self, idx, labels, fits, step, t0, changed=None):
         err = self.errors(idx, fits)
@@ -451,14 +459,14 @@ class _Run:
         except np.linalg.LinAlgError:
             return None
         idx = sub[members]
-        assign = np.argmin(lumitexel_errors(self.lt, [f1, f2], idx, self.s), axis=1)
+        assign = np.argmin(self.brdf_errors(idx, [f1, f2]), axis=1)
         fit1 = fit2 = None
         for _ in range(max_iter):
             if min(np.sum(assign == 0), np.sum(assign == 1)) < min_size:
                 return None
             fit1 = self.fit(idx[assign == 0], f1 if fit1 is None else fit1.brdf)
             fit2 = self.fit(idx[assign == 1], f2 if fit2 is None else fit2.brdf)
-            err = lumitexel_errors(self.lt, [fit1.brdf, fit2.brdf], idx, self.s)
+            err = self.brdf_errors(idx, [fit1.brdf, fit2.brdf])
             new = np.argmin(err, axis=1)
             if np.array_equal(new, assign):
                 break

@@ -266,8 +266,11 @@ def _accumulate(offsets, normal, light, view, refl, lum, lum_w, params, blend, h
 
 
 @nb.njit(cache=True, fastmath=True)
-def _batch_errors(params, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, pred, acc):
-    """Add ``s I + D`` of each batch sample under each BRDF to ``acc[owner, j]``."""
+def _batch_errors(params, alpha, floor, m, uz, dxy, zz, hm, obs, owner, bufs, pred, acc):
+    """Add ``s I + D`` of each batch sample under each BRDF to ``acc[owner, j]``.
+
+    With ``floor > 0`` each sample is divided by ``max(ybar_pred, floor)^2`` (relative).
+    """
     bb, lb, xx, vob, s1, s2 = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4], bufs[5]
     for j in range(params.shape[0]):
         pj = params[j]
@@ -279,11 +282,15 @@ def _batch_errors(params, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, pred, acc
             e1 = pred[1, i] - obs[1, i]
             e2 = pred[2, i] - obs[2, i]
             es = e0 + e1 + e2
-            acc[owner[i], j] += e0 * e0 + e1 * e1 + e2 * e2 - alpha * es * es
+            q = e0 * e0 + e1 * e1 + e2 * e2 - alpha * es * es
+            if floor > 0.0:
+                ym = max((pred[0, i] + pred[1, i] + pred[2, i]) / 3.0, floor)
+                q /= ym * ym
+            acc[owner[i], j] += q
 
 
 @nb.njit(cache=True, parallel=True)
-def _lumitexel_errors(offsets, normal, light, view, refl, lum, params, s, out):
+def _lumitexel_errors(offsets, normal, light, view, refl, lum, params, s, floor, out):
     """``out[ii, j] = E_{f_j}(L_{lum[ii]})`` (Eq. 6) for a stack of BRDFs ``params``."""
     alpha = (1.0 - s) / 3.0
     nbrdf = params.shape[0]
@@ -300,11 +307,11 @@ def _lumitexel_errors(offsets, normal, light, view, refl, lum, params, s, out):
             for i in range(offsets[l], offsets[l + 1]):
                 t = _gather(light, view, normal, refl, i, l, t, uz, dxy, zz, hm, obs)
                 owner[t - 1] = ii - start
-                if t == BATCH:
-                    _batch_errors(params, alpha, t, uz, dxy, zz, hm, obs, owner, bufs, pred, acc)
+                if t == BATCH or (i == offsets[l + 1] - 1 and ii == stop - 1):
+                    _batch_errors(
+                        params, alpha, floor, t, uz, dxy, zz, hm, obs, owner, bufs, pred, acc
+                    )
                     t = 0
-        if t > 0:
-            _batch_errors(params, alpha, t, uz, dxy, zz, hm, obs, owner, bufs, pred, acc)
         for ii in range(start, stop):
             l = lum[ii]
             n_s = offsets[l + 1] - offsets[l]
@@ -716,8 +723,14 @@ def _lm(prob, params, max_iter, ftol, xtol, history, reproject=None):
 
 
 # ------------------------------------------------------------------------ evaluation
-def lumitexel_errors(lumitexels: LumitexelSet, brdfs, indices=None, s: float = 1.0) -> np.ndarray:
+def lumitexel_errors(
+    lumitexels: LumitexelSet, brdfs, indices=None, s: float = 1.0, relative_floor: float = 0.0
+) -> np.ndarray:
     """Eq. 6 error of every lumitexel under every BRDF.
+
+    With ``relative_floor > 0`` every sample's error is divided by the square of the
+    BRDF's predicted intensity, floored at ``relative_floor`` (the heteroscedastic
+    weighting of :func:`fit_brdf`, in absolute units).
 
     Parameters
     ----------
@@ -742,8 +755,9 @@ def lumitexel_errors(lumitexels: LumitexelSet, brdfs, indices=None, s: float = 1
     out = np.empty((lum.size, len(brdfs)))
     lt = lumitexels
     _lumitexel_errors(
-        lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, lum, params, float(s), out
-    )
+        lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, lum, params, float(s),
+        float(relative_floor), out,
+    )  # fmt: skip
     return out
 
 

@@ -43,7 +43,7 @@ from .clustering import Clustering
 from .errors import InputError
 from .fitting import _B_MIN, _EXP_MAX, CHUNK, _chunks, fit_brdf
 from .lumitexels import LumitexelSet
-from .projection import SVBRDF, _stack, project
+from .projection import SVBRDF, _nnls_normal, _nnls_work, _stack, project
 
 __all__ = ["fit_normals", "fit_normals_kernel_result", "normal_fit"]
 
@@ -62,7 +62,7 @@ def _frame3(n0, n1, n2):
 
 
 @nb.njit(cache=True)
-def _evaluate(basis, w, nrm, lt, vw, obs, ns, alpha, want, t1, t2, h, g, jrow, e, geo, vec):
+def _evaluate(basis, w, nrm, lt, vw, obs, sw, ns, alpha, want, t1, t2, h, g, jrow, e, geo, vec):
     """Eq. 6 error (sum over samples) of one lumitexel; H and g when ``want``.
 
     ``geo[0, 0]`` and ``geo[1, 0]`` receive ``p^T M r`` and ``p^T M p`` of the prediction
@@ -141,24 +141,25 @@ def _evaluate(basis, w, nrm, lt, vw, obs, ns, alpha, want, t1, t2, h, g, jrow, e
                     gd = f * lt[i, d] + uz * dfdz * (vz * lt[i, d] + uz * vw[i, d])
                     jrow[c, 0] += wk * gd * t1[d]
                     jrow[c, 1] += wk * gd * t2[d]
+        wi = sw[i]
         esum = e[0] + e[1] + e[2]
-        err += e[0] * e[0] + e[1] * e[1] + e[2] * e[2] - alpha * esum * esum
+        err += wi * (e[0] * e[0] + e[1] * e[1] + e[2] * e[2] - alpha * esum * esum)
         p0 = e[0] + obs[i, 0]
         p1 = e[1] + obs[i, 1]
         p2 = e[2] + obs[i, 2]
         ps = p0 + p1 + p2
         os_ = obs[i, 0] + obs[i, 1] + obs[i, 2]
-        pmr += p0 * obs[i, 0] + p1 * obs[i, 1] + p2 * obs[i, 2] - alpha * ps * os_
-        pmp += p0 * p0 + p1 * p1 + p2 * p2 - alpha * ps * ps
+        pmr += wi * (p0 * obs[i, 0] + p1 * obs[i, 1] + p2 * obs[i, 2] - alpha * ps * os_)
+        pmp += wi * (p0 * p0 + p1 * p1 + p2 * p2 - alpha * ps * ps)
         if want:
             for p in range(npar):
                 js = jrow[0, p] + jrow[1, p] + jrow[2, p]
-                g[p] += (
+                g[p] += wi * (
                     jrow[0, p] * e[0] + jrow[1, p] * e[1] + jrow[2, p] * e[2] - alpha * js * esum
                 )
                 for q in range(p, npar):
                     jq = jrow[0, q] + jrow[1, q] + jrow[2, q]
-                    h[p, q] += (
+                    h[p, q] += wi * (
                         jrow[0, p] * jrow[0, q]
                         + jrow[1, p] * jrow[1, q]
                         + jrow[2, p] * jrow[2, q]
@@ -209,17 +210,40 @@ def _damped_solve(h, g, lam, a, step):
 
 
 @nb.njit(cache=True)
-def _lm_from(basis, n, w, n0, lt, vw, obs, ns, alpha, cos_max, max_iter, ftol, wk):
+def _lm_from(basis, n, w, n0, lt, vw, obs, sw, ns, alpha, cos_max, max_iter, ftol, wk):
     """LM from normal ``n`` and weights ``w`` (both updated in place); returns the error.
 
     Returns -1 when the start faces away from a sample.
     """
-    h, g, a, step, t1, t2, nt, wt, jrow, ev, geo, vec = wk
+    h, g, a, step, t1, t2, nt, wt, jrow, ev, geo, vec, h2, g2, u1, u2 = wk
     nbas = w.shape[0]
+    npar = 2 + nbas
     t1[0], t1[1], t1[2], t2[0], t2[1], t2[2] = _frame3(n[0], n[1], n[2])
-    e_cur = _evaluate(basis, w, n, lt, vw, obs, ns, alpha, True, t1, t2, h, g, jrow, ev, geo, vec)
+    e_cur = _evaluate(
+        basis, w, n, lt, vw, obs, sw, ns, alpha, True, t1, t2, h, g, jrow, ev, geo, vec
+    )
     if e_cur < 0.0:
         return -1.0
+    # optimal non-negative weights at the start normal: G = H_ww, h = G w - g_w
+    gw = np.empty((nbas, nbas))
+    hw = np.empty(nbas)
+    for p in range(nbas):
+        acc = -g[2 + p]
+        for q in range(nbas):
+            gw[p, q] = h[2 + p, 2 + q]
+            acc += h[2 + p, 2 + q] * w[q]
+        hw[p] = acc
+    if _nnls_normal(gw, hw, wt, 0.0, _nnls_work(nbas)):
+        e_w = _evaluate(basis, wt, n, lt, vw, obs, sw, ns, alpha, True, t1, t2, h2, g2,
+                        jrow, ev, geo, vec)  # fmt: skip
+        if 0.0 <= e_w < e_cur:
+            e_cur = e_w
+            for q in range(nbas):
+                w[q] = wt[q]
+            for p in range(npar):
+                g[p] = g2[p]
+                for q in range(npar):
+                    h[p, q] = h2[p, q]
     lam = 1e-3
     for _it in range(max_iter):
         if not _damped_solve(h, g, lam, a, step):
@@ -236,7 +260,9 @@ def _lm_from(basis, n, w, n0, lt, vw, obs, ns, alpha, cos_max, max_iter, ftol, w
             wt[q] = max(w[q] + step[2 + q], 0.0)
         e_t = -1.0
         if nt[0] * n0[0] + nt[1] * n0[1] + nt[2] * n0[2] >= cos_max:  # max deviation
-            e_t = _evaluate(basis, wt, nt, lt, vw, obs, ns, alpha, False, t1, t2, h, g,
+            # H and g at the trial point come with its error (one pass per iteration)
+            u1[0], u1[1], u1[2], u2[0], u2[1], u2[2] = _frame3(nt[0], nt[1], nt[2])
+            e_t = _evaluate(basis, wt, nt, lt, vw, obs, sw, ns, alpha, True, u1, u2, h2, g2,
                             jrow, ev, geo, vec)  # fmt: skip
         if e_t >= 0.0 and e_t < e_cur:  # e_t < 0: faces away from a light or view
             small = abs(step[0]) < 1e-9 and abs(step[1]) < 1e-9
@@ -246,11 +272,15 @@ def _lm_from(basis, n, w, n0, lt, vw, obs, ns, alpha, cos_max, max_iter, ftol, w
             e_cur = e_t
             for d in range(3):
                 n[d] = nt[d]
+                t1[d] = u1[d]
+                t2[d] = u2[d]
             for q in range(nbas):
                 w[q] = wt[q]
+            for p in range(npar):
+                g[p] = g2[p]
+                for q in range(npar):
+                    h[p, q] = h2[p, q]
             lam = max(lam * 0.3, 1e-9)
-            t1[0], t1[1], t1[2], t2[0], t2[1], t2[2] = _frame3(n[0], n[1], n[2])
-            _evaluate(basis, w, n, lt, vw, obs, ns, alpha, True, t1, t2, h, g, jrow, ev, geo, vec)
             if done:
                 break
         else:
@@ -262,7 +292,7 @@ def _lm_from(basis, n, w, n0, lt, vw, obs, ns, alpha, cos_max, max_iter, ftol, w
 
 @nb.njit(cache=True, parallel=True)
 def _normal_kernel(
-    offsets, normal, light, view, refl, lum, basis_idx, bases, weights, starts, s,
+    offsets, normal, light, view, refl, sweight, lum, basis_idx, bases, weights, starts, s,
     min_samples, cos_max, max_iter, ftol, out_n, out_w, status, err0, err1,
 ):  # fmt: skip
     """Per lumitexel ``lum[ii]``: LM over (tangent offset a, b; weights) — see module doc.
@@ -284,11 +314,13 @@ def _normal_kernel(
         lt = np.empty((maxs, 3))
         vw = np.empty((maxs, 3))
         obs = np.empty((maxs, 3))
+        sw = np.empty(maxs)
         nvec = max(maxs * nbas * 3 * nl, 1)
         wk = (
             np.empty((npar, npar)), np.empty(npar), np.empty((npar, npar)), np.empty(npar),
             np.empty(3), np.empty(3), np.empty(3), np.empty(nbas),
             np.empty((3, npar)), np.empty(3), np.empty((3, maxs)), np.empty((6, nvec)),
+            np.empty((npar, npar)), np.empty(npar), np.empty(3), np.empty(3),
         )  # fmt: skip
         n0 = np.empty(3)
         n = np.empty(3)
@@ -315,12 +347,13 @@ def _normal_kernel(
                     vw[j, d] = view[offsets[l] + j, d]
                     obs[j, d] = refl[offsets[l] + j, d]
                     y += obs[j, d]
+                sw[j] = sweight[offsets[l] + j]
                 if y > ybest:
                     ybest = y
                     bright = j
             for d in range(3):
                 n[d] = n0[d]
-            e_start = _evaluate(basis, w0, n0, lt, vw, obs, ns, alpha, False, wk[4], wk[5],
+            e_start = _evaluate(basis, w0, n0, lt, vw, obs, sw, ns, alpha, False, wk[4], wk[5],
                                 wk[0], wk[1], wk[8], wk[9], wk[10], wk[11])  # fmt: skip
             err0[ii] = e_start / ns
             err1[ii] = e_start / ns
@@ -349,7 +382,7 @@ def _normal_kernel(
                     continue
                 for d in range(3):
                     n[d] = cand[ci, d]
-                e1 = _evaluate(basis, w0, n, lt, vw, obs, ns, alpha, False, wk[4], wk[5],
+                e1 = _evaluate(basis, w0, n, lt, vw, obs, sw, ns, alpha, False, wk[4], wk[5],
                                wk[0], wk[1], wk[8], wk[9], wk[10], wk[11])  # fmt: skip
                 if e1 < 0.0:
                     continue
@@ -370,7 +403,9 @@ def _normal_kernel(
                     n[d] = cand[best_start, d]
                 for q in range(nbas):
                     w[q] = w0[q] * sigma_best
-                e = _lm_from(basis, n, w, n0, lt, vw, obs, ns, alpha, cos_max, max_iter, ftol, wk)
+                e = _lm_from(
+                    basis, n, w, n0, lt, vw, obs, sw, ns, alpha, cos_max, max_iter, ftol, wk
+                )
                 if e >= 0.0 and e < best:
                     best = e
                     found = True
@@ -395,6 +430,7 @@ def normal_fit(
     max_iter: int = 30,
     ftol: float = 1e-10,
     starts=None,
+    weighting: str = "uniform",
 ):
     """One pass of per-lumitexel normal fitting (§9, Eq. 16), without refits.
 
@@ -453,6 +489,13 @@ def normal_fit(
     err = np.empty((n, 2))
     lum = np.arange(n, dtype=np.int64)
     labels = svbrdf.labels.astype(np.int64)
+    if weighting == "uniform":
+        sweight = np.ones(lt.n_samples)
+    elif weighting == "observed":
+        y = lt.reflectance.astype(np.float64).mean(axis=1)
+        sweight = 1.0 / np.maximum(y, 0.05 * y.mean()) ** 2
+    else:
+        raise InputError(f"weighting must be 'uniform' or 'observed', got {weighting!r}")
     if starts is None:
         starts = np.zeros((n, 3))
     starts = np.ascontiguousarray(starts, dtype=np.float64)
@@ -461,8 +504,8 @@ def normal_fit(
     cos_max = math.cos(math.radians(max_angle))
     for a, b in _chunks(n, CHUNK):
         _normal_kernel(
-            lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, lum[a:b], labels[a:b],
-            bases, weights[a:b], starts[a:b], float(s), int(min_samples), cos_max,
+            lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, sweight, lum[a:b],
+            labels[a:b], bases, weights[a:b], starts[a:b], float(s), int(min_samples), cos_max,
             int(max_iter), ftol,
             out_n[a:b], out_w[a:b], status[a:b], err[a:b, 0], err[a:b, 1],
         )  # fmt: skip
@@ -485,10 +528,13 @@ def fit_normals(
     iterations: int = 1,
     *,
     s: float = 1.0,
+    weighting: str = "uniform",
+    refit_weighting: str = "uniform",
     min_samples: int = 3,
     max_angle: float = 30.0,
     max_iter: int = 30,
     pfa: bool | None = None,
+    starts=None,
     progress: Callable[[str], None] | None = None,
 ) -> SVBRDF:
     """Fit a normal per lumitexel, refit the clusters and project again (§9).
@@ -503,8 +549,9 @@ def fit_normals(
         Rounds of normal fit -> cluster refit -> projection.
     pfa : bool, optional
         Run PFA in the re-projection (default: as the input SVBRDF did).
-    s, min_samples, max_angle, max_iter
-        See :func:`normal_fit`.
+    s, min_samples, max_angle, max_iter, starts
+        See :func:`normal_fit`; ``starts="rushmeier"`` uses the Rushmeier et al.
+        photometric-stereo normals as extra start candidates.
 
     Returns
     -------
@@ -522,10 +569,18 @@ def fit_normals(
     current = svbrdf
     lt = lumitexels
     counts = {}
+    if isinstance(starts, str):
+        from . import baselines
+
+        if starts not in ("rushmeier", "woodham"):
+            raise InputError(f"starts must be 'rushmeier', 'woodham' or an array, got {starts!r}")
+        est, _, ok = getattr(baselines, starts)(lumitexels)
+        starts = np.where(ok[:, None], est, 0.0)
     for it in range(iterations):
         normals, _, status, _ = normal_fit(
-            lt, current, s=s, min_samples=min_samples, max_angle=max_angle, max_iter=max_iter
-        )
+            lt, current, s=s, min_samples=min_samples, max_angle=max_angle, max_iter=max_iter,
+            starts=starts, weighting=weighting,
+        )  # fmt: skip
         counts = fit_normals_kernel_result(status)
         say(f"normal fit {it + 1}: {counts['fitted']} fitted, {counts['kept']} kept, "
             f"{counts['few_samples']} with too few samples")  # fmt: skip
@@ -534,7 +589,8 @@ def fit_normals(
         brdfs = []
         for c, brdf in enumerate(current.cluster_brdfs):
             idx = np.flatnonzero(current.labels == c)
-            brdfs.append(fit_brdf(lt, idx, init=brdf, s=s).brdf if idx.size else brdf)
+            fit = fit_brdf(lt, idx, init=brdf, s=s, weighting=refit_weighting) if idx.size else None
+            brdfs.append(fit.brdf if fit is not None else brdf)
         clustering = Clustering(
             current.labels,
             brdfs,

@@ -82,8 +82,13 @@ def _cap_points(n, cap_angle, rng):
     return normal, phi, np.arccos(cos_t)
 
 
-def _samples(normal, lo, hi, n_views, highlight_samples, highlight_cone, min_cos, rng):
-    """Per lumitexel ``lo..hi`` samples: a visible fixed view and a random light each."""
+def _samples(normal, lo, hi, n_views, highlight_samples, highlight_cone, min_cos, rng,
+             mirror_normal=None):  # fmt: skip
+    """Per lumitexel ``lo..hi`` samples: a visible fixed view and a random light each.
+
+    ``mirror_normal`` (default ``normal``) is the normal about which the highlight
+    samples' views are mirrored.
+    """
     n = normal.shape[0]
     views = [np.array([0.0, 0.0, 1.0])]
     for j in range(n_views - 1):
@@ -106,7 +111,8 @@ def _samples(normal, lo, hi, n_views, highlight_samples, highlight_cone, min_cos
     # lights: uniform over the visible hemisphere, a few near the mirror direction
     light = _cone(nrm, math.acos(min_cos), rng)
     first = np.arange(s_total) - offsets[owner] < highlight_samples
-    mirror = _unit(2.0 * np.sum(view * nrm, axis=1, keepdims=True) * nrm - view)
+    mn = nrm if mirror_normal is None else mirror_normal[owner]
+    mirror = _unit(2.0 * np.sum(view * mn, axis=1, keepdims=True) * mn - view)
     light[first] = _cone(mirror[first], highlight_cone, rng)
     bad = np.sum(light * nrm, axis=1) < min_cos
     light[bad] = _cone(nrm[bad], math.acos(min_cos), rng)  # keep lights above the horizon
@@ -217,6 +223,9 @@ class VaryingSet:
         Mixture weights (sum 1).
     materials : list of Lafortune
         The undisturbed base materials.
+    true_normals : (n, 3) float64
+        The normals the samples were rendered with (the set's ``normal`` is the smooth
+        "mesh" normal; they differ where ``bumps`` were asked for).
     """
 
     lumitexels: LumitexelSet
@@ -224,11 +233,14 @@ class VaryingSet:
     params: np.ndarray
     mix: np.ndarray
     materials: list
+    true_normals: np.ndarray | None = None
 
     def true_reflectance(self, lts: LumitexelSet) -> np.ndarray:
         """Noise-free ``f u_z`` (S, 3) of the true BRDFs for a set with the same lumitexels."""
         owner = lts.sample_lumitexel()
         nrm = lts.normal[owner]
+        if self.true_normals is not None:
+            nrm = self.true_normals[owner]
         out = np.zeros((lts.n_samples, 3))
         for j in range(self.params.shape[1]):
             out += self.mix[owner, j : j + 1] * predict_each(
@@ -255,6 +267,8 @@ def varying_lumitexels(
     dust: float = 0.7,
     noise: float = 0.05,
     samples: tuple[int, int] = (8, 14),
+    bumps: tuple[float, float] | None = None,
+    base_materials=None,
     seed: int = 0,
 ) -> VaryingSet:
     """Lumitexels on a spherical cap whose BRDF varies smoothly within each material.
@@ -266,19 +280,27 @@ def varying_lumitexels(
     (a disc of 0.35 rad around one point) mixes in a nearly diffuse grey with weight up
     to ``dust``.  Samples and noise as in :func:`synthetic_lumitexels`.
 
+    ``base_materials`` replaces :data:`VARYING_MATERIALS` (a list of ``(rho_d, N)``).
+    ``bumps = (lo, hi)`` (degrees) renders the samples with true normals tilted from the
+    stored smooth normal by ``lo .. hi`` degrees along smooth waves (fine geometric
+    detail the "scan" lost, §9); lights and views are then drawn so that they see
+    both normals (cosine >= 0.25 with their mean), and the highlight sample is mirrored
+    about the true normal.
+
     Returns
     -------
     VaryingSet
     """
-    if not 1 <= materials <= len(VARYING_MATERIALS):
-        raise InputError(f"materials must be in [1, {len(VARYING_MATERIALS)}], got {materials}")
+    table = VARYING_MATERIALS if base_materials is None else tuple(base_materials)
+    if not 1 <= materials <= len(table):
+        raise InputError(f"materials must be in [1, {len(table)}], got {materials}")
     rng = np.random.default_rng(seed)
     n = int(n_lumitexels)
     normal, phi, theta = _cap_points(n, math.radians(60.0), rng)
     k = materials
     sector = 2.0 * math.pi / k
     labels = np.minimum((phi / sector).astype(np.int32), k - 1)
-    base = [Lafortune.modified_phong(rho, [ne]).to_params() for rho, ne in VARYING_MATERIALS[:k]]
+    base = [Lafortune.modified_phong(rho, [ne]).to_params() for rho, ne in table[:k]]
     base = np.stack(base)  # (k, 3, 4)
     # smooth drifts of rho_d and N
     wave_r = np.sin(3.0 * phi + 4.0 * theta)
@@ -315,7 +337,20 @@ def varying_lumitexels(
         mix[inside, 0] = 1.0 - fall[inside]
     params = np.stack([own, second], axis=1)
     lo, hi = int(samples[0]), int(samples[1])
-    offsets, owner, light, view = _samples(normal, lo, hi, 5, 1, math.radians(6.0), 0.1, rng)
+    true_n = None
+    if bumps is None:
+        offsets, owner, light, view = _samples(normal, lo, hi, 5, 1, math.radians(6.0), 0.1, rng)
+    else:
+        b_lo, b_hi = math.radians(bumps[0]), math.radians(bumps[1])
+        tilt = b_lo + (b_hi - b_lo) * (0.5 + 0.5 * np.sin(9.0 * phi + 7.0 * theta))
+        psi = 3.0 * phi + 11.0 * theta
+        t, bt = tangent_frame(normal)
+        dirn = np.cos(psi)[:, None] * t + np.sin(psi)[:, None] * bt
+        true_n = np.cos(tilt)[:, None] * normal + np.sin(tilt)[:, None] * dirn
+        mid = _unit(normal + true_n)
+        offsets, owner, light, view = _samples(
+            mid, lo, hi, 5, 1, math.radians(6.0), 0.25, rng, mirror_normal=true_n
+        )
     nrm32 = normal.astype(np.float32)
     lts = LumitexelSet(
         offsets=offsets,
@@ -325,7 +360,7 @@ def varying_lumitexels(
         view=view,
         reflectance=np.zeros((int(offsets[-1]), 3), np.float32),
     )
-    out = VaryingSet(lts, labels, params, mix, [Lafortune.from_params(b) for b in base])
+    out = VaryingSet(lts, labels, params, mix, [Lafortune.from_params(b) for b in base], true_n)
     refl = out.true_reflectance(lts) * (1.0 + rng.uniform(-noise, noise, (lts.n_samples, 3)))
     lts.reflectance = refl.astype(np.float32)
     return out
