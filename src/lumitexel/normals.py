@@ -331,9 +331,11 @@ def _normal_kernel(
             l = lum[ii]
             basis = bases[basis_idx[ii]]
             ns = offsets[l + 1] - offsets[l]
-            nn = math.sqrt(normal[l, 0] ** 2 + normal[l, 1] ** 2 + normal[l, 2] ** 2)
             for d in range(3):
-                n0[d] = normal[l, d] / nn
+                n0[d] = np.float64(normal[l, d])
+            nn = math.sqrt(n0[0] ** 2 + n0[1] ** 2 + n0[2] ** 2)
+            for d in range(3):
+                n0[d] /= nn
                 out_n[ii, d] = n0[d]
             for q in range(nbas):
                 w0[q] = max(weights[ii, q], 0.0)

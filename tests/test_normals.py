@@ -1,0 +1,172 @@
+import numpy as np
+import pytest
+from conftest import random_hemisphere
+
+from lumitexel import InputError, Lafortune, LumitexelSet
+from lumitexel.baselines import rushmeier, woodham
+from lumitexel.clustering import cluster
+from lumitexel.normals import FEW, FITTED, KEPT, fit_normals, normal_fit
+from lumitexel.projection import SVBRDF, project
+from lumitexel.synthetic import varying_lumitexels
+
+
+def _unit(a):
+    return a / np.linalg.norm(a, axis=1, keepdims=True)
+
+
+def _tilted_set(brdf, n=300, k=10, tilt_deg=12.0, seed=0, noise=0.0):
+    """Samples rendered with normals tilted from the stored ones; all see both normals."""
+    rng = np.random.default_rng(seed)
+    mesh = rng.normal(size=(n, 3))
+    mesh[:, 2] = np.abs(mesh[:, 2]) + 1.5
+    mesh = _unit(mesh)
+    axis = _unit(np.cross(mesh, rng.normal(size=(n, 3))))
+    t = np.radians(tilt_deg)
+    true = np.cos(t) * mesh + np.sin(t) * axis
+    mid = np.repeat(_unit(mesh + true), k, axis=0)
+    light = random_hemisphere(mid, rng, 0.45)
+    view = random_hemisphere(mid, rng, 0.45)
+    nt = np.repeat(true, k, axis=0)
+    mirror = 2 * np.einsum("ij,ij->i", view, nt)[:, None] * nt - view
+    hl = (np.arange(n * k) % k == 0) & (np.einsum("ij,ij->i", mirror, np.repeat(mesh, k, 0)) > 0.1)
+    light[hl] = mirror[hl]
+    refl = brdf.predict(light, view, nt)
+    if noise:
+        refl *= 1 + rng.uniform(-noise, noise, refl.shape)
+    lt = LumitexelSet(
+        offsets=np.arange(0, n * k + 1, k), position=mesh, normal=mesh, light=light,
+        view=view, reflectance=refl,
+    )  # fmt: skip
+    return lt, true
+
+
+def _angle(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return np.degrees(np.arccos(np.clip(np.sum(_unit(a) * _unit(b), axis=1), -1, 1)))
+
+
+def test_recovers_a_known_tilted_normal_exactly():
+    brdf = Lafortune.modified_phong([0.2, 0.3, 0.1], [20.0])
+    lt, true = _tilted_set(brdf, tilt_deg=10.0)
+    sv = SVBRDF(np.zeros(300, np.int32), [[brdf]], np.ones((300, 1), np.float32))
+    normals, weights, status, err = normal_fit(lt, sv)
+    assert np.all(status == FITTED)
+    ang = _angle(normals, true)
+    assert np.median(ang) < 1e-5 and np.percentile(ang, 95) < 1e-3
+    np.testing.assert_allclose(np.median(weights[:, 0]), 1.0, rtol=1e-6)
+    assert np.all(err[:, 1] <= err[:, 0])
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-12)
+
+
+def test_max_angle_safeguard():
+    brdf = Lafortune.modified_phong([0.2, 0.3, 0.1], [20.0])
+    lt, true = _tilted_set(brdf, n=100, tilt_deg=15.0, seed=1)
+    sv = SVBRDF(np.zeros(100, np.int32), [[brdf]], np.ones((100, 1), np.float32))
+    normals, _, status, _ = normal_fit(lt, sv, max_angle=5.0)
+    dev = _angle(normals, lt.normal)
+    assert dev.max() <= 5.0 + 1e-6  # never further than allowed from the mesh normal
+    assert np.all(status != FEW)
+
+
+def test_faces_away_and_not_better_keep_the_mesh_normal():
+    brdf = Lafortune.modified_phong([0.2, 0.3, 0.1], [20.0])
+    lt, _ = _tilted_set(brdf, n=50, tilt_deg=0.0, seed=2)  # the mesh normal is exact
+    sv = SVBRDF(np.zeros(50, np.int32), [[brdf]], np.ones((50, 1), np.float32))
+    normals, _, status, err = normal_fit(lt, sv)
+    # nothing to gain beyond float32 rounding of the stored data: stays within 0.05 deg
+    assert _angle(normals, lt.normal).max() < 0.05
+    assert np.all(err[status == FITTED, 1] < err[status == FITTED, 0])
+    mesh = lt.normal.astype(np.float64)
+    mesh /= np.linalg.norm(mesh, axis=1, keepdims=True)
+    np.testing.assert_array_equal(normals[status == KEPT], mesh[status == KEPT])
+    # a sample behind the mesh normal: the start is invalid, the normal is kept
+    light = lt.light.copy()
+    light[0] = -lt.normal[0]
+    bad = LumitexelSet(offsets=lt.offsets, position=lt.position, normal=lt.normal, light=light,
+                       view=lt.view, reflectance=lt.reflectance)  # fmt: skip
+    n2, _, st2, _ = normal_fit(bad, sv)
+    assert st2[0] == KEPT
+    np.testing.assert_array_equal(n2[0], mesh[0])
+    # noisy data with a poor basis: wherever the fit is not better, the mesh normal stays
+    lt3, _ = _tilted_set(brdf, n=200, tilt_deg=8.0, seed=6, noise=0.3)
+    wrong = Lafortune.modified_phong([0.4, 0.1, 0.3], [3.0])
+    sv3 = SVBRDF(np.zeros(200, np.int32), [[wrong]], np.ones((200, 1), np.float32))
+    n3, _, st3, e3 = normal_fit(lt3, sv3)
+    kept = st3 == KEPT
+    m3 = lt3.normal.astype(np.float64)
+    m3 /= np.linalg.norm(m3, axis=1, keepdims=True)
+    np.testing.assert_array_equal(n3[kept], m3[kept])
+    assert np.all(e3[~kept, 1] < e3[~kept, 0])
+
+
+def test_one_or_two_samples_leave_the_normal_untouched():
+    brdf = Lafortune.modified_phong([0.2, 0.3, 0.1], [20.0])
+    lt, _ = _tilted_set(brdf, n=40, k=2, tilt_deg=10.0, seed=3)
+    sv = SVBRDF(np.zeros(40, np.int32), [[brdf]], np.ones((40, 1), np.float32))
+    normals, _, status, _ = normal_fit(lt, sv)
+    assert np.all(status == FEW)
+    np.testing.assert_allclose(normals, lt.normal, atol=1e-7)
+    _, _, status1, _ = normal_fit(lt, sv, min_samples=2)
+    assert np.all(status1 != FEW)
+
+
+def test_fit_normals_pipeline_lowers_error_and_angles():
+    mats = [((0.30, 0.08, 0.05), 4.0), ((0.06, 0.20, 0.08), 6.0), ((0.08, 0.10, 0.30), 10.0)]
+    vs = varying_lumitexels(n_lumitexels=1500, materials=3, base_materials=mats, drift=0.1,
+                            transition=0, dust=0, bumps=(5, 20), seed=4)  # fmt: skip
+    lt = vs.lumitexels
+    sv = project(lt, cluster(lt, 3), basis_size=4)
+    out = fit_normals(lt, sv, iterations=2)
+    assert out.normals.shape == (1500, 3) and out.normals.dtype == np.float32
+    assert out.rms["NF"] < 0.5 * out.rms["F"]
+    mesh_err = _angle(lt.normal, vs.true_normals).mean()
+    ours = _angle(out.normals, vs.true_normals).mean()
+    assert ours < 0.5 * mesh_err
+    # glossy: the Lambertian baselines do worse than the BRDF-based fit
+    assert ours < _angle(rushmeier(lt)[0], vs.true_normals).mean()
+    assert ours < _angle(woodham(lt)[0], vs.true_normals).mean()
+    assert out.parameters["normal_fit"]["fitted"] > 0
+
+
+def test_woodham_exact_on_lambertian_and_rushmeier_discards_highlights():
+    rng = np.random.default_rng(5)
+    n, k = 200, 8
+    nrm = rng.normal(size=(n, 3))
+    nrm[:, 2] = np.abs(nrm[:, 2]) + 1
+    nrm = _unit(nrm)
+    per = np.repeat(nrm, k, axis=0)
+    light = random_hemisphere(per, rng, 0.2)
+    view = random_hemisphere(per, rng, 0.2)
+    albedo = rng.uniform(0.1, 0.6, (n, 3))
+    refl = albedo[np.repeat(np.arange(n), k)] * np.einsum("ij,ij->i", light, per)[:, None]
+    up = np.tile([0, 0, 1.0], (n, 1))
+    lt = LumitexelSet(offsets=np.arange(0, n * k + 1, k), position=nrm, normal=up,
+                      light=light, view=view, reflectance=refl)  # fmt: skip
+    normals, alb, ok = woodham(lt)
+    assert ok.all()
+    assert _angle(normals, nrm).max() < 1e-3
+    np.testing.assert_allclose(alb, albedo, rtol=1e-4)
+    # add one strong highlight per lumitexel: Rushmeier drops it, Woodham does not
+    hi = refl.copy()
+    hi[::k] += 5.0
+    lt2 = LumitexelSet(offsets=lt.offsets, position=nrm, normal=lt.normal, light=light, view=view,
+                       reflectance=hi)  # fmt: skip
+    assert _angle(rushmeier(lt2, discard=0.125)[0], nrm).max() < 1e-3
+    assert _angle(woodham(lt2)[0], nrm).mean() > 5.0
+
+
+def test_baseline_degenerate_cases():
+    # coplanar lights (all in the x-z plane) cannot determine a normal
+    k = 5
+    ang = np.linspace(-0.5, 0.5, k)
+    light = np.stack([np.sin(ang), np.zeros(k), np.cos(ang)], axis=1)
+    up = np.tile([0, 0, 1.0], (k, 1))
+    lt = LumitexelSet(offsets=[0, k], position=[[0, 0, 0]], normal=[[0, 0, 1.0]], light=light,
+                      view=up, reflectance=np.full((k, 3), 0.2))  # fmt: skip
+    normals, _, ok = woodham(lt)
+    assert not ok[0]
+    np.testing.assert_array_equal(normals[0], [0, 0, 1])
+    with pytest.raises(InputError, match="discard"):
+        rushmeier(lt, discard=1.0)
+    with pytest.raises(InputError, match="min_samples"):
+        woodham(lt, min_samples=2)
