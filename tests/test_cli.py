@@ -74,3 +74,20 @@ def test_fit_writes_svbrdf(tmp_path, capsys):
     out2 = tmp_path / "fit2"
     assert main(["fit", str(data), "-k", "3", "--no-pfa", "-q", "-o", str(out2)]) == 0
     assert set(json.loads((out2 / "svbrdf.json").read_text())["rms"]) == {"1", "C", "P"}
+
+
+def test_fit_with_normals_and_baseline(tmp_path, capsys):
+    data = tmp_path / "five.npz"
+    assert main(["synthetic", "-o", str(data), "--lumitexels", "400", "-q"]) == 0
+    out = tmp_path / "fit"
+    assert main(["fit", str(data), "-k", "2", "--normals", "-q", "-o", str(out)]) == 0
+    obj = json.loads((out / "svbrdf.json").read_text())
+    assert "NF" in obj["rms"] and obj["rms"]["NF"] <= obj["rms"]["F"] * 1.05
+    normals = np.load(out / "normals.npy")
+    assert normals.shape == (400, 3) and normals.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
+    for method in ("woodham", "rushmeier"):
+        target = tmp_path / f"{method}.npy"
+        assert main(["normals-baseline", str(data), "--method", method, "-o", str(target)]) == 0
+        assert method in capsys.readouterr().out
+        assert np.load(target).shape == (400, 3)

@@ -7,6 +7,7 @@ from .clustering import Clustering, cluster
 from .errors import InputError
 from .fitting import fit_brdf
 from .lumitexels import LumitexelSet, tangent_frame, to_local
+from .normals import fit_normals
 from .projection import SVBRDF, project
 
 __version__ = "0.1.0"
@@ -20,6 +21,7 @@ __all__ = [
     "__version__",
     "cluster",
     "fit_brdf",
+    "fit_normals",
     "project",
     "tangent_frame",
     "to_local",

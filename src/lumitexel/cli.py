@@ -90,6 +90,13 @@ def _cmd_fit(args) -> int:
             lt, clusters, basis_size=args.basis, pfa=not args.no_pfa, s=args.s, seed=args.seed,
             progress=say,
         )  # fmt: skip
+        if args.normals:
+            from .normals import fit_normals
+
+            svbrdf = fit_normals(
+                lt, svbrdf, iterations=args.normal_iterations, s=args.s,
+                max_angle=args.max_normal_angle, progress=say,
+            )  # fmt: skip
     svbrdf.parameters["clustering"] = clusters.parameters
     out = svbrdf.save(args.output)
     if not args.quiet:
@@ -97,6 +104,32 @@ def _cmd_fit(args) -> int:
         print(
             f"{len(svbrdf.bases)} clusters, basis {args.basis}: {chain}; "
             f"{time.perf_counter() - t0:.1f} s -> {out / 'svbrdf.json'}"
+        )
+    return 0
+
+
+def _cmd_baseline(args) -> int:
+    import numpy as np
+
+    from . import baselines
+    from .clustering import _atomic_write
+    from .lumitexels import LumitexelSet
+
+    lt = LumitexelSet.load(args.lumitexels)
+    if args.method == "woodham":
+        normals, _, ok = baselines.woodham(lt)
+    else:
+        normals, _, ok = baselines.rushmeier(lt, discard=args.discard)
+    out = Path(args.output)
+    if out.suffix != ".npy":
+        out = out.with_name(out.name + ".npy")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    data = normals.astype(np.float32)
+    _atomic_write(out, lambda fh: np.save(fh, data))
+    if not args.quiet:
+        print(
+            f"{args.method}: {int(ok.sum())} of {lt.n_lumitexels} lumitexels solved "
+            f"(others keep their normal) -> {out}"
         )
     return 0
 
@@ -157,7 +190,25 @@ def build_parser() -> argparse.ArgumentParser:
     _add_cluster_options(f)
     f.add_argument("--basis", "-m", type=int, default=4, help="basis BRDFs per cluster (4-6)")
     f.add_argument("--no-pfa", action="store_true", help="skip principal function analysis")
+    f.add_argument("--normals", action="store_true", help="fit a normal per lumitexel (§9)")
+    f.add_argument(
+        "--normal-iterations", type=int, default=1, help="rounds of normal fit, refit, projection"
+    )
+    f.add_argument(
+        "--max-normal-angle",
+        type=float,
+        default=30.0,
+        help="largest deviation from the mesh normal",
+    )
     f.set_defaults(func=_cmd_fit)
+
+    b = sub.add_parser("normals-baseline", help="Lambertian photometric-stereo normals (§3.4)")
+    b.add_argument("lumitexels", type=Path, help="lumitexel set (.npz)")
+    b.add_argument("--method", choices=("woodham", "rushmeier"), default="woodham")
+    b.add_argument("--discard", type=float, default=0.25, help="rushmeier: brightest fraction")
+    b.add_argument("-o", "--output", type=Path, required=True, help="output normals (.npy)")
+    b.add_argument("--quiet", "-q", action="store_true")
+    b.set_defaults(func=_cmd_baseline)
 
     s = sub.add_parser("synthetic", help="write the paper's five-material synthetic set (§11)")
     s.add_argument("-o", "--output", type=Path, required=True, help="output .npz")
