@@ -31,6 +31,8 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/svbrdf_synthetic.py
 	$(BIN)/python benchmarks/lm_throughput.py
 	$(BIN)/python benchmarks/projection_throughput.py
+	$(BIN)/python benchmarks/normals_synthetic.py
+	$(BIN)/python benchmarks/normals_throughput.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info src/*.egg-info

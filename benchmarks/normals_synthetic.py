@@ -1,0 +1,89 @@
+"""Normal maps on synthetic glossy data with fine normal detail (§9, Table II's NF-RMS).
+
+Three materials (distinct colours) on a spherical cap with +-10 % drift of rho_d and N;
+the samples are rendered with true normals tilted 5–20° from the stored smooth
+("scanned") normals along smooth waves; ~11 samples per lumitexel, up to 5 % noise.
+Two regimes: broad glossy lobes (N = 4, 6, 10: no sample is free of the lobe, where
+photometric stereo fails) and narrower lobes (N = 20, 40, 80).
+
+Reported per regime, measured in the same run: mean / median angular error of (a) the
+given normals, (b) Woodham, (c) Rushmeier (25 % brightest discarded), (d) ours after 1
+and 3 rounds of normal fit -> cluster refit -> projection, and the error chain
+1/C/P/F/NF-RMS, with the time of the normal stage.
+
+Run:  .venv/bin/python benchmarks/normals_synthetic.py [--lumitexels 6000] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from lumitexel.baselines import rushmeier, woodham
+from lumitexel.clustering import cluster
+from lumitexel.normals import fit_normals
+from lumitexel.projection import project
+from lumitexel.synthetic import varying_lumitexels
+
+REGIMES = {
+    "broad glossy (N = 4, 6, 10)": [
+        ((0.30, 0.08, 0.05), 4.0),
+        ((0.06, 0.20, 0.08), 6.0),
+        ((0.08, 0.10, 0.30), 10.0),
+    ],
+    "narrower lobes (N = 20, 40, 80)": [
+        ((0.45, 0.12, 0.08), 20.0),
+        ((0.10, 0.30, 0.12), 40.0),
+        ((0.12, 0.15, 0.45), 80.0),
+    ],
+}
+
+
+def angles(a, b):
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=1), -1.0, 1.0)))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--lumitexels", type=int, default=6000)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    warm = varying_lumitexels(n_lumitexels=300, materials=2, bumps=(5, 20), seed=99)
+    fit_normals(warm.lumitexels, project(warm.lumitexels, cluster(warm.lumitexels, 2), 4))
+
+    for name, mats in REGIMES.items():
+        vs = varying_lumitexels(
+            n_lumitexels=args.lumitexels, materials=3, base_materials=mats, drift=0.1,
+            transition=0.0, dust=0.0, bumps=(5.0, 20.0), seed=args.seed,
+        )  # fmt: skip
+        lt, true = vs.lumitexels, vs.true_normals
+        print(f"\n{name}: {lt.n_lumitexels} lumitexels, {lt.n_samples} samples")
+        rows = [("given (mesh) normals", angles(lt.normal.astype(np.float64), true))]
+        t = time.perf_counter()
+        rows.append(("Woodham", angles(woodham(lt)[0], true)))
+        rows.append(("Rushmeier (25 %)", angles(rushmeier(lt)[0], true)))
+        t_base = time.perf_counter() - t
+        sv = project(lt, cluster(lt, 3, seed=args.seed), basis_size=4)
+        chains = {}
+        for it in (1, 3):
+            t = time.perf_counter()
+            out = fit_normals(lt, sv, iterations=it)
+            dt = time.perf_counter() - t
+            rows.append((f"ours, {it} round(s) ({dt:.1f} s)", angles(out.normals, true)))
+            chains[it] = out.rms
+        print(f"  {'normals':<32} {'mean deg':>9} {'median':>8} {'p90':>8}")
+        for label, a in rows:
+            print(f"  {label:<32} {a.mean():9.2f} {np.median(a):8.2f} {np.percentile(a, 90):8.2f}")
+        print(f"  (baselines together {t_base:.2f} s)")
+        for it, r in chains.items():
+            print(
+                f"  error chain, {it} round(s): " + ", ".join(f"{k} {v:.4f}" for k, v in r.items())
+            )
+
+
+if __name__ == "__main__":
+    main()
