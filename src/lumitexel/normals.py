@@ -175,8 +175,12 @@ def _evaluate(basis, w, nrm, lt, vw, obs, sw, ns, alpha, want, t1, t2, h, g, jro
 
 
 @nb.njit(cache=True)
-def _damped_solve(h, g, lam, a, step):
-    """Solve ``(H + lam diag(H)) step = -g`` by Cholesky; False if not positive definite."""
+def _damped_solve(h, g, lam, a, step, w):
+    """Solve ``(H + lam diag(H)) step = -g`` by Cholesky; False if not positive definite.
+
+    Weights at their bound 0 whose gradient pushes them below it are held fixed
+    (projected Newton): their rows and columns are removed from the system.
+    """
     npar = h.shape[0]
     dmax = 0.0
     for p in range(npar):
@@ -185,6 +189,13 @@ def _damped_solve(h, g, lam, a, step):
         for q in range(npar):
             a[p, q] = h[p, q]
         a[p, p] += lam * max(h[p, p], 1e-12 * dmax + 1e-300)
+    for q in range(npar - 2):
+        if w[q] <= 0.0 and g[2 + q] > 0.0:
+            p = 2 + q
+            for r in range(npar):
+                a[p, r] = 0.0
+                a[r, p] = 0.0
+            a[p, p] = 1.0
     for p in range(npar):
         for q in range(p + 1):
             acc = a[p, q]
@@ -198,6 +209,8 @@ def _damped_solve(h, g, lam, a, step):
                 a[p, q] = acc / a[q, q]
     for p in range(npar):
         acc = -g[p]
+        if p >= 2 and w[p - 2] <= 0.0 and g[p] > 0.0:
+            acc = 0.0
         for k in range(p):
             acc -= a[p, k] * step[k]
         step[p] = acc / a[p, p]
@@ -246,7 +259,7 @@ def _lm_from(basis, n, w, n0, lt, vw, obs, sw, ns, alpha, cos_max, max_iter, fto
                     h[p, q] = h2[p, q]
     lam = 1e-3
     for _it in range(max_iter):
-        if not _damped_solve(h, g, lam, a, step):
+        if not _damped_solve(h, g, lam, a, step, w):
             lam *= 10.0
             if lam > 1e12:
                 break
@@ -284,8 +297,12 @@ def _lm_from(basis, n, w, n0, lt, vw, obs, sw, ns, alpha, cos_max, max_iter, fto
             if done:
                 break
         else:
+            # a rejected step that was already tiny: at the (projected) minimum
+            tiny = abs(step[0]) < 1e-8 and abs(step[1]) < 1e-8
+            for q in range(nbas):
+                tiny = tiny and abs(wt[q] - w[q]) <= 1e-8 * (abs(w[q]) + 1e-12)
             lam *= 10.0
-            if lam > 1e12:
+            if tiny or lam > 1e12:
                 break
     return e_cur
 
@@ -357,6 +374,8 @@ def _normal_kernel(
                 n[d] = n0[d]
             e_start = _evaluate(basis, w0, n0, lt, vw, obs, sw, ns, alpha, False, wk[4], wk[5],
                                 wk[0], wk[1], wk[8], wk[9], wk[10], wk[11])  # fmt: skip
+            pmr0 = wk[10][0, 0]
+            pmp0 = wk[10][1, 0]
             err0[ii] = e_start / ns
             err1[ii] = e_start / ns
             if ns < min_samples or e_start < 0.0:
@@ -384,12 +403,15 @@ def _normal_kernel(
                     continue
                 for d in range(3):
                     n[d] = cand[ci, d]
-                e1 = _evaluate(basis, w0, n, lt, vw, obs, sw, ns, alpha, False, wk[4], wk[5],
-                               wk[0], wk[1], wk[8], wk[9], wk[10], wk[11])  # fmt: skip
+                if ci == 0:  # the mesh normal: already evaluated
+                    e1, pmr, pmp = e_start, pmr0, pmp0
+                else:
+                    e1 = _evaluate(basis, w0, n, lt, vw, obs, sw, ns, alpha, False, wk[4],
+                                   wk[5], wk[0], wk[1], wk[8], wk[9], wk[10], wk[11])  # fmt: skip
+                    pmr = wk[10][0, 0]
+                    pmp = wk[10][1, 0]
                 if e1 < 0.0:
                     continue
-                pmr = wk[10][0, 0]
-                pmp = wk[10][1, 0]
                 sig = pmr / pmp if pmp > 0.0 else 1.0
                 if sig <= 0.0:
                     sig = 1.0
