@@ -110,17 +110,25 @@ def _evaluate(basis, w, nrm, lt, vw, obs, sw, ns, alpha, want, t1, t2, h, g, jro
     err = 0.0
     pmr = 0.0
     pmp = 0.0
+    # M = W^T W with W = Id - gamma 1 1^T, gamma = (1 - sqrt(1 - 3 alpha)) / 3
+    gamma = (1.0 - math.sqrt(1.0 - 3.0 * alpha)) / 3.0
     t = 0
     for i in range(ns):
         uz = uzs[i]
         vz = vzs[i]
         dxy = uvs[i] - uz * vz
         zz = uz * vz
+        # d(f u_z)/dn = (f + u_z v_z dfdz) u + u_z^2 dfdz v, projected on t1, t2
+        lt1 = lt[i, 0] * t1[0] + lt[i, 1] * t1[1] + lt[i, 2] * t1[2]
+        lt2 = lt[i, 0] * t2[0] + lt[i, 1] * t2[1] + lt[i, 2] * t2[2]
+        vt1 = vw[i, 0] * t1[0] + vw[i, 1] * t1[1] + vw[i, 2] * t1[2]
+        vt2 = vw[i, 0] * t2[0] + vw[i, 1] * t2[1] + vw[i, 2] * t2[2]
         for c in range(3):
             jrow[c, 0] = 0.0
             jrow[c, 1] = 0.0
             e[c] = -obs[i, c]
         for k in range(nbas):
+            wk = w[k]
             for c in range(3):
                 f = basis[k, c, 0]
                 dfdz = 0.0
@@ -133,14 +141,12 @@ def _evaluate(basis, w, nrm, lt, vw, obs, sw, ns, alpha, want, t1, t2, h, g, jro
                         dfdz += basis[k, c, 3 + 3 * j] * v1 * (cz - cx)
                     t += 1
                 val = f * uz
-                wk = w[k]
                 e[c] += wk * val
                 jrow[c, 2 + k] = val
-                # d(f u_z)/dn = f u + u_z dfdz (v_z u + u_z v), projected on t1, t2
-                for d in range(3):
-                    gd = f * lt[i, d] + uz * dfdz * (vz * lt[i, d] + uz * vw[i, d])
-                    jrow[c, 0] += wk * gd * t1[d]
-                    jrow[c, 1] += wk * gd * t2[d]
+                ca = wk * (f + zz * dfdz)
+                cb = wk * uz * uz * dfdz
+                jrow[c, 0] += ca * lt1 + cb * vt1
+                jrow[c, 1] += ca * lt2 + cb * vt2
         wi = sw[i]
         esum = e[0] + e[1] + e[2]
         err += wi * (e[0] * e[0] + e[1] * e[1] + e[2] * e[2] - alpha * esum * esum)
@@ -152,18 +158,21 @@ def _evaluate(basis, w, nrm, lt, vw, obs, sw, ns, alpha, want, t1, t2, h, g, jro
         pmr += wi * (p0 * obs[i, 0] + p1 * obs[i, 1] + p2 * obs[i, 2] - alpha * ps * os_)
         pmp += wi * (p0 * p0 + p1 * p1 + p2 * p2 - alpha * ps * ps)
         if want:
+            # whiten rows and residual with W (scaled by sqrt(w_i)): H += (WJ)^T (WJ)
+            sq = math.sqrt(wi)
+            we0 = sq * (e[0] - gamma * esum)
+            we1 = sq * (e[1] - gamma * esum)
+            we2 = sq * (e[2] - gamma * esum)
             for p in range(npar):
-                js = jrow[0, p] + jrow[1, p] + jrow[2, p]
-                g[p] += wi * (
-                    jrow[0, p] * e[0] + jrow[1, p] * e[1] + jrow[2, p] * e[2] - alpha * js * esum
-                )
+                js = gamma * (jrow[0, p] + jrow[1, p] + jrow[2, p])
+                jrow[0, p] = sq * (jrow[0, p] - js)
+                jrow[1, p] = sq * (jrow[1, p] - js)
+                jrow[2, p] = sq * (jrow[2, p] - js)
+                g[p] += jrow[0, p] * we0 + jrow[1, p] * we1 + jrow[2, p] * we2
+            for p in range(npar):
                 for q in range(p, npar):
-                    jq = jrow[0, q] + jrow[1, q] + jrow[2, q]
-                    h[p, q] += wi * (
-                        jrow[0, p] * jrow[0, q]
-                        + jrow[1, p] * jrow[1, q]
-                        + jrow[2, p] * jrow[2, q]
-                        - alpha * js * jq
+                    h[p, q] += (
+                        jrow[0, p] * jrow[0, q] + jrow[1, p] * jrow[1, q] + jrow[2, p] * jrow[2, q]
                     )
     if want:
         for p in range(npar):
@@ -228,7 +237,7 @@ def _lm_from(basis, n, w, n0, lt, vw, obs, sw, ns, alpha, cos_max, max_iter, fto
 
     Returns -1 when the start faces away from a sample.
     """
-    h, g, a, step, t1, t2, nt, wt, jrow, ev, geo, vec, h2, g2, u1, u2 = wk
+    h, g, a, step, t1, t2, nt, wt, jrow, ev, geo, vec, h2, g2, u1, u2, gw, hw, nwork = wk
     nbas = w.shape[0]
     npar = 2 + nbas
     t1[0], t1[1], t1[2], t2[0], t2[1], t2[2] = _frame3(n[0], n[1], n[2])
@@ -238,15 +247,13 @@ def _lm_from(basis, n, w, n0, lt, vw, obs, sw, ns, alpha, cos_max, max_iter, fto
     if e_cur < 0.0:
         return -1.0
     # optimal non-negative weights at the start normal: G = H_ww, h = G w - g_w
-    gw = np.empty((nbas, nbas))
-    hw = np.empty(nbas)
     for p in range(nbas):
         acc = -g[2 + p]
         for q in range(nbas):
             gw[p, q] = h[2 + p, 2 + q]
             acc += h[2 + p, 2 + q] * w[q]
         hw[p] = acc
-    if _nnls_normal(gw, hw, wt, 0.0, _nnls_work(nbas)):
+    if _nnls_normal(gw, hw, wt, 0.0, nwork):
         e_w = _evaluate(basis, wt, n, lt, vw, obs, sw, ns, alpha, True, t1, t2, h2, g2,
                         jrow, ev, geo, vec)  # fmt: skip
         if 0.0 <= e_w < e_cur:
@@ -338,12 +345,14 @@ def _normal_kernel(
             np.empty(3), np.empty(3), np.empty(3), np.empty(nbas),
             np.empty((3, npar)), np.empty(3), np.empty((3, maxs)), np.empty((6, nvec)),
             np.empty((npar, npar)), np.empty(npar), np.empty(3), np.empty(3),
+            np.empty((nbas, nbas)), np.empty(nbas), _nnls_work(nbas),
         )  # fmt: skip
         n0 = np.empty(3)
         n = np.empty(3)
         w = np.empty(nbas)
         w0 = np.empty(nbas)
         cand = np.empty((3, 3))
+        hv = np.empty(3)
         for ii in range(blk * NBLOCK, min((blk + 1) * NBLOCK, k)):
             l = lum[ii]
             basis = bases[basis_idx[ii]]
@@ -383,7 +392,6 @@ def _normal_kernel(
                 continue
             # candidate starts: mesh normal, half vector of the brightest sample, given
             ncand = 0
-            hv = np.empty(3)
             hn = 0.0
             for d in range(3):
                 hv[d] = lt[bright, d] + vw[bright, d]
