@@ -134,6 +134,20 @@ def _cmd_baseline(args) -> int:
     return 0
 
 
+def _cmd_resample(args) -> int:
+    from .capture import load_photometric_stereo, photometric_lumitexels
+
+    ps = load_photometric_stereo(args.capture)
+    lt = photometric_lumitexels(ps, normals=args.normals, min_samples=args.min_samples)
+    path = lt.save(args.output)
+    if not args.quiet:
+        print(
+            f"{ps.name}: {ps.images.shape[0]} images {ps.images.shape[2]}x{ps.images.shape[1]}, "
+            f"{lt!r} -> {path}"
+        )
+    return 0
+
+
 def _add_cluster_options(c):
     c.add_argument("lumitexels", type=Path, help="lumitexel set (.npz)")
     c.add_argument("--materials", "-k", type=int, required=True, help="number of materials |M|")
@@ -209,6 +223,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("-o", "--output", type=Path, required=True, help="output normals (.npy)")
     b.add_argument("--quiet", "-q", action="store_true")
     b.set_defaults(func=_cmd_baseline)
+
+    r = sub.add_parser(
+        "resample", help="build a lumitexel set from a photometric-stereo folder (psm, DiLiGenT)"
+    )
+    r.add_argument("capture", type=Path, help="psmImages OBJ.txt or a DiLiGenT-layout folder")
+    r.add_argument("-o", "--output", type=Path, required=True, help="output lumitexel set (.npz)")
+    r.add_argument(
+        "--normals", choices=("woodham", "rushmeier", "flat"), default="woodham",
+        help="initial normals (photometric-stereo baseline or facing the camera)",
+    )  # fmt: skip
+    r.add_argument("--min-samples", type=int, default=3, help="drop pixels with fewer samples")
+    r.add_argument("--quiet", "-q", action="store_true")
+    r.set_defaults(func=_cmd_resample)
 
     s = sub.add_parser("synthetic", help="write the paper's five-material synthetic set (§11)")
     s.add_argument("-o", "--output", type=Path, required=True, help="output .npz")

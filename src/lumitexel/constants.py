@@ -25,7 +25,7 @@ class Tolerances:
     n_min: float = 1.0
     n_max: float = 1e4
     cz_min: float = 1e-6
-    exp_max: float = 600.0
+    exp_max: float = 300.0
 
 
 tol = Tolerances()

@@ -424,6 +424,9 @@ class _Problem:
                 m_tot += meat.sum(axis=0)
         if not mode:
             return chi_tot, None, None, None
+        if not (np.isfinite(chi_tot) and np.all(np.isfinite(h_tot)) and np.all(np.isfinite(g_tot))):
+            # overflowing lobes (huge N with a base above 1): an unusable trial point
+            return np.inf, g_tot, h_tot, None
         h_tot = _symmetrize(h_tot) * _coupling(params.shape[0], pc, self.s)
         # The per-lumitexel gradients already hold M e: no coupling factor on the meat.
         m_tot = _symmetrize(m_tot) if mode == 2 else None

@@ -1,0 +1,119 @@
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+from conftest import SHARED
+
+from lumitexel import InputError
+from lumitexel.baselines import woodham
+from lumitexel.capture import load_photometric_stereo, photometric_lumitexels
+from lumitexel.cli import main
+
+PSM = SHARED / "data" / "psmImages"
+needs_psm = pytest.mark.skipif(not (PSM / "lights.txt").is_file(), reason="../shared absent")
+
+
+def _sphere_folder(tmp_path, k=8, size=64, seed=0):
+    """A DiLiGenT-layout folder: a Lambertian sphere under k lights, 16-bit PNGs."""
+    rng = np.random.default_rng(seed)
+    # lights in the data set's frame: x right, y up, z towards the viewer
+    lights = rng.normal(size=(k, 3))
+    lights[:, 2] = np.abs(lights[:, 2]) + 1.5
+    lights /= np.linalg.norm(lights, axis=1, keepdims=True)
+    intens = rng.uniform(0.8, 1.2, (k, 3))
+    yy, xx = np.mgrid[0:size, 0:size]
+    c, r = (size - 1) / 2, size * 0.4
+    u, v = (xx - c) / r, (c - yy) / r  # v up
+    inside = u**2 + v**2 < 0.95
+    nz = np.sqrt(np.clip(1 - u**2 - v**2, 0, 1))
+    normal = np.stack([u, v, nz], axis=-1)  # data-set frame
+    albedo = np.array([0.6, 0.4, 0.2])
+    for i in range(k):
+        shade = np.clip(normal @ lights[i], 0, None)[..., None] * albedo * intens[i]
+        img = np.where(inside[..., None], shade, 0.0)
+        cv2.imwrite(str(tmp_path / f"{i + 1:03d}.png"), (img[..., ::-1] * 65535).astype(np.uint16))
+    cv2.imwrite(str(tmp_path / "mask.png"), (inside * 255).astype(np.uint8))
+    np.savetxt(tmp_path / "light_directions.txt", lights)
+    np.savetxt(tmp_path / "light_intensities.txt", intens)
+    np.savetxt(tmp_path / "normal.txt", np.where(inside[..., None], normal, 0).reshape(-1, 3))
+    return lights, intens, normal, inside, albedo
+
+
+def test_diligent_folder_roundtrip(tmp_path):
+    lights, intens, normal, inside, albedo = _sphere_folder(tmp_path)
+    ps = load_photometric_stereo(tmp_path)
+    assert ps.images.shape == (8, 64, 64, 3) and ps.bit_depth == 16
+    np.testing.assert_allclose(ps.lights, lights * [1, -1, -1], atol=1e-12)  # OpenCV frame
+    np.testing.assert_allclose(ps.intensities, intens)
+    np.testing.assert_array_equal(ps.mask, inside)
+    lt = photometric_lumitexels(ps, normals="woodham")
+    cols, rows = lt.texel[:, 0].astype(int), lt.texel[:, 1].astype(int)
+    assert np.all(inside[rows, cols])
+    np.testing.assert_allclose(lt.view, np.tile([0, 0, -1.0], (lt.n_samples, 1)))
+    true = normal[rows, cols] * [1, -1, -1]
+    ang = np.degrees(np.arccos(np.clip(np.sum(lt.normal * true, axis=1), -1, 1)))
+    # Lambertian data divided by the intensities: Woodham is exact up to 16-bit rounding
+    ok = lt.counts >= 4
+    assert np.median(ang[ok]) < 0.1
+    _, alb, _ = woodham(lt)
+    np.testing.assert_allclose(np.median(alb[ok], axis=0), albedo, rtol=2e-3)
+    np.testing.assert_allclose(ps.normals[rows, cols], true, atol=1e-6)
+
+
+def test_loader_errors(tmp_path):
+    _sphere_folder(tmp_path)
+    with pytest.raises(InputError, match="not a photometric-stereo data set"):
+        load_photometric_stereo(tmp_path / "nothing")
+    (tmp_path / "light_intensities.txt").write_text("1 1 1\n")
+    with pytest.raises(InputError, match="light_intensities.txt: 1 rows for 8 lights"):
+        load_photometric_stereo(tmp_path)
+    (tmp_path / "light_intensities.txt").unlink()
+    (tmp_path / "003.png").unlink()
+    with pytest.raises(InputError, match="003.png: image not found"):
+        load_photometric_stereo(tmp_path)
+    (tmp_path / "light_directions.txt").write_text("0 0 1\n0 x 1\n")
+    with pytest.raises(InputError, match="line 2 is not numeric"):
+        load_photometric_stereo(tmp_path)
+
+
+def test_resample_cli(tmp_path, capsys):
+    _sphere_folder(tmp_path / "ps" if (tmp_path / "ps").mkdir() is None else tmp_path)
+    out = tmp_path / "ps.npz"
+    assert main(["resample", str(tmp_path / "ps"), "-o", str(out)]) == 0
+    assert "lumitexels" in capsys.readouterr().out
+    assert out.is_file()
+
+
+@needs_psm
+def test_psm_gray_sphere_normals():
+    ps = load_photometric_stereo(PSM.parent / "psmImages" / "gray.txt")
+    assert ps.images.shape == (12, 340, 512, 3) and ps.mask.sum() > 30000
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        lt = photometric_lumitexels(ps, normals="woodham")
+    # geometric normals of the sphere from its circular silhouette (bounding box)
+    rows, cols = np.nonzero(ps.mask)
+    cy = 0.5 * (rows.min() + rows.max())
+    cx = 0.5 * (cols.min() + cols.max())
+    r = 0.25 * (cols.max() - cols.min() + rows.max() - rows.min())
+    u, v = (lt.texel[:, 0] - cx) / r, (lt.texel[:, 1] - cy) / r
+    inner = u**2 + v**2 < 0.6
+    geo = np.stack([u, v, -np.sqrt(np.clip(1 - u**2 - v**2, 0, 1))], axis=1)
+    ang = np.degrees(np.arccos(np.clip(np.sum(lt.normal * geo, axis=1), -1, 1)))
+    # real 8-bit photographs of a matte sphere: photometric stereo within a few degrees
+    assert np.median(ang[inner]) < 8.0
+
+
+@needs_psm
+def test_psm_cat_error_chain():
+    from lumitexel.clustering import cluster
+    from lumitexel.projection import project
+
+    ps = load_photometric_stereo(PSM / "cat")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        lt = photometric_lumitexels(ps)
+    sub = lt.subset(np.arange(0, lt.n_lumitexels, 8))  # every 8th pixel keeps it quick
+    sv = project(sub, cluster(sub, 3, subset=2000), basis_size=4, pfa=False)
+    assert sv.rms["1"] > sv.rms["C"] > sv.rms["P"]
