@@ -283,6 +283,7 @@ def cluster(
     max_global_rounds: int = 10,
     epsilon: float = 1e-3,
     min_cluster_size: int = 10,
+    fit_iterations: int = 30,
     fit_options: dict | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> Clustering:
@@ -314,6 +315,9 @@ def cluster(
         lumitexels change cluster or after this many rounds.
     min_cluster_size : int
         Clusters smaller than this are dissolved; splits creating one are rejected.
+    fit_iterations : int
+        LM iterations of the intermediate (warm-started) fits during splitting and
+        reclustering; the final per-cluster fits run to convergence.
     fit_options : dict, optional
         Extra keyword arguments of :func:`~lumitexel.fitting.fit_brdf`.
     progress : callable, optional
@@ -341,9 +345,11 @@ def cluster(
         "split_step": split_step, "split_candidates": int(split_candidates),
         "covariance": covariance, "max_local_iterations": int(max_local_iterations),
         "max_global_rounds": int(max_global_rounds), "epsilon": epsilon,
-        "min_cluster_size": int(min_cluster_size),
+        "min_cluster_size": int(min_cluster_size), "fit_iterations": int(fit_iterations),
     }  # fmt: skip
-    run = _Run(lumitexels, s, weighting, dict(fit_options or {}), covariance, progress)
+    run = _Run(
+        lumitexels, s, weighting, dict(fit_options or {}), covariance, progress, fit_iterations
+    )
     t0 = time.perf_counter()
     sub = select_lumitexels(lumitexels, subset, seed)
     first = run.fit(sub, None, lobes)
@@ -394,6 +400,10 @@ def cluster(
                                          epsilon, min_cluster_size, t0)  # fmt: skip
     else:
         all_labels = labels
+    # final fits, run to convergence
+    fits = [
+        run.fit(everything[all_labels == j], f.brdf, lobes, final=True) for j, f in enumerate(fits)
+    ]
     err = run.errors(everything, fits)
     own = err[everything, all_labels]
     k = len(fits)
@@ -411,8 +421,9 @@ def cluster(
 class _Run:
     """State shared by the steps of one clustering run."""
 
-    def __init__(self, lt, s, weighting, fit_options, covariance, progress):
+    def __init__(self, lt, s, weighting, fit_options, covariance, progress, fit_iterations=30):
         self.lt, self.s, self.weighting = lt, s, weighting
+        self.fit_iterations = int(fit_iterations)
         self.fit_options = fit_options
         self.covariance = covariance
         self.progress = progress
@@ -426,10 +437,13 @@ class _Run:
         if self.progress is not None:
             self.progress(msg)
 
-    def fit(self, idx, init, lobes=1):
+    def fit(self, idx, init, lobes=1, final=False):
+        opts = dict(self.fit_options)
+        if not final:  # intermediate fits are warm-started and need not converge fully
+            opts.setdefault("max_iter", self.fit_iterations)
         return fit_brdf(
             self.lt, idx, lobes=lobes, init=init, s=self.s, weighting=self.weighting,
-            robust_covariance=self.covariance == "robust", **self.fit_options,
+            robust_covariance=self.covariance == "robust", **opts,
         )  # fmt: skip
 
     def errors(self, idx, fits):

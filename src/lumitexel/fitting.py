@@ -578,8 +578,8 @@ def fit_brdf(
     reweight_rounds: int = 3,
     relative_floor: float = 0.05,
     max_iter: int = 200,
-    ftol: float = 1e-12,
-    xtol: float = 1e-10,
+    ftol: float = 1e-9,
+    xtol: float = 1e-9,
     robust_covariance: bool = False,
     chunk: int = CHUNK,
 ) -> FitResult:
