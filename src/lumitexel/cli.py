@@ -112,7 +112,7 @@ def _cmd_baseline(args) -> int:
     import numpy as np
 
     from . import baselines
-    from .clustering import _atomic_write
+    from .files import save_npy
     from .lumitexels import LumitexelSet
 
     lt = LumitexelSet.load(args.lumitexels)
@@ -123,9 +123,7 @@ def _cmd_baseline(args) -> int:
     out = Path(args.output)
     if out.suffix != ".npy":
         out = out.with_name(out.name + ".npy")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    data = normals.astype(np.float32)
-    _atomic_write(out, lambda fh: np.save(fh, data))
+    save_npy(out, normals.astype(np.float32))
     if not args.quiet:
         print(
             f"{args.method}: {int(ok.sum())} of {lt.n_lumitexels} lumitexels solved "

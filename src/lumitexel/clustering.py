@@ -26,8 +26,6 @@ Deterministic for a given ``seed`` (the only random choice is the subset).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,6 +36,7 @@ import numpy as np
 from .brdf import from_json
 from .brdf.lafortune import Lafortune
 from .errors import InputError
+from .files import atomic_write, load_npy, read_json, save_npy
 from .fitting import FitResult, _project, fit_brdf, lumitexel_errors
 from .lumitexels import LumitexelSet
 
@@ -97,10 +96,9 @@ class Clustering:
     def save(self, out_dir) -> Path:
         """Write ``clusters.json`` and ``labels.npy`` (int32) into ``out_dir`` atomically."""
         out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        _atomic_write(out / "labels.npy", lambda fh: np.save(fh, self.labels.astype(np.int32)))
+        save_npy(out / "labels.npy", self.labels.astype(np.int32))
         text = json.dumps(self.to_json(), indent=2).encode()
-        _atomic_write(out / "clusters.json", lambda fh: fh.write(text))
+        atomic_write(out / "clusters.json", lambda fh: fh.write(text))
         return out
 
     @classmethod
@@ -108,13 +106,8 @@ class Clustering:
         """Read a directory written by :meth:`save`, validating labels against clusters."""
         out = Path(out_dir)
         path = out / "clusters.json"
-        try:
-            obj = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError(f"{path}: not found") from None
-        except (OSError, json.JSONDecodeError) as exc:
-            raise InputError(f"{path}: not valid JSON ({exc})") from None
-        clusters = obj.get("clusters") if isinstance(obj, dict) else None
+        obj = read_json(path)
+        clusters = obj.get("clusters")
         if not isinstance(clusters, list) or not clusters:
             raise InputError(f"{path}: 'clusters' must be a non-empty list")
         brdfs, counts, errors = [], [], []
@@ -126,12 +119,7 @@ class Clustering:
             counts.append(int(c.get("count", 0)))
             errors.append(float(c.get("error", float("nan"))))
         lpath = out / "labels.npy"
-        try:
-            labels = np.load(lpath, allow_pickle=False)
-        except FileNotFoundError:
-            raise InputError(f"{lpath}: not found") from None
-        except (OSError, ValueError) as exc:
-            raise InputError(f"{lpath}: not a readable .npy file ({exc})") from None
+        labels = load_npy(lpath)
         if labels.ndim != 1 or labels.dtype.kind not in "iu":
             raise InputError(
                 f"{lpath}: expected a 1-D integer array, got {labels.dtype}{labels.shape}"
@@ -148,18 +136,6 @@ class Clustering:
             obj.get("history", []),
             obj.get("parameters", {}),
         )
-
-
-def _atomic_write(path: Path, write: Callable) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 # ------------------------------------------------------------------------- selection

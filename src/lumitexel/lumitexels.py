@@ -13,8 +13,6 @@ The on-disk form is a single ``.npz`` described in ``docs/lumitexel-format.md``.
 
 from __future__ import annotations
 
-import os
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,8 +21,9 @@ import numpy as np
 
 from .constants import tol
 from .errors import InputError
+from .files import atomic_write
 
-__all__ = ["LumitexelSet", "tangent_frame", "to_local"]
+__all__ = ["LumitexelSet", "hemisphere_pairs", "tangent_frame", "to_local"]
 
 #: Arrays of the ``.npz`` interchange file: name -> (trailing shape, kind).
 REQUIRED = {
@@ -91,6 +90,25 @@ def to_local(directions, normal):
         [np.einsum("ij,ij->i", d, t), np.einsum("ij,ij->i", d, b), np.einsum("ij,ij->i", d, nrm)],
         axis=1,
     )
+
+
+def hemisphere_pairs(n: int, min_cos: float = 0.1):
+    """All ordered pairs of ``n`` Fibonacci directions on the local upper hemisphere.
+
+    The directions are spread evenly in ``cos(theta)`` over ``[min_cos, 1]``.
+
+    Returns
+    -------
+    u, v : (n^2, 3) float64
+        Local (light, view) directions, z along the normal.
+    """
+    i = np.arange(n) + 0.5
+    z = 1.0 - i / n * (1.0 - min_cos)
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    r = np.sqrt(1.0 - z * z)
+    d = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    a, b = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    return d[a.ravel()], d[b.ravel()]
 
 
 def _first_bad(mask):
@@ -302,17 +320,8 @@ class LumitexelSet:
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_name(path.name + ".npz")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **self.arrays())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        return path
+        arrays = self.arrays()
+        return atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
     @classmethod
     def load(cls, path) -> LumitexelSet:

@@ -50,8 +50,9 @@ from scipy.spatial import cKDTree
 
 from .brdf import from_json
 from .brdf.lafortune import Lafortune, predict
-from .clustering import Clustering, _atomic_write, select_lumitexels
+from .clustering import Clustering, select_lumitexels
 from .errors import InputError
+from .files import atomic_write, load_npy, read_json, save_npy
 from .fitting import (
     BATCH,
     CHUNK,
@@ -65,7 +66,7 @@ from .fitting import (
     _project,
     fit_brdf,
 )
-from .lumitexels import LumitexelSet
+from .lumitexels import LumitexelSet, hemisphere_pairs
 
 __all__ = ["SVBRDF", "brdf_distance", "initial_bases", "nnls", "project", "project_weights"]
 
@@ -441,17 +442,6 @@ def project_weights(lumitexels: LumitexelSet, basis, indices=None, s: float = 1.
 
 
 # ---------------------------------------------------------------------------- bases
-def _direction_set(n: int = 24, min_cos: float = 0.1):
-    """Fixed (light, view) pairs in the local upper hemisphere: all pairs of ``n`` dirs."""
-    i = np.arange(n) + 0.5
-    z = 1.0 - i / n * (1.0 - min_cos)
-    phi = i * math.pi * (3.0 - math.sqrt(5.0))
-    r = np.sqrt(1.0 - z * z)
-    d = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-    a, b = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    return d[a.ravel()], d[b.ravel()]
-
-
 def brdf_distance(brdfs) -> np.ndarray:
     """Sampled-BRDF distance between BRDFs (K, K).
 
@@ -459,7 +449,7 @@ def brdf_distance(brdfs) -> np.ndarray:
     with ``cos >= 0.1``, all pairs) and the three channels of the difference of the
     cosine-weighted values ``f u_z``, i.e. in reflectance-sample units.
     """
-    u, v = _direction_set()
+    u, v = hemisphere_pairs(24, 0.1)
     z = np.tile([0.0, 0.0, 1.0], (u.shape[0], 1))
     vals = np.stack([predict(b.to_params(), u, v, z).ravel() for b in brdfs])
     diff = vals[:, None, :] - vals[None, :, :]
@@ -584,14 +574,12 @@ class SVBRDF:
     def save(self, out_dir) -> Path:
         """Write ``svbrdf.json``, ``labels.npy`` (int32), ``weights.npy`` (float32)."""
         out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        _atomic_write(out / "labels.npy", lambda fh: np.save(fh, self.labels.astype(np.int32)))
-        _atomic_write(out / "weights.npy", lambda fh: np.save(fh, self.weights.astype(np.float32)))
+        save_npy(out / "labels.npy", self.labels.astype(np.int32))
+        save_npy(out / "weights.npy", self.weights.astype(np.float32))
         if self.normals is not None:
-            normals = self.normals.astype(np.float32)
-            _atomic_write(out / "normals.npy", lambda fh: np.save(fh, normals))
+            save_npy(out / "normals.npy", self.normals.astype(np.float32))
         text = json.dumps(self.to_json(), indent=2).encode()
-        _atomic_write(out / "svbrdf.json", lambda fh: fh.write(text))
+        atomic_write(out / "svbrdf.json", lambda fh: fh.write(text))
         return out
 
     @classmethod
@@ -599,13 +587,8 @@ class SVBRDF:
         """Read a directory written by :meth:`save` (validating labels and weights)."""
         out = Path(out_dir)
         path = out / "svbrdf.json"
-        try:
-            obj = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError(f"{path}: not found") from None
-        except (OSError, json.JSONDecodeError) as exc:
-            raise InputError(f"{path}: not valid JSON ({exc})") from None
-        clusters = obj.get("clusters") if isinstance(obj, dict) else None
+        obj = read_json(path)
+        clusters = obj.get("clusters")
         if not isinstance(clusters, list) or not clusters:
             raise InputError(f"{path}: 'clusters' must be a non-empty list")
         bases = []
@@ -619,8 +602,8 @@ class SVBRDF:
             )
             if "brdf" in c:
                 cluster_brdfs.append(from_json(c["brdf"], f"{path}: clusters[{i}].brdf"))
-        labels = _load_npy(out / "labels.npy")
-        weights = _load_npy(out / "weights.npy")
+        labels = load_npy(out / "labels.npy")
+        weights = load_npy(out / "weights.npy")
         if labels.ndim != 1 or labels.dtype.kind not in "iu":
             raise InputError(f"{out / 'labels.npy'}: expected a 1-D integer array")
         if weights.shape != (labels.size, weights.shape[-1]) or weights.ndim != 2:
@@ -631,7 +614,7 @@ class SVBRDF:
         if np.any(bad):
             i = int(np.flatnonzero(bad)[0])
             raise InputError(f"{out / 'labels.npy'}: labels[{i}] = {labels[i]} indexes no cluster")
-        normals = _load_npy(out / "normals.npy") if (out / "normals.npy").exists() else None
+        normals = load_npy(out / "normals.npy") if (out / "normals.npy").exists() else None
         if normals is not None and normals.shape != (labels.size, 3):
             raise InputError(
                 f"{out / 'normals.npy'}: shape {normals.shape}, expected ({labels.size}, 3)"
@@ -664,15 +647,6 @@ class SVBRDF:
             if idx.size:
                 sse += _blend_sse(lumitexels, idx, _stack(basis), self.weights[idx, : len(basis)])
         return math.sqrt(sse / (3.0 * lumitexels.n_samples))
-
-
-def _load_npy(path):
-    try:
-        return np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise InputError(f"{path}: not found") from None
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: not a readable .npy file ({exc})") from None
 
 
 def _blend_sse(lt, idx, params, weights):

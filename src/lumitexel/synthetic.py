@@ -20,7 +20,7 @@ import numpy as np
 
 from .brdf.lafortune import Lafortune, predict_each
 from .errors import InputError
-from .lumitexels import LumitexelSet, tangent_frame
+from .lumitexels import LumitexelSet, hemisphere_pairs, tangent_frame
 
 __all__ = [
     "SyntheticSet",
@@ -372,13 +372,7 @@ def heldout_directions(lumitexels: LumitexelSet, n_dirs: int = 8, min_cos: float
     ``n_dirs`` Fibonacci directions with ``cos >= min_cos`` in each lumitexel's local
     frame, all ``n_dirs^2`` pairs; reflectance is zero (fill it with ground truth).
     """
-    i = np.arange(n_dirs) + 0.5
-    z = 1.0 - i / n_dirs * (1.0 - min_cos)
-    ang = i * math.pi * (3.0 - math.sqrt(5.0))
-    r = np.sqrt(1.0 - z * z)
-    d = np.stack([r * np.cos(ang), r * np.sin(ang), z], axis=1)
-    a, b = np.meshgrid(np.arange(n_dirs), np.arange(n_dirs), indexing="ij")
-    lu, lv = d[a.ravel()], d[b.ravel()]
+    lu, lv = hemisphere_pairs(n_dirs, min_cos)
     per = lu.shape[0]
     n = lumitexels.n_lumitexels
     nrm = lumitexels.normal.astype(np.float64)
