@@ -38,25 +38,25 @@ def _progress(quiet: bool):
         yield say
 
 
-def _cmd_cluster(args) -> int:
+def _cluster(lt, args, say):
+    """Run the clustering with the options of ``_add_cluster_options``."""
     from .clustering import cluster
+
+    return cluster(
+        lt, args.materials, lobes=args.lobes, seed=args.seed, s=args.s,
+        weighting=args.weighting, extra_clusters=args.extra_clusters, subset=args.subset,
+        progress=say,
+    )  # fmt: skip
+
+
+def _cmd_cluster(args) -> int:
     from .lumitexels import LumitexelSet
 
     lt = LumitexelSet.load(args.lumitexels)
     t0 = time.perf_counter()
     with _progress(args.quiet) as say:
         say(f"loaded {lt!r}")
-        result = cluster(
-            lt,
-            args.materials,
-            lobes=args.lobes,
-            seed=args.seed,
-            s=args.s,
-            weighting=args.weighting,
-            extra_clusters=args.extra_clusters,
-            subset=args.subset,
-            progress=say,
-        )
+        result = _cluster(lt, args, say)
     out = result.save(args.output)
     if not args.quiet:
         print(
@@ -67,7 +67,6 @@ def _cmd_cluster(args) -> int:
 
 
 def _cmd_fit(args) -> int:
-    from .clustering import cluster
     from .lumitexels import LumitexelSet
     from .projection import project
 
@@ -75,17 +74,7 @@ def _cmd_fit(args) -> int:
     t0 = time.perf_counter()
     with _progress(args.quiet) as say:
         say(f"loaded {lt!r}")
-        clusters = cluster(
-            lt,
-            args.materials,
-            lobes=args.lobes,
-            seed=args.seed,
-            s=args.s,
-            weighting=args.weighting,
-            extra_clusters=args.extra_clusters,
-            subset=args.subset,
-            progress=say,
-        )
+        clusters = _cluster(lt, args, say)
         svbrdf = project(
             lt, clusters, basis_size=args.basis, pfa=not args.no_pfa, s=args.s, seed=args.seed,
             progress=say,
