@@ -1,4 +1,24 @@
-"""Captures: loaders for single-view photometric-stereo data sets.
+"""Captures: the native multi-view capture format and single-view photometric-stereo sets.
+
+Part 1 -- The native multi-view capture format (``capture.json``, version 1).
+
+A capture directory holds ``capture.json``, a mesh and the images.  Conventions follow
+OpenCV/COLMAP: right-handed world in metres; cameras look along +z with x right and
+y down; intrinsics ``fx, fy, cx, cy`` in pixels with the centre of the top-left pixel at
+(0, 0); distortion ``k1, k2, p1, p2[, k3]`` (OpenCV order); poses as 4x4
+``world_to_camera`` matrices.  ``light.intensity`` is the radiant intensity per channel
+in the images' units: radiance ``L`` seen at a point at distance ``d`` from the light
+gives the reflectance sample ``r = L d^2 / I`` (§5.1).  See ``docs/capture-format.md``.
+
+Validation is strict: a missing file or field, a wrong type or an impossible value is
+an :class:`InputError` naming the JSON path (``views[3].light.position``); unknown keys
+warn.  Raw fields that need the calibration stage (exposure brackets instead of
+``image``, mirror-sphere images instead of ``light.position``, a silhouette instead of
+``world_to_camera``, a gray card instead of ``light.intensity``) are accepted and listed
+in :attr:`Capture.needs_calibration`; :func:`load_capture` refuses such a capture unless
+``allow_uncalibrated=True`` ("calibrate first").
+
+Part 2 -- Captures: loaders for single-view photometric-stereo data sets.
 
 Two folder layouts of single-view, directionally lit photographs are read into a
 :class:`PhotometricStereo` object and turned into a lumitexel set (one lumitexel per
@@ -26,17 +46,389 @@ light).
 
 from __future__ import annotations
 
+import json
+import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
+from .files import atomic_write, read_json
 from .lumitexels import LumitexelSet
 
-__all__ = ["PhotometricStereo", "load_photometric_stereo", "photometric_lumitexels"]
+__all__ = [
+    "Camera",
+    "Capture",
+    "Light",
+    "PhotometricStereo",
+    "View",
+    "load_capture",
+    "load_photometric_stereo",
+    "photometric_lumitexels",
+    "read_exr",
+    "read_linear_image",
+    "write_exr",
+]
 
+FORMAT = "lumitexel-capture"
+VERSION = 1
+CAMERA_MODELS = ("OPENCV", "PINHOLE")
+#: Allowed deviation of a pose's rotation from orthonormality.
+POSE_TOL = 1e-4
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera with OpenCV intrinsics and distortion."""
+
+    model: str
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+    k3: float = 0.0
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """(3, 3) intrinsic matrix K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def distortion(self) -> np.ndarray:
+        """(5,) OpenCV distortion coefficients ``k1, k2, p1, p2, k3``."""
+        return np.array([self.k1, self.k2, self.p1, self.p2, self.k3])
+
+    def to_json(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass
+class Light:
+    """Point light: position (world, metres) and radiant intensity per channel."""
+
+    position: np.ndarray | None
+    intensity: np.ndarray | None
+
+
+@dataclass
+class View:
+    """One photograph: camera, pose, image, optional mask, light."""
+
+    id: str
+    camera: str
+    world_to_camera: np.ndarray | None
+    image: Path | None
+    mask: Path | None
+    light: Light
+    raw: dict = field(default_factory=dict)
+
+    @property
+    def camera_centre(self) -> np.ndarray:
+        """(3,) camera position in world coordinates."""
+        r, t = self.world_to_camera[:3, :3], self.world_to_camera[:3, 3]
+        return -r.T @ t
+
+
+@dataclass
+class Capture:
+    """A validated capture document (paths resolved against its directory)."""
+
+    root: Path
+    mesh: Path
+    cameras: dict
+    views: list
+    needs_calibration: list = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        def rel(p):
+            return None if p is None else str(Path(p).relative_to(self.root))
+
+        views = []
+        for v in self.views:
+            d = {"id": v.id, "camera": v.camera}
+            if v.world_to_camera is not None:
+                d["world_to_camera"] = np.asarray(v.world_to_camera).tolist()
+            if v.image is not None:
+                d["image"] = rel(v.image)
+            if v.mask is not None:
+                d["mask"] = rel(v.mask)
+            light = {}
+            if v.light.position is not None:
+                light["position"] = [float(x) for x in v.light.position]
+            if v.light.intensity is not None:
+                light["intensity"] = [float(x) for x in v.light.intensity]
+            d["light"] = {**v.raw.get("light", {}), **light}
+            d.update({k: val for k, val in v.raw.items() if k != "light"})
+            views.append(d)
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "mesh": rel(self.mesh),
+            "cameras": {k: c.to_json() for k, c in self.cameras.items()},
+            "views": views,
+        }
+
+    def save(self, path) -> Path:
+        """Write ``capture.json`` atomically (never over an input: pick a new name)."""
+        text = json.dumps(self.to_json(), indent=2).encode()
+        return atomic_write(path, lambda fh: fh.write(text))
+
+    def read_image(self, view: View) -> np.ndarray:
+        """The view's linear-radiance image (H, W, 3) float32."""
+        if view.image is None:
+            raise InputError(f"view {view.id!r} has no image (calibrate first)")
+        return read_linear_image(view.image)
+
+
+# ------------------------------------------------------------------------ validation
+def _warn_unknown(obj, allowed, where):
+    extra = sorted(set(obj) - set(allowed))
+    if extra:
+        warnings.warn(f"{where}: ignoring unknown key(s) {extra}", stacklevel=3)
+
+
+def _need(obj, key, where):
+    if key not in obj:
+        raise InputError(f"{where}.{key}: missing" if where else f"{key}: missing")
+    return obj[key]
+
+
+def _number(value, where, positive=False):
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise InputError(f"{where}: expected a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise InputError(f"{where}: must be positive, got {value!r}")
+    return float(value)
+
+
+def _vector(value, n, where, positive=False):
+    if not isinstance(value, list) or len(value) != n:
+        raise InputError(f"{where}: expected a list of {n} numbers, got {value!r}")
+    return np.array([_number(x, f"{where}[{i}]", positive) for i, x in enumerate(value)])
+
+
+def _file(root, value, where):
+    if not isinstance(value, str) or not value:
+        raise InputError(f"{where}: expected a file path, got {value!r}")
+    path = (root / value).resolve()
+    if not path.is_file():
+        raise InputError(f"{where}: file not found: {path}")
+    return path
+
+
+def _camera(obj, where):
+    if not isinstance(obj, dict):
+        raise InputError(f"{where}: expected an object")
+    keys = ("model", "width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+    _warn_unknown(obj, keys, where)
+    model = _need(obj, "model", where)
+    if model not in CAMERA_MODELS:
+        raise InputError(f"{where}.model: expected one of {CAMERA_MODELS}, got {model!r}")
+    size = {}
+    for k in ("width", "height"):
+        v = _need(obj, k, where)
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise InputError(f"{where}.{k}: expected a positive integer, got {v!r}")
+        size[k] = v
+    vals = {k: _number(_need(obj, k, where), f"{where}.{k}", k in ("fx", "fy"))
+            for k in ("fx", "fy", "cx", "cy")}  # fmt: skip
+    dist = {k: _number(obj.get(k, 0.0), f"{where}.{k}") for k in ("k1", "k2", "p1", "p2", "k3")}
+    if model == "PINHOLE" and any(dist.values()):
+        raise InputError(f"{where}: a PINHOLE camera has no distortion coefficients")
+    return Camera(model, size["width"], size["height"], **vals, **dist)
+
+
+def _pose(value, where):
+    if not isinstance(value, list) or len(value) != 4:
+        raise InputError(f"{where}: expected a 4x4 matrix (list of 4 rows)")
+    m = np.stack([_vector(row, 4, f"{where}[{i}]") for i, row in enumerate(value)])
+    if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-9):
+        raise InputError(f"{where}[3]: the last row must be [0, 0, 0, 1], got {m[3].tolist()}")
+    r = m[:3, :3]
+    if np.max(np.abs(r @ r.T - np.eye(3))) > POSE_TOL or np.linalg.det(r) < 0:
+        raise InputError(f"{where}: the rotation part is not a proper rotation (tol {POSE_TOL})")
+    return m
+
+
+def load_capture(path, allow_uncalibrated: bool = False) -> Capture:
+    """Read and validate ``capture.json`` (or the directory holding it).
+
+    Parameters
+    ----------
+    path : str or Path
+    allow_uncalibrated : bool
+        Accept raw fields that need ``lumitexel calibrate`` (listed in
+        ``needs_calibration``); by default such a capture is refused.
+
+    Raises
+    ------
+    InputError
+        Naming the JSON path of the first problem.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "capture.json"
+    obj = read_json(path)
+    root = path.parent.resolve()
+    pre = f"{path}: "
+    try:
+        return _parse(obj, root, allow_uncalibrated)
+    except InputError as exc:
+        raise InputError(pre + str(exc)) from None
+
+
+def _parse(obj, root, allow_uncalibrated):
+    _warn_unknown(obj, ("format", "version", "mesh", "cameras", "views"), "capture")
+    if obj.get("format") != FORMAT:
+        raise InputError(f"format: expected {FORMAT!r}, got {obj.get('format')!r}")
+    version = _need(obj, "version", "")
+    if version != VERSION:
+        raise InputError(f"version: this lumitexel reads version {VERSION}, got {version!r}")
+    mesh = _file(root, _need(obj, "mesh", ""), "mesh")
+    cams = _need(obj, "cameras", "")
+    if not isinstance(cams, dict) or not cams:
+        raise InputError("cameras: expected a non-empty object")
+    cameras = {name: _camera(c, f"cameras.{name}") for name, c in cams.items()}
+    views_in = _need(obj, "views", "")
+    if not isinstance(views_in, list) or not views_in:
+        raise InputError("views: expected a non-empty list")
+    views, needs, seen = [], [], set()
+    view_keys = ("id", "camera", "world_to_camera", "image", "mask", "light", "exposures",
+                 "silhouette", "dark_frames")  # fmt: skip
+    for i, v in enumerate(views_in):
+        w = f"views[{i}]"
+        if not isinstance(v, dict):
+            raise InputError(f"{w}: expected an object")
+        _warn_unknown(v, view_keys, w)
+        vid = _need(v, "id", w)
+        if not isinstance(vid, str) or not vid:
+            raise InputError(f"{w}.id: expected a non-empty string")
+        if vid in seen:
+            raise InputError(f"{w}.id: duplicate view id {vid!r}")
+        seen.add(vid)
+        cam = _need(v, "camera", w)
+        if cam not in cameras:
+            raise InputError(f"{w}.camera: no camera named {cam!r} (have {sorted(cameras)})")
+        raw = {}
+        if "world_to_camera" in v:
+            pose = _pose(v["world_to_camera"], f"{w}.world_to_camera")
+        elif "silhouette" in v:
+            pose, raw["silhouette"] = None, v["silhouette"]
+            needs.append(f"{w}.world_to_camera (from silhouette)")
+        else:
+            raise InputError(f"{w}.world_to_camera: missing (or give a silhouette)")
+        if "image" in v:
+            image = _file(root, v["image"], f"{w}.image")
+        elif "exposures" in v:
+            image, raw["exposures"] = None, v["exposures"]
+            needs.append(f"{w}.image (from exposures)")
+        else:
+            raise InputError(f"{w}.image: missing (or give exposures)")
+        if "dark_frames" in v:
+            raw["dark_frames"] = v["dark_frames"]
+        mask = _file(root, v["mask"], f"{w}.mask") if v.get("mask") is not None else None
+        light_obj = _need(v, "light", w)
+        if not isinstance(light_obj, dict):
+            raise InputError(f"{w}.light: expected an object")
+        _warn_unknown(light_obj, ("position", "intensity", "spheres", "gray_card"), f"{w}.light")
+        raw_light = {}
+        if "position" in light_obj:
+            pos = _vector(light_obj["position"], 3, f"{w}.light.position")
+        elif "spheres" in light_obj:
+            pos, raw_light["spheres"] = None, light_obj["spheres"]
+            needs.append(f"{w}.light.position (from spheres)")
+        else:
+            raise InputError(f"{w}.light.position: missing (or give spheres)")
+        if "intensity" in light_obj:
+            inten = _vector(light_obj["intensity"], 3, f"{w}.light.intensity", positive=True)
+        elif "gray_card" in light_obj:
+            inten, raw_light["gray_card"] = None, light_obj["gray_card"]
+            needs.append(f"{w}.light.intensity (from gray_card)")
+        else:
+            raise InputError(f"{w}.light.intensity: missing (or give gray_card)")
+        if raw_light:
+            raw["light"] = raw_light
+        views.append(View(vid, cam, pose, image, mask, Light(pos, inten), raw))
+    if needs and not allow_uncalibrated:
+        raise InputError(
+            f"needs calibration first (run `lumitexel calibrate`): {', '.join(needs[:5])}"
+            + (f" and {len(needs) - 5} more" if len(needs) > 5 else "")
+        )
+    return Capture(root, mesh, cameras, views, needs)
+
+
+# ----------------------------------------------------------------------------- images
+def read_exr(path) -> np.ndarray:
+    """An RGB EXR image as (H, W, 3) float32 (OpenEXR >= 3.3 ``File`` API)."""
+    import OpenEXR
+
+    path = Path(path)
+    try:
+        with OpenEXR.File(str(path)) as f:
+            channels = f.channels()
+            if "RGB" in channels:
+                rgb = np.asarray(channels["RGB"].pixels, dtype=np.float32)
+            elif all(c in channels for c in "RGB"):
+                rgb = np.stack([np.asarray(channels[c].pixels) for c in "RGB"], axis=-1)
+            elif "Y" in channels:
+                rgb = np.repeat(np.asarray(channels["Y"].pixels)[..., None], 3, axis=-1)
+            else:
+                raise InputError(f"{path}: no RGB or Y channels (have {sorted(channels)})")
+    except InputError:
+        raise
+    except Exception as exc:
+        raise InputError(f"{path}: cannot read EXR ({exc})") from None
+    return np.ascontiguousarray(rgb, dtype=np.float32)
+
+
+def write_exr(path, rgb) -> Path:
+    """Write (H, W, 3) float32 radiance as a ZIP-compressed RGB EXR, atomically."""
+    import OpenEXR
+
+    arr = np.ascontiguousarray(np.asarray(rgb, dtype=np.float32))
+    if arr.ndim != 3 or arr.shape[2] != 3:
+        raise InputError(f"write_exr: expected an (H, W, 3) array, got {arr.shape}")
+    path = Path(path)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    tmp = path.with_name(f".{path.name}.tmp.exr")
+    try:
+        with OpenEXR.File(header, {"RGB": arr}) as f:
+            f.write(str(tmp))
+        tmp.replace(path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def read_linear_image(path) -> np.ndarray:
+    """A linear-radiance image: EXR (float), or 16-bit PNG/TIFF declared linear."""
+    path = Path(path)
+    if path.suffix.lower() == ".exr":
+        return read_exr(path)
+    import cv2
+
+    arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if arr is None:
+        raise InputError(f"{path}: cannot read image")
+    if arr.dtype != np.uint16 and arr.dtype.kind != "f":
+        raise InputError(f"{path}: an 8-bit image is not linear radiance (use EXR or 16 bit)")
+    if arr.ndim == 2:
+        arr = np.repeat(arr[:, :, None], 3, axis=2)
+    arr = arr[:, :, :3][:, :, ::-1]
+    scale = 65535.0 if arr.dtype == np.uint16 else 1.0
+    return np.ascontiguousarray(arr, dtype=np.float32) / np.float32(scale)
+
+
+# ============================================================ photometric stereo
 #: Camera frame of the data sets (x right, y up, z to the viewer) -> OpenCV frame.
 TO_OPENCV = np.array([1.0, -1.0, -1.0])
 #: Pixel values at or above this fraction of full scale count as saturated.
