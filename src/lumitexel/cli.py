@@ -122,8 +122,22 @@ def _cmd_baseline(args) -> int:
 
 
 def _cmd_resample(args) -> int:
-    from .capture import load_photometric_stereo, photometric_lumitexels
+    from .capture import load_capture, load_photometric_stereo, photometric_lumitexels
 
+    native = args.capture.name == "capture.json" or (args.capture / "capture.json").is_file()
+    if native:
+        from .files import atomic_write
+        from .resample import resample
+
+        cap = load_capture(args.capture)
+        with _progress(args.quiet) as say:
+            lt, summary = resample(cap, sampling=args.sampling, progress=say)
+        path = lt.save(args.output)
+        text = json.dumps(summary.to_json(), indent=2).encode()
+        atomic_write(path.with_suffix(".summary.json"), lambda fh: fh.write(text))
+        if not args.quiet:
+            print(f"{len(cap.views)} views: {lt!r} -> {path}; dropped {summary.dropped}")
+        return 0
     ps = load_photometric_stereo(args.capture)
     lt = photometric_lumitexels(ps, normals=args.normals, min_samples=args.min_samples)
     path = lt.save(args.output)
@@ -212,9 +226,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_cmd_baseline)
 
     r = sub.add_parser(
-        "resample", help="build a lumitexel set from a photometric-stereo folder (psm, DiLiGenT)"
+        "resample",
+        help="build a lumitexel set from a capture (capture.json) or a photometric-stereo folder",
     )
-    r.add_argument("capture", type=Path, help="psmImages OBJ.txt or a DiLiGenT-layout folder")
+    r.add_argument(
+        "capture", type=Path,
+        help="capture directory / capture.json, psmImages OBJ.txt or a DiLiGenT-layout folder",
+    )  # fmt: skip
+    r.add_argument("--sampling", choices=("pixels", "texels"), default="pixels",
+                   help="lumitexel per best-view pixel (texels: not implemented yet)")  # fmt: skip
     r.add_argument("-o", "--output", type=Path, required=True, help="output lumitexel set (.npz)")
     r.add_argument(
         "--normals", choices=("woodham", "rushmeier", "flat"), default="woodham",

@@ -1,0 +1,186 @@
+"""Geometry layer: mesh IO, interpolated normals, Embree ray casting, camera rays.
+
+Ray casting uses Embree through embreex.  Embree works in float32, so the mesh is
+re-centred on its bounding-box centre and scaled to unit size before it is handed to
+Embree (as trimesh does); ray offsets are relative to that scale
+(:attr:`Tolerances`-style ``offset = 1e-4`` of the mesh size).
+
+Cameras follow OpenCV: ``x_cam = R x_world + t`` from the 4x4 ``world_to_camera``,
+pixel centres at integer coordinates, distortion by ``cv2.projectPoints`` /
+``cv2.undistortPoints``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["Mesh", "Raycaster", "camera_rays", "load_mesh", "project_points"]
+
+#: Ray offset relative to the mesh size (bounding-box diagonal).
+RAY_OFFSET = 1e-4
+
+
+class Mesh:
+    """Triangle mesh with per-vertex normals (arrays, float64)."""
+
+    def __init__(self, vertices, faces, vertex_normals=None):
+        self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int64)
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3 or len(self.vertices) == 0:
+            raise InputError(f"mesh vertices must be (n, 3), got {self.vertices.shape}")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3 or len(self.faces) == 0:
+            raise InputError(f"mesh faces must be (m, 3) triangles, got {self.faces.shape}")
+        if self.faces.min() < 0 or self.faces.max() >= len(self.vertices):
+            raise InputError("mesh faces index missing vertices")
+        if vertex_normals is None:
+            vertex_normals = _vertex_normals(self.vertices, self.faces)
+        self.vertex_normals = np.ascontiguousarray(vertex_normals, dtype=np.float64)
+
+    @property
+    def scale(self) -> float:
+        """Bounding-box diagonal."""
+        return float(np.linalg.norm(self.vertices.max(0) - self.vertices.min(0)))
+
+    def face_normals(self) -> np.ndarray:
+        v = self.vertices[self.faces]
+        n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+    def interpolate_normals(self, face, bary) -> np.ndarray:
+        """Unit normals at barycentric points ``(u, v)`` of faces (Embree convention:
+        ``p = (1 - u - v) v0 + u v1 + v v2``)."""
+        vn = self.vertex_normals[self.faces[face]]
+        u, v = bary[:, 0:1], bary[:, 1:2]
+        n = (1.0 - u - v) * vn[:, 0] + u * vn[:, 1] + v * vn[:, 2]
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+    def interpolate_points(self, face, bary) -> np.ndarray:
+        vv = self.vertices[self.faces[face]]
+        u, v = bary[:, 0:1], bary[:, 1:2]
+        return (1.0 - u - v) * vv[:, 0] + u * vv[:, 1] + v * vv[:, 2]
+
+    def save_ply(self, path) -> Path:
+        """Write as binary PLY (via trimesh), atomically."""
+        import trimesh
+
+        from .files import atomic_write
+
+        tm = trimesh.Trimesh(self.vertices, self.faces, vertex_normals=self.vertex_normals,
+                             process=False)  # fmt: skip
+        data = tm.export(file_type="ply")
+        return atomic_write(path, lambda fh: fh.write(data))
+
+
+def _vertex_normals(vertices, faces):
+    v = vertices[faces]
+    fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # area-weighted
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return vn / np.where(norm > 0, norm, 1.0)
+
+
+def load_mesh(path) -> Mesh:
+    """Load a PLY/OBJ triangle mesh with trimesh (vertex normals computed if absent)."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: mesh not found")
+    try:
+        tm = trimesh.load(path, process=False)
+        if isinstance(tm, trimesh.Scene):
+            tm = tm.to_mesh()
+    except Exception as exc:
+        raise InputError(f"{path}: cannot read mesh ({exc})") from None
+    if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0:
+        raise InputError(f"{path}: no triangles")
+    # vertex normals stored in the file land in trimesh's cache; else compute our own
+    stored = "vertex_normals" in tm._cache.cache
+    return Mesh(tm.vertices, tm.faces, np.asarray(tm.vertex_normals) if stored else None)
+
+
+class Raycaster:
+    """Embree ray casting on a mesh, in float32 after re-centring and scaling."""
+
+    def __init__(self, mesh: Mesh):
+        from embreex import rtcore_scene as rtcs
+        from embreex.mesh_construction import TriangleMesh
+
+        self.mesh = mesh
+        lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
+        self.centre = 0.5 * (lo + hi)
+        self.size = max(float(np.linalg.norm(hi - lo)), 1e-12)
+        self.offset = RAY_OFFSET * self.size
+        local = ((mesh.vertices - self.centre) / self.size).astype(np.float32)
+        self._scene = rtcs.EmbreeScene()
+        TriangleMesh(self._scene, local[mesh.faces])
+
+    def _local(self, origins, directions):
+        o = ((np.asarray(origins, np.float64) - self.centre) / self.size).astype(np.float32)
+        d = np.asarray(directions, np.float64)
+        d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+        return np.ascontiguousarray(o), np.ascontiguousarray(d)
+
+    def intersect(self, origins, directions):
+        """First hits of rays (m, 3).
+
+        Returns
+        -------
+        t : (m,) float64
+            Distance along the unit direction (world units), ``inf`` for a miss.
+        face : (m,) int64
+            Hit triangle, -1 for a miss.
+        bary : (m, 2) float64
+            Embree barycentrics ``(u, v)``.
+        """
+        o, d = self._local(origins, directions)
+        res = self._scene.run(o, d, output=1)
+        face = np.asarray(res["primID"], dtype=np.int64)
+        t = np.asarray(res["tfar"], dtype=np.float64) * self.size
+        hit = face >= 0
+        t = np.where(hit, t, np.inf)
+        bary = np.stack([res["u"], res["v"]], axis=1).astype(np.float64)
+        return t, face, bary
+
+    def occluded(self, origins, directions, distances) -> np.ndarray:
+        """True where something lies along the ray closer than ``distances`` (m,)."""
+        t, _, _ = self.intersect(origins, directions)
+        return t < np.asarray(distances, dtype=np.float64)
+
+
+def camera_rays(camera, world_to_camera, pixels):
+    """World-space rays through pixel coordinates (m, 2) ``(x, y)`` of a camera.
+
+    Returns
+    -------
+    origins, directions : (m, 3) float64
+    """
+    import cv2
+
+    pix = np.ascontiguousarray(np.asarray(pixels, np.float64).reshape(-1, 1, 2))
+    und = cv2.undistortPoints(pix, camera.matrix, camera.distortion).reshape(-1, 2)
+    d_cam = np.concatenate([und, np.ones((und.shape[0], 1))], axis=1)
+    r, t = world_to_camera[:3, :3], world_to_camera[:3, 3]
+    d = d_cam @ r  # R^T d for each row
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    centre = -r.T @ t
+    return np.broadcast_to(centre, d.shape).copy(), d
+
+
+def project_points(camera, world_to_camera, points):
+    """Pixel coordinates (m, 2) and camera depth z (m,) of world points (OpenCV model)."""
+    import cv2
+
+    pts = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3))
+    r, t = world_to_camera[:3, :3], world_to_camera[:3, 3]
+    z = pts @ r[2] + t[2]
+    rvec, _ = cv2.Rodrigues(r)
+    uv, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), rvec, t.astype(np.float64),
+                              camera.matrix, camera.distortion)  # fmt: skip
+    return uv.reshape(-1, 2), z

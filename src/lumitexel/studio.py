@@ -1,0 +1,179 @@
+"""Virtual photo studio (first version): ray-traced captures with known ground truth.
+
+Renders a mesh whose faces carry Lafortune materials under a point light per view,
+with cast shadows (Embree shadow rays), direct lighting only (no interreflections),
+into the native capture format: ``capture.json``, ``mesh.ply`` and linear-radiance EXR
+images.  Radiance at a pixel is ``L = f(u, v) u_z I / d^2`` with ``d`` the distance to
+the light (§5.1), so a resampled reflectance sample ``L d^2 / I`` equals ``f u_z``.
+
+This first version covers what the resampling tests need (pinhole OpenCV cameras on a
+sphere around the object, a light beside each camera, optional multiplicative noise,
+an optional rigid "misregistration" of the mesh written into the capture); procedural
+objects, spatially varying materials, distortion and the ground-truth export of the
+studio issue come later.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .brdf.lafortune import Lafortune
+from .capture import Camera, load_capture, write_exr
+from .errors import InputError
+from .files import atomic_write
+from .geometry import Mesh, Raycaster, camera_rays
+
+__all__ = ["StudioScene", "look_at", "render_view", "studio_capture"]
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """4x4 OpenCV ``world_to_camera`` for a camera at ``eye`` looking at ``target``."""
+    eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)  # y down in the image
+    r = np.stack([x, y, z])
+    m = np.eye(4)
+    m[:3, :3] = r
+    m[:3, 3] = -r @ eye
+    return m
+
+
+@dataclass
+class StudioScene:
+    """Geometry and materials of a studio object."""
+
+    mesh: Mesh
+    materials: list
+    face_labels: np.ndarray
+
+    def __post_init__(self):
+        self.face_labels = np.asarray(self.face_labels, dtype=np.int64)
+        if self.face_labels.shape != (len(self.mesh.faces),):
+            raise InputError("face_labels needs one material index per face")
+        if self.face_labels.min() < 0 or self.face_labels.max() >= len(self.materials):
+            raise InputError("face_labels index missing materials")
+
+
+def render_view(scene: StudioScene, raycaster: Raycaster, camera: Camera, world_to_camera,
+                light_position, intensity):  # fmt: skip
+    """Radiance image (H, W, 3) float32 and the per-pixel hit face (H, W) (-1 = background)."""
+    h, w = camera.height, camera.width
+    ys, xs = np.mgrid[0:h, 0:w]
+    pix = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
+    org, dirs = camera_rays(camera, world_to_camera, pix)
+    t, face, bary = raycaster.intersect(org, dirs)
+    hit = face >= 0
+    img = np.zeros((h * w, 3))
+    if hit.any():
+        p = org[hit] + t[hit, None] * dirs[hit]
+        n = scene.mesh.interpolate_normals(face[hit], bary[hit])
+        to_l = np.asarray(light_position, dtype=np.float64) - p
+        dist = np.linalg.norm(to_l, axis=1)
+        lvec = to_l / dist[:, None]
+        view = -dirs[hit]
+        off = raycaster.offset
+        shadow = raycaster.occluded(p + off * n, lvec, dist - 2 * off)
+        rad = np.zeros((p.shape[0], 3))
+        labels = scene.face_labels[face[hit]]
+        for j, brdf in enumerate(scene.materials):
+            sel = labels == j
+            if sel.any():
+                rad[sel] = brdf.predict(lvec[sel], view[sel], n[sel])
+        rad *= (np.asarray(intensity, dtype=np.float64) / dist[:, None] ** 2) * (~shadow)[:, None]
+        img[hit] = rad
+    return img.reshape(h, w, 3).astype(np.float32), face.reshape(h, w)
+
+
+def studio_capture(
+    out_dir,
+    scene: StudioScene,
+    n_views: int = 8,
+    width: int = 96,
+    height: int = 72,
+    focal: float = 110.0,
+    distance: float = 3.0,
+    light_offset: float = 25.0,
+    intensity=(10.0, 10.0, 10.0),
+    noise: float = 0.0,
+    mesh_transform=None,
+    seed: int = 0,
+):
+    """Render a capture of ``scene`` into ``out_dir`` and load it back.
+
+    Cameras sit on a sphere of radius ``distance`` around the mesh's centre (a ring at
+    30° elevation, alternating up and down), each looking at the centre; the light of
+    view ``i`` sits ``light_offset`` degrees beside its camera, so highlights appear.
+    ``mesh_transform`` (4x4) is applied to the mesh written into the capture (not to the
+    rendered one): a deliberate misregistration.
+
+    Returns
+    -------
+    Capture
+    """
+    out = Path(out_dir)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    mesh = scene.mesh
+    centre = 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0))
+    rc = Raycaster(mesh)
+    cam = Camera("OPENCV", width, height, focal, focal, (width - 1) / 2, (height - 1) / 2)
+    views = []
+    for i in range(n_views):
+        az = 2 * math.pi * i / n_views
+        el = math.radians(30.0 if i % 2 == 0 else -10.0)
+        eye = centre + distance * np.array(
+            [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
+        )
+        az_l = az + math.radians(light_offset)
+        light = centre + distance * np.array(
+            [math.cos(el) * math.cos(az_l), math.cos(el) * math.sin(az_l), math.sin(el) + 0.3]
+        )
+        w2c = look_at(eye, centre)
+        img, _ = render_view(scene, rc, cam, w2c, light, intensity)
+        if noise:
+            img = img * (1 + rng.uniform(-noise, noise, img.shape)).astype(np.float32)
+        name = f"images/v{i:02d}.exr"
+        write_exr(out / name, img)
+        views.append({
+            "id": f"v{i:02d}", "camera": "cam0", "world_to_camera": w2c.tolist(), "image": name,
+            "light": {"position": light.tolist(), "intensity": [float(x) for x in intensity]},
+        })  # fmt: skip
+    written = mesh
+    if mesh_transform is not None:
+        m = np.asarray(mesh_transform, dtype=np.float64)
+        vv = mesh.vertices @ m[:3, :3].T + m[:3, 3]
+        written = Mesh(vv, mesh.faces, mesh.vertex_normals @ m[:3, :3].T)
+    written.save_ply(out / "mesh.ply")
+    doc = {
+        "format": "lumitexel-capture", "version": 1, "mesh": "mesh.ply",
+        "cameras": {"cam0": cam.to_json()}, "views": views,
+    }  # fmt: skip
+    text = json.dumps(doc, indent=2).encode()
+    atomic_write(out / "capture.json", lambda fh: fh.write(text))
+    return load_capture(out / "capture.json")
+
+
+def sphere_scene(materials=None, subdivisions: int = 4, radius: float = 1.0) -> StudioScene:
+    """An icosphere whose upper and lower halves carry two materials."""
+    import trimesh
+
+    tm = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    mesh = Mesh(tm.vertices, tm.faces, tm.vertices / radius)
+    if materials is None:
+        materials = [
+            Lafortune.modified_phong([0.5, 0.15, 0.1], [30.0]),
+            Lafortune.modified_phong([0.1, 0.2, 0.5], [10.0]),
+        ]
+    centroid_z = mesh.vertices[mesh.faces].mean(axis=1)[:, 2]
+    labels = (centroid_z < 0).astype(np.int64) if len(materials) > 1 else np.zeros(len(tm.faces))
+    return StudioScene(mesh, materials, labels)
