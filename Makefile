@@ -23,10 +23,12 @@ test-quick: lint
 	$(BIN)/python -m pytest -m "not slow"
 
 demo: $(STAMP)
+	$(BIN)/python benchmarks/studio_end_to_end.py
 	$(BIN)/python benchmarks/synthetic_five.py
 	$(BIN)/python benchmarks/svbrdf_synthetic.py
 
 bench: $(STAMP)
+	$(BIN)/python benchmarks/studio_end_to_end.py
 	$(BIN)/python benchmarks/synthetic_five.py
 	$(BIN)/python benchmarks/svbrdf_synthetic.py
 	$(BIN)/python benchmarks/lm_throughput.py
