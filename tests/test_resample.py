@@ -30,7 +30,7 @@ def sphere_capture(tmp_path_factory):
 
 def test_positions_normals_and_reflectance_match_the_truth(sphere_capture):
     scene, cap = sphere_capture
-    lt, summary = resample(cap)
+    lt, summary = resample(cap, sampling="pixels")
     assert lt.n_lumitexels == summary.lumitexels > 5000
     r = np.linalg.norm(lt.position, axis=1)
     assert np.all(r <= 1.0 + 1e-6) and np.all(r > 0.995)  # on the (flat-faceted) sphere
@@ -52,7 +52,7 @@ def test_occluded_and_shadowed_samples_are_absent(tmp_path):
     mesh = Mesh(np.vstack([va, vb]), np.vstack([fa, fb + len(va)]), np.vstack([na, nb]))
     scene = StudioScene(mesh, [GLOSSY], np.zeros(len(mesh.faces), dtype=np.int64))
     cap = studio_capture(tmp_path, scene, n_views=10, distance=4.0)
-    lt, summary = resample(cap)
+    lt, summary = resample(cap, texture_size=256)
     assert summary.dropped["shadowed"] > 0
     owner = lt.sample_lumitexel()
     p = lt.position[owner].astype(np.float64)
@@ -86,8 +86,8 @@ def test_depth_discontinuities_are_discarded_on_misregistration(tmp_path):
     shift = np.eye(4)
     shift[:3, 3] = [0.03, -0.02, 0.02]  # the "scan" is misregistered by ~1.5 pixels
     cap = studio_capture(tmp_path, scene, n_views=10, mesh_transform=shift)
-    on, s_on = resample(cap)
-    off, s_off = resample(cap, depth_filter=False, shadow_filter=False)
+    on, s_on = resample(cap, sampling="pixels")
+    off, s_off = resample(cap, sampling="pixels", depth_filter=False, shadow_filter=False)
 
     def stripes(lt):
         """Samples that picked up background instead of the object (Fig. 5's dark stripes)."""
@@ -123,8 +123,31 @@ def test_uncalibrated_capture_is_refused(sphere_capture):
     cap2.needs_calibration = ["views[0].image (from exposures)"]
     with pytest.raises(InputError, match="needs calibration"):
         resample(cap2)
-    with pytest.raises(InputError, match="not implemented"):
-        resample(cap, sampling="texels")
+    with pytest.raises(InputError, match="sampling must be"):
+        resample(cap, sampling="points")
+
+
+def test_texel_sampling(sphere_capture):
+    from lumitexel.geometry import atlas_uvs
+
+    scene, cap = sphere_capture
+    lt, summary = resample(cap, texture_size=128)
+    size = 128
+    assert lt.texel is not None and lt.origin is None
+    tx = lt.texel.astype(np.int64)
+    assert tx.min() >= 0 and tx.max() < size
+    assert np.unique(tx[:, 1] * size + tx[:, 0]).size == lt.n_lumitexels  # one per texel
+    r = np.linalg.norm(lt.position, axis=1)
+    assert np.all(r <= 1.0 + 1e-6) and np.all(r > 0.995)
+    truth = _truth(lt, GLOSSY)
+    rel = np.abs(lt.reflectance - truth).max(1) / np.maximum(truth.max(1), 1e-3)
+    assert np.percentile(rel, 99) < 0.03 and np.median(rel) < 2e-3
+    # texels cover the atlas: the covered UV area matches the atlas triangles' area
+    uv = atlas_uvs(load_mesh(cap.mesh))
+    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+    atlas_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum() * size**2
+    covered = np.unique(tx[:, 1] * size + tx[:, 0]).size
+    assert 0.5 * atlas_area < covered <= 1.05 * atlas_area  # visible part of the sphere
 
 
 def test_resample_cli_native(sphere_capture, tmp_path, capsys):
@@ -139,4 +162,4 @@ def test_resample_cli_native(sphere_capture, tmp_path, capsys):
     lt = LumitexelSet.load(out)
     summary = json.loads((tmp_path / "lt.summary.json").read_text())
     assert summary["lumitexels"] == lt.n_lumitexels and summary["samples"] == lt.n_samples
-    assert lt.origin is not None and lt.image is not None
+    assert lt.texel is not None and lt.image is not None

@@ -131,7 +131,9 @@ def _cmd_resample(args) -> int:
 
         cap = load_capture(args.capture)
         with _progress(args.quiet) as say:
-            lt, summary = resample(cap, sampling=args.sampling, progress=say)
+            lt, summary = resample(
+                cap, sampling=args.sampling, texture_size=args.texture_size, progress=say
+            )
         path = lt.save(args.output)
         text = json.dumps(summary.to_json(), indent=2).encode()
         atomic_write(path.with_suffix(".summary.json"), lambda fh: fh.write(text))
@@ -233,8 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
         "capture", type=Path,
         help="capture directory / capture.json, psmImages OBJ.txt or a DiLiGenT-layout folder",
     )  # fmt: skip
-    r.add_argument("--sampling", choices=("pixels", "texels"), default="pixels",
-                   help="lumitexel per best-view pixel (texels: not implemented yet)")  # fmt: skip
+    r.add_argument("--sampling", choices=("texels", "pixels"), default="texels",
+                   help="a lumitexel per atlas texel, or per best-view pixel (§5.1)")  # fmt: skip
+    r.add_argument("--texture-size", type=int, default=1024, help="largest texture size (texels)")
     r.add_argument("-o", "--output", type=Path, required=True, help="output lumitexel set (.npz)")
     r.add_argument(
         "--normals", choices=("woodham", "rushmeier", "flat"), default="woodham",

@@ -12,22 +12,32 @@ pixel centres at integer coordinates, distortion by ``cv2.projectPoints`` /
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
+import numba as nb
 import numpy as np
 
 from .errors import InputError
 
-__all__ = ["Mesh", "Raycaster", "camera_rays", "load_mesh", "project_points"]
+__all__ = [
+    "Mesh",
+    "Raycaster",
+    "atlas_uvs",
+    "camera_rays",
+    "load_mesh",
+    "project_points",
+    "rasterize_atlas",
+]
 
 #: Ray offset relative to the mesh size (bounding-box diagonal).
 RAY_OFFSET = 1e-4
 
 
 class Mesh:
-    """Triangle mesh with per-vertex normals (arrays, float64)."""
+    """Triangle mesh with per-vertex normals and optional per-face UVs (arrays, float64)."""
 
-    def __init__(self, vertices, faces, vertex_normals=None):
+    def __init__(self, vertices, faces, vertex_normals=None, face_uvs=None):
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
         self.faces = np.ascontiguousarray(faces, dtype=np.int64)
         if self.vertices.ndim != 2 or self.vertices.shape[1] != 3 or len(self.vertices) == 0:
@@ -39,6 +49,9 @@ class Mesh:
         if vertex_normals is None:
             vertex_normals = _vertex_normals(self.vertices, self.faces)
         self.vertex_normals = np.ascontiguousarray(vertex_normals, dtype=np.float64)
+        self.face_uvs = None if face_uvs is None else np.asarray(face_uvs, dtype=np.float64)
+        if self.face_uvs is not None and self.face_uvs.shape != (len(self.faces), 3, 2):
+            raise InputError(f"face_uvs must be (m, 3, 2), got {self.face_uvs.shape}")
 
     @property
     def scale(self) -> float:
@@ -102,7 +115,73 @@ def load_mesh(path) -> Mesh:
         raise InputError(f"{path}: no triangles")
     # vertex normals stored in the file land in trimesh's cache; else compute our own
     stored = "vertex_normals" in tm._cache.cache
-    return Mesh(tm.vertices, tm.faces, np.asarray(tm.vertex_normals) if stored else None)
+    uv = getattr(tm.visual, "uv", None)
+    face_uvs = None
+    if uv is not None and len(uv) == len(tm.vertices):
+        face_uvs = np.asarray(uv, dtype=np.float64)[tm.faces]
+    return Mesh(tm.vertices, tm.faces, np.asarray(tm.vertex_normals) if stored else None, face_uvs)
+
+
+def atlas_uvs(mesh: Mesh) -> np.ndarray:
+    """Per-face UVs (m, 3, 2) in [0, 1]: the mesh's own, else an xatlas parametrization.
+
+    xatlas keeps the face order (one output face per input face), so its UVs index the
+    original triangles.
+    """
+    if mesh.face_uvs is not None:
+        return mesh.face_uvs
+    import xatlas
+
+    _, indices, uvs = xatlas.parametrize(
+        mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32)
+    )
+    if indices.shape != mesh.faces.shape:
+        raise InputError("xatlas changed the number of faces")
+    mesh.face_uvs = np.asarray(uvs, dtype=np.float64)[indices]
+    return mesh.face_uvs
+
+
+@nb.njit(cache=True)
+def _raster(face_uv, size, face_map, bary_map):
+    for f in range(face_uv.shape[0]):
+        x0, y0 = face_uv[f, 0, 0] * size, face_uv[f, 0, 1] * size
+        x1, y1 = face_uv[f, 1, 0] * size, face_uv[f, 1, 1] * size
+        x2, y2 = face_uv[f, 2, 0] * size, face_uv[f, 2, 1] * size
+        det = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+        if abs(det) < 1e-18:
+            continue
+        lo_x = max(int(math.floor(min(x0, x1, x2))), 0)
+        hi_x = min(int(math.ceil(max(x0, x1, x2))), size - 1)
+        lo_y = max(int(math.floor(min(y0, y1, y2))), 0)
+        hi_y = min(int(math.ceil(max(y0, y1, y2))), size - 1)
+        for j in range(lo_y, hi_y + 1):
+            cy = j + 0.5
+            for i in range(lo_x, hi_x + 1):
+                cx = i + 0.5
+                u = ((cx - x0) * (y2 - y0) - (x2 - x0) * (cy - y0)) / det
+                v = ((x1 - x0) * (cy - y0) - (cx - x0) * (y1 - y0)) / det
+                if u >= 0.0 and v >= 0.0 and u + v <= 1.0:
+                    face_map[j, i] = f
+                    bary_map[j, i, 0] = u
+                    bary_map[j, i, 1] = v
+
+
+def rasterize_atlas(face_uv, size: int):
+    """Texels of a ``size`` x ``size`` texture whose centres lie in an atlas triangle.
+
+    Returns
+    -------
+    face : (k,) int64
+    bary : (k, 2) float64
+        Barycentrics ``(u, v)`` of the texel centre (``p = (1-u-v) p0 + u p1 + v p2``).
+    texel : (k, 2) int64
+        ``(column, row)``; row 0 is ``v = 0``.
+    """
+    face_map = np.full((size, size), -1, dtype=np.int64)
+    bary_map = np.zeros((size, size, 2))
+    _raster(np.ascontiguousarray(face_uv, dtype=np.float64), int(size), face_map, bary_map)
+    rows, cols = np.nonzero(face_map >= 0)
+    return face_map[rows, cols], bary_map[rows, cols], np.stack([cols, rows], axis=1)
 
 
 class Raycaster:
