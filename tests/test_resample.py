@@ -163,3 +163,19 @@ def test_resample_cli_native(sphere_capture, tmp_path, capsys):
     summary = json.loads((tmp_path / "lt.summary.json").read_text())
     assert summary["lumitexels"] == lt.n_lumitexels and summary["samples"] == lt.n_samples
     assert lt.texel is not None and lt.image is not None
+
+
+def test_triangle_atlas_and_xatlas_fallback(monkeypatch):
+    import lumitexel.geometry as geo
+
+    uv = geo.triangle_atlas(50)
+    assert uv.shape == (50, 3, 2) and uv.min() > 0 and uv.max() < 1
+    face, _, tx = geo.rasterize_atlas(uv, 64)
+    assert np.unique(face).size == 50  # every triangle gets texels
+    assert np.unique(tx[:, 1] * 64 + tx[:, 0]).size == tx.shape[0]  # no texel shared
+    v, f, n = _sphere(sub=1)
+    mesh = Mesh(v, f, n)
+    monkeypatch.setattr(geo, "_xatlas", lambda m: None)  # as if xatlas crashed
+    with pytest.warns(UserWarning, match="xatlas failed"):
+        out = geo.atlas_uvs(mesh)
+    np.testing.assert_array_equal(out, geo.triangle_atlas(len(f)))

@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 from .brdf import Lafortune
+from .capture import Capture, load_capture
 from .clustering import Clustering, cluster
 from .errors import InputError
 from .fitting import fit_brdf
 from .lumitexels import LumitexelSet, tangent_frame, to_local
 from .normals import fit_normals
 from .projection import SVBRDF, project
+from .resample import resample
 
 __version__ = "0.1.0"
 
 __all__ = [
     "SVBRDF",
+    "Capture",
     "Clustering",
     "InputError",
     "Lafortune",
@@ -22,7 +25,9 @@ __all__ = [
     "cluster",
     "fit_brdf",
     "fit_normals",
+    "load_capture",
     "project",
+    "resample",
     "tangent_frame",
     "to_local",
 ]

@@ -28,6 +28,7 @@ __all__ = [
     "load_mesh",
     "project_points",
     "rasterize_atlas",
+    "triangle_atlas",
 ]
 
 #: Ray offset relative to the mesh size (bounding-box diagonal).
@@ -122,23 +123,83 @@ def load_mesh(path) -> Mesh:
     return Mesh(tm.vertices, tm.faces, np.asarray(tm.vertex_normals) if stored else None, face_uvs)
 
 
+def _xatlas_child(vertices, faces, conn):
+    """Run xatlas in a child process (it can crash on some meshes: jpcy/xatlas#151)."""
+    import xatlas
+
+    _, indices, uvs = xatlas.parametrize(vertices, faces)
+    conn.send((np.asarray(indices), np.asarray(uvs)))
+    conn.close()
+
+
+def _xatlas(mesh: Mesh, timeout: float = 600.0):
+    """xatlas UVs per face, or None when xatlas fails or crashes."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(
+        target=_xatlas_child,
+        args=(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32), child),
+    )
+    proc.start()
+    child.close()
+    result = None
+    if parent.poll(timeout):
+        try:
+            result = parent.recv()
+        except EOFError:
+            result = None
+    proc.join(5.0)
+    if proc.is_alive():
+        proc.kill()
+    if result is None:
+        return None
+    indices, uvs = result
+    if indices.shape != mesh.faces.shape:
+        return None
+    return np.asarray(uvs, dtype=np.float64)[indices]
+
+
+def triangle_atlas(n_faces: int, gutter: float = 0.1) -> np.ndarray:
+    """A simple atlas: every triangle gets half of its own grid cell (m, 3, 2).
+
+    Cells form a ``k x k`` grid with ``k = ceil(sqrt(m / 2))``; each cell holds two
+    right triangles, shrunk by ``gutter`` of the cell so that texels do not bleed.
+    Texel density then varies with the triangles' shapes and sizes.
+    """
+    k = max(1, int(math.ceil(math.sqrt(n_faces / 2.0))))
+    f = np.arange(n_faces)
+    cell = f // 2
+    cx, cy = (cell % k).astype(np.float64), (cell // k).astype(np.float64)
+    g = gutter
+    lower = np.array([[g, g], [1 - 2 * g, g], [g, 1 - 2 * g]])
+    upper = np.array([[1 - g, 2 * g], [1 - g, 1 - g], [2 * g, 1 - g]])
+    tri = np.where((f % 2 == 0)[:, None, None], lower[None], upper[None])
+    return (tri + np.stack([cx, cy], axis=1)[:, None, :]) / k
+
+
 def atlas_uvs(mesh: Mesh) -> np.ndarray:
     """Per-face UVs (m, 3, 2) in [0, 1]: the mesh's own, else an xatlas parametrization.
 
-    xatlas keeps the face order (one output face per input face), so its UVs index the
-    original triangles.
+    xatlas runs in a child process because it crashes on some meshes
+    (jpcy/xatlas#151); if it fails, :func:`triangle_atlas` is used with a warning.
+    xatlas keeps the face order (one output face per input face).
     """
     if mesh.face_uvs is not None:
         return mesh.face_uvs
-    import xatlas
+    uv = _xatlas(mesh)
+    if uv is None:
+        import warnings
 
-    _, indices, uvs = xatlas.parametrize(
-        mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32)
-    )
-    if indices.shape != mesh.faces.shape:
-        raise InputError("xatlas changed the number of faces")
-    mesh.face_uvs = np.asarray(uvs, dtype=np.float64)[indices]
-    return mesh.face_uvs
+        warnings.warn(
+            "xatlas failed on this mesh; using a per-triangle atlas (uneven texel density); "
+            "give the mesh UVs or use pixel sampling for an even one",
+            stacklevel=2,
+        )
+        uv = triangle_atlas(len(mesh.faces))
+    mesh.face_uvs = uv
+    return uv
 
 
 @nb.njit(cache=True)
