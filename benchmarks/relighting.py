@@ -1,0 +1,88 @@
+"""Relighting: re-render held-out views from the reconstruction and compare.
+
+The virtual studio renders a two-material sphere for ``--views`` capture views and, with
+the same scene, ``--heldout`` views whose cameras and lights are not in the capture
+(between the capture's azimuths, light on the other side).  The capture is resampled,
+clustered, projected with PFA and normal-fitted; the reconstruction is rendered for the
+held-out views and compared with their true images.  Baselines in the same run: one
+average BRDF and the per-cluster BRDFs (what clustering alone gives), rendered the same
+way.  Reported: relative RMS over object pixels, per model.
+
+Run:  .venv/bin/python benchmarks/relighting.py [--views 16] [--heldout 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+
+import numpy as np
+
+from lumitexel.clustering import cluster
+from lumitexel.fitting import fit_brdf
+from lumitexel.geometry import Raycaster
+from lumitexel.normals import fit_normals
+from lumitexel.projection import SVBRDF, project
+from lumitexel.render import SVBRDFRenderer
+from lumitexel.resample import resample
+from lumitexel.studio import look_at, render_view, sphere_scene, studio_capture
+
+
+def heldout_views(n, distance=3.0):
+    out = []
+    for i in range(n):
+        az = 2 * math.pi * (i + 0.5) / n + 0.3
+        el = math.radians(15.0)
+        eye = distance * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az),
+                                   math.sin(el)])  # fmt: skip
+        az_l = az - math.radians(35.0)
+        light = distance * np.array([math.cos(az_l), math.sin(az_l), 0.8])
+        out.append((look_at(eye, [0, 0, 0]), light))
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--views", type=int, default=16)
+    ap.add_argument("--heldout", type=int, default=4)
+    ap.add_argument("--size", type=int, nargs=2, default=(160, 120))
+    args = ap.parse_args()
+    w, h = args.size
+    scene = sphere_scene(subdivisions=5)
+    with tempfile.TemporaryDirectory() as tmp:
+        cap = studio_capture(tmp, scene, n_views=args.views, width=w, height=h,
+                             focal=1.15 * w, noise=0.02)  # fmt: skip
+        lt, _ = resample(cap)
+        cam = cap.cameras["cam0"]
+        intensity = cap.views[0].light.intensity
+    c = cluster(lt, 2)
+    sv = project(lt, c, basis_size=4)
+    nf = fit_normals(lt, sv)
+    one = fit_brdf(lt).brdf
+    n = lt.n_lumitexels
+    models = {
+        "1 (one BRDF)": SVBRDF(np.zeros(n, np.int32), [[one]], np.ones((n, 1), np.float32)),
+        "C (clusters)": SVBRDF(c.labels, [[b] for b in c.brdfs], np.ones((n, 1), np.float32)),
+        "P+F (projection, PFA)": sv,
+        "NF (+ normals)": nf,
+    }
+    rc = Raycaster(scene.mesh)
+    truth = [render_view(scene, rc, cam, w2c, light, intensity)[0]
+             for w2c, light in heldout_views(args.heldout)]  # fmt: skip
+    print(f"capture: {args.views} views {w}x{h}, {lt!r}; held-out views: {args.heldout}")
+    for name, model in models.items():
+        rend = SVBRDFRenderer(scene.mesh, lt, model)
+        errs = []
+        for (w2c, light), ref in zip(heldout_views(args.heldout), truth, strict=True):
+            img = rend.render(cam, w2c, light, intensity)
+            obj = ref.max(axis=2) > 0
+            errs.append(
+                np.sqrt(np.mean((img[obj] - ref[obj]) ** 2)) / np.sqrt(np.mean(ref[obj] ** 2))
+            )
+        print(f"  {name:<24} held-out relative RMS {np.mean(errs):.2%} (per view "
+              + ", ".join(f"{e:.2%}" for e in errs) + ")")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
