@@ -123,39 +123,41 @@ def load_mesh(path) -> Mesh:
     return Mesh(tm.vertices, tm.faces, np.asarray(tm.vertex_normals) if stored else None, face_uvs)
 
 
-def _xatlas_child(vertices, faces, conn):
-    """Run xatlas in a child process (it can crash on some meshes: jpcy/xatlas#151)."""
-    import xatlas
-
-    _, indices, uvs = xatlas.parametrize(vertices, faces)
-    conn.send((np.asarray(indices), np.asarray(uvs)))
-    conn.close()
+_XATLAS_SCRIPT = """
+import sys
+import numpy as np
+import xatlas
+data = np.load(sys.argv[1])
+_, indices, uvs = xatlas.parametrize(data["vertices"], data["faces"])
+np.savez(sys.argv[2], indices=np.asarray(indices), uvs=np.asarray(uvs))
+"""
 
 
 def _xatlas(mesh: Mesh, timeout: float = 600.0):
-    """xatlas UVs per face, or None when xatlas fails or crashes."""
-    import multiprocessing as mp
+    """xatlas UVs per face, or None when xatlas fails or crashes.
 
-    ctx = mp.get_context("spawn")
-    parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(
-        target=_xatlas_child,
-        args=(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32), child),
-    )
-    proc.start()
-    child.close()
-    result = None
-    if parent.poll(timeout):
+    xatlas runs in a separate Python process (it can crash on some meshes,
+    jpcy/xatlas#151); data travel through temporary ``.npz`` files.
+    """
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
+        np.savez(src, vertices=mesh.vertices.astype(np.float32),
+                 faces=mesh.faces.astype(np.uint32))  # fmt: skip
         try:
-            result = parent.recv()
-        except EOFError:
-            result = None
-    proc.join(5.0)
-    if proc.is_alive():
-        proc.kill()
-    if result is None:
-        return None
-    indices, uvs = result
+            proc = subprocess.run(
+                [sys.executable, "-c", _XATLAS_SCRIPT, str(src), str(dst)],
+                capture_output=True, timeout=timeout, check=False,
+            )  # fmt: skip
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        if proc.returncode != 0 or not dst.is_file():
+            return None
+        with np.load(dst) as out:
+            indices, uvs = out["indices"], out["uvs"]
     if indices.shape != mesh.faces.shape:
         return None
     return np.asarray(uvs, dtype=np.float64)[indices]
@@ -182,7 +184,7 @@ def triangle_atlas(n_faces: int, gutter: float = 0.1) -> np.ndarray:
 def atlas_uvs(mesh: Mesh) -> np.ndarray:
     """Per-face UVs (m, 3, 2) in [0, 1]: the mesh's own, else an xatlas parametrization.
 
-    xatlas runs in a child process because it crashes on some meshes
+    xatlas runs in a separate process because it crashes on some meshes
     (jpcy/xatlas#151); if it fails, :func:`triangle_atlas` is used with a warning.
     xatlas keeps the face order (one output face per input face).
     """

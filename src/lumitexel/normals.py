@@ -317,7 +317,7 @@ def _lm_from(basis, n, w, n0, lt, vw, obs, sw, ns, alpha, cos_max, max_iter, fto
 @nb.njit(cache=True, parallel=True)
 def _normal_kernel(
     offsets, normal, light, view, refl, sweight, lum, basis_idx, bases, weights, starts, s,
-    min_samples, cos_max, max_iter, ftol, out_n, out_w, status, err0, err1,
+    min_samples, cos_max, max_iter, ftol, penalty, out_n, out_w, status, err0, err1,
 ):  # fmt: skip
     """Per lumitexel ``lum[ii]``: LM over (tangent offset a, b; weights) — see module doc.
 
@@ -445,6 +445,13 @@ def _normal_kernel(
                         out_n[ii, d] = n[d]
                     for q in range(nbas):
                         out_w[ii, q] = w[q]
+            # accept only a significant improvement (Akaike: two more parameters)
+            if found and best > e_start * math.exp(-2.0 * penalty * 2.0 / (3.0 * ns)):
+                found = False
+                for d in range(3):
+                    out_n[ii, d] = n0[d]
+                for q in range(nbas):
+                    out_w[ii, q] = w0[q]
             if found:
                 status[ii] = FITTED
                 err1[ii] = best / ns
@@ -463,6 +470,7 @@ def normal_fit(
     ftol: float = 1e-10,
     starts=None,
     weighting: str = "uniform",
+    penalty: float = 0.0,
 ):
     """One pass of per-lumitexel normal fitting (§9, Eq. 16), without refits.
 
@@ -480,6 +488,10 @@ def normal_fit(
         Largest deviation from the start normal, degrees.
     max_iter, ftol
         LM iterations per lumitexel and relative-decrease stop.
+    penalty : float
+        Model-selection penalty for keeping a fitted normal: it must lower the error by
+        more than ``exp(-4 penalty / (3 ns))`` (``penalty = 1``: Akaike's criterion
+        for two extra parameters over ``3 ns`` residuals; 0: any improvement).
     starts : (n, 3) float, optional
         Extra start normals (e.g. a photometric-stereo estimate); rows of zeros are
         skipped.  The mesh normal and the half vector of each lumitexel's brightest
@@ -538,7 +550,7 @@ def normal_fit(
         _normal_kernel(
             lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, sweight, lum[a:b],
             labels[a:b], bases, weights[a:b], starts[a:b], float(s), int(min_samples), cos_max,
-            int(max_iter), ftol,
+            int(max_iter), ftol, float(penalty),
             out_n[a:b], out_w[a:b], status[a:b], err[a:b, 0], err[a:b, 1],
         )  # fmt: skip
     return out_n, out_w, status, err
@@ -562,6 +574,7 @@ def fit_normals(
     s: float = 1.0,
     weighting: str = "uniform",
     refit_weighting: str = "uniform",
+    penalty: float = 0.0,
     min_samples: int = 3,
     max_angle: float = 30.0,
     max_iter: int = 30,
@@ -611,7 +624,7 @@ def fit_normals(
     for it in range(iterations):
         normals, _, status, _ = normal_fit(
             lt, current, s=s, min_samples=min_samples, max_angle=max_angle, max_iter=max_iter,
-            starts=starts, weighting=weighting,
+            starts=starts, weighting=weighting, penalty=penalty,
         )  # fmt: skip
         counts = fit_normals_kernel_result(status)
         say(f"normal fit {it + 1}: {counts['fitted']} fitted, {counts['kept']} kept, "
