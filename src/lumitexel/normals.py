@@ -45,7 +45,7 @@ from .fitting import _B_MIN, _EXP_MAX, CHUNK, _chunks, fit_brdf
 from .lumitexels import LumitexelSet
 from .projection import SVBRDF, _nnls_normal, _nnls_work, _stack, project
 
-__all__ = ["fit_normals", "fit_normals_kernel_result", "normal_fit"]
+__all__ = ["fit_normals", "outcome_counts", "normal_fit"]
 
 #: Status codes per lumitexel.
 FITTED, KEPT, FEW = 0, 1, 2
@@ -556,7 +556,7 @@ def normal_fit(
     return out_n, out_w, status, err
 
 
-def fit_normals_kernel_result(status) -> dict:
+def outcome_counts(status) -> dict:
     """Counts of the per-lumitexel outcomes of :func:`normal_fit`."""
     status = np.asarray(status)
     return {
@@ -626,7 +626,7 @@ def fit_normals(
             lt, current, s=s, min_samples=min_samples, max_angle=max_angle, max_iter=max_iter,
             starts=starts, weighting=weighting, penalty=penalty,
         )  # fmt: skip
-        counts = fit_normals_kernel_result(status)
+        counts = outcome_counts(status)
         say(f"normal fit {it + 1}: {counts['fitted']} fitted, {counts['kept']} kept, "
             f"{counts['few_samples']} with too few samples")  # fmt: skip
         lt = replace_normals(lt, normals)
