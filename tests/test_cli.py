@@ -91,3 +91,17 @@ def test_fit_with_normals_and_baseline(tmp_path, capsys):
         assert main(["normals-baseline", str(data), "--method", method, "-o", str(target)]) == 0
         assert method in capsys.readouterr().out
         assert np.load(target).shape == (400, 3)
+
+
+def test_synth_resample_fit(tmp_path, capsys):
+    cap = tmp_path / "cap"
+    assert main(["synth", "sphere", "-o", str(cap), "--views", "6", "--resolution", "64", "48",
+                 "--materials", "2", "-q"]) == 0  # fmt: skip
+    assert (cap / "capture.json").is_file() and (cap / "truth" / "materials.json").is_file()
+    labels = np.load(cap / "truth" / "face_labels.npy")
+    assert set(np.unique(labels)) == {0, 1}
+    lt_path = tmp_path / "lt.npz"
+    assert main(["resample", str(cap), "-o", str(lt_path), "--texture-size", "64", "-q"]) == 0
+    assert main(["fit", str(lt_path), "-k", "2", "-q", "-o", str(tmp_path / "fit")]) == 0
+    rms = json.loads((tmp_path / "fit" / "svbrdf.json").read_text())["rms"]
+    assert rms["1"] > rms["C"] > rms["P"] >= rms["F"]

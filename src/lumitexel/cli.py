@@ -169,6 +169,24 @@ def _add_cluster_options(c):
     c.add_argument("--quiet", "-q", action="store_true", help="no progress output")
 
 
+def _cmd_synth(args) -> int:
+    from .studio import builtin_scene, studio_capture, write_truth
+
+    scene = builtin_scene(args.object, args.materials)
+    w, h = args.resolution
+    cap = studio_capture(
+        args.output, scene, n_views=args.views, width=w, height=h, focal=1.15 * w,
+        noise=args.noise, seed=args.seed,
+    )  # fmt: skip
+    truth = write_truth(args.output, scene)
+    if not args.quiet:
+        print(
+            f"{args.object}: {len(scene.mesh.faces)} triangles, {len(scene.materials)} materials, "
+            f"{len(cap.views)} views {w}x{h} -> {cap.root / 'capture.json'}, truth in {truth}"
+        )
+    return 0
+
+
 def _cmd_synthetic(args) -> int:
     from .clustering import Clustering
     from .synthetic import paper_five_materials
@@ -246,6 +264,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--min-samples", type=int, default=3, help="drop pixels with fewer samples")
     r.add_argument("--quiet", "-q", action="store_true")
     r.set_defaults(func=_cmd_resample)
+
+    y = sub.add_parser("synth", help="render a virtual-studio capture with ground truth")
+    y.add_argument("object", help="sphere, torus, or a mesh file (PLY/OBJ)")
+    y.add_argument("-o", "--output", type=Path, required=True, help="capture directory")
+    y.add_argument("--views", type=int, default=16)
+    y.add_argument("--resolution", type=int, nargs=2, default=(256, 192), metavar=("W", "H"))
+    y.add_argument("--materials", type=int, default=2)
+    y.add_argument("--noise", type=float, default=0.02, help="multiplicative noise bound")
+    y.add_argument("--seed", type=int, default=0)
+    y.add_argument("--quiet", "-q", action="store_true")
+    y.set_defaults(func=_cmd_synth)
 
     s = sub.add_parser("synthetic", help="write the paper's five-material synthetic set (§11)")
     s.add_argument("-o", "--output", type=Path, required=True, help="output .npz")

@@ -177,3 +177,58 @@ def sphere_scene(materials=None, subdivisions: int = 4, radius: float = 1.0) -> 
     centroid_z = mesh.vertices[mesh.faces].mean(axis=1)[:, 2]
     labels = (centroid_z < 0).astype(np.int64) if len(materials) > 1 else np.zeros(len(tm.faces))
     return StudioScene(mesh, materials, labels)
+
+
+#: Built-in studio materials (cycled when more are asked for): colour and exponent.
+STUDIO_MATERIALS = (
+    ((0.50, 0.15, 0.10), 30.0),
+    ((0.10, 0.20, 0.50), 10.0),
+    ((0.15, 0.40, 0.12), 60.0),
+    ((0.35, 0.33, 0.30), 5.0),
+    ((0.45, 0.35, 0.10), 120.0),
+)
+
+
+def builtin_scene(name: str, materials: int = 2) -> StudioScene:
+    """A built-in object (``sphere``, ``torus``) or a mesh file, with ``materials``
+    Lafortune materials laid out as azimuthal sectors around the vertical axis."""
+    import trimesh
+
+    if name == "sphere":
+        tm = trimesh.creation.icosphere(subdivisions=5)
+        mesh = Mesh(tm.vertices, tm.faces, tm.vertices)
+    elif name == "torus":
+        tm = trimesh.creation.torus(1.0, 0.35, major_sections=96, minor_sections=48)
+        mesh = Mesh(tm.vertices, tm.faces)
+    else:
+        from .geometry import load_mesh
+
+        mesh = load_mesh(name)
+        c = 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0))
+        mesh = Mesh((mesh.vertices - c) * (2.0 / mesh.scale), mesh.faces, mesh.vertex_normals)
+    if materials < 1:
+        raise InputError(f"materials must be >= 1, got {materials}")
+    mats = [
+        Lafortune.modified_phong(*[[v] if isinstance(v, float) else v for v in
+                                   STUDIO_MATERIALS[i % len(STUDIO_MATERIALS)]])
+        for i in range(materials)
+    ]  # fmt: skip
+    centroid = mesh.vertices[mesh.faces].mean(axis=1)
+    phi = np.arctan2(centroid[:, 1], centroid[:, 0]) + math.pi
+    labels = np.minimum((phi / (2 * math.pi) * materials).astype(np.int64), materials - 1)
+    return StudioScene(mesh, mats, labels)
+
+
+def write_truth(out_dir, scene: StudioScene) -> Path:
+    """Ground truth beside a capture: ``truth/materials.json``, ``truth/face_labels.npy``,
+    ``truth/mesh.ply`` (the rendered surface)."""
+    from .files import save_npy
+
+    truth = Path(out_dir) / "truth"
+    truth.mkdir(parents=True, exist_ok=True)
+    scene.mesh.save_ply(truth / "mesh.ply")
+    save_npy(truth / "face_labels.npy", scene.face_labels.astype(np.int32))
+    doc = {"materials": [m.to_json() for m in scene.materials]}
+    text = json.dumps(doc, indent=2).encode()
+    atomic_write(truth / "materials.json", lambda fh: fh.write(text))
+    return truth
