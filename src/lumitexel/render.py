@@ -23,7 +23,42 @@ from .geometry import Mesh, Raycaster, camera_rays
 from .lumitexels import LumitexelSet
 from .projection import SVBRDF, _stack
 
-__all__ = ["SVBRDFRenderer"]
+__all__ = ["SVBRDFRenderer", "trace_image"]
+
+
+def trace_image(raycaster: Raycaster, camera: Camera, world_to_camera, light_position, intensity,
+                shade):  # fmt: skip
+    """Ray trace one view under a point light with cast shadows (direct light only).
+
+    ``shade(points, normals, faces, light_dirs, view_dirs)`` returns ``f u_z`` (m, 3) at
+    the visible surface points; the radiance is that times ``I / d^2`` where the light is
+    not occluded.
+
+    Returns
+    -------
+    image : (H, W, 3) float32
+    face : (H, W) int64
+        Hit triangle per pixel, -1 for background.
+    """
+    h, w = camera.height, camera.width
+    ys, xs = np.mgrid[0:h, 0:w]
+    pix = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
+    org, dirs = camera_rays(camera, np.asarray(world_to_camera, dtype=np.float64), pix)
+    t, face, bary = raycaster.intersect(org, dirs)
+    hit = face >= 0
+    img = np.zeros((h * w, 3))
+    if hit.any():
+        p = org[hit] + t[hit, None] * dirs[hit]
+        n = raycaster.mesh.interpolate_normals(face[hit], bary[hit])
+        to_l = np.asarray(light_position, dtype=np.float64) - p
+        dist = np.linalg.norm(to_l, axis=1)
+        lvec = to_l / dist[:, None]
+        off = raycaster.offset
+        shadow = raycaster.occluded(p + off * n, lvec, dist - 2 * off)
+        rad = shade(p, n, face[hit], lvec, -dirs[hit])
+        inten = np.asarray(intensity, dtype=np.float64)
+        img[hit] = rad * (inten / dist[:, None] ** 2) * (~shadow)[:, None]
+    return img.reshape(h, w, 3).astype(np.float32), face.reshape(h, w)
 
 
 class SVBRDFRenderer:
@@ -39,7 +74,7 @@ class SVBRDFRenderer:
         self.normals = None if svbrdf.normals is None else svbrdf.normals.astype(np.float64)
         self.params = [_stack(b) for b in svbrdf.bases]
 
-    def shade(self, points, mesh_normals, light, view):
+    def shade(self, points, mesh_normals, faces, light, view):
         """``f_pi(u, v) u_z`` (m, 3) at surface points for unit light/view directions."""
         _, nearest = self.tree.query(points)
         labels = self.svbrdf.labels[nearest]
@@ -60,22 +95,6 @@ class SVBRDFRenderer:
 
     def render(self, camera: Camera, world_to_camera, light_position, intensity) -> np.ndarray:
         """Radiance image (H, W, 3) float32 in the capture's units."""
-        h, w = camera.height, camera.width
-        ys, xs = np.mgrid[0:h, 0:w]
-        pix = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
-        org, dirs = camera_rays(camera, np.asarray(world_to_camera, dtype=np.float64), pix)
-        t, face, bary = self.raycaster.intersect(org, dirs)
-        hit = face >= 0
-        img = np.zeros((h * w, 3))
-        if hit.any():
-            p = org[hit] + t[hit, None] * dirs[hit]
-            n = self.mesh.interpolate_normals(face[hit], bary[hit])
-            to_l = np.asarray(light_position, dtype=np.float64) - p
-            dist = np.linalg.norm(to_l, axis=1)
-            lvec = to_l / dist[:, None]
-            off = self.raycaster.offset
-            shadow = self.raycaster.occluded(p + off * n, lvec, dist - 2 * off)
-            rad = self.shade(p, n, lvec, -dirs[hit])
-            inten = np.asarray(intensity, dtype=np.float64)
-            img[hit] = rad * (inten / dist[:, None] ** 2) * (~shadow)[:, None]
-        return img.reshape(h, w, 3).astype(np.float32)
+        img, _ = trace_image(self.raycaster, camera, world_to_camera, light_position, intensity,
+                             self.shade)  # fmt: skip
+        return img

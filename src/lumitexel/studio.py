@@ -26,7 +26,8 @@ from .brdf.lafortune import Lafortune
 from .capture import Camera, load_capture, write_exr
 from .errors import InputError
 from .files import atomic_write
-from .geometry import Mesh, Raycaster, camera_rays
+from .geometry import Mesh, Raycaster
+from .render import trace_image
 
 __all__ = ["StudioScene", "look_at", "render_view", "studio_capture"]
 
@@ -67,31 +68,17 @@ class StudioScene:
 def render_view(scene: StudioScene, raycaster: Raycaster, camera: Camera, world_to_camera,
                 light_position, intensity):  # fmt: skip
     """Radiance image (H, W, 3) float32 and the per-pixel hit face (H, W) (-1 = background)."""
-    h, w = camera.height, camera.width
-    ys, xs = np.mgrid[0:h, 0:w]
-    pix = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
-    org, dirs = camera_rays(camera, world_to_camera, pix)
-    t, face, bary = raycaster.intersect(org, dirs)
-    hit = face >= 0
-    img = np.zeros((h * w, 3))
-    if hit.any():
-        p = org[hit] + t[hit, None] * dirs[hit]
-        n = scene.mesh.interpolate_normals(face[hit], bary[hit])
-        to_l = np.asarray(light_position, dtype=np.float64) - p
-        dist = np.linalg.norm(to_l, axis=1)
-        lvec = to_l / dist[:, None]
-        view = -dirs[hit]
-        off = raycaster.offset
-        shadow = raycaster.occluded(p + off * n, lvec, dist - 2 * off)
-        rad = np.zeros((p.shape[0], 3))
-        labels = scene.face_labels[face[hit]]
+
+    def shade(points, normals, faces, light, view):
+        rad = np.zeros((points.shape[0], 3))
+        labels = scene.face_labels[faces]
         for j, brdf in enumerate(scene.materials):
             sel = labels == j
             if sel.any():
-                rad[sel] = brdf.predict(lvec[sel], view[sel], n[sel])
-        rad *= (np.asarray(intensity, dtype=np.float64) / dist[:, None] ** 2) * (~shadow)[:, None]
-        img[hit] = rad
-    return img.reshape(h, w, 3).astype(np.float32), face.reshape(h, w)
+                rad[sel] = brdf.predict(light[sel], view[sel], normals[sel])
+        return rad
+
+    return trace_image(raycaster, camera, world_to_camera, light_position, intensity, shade)
 
 
 def studio_capture(
