@@ -93,6 +93,8 @@ def studio_capture(
     intensity=(10.0, 10.0, 10.0),
     noise: float = 0.0,
     mesh_transform=None,
+    distortion=(0.0, 0.0),
+    heldout: int = 0,
     seed: int = 0,
 ):
     """Render a capture of ``scene`` into ``out_dir`` and load it back.
@@ -101,7 +103,11 @@ def studio_capture(
     30° elevation, alternating up and down), each looking at the centre; the light of
     view ``i`` sits ``light_offset`` degrees beside its camera, so highlights appear.
     ``mesh_transform`` (4x4) is applied to the mesh written into the capture (not to the
-    rendered one): a deliberate misregistration.
+    rendered one): a deliberate misregistration.  ``distortion = (k1, k2)`` gives the
+    camera OpenCV radial distortion.  ``heldout`` extra views (cameras between the
+    capture's azimuths at 15° elevation, lights on the other side) are rendered
+    noise-free into ``truth/heldout/`` with ``truth/heldout.json`` (same layout as a
+    capture document) for relighting tests.
 
     Returns
     -------
@@ -113,7 +119,8 @@ def studio_capture(
     mesh = scene.mesh
     centre = 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0))
     rc = Raycaster(mesh)
-    cam = Camera("OPENCV", width, height, focal, focal, (width - 1) / 2, (height - 1) / 2)
+    k1, k2 = (float(x) for x in distortion)
+    cam = Camera("OPENCV", width, height, focal, focal, (width - 1) / 2, (height - 1) / 2, k1, k2)
     views = []
     for i in range(n_views):
         az = 2 * math.pi * i / n_views
@@ -135,6 +142,33 @@ def studio_capture(
             "id": f"v{i:02d}", "camera": "cam0", "world_to_camera": w2c.tolist(), "image": name,
             "light": {"position": light.tolist(), "intensity": [float(x) for x in intensity]},
         })  # fmt: skip
+    if heldout:
+        hv = []
+        (out / "truth" / "heldout").mkdir(parents=True, exist_ok=True)
+        for i in range(heldout):
+            az = 2 * math.pi * (i + 0.5) / heldout + 0.3
+            el = math.radians(15.0)
+            eye = centre + distance * np.array(
+                [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
+            )
+            az_l = az - math.radians(35.0)
+            light = centre + distance * np.array([math.cos(az_l), math.sin(az_l), 0.8])
+            w2c = look_at(eye, centre)
+            img, _ = render_view(scene, rc, cam, w2c, light, intensity)
+            name = f"heldout/h{i:02d}.exr"
+            write_exr(out / "truth" / name, img)
+            hv.append({
+                "id": f"h{i:02d}", "camera": "cam0", "world_to_camera": w2c.tolist(),
+                "image": name,
+                "light": {"position": light.tolist(), "intensity": [float(x) for x in intensity]},
+            })  # fmt: skip
+        scene.mesh.save_ply(out / "truth" / "mesh.ply")
+        hdoc = {
+            "format": "lumitexel-capture", "version": 1, "mesh": "mesh.ply",
+            "cameras": {"cam0": cam.to_json()}, "views": hv,
+        }  # fmt: skip
+        htext = json.dumps(hdoc, indent=2).encode()
+        atomic_write(out / "truth" / "heldout.json", lambda fh: fh.write(htext))
     written = mesh
     if mesh_transform is not None:
         m = np.asarray(mesh_transform, dtype=np.float64)

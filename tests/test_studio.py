@@ -1,0 +1,109 @@
+import math
+
+import numpy as np
+import trimesh
+
+from lumitexel import Lafortune
+from lumitexel.capture import load_capture
+from lumitexel.geometry import Mesh
+from lumitexel.resample import resample
+from lumitexel.studio import StudioScene, builtin_scene, studio_capture
+
+
+def _sphere_scene(brdf, sub=5):
+    tm = trimesh.creation.icosphere(subdivisions=sub)
+    return StudioScene(Mesh(tm.vertices, tm.faces, tm.vertices), [brdf],
+                       np.zeros(len(tm.faces), dtype=np.int64))  # fmt: skip
+
+
+def _analytic_pixels(cap, view, pixels):
+    """Ray-sphere intersection for pixels (independent of Embree and the mesh)."""
+    cam = cap.cameras[view.camera]
+    r, t = view.world_to_camera[:3, :3], view.world_to_camera[:3, 3]
+    centre = -r.T @ t
+    d_cam = np.stack([(pixels[:, 0] - cam.cx) / cam.fx, (pixels[:, 1] - cam.cy) / cam.fy,
+                      np.ones(len(pixels))], axis=1)  # fmt: skip
+    d = d_cam @ r
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    b = d @ centre
+    disc = b**2 - (centre @ centre - 1.0)
+    s = -b - np.sqrt(disc)
+    p = centre + s[:, None] * d
+    return p, p / np.linalg.norm(p, axis=1, keepdims=True), -d
+
+
+def test_lambertian_energy_and_independent_pixels(tmp_path):
+    albedo = np.array([0.8, 0.5, 0.3])
+    white = Lafortune(albedo / math.pi, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
+    cap = studio_capture(tmp_path / "lam", _sphere_scene(white), n_views=2)
+    view = cap.views[0]
+    img = cap.read_image(view)
+    ys, xs = np.nonzero(img.max(axis=2) > 0)
+    pick = np.linspace(0, len(ys) - 1, 40).astype(int)
+    pix = np.stack([xs[pick], ys[pick]], axis=1).astype(float)
+    p, n, _ = _analytic_pixels(cap, view, pix)
+    to_l = view.light.position - p
+    d = np.linalg.norm(to_l, axis=1)
+    cos = np.clip(np.einsum("ij,ij->i", to_l / d[:, None], n), 0, None)
+    expected = albedo / math.pi * view.light.intensity * (cos / d**2)[:, None]
+    got = img[ys[pick], xs[pick]]
+    lit = cos > 0.2  # away from the terminator, where facets matter most
+    # level-5 icosphere facets (~1.2 deg) vs the analytic sphere: 2 % in shading
+    np.testing.assert_allclose(got[lit], expected[lit], rtol=0.02)
+    assert np.median(np.abs(got[lit] / expected[lit] - 1)) < 0.003
+
+
+def test_glossy_pixels_match_an_independent_evaluation(tmp_path):
+    brdf = Lafortune.modified_phong([0.2, 0.3, 0.1], [15.0])
+    cap = studio_capture(tmp_path / "g", _sphere_scene(brdf), n_views=2)
+    view = cap.views[1]
+    img = cap.read_image(view)
+    ys, xs = np.nonzero(img.max(axis=2) > 0)
+    pick = np.linspace(0, len(ys) - 1, 60).astype(int)
+    pix = np.stack([xs[pick], ys[pick]], axis=1).astype(float)
+    p, n, v = _analytic_pixels(cap, view, pix)
+    to_l = view.light.position - p
+    d = np.linalg.norm(to_l, axis=1)
+    u = to_l / d[:, None]
+    uz, vz = np.einsum("ij,ij->i", u, n), np.einsum("ij,ij->i", v, n)
+    mirror = 2 * vz[:, None] * n - v  # modified Phong: (N+2)/2pi cos^N(u, mirror(v))
+    cosa = np.clip(np.einsum("ij,ij->i", u, mirror), 0, None)
+    f = brdf.rho_d + ((15.0 + 2) / (2 * math.pi) * cosa**15.0)[:, None]
+    expected = f * (np.clip(uz, 0, None) / d**2)[:, None] * view.light.intensity
+    ok = (uz > 0.2) & (vz > 0.2)
+    np.testing.assert_allclose(img[ys[pick], xs[pick]][ok], expected[ok], rtol=0.03)
+
+
+def test_deterministic_noise_heldout_and_distortion(tmp_path):
+    scene = builtin_scene("sphere", 2)
+    a = studio_capture(tmp_path / "a", scene, n_views=2, noise=0.05, seed=3)
+    b = studio_capture(tmp_path / "b", scene, n_views=2, noise=0.05, seed=3)
+    c = studio_capture(tmp_path / "c", scene, n_views=2, noise=0.05, seed=4)
+    ia, ib, ic = (x.read_image(x.views[0]) for x in (a, b, c))
+    np.testing.assert_array_equal(ia, ib)
+    assert not np.array_equal(ia, ic)
+    # held-out views and a distorted camera: resampling still lines up exactly
+    d = studio_capture(tmp_path / "d", scene, n_views=4, heldout=2, distortion=(-0.08, 0.01))
+    held = load_capture(tmp_path / "d" / "truth" / "heldout.json")
+    assert len(held.views) == 2 and held.read_image(held.views[0]).max() > 0
+    assert d.cameras["cam0"].k1 == -0.08
+    lt, _ = resample(d, sampling="pixels")
+    owner = lt.sample_lumitexel()
+    best = lt.image == lt.origin[owner, 0]
+    pos = lt.position[owner]
+    labels = scene.face_labels[0] if False else None
+    del labels
+    truth = np.where(
+        (pos[:, 0] > -2)[:, None],
+        np.zeros((lt.n_samples, 3)),
+        0.0,
+    )
+    del truth
+    # generating-pixel samples reproduce the image value exactly (up to float32)
+    for j, view in enumerate(d.views):
+        img = d.read_image(view)
+        sel = best & (lt.image == j)
+        o = lt.origin[owner[sel]]
+        dist2 = np.sum((np.asarray(view.light.position) - pos[sel]) ** 2, axis=1)
+        expect = img[o[:, 2], o[:, 1]] * dist2[:, None] / np.asarray(view.light.intensity)
+        np.testing.assert_allclose(lt.reflectance[sel], expect, rtol=2e-5, atol=1e-7)
