@@ -35,6 +35,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/projection_throughput.py
 	$(BIN)/python benchmarks/normals_synthetic.py
 	$(BIN)/python benchmarks/normals_throughput.py
+	$(BIN)/python benchmarks/normals_studio.py
 	$(BIN)/python benchmarks/relighting.py
 	$(BIN)/python benchmarks/resample_throughput.py
 

@@ -107,3 +107,35 @@ def test_deterministic_noise_heldout_and_distortion(tmp_path):
         dist2 = np.sum((np.asarray(view.light.position) - pos[sel]) ** 2, axis=1)
         expect = img[o[:, 2], o[:, 1]] * dist2[:, None] / np.asarray(view.light.intensity)
         np.testing.assert_allclose(lt.reflectance[sel], expect, rtol=2e-5, atol=1e-7)
+
+
+def test_bumpy_scan_normals_are_recovered(tmp_path):
+    from lumitexel.clustering import cluster
+    from lumitexel.normals import fit_normals
+    from lumitexel.projection import project
+    from lumitexel.studio import bump_normals
+
+    scene = builtin_scene("bumpy", 1)
+    # bump normals: analytic vs the rendered mesh's (area-weighted vertex normals)
+    d = scene.mesh.vertices / np.linalg.norm(scene.mesh.vertices, axis=1, keepdims=True)
+    dev = np.degrees(
+        np.arccos(np.clip(np.sum(bump_normals(d) * scene.mesh.vertex_normals, 1), -1, 1))
+    )
+    assert np.median(dev) < 0.3
+    cap = studio_capture(tmp_path, scene, n_views=16, width=120, height=90, focal=140.0)
+    assert len(load_mesh_faces(cap)) < len(scene.mesh.faces)  # the scan is coarser
+    lt, _ = resample(cap, texture_size=128)
+    true = bump_normals(lt.position)
+
+    def err(n):
+        n = np.asarray(n, float) / np.linalg.norm(n, axis=1, keepdims=True)
+        return np.degrees(np.arccos(np.clip(np.sum(n * true, 1), -1, 1)))[lt.counts >= 3].mean()
+
+    out = fit_normals(lt, project(lt, cluster(lt, 1), basis_size=2, pfa=False))
+    assert err(out.normals) < 0.6 * err(lt.normal)
+
+
+def load_mesh_faces(cap):
+    from lumitexel.geometry import load_mesh
+
+    return load_mesh(cap.mesh).faces

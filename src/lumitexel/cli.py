@@ -266,7 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_resample)
 
     y = sub.add_parser("synth", help="render a virtual-studio capture with ground truth")
-    y.add_argument("object", help="sphere, torus, or a mesh file (PLY/OBJ)")
+    y.add_argument(
+        "object", help="sphere, bumpy (sphere with bumps, smooth scan), torus, or a mesh file"
+    )
     y.add_argument("-o", "--output", type=Path, required=True, help="capture directory")
     y.add_argument("--views", type=int, default=16)
     y.add_argument("--resolution", type=int, nargs=2, default=(256, 192), metavar=("W", "H"))

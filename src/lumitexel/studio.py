@@ -51,11 +51,17 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
 
 @dataclass
 class StudioScene:
-    """Geometry and materials of a studio object."""
+    """Geometry and materials of a studio object.
+
+    ``mesh`` is the true surface that is rendered; ``scan`` (optional) is the "scanned"
+    mesh written into the capture, smoother than the truth so that the normal-map stage
+    has detail to recover (§9).
+    """
 
     mesh: Mesh
     materials: list
     face_labels: np.ndarray
+    scan: Mesh | None = None
 
     def __post_init__(self):
         self.face_labels = np.asarray(self.face_labels, dtype=np.int64)
@@ -169,11 +175,11 @@ def studio_capture(
         }  # fmt: skip
         htext = json.dumps(hdoc, indent=2).encode()
         atomic_write(out / "truth" / "heldout.json", lambda fh: fh.write(htext))
-    written = mesh
+    written = mesh if scene.scan is None else scene.scan
     if mesh_transform is not None:
         m = np.asarray(mesh_transform, dtype=np.float64)
-        vv = mesh.vertices @ m[:3, :3].T + m[:3, 3]
-        written = Mesh(vv, mesh.faces, mesh.vertex_normals @ m[:3, :3].T)
+        vv = written.vertices @ m[:3, :3].T + m[:3, 3]
+        written = Mesh(vv, written.faces, written.vertex_normals @ m[:3, :3].T)
     written.save_ply(out / "mesh.ply")
     doc = {
         "format": "lumitexel-capture", "version": 1, "mesh": "mesh.ply",
@@ -215,9 +221,17 @@ def builtin_scene(name: str, materials: int = 2) -> StudioScene:
     Lafortune materials laid out as azimuthal sectors around the vertical axis."""
     import trimesh
 
+    scan = None
     if name == "sphere":
         tm = trimesh.creation.icosphere(subdivisions=5)
         mesh = Mesh(tm.vertices, tm.faces, tm.vertices)
+    elif name == "bumpy":
+        # true surface: a sphere with bumps; the scan: the smooth sphere
+        tm = trimesh.creation.icosphere(subdivisions=6)
+        d = tm.vertices / np.linalg.norm(tm.vertices, axis=1, keepdims=True)
+        mesh = Mesh(d * bump_radius(d)[:, None], tm.faces)
+        sm = trimesh.creation.icosphere(subdivisions=4)
+        scan = Mesh(sm.vertices, sm.faces, sm.vertices)
     elif name == "torus":
         tm = trimesh.creation.torus(1.0, 0.35, major_sections=96, minor_sections=48)
         mesh = Mesh(tm.vertices, tm.faces)
@@ -237,7 +251,40 @@ def builtin_scene(name: str, materials: int = 2) -> StudioScene:
     centroid = mesh.vertices[mesh.faces].mean(axis=1)
     phi = np.arctan2(centroid[:, 1], centroid[:, 0]) + math.pi
     labels = np.minimum((phi / (2 * math.pi) * materials).astype(np.int64), materials - 1)
-    return StudioScene(mesh, mats, labels)
+    return StudioScene(mesh, mats, labels, scan)
+
+
+#: Bump amplitude and frequency of the built-in "bumpy" sphere.
+BUMP_AMPLITUDE = 0.02
+BUMP_FREQUENCY = 9.0
+
+
+def bump_radius(directions) -> np.ndarray:
+    """Radius of the "bumpy" sphere along unit directions (n, 3)."""
+    d = np.asarray(directions, dtype=np.float64)
+    k = BUMP_FREQUENCY
+    return 1.0 + BUMP_AMPLITUDE * np.sin(k * d[:, 0]) * np.sin(k * d[:, 1]) * np.sin(k * d[:, 2])
+
+
+def bump_normals(directions, h: float = 1e-5) -> np.ndarray:
+    """True unit normals of the "bumpy" sphere along unit directions (central differences
+    of the radius function on the tangent plane)."""
+    d = np.asarray(directions, dtype=np.float64)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    helper = np.where(np.abs(d[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    t1 = np.cross(d, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(d, t1)
+
+    def point(dd):
+        dd = dd / np.linalg.norm(dd, axis=1, keepdims=True)
+        return dd * bump_radius(dd)[:, None]
+
+    a = point(d + h * t1) - point(d - h * t1)
+    b = point(d + h * t2) - point(d - h * t2)
+    n = np.cross(a, b)
+    n *= np.sign(np.einsum("ij,ij->i", n, d))[:, None]
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
 def write_truth(out_dir, scene: StudioScene) -> Path:
