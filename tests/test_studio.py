@@ -139,3 +139,25 @@ def load_mesh_faces(cap):
     from lumitexel.geometry import load_mesh
 
     return load_mesh(cap.mesh).faces
+
+
+def test_fitting_under_model_mismatch(tmp_path):
+    from lumitexel.brdf import GGX
+    from lumitexel.clustering import cluster
+
+    scene = builtin_scene("sphere", 2, ggx=True)
+    assert isinstance(scene.materials[1], GGX)
+    cap = studio_capture(tmp_path, scene, n_views=12, width=96, height=72)
+    lt, _ = resample(cap, texture_size=128)
+    c = cluster(lt, 2)
+    owner = lt.sample_lumitexel()
+    pos = lt.position[owner]
+    phi = np.arctan2(pos[:, 1], pos[:, 0]) + np.pi
+    true_mat = (phi >= np.pi).astype(int)  # sector layout of builtin_scene with 2 materials
+    for m, bound in ((0, 0.03), (1, 0.25)):  # exact model vs GGX fitted by a Lafortune lobe
+        sel = true_mat == m
+        lab = np.bincount(c.labels[owner[sel]]).argmax()
+        pred = c.brdfs[lab].predict(lt.light[sel], lt.view[sel], lt.normal[owner[sel]])
+        obs = lt.reflectance[sel].astype(float)
+        rel = np.sqrt(np.mean((pred - obs) ** 2)) / np.sqrt(np.mean(obs**2))
+        assert rel < bound, (m, rel)

@@ -216,9 +216,11 @@ STUDIO_MATERIALS = (
 )
 
 
-def builtin_scene(name: str, materials: int = 2) -> StudioScene:
-    """A built-in object (``sphere``, ``torus``) or a mesh file, with ``materials``
-    Lafortune materials laid out as azimuthal sectors around the vertical axis."""
+def builtin_scene(name: str, materials: int = 2, ggx: bool = False) -> StudioScene:
+    """A built-in object (``sphere``, ``bumpy``, ``torus``) or a mesh file, with
+    ``materials`` Lafortune materials laid out as azimuthal sectors around the vertical
+    axis; with ``ggx`` the second material is a GGX microfacet BRDF instead (fitting under
+    model mismatch)."""
     import trimesh
 
     scan = None
@@ -248,6 +250,10 @@ def builtin_scene(name: str, materials: int = 2) -> StudioScene:
                                    STUDIO_MATERIALS[i % len(STUDIO_MATERIALS)]])
         for i in range(materials)
     ]  # fmt: skip
+    if ggx and materials >= 2:
+        from .brdf.ggx import GGX
+
+        mats[1] = GGX([0.10, 0.20, 0.50], 1.0, alpha=0.25, f0=0.05)
     centroid = mesh.vertices[mesh.faces].mean(axis=1)
     phi = np.arctan2(centroid[:, 1], centroid[:, 0]) + math.pi
     labels = np.minimum((phi / (2 * math.pi) * materials).astype(np.int64), materials - 1)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from ..errors import InputError
+from .ggx import GGX
 from .lafortune import Lafortune
 
-MODELS = {"lafortune": Lafortune}
+#: BRDF models by their JSON name (GGX renders only; Lafortune is also fitted).
+MODELS = {"lafortune": Lafortune, "ggx": GGX}
 
-__all__ = ["Lafortune", "MODELS", "from_json"]
+__all__ = ["GGX", "MODELS", "Lafortune", "from_json"]
 
 
 def from_json(obj, where: str = "brdf"):
