@@ -91,14 +91,6 @@ def test_deterministic_noise_heldout_and_distortion(tmp_path):
     owner = lt.sample_lumitexel()
     best = lt.image == lt.origin[owner, 0]
     pos = lt.position[owner]
-    labels = scene.face_labels[0] if False else None
-    del labels
-    truth = np.where(
-        (pos[:, 0] > -2)[:, None],
-        np.zeros((lt.n_samples, 3)),
-        0.0,
-    )
-    del truth
     # generating-pixel samples reproduce the image value exactly (up to float32)
     for j, view in enumerate(d.views):
         img = d.read_image(view)
