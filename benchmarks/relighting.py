@@ -1,6 +1,7 @@
 """Relighting: re-render held-out views from the reconstruction and compare.
 
-The virtual studio renders a two-material sphere for ``--views`` capture views and, with
+The virtual studio renders a two-material sphere (with ``--drift`` a smooth variation of
+rho_d and N within each material) for ``--views`` capture views and, with
 the same scene, ``--heldout`` views whose cameras and lights are not in the capture
 (between the capture's azimuths, light on the other side).  The capture is resampled,
 clustered, projected with PFA and normal-fitted; the reconstruction is rendered for the
@@ -8,7 +9,7 @@ held-out views and compared with their true images.  Baselines in the same run: 
 average BRDF and the per-cluster BRDFs (what clustering alone gives), rendered the same
 way.  Reported: relative RMS over object pixels, per model.
 
-Run:  .venv/bin/python benchmarks/relighting.py [--views 16] [--heldout 4]
+Run:  .venv/bin/python benchmarks/relighting.py [--views 16] [--heldout 4] [--drift 0.25]
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from lumitexel.normals import fit_normals
 from lumitexel.projection import SVBRDF, project
 from lumitexel.render import SVBRDFRenderer
 from lumitexel.resample import resample
-from lumitexel.studio import look_at, render_view, sphere_scene, studio_capture
+from lumitexel.studio import builtin_scene, look_at, render_view, studio_capture
 
 
 def heldout_views(n, distance=3.0):
@@ -47,9 +48,10 @@ def main():
     ap.add_argument("--views", type=int, default=16)
     ap.add_argument("--heldout", type=int, default=4)
     ap.add_argument("--size", type=int, nargs=2, default=(160, 120))
+    ap.add_argument("--drift", type=float, default=0.0, help="within-material variation")
     args = ap.parse_args()
     w, h = args.size
-    scene = sphere_scene(subdivisions=5)
+    scene = builtin_scene("sphere", 2, drift=args.drift)
     with tempfile.TemporaryDirectory() as tmp:
         cap = studio_capture(tmp, scene, n_views=args.views, width=w, height=h,
                              focal=1.15 * w, noise=0.02)  # fmt: skip

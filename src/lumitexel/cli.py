@@ -172,7 +172,7 @@ def _add_cluster_options(c):
 def _cmd_synth(args) -> int:
     from .studio import builtin_scene, studio_capture, write_truth
 
-    scene = builtin_scene(args.object, args.materials, ggx=args.ggx)
+    scene = builtin_scene(args.object, args.materials, ggx=args.ggx, drift=args.drift)
     w, h = args.resolution
     cap = studio_capture(
         args.output, scene, n_views=args.views, width=w, height=h, focal=1.15 * w,
@@ -274,6 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--resolution", type=int, nargs=2, default=(256, 192), metavar=("W", "H"))
     y.add_argument("--materials", type=int, default=2)
     y.add_argument("--ggx", action="store_true", help="material 2 is a GGX BRDF (model mismatch)")
+    y.add_argument("--drift", type=float, default=0.0, help="within-material variation (0.2)")
     y.add_argument("--noise", type=float, default=0.02, help="multiplicative noise bound")
     y.add_argument("--seed", type=int, default=0)
     y.add_argument("--quiet", "-q", action="store_true")

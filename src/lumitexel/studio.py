@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .brdf.lafortune import Lafortune
+from .brdf.lafortune import Lafortune, predict_each
 from .capture import Camera, load_capture, write_exr
 from .errors import InputError
 from .files import atomic_write
@@ -62,6 +62,22 @@ class StudioScene:
     materials: list
     face_labels: np.ndarray
     scan: Mesh | None = None
+    drift: float = 0.0
+
+    def point_params(self, points, material):
+        """Lafortune parameters (m, 3, pc) of ``material`` at surface points, with the
+        within-material drift: ``rho_d`` times ``1 + drift sin(3x + 2y + 1)`` and ``N`` times
+        ``1 + drift cos(2z - 3x)``, the lobe kept energy-normalized (modified Phong)."""
+        base = self.materials[material].to_params()
+        p = np.broadcast_to(base, (points.shape[0],) + base.shape).copy()
+        if self.drift:
+            x, y, z = points[:, 0], points[:, 1], points[:, 2]
+            p[:, :, 0] *= (1.0 + self.drift * np.sin(3 * x + 2 * y + 1))[:, None]
+            ne = p[:, :, 3::3] * (1.0 + self.drift * np.cos(2 * z - 3 * x))[:, None, None]
+            ratio = p[:, :, 1::3] / p[:, :, 2::3]  # keep the off-specular ratio
+            cz = ((ne + 2.0) / (2.0 * math.pi)) ** (1.0 / ne)
+            p[:, :, 2::3], p[:, :, 1::3], p[:, :, 3::3] = cz, ratio * cz, ne
+        return p
 
     def __post_init__(self):
         self.face_labels = np.asarray(self.face_labels, dtype=np.int64)
@@ -80,7 +96,12 @@ def render_view(scene: StudioScene, raycaster: Raycaster, camera: Camera, world_
         labels = scene.face_labels[faces]
         for j, brdf in enumerate(scene.materials):
             sel = labels == j
-            if sel.any():
+            if not sel.any():
+                continue
+            if scene.drift and isinstance(brdf, Lafortune):
+                params = scene.point_params(points[sel], j)
+                rad[sel] = predict_each(params, light[sel], view[sel], normals[sel])
+            else:
                 rad[sel] = brdf.predict(light[sel], view[sel], normals[sel])
         return rad
 
@@ -216,11 +237,14 @@ STUDIO_MATERIALS = (
 )
 
 
-def builtin_scene(name: str, materials: int = 2, ggx: bool = False) -> StudioScene:
+def builtin_scene(
+    name: str, materials: int = 2, ggx: bool = False, drift: float = 0.0
+) -> StudioScene:
     """A built-in object (``sphere``, ``bumpy``, ``torus``) or a mesh file, with
     ``materials`` Lafortune materials laid out as azimuthal sectors around the vertical
     axis; with ``ggx`` the second material is a GGX microfacet BRDF instead (fitting under
-    model mismatch)."""
+    model mismatch); ``drift`` adds smooth within-material variation of ``rho_d`` and ``N``
+    (see :meth:`StudioScene.point_params`)."""
     import trimesh
 
     scan = None
@@ -257,7 +281,7 @@ def builtin_scene(name: str, materials: int = 2, ggx: bool = False) -> StudioSce
     centroid = mesh.vertices[mesh.faces].mean(axis=1)
     phi = np.arctan2(centroid[:, 1], centroid[:, 0]) + math.pi
     labels = np.minimum((phi / (2 * math.pi) * materials).astype(np.int64), materials - 1)
-    return StudioScene(mesh, mats, labels, scan)
+    return StudioScene(mesh, mats, labels, scan, float(drift))
 
 
 #: Bump amplitude and frequency of the built-in "bumpy" sphere.
@@ -302,7 +326,11 @@ def write_truth(out_dir, scene: StudioScene) -> Path:
     truth.mkdir(parents=True, exist_ok=True)
     scene.mesh.save_ply(truth / "mesh.ply")
     save_npy(truth / "face_labels.npy", scene.face_labels.astype(np.int32))
-    doc = {"materials": [m.to_json() for m in scene.materials]}
+    doc = {
+        "materials": [m.to_json() for m in scene.materials],
+        "drift": scene.drift,
+        "drift_rule": "rho_d *= 1 + drift sin(3x + 2y + 1); N *= 1 + drift cos(2z - 3x)",
+    }
     text = json.dumps(doc, indent=2).encode()
     atomic_write(truth / "materials.json", lambda fh: fh.write(text))
     return truth
