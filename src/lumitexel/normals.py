@@ -20,7 +20,8 @@ Safeguards (all counted in the result):
   rejected (the damping grows);
 - a trial normal that faces away from any sample's light or view (``u.n <= 0`` or
   ``v.n <= 0``) is rejected;
-- if the final fit is not better than the start (mesh normal with projection weights),
+- if the final fit is not significantly better than the start (mesh normal with
+  projection weights; Akaike's criterion for the two normal parameters, ``penalty``),
   the mesh normal and the start weights are kept;
 - lumitexels with fewer than ``min_samples`` samples keep their normal untouched.
 
@@ -470,7 +471,7 @@ def normal_fit(
     ftol: float = 1e-10,
     starts=None,
     weighting: str = "uniform",
-    penalty: float = 0.0,
+    penalty: float = 1.0,
 ):
     """One pass of per-lumitexel normal fitting (§9, Eq. 16), without refits.
 
@@ -490,8 +491,9 @@ def normal_fit(
         LM iterations per lumitexel and relative-decrease stop.
     penalty : float
         Model-selection penalty for keeping a fitted normal: it must lower the error by
-        more than ``exp(-4 penalty / (3 ns))`` (``penalty = 1``: Akaike's criterion
-        for two extra parameters over ``3 ns`` residuals; 0: any improvement).
+        more than ``exp(-4 penalty / (3 ns))`` (``penalty = 1``, the default: Akaike's
+        criterion for two extra parameters over ``3 ns`` residuals; 0: any improvement,
+        which with few samples lets the normal fit noise).
     starts : (n, 3) float, optional
         Extra start normals (e.g. a photometric-stereo estimate); rows of zeros are
         skipped.  The mesh normal and the half vector of each lumitexel's brightest
@@ -574,7 +576,7 @@ def fit_normals(
     s: float = 1.0,
     weighting: str = "uniform",
     refit_weighting: str = "uniform",
-    penalty: float = 0.0,
+    penalty: float = 1.0,
     min_samples: int = 3,
     max_angle: float = 30.0,
     max_iter: int = 30,
