@@ -32,21 +32,26 @@ def _analytic_pixels(cap, view, pixels):
     return p, p / np.linalg.norm(p, axis=1, keepdims=True), -d
 
 
+def _pixel_geometry(cap, view, count):
+    """Image values at ``count`` object pixels, with analytic point, normal, light, view."""
+    img = cap.read_image(view)
+    ys, xs = np.nonzero(img.max(axis=2) > 0)
+    pick = np.linspace(0, len(ys) - 1, count).astype(int)
+    pix = np.stack([xs[pick], ys[pick]], axis=1).astype(float)
+    p, n, v = _analytic_pixels(cap, view, pix)
+    to_l = view.light.position - p
+    d = np.linalg.norm(to_l, axis=1)
+    return img[ys[pick], xs[pick]], n, to_l / d[:, None], v, d
+
+
 def test_lambertian_energy_and_independent_pixels(tmp_path):
     albedo = np.array([0.8, 0.5, 0.3])
     white = Lafortune(albedo / math.pi, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
     cap = studio_capture(tmp_path / "lam", _sphere_scene(white), n_views=2)
     view = cap.views[0]
-    img = cap.read_image(view)
-    ys, xs = np.nonzero(img.max(axis=2) > 0)
-    pick = np.linspace(0, len(ys) - 1, 40).astype(int)
-    pix = np.stack([xs[pick], ys[pick]], axis=1).astype(float)
-    p, n, _ = _analytic_pixels(cap, view, pix)
-    to_l = view.light.position - p
-    d = np.linalg.norm(to_l, axis=1)
-    cos = np.clip(np.einsum("ij,ij->i", to_l / d[:, None], n), 0, None)
+    got, n, u, _, d = _pixel_geometry(cap, view, 40)
+    cos = np.clip(np.einsum("ij,ij->i", u, n), 0, None)
     expected = albedo / math.pi * view.light.intensity * (cos / d**2)[:, None]
-    got = img[ys[pick], xs[pick]]
     lit = cos > 0.2  # away from the terminator, where facets matter most
     # level-5 icosphere facets (~1.2 deg) vs the analytic sphere: 2 % in shading
     np.testing.assert_allclose(got[lit], expected[lit], rtol=0.02)
@@ -57,21 +62,14 @@ def test_glossy_pixels_match_an_independent_evaluation(tmp_path):
     brdf = Lafortune.modified_phong([0.2, 0.3, 0.1], [15.0])
     cap = studio_capture(tmp_path / "g", _sphere_scene(brdf), n_views=2)
     view = cap.views[1]
-    img = cap.read_image(view)
-    ys, xs = np.nonzero(img.max(axis=2) > 0)
-    pick = np.linspace(0, len(ys) - 1, 60).astype(int)
-    pix = np.stack([xs[pick], ys[pick]], axis=1).astype(float)
-    p, n, v = _analytic_pixels(cap, view, pix)
-    to_l = view.light.position - p
-    d = np.linalg.norm(to_l, axis=1)
-    u = to_l / d[:, None]
+    got, n, u, v, d = _pixel_geometry(cap, view, 60)
     uz, vz = np.einsum("ij,ij->i", u, n), np.einsum("ij,ij->i", v, n)
     mirror = 2 * vz[:, None] * n - v  # modified Phong: (N+2)/2pi cos^N(u, mirror(v))
     cosa = np.clip(np.einsum("ij,ij->i", u, mirror), 0, None)
     f = brdf.rho_d + ((15.0 + 2) / (2 * math.pi) * cosa**15.0)[:, None]
     expected = f * (np.clip(uz, 0, None) / d**2)[:, None] * view.light.intensity
     ok = (uz > 0.2) & (vz > 0.2)
-    np.testing.assert_allclose(img[ys[pick], xs[pick]][ok], expected[ok], rtol=0.03)
+    np.testing.assert_allclose(got[ok], expected[ok], rtol=0.03)
 
 
 def test_deterministic_noise_heldout_and_distortion(tmp_path):

@@ -258,6 +258,17 @@ def _pose(value, where):
     return m
 
 
+def _field_or_raw(obj, key, raw_key, where, raw, needs, parse):
+    """A calibrated field, or its raw alternative kept for the calibration stage."""
+    if key in obj:
+        return parse(obj[key], f"{where}.{key}")
+    if raw_key in obj:
+        raw[raw_key] = obj[raw_key]
+        needs.append(f"{where}.{key} (from {raw_key})")
+        return None
+    raise InputError(f"{where}.{key}: missing (or give {raw_key})")
+
+
 def load_capture(path, allow_uncalibrated: bool = False) -> Capture:
     """Read and validate ``capture.json`` (or the directory holding it).
 
@@ -318,20 +329,10 @@ def _parse(obj, root, allow_uncalibrated):
         if cam not in cameras:
             raise InputError(f"{w}.camera: no camera named {cam!r} (have {sorted(cameras)})")
         raw = {}
-        if "world_to_camera" in v:
-            pose = _pose(v["world_to_camera"], f"{w}.world_to_camera")
-        elif "silhouette" in v:
-            pose, raw["silhouette"] = None, v["silhouette"]
-            needs.append(f"{w}.world_to_camera (from silhouette)")
-        else:
-            raise InputError(f"{w}.world_to_camera: missing (or give a silhouette)")
-        if "image" in v:
-            image = _file(root, v["image"], f"{w}.image")
-        elif "exposures" in v:
-            image, raw["exposures"] = None, v["exposures"]
-            needs.append(f"{w}.image (from exposures)")
-        else:
-            raise InputError(f"{w}.image: missing (or give exposures)")
+        pose = _field_or_raw(v, "world_to_camera", "silhouette", w, raw, needs,
+                             lambda x, where: _pose(x, where))  # fmt: skip
+        image = _field_or_raw(v, "image", "exposures", w, raw, needs,
+                              lambda x, where: _file(root, x, where))  # fmt: skip
         if "dark_frames" in v:
             raw["dark_frames"] = v["dark_frames"]
         mask = _file(root, v["mask"], f"{w}.mask") if v.get("mask") is not None else None
@@ -340,20 +341,10 @@ def _parse(obj, root, allow_uncalibrated):
             raise InputError(f"{w}.light: expected an object")
         _warn_unknown(light_obj, ("position", "intensity", "spheres", "gray_card"), f"{w}.light")
         raw_light = {}
-        if "position" in light_obj:
-            pos = _vector(light_obj["position"], 3, f"{w}.light.position")
-        elif "spheres" in light_obj:
-            pos, raw_light["spheres"] = None, light_obj["spheres"]
-            needs.append(f"{w}.light.position (from spheres)")
-        else:
-            raise InputError(f"{w}.light.position: missing (or give spheres)")
-        if "intensity" in light_obj:
-            inten = _vector(light_obj["intensity"], 3, f"{w}.light.intensity", positive=True)
-        elif "gray_card" in light_obj:
-            inten, raw_light["gray_card"] = None, light_obj["gray_card"]
-            needs.append(f"{w}.light.intensity (from gray_card)")
-        else:
-            raise InputError(f"{w}.light.intensity: missing (or give gray_card)")
+        pos = _field_or_raw(light_obj, "position", "spheres", f"{w}.light", raw_light, needs,
+                            lambda x, where: _vector(x, 3, where))  # fmt: skip
+        inten = _field_or_raw(light_obj, "intensity", "gray_card", f"{w}.light", raw_light, needs,
+                              lambda x, where: _vector(x, 3, where, positive=True))  # fmt: skip
         if raw_light:
             raw["light"] = raw_light
         views.append(View(vid, cam, pose, image, mask, Light(pos, inten), raw))
