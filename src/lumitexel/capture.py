@@ -330,7 +330,7 @@ def _parse(obj, root, allow_uncalibrated):
             raise InputError(f"{w}.camera: no camera named {cam!r} (have {sorted(cameras)})")
         raw = {}
         pose = _field_or_raw(v, "world_to_camera", "silhouette", w, raw, needs,
-                             lambda x, where: _pose(x, where))  # fmt: skip
+                             _pose)  # fmt: skip
         image = _field_or_raw(v, "image", "exposures", w, raw, needs,
                               lambda x, where: _file(root, x, where))  # fmt: skip
         if "dark_frames" in v:
