@@ -95,7 +95,7 @@ def test_fit_with_normals_and_baseline(tmp_path, capsys):
 
 def test_synth_resample_fit(tmp_path, capsys):
     cap = tmp_path / "cap"
-    assert main(["synth", "sphere", "-o", str(cap), "--views", "6", "--resolution", "64", "48",
+    assert main(["synth", "sphere", "-o", str(cap), "--views", "12", "--resolution", "128", "96",
                  "--materials", "2", "-q"]) == 0  # fmt: skip
     assert (cap / "capture.json").is_file() and (cap / "truth" / "materials.json").is_file()
     labels = np.load(cap / "truth" / "face_labels.npy")
@@ -105,3 +105,35 @@ def test_synth_resample_fit(tmp_path, capsys):
     assert main(["fit", str(lt_path), "-k", "2", "-q", "-o", str(tmp_path / "fit")]) == 0
     rms = json.loads((tmp_path / "fit" / "svbrdf.json").read_text())["rms"]
     assert rms["1"] > rms["C"] > rms["P"] >= rms["F"]
+    # model directory, renders of the held-out views, glTF
+    assert main(["model", str(lt_path), str(tmp_path / "fit"), "-o", str(tmp_path / "model"),
+                 "-q"]) == 0  # fmt: skip
+    for name in ("model.json", "mesh.obj", "textures/weights.exr", "textures/cluster.exr",
+                 "textures/normal.exr", "textures/coverage.exr"):  # fmt: skip
+        assert (tmp_path / "model" / name).is_file()
+    out = tmp_path / "renders"
+    assert main(["render", str(tmp_path / "model"), "--capture",
+                 str(cap / "truth" / "heldout.json"), "-o", str(out), "--aov", "normal,cluster",
+                 "--png", "-q"]) == 0  # fmt: skip
+    from lumitexel.capture import read_exr, read_exr_channels
+
+    errs = []
+    for view in ("h00", "h01", "h02", "h03"):
+        got, ref = (
+            read_exr(out / f"{view}.exr"),
+            read_exr(cap / "truth" / "heldout" / f"{view}.exr"),
+        )
+        obj = ref.max(axis=2) > 0
+        errs.append(np.sqrt(np.mean((got - ref)[obj] ** 2) / np.mean(ref[obj] ** 2)))
+        assert (out / f"{view}.png").is_file() and (out / f"{view}_normal.exr").is_file()
+        cl = read_exr_channels(out / f"{view}_cluster.exr")["Y"]
+        assert set(np.unique(cl[~np.isnan(cl)])) <= {0.0, 1.0}
+    # 12 views 128x96, 2 % noise, ~2.3 samples per texel: measured 2.5-7 %
+    assert max(errs) < 0.12, errs
+    glb = tmp_path / "m.glb"
+    assert main(["export", str(tmp_path / "model"), "--gltf", str(glb), "-q"]) == 0
+    assert glb.read_bytes()[:4] == b"glTF"
+    quick = ["--eye", "3", "0", "1", "--light", "3", "1", "2", "--resolution", "32", "24"]
+    assert main(["render", str(tmp_path / "model"), *quick, "-o", str(tmp_path / "quick"),
+                 "-q"]) == 0  # fmt: skip
+    assert read_exr(tmp_path / "quick" / "render.exr").max() > 0

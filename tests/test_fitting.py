@@ -199,3 +199,19 @@ def test_bad_arguments(small_set):
         fit_brdf(small_set, s=0.0)
     with pytest.raises(InputError, match="lobes"):
         fit_brdf(small_set, lobes=0)
+
+
+def test_lobe_peak_bound_scales_only_overshooting_lobes():
+    from lumitexel.fitting import _project
+
+    p = Lafortune.modified_phong([0.2, 0.2, 0.2], [50.0, 5.0]).to_params()
+    p[0, 1], p[0, 2] = -3.0, 0.5  # red first lobe: peak 3^50
+    fmax = 100.0
+    q = _project(p[None], fmax)[0]
+    peak = np.maximum(np.abs(q[:, 1::3]), q[:, 2::3]) ** q[:, 3::3]
+    np.testing.assert_allclose(peak[0, 0], fmax, rtol=1e-9)
+    np.testing.assert_allclose(q[0, 1] / q[0, 2], -6.0, rtol=1e-12)  # shape kept
+    untouched = np.ones_like(peak, dtype=bool)
+    untouched[0, 0] = False
+    np.testing.assert_array_equal(q[:, 1:][np.repeat(untouched, 3, axis=1)],
+                                  p[:, 1:][np.repeat(untouched, 3, axis=1)])  # fmt: skip

@@ -215,11 +215,11 @@ def _vector(value, n, where, positive=False):
     return np.array([_number(x, f"{where}[{i}]", positive) for i, x in enumerate(value)])
 
 
-def _file(root, value, where):
+def _file(root, value, where, must_exist=True):
     if not isinstance(value, str) or not value:
         raise InputError(f"{where}: expected a file path, got {value!r}")
     path = (root / value).resolve()
-    if not path.is_file():
+    if must_exist and not path.is_file():
         raise InputError(f"{where}: file not found: {path}")
     return path
 
@@ -269,7 +269,7 @@ def _field_or_raw(obj, key, raw_key, where, raw, needs, parse):
     raise InputError(f"{where}.{key}: missing (or give {raw_key})")
 
 
-def load_capture(path, allow_uncalibrated: bool = False) -> Capture:
+def load_capture(path, allow_uncalibrated: bool = False, require_images: bool = True) -> Capture:
     """Read and validate ``capture.json`` (or the directory holding it).
 
     Parameters
@@ -278,6 +278,9 @@ def load_capture(path, allow_uncalibrated: bool = False) -> Capture:
     allow_uncalibrated : bool
         Accept raw fields that need ``lumitexel calibrate`` (listed in
         ``needs_calibration``); by default such a capture is refused.
+    require_images : bool
+        With False, the mesh and images need not exist and a view may omit ``image``
+        (a document of cameras and lights to render, e.g. held-out views).
 
     Raises
     ------
@@ -291,19 +294,19 @@ def load_capture(path, allow_uncalibrated: bool = False) -> Capture:
     root = path.parent.resolve()
     pre = f"{path}: "
     try:
-        return _parse(obj, root, allow_uncalibrated)
+        return _parse(obj, root, allow_uncalibrated, require_images)
     except InputError as exc:
         raise InputError(pre + str(exc)) from None
 
 
-def _parse(obj, root, allow_uncalibrated):
+def _parse(obj, root, allow_uncalibrated, require_images=True):
     _warn_unknown(obj, ("format", "version", "mesh", "cameras", "views"), "capture")
     if obj.get("format") != FORMAT:
         raise InputError(f"format: expected {FORMAT!r}, got {obj.get('format')!r}")
     version = _need(obj, "version", "")
     if version != VERSION:
         raise InputError(f"version: this lumitexel reads version {VERSION}, got {version!r}")
-    mesh = _file(root, _need(obj, "mesh", ""), "mesh")
+    mesh = _file(root, _need(obj, "mesh", ""), "mesh", require_images)
     cams = _need(obj, "cameras", "")
     if not isinstance(cams, dict) or not cams:
         raise InputError("cameras: expected a non-empty object")
@@ -331,8 +334,13 @@ def _parse(obj, root, allow_uncalibrated):
         raw = {}
         pose = _field_or_raw(v, "world_to_camera", "silhouette", w, raw, needs,
                              _pose)  # fmt: skip
-        image = _field_or_raw(v, "image", "exposures", w, raw, needs,
-                              lambda x, where: _file(root, x, where))  # fmt: skip
+        if not require_images and "image" not in v and "exposures" not in v:
+            image = None
+        else:
+            image = _field_or_raw(
+                v, "image", "exposures", w, raw, needs,
+                lambda x, where: _file(root, x, where, require_images),
+            )  # fmt: skip
         if "dark_frames" in v:
             raw["dark_frames"] = v["dark_frames"]
         mask = _file(root, v["mask"], f"{w}.mask") if v.get("mask") is not None else None
@@ -398,6 +406,46 @@ def write_exr(path, rgb) -> Path:
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+def write_exr_channels(path, channels: dict) -> Path:
+    """Write named (H, W) float32 channels as a ZIP-compressed EXR, atomically.
+
+    OpenEXR stores channels sorted by name; :func:`read_exr_channels` returns them so.
+    """
+    import OpenEXR
+
+    chans = {k: np.ascontiguousarray(np.asarray(a, dtype=np.float32)) for k, a in channels.items()}
+    shapes = {a.shape for a in chans.values()}
+    if not chans or len(shapes) != 1 or len(next(iter(shapes))) != 2:
+        raise InputError(f"write_exr_channels: channels need one common (H, W) shape, got {shapes}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    tmp = path.with_name(f".{path.name}.tmp.exr")
+    try:
+        with OpenEXR.File(header, chans) as f:
+            f.write(str(tmp))
+        tmp.replace(path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def read_exr_channels(path) -> dict:
+    """All channels of an EXR as ``{name: (H, W) float32}`` (multi-part channels split)."""
+    import OpenEXR
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: not found")
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            out = {k: np.asarray(c.pixels, dtype=np.float32) for k, c in f.channels().items()}
+    except Exception as exc:
+        raise InputError(f"{path}: cannot read EXR ({exc})") from None
+    return out
 
 
 def read_linear_image(path) -> np.ndarray:

@@ -135,6 +135,11 @@ def _cmd_resample(args) -> int:
                 cap, sampling=args.sampling, texture_size=args.texture_size, progress=say
             )
         path = lt.save(args.output)
+        if summary.atlas is not None:
+            from .geometry import write_obj
+
+            note = f"atlas of {path.name}, texture_size {summary.texture_size}"
+            write_obj(path.with_suffix(".atlas.obj"), summary.atlas, comments=(note,))
         text = json.dumps(summary.to_json(), indent=2).encode()
         atomic_write(path.with_suffix(".summary.json"), lambda fh: fh.write(text))
         if not args.quiet:
@@ -148,6 +153,146 @@ def _cmd_resample(args) -> int:
             f"{ps.name}: {ps.images.shape[0]} images {ps.images.shape[2]}x{ps.images.shape[1]}, "
             f"{lt!r} -> {path}"
         )
+    return 0
+
+
+def _cmd_model(args) -> int:
+    from .geometry import atlas_uvs, load_mesh, read_obj
+    from .lumitexels import LumitexelSet
+    from .model import build_model
+    from .projection import SVBRDF
+
+    lt = LumitexelSet.load(args.lumitexels)
+    svbrdf = SVBRDF.load(args.fit)
+    size = args.texture_size
+    if args.mesh is not None:
+        mesh = load_mesh(args.mesh)
+        mesh.face_uvs = atlas_uvs(mesh)
+        size = size or 1024
+    else:
+        atlas = args.atlas or args.lumitexels.with_suffix(".atlas.obj")
+        if not atlas.is_file():
+            raise InputError(
+                f"{atlas}: no atlas beside the lumitexel set (written by `lumitexel resample` "
+                "with texel sampling); pass --atlas MESH_WITH_UVS or --mesh MESH"
+            )
+        mesh = read_obj(atlas)
+        if mesh.face_uvs is None:
+            raise InputError(f"{atlas}: the mesh has no UVs")
+        if size is None:
+            from .files import read_json
+
+            summ = args.lumitexels.with_suffix(".summary.json")
+            size = read_json(summ).get("texture_size") if summ.is_file() else None
+            if not isinstance(size, int):
+                raise InputError(f"{summ}: no texture_size; pass --texture-size")
+    prov = {"lumitexels": str(args.lumitexels.resolve()), "fit": str(args.fit.resolve()),
+            "parameters": svbrdf.parameters}  # fmt: skip
+    model = build_model(lt, svbrdf, mesh, size, provenance=prov)
+    out = model.save(args.output)
+    if not args.quiet:
+        cov = model.to_json()["coverage"]
+        print(
+            f"model {size}x{size}, {len(model.bases)} clusters x {model.basis_size} bases, "
+            f"{cov['covered']} texels covered, {cov['filled']} filled -> {out / 'model.json'}"
+        )
+    return 0
+
+
+def _tone_map(rgb, exposure=None):
+    """8-bit sRGB of linear radiance: ``srgb(clip(exposure L, 0, 1))``; the default
+    exposure maps the 99th percentile of the non-zero pixels' maximum channel to 0.9."""
+    import numpy as np
+
+    from .export import _srgb
+
+    x = np.nan_to_num(np.asarray(rgb, dtype=np.float64))
+    if exposure is None:
+        peak = x.max(axis=2)
+        nz = peak[peak > 0]
+        exposure = 0.9 / np.percentile(nz, 99) if nz.size else 1.0
+    return np.rint(_srgb(x * exposure) * 255).astype(np.uint8)
+
+
+def _write_png(path, rgb, exposure=None):
+    import io
+
+    from PIL import Image
+
+    from .files import atomic_write
+
+    buf = io.BytesIO()
+    Image.fromarray(_tone_map(rgb, exposure)).save(buf, format="PNG")
+    atomic_write(path, lambda fh: fh.write(buf.getvalue()))
+
+
+def _cmd_render(args) -> int:
+    import numpy as np
+
+    from .capture import Camera, write_exr, write_exr_channels
+    from .model import Model
+    from .render import ModelRenderer
+
+    model = Model.load(args.model)
+    aovs = [a for a in (args.aov.split(",") if args.aov else []) if a]
+    renderer = ModelRenderer(model, mipmap=not args.no_mipmap)
+    jobs = []
+    if args.capture is not None:
+        from .capture import load_capture
+
+        cap = load_capture(args.capture, require_images=False)
+        wanted = set(args.view or [])
+        unknown = wanted - {v.id for v in cap.views}
+        if unknown:
+            raise InputError(f"{args.capture}: no view {sorted(unknown)[0]!r}")
+        for v in cap.views:
+            if wanted and v.id not in wanted:
+                continue
+            if v.world_to_camera is None or v.light.position is None or v.light.intensity is None:
+                raise InputError(f"{args.capture}: view {v.id!r} is not calibrated")
+            jobs.append((v.id, cap.cameras[v.camera], v.world_to_camera, v.light.position,
+                         v.light.intensity))  # fmt: skip
+    else:
+        if args.eye is None or args.light is None:
+            raise InputError("give --capture CAPTURE.json, or --eye X Y Z and --light X Y Z")
+        from .studio import look_at
+
+        w, h = args.resolution
+        f = 0.5 * w / np.tan(np.radians(args.fov) / 2)
+        cam = Camera("PINHOLE", w, h, f, f, (w - 1) / 2, (h - 1) / 2)
+        target = args.target if args.target is not None else model.mesh.vertices.mean(axis=0)
+        jobs.append(("render", cam, look_at(args.eye, target), np.asarray(args.light),
+                     np.full(3, args.intensity)))  # fmt: skip
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    for vid, cam, w2c, lp, inten in jobs:
+        res = renderer.render(cam, w2c, lp, inten, aovs=aovs, spp=args.spp, points=args.points)
+        write_exr(out / f"{vid}.exr", res["radiance"])
+        if args.png:
+            _write_png(out / f"{vid}.png", res["radiance"], args.exposure)
+        for a in aovs:
+            arr = res[a]
+            if arr.ndim == 2:
+                write_exr_channels(out / f"{vid}_{a}.exr", {"Y": arr})
+            elif arr.shape[2] == 3:
+                write_exr(out / f"{vid}_{a}.exr", arr)
+            else:
+                chans = {f"w{k}": arr[:, :, k] for k in range(arr.shape[2])}
+                write_exr_channels(out / f"{vid}_{a}.exr", chans)
+    if not args.quiet:
+        print(f"rendered {len(jobs)} view(s) in {time.perf_counter() - t0:.1f} s -> {out}")
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from .export import export_gltf
+    from .model import Model
+
+    model = Model.load(args.model)
+    path = export_gltf(model, args.gltf)
+    if not args.quiet:
+        print(f"glTF: {len(model.mesh.faces)} triangles, {model.texture_size}^2 textures -> {path}")
     return 0
 
 
@@ -176,7 +321,7 @@ def _cmd_synth(args) -> int:
     w, h = args.resolution
     cap = studio_capture(
         args.output, scene, n_views=args.views, width=w, height=h, focal=1.15 * w,
-        noise=args.noise, seed=args.seed,
+        noise=args.noise, heldout=args.heldout, seed=args.seed,
     )  # fmt: skip
     truth = write_truth(args.output, scene)
     if not args.quiet:
@@ -265,6 +410,51 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", "-q", action="store_true")
     r.set_defaults(func=_cmd_resample)
 
+    mo = sub.add_parser(
+        "model", help="bake a fit into a model directory: mesh, atlas, EXR textures (§10)",
+        epilog="example: lumitexel model lt.npz fit/ -o model/",
+    )  # fmt: skip
+    mo.add_argument("lumitexels", type=Path, help="lumitexel set (.npz) the fit was made from")
+    mo.add_argument("fit", type=Path, help="fit directory (svbrdf.json, from `lumitexel fit`)")
+    mo.add_argument("-o", "--output", type=Path, required=True, help="model directory")
+    mo.add_argument("--atlas", type=Path, help="mesh with the sampled UVs (default: LT.atlas.obj)")
+    mo.add_argument("--mesh", type=Path, help="mesh to generate an atlas for (pixel sampling)")
+    mo.add_argument("--texture-size", type=int, help="texture size (default: the resampling's)")
+    mo.add_argument("--quiet", "-q", action="store_true")
+    mo.set_defaults(func=_cmd_model)
+
+    rn = sub.add_parser(
+        "render", help="render a model for the views of a capture, or one camera (§10)",
+        epilog="examples: lumitexel render model/ --capture cap/truth/heldout.json -o out/ "
+               "--aov normal,cluster --png\n"
+               "          lumitexel render model/ --eye 3 0 1 --light 3 1 2 -o out/ --png",
+    )  # fmt: skip
+    rn.add_argument("model", type=Path, help="model directory")
+    rn.add_argument("-o", "--output", type=Path, required=True, help="output directory")
+    rn.add_argument("--capture", type=Path, help="capture.json with the views (images optional)")
+    rn.add_argument("--view", action="append", help="only this view id (repeatable)")
+    rn.add_argument("--aov", help="comma-separated: normal,cluster,weights")
+    rn.add_argument("--spp", type=int, default=1, help="samples per pixel (n x n grid)")
+    rn.add_argument("--points", action="store_true", help="point-based rendering of texels")
+    rn.add_argument("--no-mipmap", action="store_true", help="always sample texture level 0")
+    rn.add_argument("--png", action="store_true", help="also write tone-mapped sRGB PNGs")
+    rn.add_argument("--exposure", type=float, help="PNG exposure (default: p99 -> 0.9)")
+    rn.add_argument("--eye", type=float, nargs=3, help="quick form: camera position")
+    rn.add_argument("--target", type=float, nargs=3, help="quick form: look-at point")
+    rn.add_argument("--light", type=float, nargs=3, help="quick form: light position")
+    rn.add_argument("--intensity", type=float, default=10.0, help="quick form: light intensity")
+    rn.add_argument("--resolution", type=int, nargs=2, default=(512, 512), metavar=("W", "H"))
+    rn.add_argument("--fov", type=float, default=40.0, help="quick form: horizontal FOV, deg")
+    rn.add_argument("--quiet", "-q", action="store_true")
+    rn.set_defaults(func=_cmd_render)
+
+    ex = sub.add_parser("export", help="export a model as glTF 2.0 binary",
+                        epilog="example: lumitexel export model/ --gltf model.glb")  # fmt: skip
+    ex.add_argument("model", type=Path, help="model directory")
+    ex.add_argument("--gltf", type=Path, required=True, help="output .glb")
+    ex.add_argument("--quiet", "-q", action="store_true")
+    ex.set_defaults(func=_cmd_export)
+
     y = sub.add_parser("synth", help="render a virtual-studio capture with ground truth")
     y.add_argument(
         "object", help="sphere, bumpy (sphere with bumps, smooth scan), torus, or a mesh file"
@@ -276,6 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--ggx", action="store_true", help="material 2 is a GGX BRDF (model mismatch)")
     y.add_argument("--drift", type=float, default=0.0, help="within-material variation (0.2)")
     y.add_argument("--noise", type=float, default=0.02, help="multiplicative noise bound")
+    y.add_argument("--heldout", type=int, default=4, help="held-out views in truth/heldout.json")
     y.add_argument("--seed", type=int, default=0)
     y.add_argument("--quiet", "-q", action="store_true")
     y.set_defaults(func=_cmd_synth)

@@ -19,6 +19,11 @@ class Tolerances:
         Smallest allowed lobe coefficient Cz (Cz > 0 keeps the lobe alive).
     exp_max : float
         Largest exponent fed to ``exp`` inside kernels (overflow guard).
+    peak_factor : float
+        A fitted lobe's peak value ``max(|Cx|, Cz)^N`` may exceed the largest BRDF value
+        seen in the fitted samples (``max r / u_z``) by at most this factor; beyond it the
+        lobe is scaled down (a lobe shaped only by far-from-peak samples otherwise
+        extrapolates to overflow in unobserved directions).
     """
 
     unit: float = 1e-3
@@ -26,6 +31,7 @@ class Tolerances:
     n_max: float = 1e4
     cz_min: float = 1e-6
     exp_max: float = 300.0
+    peak_factor: float = 10.0
 
 
 tol = Tolerances()

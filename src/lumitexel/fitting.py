@@ -389,6 +389,7 @@ class _Problem:
         self.lt, self.lum, self.lum_w, self.s, self.chunk = lt, lum, lum_w, float(s), int(chunk)
         self.blend = np.zeros((lum.size, 0)) if blend is None else blend
         self.hetero = False
+        self.fmax = None  # lobe peak bound of _project (None: no bound)
         self.wparams = None
         self.floor = 1.0
         self.n_samples = int(lt.counts[lum].sum())
@@ -443,8 +444,10 @@ def _coupling(nbas, pc, s):
     return (ch[:, None] == ch[None, :]).astype(np.float64) - (1.0 - s) / 3.0
 
 
-def _project(params):
-    """Keep parameters physical: rho_d >= 0, Cz >= cz_min, N in [n_min, n_max].
+def _project(params, fmax=None):
+    """Keep parameters physical: rho_d >= 0, Cz >= cz_min, N in [n_min, n_max], and,
+    with ``fmax``, every lobe's peak ``max(|Cx|, Cz)^N <= fmax`` (Cx and Cz scaled
+    together, which keeps the lobe's shape).
 
     ``params`` is (..., 3, 1 + 3L): one BRDF or a stack of them.
     """
@@ -452,7 +455,27 @@ def _project(params):
     np.maximum(p[..., 0], 0.0, out=p[..., 0])
     np.maximum(p[..., 2::3], tol.cz_min, out=p[..., 2::3])
     np.clip(p[..., 3::3], tol.n_min, tol.n_max, out=p[..., 3::3])
+    if fmax is not None and fmax > 0:
+        cx, cz, n = p[..., 1::3], p[..., 2::3], p[..., 3::3]
+        excess = n * np.log(np.maximum(np.abs(cx), cz)) - math.log(fmax)
+        scale = np.where(excess > 0, np.exp(-np.maximum(excess, 0.0) / n), 1.0)
+        p[..., 1::3] = cx * scale
+        p[..., 2::3] = np.maximum(cz * scale, tol.cz_min)
     return p
+
+
+def observed_fmax(lt, lum) -> float:
+    """``tol.peak_factor`` times the largest BRDF value ``r / u_z`` (``u_z >= 0.1``) of the
+    samples of lumitexels ``lum``: the bound of :func:`_project` for their fits."""
+    lum = np.asarray(lum, dtype=np.int64)
+    idx = _sample_index(lt, lum)
+    own = np.repeat(lum, lt.offsets[lum + 1] - lt.offsets[lum])
+    uz = np.einsum("ij,ij->i", lt.light[idx].astype(np.float64), lt.normal[own])
+    keep = uz >= 0.1
+    if not keep.any():
+        return float("inf")
+    f = lt.reflectance[idx[keep]].max(axis=1) / uz[keep]
+    return float(tol.peak_factor * max(float(f.max()), 1e-300))
 
 
 @dataclass
@@ -625,7 +648,8 @@ def fit_brdf(
     lum, lum_w = _prepare(lumitexels, indices)
     brdf = init.copy() if init is not None else initial_brdf(lumitexels, lum, lobes, chunk)
     prob = _Problem(lumitexels, lum, lum_w, s, chunk)
-    params = _project(brdf.to_params()[None])
+    prob.fmax = observed_fmax(lumitexels, lum)
+    params = _project(brdf.to_params()[None], prob.fmax)
     total_iter = 0
     history = []
     params, chi, g, h, it, conv = _lm(prob, params, max_iter, ftol, xtol, history)
@@ -693,7 +717,7 @@ def _lm(prob, params, max_iter, ftol, xtol, history, reproject=None):
             step = -np.linalg.solve(a, g)
         except np.linalg.LinAlgError:
             step = -np.linalg.lstsq(a, g, rcond=None)[0]
-        trial = _project(params + step.reshape(pshape))
+        trial = _project(params + step.reshape(pshape), prob.fmax)
         delta = (trial - params).ravel()
         if not np.all(np.isfinite(delta)):
             lam *= nu

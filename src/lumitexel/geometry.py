@@ -26,6 +26,8 @@ __all__ = [
     "atlas_uvs",
     "camera_rays",
     "load_mesh",
+    "read_obj",
+    "write_obj",
     "project_points",
     "rasterize_atlas",
     "triangle_atlas",
@@ -121,6 +123,81 @@ def load_mesh(path) -> Mesh:
     if uv is not None and len(uv) == len(tm.vertices):
         face_uvs = np.asarray(uv, dtype=np.float64)[tm.faces]
     return Mesh(tm.vertices, tm.faces, np.asarray(tm.vertex_normals) if stored else None, face_uvs)
+
+
+def write_obj(path, mesh: Mesh, comments=()) -> Path:
+    """Write a mesh with per-corner UVs (``mesh.face_uvs``) and vertex normals as Wavefront
+    OBJ (``f v/vt/vn``, 1-based), atomically.  UV pairs are shared where equal."""
+    from .files import atomic_write
+
+    lines = [f"# {c}" for c in comments]
+    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
+    lines += [f"vn {x:.7g} {y:.7g} {z:.7g}" for x, y, z in mesh.vertex_normals]
+    f = mesh.faces + 1
+    if mesh.face_uvs is not None:
+        uv, inv = np.unique(mesh.face_uvs.reshape(-1, 2), axis=0, return_inverse=True)
+        lines += [f"vt {a:.9g} {b:.9g}" for a, b in uv]
+        t = inv.reshape(-1, 3) + 1
+        lines += [
+            f"f {a}/{ta}/{a} {b}/{tb}/{b} {c}/{tc}/{c}"
+            for (a, b, c), (ta, tb, tc) in zip(f.tolist(), t.tolist(), strict=True)
+        ]
+    else:
+        lines += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in f.tolist()]
+    text = ("\n".join(lines) + "\n").encode()
+    return atomic_write(path, lambda fh: fh.write(text))
+
+
+def read_obj(path) -> Mesh:
+    """Read a triangle OBJ keeping the face order, vertex normals (``vn`` indexed like the
+    vertices, as :func:`write_obj` writes them) and per-corner UVs (``face_uvs``).
+
+    Errors name the file and line.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read ({exc})") from None
+    v, vn, vt, fv, ft, fn = [], [], [], [], [], []
+    for no, line in enumerate(text.splitlines(), 1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        try:
+            if parts[0] == "v":
+                v.append([float(x) for x in parts[1:4]])
+            elif parts[0] == "vn":
+                vn.append([float(x) for x in parts[1:4]])
+            elif parts[0] == "vt":
+                vt.append([float(x) for x in parts[1:3]])
+            elif parts[0] == "f":
+                if len(parts) != 4:
+                    raise ValueError("only triangles are supported")
+                idx = [(c.split("/") + ["", ""])[:3] for c in parts[1:]]
+                fv.append([int(a) - 1 for a, _, _ in idx])
+                ft.append([int(b) - 1 if b else -1 for _, b, _ in idx])
+                fn.append([int(c) - 1 if c else -1 for _, _, c in idx])
+        except (ValueError, IndexError) as exc:
+            raise InputError(f"{path}:{no}: cannot parse {line.strip()!r} ({exc})") from None
+    if not v or not fv:
+        raise InputError(f"{path}: no vertices or triangles")
+    verts, faces = np.asarray(v), np.asarray(fv, dtype=np.int64)
+    normals = None
+    fn = np.asarray(fn, dtype=np.int64)
+    if vn and (fn == faces).all():
+        normals = np.asarray(vn)
+        if normals.shape != verts.shape:
+            raise InputError(f"{path}: {len(vn)} normals for {len(v)} vertices")
+    ft = np.asarray(ft, dtype=np.int64)
+    face_uvs = None
+    if vt:
+        if (ft < 0).any() or ft.max() >= len(vt):
+            raise InputError(f"{path}: faces with missing or out-of-range UV indices")
+        face_uvs = np.asarray(vt)[ft]
+    return Mesh(verts, faces, normals, face_uvs)
 
 
 _XATLAS_SCRIPT = """

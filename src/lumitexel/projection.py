@@ -65,6 +65,7 @@ from .fitting import (
     _Problem,
     _project,
     fit_brdf,
+    observed_fmax,
 )
 from .lumitexels import LumitexelSet, hemisphere_pairs
 
@@ -663,6 +664,8 @@ def _pfa(lt, idx, basis, s, max_iter):
     lum, lum_w = _prepare(lt, idx)
     params = _project(_stack(basis))
     prob = _Problem(lt, lum, lum_w, s, CHUNK, blend=np.zeros((lum.size, params.shape[0])))
+    prob.fmax = observed_fmax(lt, lum)
+    params = _project(params, prob.fmax)
 
     def reproject(p):
         prob.blend = project_weights(lt, p, lum, s)[0]

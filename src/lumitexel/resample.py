@@ -64,6 +64,9 @@ class ResampleSummary:
     samples: int = 0
     dropped: dict = field(default_factory=dict)
     samples_per_lumitexel: list = field(default_factory=list)
+    #: texel sampling: the texture size and the mesh with the atlas that was sampled
+    texture_size: int | None = None
+    atlas: object = None
 
     def to_json(self) -> dict:
         return {
@@ -71,6 +74,7 @@ class ResampleSummary:
             "samples": self.samples,
             "dropped": dict(self.dropped),
             "samples_per_lumitexel_histogram": self.samples_per_lumitexel,
+            "texture_size": self.texture_size,
         }
 
 
@@ -311,6 +315,8 @@ def resample(
         texel=None if texel is None else texel[alive],
     )
     hist = np.bincount(counts).tolist()
-    summary = ResampleSummary(lt.n_lumitexels, lt.n_samples, dropped, hist)
+    texels = texel is not None
+    summary = ResampleSummary(lt.n_lumitexels, lt.n_samples, dropped, hist,
+                              size if texels else None, mesh if texels else None)  # fmt: skip
     say(f"{lt.n_lumitexels} lumitexels, {lt.n_samples} samples; dropped {dropped}")
     return lt, summary

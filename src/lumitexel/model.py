@@ -1,0 +1,457 @@
+"""The reconstructed model: mesh with UV atlas, basis BRDFs and textures (paper §10).
+
+A model is what a user keeps after a reconstruction and what the renderer and the
+exporters read.  Its directory (``docs/model-format.md``)::
+
+    model.json            format, version, BRDF model, lobes, texture size, per-cluster
+                          basis BRDFs (Lafortune JSON), error chain, provenance
+    mesh.obj              the mesh with per-corner UVs (the atlas) and vertex normals
+    textures/weights.exr  one channel per (cluster, basis BRDF): "c{c:02d}.w{k}" -- the
+                          paper's "weight texture map for every cluster" (§10); a texel
+                          carries weights only in its own cluster's channels
+    textures/cluster.exr  channel "Y": cluster index per texel, -1 outside the atlas
+    textures/normal.exr   RGB: tangent-space normal (x along the UV tangent, y along the
+                          bitangent, z along the interpolated mesh normal)
+    textures/coverage.exr channel "Y": 1 texel with a lumitexel, 2 hole filled from the
+                          nearest covered texel, 0 outside the atlas (gutter fill)
+
+The BRDF at a surface point is ``f = sum_c sum_k w_ck f_ck`` over all weight channels,
+so any linear filtering of the weight texture (bilinear lookup, mip-map averaging) is
+a valid blend of the basis BRDFs (§10: "mip-mapping ... by averaging the weights").
+
+Tangent space: per corner, the UV tangent ``T`` (area-weighted mean of the faces'
+``dp/du`` over corners sharing the vertex and the UV) and handedness ``w = sign((N x T)
+. dp/dv)``; at a point ``T`` is interpolated, made orthogonal to the interpolated normal
+``N`` (Gram-Schmidt), and ``B = w N x T``.  A model without normal detail has the
+tangent-space normal ``(0, 0, 1)`` everywhere and shades with the mesh normal exactly.
+The same frames define the exported glTF ``TANGENT`` attribute.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .brdf import from_json
+from .brdf.lafortune import Lafortune
+from .errors import InputError
+from .files import atomic_write, read_json
+from .geometry import Mesh, rasterize_atlas, read_obj, write_obj
+
+__all__ = ["FORMAT", "VERSION", "Model", "build_model", "corner_tangents", "texel_frames"]
+
+FORMAT = "lumitexel-model"
+VERSION = 1
+
+#: coverage codes
+OUTSIDE, COVERED, FILLED = 0, 1, 2
+
+
+def corner_tangents(mesh: Mesh):
+    """Per-corner UV tangents and handedness of a mesh with ``face_uvs``.
+
+    Returns
+    -------
+    tangent : (m, 3, 3) float64
+        Unit tangents (``dp/du`` direction) per face corner; zero where undefined.
+    sign : (m, 3) float64
+        Handedness ``w`` (+1 or -1) per corner.
+    """
+    if mesh.face_uvs is None:
+        raise InputError("the mesh has no UV atlas")
+    p = mesh.vertices[mesh.faces]
+    t = mesh.face_uvs
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    d1, d2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    r = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+    ok = np.abs(r) > 1e-20
+    rs = np.where(ok, r, 1.0)[:, None]
+    tu = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) / rs
+    tv = (e2 * d1[:, 0:1] - e1 * d2[:, 0:1]) / rs
+    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+
+    def unit(a):
+        n = np.linalg.norm(a, axis=1, keepdims=True)
+        return np.where(n > 0, a / np.where(n > 0, n, 1.0), 0.0)
+
+    tu = unit(tu) * (area * ok)[:, None]
+    tv = unit(tv) * (area * ok)[:, None]
+    # corners sharing a vertex and a UV share a tangent
+    key = np.concatenate(
+        [mesh.faces.reshape(-1, 1).astype(np.float64), np.round(t.reshape(-1, 2), 9)], axis=1
+    )
+    _, group = np.unique(key, axis=0, return_inverse=True)
+    group = group.ravel()
+    ng = int(group.max()) + 1
+    su = np.zeros((ng, 3))
+    sv = np.zeros((ng, 3))
+    np.add.at(su, group, np.repeat(tu, 3, axis=0))
+    np.add.at(sv, group, np.repeat(tv, 3, axis=0))
+    n = mesh.vertex_normals[mesh.faces].reshape(-1, 3)
+    tan = su[group]
+    tan = unit(tan - n * np.einsum("ij,ij->i", tan, n)[:, None])
+    sign = np.where(np.einsum("ij,ij->i", np.cross(n, tan), sv[group]) < 0, -1.0, 1.0)
+    return tan.reshape(-1, 3, 3), sign.reshape(-1, 3)
+
+
+def texel_frames(mesh: Mesh, tangents, face, bary):
+    """Orthonormal frames ``(T, B, N)`` at barycentric points of faces.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    tangents : tuple
+        :func:`corner_tangents` of ``mesh``.
+    face : (k,) int
+    bary : (k, 2) float
+
+    Returns
+    -------
+    t, b, n : (k, 3) float64
+    """
+    from .lumitexels import tangent_frame
+
+    tan, sign = tangents
+    n = mesh.interpolate_normals(face, bary)
+    u, v = bary[:, 0:1], bary[:, 1:2]
+    tc = tan[face]
+    t = (1.0 - u - v) * tc[:, 0] + u * tc[:, 1] + v * tc[:, 2]
+    t = t - n * np.einsum("ij,ij->i", t, n)[:, None]
+    norm = np.linalg.norm(t, axis=1)
+    bad = norm < 1e-6
+    if bad.any():  # no UV tangent (degenerate UVs): any tangent will do
+        t[bad] = tangent_frame(n[bad])[0]
+        norm[bad] = 1.0
+    t /= norm[:, None]
+    b = sign[face, 0][:, None] * np.cross(n, t)
+    return t, b, n
+
+
+@dataclass
+class Model:
+    """A reconstructed object (see the module docstring for the meaning of each array).
+
+    Attributes
+    ----------
+    mesh : Mesh
+        With ``face_uvs`` (the atlas).
+    bases : list of list of Lafortune
+        Basis BRDFs per cluster.
+    weights : (S, S, C * m) float32
+        Channel ``c * m + k`` is the weight of basis BRDF ``k`` of cluster ``c``.
+    cluster : (S, S) int32
+    normal : (S, S, 3) float32
+        Tangent-space unit normals.
+    coverage : (S, S) uint8
+    rms : dict
+        Error chain (Table II) of the fit the model was built from.
+    provenance : dict
+    """
+
+    mesh: Mesh
+    bases: list
+    weights: np.ndarray
+    cluster: np.ndarray
+    normal: np.ndarray
+    coverage: np.ndarray
+    rms: dict = field(default_factory=dict)
+    provenance: dict = field(default_factory=dict)
+
+    @property
+    def texture_size(self) -> int:
+        return int(self.cluster.shape[0])
+
+    @property
+    def basis_size(self) -> int:
+        return max(len(b) for b in self.bases)
+
+    @property
+    def lobes(self) -> int:
+        return self.bases[0][0].lobes
+
+    def basis_params(self) -> np.ndarray:
+        """Parameters (C * m, 3, 1 + 3L) of every weight channel's BRDF (zeros for unused
+        slots of clusters with fewer than ``m`` basis BRDFs)."""
+        m = self.basis_size
+        first = self.bases[0][0].to_params()
+        out = np.zeros((len(self.bases) * m,) + first.shape)
+        out[:, :, 2::3] = 1.0  # harmless Cz, N for unused slots (their weights are 0)
+        out[:, :, 3::3] = 1.0
+        for c, basis in enumerate(self.bases):
+            for k, b in enumerate(basis):
+                out[c * m + k] = b.to_params()
+        return out
+
+    def channel_names(self) -> list:
+        m = self.basis_size
+        return [f"c{c:02d}.w{k}" for c in range(len(self.bases)) for k in range(m)]
+
+    def to_json(self) -> dict:
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "brdf_model": "lafortune",
+            "lobes": self.lobes,
+            "texture_size": self.texture_size,
+            "basis_size": self.basis_size,
+            "clusters": [{"basis": [b.to_json() for b in basis]} for basis in self.bases],
+            "rms": {k: float(v) for k, v in self.rms.items()},
+            "coverage": {
+                "covered": int(np.sum(self.coverage == COVERED)),
+                "filled": int(np.sum(self.coverage == FILLED)),
+            },
+            "files": {
+                "mesh": "mesh.obj",
+                "weights": "textures/weights.exr",
+                "cluster": "textures/cluster.exr",
+                "normal": "textures/normal.exr",
+                "coverage": "textures/coverage.exr",
+            },
+            "normal_space": "tangent",
+            "provenance": self.provenance,
+        }
+
+    def save(self, out_dir) -> Path:
+        """Write the model directory (each file atomically; ``model.json`` last)."""
+        from .capture import write_exr_channels
+
+        out = Path(out_dir)
+        (out / "textures").mkdir(parents=True, exist_ok=True)
+        write_obj(out / "mesh.obj", self.mesh, comments=(f"lumitexel {__version__} model mesh",))
+        names = self.channel_names()
+        write_exr_channels(out / "textures" / "weights.exr",
+                           {n: self.weights[:, :, j] for j, n in enumerate(names)})  # fmt: skip
+        write_exr_channels(out / "textures" / "cluster.exr", {"Y": self.cluster})
+        write_exr_channels(out / "textures" / "normal.exr",
+                           {c: self.normal[:, :, j] for j, c in enumerate("RGB")})  # fmt: skip
+        write_exr_channels(out / "textures" / "coverage.exr", {"Y": self.coverage})
+        text = json.dumps(self.to_json(), indent=2).encode()
+        atomic_write(out / "model.json", lambda fh: fh.write(text))
+        return out
+
+    @classmethod
+    def load(cls, model_dir) -> Model:
+        """Read and validate a model directory written by :meth:`save`."""
+        from .capture import read_exr_channels
+
+        root = Path(model_dir)
+        path = root / "model.json"
+        obj = read_json(path)
+        if obj.get("format") != FORMAT:
+            raise InputError(f"{path}: 'format' must be {FORMAT!r}, got {obj.get('format')!r}")
+        if obj.get("version") != VERSION:
+            raise InputError(f"{path}: unsupported version {obj.get('version')!r}")
+        clusters = obj.get("clusters")
+        if not isinstance(clusters, list) or not clusters:
+            raise InputError(f"{path}: 'clusters' must be a non-empty list")
+        bases = []
+        for i, c in enumerate(clusters):
+            basis = c.get("basis") if isinstance(c, dict) else None
+            if not isinstance(basis, list) or not basis:
+                raise InputError(f"{path}: clusters[{i}].basis must be a non-empty list")
+            bases.append(
+                [from_json(b, f"{path}: clusters[{i}].basis[{j}]") for j, b in enumerate(basis)]
+            )
+            if not all(isinstance(b, Lafortune) for b in bases[-1]):
+                raise InputError(f"{path}: clusters[{i}]: only Lafortune bases are supported")
+        mesh = read_obj(root / "mesh.obj")
+        if mesh.face_uvs is None:
+            raise InputError(f"{root / 'mesh.obj'}: no UV atlas (vt)")
+        tex = root / "textures"
+        w = read_exr_channels(tex / "weights.exr")
+        model = cls(mesh, bases, np.zeros((1, 1, 1), np.float32), np.zeros((1, 1), np.int32),
+                    np.zeros((1, 1, 3), np.float32), np.zeros((1, 1), np.uint8),
+                    obj.get("rms", {}), obj.get("provenance", {}))  # fmt: skip
+        names = model.channel_names()
+        missing = [n for n in names if n not in w]
+        if missing:
+            raise InputError(f"{tex / 'weights.exr'}: missing channels {missing[:4]}")
+        model.weights = np.stack([w[n] for n in names], axis=-1)
+        size = model.weights.shape[0]
+        if model.weights.shape[:2] != (size, size) or size != obj.get("texture_size"):
+            raise InputError(
+                f"{tex / 'weights.exr'}: size {model.weights.shape[:2]} does not match "
+                f"texture_size {obj.get('texture_size')}"
+            )
+
+        def one(name, chans):
+            d = read_exr_channels(tex / name)
+            if any(c not in d for c in chans):
+                raise InputError(f"{tex / name}: needs channels {chans}, has {sorted(d)}")
+            a = np.stack([d[c] for c in chans], axis=-1)
+            if a.shape[:2] != (size, size):
+                raise InputError(f"{tex / name}: size {a.shape[:2]}, expected {(size, size)}")
+            return a
+
+        model.cluster = np.rint(one("cluster.exr", "Y")[:, :, 0]).astype(np.int32)
+        model.normal = one("normal.exr", "RGB").astype(np.float32)
+        model.coverage = np.rint(one("coverage.exr", "Y")[:, :, 0]).astype(np.uint8)
+        if model.cluster.max() >= len(bases):
+            raise InputError(f"{tex / 'cluster.exr'}: cluster index beyond {len(bases)} clusters")
+        return model
+
+    # ----------------------------------------------------------------- texel geometry
+    def atlas_texels(self):
+        """Texels inside the atlas: ``face, bary, texel (col, row)`` (as rasterized)."""
+        return rasterize_atlas(self.mesh.face_uvs, self.texture_size)
+
+    def world_normals(self):
+        """World-space normals of the atlas texels: ``texel (k, 2), normal (k, 3)``."""
+        face, bary, tx = self.atlas_texels()
+        t, b, n = texel_frames(self.mesh, corner_tangents(self.mesh), face, bary)
+        tn = self.normal[tx[:, 1], tx[:, 0]].astype(np.float64)
+        w = tn[:, 0:1] * t + tn[:, 1:2] * b + tn[:, 2:3] * n
+        return tx, w / np.linalg.norm(w, axis=1, keepdims=True)
+
+
+def _fill_outside(arrays, inside):
+    """Copy every outside-atlas texel from its nearest inside texel (texture space)."""
+    from scipy.ndimage import distance_transform_edt
+
+    if inside.all():
+        return arrays
+    _, (ri, ci) = distance_transform_edt(~inside, return_indices=True)
+    return [a[ri, ci] for a in arrays]
+
+
+def build_model(
+    lumitexels,
+    svbrdf,
+    mesh: Mesh,
+    texture_size: int,
+    *,
+    rms: dict | None = None,
+    provenance: dict | None = None,
+) -> Model:
+    """Bake a fit (lumitexels + SVBRDF) into textures over the mesh's atlas.
+
+    Placement: lumitexels made by texel sampling (with ``texel``) go to their own texel
+    (checked to lie in the atlas); others (pixel sampling) are assigned to atlas texels by
+    nearest 3-D position, where closer than 1.5 texel footprints.
+
+    Hole filling (documented rule): an atlas texel without a lumitexel takes the cluster
+    and weights of the nearest covered texel in 3-D (surface position) and the mesh normal
+    (tangent-space ``(0, 0, 1)``); texels outside the atlas copy their nearest atlas texel
+    in texture space so that bilinear lookups and mip-maps near chart borders do not mix
+    in empty texels.
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+    svbrdf : SVBRDF
+        With ``normals`` when normals were fitted (else the lumitexels' own normals).
+    mesh : Mesh
+        With ``face_uvs``: the atlas the lumitexels were sampled on.
+    texture_size : int
+    """
+    from scipy.spatial import cKDTree
+
+    if mesh.face_uvs is None:
+        raise InputError("build_model: the mesh has no UV atlas")
+    if svbrdf.labels.shape != (lumitexels.n_lumitexels,):
+        raise InputError(
+            f"the SVBRDF has {svbrdf.labels.size} labels, the lumitexel set "
+            f"{lumitexels.n_lumitexels} lumitexels"
+        )
+    size = int(texture_size)
+    face, bary, tx = rasterize_atlas(mesh.face_uvs, size)
+    if face.size == 0:
+        raise InputError(f"the atlas covers no texel of a {size}x{size} texture")
+    slot = np.full((size, size), -1, dtype=np.int64)
+    slot[tx[:, 1], tx[:, 0]] = np.arange(face.size)
+    pos = mesh.interpolate_points(face, bary)
+    t, b, n = texel_frames(mesh, corner_tangents(mesh), face, bary)
+
+    m = max(len(basis) for basis in svbrdf.bases)
+    n_ch = len(svbrdf.bases) * m
+    owner = np.full(face.size, -1, dtype=np.int64)  # lumitexel per atlas texel
+    if lumitexels.texel is not None:
+        lt_tx = np.rint(lumitexels.texel).astype(np.int64)
+        out = (lt_tx < 0).any(axis=1) | (lt_tx >= size).any(axis=1)
+        sl = np.full(lt_tx.shape[0], -1, dtype=np.int64)
+        sl[~out] = slot[lt_tx[~out, 1], lt_tx[~out, 0]]
+        if (sl < 0).any():
+            i = int(np.flatnonzero(sl < 0)[0])
+            raise InputError(
+                f"lumitexel {i} lies at texel {tuple(lt_tx[i])}, outside the "
+                f"{size}x{size} atlas: the mesh/atlas or texture size differ from resampling"
+            )
+        owner[sl] = np.arange(lt_tx.shape[0])
+    else:
+        foot = math.sqrt(_surface_area(mesh) / face.size)
+        dist, near = cKDTree(lumitexels.position.astype(np.float64)).query(pos)
+        owner = np.where(dist <= 1.5 * foot, near, -1)
+    covered = owner >= 0
+    if not covered.any():
+        raise InputError("no lumitexel lands on the atlas")
+    # weights and clusters of covered texels
+    labels = svbrdf.labels.astype(np.int64)
+    wt = np.zeros((face.size, n_ch), dtype=np.float32)
+    cl = np.full(face.size, -1, dtype=np.int32)
+    own = owner[covered]
+    lab = labels[own]
+    cl[covered] = lab
+    rows = np.flatnonzero(covered)
+    for k in range(m):
+        wt[rows, lab * m + k] = svbrdf.weights[own, k] if k < svbrdf.weights.shape[1] else 0.0
+    nrm = np.tile(np.array([0.0, 0.0, 1.0], np.float32), (face.size, 1))
+    fitted = (svbrdf.normals if svbrdf.normals is not None else lumitexels.normal)[own]
+    fitted = fitted.astype(np.float64)
+    loc = np.stack([np.einsum("ij,ij->i", fitted, a[covered]) for a in (t, b, n)], axis=1)
+    nrm[covered] = loc / np.linalg.norm(loc, axis=1, keepdims=True)
+    # hole filling: nearest covered texel on the surface
+    holes = np.flatnonzero(~covered)
+    if holes.size:
+        _, near = cKDTree(pos[covered]).query(pos[holes])
+        src = rows[near]
+        wt[holes], cl[holes] = wt[src], cl[src]
+    cov = np.where(covered, COVERED, FILLED).astype(np.uint8)
+    # scatter into textures, then fill outside the atlas
+    inside = slot >= 0
+    wtex = np.zeros((size, size, n_ch), np.float32)
+    ntex = np.zeros((size, size, 3), np.float32)
+    ctex = np.full((size, size), -1, np.int32)
+    covtex = np.zeros((size, size), np.uint8)
+    r_, c_ = tx[:, 1], tx[:, 0]
+    wtex[r_, c_], ntex[r_, c_], ctex[r_, c_], covtex[r_, c_] = wt, nrm, cl, cov
+    wtex, ntex = _fill_outside([wtex, ntex], inside)
+    bases = [list(basis) for basis in svbrdf.bases]
+    return Model(mesh, bases, np.ascontiguousarray(wtex), ctex, np.ascontiguousarray(ntex),
+                 covtex, dict(svbrdf.rms if rms is None else rms),
+                 {"software": f"lumitexel {__version__}", **(provenance or {})})  # fmt: skip
+
+
+def _surface_area(mesh: Mesh) -> float:
+    p = mesh.vertices[mesh.faces]
+    return float(0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
+
+
+def face_model(mesh: Mesh, materials, face_labels, texture_size: int, provenance=None) -> Model:
+    """A model whose clusters are given per face, one basis BRDF each, no normal detail.
+
+    Used for ground-truth models of studio scenes (the studio's own materials) and as
+    the simplest model of a mesh.  ``materials`` are Lafortune BRDFs; ``face_labels``
+    (faces,) index them.
+    """
+    size = int(texture_size)
+    face, _, tx = rasterize_atlas(mesh.face_uvs, size)
+    labels = np.asarray(face_labels, dtype=np.int64)[face]
+    c = len(materials)
+    wt = np.zeros((size, size, c), np.float32)
+    wt[tx[:, 1], tx[:, 0], labels] = 1.0
+    inside = np.zeros((size, size), bool)
+    inside[tx[:, 1], tx[:, 0]] = True
+    ctex = np.full((size, size), -1, np.int32)
+    ctex[tx[:, 1], tx[:, 0]] = labels
+    cov = np.zeros((size, size), np.uint8)
+    cov[tx[:, 1], tx[:, 0]] = COVERED
+    ntex = np.zeros((size, size, 3), np.float32)
+    ntex[..., 2] = 1.0
+    (wt,) = _fill_outside([wt], inside)
+    return Model(mesh, [[m] for m in materials], np.ascontiguousarray(wt), ctex, ntex, cov,
+                 {}, {"software": f"lumitexel {__version__}", **(provenance or {})})  # fmt: skip

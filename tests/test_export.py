@@ -1,0 +1,85 @@
+"""glTF export: readable by trimesh and pygltflib, extension complete and exact."""
+
+import math
+
+import numpy as np
+import pygltflib
+import pytest
+import trimesh
+
+from lumitexel import Lafortune
+from lumitexel.export import EXTENSION, export_gltf, lobe_roughness, material_maps
+from lumitexel.geometry import Mesh, atlas_uvs
+from lumitexel.model import face_model
+
+MATTE = Lafortune.modified_phong([0.5 / math.pi, 0.25 / math.pi, 0.1 / math.pi], [20.0], ks=0.0)
+SHINY = Lafortune.modified_phong([0.1, 0.2, 0.5], [40.0])
+
+
+@pytest.fixture(scope="module")
+def model():
+    tm = trimesh.creation.icosphere(subdivisions=3)
+    mesh = Mesh(tm.vertices, tm.faces, tm.vertices)
+    mesh.face_uvs = atlas_uvs(mesh)
+    labels = (tm.vertices[tm.faces].mean(axis=1)[:, 2] < 0).astype(np.int64)
+    m = face_model(mesh, [MATTE, SHINY], labels, 64)
+    m.rms = {"1": 0.1, "C": 0.05}
+    return m
+
+
+def test_roughness_fit_is_the_beckmann_blinn_phong_relation():
+    n = np.array([1.0, 10.0, 100.0, 1000.0])
+    alpha = lobe_roughness(n) ** 2  # glTF: alpha = roughness^2
+    # Walter et al. 2007: Blinn-Phong exponent 2 / alpha^2 - 2, here 4 N (Phong N)
+    np.testing.assert_allclose(2.0 / alpha**2 - 2.0, 4.0 * n, rtol=1e-12)
+    assert np.all(np.diff(lobe_roughness(n)) < 0)
+
+
+def test_base_colour_is_the_diffuse_albedo(model):
+    base, rough = material_maps(model)
+    inside = model.cluster == 0
+    np.testing.assert_allclose(base[inside], np.tile([0.5, 0.25, 0.1], (inside.sum(), 1)),
+                               rtol=1e-6)  # fmt: skip
+    assert np.all(rough[inside] == 1.0)  # no specular lobe -> fully rough
+    shiny = model.cluster == 1
+    np.testing.assert_allclose(rough[shiny], lobe_roughness(40.0), rtol=1e-9)
+
+
+def test_glb_opens_in_trimesh_and_pygltflib(model, tmp_path):
+    path = export_gltf(model, tmp_path / "m.glb")
+    scene = trimesh.load(path)
+    geom = next(iter(scene.geometry.values()))
+    assert len(geom.faces) == len(model.mesh.faces)
+    mat = geom.visual.material
+    assert mat.baseColorTexture.size == (64, 64)
+    assert mat.normalTexture is not None and mat.metallicRoughnessTexture is not None
+    # same surface: every exported vertex is a mesh vertex
+    d = np.linalg.norm(geom.vertices[:, None] - model.mesh.vertices[None], axis=2).min(axis=1)
+    assert d.max() < 1e-6
+    gl = pygltflib.GLTF2().load(str(path))
+    assert EXTENSION in gl.extensionsUsed
+    prim = gl.meshes[0].primitives[0]
+    assert prim.attributes.TANGENT is not None and prim.attributes.TEXCOORD_0 is not None
+    ext = gl.materials[0].extensions[EXTENSION]
+    blob = gl.binary_blob()
+
+    def view(key, dtype):
+        bv = gl.bufferViews[ext[key]["bufferView"]]
+        raw = blob[bv.byteOffset : bv.byteOffset + bv.byteLength]
+        return np.frombuffer(raw, dtype=dtype).reshape(ext[key]["shape"])
+
+    np.testing.assert_array_equal(view("weights", "<f4"), model.weights)
+    np.testing.assert_array_equal(view("normal", "<f4"), model.normal)
+    np.testing.assert_array_equal(view("cluster", "<i4"), model.cluster)
+    assert ext["clusters"][1]["basis"][0] == SHINY.to_json()
+    assert ext["rms"] == {"1": 0.1, "C": 0.05}
+    # tangents are unit and orthogonal to the normals
+    acc = gl.accessors[prim.attributes.TANGENT]
+    bv = gl.bufferViews[acc.bufferView]
+    tng = np.frombuffer(blob[bv.byteOffset : bv.byteOffset + bv.byteLength], "<f4").reshape(-1, 4)
+    acc = gl.accessors[prim.attributes.NORMAL]
+    bv = gl.bufferViews[acc.bufferView]
+    nrm = np.frombuffer(blob[bv.byteOffset : bv.byteOffset + bv.byteLength], "<f4").reshape(-1, 3)
+    np.testing.assert_allclose(np.linalg.norm(tng[:, :3], axis=1), 1.0, atol=1e-5)
+    assert np.abs(np.einsum("ij,ij->i", tng[:, :3], nrm)).max() < 1e-4
+    assert set(np.unique(tng[:, 3])) <= {-1.0, 1.0}

@@ -1,0 +1,158 @@
+"""Model directory: tangent frames, OBJ atlas IO, baking, textures, save/load."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from lumitexel import Lafortune
+from lumitexel.errors import InputError
+from lumitexel.geometry import Mesh, read_obj, triangle_atlas, write_obj
+from lumitexel.model import (
+    COVERED,
+    FILLED,
+    Model,
+    build_model,
+    corner_tangents,
+    face_model,
+    texel_frames,
+)
+from lumitexel.projection import SVBRDF
+from lumitexel.resample import resample
+from lumitexel.studio import StudioScene, studio_capture
+
+RED = Lafortune.modified_phong([0.5, 0.15, 0.1], [30.0])
+BLUE = Lafortune.modified_phong([0.1, 0.2, 0.5], [10.0])
+
+
+def plane(flip_u=False):
+    """A 2x2 grid in z = 0 with UVs (x, y) (or (-x, y) mirrored)."""
+    xs, ys = np.meshgrid(np.linspace(0, 1, 3), np.linspace(0, 1, 3))
+    v = np.stack([xs.ravel(), ys.ravel(), np.zeros(9)], axis=1)
+    f = []
+    for r in range(2):
+        for c in range(2):
+            a = 3 * r + c
+            f += [[a, a + 1, a + 4], [a, a + 4, a + 3]]
+    f = np.array(f)
+    uv = v[:, :2].copy()
+    if flip_u:
+        uv[:, 0] = 1 - uv[:, 0]
+    return Mesh(v, f, np.tile([0.0, 0.0, 1.0], (9, 1)), uv[f])
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_corner_tangents_follow_the_uv_directions(flip):
+    mesh = plane(flip)
+    tan, sign = corner_tangents(mesh)
+    expect = [-1.0, 0, 0] if flip else [1.0, 0, 0]
+    np.testing.assert_allclose(tan.reshape(-1, 3), np.tile(expect, (tan.size // 3, 1)), atol=1e-12)
+    face = np.arange(len(mesh.faces))
+    t, b, n = texel_frames(mesh, (tan, sign), face, np.full((face.size, 2), 1 / 3))
+    # the bitangent points along +v = +y in both cases (handedness flips)
+    np.testing.assert_allclose(b, np.tile([0.0, 1.0, 0.0], (face.size, 1)), atol=1e-12)
+    assert np.all(sign == (-1.0 if flip else 1.0))
+
+
+def test_obj_round_trip_keeps_faces_normals_and_uvs(tmp_path):
+    tm = trimesh.creation.icosphere(subdivisions=2)
+    mesh = Mesh(tm.vertices, tm.faces, tm.vertices, triangle_atlas(len(tm.faces)))
+    back = read_obj(write_obj(tmp_path / "m.obj", mesh))
+    np.testing.assert_array_equal(back.faces, mesh.faces)
+    np.testing.assert_allclose(back.vertices, mesh.vertices, atol=1e-8)
+    np.testing.assert_allclose(back.vertex_normals, mesh.vertex_normals, atol=1e-6)
+    np.testing.assert_allclose(back.face_uvs, mesh.face_uvs, atol=1e-8)
+    (tmp_path / "bad.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3 4\n")
+    with pytest.raises(InputError, match=r"bad\.obj:5"):
+        read_obj(tmp_path / "bad.obj")
+
+
+@pytest.fixture(scope="module")
+def baked(tmp_path_factory):
+    """A two-material sphere capture, resampled on texels, with a perturbed-normal SVBRDF."""
+    tmp = tmp_path_factory.mktemp("baked")
+    tm = trimesh.creation.icosphere(subdivisions=3)
+    mesh = Mesh(tm.vertices, tm.faces, tm.vertices)
+    labels = (tm.vertices[tm.faces].mean(axis=1)[:, 2] < 0).astype(np.int64)
+    scene = StudioScene(mesh, [RED, BLUE], labels)
+    cap = studio_capture(tmp, scene, n_views=6)
+    lt, summary = resample(cap, texture_size=96)
+    n = lt.n_lumitexels
+    rng = np.random.default_rng(0)
+    lab = (lt.position[:, 2] < 0).astype(np.int32)
+    w = rng.uniform(0.2, 1.0, (n, 2)).astype(np.float32)
+    nrm = lt.normal + 0.1 * rng.normal(size=(n, 3))
+    nrm = (nrm / np.linalg.norm(nrm, axis=1, keepdims=True)).astype(np.float32)
+    sv = SVBRDF(lab, [[RED, RED], [BLUE, BLUE]], w, normals=nrm)
+    model = build_model(lt, sv, summary.atlas, summary.texture_size)
+    return lt, sv, model, tmp
+
+
+def test_bake_puts_every_lumitexel_in_its_texel(baked):
+    lt, sv, model, _ = baked
+    tx = np.rint(lt.texel).astype(np.int64)
+    r, c = tx[:, 1], tx[:, 0]
+    assert np.all(model.coverage[r, c] == COVERED)
+    np.testing.assert_array_equal(model.cluster[r, c], sv.labels)
+    m = model.basis_size
+    for k in range(m):
+        got = model.weights[r, c, sv.labels * m + k]
+        np.testing.assert_array_equal(got, sv.weights[:, k])
+        other = model.weights[r, c, (1 - sv.labels) * m + k]
+        assert np.all(other == 0)
+    # world normals rebuilt from the tangent-space map equal the fitted ones
+    texel, world = model.world_normals()
+    slot = {(int(a), int(b)): i for i, (a, b) in enumerate(texel)}
+    idx = np.array([slot[(int(a), int(b))] for a, b in tx])
+    np.testing.assert_allclose(world[idx], sv.normals, atol=2e-6)
+
+
+def test_holes_take_the_nearest_covered_texel_and_the_mesh_normal(baked):
+    lt, sv, model, _ = baked
+    face, bary, tx = model.atlas_texels()
+    cov = model.coverage[tx[:, 1], tx[:, 0]]
+    holes = cov == FILLED
+    assert holes.any() and (cov == COVERED).sum() == lt.n_lumitexels
+    pos = model.mesh.interpolate_points(face, bary)
+    from scipy.spatial import cKDTree
+
+    _, near = cKDTree(lt.position).query(pos[holes])
+    np.testing.assert_array_equal(model.cluster[tx[holes, 1], tx[holes, 0]], sv.labels[near])
+    assert np.all(model.normal[tx[holes, 1], tx[holes, 0]] == [0.0, 0.0, 1.0])
+    # outside the atlas every texel was filled from inside: no all-zero weight texel
+    assert np.all(model.weights.sum(axis=2) > 0)
+
+
+def test_model_directory_round_trip(baked):
+    _, _, model, tmp = baked
+    out = model.save(tmp / "model")
+    doc = json.loads((out / "model.json").read_text())
+    assert doc["format"] == "lumitexel-model" and doc["version"] == 1
+    assert doc["texture_size"] == model.texture_size and len(doc["clusters"]) == 2
+    back = Model.load(out)
+    np.testing.assert_array_equal(back.weights, model.weights)
+    np.testing.assert_array_equal(back.cluster, model.cluster)
+    np.testing.assert_array_equal(back.normal, model.normal)
+    np.testing.assert_array_equal(back.coverage, model.coverage)
+    np.testing.assert_allclose(back.mesh.face_uvs, model.mesh.face_uvs, atol=1e-8)
+    np.testing.assert_allclose(back.basis_params(), model.basis_params())
+    # a damaged model names the file
+    doc["version"] = 7
+    (out / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="model.json: unsupported version"):
+        Model.load(out)
+
+
+def test_bake_refuses_a_different_atlas(baked):
+    lt, sv, model, _ = baked
+    with pytest.raises(InputError, match="outside the"):
+        build_model(lt, sv, model.mesh, 8)
+
+
+def test_face_model_has_one_weight_per_face_material():
+    mesh = plane()
+    model = face_model(mesh, [RED, BLUE], [0, 0, 1, 1, 0, 0, 1, 1], 32)
+    assert model.weights.shape == (32, 32, 2)
+    np.testing.assert_allclose(model.weights.sum(axis=2), 1.0)
+    np.testing.assert_array_equal(np.unique(model.cluster), [0, 1])
