@@ -1,0 +1,368 @@
+"""The reconstruction report: one self-contained HTML page and ``summary.json``.
+
+What a person checks after a reconstruction (every image is embedded as a PNG data
+URI, so the page can be mailed or archived as one file):
+
+- the error chain of Table II (1/C/P/F/NF-RMS) as a table and a bar plot (§11);
+- the capture: thumbnails of the input views with their light positions;
+- the clustering: an input view rendered with cluster colours (Fig. 8);
+- per cluster, the basis BRDFs as a parameter table and as polar plots of the BRDF in
+  the plane of incidence for 30° and 60° incidence;
+- for some input views photograph, re-rendering and 4x difference side by side with
+  the relative RMS (Fig. 12-13), and the same for the held-out views of a virtual
+  studio capture (``truth/heldout.json`` beside the capture);
+- the normal map: rendered normals of the mesh and of the fitted normal map, and the
+  angle between them (Fig. 10);
+- samples per lumitexel (histogram) and samples discarded per rule (§5.2);
+- seconds and peak memory per stage.
+
+``summary.json`` carries the same figures, machine-readable.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .files import atomic_write, read_json
+
+__all__ = ["write_report"]
+
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+_COLOURS = np.array([
+    [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+    [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207],
+], dtype=np.uint8)  # fmt: skip
+
+
+def _uri_png(rgb8) -> str:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(rgb8)).save(buf, format="PNG")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def _uri_fig(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=96, bbox_inches="tight")
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def _figure(w=5.0, h=3.0):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(w, h))
+
+
+def _img(uri, caption="", width=None) -> str:
+    style = f' style="width:{width}px"' if width else ""
+    cap = f"<figcaption>{html.escape(caption)}</figcaption>" if caption else ""
+    return f'<figure><img src="{uri}"{style} alt="{html.escape(caption)}">{cap}</figure>'
+
+
+def _table(header, rows) -> str:
+    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows
+    )
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _tone(rgb, exposure):
+    from .export import _srgb
+
+    x = np.nan_to_num(np.asarray(rgb, dtype=np.float64)) * exposure
+    return np.rint(_srgb(x) * 255).astype(np.uint8)
+
+
+def _exposure(images):
+    peaks = np.concatenate([im.max(axis=2).ravel() for im in images])
+    nz = peaks[peaks > 0]
+    return 0.9 / np.percentile(nz, 99) if nz.size else 1.0
+
+
+def _rel_rms(img, ref):
+    obj = ref.max(axis=2) > 0
+    if not obj.any():
+        return float("nan")
+    return float(np.sqrt(np.mean((img[obj] - ref[obj]) ** 2) / np.mean(ref[obj] ** 2)))
+
+
+def _thumb(rgb8, width=220):
+    from PIL import Image
+
+    im = Image.fromarray(rgb8)
+    if im.width > width:
+        im = im.resize((width, max(1, round(im.height * width / im.width))), Image.LANCZOS)
+    return np.asarray(im)
+
+
+def _polar(basis, title):
+    from .brdf.lafortune import evaluate_local
+
+    fig = _figure(3.2, 2.4)
+    ax = fig.add_subplot(projection="polar")
+    ax.set_theta_zero_location("N")
+    ax.set_thetamin(-90)
+    ax.set_thetamax(90)
+    t = np.radians(np.linspace(-89.5, 89.5, 359))
+    v = np.stack([np.sin(t), np.zeros_like(t), np.cos(t)], axis=1)
+    for k, b in enumerate(basis):
+        for ti, ls in ((30.0, "-"), (60.0, "--")):
+            a = math.radians(ti)
+            u = np.tile([-math.sin(a), 0.0, math.cos(a)], (t.size, 1))
+            f = evaluate_local(b.to_params(), u, v) @ _LUMA
+            ax.plot(t, f, ls, color=_COLOURS[k % 10] / 255, lw=1,
+                    label=f"basis {k}, {ti:.0f}°" if ti == 30.0 else None)  # fmt: skip
+    ax.set_title(title, fontsize=9)
+    ax.tick_params(labelsize=6)
+    ax.legend(fontsize=6, loc="lower left", bbox_to_anchor=(-0.2, -0.25))
+    return _uri_fig(fig)
+
+
+def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=None,
+                 truth_dir=None, progress=None) -> dict:  # fmt: skip
+    """Write ``report.html`` and ``summary.json`` for a reconstruction work directory.
+
+    Parameters
+    ----------
+    work_dir : Path
+        With ``resample/``, ``cluster/``, ``project/``, optionally ``normals/`` and
+        ``model/`` (the pipeline's layout).
+    capture_doc : Path
+        The (calibrated) capture the reconstruction was made from.
+    out_dir : Path
+        Where ``report.html`` and ``summary.json`` go.
+    views : int
+        Input views shown as photograph / re-rendering / difference.
+    truth_dir : Path, optional
+        A virtual-studio ``truth/`` directory (default: beside ``capture_doc``); its
+        ``heldout.json`` views are rendered and compared too.
+
+    Returns
+    -------
+    dict
+        The summary.
+    """
+    from .capture import load_capture
+    from .model import Model
+    from .projection import SVBRDF
+    from .render import ModelRenderer
+
+    say = progress or (lambda msg: None)
+    work, out = Path(work_dir), Path(out_dir)
+    manifests = dict(manifests or {})
+    for st in ("calibrate", "resample", "cluster", "project", "normals", "model"):
+        mp = work / st / "manifest.json"
+        if st not in manifests and mp.is_file():
+            manifests[st] = read_json(mp)
+    cap = load_capture(capture_doc)
+    fit_dir = work / "normals" if (work / "normals" / "svbrdf.json").is_file() else work / "project"
+    sv = SVBRDF.load(fit_dir)
+    model = Model.load(work / "model")
+    res_summary = read_json(work / "resample" / "lumitexels.summary.json")
+    rend = ModelRenderer(model)
+    sections = []
+    summary = {
+        "software": f"lumitexel {__version__}",
+        "capture": str(capture_doc),
+        "views": len(cap.views),
+        "lumitexels": res_summary.get("lumitexels"),
+        "samples": res_summary.get("samples"),
+        "dropped": res_summary.get("dropped", {}),
+        "error_chain": {k: float(v) for k, v in sv.rms.items()},
+        "clusters": [int(np.sum(sv.labels == c)) for c in range(len(sv.bases))],
+        "texture_size": model.texture_size,
+        "coverage": model.to_json()["coverage"],
+    }
+
+    # ---- error chain
+    say("report: error chain")
+    chain = summary["error_chain"]
+    fig = _figure(4.0, 2.4)
+    ax = fig.add_subplot()
+    ax.bar([f"{k}-RMS" for k in chain], list(chain.values()), color="#4477aa")
+    ax.set_ylabel("RMS (reflectance units)")
+    ax.set_title("error chain (Table II)", fontsize=10)
+    sections.append(("Error chain", _table(["", *[f"{k}-RMS" for k in chain]],
+                                           [["this capture", *[f"{v:.5f}" for v in
+                                                               chain.values()]]])
+                     + _img(_uri_fig(fig))))  # fmt: skip
+
+    # ---- capture thumbnails
+    say("report: capture")
+    photos = [cap.read_image(v) for v in cap.views]
+    expo = _exposure(photos)
+    thumbs = "".join(
+        _img(_uri_png(_thumb(_tone(im, expo))),
+             f"{v.id}: light at ({', '.join(f'{x:.2f}' for x in v.light.position)})")
+        for v, im in list(zip(cap.views, photos, strict=True))[:12]
+    )  # fmt: skip
+    sections.append((f"Capture ({len(cap.views)} views)", f'<div class="row">{thumbs}</div>'))
+
+    # ---- clustering
+    say("report: clusters")
+    v0 = cap.views[0]
+    cam0 = cap.cameras[v0.camera]
+    res0 = rend.render(cam0, v0.world_to_camera, v0.light.position, v0.light.intensity,
+                       aovs=("cluster", "normal"))  # fmt: skip
+    cl = res0["cluster"]
+    cimg = np.full(cl.shape + (3,), 255, np.uint8)
+    ok = ~np.isnan(cl)
+    cimg[ok] = _COLOURS[cl[ok].astype(int) % 10]
+    legend = "".join(
+        f'<span class="sw" style="background:rgb{tuple(int(x) for x in _COLOURS[c % 10])}">'
+        f"</span> cluster {c}: {n} lumitexels &nbsp; "
+        for c, n in enumerate(summary["clusters"])
+    )
+    parts = [_img(_uri_png(_thumb(cimg, 320)), f"view {v0.id} in cluster colours"),
+             f"<p>{legend}</p>"]  # fmt: skip
+    for c, basis in enumerate(sv.bases):
+        rows = []
+        for k, b in enumerate(basis):
+            for lobe in range(b.lobes):
+                rows.append([f"{k}" if lobe == 0 else "", ", ".join(f"{x:.4f}" for x in b.rho_d)
+                             if lobe == 0 else "", lobe,
+                             ", ".join(f"{x:.3f}" for x in b.cx[lobe]),
+                             ", ".join(f"{x:.3f}" for x in b.cz[lobe]),
+                             ", ".join(f"{x:.1f}" for x in b.n[lobe])])  # fmt: skip
+        parts.append(f"<h3>cluster {c}</h3><div class='row'>"
+                     + _table(["basis", "rho_d (RGB)", "lobe", "Cx", "Cz", "N"], rows)
+                     + _img(_polar(basis, f"cluster {c}: f in the plane of incidence"))
+                     + "</div>")  # fmt: skip
+    sections.append(("Materials (clusters and basis BRDFs)", "".join(parts)))
+
+    # ---- photographs vs re-renderings
+    say("report: re-renderings")
+    pick = np.unique(np.linspace(0, len(cap.views) - 1, max(1, views)).round().astype(int))
+    rows_html, per_view = [], {}
+    for i in pick[: max(views, 0)]:
+        v = cap.views[int(i)]
+        ref = photos[int(i)]
+        got = rend.render(cap.cameras[v.camera], v.world_to_camera, v.light.position,
+                          v.light.intensity)["radiance"]  # fmt: skip
+        e = _rel_rms(got, ref)
+        per_view[v.id] = e
+        rows_html.append(
+            "<div class='row'>"
+            + _img(_uri_png(_thumb(_tone(ref, expo))), f"{v.id}: photograph")
+            + _img(_uri_png(_thumb(_tone(got, expo))), f"re-rendering (relative RMS {e:.2%})")
+            + _img(_uri_png(_thumb(_tone(4 * np.abs(got - ref), expo))), "4x |difference|")
+            + "</div>"
+        )
+    summary["input_view_rms"] = per_view
+    sections.append(("Input views: photograph, re-rendering, difference", "".join(rows_html)))
+    truth = Path(truth_dir or Path(capture_doc).parent / "truth") / "heldout.json"
+    if truth.is_file():
+        say("report: held-out views")
+        held = load_capture(truth)
+        rows_html, per_view = [], {}
+        for v in held.views:
+            ref = held.read_image(v)
+            got = rend.render(held.cameras[v.camera], v.world_to_camera, v.light.position,
+                              v.light.intensity)["radiance"]  # fmt: skip
+            e = _rel_rms(got, ref)
+            per_view[v.id] = e
+            rows_html.append(
+                "<div class='row'>"
+                + _img(_uri_png(_thumb(_tone(ref, expo))), f"{v.id}: true image (held out)")
+                + _img(_uri_png(_thumb(_tone(got, expo))), f"re-rendering (relative RMS {e:.2%})")
+                + _img(_uri_png(_thumb(_tone(4 * np.abs(got - ref), expo))), "4x |difference|")
+                + "</div>"
+            )
+        summary["heldout_rms"] = per_view
+        summary["heldout_rms_mean"] = float(np.mean(list(per_view.values())))
+        sections.append(("Held-out views (not in the capture)", "".join(rows_html)))
+
+    # ---- normal map before / after
+    say("report: normals")
+    flat = Model(model.mesh, model.bases, model.weights, model.cluster,
+                 np.tile(np.array([0, 0, 1], np.float32), model.normal.shape[:2] + (1,)),
+                 model.coverage)  # fmt: skip
+    n_mesh = ModelRenderer(flat).render(cam0, v0.world_to_camera, v0.light.position,
+                                        v0.light.intensity, aovs=("normal",))["normal"]  # fmt: skip
+    n_fit = res0["normal"]
+    ang = np.degrees(np.arccos(np.clip(np.sum(n_mesh * n_fit, axis=2), -1, 1)))
+    okn = ~np.isnan(ang)
+
+    def ncol(n):
+        img = np.full(n.shape, 255, np.uint8)
+        m = ~np.isnan(n[..., 0])
+        img[m] = np.rint((n[m] + 1) * 127.5).astype(np.uint8)
+        return img
+
+    amax = max(float(np.percentile(ang[okn], 99)), 1e-3) if okn.any() else 1.0
+    aimg = np.full(ang.shape + (3,), 255, np.uint8)
+    aimg[okn] = np.rint(np.clip(ang[okn] / amax, 0, 1)[:, None] * [[255, 60, 0]]).astype(np.uint8)
+    summary["normal_deviation_deg"] = {
+        "mean": float(ang[okn].mean()) if okn.any() else 0.0,
+        "p99": float(np.percentile(ang[okn], 99)) if okn.any() else 0.0,
+    }
+    sections.append(("Normal map (before / after, Fig. 10)", "<div class='row'>"
+                     + _img(_uri_png(_thumb(ncol(n_mesh), 300)), "mesh normals")
+                     + _img(_uri_png(_thumb(ncol(n_fit), 300)), "fitted normal map")
+                     + _img(_uri_png(_thumb(aimg, 300)),
+                            f"angle between them, 0 to {amax:.1f}° "
+                            f"(mean {summary['normal_deviation_deg']['mean']:.2f}°)")
+                     + "</div>"))  # fmt: skip
+
+    # ---- samples
+    hist = res_summary.get("samples_per_lumitexel_histogram", [])
+    fig = _figure(4.2, 2.4)
+    ax = fig.add_subplot()
+    ax.bar(np.arange(len(hist)), hist, color="#66aa55")
+    ax.set_xlabel("samples per lumitexel")
+    ax.set_ylabel("lumitexels")
+    fig2 = _figure(4.2, 2.4)
+    ax2 = fig2.add_subplot()
+    dropped = summary["dropped"]
+    ax2.barh(list(dropped), list(dropped.values()), color="#cc6677")
+    ax2.set_xlabel("samples discarded")
+    sections.append(("Samples (§5)", "<div class='row'>" + _img(_uri_fig(fig))
+                     + _img(_uri_fig(fig2)) + "</div>"))  # fmt: skip
+
+    # ---- stages
+    stages = {k: {"seconds": m.get("seconds"), "peak_rss_mib": m.get("peak_rss_mib")}
+              for k, m in manifests.items()}  # fmt: skip
+    summary["stages"] = stages
+    sections.append(("Time and memory per stage", _table(
+        ["stage", "seconds", "peak RSS of the process so far (MiB)"],
+        [[k, v["seconds"], v["peak_rss_mib"]] for k, v in stages.items()])))  # fmt: skip
+
+    body = "".join(f"<h2>{html.escape(t)}</h2>{c}" for t, c in sections)
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8">
+<title>lumitexel reconstruction report</title>
+<style>
+body{{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}}
+table{{border-collapse:collapse;margin:.5em 1em .5em 0}}
+td,th{{border:1px solid #ccc;padding:2px 8px;font-size:13px;text-align:right}}
+figure{{display:inline-block;margin:4px;vertical-align:top}}
+figcaption{{font-size:12px;color:#555;max-width:320px}}
+.row{{display:flex;flex-wrap:wrap;align-items:flex-start}}
+.sw{{display:inline-block;width:12px;height:12px}}
+</style></head><body>
+<h1>lumitexel reconstruction report</h1>
+<p>{html.escape(summary["software"])} &middot; capture {html.escape(str(capture_doc))}
+&middot; {summary["lumitexels"]} lumitexels, {summary["samples"]} samples
+&middot; {len(sv.bases)} clusters &middot; texture {model.texture_size}&sup2;</p>
+{body}
+</body></html>
+"""
+    out.mkdir(parents=True, exist_ok=True)
+    data = page.encode()
+    atomic_write(out / "report.html", lambda fh: fh.write(data))
+    text = json.dumps(summary, indent=2).encode()
+    atomic_write(out / "summary.json", lambda fh: fh.write(text))
+    return {
+        "heldout_rms_mean": summary.get("heldout_rms_mean"),
+        "input_view_rms_mean": float(np.mean(list(summary["input_view_rms"].values()))),
+    }
