@@ -14,8 +14,17 @@ from .errors import InputError
 
 
 @contextmanager
-def _progress(quiet: bool):
-    """Yield a ``say(msg)`` callback: a live status line on a terminal, lines otherwise."""
+def _progress(quiet: bool, verbose: bool = True, stages: int = 0):
+    """Yield a ``say(msg)`` callback: on a terminal a live status line (with ``stages``, a
+    progress bar over the pipeline's stages), otherwise plain lines on stderr.  Without
+    ``verbose`` only the stages' one-line summaries are kept as lines."""
+    import re
+
+    stage_line = re.compile(r"^\w+: (done|up to date)|^finished")
+
+    def keep(msg):
+        return verbose or bool(stage_line.match(msg))
+
     if quiet:
         yield lambda msg: None
         return
@@ -23,17 +32,36 @@ def _progress(quiet: bool):
         from rich.console import Console
 
         console = Console(stderr=True)
+        if stages:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            cols = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}"
+                    "/{task.total} stages"), TimeElapsedColumn())  # fmt: skip
+            with Progress(*cols, console=console, transient=True) as bar:
+                task = bar.add_task("starting", total=stages)
+
+                def say(msg):
+                    bar.update(task, description=msg[:60])
+                    if stage_line.match(msg) and not msg.startswith("finished"):
+                        bar.advance(task)
+                    if keep(msg):
+                        console.log(msg)
+
+                yield say
+            return
         with console.status("starting") as status:
 
             def say(msg):
                 status.update(msg)
-                console.log(msg)
+                if keep(msg):
+                    console.log(msg)
 
             yield say
     else:
 
         def say(msg):
-            print(msg, file=sys.stderr, flush=True)
+            if keep(msg):
+                print(msg, file=sys.stderr, flush=True)
 
         yield say
 
@@ -296,6 +324,81 @@ def _cmd_export(args) -> int:
     return 0
 
 
+def _reconstruct_config(args):
+    from .pipeline import ReconstructConfig, load_config
+
+    opts = load_config(args.config) if args.config else {}
+    names = (
+        "materials",
+        "lobes",
+        "basis",
+        "s",
+        "subset",
+        "weighting",
+        "normal_iterations",
+        "max_normal_angle",
+        "sampling",
+        "texture_size",
+        "seed",
+        "report_views",
+    )
+    for name in names:
+        v = getattr(args, name, None)
+        if v is not None:
+            opts[name] = v
+    if args.no_normals:
+        opts["normals"] = False
+    if args.no_pfa:
+        opts["pfa"] = False
+    where = str(args.config) if args.config else "options"
+    cfg = ReconstructConfig.from_json(opts, where)
+    if "materials" not in opts:
+        raise InputError("give --materials K (or 'materials' in the config file)")
+    return cfg
+
+
+def _cmd_reconstruct(args) -> int:
+    from .pipeline import reconstruct
+
+    cfg = _reconstruct_config(args)
+    t0 = time.perf_counter()
+    n_stages = 5 + int(cfg.normals)
+    with _progress(args.quiet, args.verbose, stages=n_stages) as say:
+        summary = reconstruct(args.capture, args.output, cfg, force=args.force, progress=say)
+    if not args.quiet:
+        _print_headline(summary, Path(args.output), time.perf_counter() - t0)
+    return 0
+
+
+def _print_headline(summary, work, seconds, extra=()):
+    chain = " / ".join(f"{v:.4f}" for v in summary["error_chain"].values())
+    keys = "/".join(summary["error_chain"])
+    lines = [
+        f"reconstructed {summary['lumitexels']} lumitexels ({summary['samples']} samples) "
+        f"into {len(summary['clusters'])} clusters in {seconds:.0f} s",
+        f"  error chain {keys}-RMS: {chain}",
+    ]
+    if summary.get("heldout_rms_mean") is not None:
+        lines.append(
+            f"  held-out relighting error: relative RMS {summary['heldout_rms_mean']:.1%}, "
+            f"relative mean absolute {summary['heldout_mae_mean']:.1%}"
+        )
+    lines += list(extra)
+    lines += [f"  model:  {work / 'model'}", f"  report: {work / 'report.html'}"]
+    print("\n".join(lines))
+
+
+def _cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    t0 = time.perf_counter()
+    with _progress(args.quiet, verbose=False, stages=6) as say:
+        summary, extra = run_demo(args.output, quick=args.quick, seed=args.seed, progress=say)
+    if not args.quiet:
+        _print_headline(summary, Path(args.output) / "work", time.perf_counter() - t0, extra)
+    return 0
+
+
 def _add_cluster_options(c):
     c.add_argument("lumitexels", type=Path, help="lumitexel set (.npz)")
     c.add_argument("--materials", "-k", type=int, required=True, help="number of materials |M|")
@@ -321,7 +424,7 @@ def _cmd_synth(args) -> int:
     w, h = args.resolution
     cap = studio_capture(
         args.output, scene, n_views=args.views, width=w, height=h, focal=1.15 * w,
-        noise=args.noise, heldout=args.heldout, seed=args.seed,
+        noise=args.noise, heldout=args.heldout, seed=args.seed, lights=args.lights,
     )  # fmt: skip
     truth = write_truth(args.output, scene)
     if not args.quiet:
@@ -455,6 +558,49 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--quiet", "-q", action="store_true")
     ex.set_defaults(func=_cmd_export)
 
+    rc = sub.add_parser(
+        "reconstruct",
+        help="capture -> lumitexels -> materials -> SVBRDF -> normals -> model -> report",
+        description="Run every stage (resumable: finished stages are skipped on a rerun).",
+        epilog="examples:\n  lumitexel reconstruct cap/ -o work/ --materials 3\n"
+               "  lumitexel reconstruct cap/ -o work/ --config recon.toml --force normals",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    rc.add_argument("capture", type=Path, help="capture directory or capture.json")
+    rc.add_argument("-o", "--output", type=Path, required=True, help="work directory")
+    rc.add_argument("--config", type=Path, help="TOML or JSON file with these options")
+    rc.add_argument("--materials", "-k", type=int, help="number of materials |M|")
+    rc.add_argument("--lobes", type=int, help="Lafortune lobes per BRDF (1)")
+    rc.add_argument("--basis", "-m", type=int, help="basis BRDFs per cluster (4)")
+    rc.add_argument("--s", type=float, help="intensity weight of Eq. 6 (1)")
+    rc.add_argument("--subset", type=int, help="lumitexels used while splitting (4000)")
+    rc.add_argument("--weighting", choices=("uniform", "relative"), help="fit weighting")
+    rc.add_argument("--normal-iterations", type=int, help="normal fit rounds (1)")
+    rc.add_argument("--max-normal-angle", type=float, help="largest normal deviation (30°)")
+    rc.add_argument("--sampling", choices=("texels", "pixels"), help="lumitexel sampling")
+    rc.add_argument("--texture-size", type=int, help="largest texture size (1024)")
+    rc.add_argument("--seed", type=int, help="seed of every random choice (0)")
+    rc.add_argument("--report-views", type=int, help="input views compared in the report (3)")
+    rc.add_argument("--no-normals", action="store_true", help="skip normal fitting (§9)")
+    rc.add_argument("--no-pfa", action="store_true", help="skip principal function analysis")
+    rc.add_argument("--force", metavar="STAGE",
+                    help="redo this stage and the later ones (calibrate, resample, cluster, "
+                         "project, normals, model, report)")  # fmt: skip
+    rc.add_argument("--quiet", "-q", action="store_true", help="no progress output")
+    rc.add_argument("--verbose", "-v", action="store_true", help="progress of every step")
+    rc.set_defaults(func=_cmd_reconstruct)
+
+    dm = sub.add_parser(
+        "demo", help="virtual-studio capture -> reconstruction -> report, in a few minutes",
+        epilog="example: lumitexel demo -o demo/",
+    )  # fmt: skip
+    dm.add_argument("-o", "--output", type=Path, default=Path("lumitexel-demo"),
+                    help="directory (default ./lumitexel-demo)")  # fmt: skip
+    dm.add_argument("--quick", action="store_true", help="a smaller capture (under a minute)")
+    dm.add_argument("--seed", type=int, default=0)
+    dm.add_argument("--quiet", "-q", action="store_true")
+    dm.set_defaults(func=_cmd_demo)
+
     y = sub.add_parser("synth", help="render a virtual-studio capture with ground truth")
     y.add_argument(
         "object", help="sphere, bumpy (sphere with bumps, smooth scan), torus, or a mesh file"
@@ -467,6 +613,8 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--drift", type=float, default=0.0, help="within-material variation (0.2)")
     y.add_argument("--noise", type=float, default=0.02, help="multiplicative noise bound")
     y.add_argument("--heldout", type=int, default=4, help="held-out views in truth/heldout.json")
+    y.add_argument("--lights", choices=("varied", "fixed"), default="varied",
+                   help="light offsets from the cameras: varied (default) or fixed")  # fmt: skip
     y.add_argument("--seed", type=int, default=0)
     y.add_argument("--quiet", "-q", action="store_true")
     y.set_defaults(func=_cmd_synth)

@@ -15,6 +15,15 @@ from .errors import InputError
 __all__ = ["atomic_write", "load_npy", "read_json", "save_npy"]
 
 
+def _umask() -> int:
+    old = os.umask(0)
+    os.umask(old)
+    return old
+
+
+_UMASK = _umask()
+
+
 def atomic_write(path, write: Callable) -> Path:
     """Call ``write(fh)`` on a temporary file beside ``path``, then rename it over ``path``.
 
@@ -24,6 +33,7 @@ def atomic_write(path, write: Callable) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the usual permissions
         with os.fdopen(fd, "wb") as fh:
             write(fh)
         os.replace(tmp, path)

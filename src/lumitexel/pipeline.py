@@ -72,7 +72,8 @@ class ReconstructConfig:
     subset : int
         Lumitexels used while splitting (§7.1).
     weighting : str
-        ``"uniform"`` or ``"relative"`` sample weighting of the cluster fits.
+        ``"relative"`` (default: residuals relative to the predicted intensity, which
+        separates materials best, docs/fitting.md) or ``"uniform"`` (the paper's Eq. 6).
     pfa : bool
         Principal function analysis (§8.1).
     normals : bool
@@ -96,7 +97,7 @@ class ReconstructConfig:
     basis: int = 4
     s: float = 1.0
     subset: int = 4000
-    weighting: str = "uniform"
+    weighting: str = "relative"
     pfa: bool = True
     normals: bool = True
     normal_iterations: int = 1

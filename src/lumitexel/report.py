@@ -89,6 +89,13 @@ def _exposure(images):
     return 0.9 / np.percentile(nz, 99) if nz.size else 1.0
 
 
+def _rel_mae(img, ref):
+    obj = ref.max(axis=2) > 0
+    if not obj.any():
+        return float("nan")
+    return float(np.mean(np.abs(img[obj] - ref[obj])) / np.mean(ref[obj]))
+
+
 def _rel_rms(img, ref):
     obj = ref.max(axis=2) > 0
     if not obj.any():
@@ -264,13 +271,14 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     if truth.is_file():
         say("report: held-out views")
         held = load_capture(truth)
-        rows_html, per_view = [], {}
+        rows_html, per_view, mae = [], {}, {}
         for v in held.views:
             ref = held.read_image(v)
             got = rend.render(held.cameras[v.camera], v.world_to_camera, v.light.position,
                               v.light.intensity)["radiance"]  # fmt: skip
             e = _rel_rms(got, ref)
             per_view[v.id] = e
+            mae[v.id] = _rel_mae(got, ref)
             rows_html.append(
                 "<div class='row'>"
                 + _img(_uri_png(_thumb(_tone(ref, expo))), f"{v.id}: true image (held out)")
@@ -280,6 +288,8 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
             )
         summary["heldout_rms"] = per_view
         summary["heldout_rms_mean"] = float(np.mean(list(per_view.values())))
+        summary["heldout_mae"] = mae
+        summary["heldout_mae_mean"] = float(np.mean(list(mae.values())))
         sections.append(("Held-out views (not in the capture)", "".join(rows_html)))
 
     # ---- normal map before / after
@@ -364,5 +374,6 @@ figcaption{{font-size:12px;color:#555;max-width:320px}}
     atomic_write(out / "summary.json", lambda fh: fh.write(text))
     return {
         "heldout_rms_mean": summary.get("heldout_rms_mean"),
+        "heldout_mae_mean": summary.get("heldout_mae_mean"),
         "input_view_rms_mean": float(np.mean(list(summary["input_view_rms"].values()))),
     }

@@ -108,6 +108,11 @@ def render_view(scene: StudioScene, raycaster: Raycaster, camera: Camera, world_
     return trace_image(raycaster, camera, world_to_camera, light_position, intensity, shade)
 
 
+#: Light azimuth factors and heights of ``lights="varied"`` (cycled over the views).
+_LIGHT_AZ = (1.0, -1.8, 2.6, -0.6, 1.6, -2.4)
+_LIGHT_UP = (0.3, 0.9, -0.2, 1.4, 0.6, -0.1)
+
+
 def studio_capture(
     out_dir,
     scene: StudioScene,
@@ -123,6 +128,7 @@ def studio_capture(
     distortion=(0.0, 0.0),
     heldout: int = 0,
     seed: int = 0,
+    lights: str = "fixed",
 ):
     """Render a capture of ``scene`` into ``out_dir`` and load it back.
 
@@ -134,7 +140,11 @@ def studio_capture(
     camera OpenCV radial distortion.  ``heldout`` extra views (cameras between the
     capture's azimuths at 15° elevation, lights on the other side) are rendered
     noise-free into ``truth/heldout/`` with ``truth/heldout.json`` (same layout as a
-    capture document) for relighting tests.
+    capture document) for relighting tests.  ``lights="varied"`` moves the light of view
+    ``i`` by ``light_offset`` times (1, -1.8, 2.6, -0.6, 1.6, -2.4) in azimuth and by
+    (0.3, 0.9, -0.2, 1.4, 0.6, -0.1) x ``distance`` in height, cycling, so that every
+    surface point is seen under several light-view angles (the BRDF is sampled beyond
+    one phase angle, as in the paper's lab, §4).
 
     Returns
     -------
@@ -155,9 +165,15 @@ def studio_capture(
         eye = centre + distance * np.array(
             [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
         )
-        az_l = az + math.radians(light_offset)
+        if lights == "varied":
+            k = i % len(_LIGHT_AZ)
+            az_l, up = az + math.radians(light_offset * _LIGHT_AZ[k]), _LIGHT_UP[k]
+        elif lights == "fixed":
+            az_l, up = az + math.radians(light_offset), 0.3
+        else:
+            raise InputError(f"lights must be 'fixed' or 'varied', got {lights!r}")
         light = centre + distance * np.array(
-            [math.cos(el) * math.cos(az_l), math.cos(el) * math.sin(az_l), math.sin(el) + 0.3]
+            [math.cos(el) * math.cos(az_l), math.cos(el) * math.sin(az_l), math.sin(el) + up]
         )
         w2c = look_at(eye, centre)
         img, _ = render_view(scene, rc, cam, w2c, light, intensity)

@@ -1,0 +1,79 @@
+"""``lumitexel demo``: the whole tool on a virtual-studio object, with known answers.
+
+Renders a capture of the built-in "bumpy" sphere (fine normal detail the smooth scan in
+the capture lacks, three Lafortune materials as sectors) with held-out views, runs
+:func:`lumitexel.pipeline.reconstruct` on it, and scores the result against the
+studio's ground truth: the error chain, the held-out relighting error (from the report)
+and the angular error of the reconstructed normal map against the true surface normals
+(and, for reference, that of the scan's normals).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["run_demo", "normal_errors"]
+
+
+def normal_errors(model, true_normals: Callable) -> dict:
+    """Mean / median angle (degrees) between a model's normal map at its covered texels
+    and ``true_normals(points)``, and the same for the mesh's own normals."""
+    from .model import COVERED
+
+    face, bary, tx = model.atlas_texels()
+    cov = model.coverage[tx[:, 1], tx[:, 0]] == COVERED
+    _, world = model.world_normals()
+    pos = model.mesh.interpolate_points(face[cov], bary[cov])
+    truth = true_normals(pos)
+    mesh_n = model.mesh.interpolate_normals(face[cov], bary[cov])
+
+    def ang(a):
+        return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, truth), -1.0, 1.0)))
+
+    fit, scan = ang(world[cov]), ang(mesh_n)
+    return {
+        "fitted_mean": float(fit.mean()), "fitted_median": float(np.median(fit)),
+        "scan_mean": float(scan.mean()), "scan_median": float(np.median(scan)),
+    }  # fmt: skip
+
+
+def run_demo(out_dir, quick: bool = False, seed: int = 0, progress=None):
+    """Capture, reconstruct and score the demo object in ``out_dir``.
+
+    Returns
+    -------
+    summary : dict
+        The reconstruction summary (``work/summary.json``) plus ``"normal_error_deg"``.
+    lines : list of str
+        Headline lines for the console.
+    """
+    from .model import Model
+    from .pipeline import ReconstructConfig, reconstruct
+    from .studio import builtin_scene, bump_normals, studio_capture, write_truth
+
+    say = progress or (lambda msg: None)
+    out = Path(out_dir)
+    cap_dir, work = out / "capture", out / "work"
+    views, (w, h) = (12, (160, 120)) if quick else (24, (320, 240))
+    if not (cap_dir / "capture.json").is_file():
+        say(f"virtual studio: {views} views {w}x{h} of the bumpy sphere, 3 materials")
+        scene = builtin_scene("bumpy", 3)
+        studio_capture(cap_dir, scene, n_views=views, width=w, height=h, focal=1.15 * w,
+                       noise=0.01, heldout=4, seed=seed, lights="varied")  # fmt: skip
+        write_truth(cap_dir, scene)
+    cfg = ReconstructConfig(materials=3, normal_iterations=2, texture_size=256 if quick else 512,
+                            seed=seed)  # fmt: skip
+    summary = reconstruct(cap_dir, work, cfg, progress=say)
+    model = Model.load(work / "model")
+    nerr = normal_errors(model, bump_normals)
+    summary["normal_error_deg"] = nerr
+    lines = [
+        f"  normal map vs true normals: mean {nerr['fitted_mean']:.2f}°, median "
+        f"{nerr['fitted_median']:.2f}° (the scan's normals: {nerr['scan_mean']:.2f}° / "
+        f"{nerr['scan_median']:.2f}°)",
+        f"  capture: {cap_dir} (truth in {cap_dir / 'truth'})",
+    ]
+    return summary, lines
