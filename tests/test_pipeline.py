@@ -1,0 +1,168 @@
+"""End to end: reconstruct a tiny studio capture; resumability, skipping, report."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lumitexel.cli import main
+from lumitexel.errors import InputError
+from lumitexel.pipeline import ReconstructConfig, load_config, reconstruct
+
+CFG = dict(materials=2, texture_size=64, report_views=2)
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    cap = tmp_path_factory.mktemp("cap") / "cap"
+    assert main(["synth", "sphere", "-o", str(cap), "--views", "12", "--resolution", "128", "96",
+                 "--materials", "2", "--heldout", "2", "-q"]) == 0  # fmt: skip
+    return cap
+
+
+@pytest.fixture(scope="module")
+def finished(capture, tmp_path_factory):
+    work = tmp_path_factory.mktemp("work") / "w"
+    summary = reconstruct(capture, work, ReconstructConfig(**CFG))
+    return work, summary
+
+
+def _data_files(work: Path) -> dict:
+    """Every output's bytes; JSON without timing fields (seconds, peak memory)."""
+    out = {}
+    for p in sorted(work.rglob("*")):
+        rel = p.relative_to(work).as_posix()
+        if not p.is_file() or rel.startswith(("report", "summary.json")) or rel.endswith(".log"):
+            continue
+        if p.suffix == ".json":
+            doc = json.loads(p.read_text())
+            out[rel] = json.dumps(_strip(doc), sort_keys=True)
+        else:
+            out[rel] = p.read_bytes()
+    return out
+
+
+def _strip(x):
+    if isinstance(x, dict):
+        return {k: _strip(v) for k, v in x.items() if k not in ("seconds", "peak_rss_mib")}
+    if isinstance(x, list):
+        return [_strip(v) for v in x]
+    return x
+
+
+def test_end_to_end_reconstruction(finished):
+    work, summary = finished
+    chain = summary["error_chain"]
+    assert list(chain) == ["1", "C", "P", "F", "NF"]
+    assert chain["1"] > chain["C"] >= chain["P"] >= chain["F"]
+    # 12 views 128x96 with 2 % noise (~2.3 samples per texel): measured 3-6 % held out
+    assert summary["heldout_rms_mean"] < 0.12
+    for name in ("model.json", "mesh.obj", "textures/weights.exr", "textures/cluster.exr",
+                 "textures/normal.exr", "textures/coverage.exr", "manifest.json"):  # fmt: skip
+        assert (work / "model" / name).is_file(), name
+    cfg = json.loads((work / "config.json").read_text())
+    assert cfg["materials"] == 2 and cfg["version"] == 1
+    for stage in ("resample", "cluster", "project", "normals", "model", "report"):
+        man = json.loads((work / stage / "manifest.json").read_text())
+        assert man["stage"] == stage and man["seconds"] >= 0 and len(man["key"]) == 64
+    page = (work / "report.html").read_text()
+    srcs = re.findall(r'<img src="([^"]*)"', page)
+    assert len(srcs) >= 15 and all(s.startswith("data:image/png;base64,") and len(s) > 100
+                                   for s in srcs)  # fmt: skip
+    for heading in ("Error chain", "Capture", "Materials", "Held-out views", "Normal map",
+                    "Samples", "Time and memory"):  # fmt: skip
+        assert heading in page
+    s = json.loads((work / "summary.json").read_text())
+    assert s["error_chain"] == summary["error_chain"] and "stages" in s
+    assert "reconstruct" in (work / "reconstruct.log").read_text()
+
+
+def test_rerun_skips_every_stage(finished, capture):
+    work, _ = finished
+    before = {p: p.stat().st_mtime_ns for p in work.rglob("manifest.json")}
+    lines = []
+    reconstruct(capture, work, ReconstructConfig(**CFG), progress=lines.append)
+    assert sum("up to date, skipped" in m for m in lines) == 6
+    assert before == {p: p.stat().st_mtime_ns for p in work.rglob("manifest.json")}
+
+
+def test_changed_option_redoes_only_downstream_stages(finished, capture, tmp_path):
+    import shutil
+
+    work = tmp_path / "w"
+    shutil.copytree(finished[0], work)
+    lines = []
+    reconstruct(capture, work, ReconstructConfig(**{**CFG, "basis": 2}), progress=lines.append)
+    skipped = {m.split(":")[0] for m in lines if "up to date" in m}
+    done = {m.split(":")[0] for m in lines if ": done" in m}
+    assert skipped == {"resample", "cluster"}
+    assert done == {"project", "normals", "model", "report"}
+    lines.clear()
+    reconstruct(capture, work, ReconstructConfig(**{**CFG, "basis": 2}), force="model",
+                progress=lines.append)  # fmt: skip
+    assert {m.split(":")[0] for m in lines if ": done" in m} == {"model", "report"}
+
+
+def _cli(capture, work, env):
+    code = "import sys; from lumitexel.cli import main; sys.exit(main(sys.argv[1:]))"
+    args = [sys.executable, "-c", code, "reconstruct", str(capture), "-o", str(work), "-k", "2",
+            "--texture-size", "64", "--report-views", "2", "-q"]  # fmt: skip
+    return subprocess.run(args, env={**os.environ, **env}, capture_output=True, timeout=300)
+
+
+@pytest.mark.parametrize("when,stage", [("AFTER", "cluster"), ("DURING", "project")])
+def test_killed_run_resumes_to_identical_outputs(finished, capture, tmp_path, when, stage):
+    work = tmp_path / "w"
+    proc = _cli(capture, work, {f"LUMITEXEL_KILL_{when}": stage})
+    assert proc.returncode == -9, proc.stderr.decode()[-2000:]
+    assert not (work / "model").exists()
+    if when == "DURING":
+        assert (work / f".{stage}.partial").is_dir() and not (work / stage).exists()
+    else:
+        assert (work / stage / "manifest.json").is_file()
+    lines = []
+    reconstruct(capture, work, ReconstructConfig(**CFG), progress=lines.append)
+    assert any(m.startswith("resample: up to date") for m in lines)
+    assert not list(work.glob(".*.partial"))
+    got, want = _data_files(work), _data_files(finished[0])
+    assert got.keys() == want.keys()
+    for k in want:
+        assert got[k] == want[k], k
+
+
+def test_config_files(tmp_path):
+    toml = tmp_path / "r.toml"
+    toml.write_text("materials = 3\nbasis = 2\nnormals = false\n")
+    cfg = ReconstructConfig.from_json(load_config(toml), str(toml))
+    assert (cfg.materials, cfg.basis, cfg.normals) == (3, 2, False)
+    toml.write_text("materials = 3\nbasiz = 2\n")
+    with pytest.raises(InputError, match=r"r\.toml: unknown option\(s\) \['basiz'\]"):
+        ReconstructConfig.from_json(load_config(toml), str(toml))
+    with pytest.raises(InputError, match=r"config\.s: must be in"):
+        ReconstructConfig(s=2.0)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("materials = [")
+    with pytest.raises(InputError, match="bad.toml: not valid TOML"):
+        load_config(bad)
+
+
+def test_cli_reconstruct_errors(tmp_path, capsys):
+    assert main(["reconstruct", str(tmp_path / "nope"), "-o", str(tmp_path / "w"), "-k", "2"]) == 2
+    assert "capture document not found" in capsys.readouterr().err
+    assert main(["reconstruct", str(tmp_path), "-o", str(tmp_path / "w")]) == 2
+
+
+def test_demo_quick_runs(tmp_path, capsys):
+    from lumitexel.demo import run_demo
+
+    summary, lines = run_demo(tmp_path / "demo", quick=True)
+    assert (tmp_path / "demo" / "work" / "report.html").is_file()
+    nerr = summary["normal_error_deg"]
+    # the fitted normal map is closer to the true bumps than the smooth scan
+    assert nerr["fitted_median"] < nerr["scan_median"]
+    assert np.isfinite(summary["heldout_rms_mean"])
