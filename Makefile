@@ -23,9 +23,7 @@ test-quick: lint
 	$(BIN)/python -m pytest -m "not slow"
 
 demo: $(STAMP)
-	$(BIN)/python benchmarks/studio_end_to_end.py
-	$(BIN)/python benchmarks/synthetic_five.py
-	$(BIN)/python benchmarks/svbrdf_synthetic.py
+	$(BIN)/lumitexel demo -o lumitexel-demo
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/studio_end_to_end.py

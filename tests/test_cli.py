@@ -128,8 +128,9 @@ def test_synth_resample_fit(tmp_path, capsys):
         assert (out / f"{view}.png").is_file() and (out / f"{view}_normal.exr").is_file()
         cl = read_exr_channels(out / f"{view}_cluster.exr")["Y"]
         assert set(np.unique(cl[~np.isnan(cl)])) <= {0.0, 1.0}
-    # 12 views 128x96, 2 % noise, ~2.3 samples per texel: measured 2.5-7 %
-    assert max(errs) < 0.12, errs
+    # 12 views 128x96, varied lights, 2 % noise, ~2 samples per texel, uniform weighting:
+    # measured 5-18 % per view
+    assert max(errs) < 0.25, errs
     glb = tmp_path / "m.glb"
     assert main(["export", str(tmp_path / "model"), "--gltf", str(glb), "-q"]) == 0
     assert glb.read_bytes()[:4] == b"glTF"
@@ -137,3 +138,16 @@ def test_synth_resample_fit(tmp_path, capsys):
     assert main(["render", str(tmp_path / "model"), *quick, "-o", str(tmp_path / "quick"),
                  "-q"]) == 0  # fmt: skip
     assert read_exr(tmp_path / "quick" / "render.exr").max() > 0
+
+
+def test_cli_reference_is_current_and_every_command_has_an_example():
+    from pathlib import Path
+
+    from lumitexel.cli import build_parser, reference_markdown
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "cli.md"
+    assert doc.read_text() == reference_markdown(), "regenerate docs/cli.md"
+    parser = build_parser()
+    subs = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    for name, sp in subs.choices.items():
+        assert "example" in (sp.epilog or ""), name

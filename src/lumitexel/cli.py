@@ -465,11 +465,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"lumitexel {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
-    c = sub.add_parser("cluster", help="cluster lumitexels into materials (§7)")
+    c = sub.add_parser("cluster", help="cluster lumitexels into materials (§7)",
+                       epilog="example: lumitexel cluster lt.npz -k 3 -o clusters/")  # fmt: skip
     _add_cluster_options(c)
     c.set_defaults(func=_cmd_cluster)
 
-    f = sub.add_parser("fit", help="cluster, project into basis BRDFs and run PFA (§7, §8)")
+    f = sub.add_parser("fit", help="cluster, project into basis BRDFs and run PFA (§7, §8)",
+                       epilog="example: lumitexel fit lt.npz -k 3 --normals -o fit/")  # fmt: skip
     _add_cluster_options(f)
     f.add_argument("--basis", "-m", type=int, default=4, help="basis BRDFs per cluster (4-6)")
     f.add_argument("--no-pfa", action="store_true", help="skip principal function analysis")
@@ -485,7 +487,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     f.set_defaults(func=_cmd_fit)
 
-    b = sub.add_parser("normals-baseline", help="Lambertian photometric-stereo normals (§3.4)")
+    b = sub.add_parser("normals-baseline", help="Lambertian photometric-stereo normals (§3.4)",
+                       epilog="example: lumitexel normals-baseline lt.npz --method rushmeier "
+                              "-o rushmeier.npy")  # fmt: skip
     b.add_argument("lumitexels", type=Path, help="lumitexel set (.npz)")
     b.add_argument("--method", choices=("woodham", "rushmeier"), default="woodham")
     b.add_argument("--discard", type=float, default=0.25, help="rushmeier: brightest fraction")
@@ -496,6 +500,9 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser(
         "resample",
         help="build a lumitexel set from a capture (capture.json) or a photometric-stereo folder",
+        epilog="examples: lumitexel resample cap/ -o lt.npz\n"
+        "          lumitexel resample ../shared/data/psmImages/cat.txt -o cat.npz",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     r.add_argument(
         "capture", type=Path,
@@ -531,6 +538,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples: lumitexel render model/ --capture cap/truth/heldout.json -o out/ "
                "--aov normal,cluster --png\n"
                "          lumitexel render model/ --eye 3 0 1 --light 3 1 2 -o out/ --png",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
     rn.add_argument("model", type=Path, help="model directory")
     rn.add_argument("-o", "--output", type=Path, required=True, help="output directory")
@@ -601,7 +609,9 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--quiet", "-q", action="store_true")
     dm.set_defaults(func=_cmd_demo)
 
-    y = sub.add_parser("synth", help="render a virtual-studio capture with ground truth")
+    y = sub.add_parser("synth", help="render a virtual-studio capture with ground truth",
+                       epilog="example: lumitexel synth torus -o cap/ --views 16 "
+                              "--materials 3")  # fmt: skip
     y.add_argument(
         "object", help="sphere, bumpy (sphere with bumps, smooth scan), torus, or a mesh file"
     )
@@ -619,7 +629,9 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--quiet", "-q", action="store_true")
     y.set_defaults(func=_cmd_synth)
 
-    s = sub.add_parser("synthetic", help="write the paper's five-material synthetic set (§11)")
+    s = sub.add_parser("synthetic", help="write the paper's five-material synthetic set (§11)",
+                       epilog="example: lumitexel synthetic -o five.npz "
+                              "--truth truth/")  # fmt: skip
     s.add_argument("-o", "--output", type=Path, required=True, help="output .npz")
     s.add_argument("--truth", type=Path, help="also write the ground truth clustering here")
     s.add_argument("--seed", type=int, default=0)
@@ -628,6 +640,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", "-q", action="store_true")
     s.set_defaults(func=_cmd_synthetic)
     return p
+
+
+def reference_markdown() -> str:
+    """The CLI reference (docs/cli.md): every command's ``--help`` at 100 columns."""
+    import os
+
+    old = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "100"
+    try:
+        parser = build_parser()
+        subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        out = ["# Command-line reference", "",
+               "Generated from `lumitexel COMMAND --help` (`lumitexel.cli.reference_markdown`).",
+               "", "```", parser.format_help().rstrip(), "```", ""]  # fmt: skip
+        for name, sp in subs.choices.items():
+            out += [f"## lumitexel {name}", "", "```", sp.format_help().rstrip(), "```", ""]
+        return "\n".join(out)
+    finally:
+        if old is None:
+            del os.environ["COLUMNS"]
+        else:
+            os.environ["COLUMNS"] = old
 
 
 def main(argv=None) -> int:
