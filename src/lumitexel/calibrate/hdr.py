@@ -1,0 +1,153 @@
+"""HDR assembly from exposure brackets, with dark-frame subtraction (paper §4).
+
+The sensor model (also the virtual studio's, ``docs/studio.md``): a pixel records
+``z = f(clip(E t + D + noise))`` with ``E`` the radiance in image units, ``t`` the
+exposure time, ``D`` the dark signal (bias and fixed pattern, the same in every
+bracket), and ``f`` the camera response.  With the inverse response ``g = f^-1``
+(recovered once per session from all brackets with OpenCV's Debevec & Malik 1997 or
+Robertson et al. 1999 calibration for 8-bit images; linear for 16-bit or
+declared-linear input) and a dark frame ``z_D`` (lens capped), each bracket gives
+``x_k = g(z_k) - g(z_D) ~ E t_k``; the merge is the weighted least-squares estimate
+
+.. math::  E = \\sum_k w(z_k) x_k / \\sum_k w(z_k) t_k
+
+with the hat weight ``w(z) = min(z - z_lo, z_hi - z)`` that vanishes at the noise
+floor ``z_lo`` and at saturation ``z_hi`` (multiplying by ``t_k`` in the denominator
+weights long exposures more, as photon noise makes their relative error smaller).
+
+References
+----------
+P. Debevec, J. Malik. Recovering high dynamic range radiance maps from photographs.
+SIGGRAPH 1997.  M. Robertson, S. Borman, R. Stevenson. Dynamic range improvement
+through multiple exposures. ICIP 1999.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["read_bracket_image", "recover_response", "merge_brackets"]
+
+
+def read_bracket_image(path) -> np.ndarray:
+    """An 8- or 16-bit LDR image as (H, W, 3) in RGB order (dtype kept)."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: image not found")
+    arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if arr is None:
+        raise InputError(f"{path}: cannot read image")
+    if arr.dtype not in (np.uint8, np.uint16):
+        raise InputError(f"{path}: brackets must be 8- or 16-bit, got {arr.dtype}")
+    if arr.ndim == 2:
+        arr = np.repeat(arr[:, :, None], 3, axis=2)
+    return np.ascontiguousarray(arr[:, :, :3][:, :, ::-1])
+
+
+def recover_response(stacks, times, method: str = "debevec", samples: int = 200,
+                     smoothness: float = 10.0) -> np.ndarray:  # fmt: skip
+    """Inverse camera response ``g`` (256, 3) of 8-bit brackets, normalized to ``g(255) = 1``.
+
+    Parameters
+    ----------
+    stacks : list of list of (H, W, 3) uint8
+        Brackets of one or more views (one list per view, same camera).
+    times : list of list of float
+        Exposure times (seconds) per image.
+    method : str
+        ``"debevec"`` or ``"robertson"`` (OpenCV).
+    """
+    import cv2
+
+    if method not in ("debevec", "robertson"):
+        raise InputError(f"response method must be 'debevec' or 'robertson', got {method!r}")
+    curves = []
+    for imgs, ts in zip(stacks, times, strict=True):
+        if any(im.dtype != np.uint8 for im in imgs):
+            raise InputError("response recovery needs 8-bit brackets")
+        bgr = [np.ascontiguousarray(im[:, :, ::-1]) for im in imgs]
+        t = np.asarray(ts, dtype=np.float32)
+        if method == "debevec":
+            cal = cv2.createCalibrateDebevec(samples=samples, lambda_=smoothness)
+        else:
+            cal = cv2.createCalibrateRobertson()
+        curves.append(cal.process(bgr, t).reshape(256, 3)[:, ::-1].astype(np.float64))
+    # one curve per session: geometric mean of the per-view curves (each up to scale)
+    logs = [np.log(np.maximum(c, 1e-12)) - np.log(max(c[-1].mean(), 1e-12)) for c in curves]
+    g = np.exp(np.mean(logs, axis=0))
+    g = np.maximum.accumulate(g, axis=0)  # a response is monotone
+    return g / g[-1]
+
+
+def merge_brackets(images, times, response=None, dark=None, *, floor: float = 0.02,
+                   saturation: float = 0.98, where: str = "brackets") -> np.ndarray:  # fmt: skip
+    """Merge exposure brackets into linear radiance (see the module docstring).
+
+    Parameters
+    ----------
+    images : list of (H, W, 3) uint8 or uint16
+    times : list of float
+        Exposure times (seconds).
+    response : (256, 3) or None
+        Inverse response ``g`` for 8-bit input; None for linear (16-bit) input.
+    dark : (H, W, 3) or None
+        Dark frame (same bit depth), subtracted in the linear domain.
+    floor, saturation : float
+        Noise floor and saturation as fractions of the full code range.
+    where : str
+        Names the view in error messages.
+
+    Returns
+    -------
+    (H, W, 3) float32
+        Radiance ``E`` in units of ``g`` per second.
+
+    Raises
+    ------
+    InputError
+        If a pixel is saturated in every bracket, or the brackets disagree in shape.
+    """
+    if len(images) == 0 or len(images) != len(times):
+        raise InputError(f"{where}: need one exposure time per image")
+    depth = images[0].dtype
+    full = 255 if depth == np.uint8 else 65535
+    if any(im.dtype != depth or im.shape != images[0].shape for im in images):
+        raise InputError(f"{where}: brackets differ in size or bit depth")
+    if depth == np.uint8:
+        if response is None:
+            raise InputError(f"{where}: 8-bit brackets need a response curve")
+        g = np.asarray(response, dtype=np.float64).reshape(256, 3)
+    else:
+        g = None
+
+    def lin(z):
+        if g is None:
+            return z.astype(np.float64) / full
+        return np.stack([g[z[..., c], c] for c in range(3)], axis=-1)
+
+    d = lin(dark) if dark is not None else 0.0
+    num = np.zeros(images[0].shape)
+    den = np.zeros(images[0].shape)
+    lo, hi = floor * full, saturation * full
+    usable = np.zeros(images[0].shape, bool)
+    for z, t in zip(images, times, strict=True):
+        zf = z.astype(np.float64)
+        w = np.clip(np.minimum(zf - lo, hi - zf), 0.0, None) / full
+        ok = zf < hi
+        usable |= ok
+        w = np.where(ok, np.maximum(w, 1e-6), 0.0)  # below the floor: tiny weight, not none
+        num += w * (lin(z) - d)
+        den += w * float(t)
+    bad = ~usable.all(axis=2)
+    if bad.any():
+        raise InputError(
+            f"{where}: {int(bad.sum())} pixel(s) saturated in every bracket (shortest exposure "
+            f"{min(times)} s): add a shorter exposure"
+        )
+    return (np.maximum(num, 0.0) / den).astype(np.float32)
