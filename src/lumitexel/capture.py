@@ -146,6 +146,8 @@ class Capture:
     cameras: dict
     views: list
     needs_calibration: list = field(default_factory=list)
+    #: top-level raw fields kept for calibration (``checkerboard``, ``gray_card``)
+    raw: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         def rel(p):
@@ -300,7 +302,8 @@ def load_capture(path, allow_uncalibrated: bool = False, require_images: bool = 
 
 
 def _parse(obj, root, allow_uncalibrated, require_images=True):
-    _warn_unknown(obj, ("format", "version", "mesh", "cameras", "views"), "capture")
+    _warn_unknown(obj, ("format", "version", "mesh", "cameras", "views", "checkerboard",
+                        "gray_card"), "capture")  # fmt: skip
     if obj.get("format") != FORMAT:
         raise InputError(f"format: expected {FORMAT!r}, got {obj.get('format')!r}")
     version = _need(obj, "version", "")
@@ -310,13 +313,28 @@ def _parse(obj, root, allow_uncalibrated, require_images=True):
     cams = _need(obj, "cameras", "")
     if not isinstance(cams, dict) or not cams:
         raise InputError("cameras: expected a non-empty object")
-    cameras = {name: _camera(c, f"cameras.{name}") for name, c in cams.items()}
+    top_raw, needs = {}, []
+    for key in ("checkerboard", "gray_card"):
+        if key in obj:
+            if not isinstance(obj[key], dict):
+                raise InputError(f"{key}: expected an object")
+            top_raw[key] = obj[key]
+    board_cam = top_raw.get("checkerboard", {}).get("camera")
+    cameras = {}
+    for name, c in cams.items():
+        if name == board_cam and isinstance(c, dict) and "fx" not in c:
+            # intrinsics to come from the checkerboard images: size and model only
+            base = {"fx": 1.0, "fy": 1.0, "cx": 0.0, "cy": 0.0, **c}
+            cameras[name] = _camera(base, f"cameras.{name}")
+            needs.append(f"cameras.{name} (from checkerboard)")
+        else:
+            cameras[name] = _camera(c, f"cameras.{name}")
     views_in = _need(obj, "views", "")
     if not isinstance(views_in, list) or not views_in:
         raise InputError("views: expected a non-empty list")
-    views, needs, seen = [], [], set()
+    views, seen = [], set()
     view_keys = ("id", "camera", "world_to_camera", "image", "mask", "light", "exposures",
-                 "silhouette", "dark_frames")  # fmt: skip
+                 "silhouette", "initial_world_to_camera", "dark_frame", "dark_frames")  # fmt: skip
     for i, v in enumerate(views_in):
         w = f"views[{i}]"
         if not isinstance(v, dict):
@@ -341,8 +359,9 @@ def _parse(obj, root, allow_uncalibrated, require_images=True):
                 v, "image", "exposures", w, raw, needs,
                 lambda x, where: _file(root, x, where, require_images),
             )  # fmt: skip
-        if "dark_frames" in v:
-            raw["dark_frames"] = v["dark_frames"]
+        for key in ("dark_frame", "dark_frames", "initial_world_to_camera"):
+            if key in v:
+                raw[key] = v[key]
         mask = _file(root, v["mask"], f"{w}.mask") if v.get("mask") is not None else None
         light_obj = _need(v, "light", w)
         if not isinstance(light_obj, dict):
@@ -351,8 +370,14 @@ def _parse(obj, root, allow_uncalibrated, require_images=True):
         raw_light = {}
         pos = _field_or_raw(light_obj, "position", "spheres", f"{w}.light", raw_light, needs,
                             lambda x, where: _vector(x, 3, where))  # fmt: skip
-        inten = _field_or_raw(light_obj, "intensity", "gray_card", f"{w}.light", raw_light, needs,
-                              lambda x, where: _vector(x, 3, where, positive=True))  # fmt: skip
+        if "intensity" not in light_obj and "gray_card" not in light_obj and "gray_card" in top_raw:
+            inten = None
+            needs.append(f"{w}.light.intensity (from gray_card)")
+        else:
+            inten = _field_or_raw(
+                light_obj, "intensity", "gray_card", f"{w}.light", raw_light, needs,
+                lambda x, where: _vector(x, 3, where, positive=True),
+            )  # fmt: skip
         if raw_light:
             raw["light"] = raw_light
         views.append(View(vid, cam, pose, image, mask, Light(pos, inten), raw))
@@ -361,7 +386,7 @@ def _parse(obj, root, allow_uncalibrated, require_images=True):
             f"needs calibration first (run `lumitexel calibrate`): {', '.join(needs[:5])}"
             + (f" and {len(needs) - 5} more" if len(needs) > 5 else "")
         )
-    return Capture(root, mesh, cameras, views, needs)
+    return Capture(root, mesh, cameras, views, needs, top_raw)
 
 
 # ----------------------------------------------------------------------------- images

@@ -129,6 +129,9 @@ def studio_capture(
     heldout: int = 0,
     seed: int = 0,
     lights: str = "fixed",
+    raw: bool = False,
+    raw_poses: bool = True,
+    sensor: Sensor | None = None,
 ):
     """Render a capture of ``scene`` into ``out_dir`` and load it back.
 
@@ -146,6 +149,15 @@ def studio_capture(
     surface point is seen under several light-view angles (the BRDF is sampled beyond
     one phase angle, as in the paper's lab, §4).
 
+    ``raw=True`` writes what a real lab records instead of calibrated fields (paper §4,
+    see ``docs/studio.md``): per view exposure brackets through :class:`Sensor` and a
+    dark frame, the two mirror-sphere images of §4.1 and a silhouette image with a
+    perturbed ``initial_world_to_camera``; per capture checkerboard images (the camera
+    entry keeps only its model and size) and a gray card.  With ``raw_poses=False`` the
+    views carry no ``world_to_camera`` either (registration from the silhouettes).  The
+    true values go to ``truth/calibration.json`` and the calibrated twin of the capture
+    to ``truth/capture.json``.  The loaded capture is then uncalibrated.
+
     Returns
     -------
     Capture
@@ -159,6 +171,7 @@ def studio_capture(
     k1, k2 = (float(x) for x in distortion)
     cam = Camera("OPENCV", width, height, focal, focal, (width - 1) / 2, (height - 1) / 2, k1, k2)
     views = []
+    clean = []
     for i in range(n_views):
         az = 2 * math.pi * i / n_views
         el = math.radians(30.0 if i % 2 == 0 else -10.0)
@@ -176,7 +189,8 @@ def studio_capture(
             [math.cos(el) * math.cos(az_l), math.cos(el) * math.sin(az_l), math.sin(el) + up]
         )
         w2c = look_at(eye, centre)
-        img, _ = render_view(scene, rc, cam, w2c, light, intensity)
+        img, face = render_view(scene, rc, cam, w2c, light, intensity)
+        clean.append((img, face >= 0))
         if noise:
             img = img * (1 + rng.uniform(-noise, noise, img.shape)).astype(np.float32)
         name = f"images/v{i:02d}.exr"
@@ -222,9 +236,18 @@ def studio_capture(
         "format": "lumitexel-capture", "version": 1, "mesh": "mesh.ply",
         "cameras": {"cam0": cam.to_json()}, "views": views,
     }  # fmt: skip
+    if raw:
+        (out / "truth").mkdir(parents=True, exist_ok=True)
+        tdoc = json.loads(json.dumps(doc))
+        for v in tdoc["views"]:
+            v["image"] = "../" + v["image"]
+        tdoc["mesh"] = "../mesh.ply"
+        ttext = json.dumps(tdoc, indent=2).encode()
+        atomic_write(out / "truth" / "capture.json", lambda fh: fh.write(ttext))
+        doc = _raw_document(out, doc, cam, clean, intensity, rng, sensor or Sensor(), raw_poses)
     text = json.dumps(doc, indent=2).encode()
     atomic_write(out / "capture.json", lambda fh: fh.write(text))
-    return load_capture(out / "capture.json")
+    return load_capture(out / "capture.json", allow_uncalibrated=raw)
 
 
 def sphere_scene(materials=None, subdivisions: int = 4, radius: float = 1.0) -> StudioScene:
@@ -350,3 +373,286 @@ def write_truth(out_dir, scene: StudioScene) -> Path:
     text = json.dumps(doc, indent=2).encode()
     atomic_write(truth / "materials.json", lambda fh: fh.write(text))
     return truth
+
+
+# =================================================================== raw acquisition
+@dataclass
+class Sensor:
+    """The virtual camera's sensor and response (raw acquisition, §4).
+
+    A bracket at exposure ``t`` records ``z = round(full * f(clip(L t + D + noise, 0, 1)))``
+    with the response ``f(x) = x^(1/gamma)``, the dark signal ``D = dark_level +
+    dark_pattern * u`` (``u`` uniform per pixel, fixed per capture; the same in every
+    bracket and in the lens-capped dark frame), Gaussian noise of variance
+    ``read_noise^2 + shot_noise * signal``.  Exposure times are ``ratios`` times a base
+    time that maps the view's brightest pixel to ``headroom`` of full scale.
+    """
+
+    gamma: float = 2.2
+    bits: int = 8
+    read_noise: float = 0.0008
+    shot_noise: float = 1e-4
+    dark_level: float = 0.004
+    dark_pattern: float = 0.002
+    ratios: tuple = (1.0, 4.0, 16.0, 64.0)
+    headroom: float = 0.8
+
+    @property
+    def full(self) -> int:
+        return 255 if self.bits == 8 else 65535
+
+    def response(self, x):
+        return np.clip(x, 0.0, 1.0) ** (1.0 / self.gamma)
+
+    def inverse(self, z):
+        """Linear signal of codes ``z`` (the true inverse response, ``g(full) = 1``)."""
+        return (np.asarray(z, dtype=np.float64) / self.full) ** self.gamma
+
+    def expose(self, radiance, t, dark, rng):
+        x = np.asarray(radiance, dtype=np.float64) * t + dark
+        sigma = np.sqrt(self.read_noise**2 + self.shot_noise * np.maximum(x, 0.0))
+        x = x + rng.normal(size=x.shape) * sigma
+        z = np.rint(self.response(x) * self.full)
+        return z.astype(np.uint8 if self.bits == 8 else np.uint16)
+
+
+def _write_png(path, img) -> None:
+    import cv2
+
+    a = np.asarray(img)
+    if a.ndim == 3:
+        a = a[:, :, ::-1]
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a))
+    if not ok:  # pragma: no cover
+        raise InputError(f"{path}: cannot encode PNG")
+    atomic_write(path, lambda fh: fh.write(buf.tobytes()))
+
+
+def _supersampled_rays(camera, n=3):
+    """Camera-frame unit rays of an ``n x n`` grid inside every pixel: (n*n, H*W, 3)."""
+    import cv2
+
+    h, w = camera.height, camera.width
+    ys, xs = np.mgrid[0:h, 0:w]
+    out = []
+    for j in range(n):
+        for i in range(n):
+            pix = np.stack([xs.ravel() + (i + 0.5) / n - 0.5, ys.ravel() + (j + 0.5) / n - 0.5], 1)
+            und = cv2.undistortPoints(pix.reshape(-1, 1, 2).astype(np.float64), camera.matrix,
+                                      camera.distortion).reshape(-1, 2)  # fmt: skip
+            d = np.concatenate([und, np.ones((und.shape[0], 1))], axis=1)
+            out.append(d / np.linalg.norm(d, axis=1, keepdims=True))
+    return np.stack(out)
+
+
+def sphere_fixture(camera, depth: float = 1.8, radius: float = 0.12, spacing: float = 0.26,
+                   count: int = 6) -> np.ndarray:  # fmt: skip
+    """Camera-frame centres (count, 3) of the mirror spheres of one view: a line across the
+    image diagonal at ``depth``, centred on the optical axis."""
+    d = np.array([1.0, 0.55, 0.25])
+    d *= spacing / np.linalg.norm(d)
+    p0 = np.array([0.0, 0.0, depth]) - 0.5 * (count - 1) * d
+    return p0[None] + np.arange(count)[:, None] * d[None]
+
+
+def render_spheres(camera, centres, radius, light_cam, light_size=0.2, flash_size=0.12):
+    """The two §4.1 images of mirror spheres (camera frame): lit by the point light only,
+    and by a ring flash at the lens; a light of Gaussian profile ``size`` (metres) seen in
+    the mirror.  Returns two (H, W) float images in [0, 1]."""
+    rays = _supersampled_rays(camera)
+    h, w = camera.height, camera.width
+    out_l = np.zeros(rays.shape[:2])
+    out_f = np.zeros(rays.shape[:2])
+    lc = np.asarray(light_cam, dtype=np.float64)
+    for s in range(rays.shape[0]):
+        v = rays[s]
+        best = np.full(v.shape[0], np.inf)
+        nrm = np.zeros_like(v)
+        for c in centres:
+            b = v @ c
+            disc = b * b - (c @ c - radius * radius)
+            t = np.where(disc >= 0, b - np.sqrt(np.maximum(disc, 0.0)), np.inf)
+            closer = (t > 0) & (t < best)
+            best = np.where(closer, t, best)
+            q = v * t[:, None]
+            nrm = np.where(closer[:, None], (q - c) / radius, nrm)
+        hit = np.isfinite(best)
+        q = v * np.where(hit, best, 0.0)[:, None]
+        r = v - 2.0 * np.einsum("ij,ij->i", v, nrm)[:, None] * nrm
+
+        def glow(target, size, q=q, r=r):
+            to = target[None] - q
+            along = np.einsum("ij,ij->i", to, r)
+            dist2 = np.einsum("ij,ij->i", to, to) - np.maximum(along, 0.0) ** 2
+            return np.where(along > 0, np.exp(-dist2 / (2 * size * size)), 0.0)
+
+        out_l[s] = np.where(hit, 0.02 + glow(lc, light_size), 0.0)
+        out_f[s] = np.where(hit, 0.02 + glow(np.zeros(3), flash_size), 0.0)
+    return (np.clip(out_l.mean(axis=0), 0, 1).reshape(h, w),
+            np.clip(out_f.mean(axis=0), 0, 1).reshape(h, w))  # fmt: skip
+
+
+def render_checkerboard(camera, board_to_camera, inner=(9, 6), square=0.12):
+    """A checkerboard (OpenCV layout: inner corner (i, j) at (i, j) * square in the board
+    plane) with a white margin of one square, on a gray background: (H, W) in [0, 1]."""
+    rays = _supersampled_rays(camera)
+    m = np.asarray(board_to_camera, dtype=np.float64)
+    r, t = m[:3, :3], m[:3, 3]
+    n = r[:, 2]
+    cols, rows = inner
+    acc = np.zeros(rays.shape[1])
+    for v in rays:
+        s = (n @ t) / (v @ n)
+        loc = (v * s[:, None] - t) @ r
+        u, w = loc[:, 0] / square, loc[:, 1] / square
+        inside = (u >= -1) & (u < cols) & (w >= -1) & (w < rows)
+        margin = (u >= -2) & (u < cols + 1) & (w >= -2) & (w < rows + 1)
+        black = (np.floor(u) + np.floor(w)) % 2 == 0
+        val = np.where(inside, np.where(black, 0.08, 0.92), np.where(margin, 0.92, 0.35))
+        acc += np.where(s > 0, val, 0.35)
+    return (acc / rays.shape[0]).reshape(camera.height, camera.width)
+
+
+def checkerboard_poses(n: int = 10, inner=(9, 6), square=0.12, seed: int = 0):
+    """``n`` board-to-camera poses, 2.3-3.2 m away, tilted up to 35°, board centred."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    cols, rows = inner
+    centre = np.array([(cols - 1) / 2 * square, (rows - 1) / 2 * square, 0.0])
+    out = []
+    for _ in range(n):
+        ang = rng.uniform(-35, 35, 3) * np.array([1.0, 1.0, 0.3])
+        r = Rotation.from_euler("xyz", ang, degrees=True).as_matrix()
+        pos = np.array([rng.uniform(-0.25, 0.25), rng.uniform(-0.15, 0.15), rng.uniform(2.3, 3.2)])
+        m = np.eye(4)
+        m[:3, :3] = r
+        m[:3, 3] = pos - r @ centre
+        out.append(m)
+    return out
+
+
+def render_gray_card(camera, world_to_camera, centre, normal, size, albedo, light, intensity):
+    """Radiance (H, W, 3) of a square Lambertian card (edge ``size``) under a point light."""
+    from .geometry import camera_rays
+
+    h, w = camera.height, camera.width
+    ys, xs = np.mgrid[0:h, 0:w]
+    pix = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
+    org, d = camera_rays(camera, np.asarray(world_to_camera, np.float64), pix)
+    c, n = np.asarray(centre, float), np.asarray(normal, float) / np.linalg.norm(normal)
+    s = ((c - org) @ n) / (d @ n)
+    p = org + s[:, None] * d
+    a = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    inside = (s > 0) & (np.abs((p - c) @ a) <= size / 2) & (np.abs((p - c) @ b) <= size / 2)
+    to_l = np.asarray(light, float) - p
+    dist = np.linalg.norm(to_l, axis=1)
+    cos = np.maximum((to_l @ n) / dist, 0.0)
+    rad = albedo / math.pi * cos / dist**2
+    img = np.where(inside[:, None], rad[:, None] * np.asarray(intensity, float)[None], 0.0)
+    return img.reshape(h, w, 3)
+
+
+def _perturb(world_to_camera, rng, degrees, shift):
+    from scipy.spatial.transform import Rotation
+
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    r = Rotation.from_rotvec(np.radians(degrees) * axis).as_matrix()
+    m = np.asarray(world_to_camera, dtype=np.float64).copy()
+    m[:3, :3] = r @ m[:3, :3]
+    m[:3, 3] = r @ m[:3, 3] + rng.normal(size=3) * shift / math.sqrt(3)
+    return m
+
+
+#: Mirror-sphere fixture and gray card of the raw studio (metres).
+SPHERE_RADIUS, SPHERE_SPACING, SPHERE_COUNT = 0.12, 0.26, 6
+BOARD_INNER, BOARD_SQUARE = (9, 6), 0.12
+CARD_ALBEDO, CARD_SIZE = 0.18, 0.8
+
+
+def _brackets(out, stem, radiance, sensor, rng, dark_signal, mask=None):
+    """Write exposure brackets and a dark frame; return the capture fields."""
+    peak = float(np.max(radiance[mask] if mask is not None and mask.any() else radiance))
+    base = sensor.headroom / max(peak, 1e-12)
+    exps = []
+    for k, ratio in enumerate(sensor.ratios):
+        t = base * ratio
+        name = f"raw/{stem}_e{k}.png"
+        _write_png(out / name, sensor.expose(radiance, t, dark_signal, rng))
+        exps.append({"file": name, "time": float(t)})
+    dark = f"raw/{stem}_dark.png"
+    _write_png(out / dark, sensor.expose(np.zeros_like(radiance), base, dark_signal, rng))
+    return {"exposures": exps, "dark_frame": dark}
+
+
+def _raw_document(out, doc, cam, clean, intensity, rng, sensor, raw_poses):
+    """Raw-acquisition images and the raw capture document (see :func:`studio_capture`)."""
+    (out / "raw").mkdir(parents=True, exist_ok=True)
+    h, w = cam.height, cam.width
+    dark_signal = sensor.dark_level + sensor.dark_pattern * rng.uniform(size=(h, w, 1))
+    dark_signal = np.repeat(dark_signal, 3, axis=2)
+    truth_views = []
+    views = []
+    for v, (img, mask) in zip(doc["views"], clean, strict=True):
+        vid = v["id"]
+        w2c = np.asarray(v["world_to_camera"])
+        light = np.asarray(v["light"]["position"])
+        nv = {"id": vid, "camera": v["camera"]}
+        if raw_poses:
+            nv["world_to_camera"] = v["world_to_camera"]
+        sil = f"raw/{vid}_silhouette.png"
+        _write_png(out / sil, (mask * 255).astype(np.uint8))
+        nv["silhouette"] = sil
+        nv["initial_world_to_camera"] = _perturb(w2c, rng, 3.0, 0.05).tolist()
+        nv.update(_brackets(out, vid, img, sensor, rng, dark_signal, mask))
+        centres = sphere_fixture(cam, radius=SPHERE_RADIUS, spacing=SPHERE_SPACING,
+                                 count=SPHERE_COUNT)  # fmt: skip
+        light_cam = w2c[:3, :3] @ light + w2c[:3, 3]
+        li, fl = render_spheres(cam, centres, SPHERE_RADIUS, light_cam)
+        names = {"light_image": f"raw/{vid}_spheres_light.png",
+                 "flash_image": f"raw/{vid}_spheres_flash.png"}  # fmt: skip
+        _write_png(out / names["light_image"], np.rint(li * 255).astype(np.uint8))
+        _write_png(out / names["flash_image"], np.rint(fl * 255).astype(np.uint8))
+        nv["light"] = {"spheres": {**names, "radius": SPHERE_RADIUS, "spacing": SPHERE_SPACING,
+                                   "count": SPHERE_COUNT}}  # fmt: skip
+        views.append(nv)
+        truth_views.append({"id": vid, "world_to_camera": v["world_to_camera"],
+                            "light_position": light.tolist(),
+                            "sphere_centres_camera": centres.tolist()})  # fmt: skip
+    boards = []
+    for k, pose in enumerate(checkerboard_poses(10, BOARD_INNER, BOARD_SQUARE)):
+        img = render_checkerboard(cam, pose, BOARD_INNER, BOARD_SQUARE)
+        img = img + rng.normal(size=img.shape) * 0.01
+        name = f"raw/checkerboard_{k:02d}.png"
+        _write_png(out / name, np.rint(np.clip(img, 0, 1) * 255).astype(np.uint8))
+        boards.append(name)
+    card_w2c = look_at([0.0, -2.5, 0.6], [0.0, 0.0, 0.0])
+    card_light = [0.8, -2.0, 1.4]
+    card_normal = [0.0, -2.5, 0.6] / np.linalg.norm([0.0, -2.5, 0.6])
+    card = render_gray_card(cam, card_w2c, [0, 0, 0], card_normal, CARD_SIZE, CARD_ALBEDO,
+                            card_light, intensity)  # fmt: skip
+    gray = {"camera": "cam0", "world_to_camera": card_w2c.tolist(), "light_position": card_light,
+            "albedo": CARD_ALBEDO, "center": [0.0, 0.0, 0.0], "normal": card_normal.tolist(),
+            "size": CARD_SIZE}  # fmt: skip
+    gray.update(_brackets(out, "gray_card", card, sensor, rng, dark_signal, card.max(axis=2) > 0))
+    truth = {
+        "cameras": doc["cameras"],
+        "views": truth_views,
+        "light_intensity": [float(x) for x in intensity],
+        "sensor": {"gamma": sensor.gamma, "bits": sensor.bits, "ratios": list(sensor.ratios),
+                   "read_noise": sensor.read_noise, "shot_noise": sensor.shot_noise,
+                   "dark_level": sensor.dark_level, "dark_pattern": sensor.dark_pattern},
+        "response": "z = full * x^(1/gamma)",
+    }  # fmt: skip
+    ttext = json.dumps(truth, indent=2).encode()
+    atomic_write(out / "truth" / "calibration.json", lambda fh: fh.write(ttext))
+    cams = {k: {"model": c["model"], "width": c["width"], "height": c["height"]}
+            for k, c in doc["cameras"].items()}  # fmt: skip
+    return {"format": doc["format"], "version": doc["version"], "mesh": doc["mesh"],
+            "cameras": cams, "views": views,
+            "checkerboard": {"camera": "cam0", "images": boards, "inner_corners": list(BOARD_INNER),
+                             "square": BOARD_SQUARE},
+            "gray_card": gray}  # fmt: skip

@@ -50,8 +50,25 @@ def read_bracket_image(path) -> np.ndarray:
     return np.ascontiguousarray(arr[:, :, :3][:, :, ::-1])
 
 
-def recover_response(stacks, times, method: str = "debevec", samples: int = 200,
-                     smoothness: float = 10.0) -> np.ndarray:  # fmt: skip
+def _sample_strip(imgs, samples, rng):
+    """The pixels the response is recovered from, as a (1, n, 3) strip per bracket:
+    stratified over the middle bracket's intensity, so that every part of the curve is
+    constrained (OpenCV samples uniformly in the image, which on a dark background
+    constrains almost nothing)."""
+    mid = imgs[len(imgs) // 2].mean(axis=2).ravel()
+    bins = np.minimum((mid / 256.0 * 16).astype(int), 15)
+    per = max(samples // 16, 1)
+    pick = []
+    for b in range(16):
+        idx = np.flatnonzero(bins == b)
+        if idx.size:
+            pick.append(rng.choice(idx, size=min(per, idx.size), replace=False))
+    pick = np.sort(np.concatenate(pick))
+    return [np.ascontiguousarray(im.reshape(-1, 3)[pick][None]) for im in imgs]
+
+
+def recover_response(stacks, times, method: str = "debevec", samples: int = 400,
+                     smoothness: float = 100.0, seed: int = 0) -> np.ndarray:  # fmt: skip
     """Inverse camera response ``g`` (256, 3) of 8-bit brackets, normalized to ``g(255) = 1``.
 
     Parameters
@@ -68,16 +85,21 @@ def recover_response(stacks, times, method: str = "debevec", samples: int = 200,
     if method not in ("debevec", "robertson"):
         raise InputError(f"response method must be 'debevec' or 'robertson', got {method!r}")
     curves = []
+    rng = np.random.default_rng(seed)
     for imgs, ts in zip(stacks, times, strict=True):
         if any(im.dtype != np.uint8 for im in imgs):
             raise InputError("response recovery needs 8-bit brackets")
-        bgr = [np.ascontiguousarray(im[:, :, ::-1]) for im in imgs]
+        strip = _sample_strip(imgs, samples, rng)
+        bgr = [np.ascontiguousarray(im[:, :, ::-1]) for im in strip]
         t = np.asarray(ts, dtype=np.float32)
         if method == "debevec":
-            cal = cv2.createCalibrateDebevec(samples=samples, lambda_=smoothness)
+            cal = cv2.createCalibrateDebevec(samples=strip[0].shape[1], lambda_=smoothness,
+                                             random=False)  # fmt: skip
         else:
             cal = cv2.createCalibrateRobertson()
         curves.append(cal.process(bgr, t).reshape(256, 3)[:, ::-1].astype(np.float64))
+    if not all(np.all(np.isfinite(c)) and np.all(c > 0) for c in curves):
+        raise InputError(f"response recovery ({method}) failed on these brackets; try 'debevec'")
     # one curve per session: geometric mean of the per-view curves (each up to scale)
     logs = [np.log(np.maximum(c, 1e-12)) - np.log(max(c[-1].mean(), 1e-12)) for c in curves]
     g = np.exp(np.mean(logs, axis=0))
