@@ -388,6 +388,21 @@ def _print_headline(summary, work, seconds, extra=()):
     print("\n".join(lines))
 
 
+def _cmd_calibrate(args) -> int:
+    from .calibrate import calibrate_capture
+
+    out = args.output or (args.capture if args.capture.is_dir() else args.capture.parent)
+    if args.output is None:
+        out = out / "calibrated"
+    t0 = time.perf_counter()
+    with _progress(args.quiet) as say:
+        rep = calibrate_capture(args.capture, out, response_method=args.response, progress=say)
+    if not args.quiet:
+        steps = ", ".join(rep) or "nothing to calibrate"
+        print(f"calibrated ({steps}) in {time.perf_counter() - t0:.1f} s -> {out / 'capture.json'}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -425,6 +440,7 @@ def _cmd_synth(args) -> int:
     cap = studio_capture(
         args.output, scene, n_views=args.views, width=w, height=h, focal=1.15 * w,
         noise=args.noise, heldout=args.heldout, seed=args.seed, lights=args.lights,
+        raw=args.raw, raw_poses=not args.no_poses,
     )  # fmt: skip
     truth = write_truth(args.output, scene)
     if not args.quiet:
@@ -598,6 +614,19 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--verbose", "-v", action="store_true", help="progress of every step")
     rc.set_defaults(func=_cmd_reconstruct)
 
+    ca = sub.add_parser(
+        "calibrate", help="raw capture -> calibrated capture.json (HDR, intrinsics, poses, "
+                          "light positions and intensity; §4)",
+        epilog="example: lumitexel calibrate cap/   (writes cap/calibrated/capture.json)",
+    )  # fmt: skip
+    ca.add_argument("capture", type=Path, help="capture directory or capture.json with raw fields")
+    ca.add_argument("-o", "--output", type=Path,
+                    help="output directory (default CAPTURE/calibrated)")  # fmt: skip
+    ca.add_argument("--response", choices=("debevec", "robertson"), default="debevec",
+                    help="camera response recovery for 8-bit brackets")  # fmt: skip
+    ca.add_argument("--quiet", "-q", action="store_true")
+    ca.set_defaults(func=_cmd_calibrate)
+
     dm = sub.add_parser(
         "demo", help="virtual-studio capture -> reconstruction -> report, in a few minutes",
         epilog="example: lumitexel demo -o demo/",
@@ -625,6 +654,11 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--heldout", type=int, default=4, help="held-out views in truth/heldout.json")
     y.add_argument("--lights", choices=("varied", "fixed"), default="varied",
                    help="light offsets from the cameras: varied (default) or fixed")  # fmt: skip
+    y.add_argument("--raw", action="store_true",
+                   help="raw acquisition: brackets, dark frames, spheres, silhouettes, "
+                        "checkerboards, gray card (run `lumitexel calibrate`)")  # fmt: skip
+    y.add_argument("--no-poses", action="store_true",
+                   help="with --raw: no world_to_camera (register from silhouettes)")  # fmt: skip
     y.add_argument("--seed", type=int, default=0)
     y.add_argument("--quiet", "-q", action="store_true")
     y.set_defaults(func=_cmd_synth)

@@ -40,8 +40,35 @@ def normal_errors(model, true_normals: Callable) -> dict:
     }  # fmt: skip
 
 
-def run_demo(out_dir, quick: bool = False, seed: int = 0, progress=None):
+def calibration_errors(capture_dir, calibrated_doc) -> dict:
+    """Calibrated values against the studio's ``truth/calibration.json``: focal length
+    error (%), light position error (cm, mean and max over views), intensity error (%)."""
+    import json
+
+    from .capture import load_capture
+
+    truth = json.loads((Path(capture_dir) / "truth" / "calibration.json").read_text())
+    cal = load_capture(calibrated_doc)
+    name, tcam = next(iter(truth["cameras"].items()))
+    cam = cal.cameras[name]
+    tl = {v["id"]: np.asarray(v["light_position"]) for v in truth["views"]}
+    err = [100 * np.linalg.norm(v.light.position - tl[v.id]) for v in cal.views]
+    inten = np.asarray(truth["light_intensity"])
+    # the merged images are in the sensor's units: compare I relative to the true radiance
+    # scale, which the studio's sensor keeps at 1 (g(full) = 1, gain 1)
+    ierr = 100 * (cal.views[0].light.intensity / inten - 1)
+    return {"focal_pct": float(100 * (cam.fx / tcam["fx"] - 1)),
+            "light_cm_mean": float(np.mean(err)), "light_cm_max": float(np.max(err)),
+            "intensity_pct": [float(x) for x in ierr]}  # fmt: skip
+
+
+def run_demo(out_dir, quick: bool = False, seed: int = 0, raw: bool = True, progress=None):
     """Capture, reconstruct and score the demo object in ``out_dir``.
+
+    With ``raw`` (default) the capture holds what a lab records — exposure brackets,
+    dark frames, mirror-sphere images, checkerboards, a gray card — so the calibration
+    stage runs first (the camera poses are given: a sphere-like object cannot be
+    registered by its silhouette).
 
     Returns
     -------
@@ -57,12 +84,12 @@ def run_demo(out_dir, quick: bool = False, seed: int = 0, progress=None):
     say = progress or (lambda msg: None)
     out = Path(out_dir)
     cap_dir, work = out / "capture", out / "work"
-    views, (w, h) = (12, (160, 120)) if quick else (24, (320, 240))
+    views, (w, h) = (12, (256, 192)) if quick else (24, (320, 240))
     if not (cap_dir / "capture.json").is_file():
         say(f"virtual studio: {views} views {w}x{h} of the bumpy sphere, 3 materials")
         scene = builtin_scene("bumpy", 3)
         studio_capture(cap_dir, scene, n_views=views, width=w, height=h, focal=1.15 * w,
-                       noise=0.01, heldout=4, seed=seed, lights="varied")  # fmt: skip
+                       noise=0.01, heldout=4, seed=seed, lights="varied", raw=raw)  # fmt: skip
         write_truth(cap_dir, scene)
     cfg = ReconstructConfig(materials=3, normal_iterations=2, texture_size=256 if quick else 512,
                             seed=seed)  # fmt: skip
@@ -70,7 +97,17 @@ def run_demo(out_dir, quick: bool = False, seed: int = 0, progress=None):
     model = Model.load(work / "model")
     nerr = normal_errors(model, bump_normals)
     summary["normal_error_deg"] = nerr
-    lines = [
+    lines = []
+    if (work / "calibrate" / "capture.json").is_file():
+        ce = calibration_errors(cap_dir, work / "calibrate" / "capture.json")
+        summary["calibration_error"] = ce
+        lines.append(
+            f"  calibration vs truth: focal {ce['focal_pct']:+.2f} %, light position "
+            f"{ce['light_cm_mean']:.1f} cm mean / {ce['light_cm_max']:.1f} cm max, intensity "
+            + " / ".join(f"{x:+.1f}" for x in ce["intensity_pct"])
+            + " %"
+        )
+    lines += [
         f"  normal map vs true normals: mean {nerr['fitted_mean']:.2f}°, median "
         f"{nerr['fitted_median']:.2f}° (the scan's normals: {nerr['scan_mean']:.2f}° / "
         f"{nerr['scan_median']:.2f}°)",

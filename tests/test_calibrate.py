@@ -1,0 +1,223 @@
+"""Calibration from raw images (§4, §4.1) against the virtual studio's ground truth."""
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+from conftest import SHARED
+
+from lumitexel.calibrate import calibrate_capture, gray_card_intensity
+from lumitexel.calibrate.hdr import merge_brackets, recover_response
+from lumitexel.calibrate.intrinsics import calibrate_intrinsics
+from lumitexel.calibrate.spheres import (
+    chrome_sphere_directions,
+    light_from_spheres,
+    sphere_centres,
+)
+from lumitexel.capture import Camera, load_capture, read_exr
+from lumitexel.errors import InputError
+from lumitexel.geometry import project_points
+from lumitexel.studio import (
+    Sensor,
+    builtin_scene,
+    checkerboard_poses,
+    look_at,
+    render_checkerboard,
+    render_gray_card,
+    sphere_fixture,
+    studio_capture,
+)
+
+CAM = Camera("OPENCV", 320, 240, 368.0, 366.0, 161.0, 118.5, -0.05, 0.01)
+
+
+def _radiance(rng, shape=(60, 80, 3)):
+    return np.exp(rng.uniform(np.log(0.01), np.log(1.0), shape))
+
+
+def test_merge_with_the_true_response_and_dark_frame():
+    rng = np.random.default_rng(0)
+    s = Sensor()
+    radiance = _radiance(rng)
+    dark = s.dark_level + s.dark_pattern * rng.uniform(size=radiance.shape)
+    times = [0.8 * r for r in s.ratios]
+    imgs = [s.expose(radiance, t, dark, rng) for t in times]
+    capped = s.expose(np.zeros_like(radiance), times[0], dark, rng)
+    g = np.repeat(s.inverse(np.arange(256))[:, None], 3, axis=1)
+    got = merge_brackets(imgs, times, g, capped)
+    rel = np.abs(got / radiance - 1)
+    # the sensor's shot noise alone is 1.4 % per bracket at half scale; measured 1.1 %
+    # median, 3.5 % at the 95th percentile
+    assert np.median(rel) < 0.015 and np.percentile(rel, 95) < 0.05
+    # without the dark frame the dark signal biases the darkest pixels upwards
+    nodark = merge_brackets(imgs, times, g)
+    low = radiance < 0.03
+    assert np.median((nodark / radiance)[low]) > np.median((got / radiance)[low]) + 0.005
+
+
+def test_recovered_response_matches_the_true_curve_up_to_scale():
+    rng = np.random.default_rng(1)
+    s = Sensor()
+    radiance = _radiance(rng)
+    times = [0.8 * r for r in s.ratios]
+    imgs = [s.expose(radiance, t, 0.0, rng) for t in times]
+    g = recover_response([imgs], [times])
+    z = np.arange(40, 250)
+    ratio = g[z] / s.inverse(z)[:, None]
+    err = ratio / np.median(ratio, axis=0) - 1
+    assert np.abs(err).mean() < 0.01 and np.abs(err).max() < 0.03
+
+
+def test_all_saturated_brackets_name_the_view():
+    img = np.full((4, 4, 3), 255, np.uint8)
+    g = np.linspace(0, 1, 256)[:, None].repeat(3, axis=1)
+    with pytest.raises(InputError, match="view v07: 16 pixel"):
+        merge_brackets([img, img], [0.1, 0.4], g, where="view v07")
+
+
+def test_intrinsics_from_rendered_checkerboards():
+    rng = np.random.default_rng(2)
+    imgs = []
+    for pose in checkerboard_poses(10):
+        im = render_checkerboard(CAM, pose) + rng.normal(size=(240, 320)) * 0.01
+        imgs.append(np.rint(np.clip(im, 0, 1) * 255).astype(np.uint8))
+    res = calibrate_intrinsics(imgs, (9, 6), 0.12)
+    cam = res.camera
+    assert abs(cam.fx / CAM.fx - 1) < 0.005 and abs(cam.fy / CAM.fy - 1) < 0.005
+    assert abs(cam.cx - CAM.cx) < 1.5 and abs(cam.cy - CAM.cy) < 1.5
+    assert abs(cam.k1 - CAM.k1) < 0.02 and res.rms < 0.3
+    blank = [np.full((240, 320), 128, np.uint8)] * 3
+    with pytest.raises(InputError, match="found in 0 of 3 images.*board-a"):
+        calibrate_intrinsics(blank, (9, 6), 0.12, names=["board-a", "board-b", "board-c"])
+
+
+def test_sphere_centres_from_exact_flash_highlights():
+    centres = sphere_fixture(CAM)
+    px, _ = project_points(CAM, np.eye(4), centres)
+    got = sphere_centres(px[::-1], CAM, 0.26)  # any order
+    d = np.linalg.norm(got[:, None] - centres[None], axis=2).min(axis=1)
+    assert d.max() < 1e-9
+
+
+def _mirror_point(c, r, light, n=400):
+    """Brute force: the sphere point whose mirror ray from the camera hits ``light``."""
+    best = None
+    th = np.linspace(0, math.pi, n)
+    ph = np.linspace(-math.pi, math.pi, 2 * n)
+    for _ in range(3):
+        t, p = np.meshgrid(th, ph)
+        nrm = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1).reshape(-1, 3)
+        q = c + r * nrm
+        v = q / np.linalg.norm(q, axis=1, keepdims=True)
+        refl = v - 2 * np.einsum("ij,ij->i", v, nrm)[:, None] * nrm
+        to = light - q
+        miss = np.linalg.norm(np.cross(refl, to), axis=1) / np.linalg.norm(to, axis=1)
+        miss[np.einsum("ij,ij->i", v, nrm) > 0] = np.inf
+        k = int(np.argmin(miss))
+        best = q[k]
+        t0, p0 = t.ravel()[k], p.ravel()[k]
+        span = 3 * (th[1] - th[0])
+        th = np.linspace(t0 - span, t0 + span, 60)
+        ph = np.linspace(p0 - span, p0 + span, 60)
+    return best
+
+
+def test_light_from_exact_light_highlights():
+    centres = sphere_fixture(CAM)
+    light = np.array([0.9, -1.1, 0.4])
+    pts = np.array([_mirror_point(c, 0.12, light) for c in centres])
+    px, _ = project_points(CAM, np.eye(4), pts)
+    got, spread = light_from_spheres(px, centres, 0.12, CAM)
+    assert np.linalg.norm(got - light) < 2e-3 and spread < 2e-3
+
+
+def test_gray_card_gives_the_light_intensity():
+    w2c = look_at([0.0, -2.5, 0.6], [0.0, 0.0, 0.0])
+    nrm = np.array([0.0, -2.5, 0.6]) / np.linalg.norm([0.0, -2.5, 0.6])
+    light, inten = [0.8, -2.0, 1.4], [7.0, 8.0, 9.0]
+    img = render_gray_card(CAM, w2c, [0, 0, 0], nrm, 0.8, 0.18, light, inten)
+    got, spread = gray_card_intensity(img, CAM, w2c, light, 0.18, [0, 0, 0], nrm, 0.8)
+    np.testing.assert_allclose(got, inten, rtol=1e-9)
+    assert spread < 1e-9
+
+
+@pytest.mark.skipif(not (SHARED / "data" / "psmImages").is_dir(), reason="no shared data")
+def test_chrome_sphere_directions_agree_with_lights_txt():
+    from lumitexel.capture import load_photometric_stereo
+
+    ps = load_photometric_stereo(SHARED / "data" / "psmImages" / "chrome.txt")
+    d = chrome_sphere_directions(ps.images, ps.mask)
+    ang = np.degrees(np.arccos(np.clip(np.sum(d * ps.lights, axis=1), -1, 1)))
+    # measured: 1.1-8.5° (mean 3.1°, median 2.1°); two lights of lights.txt sit 6-9 px
+    # away from their highlights in these images
+    assert np.median(ang) < 2.5 and ang.mean() < 3.5
+
+
+def test_registration_recovers_a_perturbed_pose():
+    from lumitexel.calibrate.registration import register_silhouette, silhouette_mask
+    from lumitexel.geometry import Mesh, Raycaster
+    from lumitexel.studio import _perturb
+
+    bunny = SHARED / "data" / "meshes" / "bunny.ply"
+    if not bunny.is_file():
+        pytest.skip("no shared data")
+    from lumitexel.geometry import load_mesh
+
+    m = load_mesh(bunny)
+    c = 0.5 * (m.vertices.min(0) + m.vertices.max(0))
+    mesh = Mesh((m.vertices - c) * (2 / m.scale), m.faces)
+    cam = Camera("PINHOLE", 320, 240, 368.0, 368.0, 159.5, 119.5)
+    w2c = look_at([3.0, 0.0, 1.0], [0, 0, 0])
+    sil = silhouette_mask(Raycaster(mesh), cam, w2c)
+    init = _perturb(w2c, np.random.default_rng(0), 5.0, 0.1)
+    res = register_silhouette(mesh, cam, sil, init)
+    true_px, _ = project_points(cam, w2c, mesh.vertices)
+    err0 = np.linalg.norm(project_points(cam, init, mesh.vertices)[0] - true_px, axis=1).mean()
+    err = np.linalg.norm(project_points(cam, res.world_to_camera, mesh.vertices)[0] - true_px,
+                         axis=1).mean()  # fmt: skip
+    # measured 0.42 px from 12 px; other views of the bunny 0.4-1.7 px
+    assert err0 > 8 and err < 1.0 and res.mismatch < 0.02
+
+
+@pytest.fixture(scope="module")
+def raw_capture(tmp_path_factory):
+    out = tmp_path_factory.mktemp("raw") / "cap"
+    scene = builtin_scene("sphere", 2)
+    studio_capture(out, scene, n_views=4, width=320, height=240, focal=1.15 * 320, raw=True,
+                   lights="varied", seed=3)  # fmt: skip
+    return out
+
+
+def test_calibrate_capture_against_the_truth(raw_capture, tmp_path):
+    before = {p: p.stat().st_mtime_ns for p in raw_capture.rglob("*") if p.is_file()}
+    rep = calibrate_capture(raw_capture, tmp_path / "cal")
+    assert {p: p.stat().st_mtime_ns for p in raw_capture.rglob("*") if p.is_file()} == before
+    truth = json.loads((raw_capture / "truth" / "calibration.json").read_text())
+    cal = load_capture(tmp_path / "cal")
+    tcam = truth["cameras"]["cam0"]
+    assert abs(cal.cameras["cam0"].fx / tcam["fx"] - 1) < 0.005
+    assert rep["intrinsics"]["rms_px"] < 0.3
+    inten = cal.views[0].light.intensity
+    np.testing.assert_allclose(inten, truth["light_intensity"], rtol=0.03)
+    errs = [np.linalg.norm(v.light.position - tv["light_position"])
+            for v, tv in zip(cal.views, truth["views"], strict=True)]  # fmt: skip
+    # measured 0.2-14 cm over these 4 views (highlights near the sphere rims are the worst)
+    assert np.median(errs) < 0.1
+    for v in cal.views:
+        ref = read_exr(raw_capture / "images" / f"{v.id}.exr")
+        got = read_exr(v.image) * (np.asarray(truth["light_intensity"]) / v.light.intensity)
+        ok = ref.max(axis=2) > 0.05 * ref.max()
+        rel = np.abs(got - ref)[ok] / ref[ok]
+        assert np.median(rel) < 0.02, v.id  # measured 1.1 %
+
+
+def test_calibrate_errors_name_the_problem(raw_capture, tmp_path):
+    bad = tmp_path / "cap"
+    shutil.copytree(raw_capture, bad)
+    with pytest.raises(InputError, match="must not be the capture's own"):
+        calibrate_capture(bad, bad)
+    (bad / "raw" / "v01_spheres_flash.png").unlink()
+    with pytest.raises(InputError, match="view v01 flash image: file not found"):
+        calibrate_capture(bad, tmp_path / "out")
