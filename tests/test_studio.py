@@ -151,3 +151,73 @@ def test_fitting_under_model_mismatch(tmp_path):
         obs = lt.reflectance[sel].astype(float)
         rel = np.sqrt(np.mean((pred - obs) ** 2)) / np.sqrt(np.mean(obs**2))
         assert rel < bound, (m, rel)
+
+
+# ------------------------------------------------------------ materials, bust, raw
+def test_transitions_and_dust_blend_materials_smoothly():
+    from lumitexel.studio import builtin_scene
+
+    scene = builtin_scene("sphere", 3, transition=0.2, dust=0.7, seed=1)
+    phi = np.linspace(-np.pi, np.pi, 2001)[:-1]
+    pts = np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], axis=1)
+    faces = np.zeros(phi.size, dtype=np.int64)
+    w = scene.material_weights(pts, faces)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
+    assert np.all(w >= 0) and w[:, -1].max() > 0.05 and w[:, -1].max() <= 0.9
+    # continuous around the equator: no jump larger than a step of the smoothstep
+    assert np.abs(np.diff(w, axis=0)).max() < 0.05
+    # at a sector centre away from dust: one material only
+    plain = builtin_scene("sphere", 3, transition=0.2)
+    wc = plain.material_weights(pts, faces)
+    assert np.mean(wc.max(axis=1) == 1.0) > 0.7 and wc[:, -1].max() == 0
+
+
+def test_bust_is_closed_outward_and_concave_at_the_neck():
+    import trimesh
+
+    from lumitexel.studio import bust_mesh
+
+    mesh, scan = bust_mesh(96, 64), bust_mesh(48, 32, detail=False)
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    assert tm.is_watertight and tm.volume > 0
+    assert len(scan.faces) < len(mesh.faces) / 3
+    r = np.linalg.norm(mesh.vertices[:, :2], axis=1)
+    z = mesh.vertices[:, 2]
+    neck = r[(z > -0.05) & (z < 0.1)].max()
+    assert neck < 0.5 * r[(z > 0.45) & (z < 0.7)].max() and neck < 0.5 * r[z < -0.4].max()
+
+
+def test_truth_surface_has_per_vertex_brdfs(tmp_path):
+    from lumitexel.studio import builtin_scene, write_truth
+
+    scene = builtin_scene("sphere", 2, drift=0.2, dust=0.5)
+    truth = write_truth(tmp_path, scene)
+    with np.load(truth / "surface.npz") as s:
+        v, w, p = s["vertices"], s["material_weights"], s["params"]
+        assert w.shape == (len(v), 3) and p.shape == (len(v), 2, 3, 4)
+        np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
+        np.testing.assert_allclose(p[:, 1], scene.point_params(v, 1))
+        np.testing.assert_allclose(np.linalg.norm(s["normals"], axis=1), 1.0, atol=1e-9)
+
+
+def test_raw_brackets_follow_the_response_and_exposure_times(tmp_path):
+    import json
+
+    from lumitexel.calibrate.hdr import read_bracket_image
+    from lumitexel.capture import read_exr
+    from lumitexel.studio import Sensor, builtin_scene, studio_capture
+
+    scene = builtin_scene("sphere", 2)
+    studio_capture(tmp_path, scene, n_views=2, width=96, height=72, raw=True)
+    doc = json.loads((tmp_path / "capture.json").read_text())
+    s = Sensor()
+    for v in doc["views"]:
+        ref = read_exr(tmp_path / "images" / f"{v['id']}.exr").astype(np.float64)
+        dark = s.inverse(read_bracket_image(tmp_path / v["dark_frame"]))
+        obj = ref.max(axis=2) > 0.05 * ref.max()
+        for e in v["exposures"]:
+            z = read_bracket_image(tmp_path / e["file"])
+            ok = obj[..., None] & (z > 60) & (z < 250)
+            est = (s.inverse(z) - dark) / e["time"]
+            # codes invert to L t + D up to 8-bit quantization and the sensor noise
+            assert np.median(np.abs(est[ok] / ref[ok] - 1)) < 0.03, e["file"]

@@ -435,7 +435,8 @@ def _add_cluster_options(c):
 def _cmd_synth(args) -> int:
     from .studio import builtin_scene, studio_capture, write_truth
 
-    scene = builtin_scene(args.object, args.materials, ggx=args.ggx, drift=args.drift)
+    scene = builtin_scene(args.object, args.materials, ggx=args.ggx, drift=args.drift,
+                          transition=args.transition, dust=args.dust, seed=args.seed)  # fmt: skip
     w, h = args.resolution
     cap = studio_capture(
         args.output, scene, n_views=args.views, width=w, height=h, focal=1.15 * w,
@@ -642,7 +643,9 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="example: lumitexel synth torus -o cap/ --views 16 "
                               "--materials 3")  # fmt: skip
     y.add_argument(
-        "object", help="sphere, bumpy (sphere with bumps, smooth scan), torus, or a mesh file"
+        "object",
+        help="sphere, bumpy (sphere with bumps, smooth scan), bust (figure with concave neck, "
+        "fine bumps, coarse scan), torus, or a mesh file",
     )
     y.add_argument("-o", "--output", type=Path, required=True, help="capture directory")
     y.add_argument("--views", type=int, default=16)
@@ -650,6 +653,9 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--materials", type=int, default=2)
     y.add_argument("--ggx", action="store_true", help="material 2 is a GGX BRDF (model mismatch)")
     y.add_argument("--drift", type=float, default=0.0, help="within-material variation (0.2)")
+    y.add_argument("--transition", type=float, default=0.0,
+                   help="smooth material borders, width in sectors (0.15)")  # fmt: skip
+    y.add_argument("--dust", type=float, default=0.0, help="dust / imperfection patches (0.5)")
     y.add_argument("--noise", type=float, default=0.02, help="multiplicative noise bound")
     y.add_argument("--heldout", type=int, default=4, help="held-out views in truth/heldout.json")
     y.add_argument("--lights", choices=("varied", "fixed"), default="varied",

@@ -63,6 +63,53 @@ class StudioScene:
     face_labels: np.ndarray
     scan: Mesh | None = None
     drift: float = 0.0
+    #: width (fraction of a sector) of smooth blends between azimuthal material sectors
+    transition: float = 0.0
+    #: strength of dust / imperfection patches (0: none, 1: up to 90 % dust)
+    dust: float = 0.0
+    dust_seed: int = 0
+
+    def material_weights(self, points, faces) -> np.ndarray:
+        """Blend weights (m, M + 1) of the materials and, last, of :data:`DUST` at surface
+        points: the face's material, or with ``transition`` a smoothstep blend across the
+        borders of the azimuthal sectors; dust patches (Gaussian blobs of radius 12 % of
+        the object size around 16 seeded surface directions) take a share ``a <= 0.9``."""
+        m = points.shape[0]
+        k = len(self.materials)
+        w = np.zeros((m, k + 1))
+        if self.transition > 0 and k > 1:
+            phi = np.arctan2(points[:, 1], points[:, 0]) + math.pi
+            s = phi / (2 * math.pi) * k
+            idx = np.minimum(np.floor(s).astype(np.int64), k - 1)
+            u = s - idx
+            tau = float(self.transition)
+
+            def smooth(x):
+                x = np.clip(x, 0.0, 1.0)
+                return x * x * (3 - 2 * x)
+
+            prev = smooth(0.5 - u / tau)
+            nxt = smooth(0.5 - (1 - u) / tau)
+            rows = np.arange(m)
+            w[rows, idx] = 1.0 - prev - nxt
+            w[rows, (idx - 1) % k] += prev
+            w[rows, (idx + 1) % k] += nxt
+        else:
+            w[np.arange(m), self.face_labels[faces]] = 1.0
+        if self.dust > 0:
+            rng = np.random.default_rng(self.dust_seed)
+            centre = 0.5 * (self.mesh.vertices.min(0) + self.mesh.vertices.max(0))
+            size = self.mesh.scale
+            dirs = rng.normal(size=(16, 3))
+            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+            d = points - centre
+            d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12 * size)
+            near = d @ dirs.T  # cosine to each blob's direction
+            a = np.exp(-(1.0 - near) / (2 * 0.12**2)).sum(axis=1)
+            a = np.clip(self.dust * a, 0.0, 0.9)
+            w[:, :k] *= (1.0 - a)[:, None]
+            w[:, k] = a
+        return w
 
     def point_params(self, points, material):
         """Lafortune parameters (m, 3, pc) of ``material`` at surface points, with the
@@ -93,20 +140,25 @@ def render_view(scene: StudioScene, raycaster: Raycaster, camera: Camera, world_
 
     def shade(points, normals, faces, light, view):
         rad = np.zeros((points.shape[0], 3))
-        labels = scene.face_labels[faces]
-        for j, brdf in enumerate(scene.materials):
-            sel = labels == j
+        weights = scene.material_weights(points, faces)
+        for j, brdf in enumerate([*scene.materials, DUST]):
+            w = weights[:, j]
+            sel = w > 0
             if not sel.any():
                 continue
-            if scene.drift and isinstance(brdf, Lafortune):
+            if scene.drift and isinstance(brdf, Lafortune) and j < len(scene.materials):
                 params = scene.point_params(points[sel], j)
-                rad[sel] = predict_each(params, light[sel], view[sel], normals[sel])
+                f = predict_each(params, light[sel], view[sel], normals[sel])
             else:
-                rad[sel] = brdf.predict(light[sel], view[sel], normals[sel])
+                f = brdf.predict(light[sel], view[sel], normals[sel])
+            rad[sel] += w[sel, None] * f
         return rad
 
     return trace_image(raycaster, camera, world_to_camera, light_position, intensity, shade)
 
+
+#: The dust / imperfection material of :meth:`StudioScene.material_weights`: matte gray.
+DUST = Lafortune.modified_phong([0.30 / math.pi, 0.29 / math.pi, 0.27 / math.pi], [1.0], ks=0.0)
 
 #: Light azimuth factors and heights of ``lights="varied"`` (cycled over the views).
 _LIGHT_AZ = (1.0, -1.8, 2.6, -0.6, 1.6, -2.4)
@@ -276,14 +328,44 @@ STUDIO_MATERIALS = (
 )
 
 
+def bust_mesh(sections: int = 96, rings: int = 64, detail: bool = True) -> Mesh:
+    """A bust-like figure (surface of revolution with a concave neck and under-chin, a nose
+    and, with ``detail``, fine bumps of 0.8 % of its size: the scan is ``detail=False`` at
+    lower resolution).  About 2 units tall, centred at the origin."""
+    import trimesh
+
+    t = np.linspace(0.0, 1.0, rings)
+    z = 1.0 - 2.0 * t
+    # profile: head (z 0.2..1), neck (z ~ 0.05), shoulders and chest (z -0.3..-1)
+    head = np.sqrt(np.clip(0.42**2 - (z - 0.58) ** 2, 0.0, None))
+    neck = 0.17 + 0.5 * np.clip(0.05 - z, 0.0, None) ** 1.5
+    chest = np.where(z < -0.2, 0.78 * np.sqrt(np.clip(1.0 - ((z + 0.62) / 0.42) ** 2, 0, 1)), 0)
+    r = np.maximum(np.maximum(head, neck * (z < 0.3) * (z > -0.35)), chest)
+    r[0] = r[-1] = 0.0
+    tm = trimesh.creation.revolve(np.stack([r, z], axis=1), sections=sections)
+    tm.merge_vertices()
+    if tm.volume < 0:
+        tm.invert()  # outward normals
+    v = np.asarray(tm.vertices, dtype=np.float64).copy()
+    n = np.asarray(tm.vertex_normals, dtype=np.float64)
+    nose = np.exp(-(((v[:, 2] - 0.55) / 0.09) ** 2 + (np.arctan2(v[:, 1], v[:, 0]) / 0.25) ** 2))
+    v += (0.1 * nose * (v[:, 0] > 0))[:, None] * n
+    if detail:
+        k = 14.0
+        v += (0.008 * np.sin(k * v[:, 0]) * np.sin(k * v[:, 1]) * np.sin(k * v[:, 2]))[:, None] * n
+    return Mesh(v, np.asarray(tm.faces))
+
+
 def builtin_scene(
-    name: str, materials: int = 2, ggx: bool = False, drift: float = 0.0
-) -> StudioScene:
-    """A built-in object (``sphere``, ``bumpy``, ``torus``) or a mesh file, with
+    name: str, materials: int = 2, ggx: bool = False, drift: float = 0.0,
+    transition: float = 0.0, dust: float = 0.0, seed: int = 0,
+) -> StudioScene:  # fmt: skip
+    """A built-in object (``sphere``, ``bumpy``, ``bust``, ``torus``) or a mesh file, with
     ``materials`` Lafortune materials laid out as azimuthal sectors around the vertical
     axis; with ``ggx`` the second material is a GGX microfacet BRDF instead (fitting under
     model mismatch); ``drift`` adds smooth within-material variation of ``rho_d`` and ``N``
-    (see :meth:`StudioScene.point_params`)."""
+    (see :meth:`StudioScene.point_params`); ``transition`` blends neighbouring sectors
+    smoothly and ``dust`` adds imperfection patches (:meth:`StudioScene.material_weights`)."""
     import trimesh
 
     scan = None
@@ -297,6 +379,9 @@ def builtin_scene(
         mesh = Mesh(d * bump_radius(d)[:, None], tm.faces)
         sm = trimesh.creation.icosphere(subdivisions=4)
         scan = Mesh(sm.vertices, sm.faces, sm.vertices)
+    elif name == "bust":
+        mesh = bust_mesh(192, 128, detail=True)
+        scan = bust_mesh(64, 48, detail=False)
     elif name == "torus":
         tm = trimesh.creation.torus(1.0, 0.35, major_sections=96, minor_sections=48)
         mesh = Mesh(tm.vertices, tm.faces)
@@ -320,7 +405,8 @@ def builtin_scene(
     centroid = mesh.vertices[mesh.faces].mean(axis=1)
     phi = np.arctan2(centroid[:, 1], centroid[:, 0]) + math.pi
     labels = np.minimum((phi / (2 * math.pi) * materials).astype(np.int64), materials - 1)
-    return StudioScene(mesh, mats, labels, scan, float(drift))
+    return StudioScene(mesh, mats, labels, scan, float(drift), float(transition), float(dust),
+                       int(seed))  # fmt: skip
 
 
 #: Bump amplitude and frequency of the built-in "bumpy" sphere.
@@ -358,15 +444,37 @@ def bump_normals(directions, h: float = 1e-5) -> np.ndarray:
 
 def write_truth(out_dir, scene: StudioScene) -> Path:
     """Ground truth beside a capture: ``truth/materials.json``, ``truth/face_labels.npy``,
-    ``truth/mesh.ply`` (the rendered surface)."""
+    ``truth/mesh.ply`` (the rendered surface), ``truth/surface.npz`` (per vertex: true
+    normals, material and dust weights, drifted Lafortune parameters)."""
     from .files import save_npy
 
     truth = Path(out_dir) / "truth"
     truth.mkdir(parents=True, exist_ok=True)
     scene.mesh.save_ply(truth / "mesh.ply")
     save_npy(truth / "face_labels.npy", scene.face_labels.astype(np.int32))
+    # the BRDF as a function over the surface: per true-mesh vertex
+    v = scene.mesh.vertices
+    vf = np.zeros(len(v), dtype=np.int64)
+    vf[scene.mesh.faces.ravel()] = np.repeat(np.arange(len(scene.mesh.faces)), 3)
+    weights = scene.material_weights(v, vf)
+    lafortune = [j for j, m in enumerate(scene.materials) if isinstance(m, Lafortune)]
+    params = np.stack([scene.point_params(v, j) for j in lafortune], axis=1) if lafortune else None
+    normals = scene.mesh.vertex_normals
+    if scene.scan is not None and np.allclose(np.linalg.norm(scene.scan.vertices, axis=1), 1.0):
+        normals = bump_normals(v)  # the bumpy sphere: analytic normals
+    arrays = {"vertices": v, "normals": normals, "material_weights": weights,
+              "dust_params": DUST.to_params()}  # fmt: skip
+    if params is not None:
+        arrays["params"] = params
+        arrays["params_materials"] = np.asarray(lafortune)
+    atomic_write(truth / "surface.npz", lambda fh: np.savez(fh, **arrays))
     doc = {
         "materials": [m.to_json() for m in scene.materials],
+        "surface": "surface.npz: per vertex of mesh.ply: normals (true), material_weights "
+        "(vertices, materials + 1; last = dust), params (vertices, materials, 3, "
+        "1 + 3L; Lafortune with drift), dust_params",
+        "transition": scene.transition,
+        "dust": scene.dust,
         "drift": scene.drift,
         "drift_rule": "rho_d *= 1 + drift sin(3x + 2y + 1); N *= 1 + drift cos(2z - 3x)",
     }
