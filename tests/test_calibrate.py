@@ -221,3 +221,15 @@ def test_calibrate_errors_name_the_problem(raw_capture, tmp_path):
     (bad / "raw" / "v01_spheres_flash.png").unlink()
     with pytest.raises(InputError, match="view v01 flash image: file not found"):
         calibrate_capture(bad, tmp_path / "out")
+
+
+def test_entropy_dark_scaling_finds_the_dark_current_factor():
+    from lumitexel.calibrate.hdr import entropy_dark_scale
+
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:200, 0:200]
+    smooth = 0.3 + 0.2 * np.sin(xx / 40.0) * np.cos(yy / 55.0)
+    pattern = rng.uniform(size=(200, 200)) * 0.02
+    for k in (0.5, 1.5, 2.2):
+        img = smooth + k * pattern + rng.normal(size=smooth.shape) * 0.001
+        assert abs(entropy_dark_scale(img, pattern) - k) < 0.03 * k  # measured < 1.3 %

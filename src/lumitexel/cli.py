@@ -396,7 +396,8 @@ def _cmd_calibrate(args) -> int:
         out = out / "calibrated"
     t0 = time.perf_counter()
     with _progress(args.quiet) as say:
-        rep = calibrate_capture(args.capture, out, response_method=args.response, progress=say)
+        rep = calibrate_capture(args.capture, out, response_method=args.response,
+                                dark_scaling=args.dark_scaling, progress=say)  # fmt: skip
     if not args.quiet:
         steps = ", ".join(rep) or "nothing to calibrate"
         print(f"calibrated ({steps}) in {time.perf_counter() - t0:.1f} s -> {out / 'capture.json'}")
@@ -625,6 +626,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="output directory (default CAPTURE/calibrated)")  # fmt: skip
     ca.add_argument("--response", choices=("debevec", "robertson"), default="debevec",
                     help="camera response recovery for 8-bit brackets")  # fmt: skip
+    ca.add_argument("--dark-scaling", choices=("none", "entropy"), default="none",
+                    help="scale dark frames by minimum entropy (Goesele et al. 2001)")  # fmt: skip
     ca.add_argument("--quiet", "-q", action="store_true")
     ca.set_defaults(func=_cmd_calibrate)
 

@@ -80,7 +80,7 @@ def _rel(path, start):
 
 
 def calibrate_capture(capture_doc, out_dir, *, response_method: str = "debevec",
-                      progress=None) -> dict:  # fmt: skip
+                      dark_scaling: str = "none", progress=None) -> dict:  # fmt: skip
     """Calibrate a raw capture into ``out_dir/capture.json`` (see the module doc).
 
     Returns
@@ -160,7 +160,7 @@ def calibrate_capture(capture_doc, out_dir, *, response_method: str = "debevec",
         dark = fields.get("dark_frame")
         dk = read_bracket_image(image_path(dark, where)) if dark else None
         return merge_brackets(imgs, ts, response if imgs[0].dtype == np.uint8 else None, dk,
-                              where=where)  # fmt: skip
+                              dark_scaling=dark_scaling, where=where)  # fmt: skip
 
     new_views = []
     spreads, mism = {}, {}

@@ -15,8 +15,15 @@ with the hat weight ``w(z) = min(z - z_lo, z_hi - z)`` that vanishes at the nois
 floor ``z_lo`` and at saturation ``z_hi`` (multiplying by ``t_k`` in the denominator
 weights long exposures more, as photon noise makes their relative error smaller).
 
+With ``dark_scaling="entropy"`` the dark frame is scaled per bracket before the
+subtraction by the factor that minimizes the entropy of the difference image's
+histogram (Goesele et al. 2001): dark current grows with exposure time and
+temperature, and the right amount of the fixed pattern is the one that leaves the
+least structure behind.
+
 References
 ----------
+M. Goesele, W. Heidrich, H.-P. Seidel. Entropy-based dark frame subtraction. PICS 2001.
 P. Debevec, J. Malik. Recovering high dynamic range radiance maps from photographs.
 SIGGRAPH 1997.  M. Robertson, S. Borman, R. Stevenson. Dynamic range improvement
 through multiple exposures. ICIP 1999.
@@ -24,13 +31,14 @@ through multiple exposures. ICIP 1999.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["read_bracket_image", "recover_response", "merge_brackets"]
+__all__ = ["entropy_dark_scale", "merge_brackets", "read_bracket_image", "recover_response"]
 
 
 def read_bracket_image(path) -> np.ndarray:
@@ -107,8 +115,37 @@ def recover_response(stacks, times, method: str = "debevec", samples: int = 400,
     return g / g[-1]
 
 
+def _entropy(x, bins):
+    h, _ = np.histogram(x, bins=bins)
+    p = h[h > 0] / h.sum()
+    return float(-(p * np.log(p)).sum())
+
+
+def entropy_dark_scale(image, dark, scales=None, bins: int = 256) -> float:
+    """Scale ``k`` of a dark frame minimizing the histogram entropy of ``image - k dark``
+    (linear images; Goesele et al. 2001), searched on a grid then refined by a golden
+    section search."""
+    x = np.asarray(image, dtype=np.float64).ravel()
+    d = np.asarray(dark, dtype=np.float64).ravel()
+    lo, hi = float(np.percentile(x - 3 * d, 0.5)), float(np.percentile(x, 99.5))
+    edges = np.linspace(lo, hi, bins + 1)
+    grid = np.linspace(0.0, 3.0, 61) if scales is None else np.asarray(scales, float)
+    ent = [_entropy(x - k * d, edges) for k in grid]
+    i = int(np.argmin(ent))
+    a, b = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    g = (math.sqrt(5) - 1) / 2
+    for _ in range(30):
+        c, e = b - g * (b - a), a + g * (b - a)
+        if _entropy(x - c * d, edges) < _entropy(x - e * d, edges):
+            b = e
+        else:
+            a = c
+    return 0.5 * (a + b)
+
+
 def merge_brackets(images, times, response=None, dark=None, *, floor: float = 0.02,
-                   saturation: float = 0.98, where: str = "brackets") -> np.ndarray:  # fmt: skip
+                   saturation: float = 0.98, dark_scaling: str = "none",
+                   where: str = "brackets") -> np.ndarray:  # fmt: skip
     """Merge exposure brackets into linear radiance (see the module docstring).
 
     Parameters
@@ -120,6 +157,8 @@ def merge_brackets(images, times, response=None, dark=None, *, floor: float = 0.
         Inverse response ``g`` for 8-bit input; None for linear (16-bit) input.
     dark : (H, W, 3) or None
         Dark frame (same bit depth), subtracted in the linear domain.
+    dark_scaling : str
+        ``"none"`` or ``"entropy"`` (per-bracket scale of the dark frame, Goesele 2001).
     floor, saturation : float
         Noise floor and saturation as fractions of the full code range.
     where : str
@@ -158,13 +197,19 @@ def merge_brackets(images, times, response=None, dark=None, *, floor: float = 0.
     den = np.zeros(images[0].shape)
     lo, hi = floor * full, saturation * full
     usable = np.zeros(images[0].shape, bool)
+    if dark_scaling not in ("none", "entropy"):
+        raise InputError(f"{where}: dark_scaling must be 'none' or 'entropy', got {dark_scaling!r}")
     for z, t in zip(images, times, strict=True):
         zf = z.astype(np.float64)
+        x = lin(z)
+        k = 1.0
+        if dark is not None and dark_scaling == "entropy":
+            k = entropy_dark_scale(x, d)
         w = np.clip(np.minimum(zf - lo, hi - zf), 0.0, None) / full
         ok = zf < hi
         usable |= ok
         w = np.where(ok, np.maximum(w, 1e-6), 0.0)  # below the floor: tiny weight, not none
-        num += w * (lin(z) - d)
+        num += w * (x - k * d)
         den += w * float(t)
     bad = ~usable.all(axis=2)
     if bad.any():
