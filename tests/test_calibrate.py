@@ -177,8 +177,8 @@ def test_registration_recovers_a_perturbed_pose():
     err0 = np.linalg.norm(project_points(cam, init, mesh.vertices)[0] - true_px, axis=1).mean()
     err = np.linalg.norm(project_points(cam, res.world_to_camera, mesh.vertices)[0] - true_px,
                          axis=1).mean()  # fmt: skip
-    # measured 0.42 px from 12 px; other views of the bunny 0.4-1.7 px
-    assert err0 > 8 and err < 1.0 and res.mismatch < 0.02
+    # measured 0.045 px from 12 px; other views of the bunny 0.06 px
+    assert err0 > 8 and err < 0.3 and res.mismatch < 0.01
 
 
 @pytest.fixture(scope="module")

@@ -1,15 +1,15 @@
 """Camera pose from a silhouette image and the mesh (paper §4; Lensch et al. 2001).
 
-The energy is a chamfer distance: the mesh's silhouette rim for a pose (edges between
-a front- and a back-facing triangle, sampled at their end points and midpoints) is
-projected into the image, and each rim point contributes its distance to the nearest
-edge pixel of the captured silhouette (a distance transform of the silhouette's
-outline, bilinearly interpolated, so the energy is smooth in the pose).  Rim points
-hidden inside the silhouette (interior folds) are handled by a robust (soft-L1) loss.
-The pose (rotation vector and translation relative to the initial pose) is found by
-``scipy.optimize.least_squares``, coarse to fine over an image pyramid (factors 4, 2,
-1).  The final silhouette mismatch is reported as the XOR area of the rendered and the
-captured silhouettes relative to the captured area.
+The energy compares signed distance transforms: the mesh's silhouette for a pose is
+ray cast with Embree, and the energy is the mean squared difference of its signed
+distance to the outline and the captured silhouette's (clipped to a band of 8 pixels),
+which varies far more smoothly with the pose than the XOR area.  The pose (a rotation
+about the object's centre, which decouples it from the translation, and a translation,
+both relative to the initial pose and bounded to 17° and 30 % of the object size) is
+found by Powell's method, coarse to fine over an image pyramid (factors 4, 2, 1); a
+level's result is kept only if it lowers that level's energy.  The final silhouette
+mismatch is the XOR area of the rendered and the captured silhouettes relative to the
+captured area.
 """
 
 from __future__ import annotations
@@ -42,13 +42,16 @@ def silhouette_mask(raycaster, camera, world_to_camera) -> np.ndarray:
     return (face >= 0).reshape(h, w)
 
 
-def _pose(x, base):
+def _pose(x, base, pivot=None):
+    """``base`` moved by a rotation vector ``x[:3]`` about ``pivot`` (camera frame; the
+    object's centre, which decouples rotation from translation) and a translation."""
     import cv2
 
     r, _ = cv2.Rodrigues(x[:3].reshape(3, 1))
+    c = np.zeros(3) if pivot is None else np.asarray(pivot, dtype=np.float64)
     m = np.eye(4)
     m[:3, :3] = r @ base[:3, :3]
-    m[:3, 3] = r @ base[:3, 3] + x[3:]
+    m[:3, 3] = r @ (base[:3, 3] - c) + c + x[3:]
     return m
 
 
@@ -91,7 +94,9 @@ def register_silhouette(mesh, camera, silhouette, initial_world_to_camera, *,
         raise InputError(f"{where}: the silhouette image is (nearly) empty")
     rc = Raycaster(mesh)
     base = np.asarray(initial_world_to_camera, dtype=np.float64)
-    depth = float(np.linalg.norm(base[:3, :3] @ rc.centre + base[:3, 3]))
+    pivot = base[:3, :3] @ rc.centre + base[:3, 3]
+    depth = float(np.linalg.norm(pivot))
+    size = rc.size
     x = np.zeros(6)
     converged = True
     for lv in levels:
@@ -102,18 +107,22 @@ def register_silhouette(mesh, camera, silhouette, initial_world_to_camera, *,
         target = _sdt(small)
 
         def energy(p, cam=cam, target=target):
-            rend = silhouette_mask(rc, cam, _pose(p, base))
+            rend = silhouette_mask(rc, cam, _pose(p, base, pivot))
             return float(np.mean((_sdt(rend) - target) ** 2))
 
         # initial steps: about two pixels of this level in every parameter
         px = 2.0 / (cam.fx)
-        step = np.array([px, px, px * 0.5, px * depth, px * depth, px * depth * 5])
-        res = minimize(energy, x, method="Powell",
+        rot = px * depth / (0.5 * size)
+        step = np.array([rot, rot, rot, px * depth, px * depth, px * depth * 5])
+        # the search stays within 17° and 30 % of the object size of the initial pose
+        bounds = [(-0.3, 0.3)] * 3 + [(-0.3 * size, 0.3 * size)] * 3
+        res = minimize(energy, x, method="Powell", bounds=bounds,
                        options={"xtol": 0.05, "ftol": 1e-5, "maxfev": 1500,
                                 "direc": np.diag(step)})  # fmt: skip
-        x = res.x
+        if res.fun <= energy(x):  # Powell may wander off on a plateau: never accept worse
+            x = res.x
         converged = converged and bool(res.success)
-    m = _pose(x, base)
+    m = _pose(x, base, pivot)
     rend = silhouette_mask(rc, camera, m)
     mismatch = float((rend ^ sil).sum() / sil.sum())
     if mismatch > 0.1:
