@@ -203,8 +203,8 @@ def test_calibrate_capture_against_the_truth(raw_capture, tmp_path):
     np.testing.assert_allclose(inten, truth["light_intensity"], rtol=0.03)
     errs = [np.linalg.norm(v.light.position - tv["light_position"])
             for v, tv in zip(cal.views, truth["views"], strict=True)]  # fmt: skip
-    # measured 0.2-14 cm over these 4 views (highlights near the sphere rims are the worst)
-    assert np.median(errs) < 0.1
+    # measured 0.5-0.8 cm mean over 20-view captures, 2.4 cm at worst
+    assert np.median(errs) < 0.02
     for v in cal.views:
         ref = read_exr(raw_capture / "images" / f"{v.id}.exr")
         got = read_exr(v.image) * (np.asarray(truth["light_intensity"]) / v.light.intensity)

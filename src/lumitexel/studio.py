@@ -563,41 +563,51 @@ def sphere_fixture(camera, depth: float = 1.8, radius: float = 0.12, spacing: fl
     return p0[None] + np.arange(count)[:, None] * d[None]
 
 
-def render_spheres(camera, centres, radius, light_cam, light_size=0.2, flash_size=0.12):
+def mirror_point(centre, radius, light, eye=(0.0, 0.0, 0.0), iterations: int = 100):
+    """The point of a mirror sphere that reflects ``light`` towards ``eye`` (camera frame):
+    its normal bisects the directions to both (fixed-point iteration, converges for an
+    eye and a light outside the sphere)."""
+    c, lp, o = (np.asarray(x, dtype=np.float64) for x in (centre, light, eye))
+
+    def unit(x):
+        return x / np.linalg.norm(x)
+
+    n = unit(unit(o - c) + unit(lp - c))
+    for _ in range(iterations):
+        q = c + radius * n
+        n = unit(unit(o - q) + unit(lp - q))
+    return c + radius * n
+
+
+def render_spheres(camera, centres, radius, light_cam, psf: float = 0.8):
     """The two §4.1 images of mirror spheres (camera frame): lit by the point light only,
-    and by a ring flash at the lens; a light of Gaussian profile ``size`` (metres) seen in
-    the mirror.  Returns two (H, W) float images in [0, 1]."""
-    rays = _supersampled_rays(camera)
+    and by a ring flash at the lens.  The spheres' bodies reflect a black room (0.02);
+    each highlight is the image of a small light: a Gaussian spot of the lens's point
+    spread ``psf`` (pixels) at the projection of the sphere's mirror point of the light
+    (:func:`mirror_point`; for the flash, the point facing the camera).  Returns two (H, W)
+    float images in [0, 1]."""
+    from .geometry import project_points
+
+    rays = _supersampled_rays(camera, 1)[0]
     h, w = camera.height, camera.width
-    out_l = np.zeros(rays.shape[:2])
-    out_f = np.zeros(rays.shape[:2])
-    lc = np.asarray(light_cam, dtype=np.float64)
-    for s in range(rays.shape[0]):
-        v = rays[s]
-        best = np.full(v.shape[0], np.inf)
-        nrm = np.zeros_like(v)
+    body = np.zeros(rays.shape[0], bool)
+    for c in centres:
+        b = rays @ c
+        body |= (b * b - (c @ c - radius * radius) >= 0) & (b > 0)
+    base = np.where(body, 0.02, 0.0).reshape(h, w)
+    ys, xs = np.mgrid[0:h, 0:w]
+    out = []
+    for target in (np.asarray(light_cam, dtype=np.float64), np.zeros(3)):
+        img = base.copy()
         for c in centres:
-            b = v @ c
-            disc = b * b - (c @ c - radius * radius)
-            t = np.where(disc >= 0, b - np.sqrt(np.maximum(disc, 0.0)), np.inf)
-            closer = (t > 0) & (t < best)
-            best = np.where(closer, t, best)
-            q = v * t[:, None]
-            nrm = np.where(closer[:, None], (q - c) / radius, nrm)
-        hit = np.isfinite(best)
-        q = v * np.where(hit, best, 0.0)[:, None]
-        r = v - 2.0 * np.einsum("ij,ij->i", v, nrm)[:, None] * nrm
-
-        def glow(target, size, q=q, r=r):
-            to = target[None] - q
-            along = np.einsum("ij,ij->i", to, r)
-            dist2 = np.einsum("ij,ij->i", to, to) - np.maximum(along, 0.0) ** 2
-            return np.where(along > 0, np.exp(-dist2 / (2 * size * size)), 0.0)
-
-        out_l[s] = np.where(hit, 0.02 + glow(lc, light_size), 0.0)
-        out_f[s] = np.where(hit, 0.02 + glow(np.zeros(3), flash_size), 0.0)
-    return (np.clip(out_l.mean(axis=0), 0, 1).reshape(h, w),
-            np.clip(out_f.mean(axis=0), 0, 1).reshape(h, w))  # fmt: skip
+            q = mirror_point(c, radius, target)
+            nrm = (q - c) / radius
+            if nrm @ (target - q) <= 0 or nrm @ (-q) <= 0:
+                continue  # the light is behind this sphere's visible half
+            ((px, py),) = project_points(camera, np.eye(4), q[None])[0]
+            img += np.exp(-((xs - px) ** 2 + (ys - py) ** 2) / (2 * psf * psf))
+        out.append(np.clip(img, 0.0, 1.0))
+    return out[0], out[1]
 
 
 def render_checkerboard(camera, board_to_camera, inner=(9, 6), square=0.12):
@@ -622,7 +632,8 @@ def render_checkerboard(camera, board_to_camera, inner=(9, 6), square=0.12):
 
 
 def checkerboard_poses(n: int = 10, inner=(9, 6), square=0.12, seed: int = 0):
-    """``n`` board-to-camera poses, 2.3-3.2 m away, tilted up to 35°, board centred."""
+    """``n`` board-to-camera poses, 2.5-3.4 m away, tilted up to 35°, spread over the
+    image (boards near the corners constrain the principal point and distortion)."""
     from scipy.spatial.transform import Rotation
 
     rng = np.random.default_rng(seed)
@@ -632,7 +643,7 @@ def checkerboard_poses(n: int = 10, inner=(9, 6), square=0.12, seed: int = 0):
     for _ in range(n):
         ang = rng.uniform(-35, 35, 3) * np.array([1.0, 1.0, 0.3])
         r = Rotation.from_euler("xyz", ang, degrees=True).as_matrix()
-        pos = np.array([rng.uniform(-0.25, 0.25), rng.uniform(-0.15, 0.15), rng.uniform(2.3, 3.2)])
+        pos = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(2.5, 3.4)])
         m = np.eye(4)
         m[:3, :3] = r
         m[:3, 3] = pos - r @ centre
@@ -722,8 +733,9 @@ def _raw_document(out, doc, cam, clean, intensity, rng, sensor, raw_poses):
         li, fl = render_spheres(cam, centres, SPHERE_RADIUS, light_cam)
         names = {"light_image": f"raw/{vid}_spheres_light.png",
                  "flash_image": f"raw/{vid}_spheres_flash.png"}  # fmt: skip
-        _write_png(out / names["light_image"], np.rint(li * 255).astype(np.uint8))
-        _write_png(out / names["flash_image"], np.rint(fl * 255).astype(np.uint8))
+        for key, im in (("light_image", li), ("flash_image", fl)):
+            im = np.clip(im + rng.normal(size=im.shape) * 0.004, 0.0, 1.0)  # sensor noise
+            _write_png(out / names[key], np.rint(im * 255).astype(np.uint8))
         nv["light"] = {"spheres": {**names, "radius": SPHERE_RADIUS, "spacing": SPHERE_SPACING,
                                    "count": SPHERE_COUNT}}  # fmt: skip
         views.append(nv)
@@ -731,7 +743,7 @@ def _raw_document(out, doc, cam, clean, intensity, rng, sensor, raw_poses):
                             "light_position": light.tolist(),
                             "sphere_centres_camera": centres.tolist()})  # fmt: skip
     boards = []
-    for k, pose in enumerate(checkerboard_poses(10, BOARD_INNER, BOARD_SQUARE)):
+    for k, pose in enumerate(checkerboard_poses(16, BOARD_INNER, BOARD_SQUARE)):
         img = render_checkerboard(cam, pose, BOARD_INNER, BOARD_SQUARE)
         img = img + rng.normal(size=img.shape) * 0.01
         name = f"raw/checkerboard_{k:02d}.png"

@@ -17,8 +17,11 @@ gives the normal ``n`` and the light direction is the mirror direction of the vi
 ``l = 2 (n . v) n - v``.
 
 Highlight centres: bright blobs (above ``threshold`` of the image maximum, connected
-components), centre by an ellipse fit to the blob's outline (OpenCV ``fitEllipse``, as
-in the paper) when the blob is large enough, else by the intensity-weighted centroid.
+components); ``method="auto"`` takes the sub-pixel peak of a small unsaturated spot (a
+parabola through the logarithms of the brightest pixel and its neighbours, exact for
+a Gaussian point spread), and for a saturated or large blob an ellipse fit to its
+outline (OpenCV ``fitEllipse``, as in the paper); ``"centroid"`` is the
+intensity-weighted centroid.
 """
 
 from __future__ import annotations
@@ -69,9 +72,11 @@ def find_highlights(image, count: int, threshold: float = 0.5, method: str = "el
         w = g[sel] - threshold * top
         centroid = np.array([np.sum(w * xs[sel]), np.sum(w * ys[sel])]) / max(w.sum(), 1e-300)
         out[k] = centroid
-        if method == "peak":
+        area = stats[c, cv2.CC_STAT_AREA]
+        saturated = np.sum(g[sel] >= 0.995 * top) > 1
+        if method == "peak" or (method == "auto" and not saturated and area <= 40):
             out[k] = _peak(g, sel)
-        elif method == "ellipse" and stats[c, cv2.CC_STAT_AREA] >= 12:
+        elif method in ("ellipse", "auto") and area >= 12:
             cont, _ = cv2.findContours(sel.astype(np.uint8), cv2.RETR_EXTERNAL,
                                        cv2.CHAIN_APPROX_NONE)  # fmt: skip
             pts = max(cont, key=len)
@@ -150,10 +155,15 @@ def sphere_centres(flash_pixels, camera, spacing: float) -> np.ndarray:
     return p0[None] + np.arange(n)[:, None] * d[None]
 
 
-def light_from_spheres(light_pixels, centres, radius: float, camera):
+def light_from_spheres(light_pixels, centres, radius: float, camera, refine: bool = True):
     """Least-squares intersection of camera rays reflected off the spheres (camera frame).
 
-    ``light_pixels[k]`` is the light's highlight on sphere ``centres[k]``.
+    ``light_pixels[k]`` is the light's highlight on sphere ``centres[k]``.  The
+    least-squares intersection of the reflected rays (weighted by ``cos^2`` at the
+    highlight, outlying rays dropped) starts a refinement (``refine``) that moves the
+    light until the projections of its mirror points on the spheres match the detected
+    highlights in the image (Levenberg-Marquardt, the maximum-likelihood estimate under
+    pixel noise).
 
     Returns
     -------
@@ -185,13 +195,47 @@ def light_from_spheres(light_pixels, centres, radius: float, camera):
         keep[worst] = False
     proj_w = proj[keep] * wts[keep, None, None]
     light = np.linalg.solve(proj_w.sum(axis=0), np.einsum("kij,kj->i", proj_w, q[keep]))
+    if refine:
+        light = _refine(light, np.asarray(light_pixels, float)[keep], c[keep], radius, camera)
     dist = np.linalg.norm(np.einsum("kij,kj->ki", proj[keep], light[None] - q[keep]), axis=1)
     return light, float(np.sqrt(np.mean(dist**2)))
 
 
+def _mirror(c, radius, light, iterations=60):
+    """Mirror points (n, 3) of ``light`` on spheres ``c`` (n, 3) seen from the origin."""
+
+    def unit(x):
+        return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+    n = unit(unit(-c) + unit(light[None] - c))
+    for _ in range(iterations):
+        q = c + radius * n
+        n = unit(unit(-q) + unit(light[None] - q))
+    return c + radius * n
+
+
+def _refine(light, pixels, centres, radius, camera):
+    """Maximum-likelihood light position: the predicted highlights (projections of the
+    mirror points) match the detected ones in the image, where the detection noise is."""
+    from scipy.optimize import least_squares
+
+    from ..geometry import project_points
+
+    def res(x):
+        px, _ = project_points(camera, np.eye(4), _mirror(centres, radius, x))
+        return (px - pixels).ravel()
+
+    scale = max(float(np.linalg.norm(light)), 1e-6)
+    start = float(np.sum(res(light) ** 2))
+    out = least_squares(res, light, x_scale=scale * 0.01, method="lm", max_nfev=200)
+    ok = (np.all(np.isfinite(out.x)) and 2 * out.cost < start
+          and np.linalg.norm(out.x - light) < 0.2 * scale)  # fmt: skip
+    return out.x if ok else light
+
+
 def light_position(flash_image, light_image, camera, world_to_camera, radius: float,
                    spacing: float, count: int = 6, threshold: float = 0.3,
-                   method: str = "centroid", where: str = "view"):  # fmt: skip
+                   method: str = "auto", where: str = "view"):  # fmt: skip
     """World light position of one view from its two sphere images (§4.1).
 
     Returns
