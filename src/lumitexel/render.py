@@ -1,15 +1,15 @@
-"""Relighting renderer for reconstructed SVBRDFs (first version, paper §10).
+"""Renderers for reconstructions (paper §10).
 
-Ray traces a mesh with Embree under a point light, like the virtual studio, but every
+:class:`ModelRenderer` renders a model directory (textures over the atlas, mip-maps,
+AOVs, supersampling, point-based rendering; see its docstring and
+docs/model-format.md).  :class:`SVBRDFRenderer` renders a fit without textures: it ray
+traces a mesh with Embree under a point light, like the virtual studio, but every
 surface point takes the BRDF of its nearest lumitexel (in 3-D position, scipy's
 cKDTree): the weighted sum of its cluster's basis BRDFs, in the frame of the
 lumitexel's fitted normal when the SVBRDF has normals (§10), times ``u_z I / d^2``, with
 shadow rays.  The camera model is the capture format's (OpenCV intrinsics,
 ``world_to_camera``), so a rendering lines up pixel for pixel with a photograph of the
 same view; pixels that miss the object are 0.
-
-The model directory with textures, mip-maps and glTF export of the model issue are
-not part of this first version.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Virtual photo studio (first version): ray-traced captures with known ground truth.
+"""Virtual photo studio: ray-traced captures with known ground truth (docs/studio.md).
 
 Renders a mesh whose faces carry Lafortune materials under a point light per view,
 with cast shadows (Embree shadow rays), direct lighting only (no interreflections),
@@ -6,11 +6,13 @@ into the native capture format: ``capture.json``, ``mesh.ply`` and linear-radian
 images.  Radiance at a pixel is ``L = f(u, v) u_z I / d^2`` with ``d`` the distance to
 the light (§5.1), so a resampled reflectance sample ``L d^2 / I`` equals ``f u_z``.
 
-This first version covers what the resampling tests need (pinhole OpenCV cameras on a
-sphere around the object, a light beside each camera, optional multiplicative noise,
-an optional rigid "misregistration" of the mesh written into the capture); procedural
-objects, spatially varying materials, distortion and the ground-truth export of the
-studio issue come later.
+Cameras are OpenCV pinholes (optional radial distortion) on a sphere around the object
+with a light beside each (fixed or varied offsets); materials are Lafortune (or GGX)
+with drift, smooth transitions and dust patches; objects are built in (sphere, bumpy,
+bust, torus) or any mesh, with a smoother "scan" where the truth has fine detail.  The
+raw acquisition (``raw=True``) renders what a lab records instead of calibrated images:
+exposure brackets through :class:`Sensor`, dark frames, mirror-sphere images (§4.1),
+silhouettes, checkerboards and a gray card.  Ground truth goes to ``truth/``.
 """
 
 from __future__ import annotations
