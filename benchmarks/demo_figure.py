@@ -22,7 +22,7 @@ from lumitexel.cli import _tone_map
 from lumitexel.demo import run_demo
 from lumitexel.model import Model
 from lumitexel.render import ModelRenderer
-from lumitexel.report import _COLOURS
+from lumitexel.report import cluster_image, flat_normals, normal_image
 
 
 def main():
@@ -39,29 +39,17 @@ def main():
     ref = held.read_image(v)
     res = ModelRenderer(model).render(cam, v.world_to_camera, v.light.position, v.light.intensity,
                                       aovs=("cluster", "normal"))  # fmt: skip
-    flat = Model(model.mesh, model.bases, model.weights, model.cluster,
-                 np.tile(np.array([0, 0, 1], np.float32), model.normal.shape[:2] + (1,)),
-                 model.coverage)  # fmt: skip
-    n_scan = ModelRenderer(flat).render(cam, v.world_to_camera, v.light.position,
+    n_scan = ModelRenderer(flat_normals(model)).render(cam, v.world_to_camera, v.light.position,
                                         v.light.intensity, aovs=("normal",))["normal"]  # fmt: skip
     got = res["radiance"]
     obj = ref.max(axis=2) > 0
     rms = np.sqrt(np.mean((got - ref)[obj] ** 2) / np.mean(ref[obj] ** 2))
     expo = 0.9 / np.percentile(ref.max(axis=2)[obj], 99)
 
-    def ncol(n):
-        img = np.full(n.shape, 255, np.uint8)
-        m = ~np.isnan(n[..., 0])
-        img[m] = np.rint((n[m] + 1) * 127.5).astype(np.uint8)
-        return img
-
-    cl = res["cluster"]
-    cimg = np.full(cl.shape + (3,), 255, np.uint8)
-    ok = ~np.isnan(cl)
-    cimg[ok] = _COLOURS[cl[ok].astype(int) % 10]
+    cimg = cluster_image(res["cluster"])
     top = np.concatenate([_tone_map(ref, expo), _tone_map(got, expo),
                           _tone_map(4 * np.abs(got - ref), expo)], axis=1)  # fmt: skip
-    bottom = np.concatenate([cimg, ncol(n_scan), ncol(res["normal"])], axis=1)
+    bottom = np.concatenate([cimg, normal_image(n_scan), normal_image(res["normal"])], axis=1)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(np.concatenate([top, bottom], axis=0)).save(args.output, optimize=True)
     print(f"held-out view {v.id}: relative RMS {rms:.1%}; wrote {args.output}")

@@ -37,7 +37,6 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .brdf import from_json
 from .brdf.lafortune import Lafortune
 from .errors import InputError
 from .files import atomic_write, read_json
@@ -246,18 +245,11 @@ class Model:
             raise InputError(f"{path}: 'format' must be {FORMAT!r}, got {obj.get('format')!r}")
         if obj.get("version") != VERSION:
             raise InputError(f"{path}: unsupported version {obj.get('version')!r}")
-        clusters = obj.get("clusters")
-        if not isinstance(clusters, list) or not clusters:
-            raise InputError(f"{path}: 'clusters' must be a non-empty list")
-        bases = []
-        for i, c in enumerate(clusters):
-            basis = c.get("basis") if isinstance(c, dict) else None
-            if not isinstance(basis, list) or not basis:
-                raise InputError(f"{path}: clusters[{i}].basis must be a non-empty list")
-            bases.append(
-                [from_json(b, f"{path}: clusters[{i}].basis[{j}]") for j, b in enumerate(basis)]
-            )
-            if not all(isinstance(b, Lafortune) for b in bases[-1]):
+        from .projection import parse_bases
+
+        bases = parse_bases(obj, path)
+        for i, basis in enumerate(bases):
+            if not all(isinstance(b, Lafortune) for b in basis):
                 raise InputError(f"{path}: clusters[{i}]: only Lafortune bases are supported")
         mesh = read_obj(root / "mesh.obj")
         if mesh.face_uvs is None:

@@ -519,6 +519,22 @@ def initial_bases(
 
 
 # --------------------------------------------------------------------------- SVBRDF
+def parse_bases(obj: dict, path) -> list:
+    """``obj["clusters"][c]["basis"]`` as lists of BRDFs, with errors naming ``path``."""
+    clusters = obj.get("clusters")
+    if not isinstance(clusters, list) or not clusters:
+        raise InputError(f"{path}: 'clusters' must be a non-empty list")
+    bases = []
+    for i, c in enumerate(clusters):
+        basis = c.get("basis") if isinstance(c, dict) else None
+        if not isinstance(basis, list) or not basis:
+            raise InputError(f"{path}: clusters[{i}].basis must be a non-empty list")
+        bases.append(
+            [from_json(b, f"{path}: clusters[{i}].basis[{j}]") for j, b in enumerate(basis)]
+        )
+    return bases
+
+
 @dataclass
 class SVBRDF:
     """A spatially varying BRDF: per lumitexel a blend of its cluster's basis BRDFs.
@@ -589,18 +605,9 @@ class SVBRDF:
         out = Path(out_dir)
         path = out / "svbrdf.json"
         obj = read_json(path)
-        clusters = obj.get("clusters")
-        if not isinstance(clusters, list) or not clusters:
-            raise InputError(f"{path}: 'clusters' must be a non-empty list")
-        bases = []
+        bases = parse_bases(obj, path)
         cluster_brdfs = []
-        for i, c in enumerate(clusters):
-            basis = c.get("basis") if isinstance(c, dict) else None
-            if not isinstance(basis, list) or not basis:
-                raise InputError(f"{path}: clusters[{i}].basis must be a non-empty list")
-            bases.append(
-                [from_json(b, f"{path}: clusters[{i}].basis[{j}]") for j, b in enumerate(basis)]
-            )
+        for i, c in enumerate(obj["clusters"]):
             if "brdf" in c:
                 cluster_brdfs.append(from_json(c["brdf"], f"{path}: clusters[{i}].brdf"))
         labels = load_npy(out / "labels.npy")

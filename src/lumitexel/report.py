@@ -42,6 +42,30 @@ _COLOURS = np.array([
 ], dtype=np.uint8)  # fmt: skip
 
 
+def normal_image(normals) -> np.ndarray:
+    """8-bit RGB of unit normals (H, W, 3): ``(n + 1) / 2``, white where NaN."""
+    img = np.full(normals.shape, 255, np.uint8)
+    m = ~np.isnan(normals[..., 0])
+    img[m] = np.rint((normals[m] + 1) * 127.5).astype(np.uint8)
+    return img
+
+
+def cluster_image(cluster) -> np.ndarray:
+    """8-bit RGB of a cluster AOV (H, W): one colour per cluster, white where NaN."""
+    img = np.full(cluster.shape + (3,), 255, np.uint8)
+    ok = ~np.isnan(cluster)
+    img[ok] = _COLOURS[cluster[ok].astype(int) % len(_COLOURS)]
+    return img
+
+
+def flat_normals(model):
+    """The model with its normal map replaced by the mesh normals."""
+    from .model import Model
+
+    flat = np.tile(np.array([0, 0, 1], np.float32), model.normal.shape[:2] + (1,))
+    return Model(model.mesh, model.bases, model.weights, model.cluster, flat, model.coverage)
+
+
 def _uri_png(rgb8) -> str:
     from PIL import Image
 
@@ -221,10 +245,7 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     cam0 = cap.cameras[v0.camera]
     res0 = rend.render(cam0, v0.world_to_camera, v0.light.position, v0.light.intensity,
                        aovs=("cluster", "normal"))  # fmt: skip
-    cl = res0["cluster"]
-    cimg = np.full(cl.shape + (3,), 255, np.uint8)
-    ok = ~np.isnan(cl)
-    cimg[ok] = _COLOURS[cl[ok].astype(int) % 10]
+    cimg = cluster_image(res0["cluster"])
     legend = "".join(
         f'<span class="sw" style="background:rgb{tuple(int(x) for x in _COLOURS[c % 10])}">'
         f"</span> cluster {c}: {n} lumitexels &nbsp; "
@@ -250,42 +271,38 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     # ---- photographs vs re-renderings
     say("report: re-renderings")
     pick = np.unique(np.linspace(0, len(cap.views) - 1, max(1, views)).round().astype(int))
-    rows_html, per_view = [], {}
-    for i in pick[: max(views, 0)]:
-        v = cap.views[int(i)]
-        ref = photos[int(i)]
-        got = rend.render(cap.cameras[v.camera], v.world_to_camera, v.light.position,
-                          v.light.intensity)["radiance"]  # fmt: skip
-        e = _rel_rms(got, ref)
-        per_view[v.id] = e
-        rows_html.append(
-            "<div class='row'>"
-            + _img(_uri_png(_thumb(_tone(ref, expo))), f"{v.id}: photograph")
-            + _img(_uri_png(_thumb(_tone(got, expo))), f"re-rendering (relative RMS {e:.2%})")
-            + _img(_uri_png(_thumb(_tone(4 * np.abs(got - ref), expo))), "4x |difference|")
-            + "</div>"
-        )
+
+    def compare(doc, views_, images, label):
+        """Re-render views, compare with their images: rows of HTML, RMS and MAE per view."""
+        rows, rms, mae = [], {}, {}
+        for v, ref in zip(views_, images, strict=True):
+            got = rend.render(doc.cameras[v.camera], v.world_to_camera, v.light.position,
+                              v.light.intensity)["radiance"]  # fmt: skip
+            rms[v.id], mae[v.id] = _rel_rms(got, ref), _rel_mae(got, ref)
+            rows.append(
+                "<div class='row'>"
+                + _img(_uri_png(_thumb(_tone(ref, expo))), f"{v.id}: {label}")
+                + _img(
+                    _uri_png(_thumb(_tone(got, expo))),
+                    f"re-rendering (relative RMS {rms[v.id]:.2%})",
+                )  # fmt: skip
+                + _img(_uri_png(_thumb(_tone(4 * np.abs(got - ref), expo))), "4x |difference|")
+                + "</div>"
+            )
+        return rows, rms, mae
+
+    chosen = [int(i) for i in pick[: max(views, 0)]]
+    rows_html, per_view, _ = compare(cap, [cap.views[i] for i in chosen],
+                                     [photos[i] for i in chosen], "photograph")  # fmt: skip
     summary["input_view_rms"] = per_view
     sections.append(("Input views: photograph, re-rendering, difference", "".join(rows_html)))
     truth = Path(truth_dir or Path(capture_doc).parent / "truth") / "heldout.json"
     if truth.is_file():
         say("report: held-out views")
         held = load_capture(truth)
-        rows_html, per_view, mae = [], {}, {}
-        for v in held.views:
-            ref = held.read_image(v)
-            got = rend.render(held.cameras[v.camera], v.world_to_camera, v.light.position,
-                              v.light.intensity)["radiance"]  # fmt: skip
-            e = _rel_rms(got, ref)
-            per_view[v.id] = e
-            mae[v.id] = _rel_mae(got, ref)
-            rows_html.append(
-                "<div class='row'>"
-                + _img(_uri_png(_thumb(_tone(ref, expo))), f"{v.id}: true image (held out)")
-                + _img(_uri_png(_thumb(_tone(got, expo))), f"re-rendering (relative RMS {e:.2%})")
-                + _img(_uri_png(_thumb(_tone(4 * np.abs(got - ref), expo))), "4x |difference|")
-                + "</div>"
-            )
+        rows_html, per_view, mae = compare(held, held.views,
+                                           [held.read_image(v) for v in held.views],
+                                           "true image (held out)")  # fmt: skip
         summary["heldout_rms"] = per_view
         summary["heldout_rms_mean"] = float(np.mean(list(per_view.values())))
         summary["heldout_mae"] = mae
@@ -294,20 +311,11 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
 
     # ---- normal map before / after
     say("report: normals")
-    flat = Model(model.mesh, model.bases, model.weights, model.cluster,
-                 np.tile(np.array([0, 0, 1], np.float32), model.normal.shape[:2] + (1,)),
-                 model.coverage)  # fmt: skip
-    n_mesh = ModelRenderer(flat).render(cam0, v0.world_to_camera, v0.light.position,
+    n_mesh = ModelRenderer(flat_normals(model)).render(cam0, v0.world_to_camera, v0.light.position,
                                         v0.light.intensity, aovs=("normal",))["normal"]  # fmt: skip
     n_fit = res0["normal"]
     ang = np.degrees(np.arccos(np.clip(np.sum(n_mesh * n_fit, axis=2), -1, 1)))
     okn = ~np.isnan(ang)
-
-    def ncol(n):
-        img = np.full(n.shape, 255, np.uint8)
-        m = ~np.isnan(n[..., 0])
-        img[m] = np.rint((n[m] + 1) * 127.5).astype(np.uint8)
-        return img
 
     amax = max(float(np.percentile(ang[okn], 99)), 1e-3) if okn.any() else 1.0
     aimg = np.full(ang.shape + (3,), 255, np.uint8)
@@ -317,8 +325,8 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
         "p99": float(np.percentile(ang[okn], 99)) if okn.any() else 0.0,
     }
     sections.append(("Normal map (before / after, Fig. 10)", "<div class='row'>"
-                     + _img(_uri_png(_thumb(ncol(n_mesh), 300)), "mesh normals")
-                     + _img(_uri_png(_thumb(ncol(n_fit), 300)), "fitted normal map")
+                     + _img(_uri_png(_thumb(normal_image(n_mesh), 300)), "mesh normals")
+                     + _img(_uri_png(_thumb(normal_image(n_fit), 300)), "fitted normal map")
                      + _img(_uri_png(_thumb(aimg, 300)),
                             f"angle between them, 0 to {amax:.1f}° "
                             f"(mean {summary['normal_deviation_deg']['mean']:.2f}°)")
