@@ -415,16 +415,22 @@ def read_exr(path) -> np.ndarray:
 
 def write_exr(path, rgb) -> Path:
     """Write (H, W, 3) float32 radiance as a ZIP-compressed RGB EXR, atomically."""
-    import OpenEXR
-
     arr = np.ascontiguousarray(np.asarray(rgb, dtype=np.float32))
     if arr.ndim != 3 or arr.shape[2] != 3:
         raise InputError(f"write_exr: expected an (H, W, 3) array, got {arr.shape}")
+    return _write_exr(path, {"RGB": arr})
+
+
+def _write_exr(path, channels: dict) -> Path:
+    """ZIP-compressed scanline EXR through a temporary file beside ``path``."""
+    import OpenEXR
+
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     tmp = path.with_name(f".{path.name}.tmp.exr")
     try:
-        with OpenEXR.File(header, {"RGB": arr}) as f:
+        with OpenEXR.File(header, channels) as f:
             f.write(str(tmp))
         tmp.replace(path)
     finally:
@@ -438,24 +444,11 @@ def write_exr_channels(path, channels: dict) -> Path:
 
     OpenEXR stores channels sorted by name; :func:`read_exr_channels` returns them so.
     """
-    import OpenEXR
-
     chans = {k: np.ascontiguousarray(np.asarray(a, dtype=np.float32)) for k, a in channels.items()}
     shapes = {a.shape for a in chans.values()}
     if not chans or len(shapes) != 1 or len(next(iter(shapes))) != 2:
         raise InputError(f"write_exr_channels: channels need one common (H, W) shape, got {shapes}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    tmp = path.with_name(f".{path.name}.tmp.exr")
-    try:
-        with OpenEXR.File(header, chans) as f:
-            f.write(str(tmp))
-        tmp.replace(path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return _write_exr(path, chans)
 
 
 def read_exr_channels(path) -> dict:
