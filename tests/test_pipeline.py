@@ -153,7 +153,7 @@ def test_config_files(tmp_path):
 
 def test_cli_reconstruct_errors(tmp_path, capsys):
     assert main(["reconstruct", str(tmp_path / "nope"), "-o", str(tmp_path / "w"), "-k", "2"]) == 2
-    assert "capture document not found" in capsys.readouterr().err
+    assert "capture document (capture.json) not found" in capsys.readouterr().err
     assert main(["reconstruct", str(tmp_path), "-o", str(tmp_path / "w")]) == 2
 
 

@@ -295,8 +295,14 @@ def reconstruct(
         raise InputError(f"force: unknown stage {force!r} (stages: {', '.join(STAGES)})")
     capture = Path(capture)
     doc = capture / "capture.json" if capture.is_dir() else capture
-    if not doc.is_file():
-        raise InputError(f"{doc}: capture document not found")
+    if not doc.is_file() or doc.suffix != ".json":
+        hint = ""
+        if doc.suffix == ".txt" or (
+            capture.is_dir() and (capture / "light_directions.txt").is_file()
+        ):
+            hint = ("; photometric-stereo folders have no mesh or cameras: use `lumitexel "
+                    "resample` and `lumitexel fit` on them")  # fmt: skip
+        raise InputError(f"{doc}: capture document (capture.json) not found{hint}")
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     log = open(work / "reconstruct.log", "a", encoding="utf-8")  # noqa: SIM115
