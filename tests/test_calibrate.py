@@ -3,6 +3,7 @@
 import json
 import math
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -196,6 +197,10 @@ def test_calibrate_capture_against_the_truth(raw_capture, tmp_path):
     assert {p: p.stat().st_mtime_ns for p in raw_capture.rglob("*") if p.is_file()} == before
     truth = json.loads((raw_capture / "truth" / "calibration.json").read_text())
     cal = load_capture(tmp_path / "cal")
+    # outside the capture the calibrated document points back with absolute paths (it
+    # still loads after being moved); inside it (the default) with relative ones
+    doc = json.loads((tmp_path / "cal" / "capture.json").read_text())
+    assert Path(doc["mesh"]).is_absolute() and doc["views"][0]["image"] == "hdr/v00.exr"
     tcam = truth["cameras"]["cam0"]
     assert abs(cal.cameras["cam0"].fx / tcam["fx"] - 1) < 0.005
     assert rep["intrinsics"]["rms_px"] < 0.3
@@ -211,6 +216,8 @@ def test_calibrate_capture_against_the_truth(raw_capture, tmp_path):
         ok = ref.max(axis=2) > 0.05 * ref.max()
         rel = np.abs(got - ref)[ok] / ref[ok]
         assert np.median(rel) < 0.02, v.id  # measured 1.1 %
+    shutil.move(tmp_path / "cal", tmp_path / "moved")
+    assert load_capture(tmp_path / "moved").views[0].image.is_file()
 
 
 def test_calibrate_errors_name_the_problem(raw_capture, tmp_path):

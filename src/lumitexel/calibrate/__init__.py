@@ -75,8 +75,14 @@ def gray_card_intensity(radiance, camera, world_to_camera, light_position, albed
     return med, spread
 
 
-def _rel(path, start):
-    return os.path.relpath(Path(path).resolve(), Path(start).resolve())
+def _rel(path, start, root):
+    """``path`` relative to ``start`` when ``start`` lies inside the capture directory
+    ``root`` (the default ``CAPTURE/calibrated``: the two move together), else absolute
+    (a separate work directory)."""
+    p, st = Path(path).resolve(), Path(start).resolve()
+    if st.is_relative_to(Path(root).resolve()):
+        return os.path.relpath(p, st)
+    return str(p)
 
 
 def calibrate_capture(capture_doc, out_dir, *, response_method: str = "debevec",
@@ -169,13 +175,13 @@ def calibrate_capture(capture_doc, out_dir, *, response_method: str = "debevec",
         nv = {"id": v.id, "camera": v.camera}
         cam = cap.cameras[v.camera]
         if v.image is not None:
-            nv["image"] = _rel(v.image, out)
+            nv["image"] = _rel(v.image, out, root)
         else:
             hdr = merged(rv, f"view {v.id}")
             write_exr(out / "hdr" / f"{v.id}.exr", hdr)
             nv["image"] = f"hdr/{v.id}.exr"
         if v.mask is not None:
-            nv["mask"] = _rel(v.mask, out)
+            nv["mask"] = _rel(v.mask, out, root)
         # 3. pose
         w2c = v.world_to_camera
         if w2c is None:
@@ -231,7 +237,7 @@ def calibrate_capture(capture_doc, out_dir, *, response_method: str = "debevec",
         say(f"gray card: intensity {np.round(inten, 4).tolist()} (spread {spread:.2%})")
         for nv in new_views:
             nv["light"].setdefault("intensity", inten.tolist())
-    new = {"format": obj["format"], "version": obj["version"], "mesh": _rel(cap.mesh, out),
+    new = {"format": obj["format"], "version": obj["version"], "mesh": _rel(cap.mesh, out, root),
            "cameras": cams_json, "views": new_views}  # fmt: skip
     text = json.dumps(new, indent=2).encode()
     atomic_write(out / "capture.json", lambda fh: fh.write(text))
