@@ -166,3 +166,24 @@ def test_demo_quick_runs(tmp_path, capsys):
     # the fitted normal map is closer to the true bumps than the smooth scan
     assert nerr["fitted_median"] < nerr["scan_median"]
     assert np.isfinite(summary["heldout_rms_mean"])
+
+
+def test_reconstruct_a_photometric_stereo_folder(tmp_path):
+    """A DiLiGenT-layout folder (Lambertian sphere, 8 lights, 64x64): the image plane
+    becomes the mesh, the data set a capture, and the whole pipeline runs."""
+    from test_capture import _sphere_folder
+
+    from lumitexel.model import Model
+
+    (tmp_path / "ps").mkdir()
+    _sphere_folder(tmp_path / "ps")
+    summary = reconstruct(tmp_path / "ps", tmp_path / "w",
+                          ReconstructConfig(materials=1, report_views=2))  # fmt: skip
+    chain = summary["error_chain"]
+    # one Lambertian material: every stage fits to 16-bit rounding, equal up to LM tolerance
+    assert chain["1"] < 1e-4 and max(chain.values()) <= chain["1"] * (1 + 1e-6)
+    model = Model.load(tmp_path / "w" / "model")
+    assert model.texture_size == 64
+    # a Lambertian sphere re-renders under the photographs' lights to 0.02 % (masked)
+    s = json.loads((tmp_path / "w" / "summary.json").read_text())
+    assert max(s["input_view_rms"].values()) < 0.002, s["input_view_rms"]

@@ -779,3 +779,79 @@ def _drop_samples(lt: LumitexelSet, keep: np.ndarray, min_samples: int) -> Lumit
         image=None if lt.image is None else lt.image[keep],
         texel=None if lt.texel is None else lt.texel[alive],
     )  # fmt: skip
+
+
+# ================================================= photometric stereo as a capture
+#: Distance of the virtual camera and lights of :func:`photometric_capture` (pixels).
+PS_DISTANCE = 1.0e5
+
+
+def photometric_mesh(mask):
+    """The image plane under a photometric-stereo mask as a mesh: two triangles per mask
+    pixel over the pixel's square (pixel units, ``z = 0``, normals towards the camera,
+    ``-z``), with UVs ``((x + 0.5) / S, (y + 0.5) / S)``, ``S = max(H, W)``, so that atlas
+    texel ``(column, row)`` is pixel ``(x, y)``."""
+    from .geometry import Mesh
+
+    m = np.asarray(mask, bool)
+    h, w = m.shape
+    rows, cols = np.nonzero(m)
+    corner = np.zeros((h + 1, w + 1), bool)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            corner[rows + dy, cols + dx] = True
+    index = np.full((h + 1, w + 1), -1, dtype=np.int64)
+    cy, cx = np.nonzero(corner)
+    index[cy, cx] = np.arange(cy.size)
+    verts = np.stack([cx - 0.5, cy - 0.5, np.zeros(cy.size)], axis=1).astype(np.float64)
+    a, b = index[rows, cols], index[rows, cols + 1]
+    c, d = index[rows + 1, cols + 1], index[rows + 1, cols]
+    # (x right, y down): a-d-c is counter-clockwise seen from -z, i.e. facing the camera
+    faces = np.concatenate([np.stack([a, d, c], 1), np.stack([a, c, b], 1)])
+    size = float(max(h, w))
+    uv = (verts[:, :2] + 0.5) / size
+    normals = np.tile([0.0, 0.0, -1.0], (verts.shape[0], 1))
+    return Mesh(verts, faces, normals, uv[faces])
+
+
+def photometric_capture(ps: PhotometricStereo, out_dir) -> Capture:
+    """Write a photometric-stereo data set as a native capture (for the pipeline and the
+    report): the mask's plane mesh (:func:`photometric_mesh`), the images as EXR, an
+    orthographic camera and directional lights approximated by a pinhole and point lights
+    ``PS_DISTANCE`` pixels away (intensity times distance squared, so the radiance is
+    ``f u_z I``; the rays' directions vary by less than 0.3° over a 512-pixel image)."""
+    out = Path(out_dir)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    k, h, w, _ = ps.images.shape
+    mesh = photometric_mesh(ps.mask)
+    from .geometry import write_obj
+
+    write_obj(out / "mesh.obj", mesh, comments=(f"photometric-stereo plane of {ps.name}",))
+    d = PS_DISTANCE
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    w2c = np.eye(4)
+    w2c[:3, 3] = [-cx, -cy, d]  # camera at (cx, cy, -d) looking along +z
+    cam = {"model": "PINHOLE", "width": int(w), "height": int(h), "fx": d, "fy": d,
+           "cx": cx, "cy": cy}  # fmt: skip
+    views = []
+    centre = np.array([cx, cy, 0.0])
+    for i in range(k):
+        name = f"images/{i:02d}.exr"
+        write_exr(out / name, ps.images[i])
+        view = {"id": f"{i:02d}", "camera": "cam0", "world_to_camera": w2c.tolist(),
+                "image": name,
+                "light": {"position": (centre + d * ps.lights[i]).tolist(),
+                          "intensity": (ps.intensities[i] * d * d).tolist()}}  # fmt: skip
+        views.append(view)
+    mask = (ps.mask * 255).astype(np.uint8)
+    import cv2
+
+    ok, buf = cv2.imencode(".png", mask)
+    atomic_write(out / "images" / "mask.png", lambda fh: fh.write(buf.tobytes()))
+    for v in views:
+        v["mask"] = "images/mask.png"
+    doc = {"format": FORMAT, "version": VERSION, "mesh": "mesh.obj",
+           "cameras": {"cam0": cam}, "views": views}  # fmt: skip
+    text = json.dumps(doc, indent=2).encode()
+    atomic_write(out / "capture.json", lambda fh: fh.write(text))
+    return load_capture(out / "capture.json")

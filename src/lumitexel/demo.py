@@ -91,8 +91,10 @@ def run_demo(out_dir, quick: bool = False, seed: int = 0, raw: bool = True, prog
         studio_capture(cap_dir, scene, n_views=views, width=w, height=h, focal=1.15 * w,
                        noise=0.01, heldout=4, seed=seed, lights="varied", raw=raw)  # fmt: skip
         write_truth(cap_dir, scene)
+    # relative weighting separates the three equal studio sectors (uniform: 39 k / 46 k /
+    # 57 k lumitexels for 45 k each)
     cfg = ReconstructConfig(materials=3, normal_iterations=2, texture_size=256 if quick else 512,
-                            seed=seed)  # fmt: skip
+                            weighting="relative", seed=seed)  # fmt: skip
     summary = reconstruct(cap_dir, work, cfg, progress=say)
     model = Model.load(work / "model")
     nerr = normal_errors(model, bump_normals)

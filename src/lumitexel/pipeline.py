@@ -72,8 +72,9 @@ class ReconstructConfig:
     subset : int
         Lumitexels used while splitting (§7.1).
     weighting : str
-        ``"relative"`` (default: residuals relative to the predicted intensity, which
-        separates materials best, docs/fitting.md) or ``"uniform"`` (the paper's Eq. 6).
+        ``"uniform"`` (default, the paper's Eq. 6) or ``"relative"`` (residuals relative
+        to the predicted intensity: separates materials better on clean studio data,
+        docs/fitting.md, but is 5x slower and worse on 8-bit photographs with shadows).
     pfa : bool
         Principal function analysis (§8.1).
     normals : bool
@@ -97,7 +98,7 @@ class ReconstructConfig:
     basis: int = 4
     s: float = 1.0
     subset: int = 4000
-    weighting: str = "relative"
+    weighting: str = "uniform"
     pfa: bool = True
     normals: bool = True
     normal_iterations: int = 1
@@ -194,6 +195,23 @@ def _capture_hash(capture_path: Path) -> str:
     for r in sorted(refs):
         h.update(r.encode())
         _hash_file(root / r, h)
+    return h.hexdigest()
+
+
+def _photometric_hash(path: Path) -> str:
+    """Hash of a photometric-stereo data set: its index file(s) and every image."""
+    h = hashlib.sha256()
+    if path.is_dir():
+        root, files = path, sorted(p for p in path.rglob("*") if p.is_file())
+    else:
+        root, obj_dir = path.parent, path.with_suffix("")
+        files = [path, *(sorted(p for p in obj_dir.rglob("*") if p.is_file())
+                         if obj_dir.is_dir() else [])]  # fmt: skip
+        if (root / "lights.txt").is_file():
+            files.append(root / "lights.txt")
+    for f in files:
+        h.update(str(f.relative_to(root)).encode())
+        _hash_file(f, h)
     return h.hexdigest()
 
 
@@ -295,14 +313,12 @@ def reconstruct(
         raise InputError(f"force: unknown stage {force!r} (stages: {', '.join(STAGES)})")
     capture = Path(capture)
     doc = capture / "capture.json" if capture.is_dir() else capture
-    if not doc.is_file() or doc.suffix != ".json":
-        hint = ""
-        if doc.suffix == ".txt" or (
-            capture.is_dir() and (capture / "light_directions.txt").is_file()
-        ):
-            hint = ("; photometric-stereo folders have no mesh or cameras: use `lumitexel "
-                    "resample` and `lumitexel fit` on them")  # fmt: skip
-        raise InputError(f"{doc}: capture document (capture.json) not found{hint}")
+    ps_dir = capture.is_dir() and (capture / "light_directions.txt").is_file()
+    photometric = (capture.is_file() and capture.suffix == ".txt") or (ps_dir and not doc.is_file())
+    if photometric:
+        doc = capture
+    elif not doc.is_file() or doc.suffix != ".json":
+        raise InputError(f"{doc}: capture document (capture.json) not found")
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     log = open(work / "reconstruct.log", "a", encoding="utf-8")  # noqa: SIM115
@@ -318,16 +334,17 @@ def reconstruct(
         atomic_write(work / "config.json", lambda fh: fh.write(text))
         say(f"lumitexel {__version__}: reconstruct {doc} -> {work}")
         run = _Runner(work, force, say)
-        cap_hash = _capture_hash(doc)
-        raw = load_capture(doc, allow_uncalibrated=True)
-        if raw.needs_calibration:
+        if photometric:
+            cap_hash = _photometric_hash(doc)
+            needs = []
+        else:
+            cap_hash = _capture_hash(doc)
+            needs = load_capture(doc, allow_uncalibrated=True).needs_calibration
+        if needs:
             try:
                 from .calibrate import calibrate_capture
-            except ImportError:  # pragma: no cover - until the calibration issue lands
-                raise InputError(
-                    f"{doc}: needs calibration ({', '.join(raw.needs_calibration[:3])}), "
-                    "which this version cannot do yet"
-                ) from None
+            except ImportError:  # pragma: no cover
+                raise InputError(f"{doc}: needs calibration ({', '.join(needs[:3])})") from None
 
             k_cal = _key("calibrate", cap_hash, __version__)
             run.run("calibrate", k_cal, {}, {"capture": cap_hash},
@@ -337,8 +354,13 @@ def reconstruct(
             doc_cal, up = doc, cap_hash
         p_res = {"sampling": cfg.sampling, "texture_size": cfg.texture_size}
         k_res = _key("resample", p_res, up, __version__)
-        run.run("resample", k_res, p_res, {"capture": up},
-                lambda out: _resample(doc_cal, out, p_res, say))  # fmt: skip
+        if photometric:
+            run.run("resample", k_res, p_res, {"capture": up},
+                    lambda out: _resample_photometric(doc, out, say))  # fmt: skip
+            doc_cal = work / "resample" / "capture" / "capture.json"
+        else:
+            run.run("resample", k_res, p_res, {"capture": up},
+                    lambda out: _resample(doc_cal, out, p_res, say))  # fmt: skip
         lt_path = work / "resample" / "lumitexels.npz"
         p_cl = {k: getattr(cfg, k) for k in ("materials", "lobes", "seed", "s", "weighting",
                                              "subset")}  # fmt: skip
@@ -362,9 +384,10 @@ def reconstruct(
                 lambda out: _model(work / "resample", fit_dir, out, cfg, doc_cal))  # fmt: skip
         p_rep = {"views": cfg.report_views}
         k_rep = _key("report", p_rep, k_mo, up)
+        truth = None if photometric else doc.parent / "truth"
         run.run("report", k_rep, p_rep, {"model": k_mo},
                 lambda out: _report(work, doc_cal, out, cfg, run.manifests, say,
-                                    doc.parent / "truth"))  # fmt: skip
+                                    truth))  # fmt: skip
         rep = work / "report"
         for name in ("report.html", "summary.json"):
             data = (rep / name).read_bytes()
@@ -393,6 +416,42 @@ def _resample(doc, out, p, say):
     atomic_write(out / "lumitexels.summary.json", lambda fh: fh.write(text))
     return {"lumitexels": lt.n_lumitexels, "samples": lt.n_samples,
             "texture_size": summary.texture_size}  # fmt: skip
+
+
+def _resample_photometric(src, out, say):
+    """Photometric-stereo data: lumitexels per mask pixel (Woodham start normals), the
+    image plane as mesh and atlas, and the data set as a native capture for the model
+    and the report (:func:`lumitexel.capture.photometric_capture`)."""
+    import warnings
+
+    import numpy as np
+
+    from .capture import (
+        load_photometric_stereo,
+        photometric_capture,
+        photometric_lumitexels,
+        photometric_mesh,
+    )
+    from .geometry import write_obj
+
+    ps = load_photometric_stereo(src)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        lt = photometric_lumitexels(ps, normals="woodham")
+    for wmsg in caught:
+        say(str(wmsg.message))
+    lt.save(out / "lumitexels.npz")
+    size = int(max(ps.mask.shape))
+    write_obj(out / "lumitexels.atlas.obj", photometric_mesh(ps.mask),
+              comments=(f"texture_size {size}",))  # fmt: skip
+    photometric_capture(ps, out / "capture")
+    hist = np.bincount(lt.counts).tolist()
+    summary = {"lumitexels": lt.n_lumitexels, "samples": lt.n_samples, "dropped": {},
+               "samples_per_lumitexel_histogram": hist, "texture_size": size}  # fmt: skip
+    text = json.dumps(summary, indent=2).encode()
+    atomic_write(out / "lumitexels.summary.json", lambda fh: fh.write(text))
+    say(f"{ps.name}: {ps.images.shape[0]} images, {lt!r}")
+    return {"lumitexels": lt.n_lumitexels, "samples": lt.n_samples, "texture_size": size}
 
 
 def _cluster(lt_path, out, p, say):

@@ -41,7 +41,10 @@ def _cast(raycaster: Raycaster, camera: Camera, world_to_camera, jitter=(0.0, 0.
     org, dirs = camera_rays(camera, np.asarray(world_to_camera, dtype=np.float64), pix)
     t, face, bary = raycaster.intersect(org, dirs)
     hit = face >= 0
-    p = org[hit] + t[hit, None] * dirs[hit]
+    # the hit point from the triangle and its barycentrics lies on the surface; o + t d
+    # carries Embree's float32 error in t, which for a far camera can put the point
+    # behind the surface (and in its own shadow)
+    p = raycaster.mesh.interpolate_points(face[hit], bary[hit])
     return hit, p, dirs[hit], t[hit], face[hit], bary[hit]
 
 

@@ -113,15 +113,19 @@ def _exposure(images):
     return 0.9 / np.percentile(nz, 99) if nz.size else 1.0
 
 
-def _rel_mae(img, ref):
-    obj = ref.max(axis=2) > 0
+def _object(ref, mask=None):
+    return (ref.max(axis=2) > 0) if mask is None else (mask & (ref.max(axis=2) > 0))
+
+
+def _rel_mae(img, ref, mask=None):
+    obj = _object(ref, mask)
     if not obj.any():
         return float("nan")
     return float(np.mean(np.abs(img[obj] - ref[obj])) / np.mean(ref[obj]))
 
 
-def _rel_rms(img, ref):
-    obj = ref.max(axis=2) > 0
+def _rel_rms(img, ref, mask=None):
+    obj = _object(ref, mask)
     if not obj.any():
         return float("nan")
     return float(np.sqrt(np.mean((img[obj] - ref[obj]) ** 2) / np.mean(ref[obj] ** 2)))
@@ -278,7 +282,12 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
         for v, ref in zip(views_, images, strict=True):
             got = rend.render(doc.cameras[v.camera], v.world_to_camera, v.light.position,
                               v.light.intensity)["radiance"]  # fmt: skip
-            rms[v.id], mae[v.id] = _rel_rms(got, ref), _rel_mae(got, ref)
+            mask = None
+            if v.mask is not None:  # photographs: only the object's pixels count
+                from .calibrate.hdr import read_bracket_image
+
+                mask = read_bracket_image(v.mask).max(axis=2) > 0
+            rms[v.id], mae[v.id] = _rel_rms(got, ref, mask), _rel_mae(got, ref, mask)
             rows.append(
                 "<div class='row'>"
                 + _img(_uri_png(_thumb(_tone(ref, expo))), f"{v.id}: {label}")
