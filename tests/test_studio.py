@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 import trimesh
 
 from lumitexel import Lafortune
@@ -221,3 +222,16 @@ def test_raw_brackets_follow_the_response_and_exposure_times(tmp_path):
             est = (s.inverse(z) - dark) / e["time"]
             # codes invert to L t + D up to 8-bit quantization and the sensor noise
             assert np.median(np.abs(est[ok] / ref[ok] - 1)) < 0.03, e["file"]
+
+
+def test_every_material_shows_a_highlight(tmp_path):
+    import json
+
+    from lumitexel.studio import builtin_scene, sphere_scene, studio_capture
+
+    studio_capture(tmp_path / "a", builtin_scene("sphere", 3), n_views=12, lights="varied")
+    cover = json.loads((tmp_path / "a" / "truth" / "highlights.json").read_text())
+    assert len(cover["min_half_angle_deg"]) == 3 and max(cover["min_half_angle_deg"]) < 5.0
+    # one view from above: the lower half's material is never seen in its highlight
+    with pytest.warns(UserWarning, match=r"materials \[1\] show no highlight"):
+        studio_capture(tmp_path / "b", sphere_scene(), n_views=1)

@@ -568,7 +568,8 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--no-mipmap", action="store_true", help="always sample texture level 0")
     rn.add_argument("--png", action="store_true", help="also write tone-mapped sRGB PNGs")
     rn.add_argument("--exposure", type=float, help="PNG exposure (default: p99 -> 0.9)")
-    rn.add_argument("--eye", type=float, nargs=3, help="quick form: camera position")
+    rn.add_argument("--eye", "--camera", dest="eye", type=float, nargs=3,
+                    help="quick form: camera position")  # fmt: skip
     rn.add_argument("--target", type=float, nargs=3, help="quick form: look-at point")
     rn.add_argument("--light", type=float, nargs=3, help="quick form: light position")
     rn.add_argument("--intensity", type=float, default=10.0, help="quick form: light intensity")

@@ -226,6 +226,7 @@ def studio_capture(
     cam = Camera("OPENCV", width, height, focal, focal, (width - 1) / 2, (height - 1) / 2, k1, k2)
     views = []
     clean = []
+    eyes_lights = []
     for i in range(n_views):
         az = 2 * math.pi * i / n_views
         el = math.radians(30.0 if i % 2 == 0 else -10.0)
@@ -243,6 +244,7 @@ def studio_capture(
             [math.cos(el) * math.cos(az_l), math.cos(el) * math.sin(az_l), math.sin(el) + up]
         )
         w2c = look_at(eye, centre)
+        eyes_lights.append((eye, light))
         img, face = render_view(scene, rc, cam, w2c, light, intensity)
         clean.append((img, face >= 0))
         if noise:
@@ -290,8 +292,20 @@ def studio_capture(
         "format": "lumitexel-capture", "version": 1, "mesh": "mesh.ply",
         "cameras": {"cam0": cam.to_json()}, "views": views,
     }  # fmt: skip
+    cover = highlight_coverage(scene, rc, eyes_lights)
+    (out / "truth").mkdir(parents=True, exist_ok=True)
+    htext = json.dumps({"min_half_angle_deg": cover}, indent=2).encode()
+    atomic_write(out / "truth" / "highlights.json", lambda fh: fh.write(htext))
+    missing = [j for j, a in enumerate(cover) if a > HIGHLIGHT_DEG]
+    if missing:
+        import warnings
+
+        warnings.warn(
+            f"materials {missing} show no highlight in any view (normal within "
+            f"{HIGHLIGHT_DEG}° of the half vector at a visible, lit point); add views (§4)",
+            stacklevel=2,
+        )
     if raw:
-        (out / "truth").mkdir(parents=True, exist_ok=True)
         tdoc = json.loads(json.dumps(doc))
         for v in tdoc["views"]:
             v["image"] = "../" + v["image"]
@@ -686,6 +700,46 @@ def _perturb(world_to_camera, rng, degrees, shift):
     m[:3, :3] = r @ m[:3, :3]
     m[:3, 3] = r @ m[:3, 3] + rng.normal(size=3) * shift / math.sqrt(3)
     return m
+
+
+#: A material "shows a highlight" when some visible, lit point's normal lies within this
+#: angle of the half vector of its light and view directions (§4: every material needs one).
+HIGHLIGHT_DEG = 5.0
+
+
+def highlight_coverage(scene, raycaster, eyes_lights) -> list:
+    """Per material, the smallest angle (degrees) between a vertex normal and the half
+    vector of its light and view directions over the vertices that are visible and lit
+    in some view: small means the material's highlight was photographed."""
+    mesh = scene.mesh
+    v, n = mesh.vertices, mesh.vertex_normals
+    vf = np.zeros(len(v), dtype=np.int64)
+    vf[mesh.faces.ravel()] = np.repeat(np.arange(len(mesh.faces)), 3)
+    weights = scene.material_weights(v, vf)
+    k = len(scene.materials)
+    best = np.full(k, 180.0)
+    off = raycaster.offset
+    for eye, light in eyes_lights:
+        to_e = np.asarray(eye, float) - v
+        de = np.linalg.norm(to_e, axis=1)
+        to_l = np.asarray(light, float) - v
+        dl = np.linalg.norm(to_l, axis=1)
+        e, lv = to_e / de[:, None], to_l / dl[:, None]
+        front = (np.einsum("ij,ij->i", e, n) > 0) & (np.einsum("ij,ij->i", lv, n) > 0)
+        idx = np.flatnonzero(front)
+        if idx.size == 0:
+            continue
+        seen = ~raycaster.occluded(v[idx] + off * n[idx], e[idx], de[idx] - 2 * off)
+        lit = ~raycaster.occluded(v[idx] + off * n[idx], lv[idx], dl[idx] - 2 * off)
+        idx = idx[seen & lit]
+        hv = e[idx] + lv[idx]
+        hv /= np.linalg.norm(hv, axis=1, keepdims=True)
+        ang = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", hv, n[idx]), -1, 1)))
+        for j in range(k):
+            sel = weights[idx, j] > 0.5
+            if sel.any():
+                best[j] = min(best[j], float(ang[sel].min()))
+    return [round(float(a), 3) for a in best]
 
 
 #: Mirror-sphere fixture and gray card of the raw studio (metres).
