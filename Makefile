@@ -36,6 +36,10 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/normals_studio.py
 	$(BIN)/python benchmarks/relighting.py
 	$(BIN)/python benchmarks/resample_throughput.py
+	$(BIN)/python benchmarks/model_relighting.py
+	$(BIN)/python benchmarks/calibration.py
+	$(BIN)/python benchmarks/studio_throughput.py
+	$(BIN)/python benchmarks/psm_real.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info src/*.egg-info
