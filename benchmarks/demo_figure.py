@@ -18,11 +18,10 @@ import numpy as np
 from PIL import Image
 
 from lumitexel.capture import load_capture
-from lumitexel.cli import _tone_map
 from lumitexel.demo import run_demo
 from lumitexel.model import Model
 from lumitexel.render import ModelRenderer
-from lumitexel.report import cluster_image, flat_normals, normal_image
+from lumitexel.report import cluster_image, flat_normals, normal_image, tone_map
 
 
 def main():
@@ -47,8 +46,8 @@ def main():
     expo = 0.9 / np.percentile(ref.max(axis=2)[obj], 99)
 
     cimg = cluster_image(res["cluster"])
-    top = np.concatenate([_tone_map(ref, expo), _tone_map(got, expo),
-                          _tone_map(4 * np.abs(got - ref), expo)], axis=1)  # fmt: skip
+    top = np.concatenate([tone_map(ref, expo), tone_map(got, expo),
+                          tone_map(4 * np.abs(got - ref), expo)], axis=1)  # fmt: skip
     bottom = np.concatenate([cimg, normal_image(n_scan), normal_image(res["normal"])], axis=1)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(np.concatenate([top, bottom], axis=0)).save(args.output, optimize=True)

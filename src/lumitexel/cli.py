@@ -227,30 +227,16 @@ def _cmd_model(args) -> int:
     return 0
 
 
-def _tone_map(rgb, exposure=None):
-    """8-bit sRGB of linear radiance: ``srgb(clip(exposure L, 0, 1))``; the default
-    exposure maps the 99th percentile of the non-zero pixels' maximum channel to 0.9."""
-    import numpy as np
-
-    from .export import _srgb
-
-    x = np.nan_to_num(np.asarray(rgb, dtype=np.float64))
-    if exposure is None:
-        peak = x.max(axis=2)
-        nz = peak[peak > 0]
-        exposure = 0.9 / np.percentile(nz, 99) if nz.size else 1.0
-    return np.rint(_srgb(x * exposure) * 255).astype(np.uint8)
-
-
 def _write_png(path, rgb, exposure=None):
     import io
 
     from PIL import Image
 
     from .files import atomic_write
+    from .report import tone_map
 
     buf = io.BytesIO()
-    Image.fromarray(_tone_map(rgb, exposure)).save(buf, format="PNG")
+    Image.fromarray(tone_map(rgb, exposure)).save(buf, format="PNG")
     atomic_write(path, lambda fh: fh.write(buf.getvalue()))
 
 

@@ -100,17 +100,22 @@ def _table(header, rows) -> str:
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
-def _tone(rgb, exposure):
+def auto_exposure(images) -> float:
+    """The exposure that maps the 99th percentile of the non-zero pixels' brightest
+    channel, over ``images`` (list of (H, W, 3)), to 0.9."""
+    peaks = np.concatenate([np.nan_to_num(im).max(axis=2).ravel() for im in images])
+    nz = peaks[peaks > 0]
+    return float(0.9 / np.percentile(nz, 99)) if nz.size else 1.0
+
+
+def tone_map(rgb, exposure=None) -> np.ndarray:
+    """8-bit sRGB of linear radiance: ``srgb(clip(exposure L, 0, 1))``, by default with
+    :func:`auto_exposure` of the image (the PNGs of ``lumitexel render --png``)."""
     from .export import _srgb
 
-    x = np.nan_to_num(np.asarray(rgb, dtype=np.float64)) * exposure
-    return np.rint(_srgb(x) * 255).astype(np.uint8)
-
-
-def _exposure(images):
-    peaks = np.concatenate([im.max(axis=2).ravel() for im in images])
-    nz = peaks[peaks > 0]
-    return 0.9 / np.percentile(nz, 99) if nz.size else 1.0
+    x = np.nan_to_num(np.asarray(rgb, dtype=np.float64))
+    e = auto_exposure([x]) if exposure is None else exposure
+    return np.rint(_srgb(x * e) * 255).astype(np.uint8)
 
 
 def _object(ref, mask=None):
@@ -235,9 +240,9 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     # ---- capture thumbnails
     say("report: capture")
     photos = [cap.read_image(v) for v in cap.views]
-    expo = _exposure(photos)
+    expo = auto_exposure(photos)
     thumbs = "".join(
-        _img(_uri_png(_thumb(_tone(im, expo))),
+        _img(_uri_png(_thumb(tone_map(im, expo))),
              f"{v.id}: light at ({', '.join(f'{x:.2f}' for x in v.light.position)})")
         for v, im in list(zip(cap.views, photos, strict=True))[:12]
     )  # fmt: skip
@@ -290,12 +295,12 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
             rms[v.id], mae[v.id] = _rel_rms(got, ref, mask), _rel_mae(got, ref, mask)
             rows.append(
                 "<div class='row'>"
-                + _img(_uri_png(_thumb(_tone(ref, expo))), f"{v.id}: {label}")
+                + _img(_uri_png(_thumb(tone_map(ref, expo))), f"{v.id}: {label}")
                 + _img(
-                    _uri_png(_thumb(_tone(got, expo))),
+                    _uri_png(_thumb(tone_map(got, expo))),
                     f"re-rendering (relative RMS {rms[v.id]:.2%})",
                 )  # fmt: skip
-                + _img(_uri_png(_thumb(_tone(4 * np.abs(got - ref), expo))), "4x |difference|")
+                + _img(_uri_png(_thumb(tone_map(4 * np.abs(got - ref), expo))), "4x |difference|")
                 + "</div>"
             )
         return rows, rms, mae
