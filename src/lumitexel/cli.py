@@ -349,6 +349,11 @@ def _cmd_reconstruct(args) -> int:
     cfg = _reconstruct_config(args)
     t0 = time.perf_counter()
     n_stages = 5 + int(cfg.normals)
+    doc = args.capture / "capture.json" if args.capture.is_dir() else args.capture
+    if doc.suffix == ".json" and doc.is_file():
+        from .capture import load_capture
+
+        n_stages += bool(load_capture(doc, allow_uncalibrated=True).needs_calibration)
     with _progress(args.quiet, args.verbose, stages=n_stages) as say:
         summary = reconstruct(args.capture, args.output, cfg, force=args.force, progress=say)
     if not args.quiet:
