@@ -136,14 +136,19 @@ def test_mip_pyramid_averages_blocks():
     np.testing.assert_allclose(flat, 0.25)
 
 
-def test_minified_render_is_the_average_of_supersampled_pixels():
+def _glossy_view(texture_size):
+    """``render(**options)`` -> radiance of the glossy truth model in the first view."""
     scene = _scene([GLOSSY])
-    model = face_model(scene.mesh, scene.materials, scene.face_labels, 128)
-    rend = ModelRenderer(model)
+    rend = ModelRenderer(face_model(scene.mesh, scene.materials, scene.face_labels,
+                                    texture_size))  # fmt: skip
     cam, views = _views()
     w2c, light = views[0]
-    a = rend.render(cam, w2c, light, (10.0, 10.0, 10.0))["radiance"]
-    b = rend.render(cam, w2c, light, (10.0, 10.0, 10.0), spp=4)["radiance"]
+    return lambda **kw: rend.render(cam, w2c, light, (10.0, 10.0, 10.0), **kw)["radiance"]
+
+
+def test_supersampling_changes_interior_pixels_by_their_shading_variation_only():
+    render = _glossy_view(128)
+    a, b = render(), render(spp=4)
     inner = (a > 0).all(axis=2)
     # supersampling changes interior pixels by the pixel's shading variation only
     rel = np.abs(a - b)[inner].max(axis=1) / a[inner].max(axis=1)
@@ -151,13 +156,8 @@ def test_minified_render_is_the_average_of_supersampled_pixels():
 
 
 def test_point_rendering_matches_ray_tracing_in_the_interior():
-    scene = _scene([GLOSSY])
-    model = face_model(scene.mesh, scene.materials, scene.face_labels, 256)
-    rend = ModelRenderer(model)
-    cam, views = _views()
-    w2c, light = views[0]
-    ray = rend.render(cam, w2c, light, (10.0, 10.0, 10.0))["radiance"]
-    pts = rend.render(cam, w2c, light, (10.0, 10.0, 10.0), points=True)["radiance"]
+    render = _glossy_view(256)
+    ray, pts = render(), render(points=True)
     both = (ray > 0).all(axis=2) & (pts > 0).all(axis=2)
     assert both.sum() > 0.9 * (ray > 0).all(axis=2).sum()
     rel = np.abs(ray - pts)[both].max(axis=1) / ray[both].max(axis=1)

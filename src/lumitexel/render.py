@@ -324,7 +324,7 @@ class ModelRenderer:
         _shade_texture(np.ascontiguousarray(uv), level, tan, bit, nrm, lvec,
                        np.ascontiguousarray(-dirs), self.wflat, self.nflat, self.offsets,
                        self.sizes, self.params, out, out_n, out_w)  # fmt: skip
-        return out, out_n, out_w, nrm
+        return out, out_n, out_w
 
     def render(self, camera: Camera, world_to_camera, light_position, intensity,
                aovs=(), spp: int = 1, points: bool = False) -> dict:  # fmt: skip
@@ -381,7 +381,7 @@ class ModelRenderer:
             return None
         geo = self.model.mesh.interpolate_normals(face, bary)
         lvec, irr = _light(self.raycaster, p, geo, light_position, intensity)
-        out, out_n, out_w, _ = self._shade_hits(face, bary, dirs, t, lvec, camera, n_ss)
+        out, out_n, out_w = self._shade_hits(face, bary, dirs, t, lvec, camera, n_ss)
         return hit, out * irr, out_n, out_w
 
     def _aovs(self, aovs, hit, out_n, out_w, h, w) -> dict:
