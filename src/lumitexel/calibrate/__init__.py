@@ -152,9 +152,11 @@ def calibrate_capture(capture_doc, out_dir, *, response_method: str = "debevec",
             times.append([float(e["time"]) for e in ex])
     gray = cap.raw.get("gray_card")
     response = None
-    eight = [s for s in stacks if s[0].dtype == np.uint8]
+    # the response from at most 8 views of 8-bit brackets (each with its own times)
+    eight = [(s, t) for s, t in zip(stacks, times, strict=True) if s[0].dtype == np.uint8][:8]
     if eight:
-        response = recover_response(eight[:8], times[: len(eight)][:8], method=response_method)
+        response = recover_response([s for s, _ in eight], [t for _, t in eight],
+                                    method=response_method)  # fmt: skip
         report["response"] = {"method": response_method,
                               "g": np.round(response, 6).tolist()}  # fmt: skip
         say(f"camera response from {min(len(eight), 8)} views ({response_method})")
