@@ -143,23 +143,24 @@ def calibrate_capture(capture_doc, out_dir, *, response_method: str = "debevec",
 
     # 2. response and HDR merge
     views_raw = {v["id"]: v for v in obj["views"]}
-    stacks, times = [], []
+    # the response from the brackets of at most 8 views with 8-bit images (the merge
+    # below reads every view's brackets again, one view at a time: memory stays flat)
+    eight = []
     for v in cap.views:
         ex = views_raw[v.id].get("exposures")
-        if v.image is None and ex:
-            stacks.append([read_bracket_image(image_path(e["file"], f"view {v.id} exposures"))
-                           for e in ex])  # fmt: skip
-            times.append([float(e["time"]) for e in ex])
+        if v.image is None and ex and len(eight) < 8:
+            stack = [read_bracket_image(image_path(e["file"], f"view {v.id} exposures"))
+                     for e in ex]  # fmt: skip
+            if stack[0].dtype == np.uint8:
+                eight.append((stack, [float(e["time"]) for e in ex]))
     gray = cap.raw.get("gray_card")
     response = None
-    # the response from at most 8 views of 8-bit brackets (each with its own times)
-    eight = [(s, t) for s, t in zip(stacks, times, strict=True) if s[0].dtype == np.uint8][:8]
     if eight:
         response = recover_response([s for s, _ in eight], [t for _, t in eight],
                                     method=response_method)  # fmt: skip
         report["response"] = {"method": response_method,
                               "g": np.round(response, 6).tolist()}  # fmt: skip
-        say(f"camera response from {min(len(eight), 8)} views ({response_method})")
+        say(f"camera response from {len(eight)} views ({response_method})")
     (out / "hdr").mkdir(parents=True, exist_ok=True)
 
     def merged(fields, where):
