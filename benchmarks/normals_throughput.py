@@ -7,7 +7,7 @@ safeguards).  Baseline in the same run: the same fits with ``scipy.optimize.leas
 per lumitexel (trust-region reflective with bounds on the weights, finite-difference
 Jacobian) on a subset, extrapolated per lumitexel; and the angular errors of both.
 
-Run:  .venv/bin/python benchmarks/normals_throughput.py [--lumitexels 200000]
+Run:  .venv/bin/python benchmarks/normals_throughput.py [--lumitexels 200000] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -79,6 +79,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--lumitexels", type=int, default=200_000)
     ap.add_argument("--scipy-lumitexels", type=int, default=300)
+    ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
     lt, basis, w, true, _ = make(args.lumitexels, 1)
     labels = np.zeros(lt.n_lumitexels, dtype=np.int32)
@@ -86,9 +87,12 @@ def main():
     sv = SVBRDF(labels, [basis], start_w)
     small = lt.subset(np.arange(100))
     normal_fit(small, SVBRDF(labels[:100], [basis], start_w[:100]), max_angle=40.0)  # compile
-    t0 = time.perf_counter()
-    normals, _, status, _ = normal_fit(lt, sv, max_angle=40.0)
-    dt = time.perf_counter() - t0
+    times = []
+    for _ in range(args.repeat):  # shared machines are noisy: report the best and the median
+        t0 = time.perf_counter()
+        normals, _, status, _ = normal_fit(lt, sv, max_angle=40.0)
+        times.append(time.perf_counter() - t0)
+    dt = min(times)
     ang = np.degrees(np.arccos(np.clip(np.sum(normals * true, axis=1), -1, 1)))
     k = args.scipy_lumitexels
     t0 = time.perf_counter()
@@ -102,7 +106,8 @@ def main():
         f"start error mean {start.mean():.2f} deg"
     )
     print(
-        f"kernel: {dt:.3f} s = {lt.n_lumitexels / dt / 1e3:.0f} k fits/s; angular error "
+        f"kernel: best of {len(times)} {dt:.3f} s = {lt.n_lumitexels / dt / 1e3:.0f} k fits/s "
+        f"(median {lt.n_lumitexels / np.median(times) / 1e3:.0f} k/s); angular error "
         f"median {np.median(ang):.3f} deg, mean {ang.mean():.3f} deg "
         f"(first {k}: median {np.median(ang[:k]):.3f})"
     )

@@ -49,7 +49,9 @@ def test_recovers_a_known_tilted_normal_exactly():
     brdf = Lafortune.modified_phong([0.2, 0.3, 0.1], [20.0])
     lt, true = _tilted_set(brdf, tilt_deg=10.0)
     sv = SVBRDF(np.zeros(300, np.int32), [[brdf]], np.ones((300, 1), np.float32))
-    normals, weights, status, err = normal_fit(lt, sv)
+    # the defaults stop once a step would move the normal < 1e-3 rad (far below the noise
+    # of real data); run to full convergence to check that the optimum is the exact normal
+    normals, weights, status, err = normal_fit(lt, sv, xtol=1e-10, ftol=1e-14)
     assert np.all(status == FITTED)
     ang = _angle(normals, true)
     assert np.median(ang) < 1e-5 and np.percentile(ang, 95) < 1e-3

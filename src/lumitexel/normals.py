@@ -68,6 +68,9 @@ __all__ = ["fit_normals", "outcome_counts", "normal_fit"]
 FITTED, KEPT, FEW = 0, 1, 2
 #: Lumitexels per block of the normal-fitting kernel.
 NBLOCK = 64
+#: Fast-math flags of the evaluation kernel: fused multiply-add and reassociated sums
+#: (vectorized reductions); no finite-math assumptions, the NaN/inf checks stay valid.
+_FM = {"contract", "nsz", "reassoc"}
 #: Largest normal step of one LM iteration, radians.
 MAX_STEP = 0.1
 
@@ -80,7 +83,7 @@ def _frame3(n0, n1, n2):
     return (1.0 + sign * n0 * n0 * a, sign * b, -sign * n0, b, sign + n1 * n1 * a, -n1)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=_FM)
 def _vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
     """Variable-projection evaluation at one normal (weights eliminated by NNLS).
 
@@ -278,6 +281,7 @@ def _vp_lm(rho, lob, n, w, e_cur, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_it
     nbas = w.shape[0]
     lam = 1e-4
     nu = 2.0
+    radius = MAX_STEP
     for _it in range(max_iter):
         scale = 0.5 * (hh[0, 0] + hh[1, 1]) + 1e-300
         a00 = hh[0, 0] + lam * scale
@@ -288,10 +292,13 @@ def _vp_lm(rho, lob, n, w, e_cur, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_it
         da = -(a11 * gg[0] - hh[0, 1] * gg[1]) / det
         db = -(a00 * gg[1] - hh[0, 1] * gg[0]) / det
         size = math.sqrt(da * da + db * db)
-        if size > MAX_STEP:  # a trust bound on the step: at most MAX_STEP radians
-            da *= MAX_STEP / size
-            db *= MAX_STEP / size
-            size = MAX_STEP
+        if size < xtol:  # the next step would be negligible: converged
+            break
+        capped = size > radius
+        if capped:  # a trust bound on the step
+            da *= radius / size
+            db *= radius / size
+            size = radius
         # stay in front of every light and view: u.(n + tau d) > 0 is linear in tau, so
         # go at most 90 % of the way to the first sample that would turn away
         for d in range(3):
@@ -338,11 +345,14 @@ def _vp_lm(rho, lob, n, w, e_cur, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_it
             # Nielsen's damping update: shrink by up to 3 where the model predicted well
             lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3), 1e-9)
             nu = 2.0
+            if capped and gain > 0.75:
+                radius = min(2.0 * radius, 4.0 * MAX_STEP)
             if done:
                 break
         else:
             lam *= nu
             nu *= 2.0
+            radius = max(0.5 * size, 1e-6)
             if size < xtol or lam > 1e12:
                 break
     return e_cur
@@ -496,8 +506,8 @@ def normal_fit(
     min_samples: int = 3,
     max_angle: float = 30.0,
     max_iter: int = 30,
-    ftol: float = 1e-8,
-    xtol: float = 1e-4,
+    ftol: float = 1e-5,
+    xtol: float = 1e-3,
     starts=None,
     weighting: str = "uniform",
     penalty: float = 1.0,
