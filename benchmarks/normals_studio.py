@@ -45,14 +45,19 @@ def main():
     print(f"  scan normals: {err(lt.normal)}")
     print(f"  Woodham:      {err(woodham(lt)[0])}")
     print(f"  Rushmeier:    {err(rushmeier(lt)[0])}")
-    sv = project(lt, cluster(lt, 2), basis_size=4)
-    for it in (1, 3):
-        t = time.perf_counter()
-        out = fit_normals(lt, sv, iterations=it)
-        chain = ", ".join(f"{k} {v:.4f}" for k, v in out.rms.items())
-        print(
-            f"  ours, {it} round(s) ({time.perf_counter() - t:.1f} s): {err(out.normals)}; {chain}"
-        )
+    cl = cluster(lt, 2)
+    sv = project(lt, cl, basis_size=4)
+    sv.parameters["clustering"] = cl.parameters
+    for mode in ("mesh", "rushmeier", "auto"):
+        for it in (1, 3):
+            t = time.perf_counter()
+            out = fit_normals(lt, sv, iterations=it, cluster_normals=mode)
+            chain = ", ".join(f"{k} {v:.4f}" for k, v in out.rms.items())
+            used = out.parameters.get("normal_fit_clustering", {}).get("normals", "mesh")
+            print(
+                f"  ours, clustering {mode:<9} -> {used:<9} {it} round(s) "
+                f"({time.perf_counter() - t:.1f} s): {err(out.normals)}; {chain}"
+            )
 
 
 if __name__ == "__main__":

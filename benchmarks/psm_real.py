@@ -8,6 +8,7 @@ error of the Woodham, Rushmeier and fitted normals against that geometry (inner 
 of the disc) is printed as well — baselines measured in the same run.
 
 Run:  .venv/bin/python benchmarks/psm_real.py [--stride 2] [--objects cat gray horse rock]
+      [--cluster-normals mesh|rushmeier|auto]
 """
 
 from __future__ import annotations
@@ -45,6 +46,12 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--stride", type=int, default=2, help="use every n-th mask pixel")
     ap.add_argument("--objects", nargs="*", default=list(MATERIALS))
+    ap.add_argument(
+        "--cluster-normals",
+        default="auto",
+        choices=("mesh", "rushmeier", "auto"),
+        help="normals the materials are clustered under before the normal fit",
+    )
     args = ap.parse_args()
     if not (ROOT / "lights.txt").is_file():
         raise SystemExit(f"{ROOT}: psmImages not found (../shared is absent)")
@@ -63,13 +70,15 @@ def main():
         sv = project(lt, c, basis_size=4, pfa=True)
         t_proj = time.perf_counter() - t
         t = time.perf_counter()
-        nf = fit_normals(lt, sv, iterations=1)
+        sv.parameters["clustering"] = c.parameters
+        nf = fit_normals(lt, sv, iterations=1, cluster_normals=args.cluster_normals)
         t_nf = time.perf_counter() - t
         chain = ", ".join(f"{k} {v:.4f}" for k, v in nf.rms.items())
         print(
             f"{obj}: {lt.n_lumitexels} lumitexels, {lt.n_samples} samples; {c.n_clusters} "
             f"clusters; {chain}; load {t_load:.1f} s, cluster {t_cluster:.1f} s, "
-            f"project+PFA {t_proj:.1f} s, normals {t_nf:.1f} s"
+            f"project+PFA {t_proj:.1f} s, normals {t_nf:.1f} s (clustering under "
+            f"{nf.parameters.get('normal_fit_clustering', {}).get('normals', 'input')} normals)"
         )
         if obj == "gray":
             print(f"  sphere normals  Woodham: {sphere_error(lt, ps, woodham(lt)[0])}")

@@ -172,3 +172,139 @@ def test_baseline_degenerate_cases():
         rushmeier(lt, discard=1.0)
     with pytest.raises(InputError, match="min_samples"):
         woodham(lt, min_samples=2)
+
+
+def _vp_setup(ns=7, seed=11, gamma=0.0):
+    """One lumitexel, a 3-BRDF basis (one padded to zero), and the kernel's work arrays."""
+    from lumitexel.projection import _nnls_work, _stack
+
+    rng = np.random.default_rng(seed)
+    basis = [
+        Lafortune.modified_phong([0.3, 0.1, 0.05], [8.0]),
+        Lafortune.modified_phong([0.05, 0.25, 0.1], [30.0]),
+        Lafortune.modified_phong([0.2, 0.2, 0.2], [2.0]),
+    ]
+    stack = _stack(basis)
+    rho = np.ascontiguousarray(stack[..., 0].reshape(-1))
+    lob = np.ascontiguousarray(
+        np.stack([stack[..., 1::3], stack[..., 2::3], stack[..., 3::3]]).reshape(3, -1)
+    )
+    n0 = _unit(np.array([[0.2, -0.1, 1.0]]))[0]
+    light = random_hemisphere(np.tile(n0, (ns, 1)), rng, 0.5)
+    view = random_hemisphere(np.tile(n0, (ns, 1)), rng, 0.5)
+    true = _unit(np.array([[0.35, 0.0, 1.0]]))[0]
+    obs = 0.7 * basis[0].predict(light, view, true) + 0.4 * basis[1].predict(light, view, true)
+    obs *= 1 + rng.uniform(-0.05, 0.05, obs.shape)  # not exactly representable: r != 0
+    sq = np.ones(ns)
+    y = obs - gamma * obs.sum(axis=1, keepdims=True)
+    m = len(basis)
+    wk = (
+        np.empty((m, 3 * ns)), np.empty((m, 3 * ns)), np.empty((m, 3 * ns)),
+        np.empty((6, 3 * ns)), np.empty((7, ns * 3 * m)), np.empty((m, m)), np.empty(m),
+        _nnls_work(m), np.empty((m, 2)), np.empty((m, m)),
+    )  # fmt: skip
+    return basis, rho, lob, n0, light, view, obs, np.ascontiguousarray(y.ravel()), sq, wk
+
+
+def test_variable_projection_gradient_and_kaufman_matrix():
+    """The reduced problem's gradient and Gauss-Newton matrix, checked independently.
+
+    Gradient: central finite differences of the returned error (the true gradient of
+    the reduced objective is J^T r, since A_P^T r = 0 at the NNLS solution).  Matrix:
+    Kaufman's J^T (I - P) J built with numpy from scipy's NNLS weights and a
+    finite-difference Jacobian of the design.
+    """
+    from scipy.optimize import nnls
+
+    from lumitexel.normals import _frame3, _vp_eval
+
+    basis, rho, lob, n0, light, view, obs, y, sq, wk = _vp_setup()
+    fr = np.array(_frame3(*n0))
+    t1, t2 = fr[:3], fr[3:]
+    w = np.empty(3)
+    hh, gg = np.empty((2, 2)), np.empty(2)
+
+    def reduced(a, b):
+        n = n0 + a * t1 + b * t2
+        n = n / np.linalg.norm(n)
+        f = np.array(_frame3(*n))
+        return _vp_eval(rho, lob, n, f[:3], f[3:], light, view, y, sq, len(light), 0.0,
+                        np.empty(3), np.empty((2, 2)), np.empty(2), wk)  # fmt: skip
+
+    e = _vp_eval(rho, lob, n0, t1, t2, light, view, y, sq, len(light), 0.0, w, hh, gg, wk)
+    # error and weights against scipy's NNLS on an independently built design
+    design = np.stack([b.predict(light, view, n0).ravel() for b in basis], axis=1)
+    w_ref, res = nnls(design, obs.ravel())
+    np.testing.assert_allclose(w, w_ref, rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(e, res**2, rtol=1e-9)
+    h = 1e-6
+    fd = [(reduced(h, 0) - reduced(-h, 0)) / (2 * h), (reduced(0, h) - reduced(0, -h)) / (2 * h)]
+    np.testing.assert_allclose(2 * gg, fd, rtol=1e-5, atol=1e-9 * abs(e))
+
+    def design_at(a, b):
+        n = _unit((n0 + a * t1 + b * t2)[None])[0]
+        return np.stack([b_.predict(light, view, n).ravel() for b_ in basis], axis=1)
+
+    jac = np.stack(
+        [(design_at(h, 0) - design_at(-h, 0)) @ w / (2 * h),
+         (design_at(0, h) - design_at(0, -h)) @ w / (2 * h)], axis=1,
+    )  # fmt: skip
+    ap = design[:, w > 0]
+    proj = ap @ np.linalg.solve(ap.T @ ap, ap.T)
+    kaufman = jac.T @ (np.eye(len(proj)) - proj) @ jac
+    np.testing.assert_allclose(hh, kaufman, rtol=1e-5, atol=1e-8 * np.abs(kaufman).max())
+
+
+def test_steps_never_turn_a_sample_away():
+    """The data pull the normal past a grazing light: the fit stops in front of it.
+
+    Eight samples are rendered with a normal tilted 12 degrees towards +x; a ninth light
+    82 degrees from the mesh normal towards -x reads black (it is behind the true
+    normal).  Any normal tilted more than 8 degrees turns that light away, so the fit
+    must stop short of the boundary (fraction-to-boundary cut), still facing it.
+    """
+    brdf = Lafortune.modified_phong([0.2, 0.3, 0.1], [20.0])
+    rng = np.random.default_rng(8)
+    t = np.radians(12.0)
+    true = np.array([np.sin(t), 0.0, np.cos(t)])
+    light = random_hemisphere(np.tile(true, (8, 1)), rng, 0.4)
+    view = random_hemisphere(np.tile(true, (8, 1)), rng, 0.4)
+    refl = brdf.predict(light, view, true)
+    g = np.radians(82.0)
+    light = np.vstack([light, [-np.sin(g), 0.0, np.cos(g)]])
+    view = np.vstack([view, [0.0, 0.0, 1.0]])
+    refl = np.vstack([refl, [0.0, 0.0, 0.0]])
+    lt = LumitexelSet(offsets=[0, 9], position=[[0, 0, 0]], normal=[[0, 0, 1.0]], light=light,
+                      view=view, reflectance=refl)  # fmt: skip
+    sv = SVBRDF(np.zeros(1, np.int32), [[brdf]], np.ones((1, 1), np.float32))
+    normals, _, status, err = normal_fit(lt, sv, max_angle=40.0)
+    n = normals[0]
+    assert status[0] == FITTED and err[0, 1] < err[0, 0]
+    assert np.all(light @ n > 0) and np.all(view @ n > 0)
+    assert 0 < light[8] @ n < 0.02  # went up to the boundary, not past it
+    assert 7.0 < _angle(normals, lt.normal)[0] < 10.0  # short of the 12 degrees it pulls to
+
+
+def test_clustering_under_rushmeier_normals_rescues_narrow_lobes():
+    """Narrow lobes, normals 5–20 degrees off: clustering under the mesh normals fits far
+    too broad lobes; ``cluster_normals="auto"`` reclusters under the Rushmeier normals
+    (a much lower F-RMS), and the fitted normals come out far closer to the truth."""
+    mats = [((0.45, 0.12, 0.08), 20.0), ((0.10, 0.30, 0.12), 40.0), ((0.12, 0.15, 0.45), 80.0)]
+    vs = varying_lumitexels(n_lumitexels=2000, materials=3, base_materials=mats, drift=0.1,
+                            transition=0, dust=0, bumps=(5, 20), seed=4)  # fmt: skip
+    lt = vs.lumitexels
+    cl = cluster(lt, 3)
+    sv = project(lt, cl, basis_size=4)
+    mesh = fit_normals(lt, sv, cluster_normals="mesh")
+    auto = fit_normals(lt, sv, cluster_normals="auto", clustering=cl.parameters)
+    info = auto.parameters["normal_fit_clustering"]
+    assert info["normals"] == "rushmeier" and info["F_rushmeier"] < 0.9 * sv.rms_error(lt)
+    err_mesh = _angle(mesh.normals, vs.true_normals).mean()
+    err_auto = _angle(auto.normals, vs.true_normals).mean()
+    assert err_auto < 0.7 * err_mesh
+    assert auto.rms["NF"] < mesh.rms["NF"]
+    # the error chain before the normal fit is the input's (mesh normals)
+    for k in ("1", "C", "P", "F"):
+        assert auto.rms[k] == sv.rms[k]
+    with pytest.raises(InputError, match="cluster_normals"):
+        fit_normals(lt, sv, cluster_normals="woodham")

@@ -112,7 +112,8 @@ def _cmd_fit(args) -> int:
 
             svbrdf = fit_normals(
                 lt, svbrdf, iterations=args.normal_iterations, s=args.s,
-                max_angle=args.max_normal_angle, progress=say,
+                max_angle=args.max_normal_angle, cluster_normals=args.cluster_normals,
+                clustering=clusters.parameters, progress=say,
             )  # fmt: skip
     svbrdf.parameters["clustering"] = clusters.parameters
     out = svbrdf.save(args.output)
@@ -323,6 +324,7 @@ def _reconstruct_config(args):
         "weighting",
         "normal_iterations",
         "max_normal_angle",
+        "cluster_normals",
         "sampling",
         "texture_size",
         "seed",
@@ -494,6 +496,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=30.0,
         help="largest deviation from the mesh normal",
     )
+    f.add_argument(
+        "--cluster-normals",
+        choices=("mesh", "rushmeier", "auto"),
+        default="auto",
+        help="normals the materials are clustered under before the normal fit: mesh (the "
+        "paper), rushmeier, auto (rushmeier where its F-RMS is >= 10%% lower)",
+    )
     f.set_defaults(func=_cmd_fit)
 
     b = sub.add_parser("normals-baseline", help="Lambertian photometric-stereo normals (§3.4)",
@@ -595,6 +604,8 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--weighting", choices=("uniform", "relative"), help="fit weighting")
     rc.add_argument("--normal-iterations", type=int, help="normal fit rounds (1)")
     rc.add_argument("--max-normal-angle", type=float, help="largest normal deviation (30°)")
+    rc.add_argument("--cluster-normals", choices=("mesh", "rushmeier", "auto"),
+                    help="normals clustered under before the normal fit (auto)")  # fmt: skip
     rc.add_argument("--sampling", choices=("texels", "pixels"), help="lumitexel sampling")
     rc.add_argument("--texture-size", type=int, help="largest texture size (1024)")
     rc.add_argument("--seed", type=int, help="seed of every random choice (0)")

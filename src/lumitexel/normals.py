@@ -71,6 +71,10 @@ NBLOCK = 64
 #: Fast-math flags of the evaluation kernel: fused multiply-add and reassociated sums
 #: (vectorized reductions); no finite-math assumptions, the NaN/inf checks stay valid.
 _FM = {"contract", "nsz", "reassoc"}
+#: ``cluster_normals="auto"`` takes the Rushmeier clustering only when its F-RMS is at
+#: least this fraction lower (small differences do not predict better normals: on the
+#: psmImages gray sphere 2.7 % lower F came with 0.4 degrees worse normals).
+AUTO_MARGIN = 0.1
 #: Largest normal step of one LM iteration, radians.
 MAX_STEP = 0.1
 
@@ -631,6 +635,8 @@ def fit_normals(
     max_iter: int = 30,
     pfa: bool | None = None,
     starts=None,
+    cluster_normals: str = "mesh",
+    clustering: dict | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> SVBRDF:
     """Fit a normal per lumitexel, refit the clusters and project again (§9).
@@ -648,6 +654,18 @@ def fit_normals(
     s, min_samples, max_angle, max_iter, starts
         See :func:`normal_fit`; ``starts="rushmeier"`` uses the Rushmeier et al.
         photometric-stereo normals as extra start candidates.
+    cluster_normals : {"mesh", "rushmeier", "auto"}
+        Under which normals the materials are clustered and projected before the first
+        normal fit.  ``"mesh"``: the input ``svbrdf`` as it is (the paper).
+        ``"rushmeier"``: cluster again (same parameters) under the Rushmeier et al.
+        normals — with narrow lobes and normals far off, clustering under the mesh
+        normals fits lobes that are far too broad, and the normal fit inherits them.
+        ``"auto"``: both, keeping the Rushmeier clustering where its F-RMS is at least
+        :data:`AUTO_MARGIN` (10 %) lower.  The normal fit itself
+        always starts from (and is bounded around) the mesh normals.
+    clustering : dict, optional
+        Parameters of :func:`lumitexel.cluster` for the re-clustering (default: those
+        recorded in ``svbrdf.parameters["clustering"]``, else the number of clusters).
 
     Returns
     -------
@@ -672,6 +690,16 @@ def fit_normals(
             raise InputError(f"starts must be 'rushmeier', 'woodham' or an array, got {starts!r}")
         est, _, ok = getattr(baselines, starts)(lumitexels)
         starts = np.where(ok[:, None], est, 0.0)
+    if cluster_normals not in ("mesh", "rushmeier", "auto"):
+        raise InputError(
+            f"cluster_normals must be 'mesh', 'rushmeier' or 'auto', got {cluster_normals!r}"
+        )
+    chosen = "mesh"
+    if cluster_normals != "mesh":
+        current, chosen, f_rush = _recluster_rushmeier(
+            lt, svbrdf, cluster_normals, clustering, use_pfa, s, say
+        )
+        params["normal_fit_clustering"] = {"normals": chosen, "F_rushmeier": f_rush}
     for it in range(iterations):
         normals, _, status, _ = normal_fit(
             lt, current, s=s, min_samples=min_samples, max_angle=max_angle, max_iter=max_iter,
@@ -712,6 +740,31 @@ def fit_normals(
         normals=lt.normal.astype(np.float32),
         parameters=params,
     )
+
+
+def _recluster_rushmeier(lt, svbrdf, mode, clustering, use_pfa, s, say):
+    """Cluster and project under the Rushmeier et al. normals; pick by F-RMS (``auto``)."""
+    from .baselines import rushmeier
+    from .clustering import cluster
+
+    est, _, ok = rushmeier(lt)
+    ltr = replace_normals(lt, np.where(ok[:, None], est, lt.normal))
+    cp = dict(clustering or svbrdf.parameters.get("clustering") or {})
+    cp.setdefault("materials", len(svbrdf.cluster_brdfs))
+    cp.setdefault("s", s)
+    params = svbrdf.parameters
+    clr = cluster(ltr, **cp)
+    svr = project(
+        ltr, clr, basis_size=svbrdf.basis_size, pfa=use_pfa, s=s,
+        variant=params.get("variant", 0.2), neighbours=params.get("neighbours", 6),
+        pfa_iterations=params.get("pfa_iterations", 30),
+        pfa_lumitexels=params.get("pfa_lumitexels", 20000), seed=params.get("seed", 0),
+    )  # fmt: skip
+    f_mesh, f_rush = float(svbrdf.rms_error(lt)), float(svr.rms_error(ltr))
+    use = mode == "rushmeier" or f_rush < (1.0 - AUTO_MARGIN) * f_mesh
+    say(f"clustering under Rushmeier normals: F-RMS {f_rush:.5g} (mesh normals {f_mesh:.5g}); "
+        f"using the {'Rushmeier' if use else 'mesh'} clustering")  # fmt: skip
+    return (svr, "rushmeier", f_rush) if use else (svbrdf, "mesh", f_rush)
 
 
 def replace_normals(lumitexels: LumitexelSet, normals) -> LumitexelSet:

@@ -83,6 +83,11 @@ class ReconstructConfig:
         Rounds of normal fit, refit and projection.
     max_normal_angle : float
         Largest deviation of a fitted normal from the mesh normal (degrees).
+    cluster_normals : str
+        Normals the materials are clustered under before the normal fit: ``"mesh"``
+        (the paper), ``"rushmeier"`` or ``"auto"`` (default: cluster again under the
+        Rushmeier et al. normals and keep that where its F-RMS is >= 10 % lower; see
+        :func:`lumitexel.fit_normals`).
     sampling : str
         ``"texels"`` (atlas) or ``"pixels"`` (§5.1).
     texture_size : int
@@ -103,6 +108,7 @@ class ReconstructConfig:
     normals: bool = True
     normal_iterations: int = 1
     max_normal_angle: float = 30.0
+    cluster_normals: str = "auto"
     sampling: str = "texels"
     texture_size: int = 1024
     seed: int = 0
@@ -125,6 +131,9 @@ class ReconstructConfig:
             raise InputError(f"{where}.s: must be in (0, 1], got {self.s}")
         if self.weighting not in ("uniform", "relative"):
             raise InputError(f"{where}.weighting: 'uniform' or 'relative', got {self.weighting!r}")
+        if self.cluster_normals not in ("mesh", "rushmeier", "auto"):
+            raise InputError(f"{where}.cluster_normals: 'mesh', 'rushmeier' or 'auto', got "
+                             f"{self.cluster_normals!r}")  # fmt: skip
         if self.sampling not in ("texels", "pixels"):
             raise InputError(f"{where}.sampling: 'texels' or 'pixels', got {self.sampling!r}")
 
@@ -374,10 +383,11 @@ def reconstruct(
         fit_dir, k_fit = work / "project", k_pr
         if cfg.normals:
             p_nf = {"iterations": cfg.normal_iterations, "max_angle": cfg.max_normal_angle,
-                    "s": cfg.s}  # fmt: skip
+                    "s": cfg.s, "cluster_normals": cfg.cluster_normals}  # fmt: skip
             k_nf = _key("normals", p_nf, k_pr)
             run.run("normals", k_nf, p_nf, {"project": k_pr},
-                    lambda out: _normals(lt_path, work / "project", out, p_nf, say))  # fmt: skip
+                    lambda out: _normals(lt_path, work / "project", work / "cluster", out, p_nf,
+                                         say))  # fmt: skip
             fit_dir, k_fit = work / "normals", k_nf
         k_mo = _key("model", k_fit, k_res)
         run.run("model", k_mo, {}, {"fit": k_fit, "resample": k_res},
@@ -477,14 +487,16 @@ def _project(lt_path, cl_dir, out, p, say):
     return {f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}
 
 
-def _normals(lt_path, pr_dir, out, p, say):
+def _normals(lt_path, pr_dir, cl_dir, out, p, say):
+    from .clustering import Clustering
     from .lumitexels import LumitexelSet
     from .normals import fit_normals
     from .projection import SVBRDF
 
     lt = LumitexelSet.load(lt_path)
     sv = fit_normals(lt, SVBRDF.load(pr_dir), iterations=p["iterations"], s=p["s"],
-                     max_angle=p["max_angle"], progress=say)  # fmt: skip
+                     max_angle=p["max_angle"], cluster_normals=p["cluster_normals"],
+                     clustering=Clustering.load(cl_dir).parameters, progress=say)  # fmt: skip
     sv.save(out)
     return {f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}
 
