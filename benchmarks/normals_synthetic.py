@@ -8,8 +8,10 @@ photometric stereo fails) and narrower lobes (N = 20, 40, 80).
 
 Reported per regime, measured in the same run: mean / median angular error of (a) the
 given normals, (b) Woodham, (c) Rushmeier (25 % brightest discarded), (d) ours after 1
-and 3 rounds of normal fit -> cluster refit -> projection, and the error chain
-1/C/P/F/NF-RMS, with the time of the normal stage.
+and 3 rounds of normal fit -> cluster refit -> projection, with the materials clustered
+under the mesh normals (the paper), under the Rushmeier normals, and "auto" (the
+latter where its F-RMS is >= 10 % lower), and the error chain 1/C/P/F/NF-RMS, with the
+time of the normal stage.
 
 Run:  .venv/bin/python benchmarks/normals_synthetic.py [--lumitexels 6000] [--seed 0]
 """
@@ -67,22 +69,26 @@ def main():
         rows.append(("Woodham", angles(woodham(lt)[0], true)))
         rows.append(("Rushmeier (25 %)", angles(rushmeier(lt)[0], true)))
         t_base = time.perf_counter() - t
-        sv = project(lt, cluster(lt, 3, seed=args.seed), basis_size=4)
+        cl = cluster(lt, 3, seed=args.seed)
+        sv = project(lt, cl, basis_size=4)
         chains = {}
-        for it in (1, 3):
-            t = time.perf_counter()
-            out = fit_normals(lt, sv, iterations=it)
-            dt = time.perf_counter() - t
-            rows.append((f"ours, {it} round(s) ({dt:.1f} s)", angles(out.normals, true)))
-            chains[it] = out.rms
-        print(f"  {'normals':<32} {'mean deg':>9} {'median':>8} {'p90':>8}")
+        for mode in ("mesh", "rushmeier", "auto"):
+            for it in (1, 3):
+                t = time.perf_counter()
+                out = fit_normals(
+                    lt, sv, iterations=it, cluster_normals=mode, clustering=cl.parameters
+                )
+                dt = time.perf_counter() - t
+                used = out.parameters.get("normal_fit_clustering", {}).get("normals", "mesh")
+                label = f"ours, {mode}{'->' + used if mode == 'auto' else ''}, {it} rd ({dt:.1f} s)"
+                rows.append((label, angles(out.normals, true)))
+                chains[label.split(" (")[0]] = out.rms
+        print(f"  {'normals':<40} {'mean deg':>9} {'median':>8} {'p90':>8}")
         for label, a in rows:
-            print(f"  {label:<32} {a.mean():9.2f} {np.median(a):8.2f} {np.percentile(a, 90):8.2f}")
+            print(f"  {label:<40} {a.mean():9.2f} {np.median(a):8.2f} {np.percentile(a, 90):8.2f}")
         print(f"  (baselines together {t_base:.2f} s)")
-        for it, r in chains.items():
-            print(
-                f"  error chain, {it} round(s): " + ", ".join(f"{k} {v:.4f}" for k, v in r.items())
-            )
+        for label, r in chains.items():
+            print(f"  error chain, {label}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items()))
 
 
 if __name__ == "__main__":

@@ -145,6 +145,11 @@ def test_config_files(tmp_path):
         ReconstructConfig.from_json(load_config(toml), str(toml))
     with pytest.raises(InputError, match=r"config\.s: must be in"):
         ReconstructConfig(s=2.0)
+    toml.write_text('cluster_normals = "woodham"\n')
+    with pytest.raises(InputError, match=r"r\.toml\.cluster_normals: 'mesh', 'rushmeier'"):
+        ReconstructConfig.from_json(load_config(toml), str(toml))
+    with pytest.raises(InputError, match=r"config\.recluster: expected bool"):
+        ReconstructConfig(recluster="yes")
     bad = tmp_path / "bad.toml"
     bad.write_text("materials = [")
     with pytest.raises(InputError, match="bad.toml: not valid TOML"):

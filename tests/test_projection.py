@@ -127,6 +127,27 @@ def test_fallback_for_few_samples_and_rank_deficiency():
     assert np.all(w2[:, 1:] == 0)
 
 
+def test_a_basis_brdf_predicting_nothing_gets_no_weight():
+    """A lobe whose far tail is all a lumitexel sees (values ~1e-100) must not get a weight
+    of 1e100 (float32 storage overflowed, seen in PFA bases): it takes no part, and the
+    other weights are scipy's NNLS without it."""
+    basis = _materials()[:2]
+    # rho_d = 0 and a weak lobe (b = 0.2 u_z v_z <= 0.2) with a large exponent
+    tail = Lafortune.from_params(np.tile([0.0, 0.0, 0.2, 60.0], (3, 1)))
+    syn = synthetic_lumitexels([basis[0]], n_lumitexels=60, noise=0.05, seed=9)
+    lt = syn.lumitexels
+    nrm = np.repeat(lt.normal, lt.counts, axis=0)
+    tail_pred = tail.predict(lt.light, lt.view, nrm)
+    assert 0 < tail_pred.max() < 1e-30  # there, but negligible
+    w, err, status = project_weights(lt, basis + [tail])
+    assert np.all(np.isfinite(w)) and np.all(w[:, 2] == 0)
+    cols = np.stack([b.predict(lt.light, lt.view, nrm) for b in basis], axis=-1)
+    for i in range(0, 60, 7):
+        a, b = lt.offsets[i], lt.offsets[i + 1]
+        ref, _ = scipy_nnls(cols[a:b].reshape(-1, 2), lt.reflectance[a:b].astype(float).ravel())
+        np.testing.assert_allclose(w[i, :2], ref, rtol=1e-6, atol=1e-9)
+
+
 def test_initial_bases_order_and_contents():
     mats = _materials()
     syn = synthetic_lumitexels(mats, n_lumitexels=900, noise=0.02, seed=8)

@@ -113,7 +113,7 @@ def _cmd_fit(args) -> int:
             svbrdf = fit_normals(
                 lt, svbrdf, iterations=args.normal_iterations, s=args.s,
                 max_angle=args.max_normal_angle, cluster_normals=args.cluster_normals,
-                clustering=clusters.parameters, progress=say,
+                recluster=args.recluster, clustering=clusters.parameters, progress=say,
             )  # fmt: skip
     svbrdf.parameters["clustering"] = clusters.parameters
     out = svbrdf.save(args.output)
@@ -338,6 +338,8 @@ def _reconstruct_config(args):
         opts["normals"] = False
     if args.no_pfa:
         opts["pfa"] = False
+    if args.recluster:
+        opts["recluster"] = True
     where = str(args.config) if args.config else "options"
     cfg = ReconstructConfig.from_json(opts, where)
     if "materials" not in opts:
@@ -488,7 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--no-pfa", action="store_true", help="skip principal function analysis")
     f.add_argument("--normals", action="store_true", help="fit a normal per lumitexel (§9)")
     f.add_argument(
-        "--normal-iterations", type=int, default=1, help="rounds of normal fit, refit, projection"
+        "--normal-iterations", type=int, default=3, help="rounds of normal fit, refit, projection"
     )
     f.add_argument(
         "--max-normal-angle",
@@ -502,6 +504,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="normals the materials are clustered under before the normal fit: mesh (the "
         "paper), rushmeier, auto (rushmeier where its F-RMS is >= 10%% lower)",
+    )
+    f.add_argument(
+        "--recluster",
+        action="store_true",
+        help="after each normal fit cluster again under the fitted normals instead of "
+        "refitting the clusters with fixed labels (the paper)",
     )
     f.set_defaults(func=_cmd_fit)
 
@@ -602,10 +610,12 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--s", type=float, help="intensity weight of Eq. 6 (1)")
     rc.add_argument("--subset", type=int, help="lumitexels used while splitting (4000)")
     rc.add_argument("--weighting", choices=("uniform", "relative"), help="fit weighting")
-    rc.add_argument("--normal-iterations", type=int, help="normal fit rounds (1)")
+    rc.add_argument("--normal-iterations", type=int, help="normal fit rounds (3)")
     rc.add_argument("--max-normal-angle", type=float, help="largest normal deviation (30°)")
     rc.add_argument("--cluster-normals", choices=("mesh", "rushmeier", "auto"),
                     help="normals clustered under before the normal fit (auto)")  # fmt: skip
+    rc.add_argument("--recluster", action="store_true",
+                    help="cluster again under the fitted normals after a normal fit")  # fmt: skip
     rc.add_argument("--sampling", choices=("texels", "pixels"), help="lumitexel sampling")
     rc.add_argument("--texture-size", type=int, help="largest texture size (1024)")
     rc.add_argument("--seed", type=int, help="seed of every random choice (0)")

@@ -93,7 +93,7 @@ def run_demo(out_dir, quick: bool = False, seed: int = 0, raw: bool = True, prog
         write_truth(cap_dir, scene)
     # relative weighting separates the three equal studio sectors (uniform: 39 k / 46 k /
     # 57 k lumitexels for 45 k each)
-    cfg = ReconstructConfig(materials=3, normal_iterations=2, texture_size=256 if quick else 512,
+    cfg = ReconstructConfig(materials=3, texture_size=256 if quick else 512,
                             weighting="relative", seed=seed)  # fmt: skip
     summary = reconstruct(cap_dir, work, cfg, progress=say)
     model = Model.load(work / "model")

@@ -56,11 +56,11 @@ import numba as nb
 import numpy as np
 
 from ._vecmath import vexp, vlog
-from .clustering import Clustering
+from .clustering import Clustering, cluster
 from .errors import InputError
 from .fitting import _B_MIN, _EXP_MAX, CHUNK, _chunks, fit_brdf
 from .lumitexels import LumitexelSet
-from .projection import SVBRDF, _nnls_normal, _nnls_work, _stack, project
+from .projection import NEGLIGIBLE, SVBRDF, _nnls_normal, _nnls_work, _stack, project
 
 __all__ = ["fit_normals", "outcome_counts", "normal_fit"]
 
@@ -167,6 +167,9 @@ def _vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
                         X[k, 3 * i + c] = sq[i] * (X[k, 3 * i + c] - js)
     nr = 3 * ns
     # NNLS for the weights: G = A A^T, h = A y
+    yy = 0.0
+    for r in range(nr):
+        yy += yw[r] * yw[r]
     for p in range(nbas):
         acc = 0.0
         for r in range(nr):
@@ -178,6 +181,14 @@ def _vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
                 acc += A[p, r] * A[q, r]
             gm[p, q] = acc
             gm[q, p] = acc
+    # a basis BRDF predicting (next to) nothing here takes no part (projection.NEGLIGIBLE)
+    for p in range(nbas):
+        if gm[p, p] <= NEGLIGIBLE * yy:
+            for q in range(nbas):
+                gm[p, q] = 0.0
+                gm[q, p] = 0.0
+            gm[p, p] = 1.0
+            hv[p] = 0.0
     _nnls_normal(gm, hv, w, 0.0, nwork)
     for r in range(nr):
         res[r] = -yw[r]
@@ -636,6 +647,7 @@ def fit_normals(
     pfa: bool | None = None,
     starts=None,
     cluster_normals: str = "mesh",
+    recluster: bool = False,
     clustering: dict | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> SVBRDF:
@@ -663,6 +675,11 @@ def fit_normals(
         ``"auto"``: both, keeping the Rushmeier clustering where its F-RMS is at least
         :data:`AUTO_MARGIN` (10 %) lower.  The normal fit itself
         always starts from (and is bounded around) the mesh normals.
+    recluster : bool
+        After each normal fit cluster the materials again under the fitted normals (same
+        parameters) instead of refitting each cluster's BRDF with its labels fixed:
+        labels found under wrong normals can then change (narrow lobes: 3.1 -> 1.8
+        degrees mean, docs/normals.md); costs one clustering per round.
     clustering : dict, optional
         Parameters of :func:`lumitexel.cluster` for the re-clustering (default: those
         recorded in ``svbrdf.parameters["clustering"]``, else the number of clusters).
@@ -694,13 +711,31 @@ def fit_normals(
         raise InputError(
             f"cluster_normals must be 'mesh', 'rushmeier' or 'auto', got {cluster_normals!r}"
         )
-    chosen = "mesh"
+    cp = dict(clustering or svbrdf.parameters.get("clustering") or {})
+    cp.setdefault("materials", len(svbrdf.cluster_brdfs))
+    cp.setdefault("s", s)
+    proj = {
+        "basis_size": svbrdf.basis_size, "pfa": use_pfa, "s": s,
+        "variant": params.get("variant", 0.2), "neighbours": params.get("neighbours", 6),
+        "pfa_iterations": params.get("pfa_iterations", 30),
+        "pfa_lumitexels": params.get("pfa_lumitexels", 20000), "seed": params.get("seed", 0),
+    }  # fmt: skip
     if cluster_normals != "mesh":
+        from .baselines import rushmeier
+
+        est, _, ok = rushmeier(lt)
+        ok &= _faces_all(lt, est)  # never cluster under a normal a sample is behind
+        if starts is None:  # the Rushmeier normals are start candidates as well
+            starts = np.where(ok[:, None], est, 0.0)
         current, chosen, f_rush = _recluster_rushmeier(
-            lt, svbrdf, cluster_normals, clustering, use_pfa, s, say
+            lt, svbrdf, np.where(ok[:, None], est, lt.normal), cluster_normals, cp, proj, say
         )
         params["normal_fit_clustering"] = {"normals": chosen, "F_rushmeier": f_rush}
+    fitted = lt
     for it in range(iterations):
+        # every round starts afresh from the mesh normals (and is bounded around them),
+        # with the same candidates: starting from the previous round's normals instead
+        # keeps errors the earlier, worse BRDFs caused (narrow lobes 2.4 vs 2.0 degrees)
         normals, _, status, _ = normal_fit(
             lt, current, s=s, min_samples=min_samples, max_angle=max_angle, max_iter=max_iter,
             starts=starts, weighting=weighting, penalty=penalty,
@@ -708,58 +743,54 @@ def fit_normals(
         counts = outcome_counts(status)
         say(f"normal fit {it + 1}: {counts['fitted']} fitted, {counts['kept']} kept, "
             f"{counts['few_samples']} with too few samples")  # fmt: skip
-        lt = replace_normals(lt, normals)
-        # refit the cluster BRDFs with the new normals (§9), then project again
-        brdfs = []
-        for c, brdf in enumerate(current.cluster_brdfs):
-            idx = np.flatnonzero(current.labels == c)
-            fit = fit_brdf(lt, idx, init=brdf, s=s, weighting=refit_weighting) if idx.size else None
-            brdfs.append(fit.brdf if fit is not None else brdf)
-        clustering = Clustering(
-            current.labels,
-            brdfs,
-            np.zeros(len(brdfs)),
-            np.bincount(current.labels, minlength=len(brdfs)),
-        )
-        current = project(
-            lt, clustering, basis_size=svbrdf.basis_size, pfa=use_pfa, s=s,
-            variant=params.get("variant", 0.2), neighbours=params.get("neighbours", 6),
-            pfa_iterations=params.get("pfa_iterations", 30),
-            pfa_lumitexels=params.get("pfa_lumitexels", 20000), seed=params.get("seed", 0),
-        )  # fmt: skip
+        fitted = replace_normals(lt, normals)
+        if recluster:  # materials clustered again under the fitted normals
+            clus = cluster(fitted, **cp)
+        else:  # refit the cluster BRDFs with the new normals (§9)
+            brdfs = []
+            for c, brdf in enumerate(current.cluster_brdfs):
+                idx = np.flatnonzero(current.labels == c)
+                fit = (
+                    fit_brdf(fitted, idx, init=brdf, s=s, weighting=refit_weighting)
+                    if idx.size
+                    else None
+                )
+                brdfs.append(fit.brdf if fit is not None else brdf)
+            clus = Clustering(
+                current.labels,
+                brdfs,
+                np.zeros(len(brdfs)),
+                np.bincount(current.labels, minlength=len(brdfs)),
+            )
+        current = project(fitted, clus, **proj)
     rms = dict(svbrdf.rms)
-    rms["NF"] = current.rms_error(lt)
+    rms["NF"] = current.rms_error(fitted)
     say(f"NF-RMS {rms['NF']:.5g}")
     params["normal_fit"] = {
         "iterations": int(iterations), "min_samples": int(min_samples),
-        "max_angle": float(max_angle), **counts,
+        "max_angle": float(max_angle), "recluster": bool(recluster), **counts,
     }  # fmt: skip
     return replace(
         current,
         rms=rms,
-        normals=lt.normal.astype(np.float32),
+        normals=fitted.normal.astype(np.float32),
         parameters=params,
     )
 
 
-def _recluster_rushmeier(lt, svbrdf, mode, clustering, use_pfa, s, say):
-    """Cluster and project under the Rushmeier et al. normals; pick by F-RMS (``auto``)."""
-    from .baselines import rushmeier
-    from .clustering import cluster
+def _faces_all(lt, normals):
+    """(n,) bool: ``normals[i]`` faces every light and view of lumitexel ``i``."""
+    owner = lt.sample_lumitexel()
+    nrm = np.asarray(normals, dtype=np.float64)[owner]
+    lit = np.einsum("ij,ij->i", lt.light, nrm) > 0.0
+    seen = np.einsum("ij,ij->i", lt.view, nrm) > 0.0
+    return np.logical_and.reduceat(lit & seen, lt.offsets[:-1])
 
-    est, _, ok = rushmeier(lt)
-    ltr = replace_normals(lt, np.where(ok[:, None], est, lt.normal))
-    cp = dict(clustering or svbrdf.parameters.get("clustering") or {})
-    cp.setdefault("materials", len(svbrdf.cluster_brdfs))
-    cp.setdefault("s", s)
-    params = svbrdf.parameters
-    clr = cluster(ltr, **cp)
-    svr = project(
-        ltr, clr, basis_size=svbrdf.basis_size, pfa=use_pfa, s=s,
-        variant=params.get("variant", 0.2), neighbours=params.get("neighbours", 6),
-        pfa_iterations=params.get("pfa_iterations", 30),
-        pfa_lumitexels=params.get("pfa_lumitexels", 20000), seed=params.get("seed", 0),
-    )  # fmt: skip
+
+def _recluster_rushmeier(lt, svbrdf, rush, mode, cp, proj, say):
+    """Cluster and project under the Rushmeier normals ``rush``; pick by F-RMS (``auto``)."""
+    ltr = replace_normals(lt, rush)
+    svr = project(ltr, cluster(ltr, **cp), **proj)
     f_mesh, f_rush = float(svbrdf.rms_error(lt)), float(svr.rms_error(ltr))
     use = mode == "rushmeier" or f_rush < (1.0 - AUTO_MARGIN) * f_mesh
     say(f"clustering under Rushmeier normals: F-RMS {f_rush:.5g} (mesh normals {f_mesh:.5g}); "

@@ -88,6 +88,9 @@ class ReconstructConfig:
         (the paper), ``"rushmeier"`` or ``"auto"`` (default: cluster again under the
         Rushmeier et al. normals and keep that where its F-RMS is >= 10 % lower; see
         :func:`lumitexel.fit_normals`).
+    recluster : bool
+        After each normal fit cluster the materials again under the fitted normals
+        instead of refitting each cluster with its labels fixed (the paper).
     sampling : str
         ``"texels"`` (atlas) or ``"pixels"`` (§5.1).
     texture_size : int
@@ -106,9 +109,10 @@ class ReconstructConfig:
     weighting: str = "uniform"
     pfa: bool = True
     normals: bool = True
-    normal_iterations: int = 1
+    normal_iterations: int = 3
     max_normal_angle: float = 30.0
     cluster_normals: str = "auto"
+    recluster: bool = False
     sampling: str = "texels"
     texture_size: int = 1024
     seed: int = 0
@@ -383,7 +387,8 @@ def reconstruct(
         fit_dir, k_fit = work / "project", k_pr
         if cfg.normals:
             p_nf = {"iterations": cfg.normal_iterations, "max_angle": cfg.max_normal_angle,
-                    "s": cfg.s, "cluster_normals": cfg.cluster_normals}  # fmt: skip
+                    "s": cfg.s, "cluster_normals": cfg.cluster_normals,
+                    "recluster": cfg.recluster}  # fmt: skip
             k_nf = _key("normals", p_nf, k_pr)
             run.run("normals", k_nf, p_nf, {"project": k_pr},
                     lambda out: _normals(lt_path, work / "project", work / "cluster", out, p_nf,
@@ -496,7 +501,8 @@ def _normals(lt_path, pr_dir, cl_dir, out, p, say):
     lt = LumitexelSet.load(lt_path)
     sv = fit_normals(lt, SVBRDF.load(pr_dir), iterations=p["iterations"], s=p["s"],
                      max_angle=p["max_angle"], cluster_normals=p["cluster_normals"],
-                     clustering=Clustering.load(cl_dir).parameters, progress=say)  # fmt: skip
+                     recluster=p["recluster"], clustering=Clustering.load(cl_dir).parameters,
+                     progress=say)  # fmt: skip
     sv.save(out)
     return {f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}
 

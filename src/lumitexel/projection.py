@@ -79,6 +79,9 @@ PBLOCK = 128
 PIVOT_RTOL = 1e-10
 #: Status codes of the projection kernel.
 OK, FEW_SAMPLES, RANK_DEFICIENT = 0, 1, 2
+#: A basis BRDF whose predicted energy for a lumitexel is below this fraction of the
+#: observed energy counts as predicting nothing there (its weight would exceed 1e12).
+NEGLIGIBLE = 1e-24
 
 
 # ------------------------------------------------------------------------------ NNLS
@@ -367,9 +370,20 @@ def _project_kernel(offsets, normal, light, view, refl, lum, basis, s, weights, 
                 gmax = max(gmax, g[q, q])
             hv = hacc[o]
             st = OK
+            # a basis BRDF that predicts (next to) nothing for these samples would need a
+            # weight beyond float32 (a lobe's far tail, 1e42 seen): it takes no part
+            floor = NEGLIGIBLE * max(racc[o], 0.0)
+            tiny = gmax <= floor
+            for q in range(nbas):
+                if g[q, q] <= floor:
+                    for r in range(nbas):
+                        g[q, r] = 0.0
+                        g[r, q] = 0.0
+                    g[q, q] = gmax if gmax > 0.0 else 1.0
+                    hv[q] = 0.0
             if n_s < nbas:
                 st = FEW_SAMPLES
-            elif not _full_rank(g, chol, invd, ident):
+            elif tiny or not _full_rank(g, chol, invd, ident):
                 st = RANK_DEFICIENT
             else:
                 # fast path: the unconstrained solution, when positive, is the NNLS one
@@ -384,7 +398,7 @@ def _project_kernel(offsets, normal, light, view, refl, lum, basis, s, weights, 
             if st != OK:
                 for q in range(nbas):
                     x[q] = 0.0
-                if g[0, 0] > 0.0:
+                if g[0, 0] > NEGLIGIBLE * max(racc[o], 0.0):
                     x[0] = max(hv[0] / g[0, 0], 0.0)
             e = racc[o]
             for q in range(nbas):
