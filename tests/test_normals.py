@@ -288,7 +288,7 @@ def test_steps_never_turn_a_sample_away():
 def test_clustering_under_rushmeier_normals_rescues_narrow_lobes():
     """Narrow lobes, normals 5–20 degrees off: clustering under the mesh normals fits far
     too broad lobes; ``cluster_normals="auto"`` reclusters under the Rushmeier normals
-    (a much lower F-RMS), and the fitted normals come out far closer to the truth."""
+    (F-RMS more than 25 % lower), and the fitted normals come out far closer to the truth."""
     mats = [((0.45, 0.12, 0.08), 20.0), ((0.10, 0.30, 0.12), 40.0), ((0.12, 0.15, 0.45), 80.0)]
     vs = varying_lumitexels(n_lumitexels=2000, materials=3, base_materials=mats, drift=0.1,
                             transition=0, dust=0, bumps=(5, 20), seed=4)  # fmt: skip
@@ -298,7 +298,7 @@ def test_clustering_under_rushmeier_normals_rescues_narrow_lobes():
     mesh = fit_normals(lt, sv, cluster_normals="mesh")
     auto = fit_normals(lt, sv, cluster_normals="auto", clustering=cl.parameters)
     info = auto.parameters["normal_fit_clustering"]
-    assert info["normals"] == "rushmeier" and info["F_rushmeier"] < 0.9 * sv.rms_error(lt)
+    assert info["normals"] == "rushmeier" and info["F_rushmeier"] < 0.75 * sv.rms_error(lt)
     err_mesh = _angle(mesh.normals, vs.true_normals).mean()
     err_auto = _angle(auto.normals, vs.true_normals).mean()
     assert err_auto < 0.7 * err_mesh

@@ -503,7 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("mesh", "rushmeier", "auto"),
         default="auto",
         help="normals the materials are clustered under before the normal fit: mesh (the "
-        "paper), rushmeier, auto (rushmeier where its F-RMS is >= 10%% lower)",
+        "paper), rushmeier, auto (rushmeier where its F-RMS is >= 25%% lower)",
     )
     f.add_argument(
         "--recluster",

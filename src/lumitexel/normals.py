@@ -72,9 +72,11 @@ NBLOCK = 64
 #: (vectorized reductions); no finite-math assumptions, the NaN/inf checks stay valid.
 _FM = {"contract", "nsz", "reassoc"}
 #: ``cluster_normals="auto"`` takes the Rushmeier clustering only when its F-RMS is at
-#: least this fraction lower (small differences do not predict better normals: on the
-#: psmImages gray sphere 2.7 % lower F came with 0.4 degrees worse normals).
-AUTO_MARGIN = 0.1
+#: least this fraction lower.  Measured F ratios (Rushmeier / mesh) and what the
+#: Rushmeier clustering did to the fitted normals: narrow synthetic lobes 0.39 (7.2 ->
+#: 2.4 degrees mean), bumpy studio sphere 0.36 (1.65 -> 1.53), broad synthetic lobes
+#: 0.88 (1.52 -> 1.73, worse), psmImages gray sphere 0.97 (4.73 -> 5.16, worse).
+AUTO_MARGIN = 0.25
 #: Largest normal step of one LM iteration, radians.
 MAX_STEP = 0.1
 
@@ -673,7 +675,7 @@ def fit_normals(
         normals — with narrow lobes and normals far off, clustering under the mesh
         normals fits lobes that are far too broad, and the normal fit inherits them.
         ``"auto"``: both, keeping the Rushmeier clustering where its F-RMS is at least
-        :data:`AUTO_MARGIN` (10 %) lower.  The normal fit itself
+        :data:`AUTO_MARGIN` (25 %) lower.  The normal fit itself
         always starts from (and is bounded around) the mesh normals.
     recluster : bool
         After each normal fit cluster the materials again under the fitted normals (same

@@ -86,7 +86,7 @@ class ReconstructConfig:
     cluster_normals : str
         Normals the materials are clustered under before the normal fit: ``"mesh"``
         (the paper), ``"rushmeier"`` or ``"auto"`` (default: cluster again under the
-        Rushmeier et al. normals and keep that where its F-RMS is >= 10 % lower; see
+        Rushmeier et al. normals and keep that where its F-RMS is >= 25 % lower; see
         :func:`lumitexel.fit_normals`).
     recluster : bool
         After each normal fit cluster the materials again under the fitted normals
