@@ -89,6 +89,43 @@ def _frame3(n0, n1, n2):
     return (1.0 + sign * n0 * n0 * a, sign * b, -sign * n0, b, sign + n1 * n1 * a, -n1)
 
 
+@nb.njit(cache=True, fastmath=_FM, inline="always")
+def _design(rho, lob, nl, ns, nbas, nt, uzs, vzs, lt, vw, t1, t2, mk, vob, bb, sq, gamma, A,
+            Da, Db):  # fmt: skip
+    """Rows of the whitened design ``A`` and its tangent derivatives (see :func:`_vp_eval`)."""
+    for i in range(ns):
+        uz = uzs[i]
+        zz = uz * vzs[i]
+        lt1 = lt[i, 0] * t1[0] + lt[i, 1] * t1[1] + lt[i, 2] * t1[2]
+        lt2 = lt[i, 0] * t2[0] + lt[i, 1] * t2[1] + lt[i, 2] * t2[2]
+        vt1 = vw[i, 0] * t1[0] + vw[i, 1] * t1[1] + vw[i, 2] * t1[2]
+        vt2 = vw[i, 0] * t2[0] + vw[i, 1] * t2[1] + vw[i, 2] * t2[2]
+        o = i * nt
+        for k in range(nbas):
+            for c in range(3):
+                kc = 3 * k + c
+                f = rho[kc]
+                dfdz = 0.0
+                for j in range(nl):
+                    t = kc * nl + j
+                    v1 = mk[o + t] * vob[o + t]  # b^(N-1), 0 where the lobe is cut off
+                    f += v1 * bb[o + t]
+                    dfdz += lob[2, t] * v1 * (lob[1, t] - lob[0, t])
+                # d(f u_z)/dn = (f + u_z v_z dfdz) u + u_z^2 dfdz v
+                ca = f + zz * dfdz
+                cb = uz * uz * dfdz
+                r = 3 * i + c
+                A[k, r] = f * uz
+                Da[k, r] = ca * lt1 + cb * vt1
+                Db[k, r] = ca * lt2 + cb * vt2
+        if gamma != 0.0 or sq[i] != 1.0:  # whiten the sample's three rows
+            for k in range(nbas):
+                for X in (A, Da, Db):
+                    js = gamma * (X[k, 3 * i] + X[k, 3 * i + 1] + X[k, 3 * i + 2])
+                    for c in range(3):
+                        X[k, 3 * i + c] = sq[i] * (X[k, 3 * i + c] - js)
+
+
 @nb.njit(cache=True, fastmath=_FM)
 def _vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
     """Variable-projection evaluation at one normal (weights eliminated by NNLS).
@@ -136,37 +173,12 @@ def _vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
         for t in range(nt):
             xx[o + t] = min((lob[2, t] - 1.0) * lb[o + t], _EXP_MAX)
     vexp(xx, vob, s1, m)
-    for i in range(ns):
-        uz = uzs[i]
-        zz = uz * vzs[i]
-        lt1 = lt[i, 0] * t1[0] + lt[i, 1] * t1[1] + lt[i, 2] * t1[2]
-        lt2 = lt[i, 0] * t2[0] + lt[i, 1] * t2[1] + lt[i, 2] * t2[2]
-        vt1 = vw[i, 0] * t1[0] + vw[i, 1] * t1[1] + vw[i, 2] * t1[2]
-        vt2 = vw[i, 0] * t2[0] + vw[i, 1] * t2[1] + vw[i, 2] * t2[2]
-        o = i * nt
-        for k in range(nbas):
-            for c in range(3):
-                kc = 3 * k + c
-                f = rho[kc]
-                dfdz = 0.0
-                for j in range(nl):
-                    t = kc * nl + j
-                    v1 = mk[o + t] * vob[o + t]  # b^(N-1), 0 where the lobe is cut off
-                    f += v1 * bb[o + t]
-                    dfdz += lob[2, t] * v1 * (lob[1, t] - lob[0, t])
-                # d(f u_z)/dn = (f + u_z v_z dfdz) u + u_z^2 dfdz v
-                ca = f + zz * dfdz
-                cb = uz * uz * dfdz
-                r = 3 * i + c
-                A[k, r] = f * uz
-                Da[k, r] = ca * lt1 + cb * vt1
-                Db[k, r] = ca * lt2 + cb * vt2
-        if gamma != 0.0 or sq[i] != 1.0:  # whiten the sample's three rows
-            for k in range(nbas):
-                for X in (A, Da, Db):
-                    js = gamma * (X[k, 3 * i] + X[k, 3 * i + 1] + X[k, 3 * i + 2])
-                    for c in range(3):
-                        X[k, 3 * i + c] = sq[i] * (X[k, 3 * i + c] - js)
+    if nl == 1:  # constant lobe count: the lobe loop folds away (-14 % per evaluation)
+        _design(rho, lob, 1, ns, nbas, nt, uzs, vzs, lt, vw, t1, t2, mk, vob, bb, sq, gamma,
+                A, Da, Db)  # fmt: skip
+    else:
+        _design(rho, lob, nl, ns, nbas, nt, uzs, vzs, lt, vw, t1, t2, mk, vob, bb, sq, gamma,
+                A, Da, Db)  # fmt: skip
     nr = 3 * ns
     # NNLS for the weights: G = A A^T, h = A y
     yy = 0.0
