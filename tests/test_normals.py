@@ -174,8 +174,8 @@ def test_baseline_degenerate_cases():
         woodham(lt, min_samples=2)
 
 
-def _vp_setup(ns=7, seed=11, gamma=0.0):
-    """One lumitexel, a 3-BRDF basis (one padded to zero), and the kernel's work arrays."""
+def _vp_setup(ns=7, seed=11):
+    """One lumitexel, a 3-BRDF basis, and the kernel's work arrays."""
     from lumitexel.projection import _nnls_work, _stack
 
     rng = np.random.default_rng(seed)
@@ -195,30 +195,39 @@ def _vp_setup(ns=7, seed=11, gamma=0.0):
     true = _unit(np.array([[0.35, 0.0, 1.0]]))[0]
     obs = 0.7 * basis[0].predict(light, view, true) + 0.4 * basis[1].predict(light, view, true)
     obs *= 1 + rng.uniform(-0.05, 0.05, obs.shape)  # not exactly representable: r != 0
-    sq = np.ones(ns)
-    y = obs - gamma * obs.sum(axis=1, keepdims=True)
     m = len(basis)
     wk = (
         np.empty((m, 3 * ns)), np.empty((m, 3 * ns)), np.empty((m, 3 * ns)),
         np.empty((6, 3 * ns)), np.empty((7, ns * 3 * m)), np.empty((m, m)), np.empty(m),
         _nnls_work(m), np.empty((m, 2)), np.empty((m, m)),
     )  # fmt: skip
-    return basis, rho, lob, n0, light, view, obs, np.ascontiguousarray(y.ravel()), sq, wk
+    return basis, rho, lob, n0, light, view, obs, wk
 
 
-def test_variable_projection_gradient_and_kaufman_matrix():
+@pytest.mark.parametrize("s, weighted", [(1.0, False), (0.4, True)])
+def test_variable_projection_gradient_and_kaufman_matrix(s, weighted):
     """The reduced problem's gradient and Gauss-Newton matrix, checked independently.
 
     Gradient: central finite differences of the returned error (the true gradient of
     the reduced objective is J^T r, since A_P^T r = 0 at the NNLS solution).  Matrix:
     Kaufman's J^T (I - P) J built with numpy from scipy's NNLS weights and a
-    finite-difference Jacobian of the design.
+    finite-difference Jacobian of the design.  Both with the plain Eq. 6 metric and with
+    an intensity weight s < 1 and per-sample weights (the whitened rows).
     """
     from scipy.optimize import nnls
 
     from lumitexel.normals import _frame3, _vp_eval
 
-    basis, rho, lob, n0, light, view, obs, y, sq, wk = _vp_setup()
+    basis, rho, lob, n0, light, view, obs, wk = _vp_setup()
+    ns = len(light)
+    gamma = (1.0 - np.sqrt(1.0 - (1.0 - s))) / 3.0  # W = I - gamma 1 1^T, W^T W = M
+    sq = np.random.default_rng(3).uniform(0.5, 2.0, ns) if weighted else np.ones(ns)
+
+    def whiten(x):  # rows (sample, channel) of a design or of the observations
+        x = x.reshape(ns, 3, -1)
+        return (sq[:, None, None] * (x - gamma * x.sum(axis=1, keepdims=True))).reshape(3 * ns, -1)
+
+    y = np.ascontiguousarray(whiten(obs).ravel())
     fr = np.array(_frame3(*n0))
     t1, t2 = fr[:3], fr[3:]
     w = np.empty(3)
@@ -228,23 +237,23 @@ def test_variable_projection_gradient_and_kaufman_matrix():
         n = n0 + a * t1 + b * t2
         n = n / np.linalg.norm(n)
         f = np.array(_frame3(*n))
-        return _vp_eval(rho, lob, n, f[:3], f[3:], light, view, y, sq, len(light), 0.0,
+        return _vp_eval(rho, lob, n, f[:3], f[3:], light, view, y, sq, ns, gamma,
                         np.empty(3), np.empty((2, 2)), np.empty(2), wk)  # fmt: skip
 
-    e = _vp_eval(rho, lob, n0, t1, t2, light, view, y, sq, len(light), 0.0, w, hh, gg, wk)
+    e = _vp_eval(rho, lob, n0, t1, t2, light, view, y, sq, ns, gamma, w, hh, gg, wk)
+
+    def design_at(a, b):
+        n = _unit((n0 + a * t1 + b * t2)[None])[0]
+        return whiten(np.stack([b_.predict(light, view, n).ravel() for b_ in basis], axis=1))
+
     # error and weights against scipy's NNLS on an independently built design
-    design = np.stack([b.predict(light, view, n0).ravel() for b in basis], axis=1)
-    w_ref, res = nnls(design, obs.ravel())
+    design = design_at(0.0, 0.0)
+    w_ref, res = nnls(design, y)
     np.testing.assert_allclose(w, w_ref, rtol=1e-7, atol=1e-10)
     np.testing.assert_allclose(e, res**2, rtol=1e-9)
     h = 1e-6
     fd = [(reduced(h, 0) - reduced(-h, 0)) / (2 * h), (reduced(0, h) - reduced(0, -h)) / (2 * h)]
     np.testing.assert_allclose(2 * gg, fd, rtol=1e-5, atol=1e-9 * abs(e))
-
-    def design_at(a, b):
-        n = _unit((n0 + a * t1 + b * t2)[None])[0]
-        return np.stack([b_.predict(light, view, n).ravel() for b_ in basis], axis=1)
-
     jac = np.stack(
         [(design_at(h, 0) - design_at(-h, 0)) @ w / (2 * h),
          (design_at(0, h) - design_at(0, -h)) @ w / (2 * h)], axis=1,

@@ -79,6 +79,10 @@ def test_end_to_end_reconstruction(finished):
         assert heading in page
     s = json.loads((work / "summary.json").read_text())
     assert s["error_chain"] == summary["error_chain"] and "stages" in s
+    nf = s["normal_fit"]  # the normal stage's outcome, also stated in the report
+    assert nf["iterations"] == 3 and nf["clustering_normals"] in ("mesh", "rushmeier")
+    assert nf["fitted"] + nf["kept"] + nf["few_samples"] == summary["lumitexels"]
+    assert f"lumitexels fitted {nf['fitted']}," in page
     assert "reconstruct" in (work / "reconstruct.log").read_text()
 
 

@@ -338,7 +338,20 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
         "mean": float(ang[okn].mean()) if okn.any() else 0.0,
         "p99": float(np.percentile(ang[okn], 99)) if okn.any() else 0.0,
     }
-    sections.append(("Normal map (before / after, Fig. 10)", "<div class='row'>"
+    nf = dict(sv.parameters.get("normal_fit") or {})
+    nfc = sv.parameters.get("normal_fit_clustering")
+    if nfc:
+        nf["clustering_normals"] = nfc["normals"]
+    note = ""
+    if nf:
+        summary["normal_fit"] = nf
+        note = (f"<p>{nf.get('iterations', 1)} round(s) of normal fit; lumitexels fitted "
+                f"{nf.get('fitted', 0)}, kept at the mesh normal {nf.get('kept', 0)}, too few "
+                f"samples {nf.get('few_samples', 0)}"
+                + (f"; materials clustered under the {html.escape(nf['clustering_normals'])} "
+                   "normals" if "clustering_normals" in nf else "")
+                + ".</p>")  # fmt: skip
+    sections.append(("Normal map (before / after, Fig. 10)", note + "<div class='row'>"
                      + _img(_uri_png(_thumb(normal_image(n_mesh), 300)), "mesh normals")
                      + _img(_uri_png(_thumb(normal_image(n_fit), 300)), "fitted normal map")
                      + _img(_uri_png(_thumb(aimg, 300)),
