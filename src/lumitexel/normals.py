@@ -73,9 +73,10 @@ NBLOCK = 64
 _FM = {"contract", "nsz", "reassoc"}
 #: ``cluster_normals="auto"`` takes the Rushmeier clustering only when its F-RMS is at
 #: least this fraction lower.  Measured F ratios (Rushmeier / mesh) and what the
-#: Rushmeier clustering did to the fitted normals: narrow synthetic lobes 0.39 (7.2 ->
-#: 2.4 degrees mean), bumpy studio sphere 0.36 (1.65 -> 1.53), broad synthetic lobes
-#: 0.88 (1.52 -> 1.73, worse), psmImages gray sphere 0.97 (4.73 -> 5.16, worse).
+#: Rushmeier clustering did to the fitted normals (3 rounds; psm 1): narrow synthetic
+#: lobes 0.36 (6.8 -> 2.4 degrees mean), bumpy studio sphere 0.36 (1.65 -> 1.53), broad
+#: synthetic lobes 0.88 (1.52 -> 1.73, worse), psmImages gray sphere 1.00 (4.73 -> 5.17,
+#: worse).
 AUTO_MARGIN = 0.25
 #: Largest normal step of one LM iteration, radians.
 MAX_STEP = 0.1
