@@ -693,8 +693,8 @@ def fit_normals(
     recluster : bool
         After each normal fit cluster the materials again under the fitted normals (same
         parameters) instead of refitting each cluster's BRDF with its labels fixed:
-        labels found under wrong normals can then change (narrow lobes: 3.1 -> 1.8
-        degrees mean, docs/normals.md); costs one clustering per round.
+        labels found under wrong normals can then change (narrow lobes, 4 rounds: 2.34 ->
+        1.98 degrees mean, docs/normals.md); costs one clustering per round.
     clustering : dict, optional
         Parameters of :func:`lumitexel.cluster` for the re-clustering (default: those
         recorded in ``svbrdf.parameters["clustering"]``, else the number of clusters).
