@@ -750,7 +750,7 @@ def fit_normals(
     for it in range(iterations):
         # every round starts afresh from the mesh normals (and is bounded around them),
         # with the same candidates: starting from the previous round's normals instead
-        # keeps errors the earlier, worse BRDFs caused (narrow lobes 2.4 vs 2.0 degrees)
+        # keeps errors the earlier, worse BRDFs caused (narrow lobes, recluster: 2.4 vs 2.0)
         normals, _, status, _ = normal_fit(
             lt, current, s=s, min_samples=min_samples, max_angle=max_angle, max_iter=max_iter,
             starts=starts, weighting=weighting, penalty=penalty,
