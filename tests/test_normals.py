@@ -199,7 +199,7 @@ def _vp_setup(ns=7, seed=11):
     wk = (
         np.empty((m, 3 * ns)), np.empty((m, 3 * ns)), np.empty((m, 3 * ns)),
         np.empty((6, 3 * ns)), np.empty((7, ns * 3 * m)), np.empty((m, m)), np.empty(m),
-        _nnls_work(m), np.empty((m, 2)), np.empty((m, m)),
+        _nnls_work(m), np.empty(m),
     )  # fmt: skip
     return basis, rho, lob, n0, light, view, obs, wk
 

@@ -60,7 +60,17 @@ from .clustering import Clustering, cluster
 from .errors import InputError
 from .fitting import _B_MIN, _EXP_MAX, CHUNK, _chunks, fit_brdf
 from .lumitexels import LumitexelSet
-from .projection import NEGLIGIBLE, SVBRDF, _nnls_normal, _nnls_work, _stack, project
+from .projection import (
+    NEGLIGIBLE,
+    PIVOT_RTOL,
+    SVBRDF,
+    _chol_append,
+    _drop_negligible,
+    _nnls_normal,
+    _nnls_work,
+    _stack,
+    project,
+)
 
 __all__ = ["fit_normals", "outcome_counts", "normal_fit"]
 
@@ -74,7 +84,7 @@ _FM = {"contract", "nsz", "reassoc"}
 #: ``cluster_normals="auto"`` takes the Rushmeier clustering only when its F-RMS is at
 #: least this fraction lower.  Measured F ratios (Rushmeier / mesh) and what the
 #: Rushmeier clustering did to the fitted normals (3 rounds; psm 1): narrow synthetic
-#: lobes 0.36 (6.8 -> 2.4 degrees mean), bumpy studio sphere 0.36 (1.65 -> 1.53), broad
+#: lobes 0.36 (6.7 -> 2.4 degrees mean), bumpy studio sphere 0.36 (1.65 -> 1.53), broad
 #: synthetic lobes 0.88 (1.52 -> 1.73, worse), psmImages gray sphere 1.00 (4.73 -> 5.17,
 #: worse).
 AUTO_MARGIN = 0.25
@@ -141,7 +151,7 @@ def _vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
     passive weights' rows.  Returns -1 when the normal faces away from a sample's light
     or view.
     """
-    A, Da, Db, geo, vec, gm, hv, nwork, bmat, chol = wk
+    A, Da, Db, geo, vec, gm, hv, nwork, yb = wk
     nkc = rho.shape[0]
     nbas = nkc // 3
     nt = lob.shape[1]
@@ -196,14 +206,7 @@ def _vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
                 acc += A[p, r] * A[q, r]
             gm[p, q] = acc
             gm[q, p] = acc
-    # a basis BRDF predicting (next to) nothing here takes no part (projection.NEGLIGIBLE)
-    for p in range(nbas):
-        if gm[p, p] <= NEGLIGIBLE * yy:
-            for q in range(nbas):
-                gm[p, q] = 0.0
-                gm[q, p] = 0.0
-            gm[p, p] = 1.0
-            hv[p] = 0.0
+    _drop_negligible(gm, hv, NEGLIGIBLE * yy)  # basis BRDFs predicting nothing here
     _nnls_normal(gm, hv, w, 0.0, nwork)
     for r in range(nr):
         res[r] = -yw[r]
@@ -231,64 +234,35 @@ def _vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
         g0 += ja[r] * res[r]
         g1 += jb[r] * res[r]
     # Kaufman: subtract the part of J in the span of the passive rows of A,
-    # J^T P J = B^T G_PP^-1 B with B = A_P J (Cholesky of G_PP, ridge-guarded)
-    npas = 0
-    trace = 0.0
+    # J^T P J = |L^-1 B|^2 with B = A_P J and L the Cholesky factor of G_PP (NNLS's own
+    # factor routine and pivot test; its work arrays are free again here)
+    _, _, _, chol, idx, ya, invd = nwork
+    gmax = 0.0
     for k in range(nbas):
-        trace += gm[k, k]
-    ok = True
+        gmax = max(gmax, gm[k, k])
+    npas = 0
     for p in range(nbas):
-        if w[p] <= 0.0:
-            continue
-        acc0 = 0.0
-        acc1 = 0.0
+        if w[p] > 0.0:
+            idx[npas] = p
+            if not _chol_append(gm, idx, npas, chol, invd, PIVOT_RTOL * gmax):
+                npas = 0  # (nearly) dependent passive set: keep the plain J^T J
+                break
+            npas += 1
+    for a in range(npas):
+        p = idx[a]
+        za = 0.0
+        zb = 0.0
         for r in range(nr):
-            acc0 += A[p, r] * ja[r]
-            acc1 += A[p, r] * jb[r]
-        bmat[p, 0] = acc0
-        bmat[p, 1] = acc1
-        qi = 0
-        for q in range(p + 1):
-            if w[q] <= 0.0:
-                continue
-            acc = gm[p, q]
-            for s in range(qi):
-                acc -= chol[npas, s] * chol[qi, s]
-            if q == p:
-                acc += 1e-12 * trace
-                if acc <= 0.0:
-                    ok = False
-                    break
-                chol[npas, npas] = math.sqrt(acc)
-            else:
-                chol[npas, qi] = acc / chol[qi, qi]
-            qi += 1
-        if not ok:
-            break
-        npas += 1
-    if ok and npas > 0:
-        # z = L^-1 B by forward substitution over the passive rows; J^T P J = z^T z
-        pi = 0
-        for p in range(nbas):
-            if w[p] <= 0.0:
-                continue
-            za = bmat[p, 0]
-            zb = bmat[p, 1]
-            qi = 0
-            for q in range(p):
-                if w[q] <= 0.0:
-                    continue
-                za -= chol[pi, qi] * bmat[q, 0]
-                zb -= chol[pi, qi] * bmat[q, 1]
-                qi += 1
-            za /= chol[pi, pi]
-            zb /= chol[pi, pi]
-            bmat[p, 0] = za
-            bmat[p, 1] = zb
-            j00 -= za * za
-            j01 -= za * zb
-            j11 -= zb * zb
-            pi += 1
+            za += A[p, r] * ja[r]
+            zb += A[p, r] * jb[r]
+        for k in range(a):
+            za -= chol[a, k] * ya[k]
+            zb -= chol[a, k] * yb[k]
+        ya[a] = za * invd[a]
+        yb[a] = zb * invd[a]
+        j00 -= ya[a] * ya[a]
+        j01 -= ya[a] * yb[a]
+        j11 -= yb[a] * yb[a]
     hh[0, 0] = max(j00, 0.0)
     hh[0, 1] = j01
     hh[1, 0] = j01
@@ -416,7 +390,7 @@ def _vp_kernel(
         wk = (
             np.empty((nbas, 3 * maxs)), np.empty((nbas, 3 * maxs)), np.empty((nbas, 3 * maxs)),
             np.empty((6, 3 * maxs)), np.empty((7, nvec)), np.empty((nbas, nbas)), np.empty(nbas),
-            _nnls_work(nbas), np.empty((nbas, 2)), np.empty((nbas, nbas)),
+            _nnls_work(nbas), np.empty(nbas),
         )  # fmt: skip
         st = (
             np.empty((2, 2)), np.empty(2), np.empty((2, 2)), np.empty(2), np.empty(3),

@@ -125,6 +125,31 @@ def _chol_solve(h, idx, npas, chol, invd, y, z):
         z[idx[a]] = y[a]
 
 
+@nb.njit(cache=True, inline="always")
+def _drop_negligible(g, h, floor):
+    """Take the basis BRDFs that predict (next to) nothing out of ``G x = h``.
+
+    A column with ``G_qq <= floor`` (:data:`NEGLIGIBLE` times the observed energy) would
+    need a weight beyond float32 (a lobe's far tail got 1e42): its row and column are
+    zeroed, its diagonal set to the largest one and ``h_q`` to 0, so its weight is 0.
+    Returns True when every column was dropped.
+    """
+    m = g.shape[0]
+    gmax = 0.0
+    for q in range(m):
+        gmax = max(gmax, g[q, q])
+    dropped = 0
+    for q in range(m):
+        if g[q, q] <= floor:
+            for r in range(m):
+                g[q, r] = 0.0
+                g[r, q] = 0.0
+            g[q, q] = gmax if gmax > 0.0 else 1.0
+            h[q] = 0.0
+            dropped += 1
+    return dropped == m
+
+
 @nb.njit(cache=True)
 def _full_rank(g, chol, invd, idx):
     """Cholesky of the whole normal matrix; False if a column is (nearly) dependent.
@@ -370,17 +395,7 @@ def _project_kernel(offsets, normal, light, view, refl, lum, basis, s, weights, 
                 gmax = max(gmax, g[q, q])
             hv = hacc[o]
             st = OK
-            # a basis BRDF that predicts (next to) nothing for these samples would need a
-            # weight beyond float32 (a lobe's far tail, 1e42 seen): it takes no part
-            floor = NEGLIGIBLE * max(racc[o], 0.0)
-            tiny = gmax <= floor
-            for q in range(nbas):
-                if g[q, q] <= floor:
-                    for r in range(nbas):
-                        g[q, r] = 0.0
-                        g[r, q] = 0.0
-                    g[q, q] = gmax if gmax > 0.0 else 1.0
-                    hv[q] = 0.0
+            tiny = _drop_negligible(g, hv, NEGLIGIBLE * max(racc[o], 0.0))
             if n_s < nbas:
                 st = FEW_SAMPLES
             elif tiny or not _full_rank(g, chol, invd, ident):
@@ -398,7 +413,7 @@ def _project_kernel(offsets, normal, light, view, refl, lum, basis, s, weights, 
             if st != OK:
                 for q in range(nbas):
                     x[q] = 0.0
-                if g[0, 0] > NEGLIGIBLE * max(racc[o], 0.0):
+                if g[0, 0] > 0.0:
                     x[0] = max(hv[0] / g[0, 0], 0.0)
             e = racc[o]
             for q in range(nbas):
