@@ -165,7 +165,7 @@ def test_write_report_summary_matches_an_independent_recomputation(reconstructio
 
     cap, work = reconstruction
     out = tmp_path / "rep"
-    ret = write_report(work, cap / "capture.json", out, views=2)
+    ret = write_report(work, cap / "capture.json", out, views=2, embed_viewer=True)
     summary = json.loads((out / "summary.json").read_text())
     assert ret["heldout_rms_mean"] == summary["heldout_rms_mean"]
     per_view = list(summary["input_view_rms"].values())
@@ -222,5 +222,76 @@ def test_write_report_summary_matches_an_independent_recomputation(reconstructio
             im.verify()
     assert parser.headings[0] == "Error chain"
     for h in ("Held-out views (not in the capture)", "Normal map (before / after, Fig. 10)",
-              "Time and memory per stage"):  # fmt: skip
+              "Time and memory per stage", "Viewer"):  # fmt: skip
         assert h in parser.headings
+    # the viewer: its command for this model, and the embedded static bundle
+    text = (out / "report.html").read_text(encoding="utf-8")
+    assert f"lumitexel view {(work / 'model').resolve()}" in html_unescape(text)
+    assert '<iframe id="lumitexel-viewer"' in text
+    manifest = (out / "viewer" / "data" / "manifest.js").read_text()
+    assert '"texture_size": 64' in manifest and (out / "viewer" / "index.html").is_file()
+
+
+# ---------------------------------------------------------------- the viewer section
+def test_viewer_section_names_the_command_and_embeds_the_bundle(tmp_path):
+    """The section names ``lumitexel view MODEL_DIR``; with ``embed_dir`` the static bundle
+    is written beside the page and the iframe loads it, from the page's own folder and from
+    the pipeline's copy one level up (``work/report.html`` -> ``report/viewer/``), in
+    headless Chromium from ``file://`` (skips without Chromium / Playwright)."""
+    import shlex
+
+    from test_viewer import CHROMIUM, _browser, _model
+
+    from lumitexel.model import Model
+    from lumitexel.report import viewer_section
+    from lumitexel.viewer import ASSETS
+
+    model = _model(size=32)
+    mdir = tmp_path / "my model"
+    model.save(mdir)
+    title, body = viewer_section(mdir, model)
+    assert title == "Viewer"
+    assert html_unescape(body).count("lumitexel view " + shlex.quote(str(mdir.resolve()))) == 1
+    assert "<iframe" not in body and not (tmp_path / "viewer").exists()
+
+    work = tmp_path / "work"
+    out = work / "report"
+    out.mkdir(parents=True)
+    title, body = viewer_section(mdir, Model.load(mdir), out)
+    assert '<iframe id="lumitexel-viewer"' in body
+    for name in (*ASSETS, "data/manifest.js", "data/mesh.js", "data/layer0.js"):
+        assert (out / "viewer" / name).is_file(), name
+    page = f"<!DOCTYPE html><html><head><meta charset='utf-8'></head><body>{body}</body></html>"
+    (out / "report.html").write_text(page, encoding="utf-8")
+    (work / "report.html").write_text(page, encoding="utf-8")  # the pipeline's copy
+
+    sync_playwright = _browser()
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM),
+                                    args=["--no-sandbox", "--use-angle=swiftshader",
+                                          "--enable-unsafe-swiftshader",
+                                          "--allow-file-access-from-files"])  # fmt: skip
+        pg = browser.new_page(viewport={"width": 1000, "height": 700})
+        for doc, want in ((out / "report.html", "viewer/index.html"),
+                          (work / "report.html", "report/viewer/index.html")):  # fmt: skip
+            pg.goto(doc.as_uri())
+            pg.wait_for_function("document.getElementById('lumitexel-viewer').src !== ''",
+                                 timeout=20000)  # fmt: skip
+            src = pg.evaluate("document.getElementById('lumitexel-viewer').getAttribute('src')")
+            assert src == want
+            frame = next(f for f in pg.frames if f.url.split("#")[0].endswith("index.html"))
+            frame.wait_for_function("window.lumitexel && (window.lumitexel.ready || "
+                                    "window.lumitexel.error)", timeout=30000)  # fmt: skip
+            assert frame.evaluate("window.lumitexel.error") is None
+            # the page fills the iframe, and the object is on it
+            assert frame.evaluate("window.lumitexel.state.resolution") == [960, 540]
+            b64 = frame.evaluate("window.lumitexel.renderLinear()")
+            img = np.frombuffer(base64.b64decode(b64), "<f4").reshape(540, 960, 4)
+            assert np.mean(img[..., 3] > 0) > 0.02 and img[..., :3].max() > 0
+        browser.close()
+
+
+def html_unescape(s):
+    import html
+
+    return html.unescape(s)

@@ -481,6 +481,9 @@ class ReportOptions(Options):
 
     views: int = option(3, "input views compared with re-renderings in the report", low=0,
                         name="report_views")  # fmt: skip
+    embed_viewer: bool = option(False, "also write the viewer's static bundle to "
+                                "report/viewer/ and embed it in report.html (the page always "
+                                "names the lumitexel view command)")  # fmt: skip
 
 
 # ------------------------------------------------------------ the other commands
@@ -670,8 +673,9 @@ class ReconstructConfig(Options):
     reconstruct``): ``materials``, ``lobes``, ``basis``, ``s``, ``subset``, ``weighting``,
     ``pfa``, ``normals``, ``normal_iterations``, ``max_normal_angle``,
     ``cluster_normals``, ``recluster``, ``sampling``, ``texture_size``, ``seed``,
-    ``report_views``.  A name shared by stages (``s``, ``seed``) sets each of them; the
-    names read as attributes too (``config.basis`` is ``config.project.basis_size``).
+    ``report_views``, ``embed_viewer``.  A name shared by stages (``s``, ``seed``) sets
+    each of them; the names read as attributes too (``config.basis`` is
+    ``config.project.basis_size``).
     Stage objects may be given whole (``ReconstructConfig(cluster=ClusterOptions(...))``)
     for the library-only fields.
     """

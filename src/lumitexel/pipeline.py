@@ -512,4 +512,5 @@ def _model(res_dir, fit_dir, out, cfg, doc):
 
 def _report(work, doc, out, cfg, manifests, say, truth):
     return write_report(work, doc, out, views=cfg.report.views, manifests=manifests,
-                        truth_dir=truth, progress=say)  # fmt: skip
+                        truth_dir=truth, progress=say,
+                        embed_viewer=cfg.report.embed_viewer)  # fmt: skip

@@ -14,7 +14,10 @@ URI, so the page can be mailed or archived as one file):
 - the normal map: rendered normals of the mesh and of the fitted normal map, and the
   angle between them (Fig. 10);
 - samples per lumitexel (histogram) and samples discarded per rule (§5.2);
-- seconds and peak memory per stage.
+- seconds and peak memory per stage;
+- the viewer: the ``lumitexel view`` command for the model and, with
+  ``embed_viewer``, its static bundle in ``viewer/`` beside the page, embedded as an
+  iframe (docs/viewer.md).
 
 ``summary.json`` carries the same figures, machine-readable.
 """
@@ -25,6 +28,7 @@ import base64
 import html
 import io
 import math
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -167,7 +171,7 @@ def _polar(basis, title):
 
 
 def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=None,
-                 truth_dir=None, progress=None) -> dict:  # fmt: skip
+                 truth_dir=None, progress=None, embed_viewer: bool = False) -> dict:  # fmt: skip
     """Write ``report.html`` and ``summary.json`` for a reconstruction work directory.
 
     Parameters
@@ -184,6 +188,9 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     truth_dir : Path, optional
         A virtual-studio ``truth/`` directory (default: beside ``capture_doc``); its
         ``heldout.json`` views are rendered and compared too.
+    embed_viewer : bool
+        Also write the viewer's static bundle to ``out_dir/viewer`` and embed it in the
+        page (an iframe); without it the page names the ``lumitexel view`` command only.
 
     Returns
     -------
@@ -214,6 +221,10 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     sections = []
     say("report: error chain")
     sections.append(_error_chain_section(summary["error_chain"]))
+    out.mkdir(parents=True, exist_ok=True)
+    if embed_viewer:
+        say("report: viewer bundle")
+    sections.append(viewer_section(work / "model", model, out if embed_viewer else None))
     say("report: capture")
     photos = [cap.read_image(v) for v in cap.views]
     expo = auto_exposure(photos)
@@ -254,6 +265,46 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
         "heldout_mae_mean": summary.get("heldout_mae_mean"),
         "input_view_rms_mean": float(np.mean(list(summary["input_view_rms"].values()))),
     }
+
+
+#: the embedded viewer: the bundle is ``viewer/`` beside the page; the pipeline's copy of
+#: the page one level up (``work/report.html``) finds it in ``report/viewer/``
+_VIEWER_DIRS = ("viewer/", "report/viewer/")
+
+
+def viewer_section(model_dir, model, embed_dir=None):
+    """The report's viewer section: the ``lumitexel view`` command for ``model_dir`` and,
+    with ``embed_dir``, the static bundle of ``model`` written to ``embed_dir/viewer``
+    (:func:`lumitexel.viewer.export_bundle`) and embedded as an iframe.  The page looks
+    for the bundle beside itself, then in ``report/viewer/`` (a script that loads the
+    bundle's ``data/manifest.js`` decides: it works from ``file://`` too).
+
+    Returns ``(title, html)``."""
+    cmd = "lumitexel view " + shlex.quote(str(Path(model_dir).resolve()))
+    parts = [f"<p>Turn the object and move the light in the browser: "
+             f"<code>{html.escape(cmd)}</code> (prints a local URL; <code>--export DIR</code> "
+             f"writes a static bundle instead).</p>"]  # fmt: skip
+    if embed_dir is not None:
+        from .viewer import build_bundle, export_bundle
+
+        export_bundle(build_bundle(model, title=Path(model_dir).resolve().name),
+                      Path(embed_dir) / "viewer")  # fmt: skip
+        dirs = ", ".join(f'"{d}"' for d in _VIEWER_DIRS)
+        parts.append(
+            '<p><a id="lumitexel-viewer-link" href="viewer/index.html">open the viewer on its '
+            'own page</a></p><iframe id="lumitexel-viewer" title="lumitexel viewer" '
+            'width="960" height="540" style="border:1px solid #ccc"></iframe>'
+            "<script>(function () { var dirs = [" + dirs + "];"
+            ' var frame = document.getElementById("lumitexel-viewer");'
+            ' var link = document.getElementById("lumitexel-viewer-link");'
+            " function probe(i) { if (i >= dirs.length) return;"
+            ' var s = document.createElement("script"); s.src = dirs[i] + "data/manifest.js";'
+            ' s.onload = function () { s.remove(); frame.src = dirs[i] + "index.html";'
+            ' link.href = dirs[i] + "index.html"; };'
+            " s.onerror = function () { s.remove(); probe(i + 1); };"
+            " document.head.appendChild(s); } probe(0); })();</script>"
+        )
+    return ("Viewer", "".join(parts))
 
 
 def _manifests(work, manifests):
