@@ -238,8 +238,10 @@ def _linear(page) -> np.ndarray:
     return np.frombuffer(base64.b64decode(b64), "<f4").reshape(H, W, 4)
 
 
-def _compare(img, ref):
-    obj = ref.max(axis=2) > 0
+def _compare(img, ref, hit=None):
+    """Mean |page - CPU| over the object (``hit``: every pixel the CPU ray hits, lit or in
+    shadow; by default the CPU's lit pixels) / the mean there."""
+    obj = ref.max(axis=2) > 0 if hit is None else hit
     mask = img[..., 3] > 0
     mad = float(np.mean(np.abs(img[..., :3][obj] - ref[obj]))) / float(np.mean(ref[obj]))
     return mad, obj, mask
@@ -252,7 +254,7 @@ def test_browser_matches_the_cpu_renderer(page, server, model_dir):
     _load(page, url_of(server, frag))
     load_s = time.perf_counter() - t0
     img = _linear(page)
-    mad, obj, mask = _compare(img, ref)
+    mad, obj, mask = _compare(img, ref, hit)
     silhouette = int(np.sum(mask != hit))
     print(
         f"\nbrowser vs CPU: mean |diff| = {100 * mad:.3f} % of the mean over {obj.sum()} "
@@ -272,7 +274,7 @@ def test_browser_matches_the_cpu_renderer(page, server, model_dir):
 
     png = np.asarray(Image.open(BytesIO(shot)).convert("RGB")).astype(np.int64)
     want = tone_map(ref, 1.5).astype(np.int64)
-    inner = obj & (img[..., 3] > 0)
+    inner = obj & mask
     d8 = np.abs(png - want)[inner]
     print(
         f"canvas vs tone_map(CPU, 1.5): mean {d8.mean():.2f} of 255, "
@@ -328,3 +330,55 @@ def test_exported_bundle_from_file_url(page, bundle, model_dir, tmp_path):
     mad, _, _ = _compare(_linear(page), ref)
     print(f"\nexported bundle (file://) vs CPU: {100 * mad:.3f} %")
     assert mad < 0.02
+
+
+def _torus_model(size=64):
+    """A two-material torus (concave: the ring casts shadows on itself)."""
+    tm = trimesh.creation.torus(1.0, 0.35, major_sections=48, minor_sections=24)
+    mesh = Mesh(tm.vertices, tm.faces)
+    mesh.face_uvs = atlas_uvs(mesh)
+    labels = (tm.vertices[tm.faces].mean(axis=1)[:, 0] < 0).astype(np.int64)
+    brdfs = [Lafortune.modified_phong([0.35, 0.20, 0.10], [30.0]),
+             Lafortune.modified_phong([0.10, 0.15, 0.45], [8.0], ks=0.5)]  # fmt: skip
+    return face_model(mesh, brdfs, labels, size)
+
+
+def test_browser_cast_shadows_match_the_shadow_rays(page, tmp_path):
+    """The page's shadow map against ModelRenderer's shadow rays on a torus under a low
+    light, where the outer ring shades the inner one: within 2 % over the object (every
+    pixel the CPU ray hits, lit or in shadow); without the shadow map (``shadows=0``) the
+    page is far off there (that is what the shadow map changes)."""
+    model = _torus_model()
+    srv = make_server(build_bundle(model), 0)
+    th = threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    th.start()
+    try:
+        eye, light = (2.6, 1.1, 1.6), (-2.5, -0.5, 0.4)
+        target = model.mesh.vertices.mean(axis=0)
+        f = 0.5 * W / np.tan(np.radians(FOV) / 2)
+        cam = Camera("PINHOLE", W, H, f, f, (W - 1) / 2, (H - 1) / 2)
+        res = ModelRenderer(model).render(cam, look_at(eye, target), np.asarray(light),
+                                          np.full(3, INTENSITY), aovs=("normal",))  # fmt: skip
+        ref, hit = res["radiance"], np.isfinite(res["normal"]).all(axis=2)
+        shadowed = hit & (ref.max(axis=2) == 0)
+        assert shadowed.sum() > 0.3 * hit.sum()  # most of the ring is in shadow
+        frag = fragment(eye, target, light, INTENSITY, (W, H), FOV, exposure=1.0, ui=False)
+        _load(page, url_of(srv, frag + "&shadows=0"))
+        off, _, _ = _compare(_linear(page), ref, hit)
+        page.evaluate(
+            "window.location.hash = window.location.hash.replace('shadows=0', 'shadows=1')"
+        )
+        page.wait_for_function("window.lumitexel.state.shadows === true", timeout=10000)
+        img = _linear(page)
+        on, _, _ = _compare(img, ref, hit)
+        lit_wrong = np.sum(shadowed & (img[..., :3].max(axis=2) > 0))
+        print(
+            f"\ntorus, low light: page vs CPU {100 * on:.2f} % with the shadow map, "
+            f"{100 * off:.1f} % without; {lit_wrong} of {shadowed.sum()} shadowed pixels lit"
+        )
+        assert on < 0.02
+        assert off > 0.5
+        assert lit_wrong <= 0.02 * shadowed.sum()
+    finally:
+        srv.shutdown()
+        srv.server_close()

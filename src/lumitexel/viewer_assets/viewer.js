@@ -2,12 +2,40 @@
 // The shading follows lumitexel.render.ModelRenderer (docs/viewer.md): per pixel the
 // trilinearly filtered weights and tangent-space normal (the same mip pyramid and
 // level), sum_k w_k f_k(u, v) u_z I / d^2; OpenCV pinhole camera with pixel centres at
-// integers and cx = (W - 1) / 2; tone mapping srgb(clip(e L, 0, 1)).
+// integers and cx = (W - 1) / 2; tone mapping srgb(clip(e L, 0, 1)); cast shadows from
+// a shadow map (distance to the light) of a perspective frustum from the light fitted to
+// the mesh's bounding sphere, where ModelRenderer traces a shadow ray.
 "use strict";
 
 (function () {
   const MAX_LEVELS = 16;
   const MAX_CLUSTERS = 64;
+  const SHADOW_SIZE = 4096; // at most: the GPU's MAX_TEXTURE_SIZE / MAX_RENDERBUFFER_SIZE
+  // the shadow map's frustum holds the bounding sphere while the light is farther than
+  // this many radii from the centre; nearer, the page renders no cast shadows
+  const SHADOW_MIN_DIST = 1.02;
+
+  // shadow pass: distance from the light per texel (R32F), perspective frustum fitted to
+  // the bounding sphere (same projection as the camera's, square, centred)
+  const SVS = `#version 300 es
+precision highp float;
+layout(location = 0) in vec3 a_pos;
+uniform vec3 u_light, u_srx, u_sry, u_srz;
+uniform vec2 u_sf, u_snf;
+out vec3 v_pos;
+void main() {
+  vec3 d = a_pos - u_light;
+  vec3 c = vec3(dot(u_srx, d), dot(u_sry, d), dot(u_srz, d));
+  float n = u_snf.x, f = u_snf.y;
+  gl_Position = vec4(u_sf.x * c.x, u_sf.y * c.y, (f + n) / (f - n) * c.z - 2.0 * f * n / (f - n), c.z);
+  v_pos = a_pos;
+}`;
+  const SFS = `#version 300 es
+precision highp float;
+uniform vec3 u_light;
+in vec3 v_pos;
+out vec4 o_dist;
+void main() { o_dist = vec4(length(v_pos - u_light), 0.0, 0.0, 1.0); }`;
 
   const VS = `#version 300 es
 precision highp float;
@@ -39,7 +67,11 @@ precision highp sampler2DArray;
 uniform highp sampler2DArray u_tex;
 uniform highp sampler2D u_params;
 uniform int u_channels, u_lobes, u_wlayers, u_nlevels, u_m, u_clusters, u_mode;
-uniform bool u_tonemap;
+uniform bool u_tonemap, u_shadows;
+uniform highp sampler2D u_shadow;
+uniform vec3 u_srx, u_sry, u_srz;
+uniform vec2 u_sf;
+uniform float u_stexel;
 uniform ivec3 u_levels[${MAX_LEVELS}];
 uniform vec3 u_palette[${MAX_CLUSTERS}];
 uniform vec3 u_eye, u_light;
@@ -91,6 +123,26 @@ vec3 lafortune(int k, float uz, float vz, float uvd) {
   return f;
 }
 
+// the shadow ray of ModelRenderer: blocked when the shadow map holds a surface nearer to
+// the light than the point, offset along the mesh normal by sin(N, l) shadow texels and
+// compared with a 1-texel margin (a texel: the map's footprint at the point's distance);
+// the offsets were chosen on the studio torus and bust (benchmarks/viewer_fps.py)
+bool shadowed(vec3 p, vec3 N) {
+  if (!u_shadows) return false;
+  float texel = u_stexel * length(p - u_light);
+  float cl = dot(N, normalize(u_light - p));
+  vec3 q = p + sqrt(max(1.0 - cl * cl, 0.0)) * texel * N;
+  vec3 d = q - u_light;
+  vec3 c = vec3(dot(u_srx, d), dot(u_sry, d), dot(u_srz, d));
+  if (c.z <= 0.0) return false;
+  vec2 uv = 0.5 + 0.5 * u_sf * c.xy / c.z;
+  if (any(lessThan(uv, vec2(0.0))) || any(greaterThan(uv, vec2(1.0)))) return false;
+  int size = textureSize(u_shadow, 0).x;
+  ivec2 ij = clamp(ivec2(floor(uv * float(size))), ivec2(0), ivec2(size - 1));
+  float stored = texelFetch(u_shadow, ij, 0).r;
+  return stored < length(d) - texel;
+}
+
 vec3 srgb(vec3 x) {
   x = clamp(x, 0.0, 1.0);
   return mix(1.055 * pow(x, vec3(1.0 / 2.4)) - 0.055, 12.92 * x,
@@ -127,8 +179,8 @@ void main() {
   vec3 v = -dir;
   float uz = dot(l, n), vz = dot(v, n), uvd = dot(l, v);
   // the CPU renderer's shadow ray leaves the geometric surface: blocked where the mesh
-  // normal faces away from the light (cast shadows of other parts are not rendered)
-  bool lit = dot(N, l) > 0.0;
+  // normal faces away from the light, or by another part of the mesh (the shadow map)
+  bool lit = dot(N, l) > 0.0 && !shadowed(p, N);
 
   vec3 col = vec3(0.0);
   if (u_mode == 0) {
@@ -206,6 +258,7 @@ void main() {
         out[key] = nums[0];
       } else if (key === "ui" && nums.length === 1) out.ui = nums[0] !== 0;
       else if (key === "aov" && nums.length === 1) out.aov = nums[0];
+      else if (key === "shadows" && nums.length === 1) out.shadows = nums[0] !== 0;
     }
     return out;
   }
@@ -219,6 +272,7 @@ void main() {
     if (s.exposure !== null) parts.push(`exposure=${fmt(s.exposure)}`);
     if (!s.ui) parts.push("ui=0");
     if (s.aov) parts.push(`aov=${s.aov}`);
+    if (!s.shadows) parts.push("shadows=0");
     return parts.join("&");
   }
 
@@ -354,12 +408,112 @@ void main() {
     gl.uniform3fv(U.u_palette, new Float32Array(m.palette.slice(0, MAX_CLUSTERS).flat()));
     gl.enable(gl.DEPTH_TEST);
     gl.disable(gl.CULL_FACE);
-    return { gl, U, count: m.corners };
+
+    // shadow map: program, R32F target (distance to the light) + depth, on unit 3
+    const sprog = gl.createProgram();
+    gl.attachShader(sprog, compile(gl, gl.VERTEX_SHADER, SVS));
+    gl.attachShader(sprog, compile(gl, gl.FRAGMENT_SHADER, SFS));
+    gl.linkProgram(sprog);
+    if (!gl.getProgramParameter(sprog, gl.LINK_STATUS)) {
+      throw new Error("shadow program: " + gl.getProgramInfoLog(sprog));
+    }
+    const SU = {};
+    for (const name of ["u_light", "u_srx", "u_sry", "u_srz", "u_sf", "u_snf"]) {
+      SU[name] = gl.getUniformLocation(sprog, name);
+    }
+    let shadow = null;
+    const ssize = Math.min(SHADOW_SIZE, gl.getParameter(gl.MAX_TEXTURE_SIZE),
+      gl.getParameter(gl.MAX_RENDERBUFFER_SIZE));
+    if (gl.getExtension("EXT_color_buffer_float")) {
+      const stex = gl.createTexture();
+      gl.activeTexture(gl.TEXTURE3);
+      gl.bindTexture(gl.TEXTURE_2D, stex);
+      gl.texStorage2D(gl.TEXTURE_2D, 1, gl.R32F, ssize, ssize);
+      gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
+      gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
+      const srb = gl.createRenderbuffer();
+      gl.bindRenderbuffer(gl.RENDERBUFFER, srb);
+      gl.renderbufferStorage(gl.RENDERBUFFER, gl.DEPTH_COMPONENT24, ssize, ssize);
+      const sfbo = gl.createFramebuffer();
+      gl.bindFramebuffer(gl.FRAMEBUFFER, sfbo);
+      gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, stex, 0);
+      gl.framebufferRenderbuffer(gl.FRAMEBUFFER, gl.DEPTH_ATTACHMENT, gl.RENDERBUFFER, srb);
+      if (gl.checkFramebufferStatus(gl.FRAMEBUFFER) === gl.FRAMEBUFFER_COMPLETE) {
+        shadow = { fbo: sfbo, key: null, size: ssize };
+      }
+      gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    }
+    gl.useProgram(prog);
+    gl.uniform1i(U.u_shadow, 3);
+    return { gl, U, prog, sprog, SU, shadow, count: m.corners };
+  }
+
+  // the light's frustum: looking at the bounding sphere's centre, the half angles of the
+  // bounding box's corners (at most the sphere's, asin(R / d)), +1 %; null when the light
+  // is inside the sphere
+  function lightFrustum(light, s, size) {
+    const dist = norm(sub(s.centre, light));
+    if (!(dist > SHADOW_MIN_DIST * s.radius)) return null;
+    const [rx, ry, rz] = lookAt(light, s.centre);
+    const tsph = s.radius / Math.sqrt(dist * dist - s.radius * s.radius);
+    let tx = 0, ty = 0, near = Infinity, far = 0;
+    const [lo, hi] = s.bounds;
+    for (let i = 0; i < 8; i++) {
+      const d = sub([(i & 1 ? hi : lo)[0], (i & 2 ? hi : lo)[1], (i & 4 ? hi : lo)[2]], light);
+      const cz = dot(rz, d);
+      if (!(cz > 1e-6 * dist)) { tx = ty = tsph; near = 0; break; }
+      tx = Math.max(tx, Math.abs(dot(rx, d)) / cz);
+      ty = Math.max(ty, Math.abs(dot(ry, d)) / cz);
+      near = Math.min(near, cz);
+      far = Math.max(far, cz);
+    }
+    tx = 1.01 * Math.min(tx, tsph);
+    ty = 1.01 * Math.min(ty, tsph);
+    near = Math.max(Math.min(near, dist - s.radius) * 0.99, 1e-4 * dist);
+    far = Math.min(far, dist + s.radius) * 1.01;
+    return { rx, ry, rz, f: [1 / tx, 1 / ty], near, far,
+      texel: 2 * Math.max(tx, ty) / size };
+  }
+
+  // (re)render the shadow map for the current light; returns the frustum or null
+  function updateShadow(ctx, s, light) {
+    const { gl, SU, shadow } = ctx;
+    if (!shadow || !s.shadows) return null;
+    const fr = lightFrustum(light, s, shadow.size);
+    if (!fr) return null;
+    const key = light.join(",") + fr.f.join(",");
+    if (shadow.key !== key) {
+      gl.useProgram(ctx.sprog);
+      gl.bindFramebuffer(gl.FRAMEBUFFER, shadow.fbo);
+      gl.viewport(0, 0, shadow.size, shadow.size);
+      gl.clearColor(1e30, 0, 0, 1);
+      gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
+      gl.uniform3fv(SU.u_light, light);
+      gl.uniform3fv(SU.u_srx, fr.rx);
+      gl.uniform3fv(SU.u_sry, fr.ry);
+      gl.uniform3fv(SU.u_srz, fr.rz);
+      gl.uniform2fv(SU.u_sf, fr.f);
+      gl.uniform2f(SU.u_snf, fr.near, fr.far);
+      gl.drawArrays(gl.TRIANGLES, 0, ctx.count);
+      gl.useProgram(ctx.prog);
+      shadow.key = key;
+    }
+    return fr;
   }
 
   function draw(ctx, s, tonemap, fbo) {
     const { gl, U } = ctx;
     const [w, h] = s.resolution;
+    const light = s.atCamera ? s.eye : s.light;
+    const fr = updateShadow(ctx, s, light);
+    gl.uniform1i(U.u_shadows, fr ? 1 : 0);
+    if (fr) {
+      gl.uniform3fv(U.u_srx, fr.rx);
+      gl.uniform3fv(U.u_sry, fr.ry);
+      gl.uniform3fv(U.u_srz, fr.rz);
+      gl.uniform2fv(U.u_sf, fr.f);
+      gl.uniform1f(U.u_stexel, fr.texel);
+    }
     gl.bindFramebuffer(gl.FRAMEBUFFER, fbo || null);
     gl.viewport(0, 0, w, h);
     gl.clearColor(0, 0, 0, fbo ? 0 : 1);
@@ -378,7 +532,7 @@ void main() {
     gl.uniform2f(U.u_c, (2 * cx + 1 - w) / w, (2 * cy + 1 - h) / h);
     gl.uniform2f(U.u_nf, near, far);
     gl.uniform1f(U.u_focal, f);
-    gl.uniform3fv(U.u_light, s.atCamera ? s.eye : s.light);
+    gl.uniform3fv(U.u_light, light);
     gl.uniform1f(U.u_intensity, s.intensity);
     gl.uniform1f(U.u_exposure, s.exposure === null ? 1 : s.exposure);
     gl.uniform1i(U.u_tonemap, tonemap ? 1 : 0);
@@ -451,7 +605,8 @@ void main() {
     if (m.title) document.getElementById("title").textContent = m.title;
     const frag = parseFragment(location.hash);
     const s = {
-      centre: m.centre, radius: m.radius, ui: frag.ui !== false, aov: frag.aov || 0,
+      centre: m.centre, radius: m.radius, bounds: m.bounds, ui: frag.ui !== false, aov: frag.aov || 0,
+      shadows: frag.shadows !== false,
       target: frag.target || m.centre.slice(), fov: frag.fov || 40,
       exposure: frag.exposure || null, fixedResolution: !!frag.resolution,
       resolution: frag.resolution || [window.innerWidth, window.innerHeight],
@@ -481,6 +636,7 @@ void main() {
       el("intensity").value = Math.log2(s.intensity);
       el("intensity-value").textContent = s.intensity.toPrecision(3);
       el("at-camera").checked = s.atCamera;
+      el("shadows").checked = s.shadows;
       el("aov").value = String(s.aov);
     }
     let queued = false;
@@ -503,6 +659,7 @@ void main() {
       changed();
     });
     el("aov").addEventListener("change", (e) => { s.aov = +e.target.value; changed(); });
+    el("shadows").addEventListener("change", (e) => { s.shadows = e.target.checked; changed(); });
     el("auto").addEventListener("click", () => {
       s.exposure = autoExposure(renderLinear(ctx, s));
       changed();
@@ -515,6 +672,7 @@ void main() {
       }
       if (f.light) { s.light = f.light; s.atCamera = false; }
       if (f.resolution) { s.resolution = f.resolution; s.fixedResolution = true; resize(); }
+      if (f.shadows !== undefined) s.shadows = f.shadows;
       if (f.ui !== undefined) { s.ui = f.ui; document.body.classList.toggle("noui", !s.ui); }
       changed();
     });
