@@ -102,7 +102,7 @@ def fps(browser, size, frames, w=1280, h=720):
     for shadows in (False, True):
         page.evaluate(f"window.lumitexel.state.shadows = {str(shadows).lower()}")
         rates[shadows] = 1.0 / page.evaluate(
-            """(n) => { const c = document.querySelector('canvas');
+            """(n) => { const c = document.getElementById('view');
         const gl = c.getContext('webgl2'); const px = new Uint8Array(4);
         const sync = () => gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px);
         window.lumitexel.draw(); sync();

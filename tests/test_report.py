@@ -230,6 +230,9 @@ def test_write_report_summary_matches_an_independent_recomputation(reconstructio
     assert '<iframe id="lumitexel-viewer"' in text
     manifest = (out / "viewer" / "data" / "manifest.js").read_text()
     assert '"texture_size": 64' in manifest and (out / "viewer" / "index.html").is_file()
+    # with the capture's photographs (12 views of 128 x 96: at most 256, so as they are)
+    assert manifest.count('"blob": "photo') == 12 and '"width": 128' in manifest
+    assert (out / "viewer" / "data" / "photo11.js").is_file()
 
 
 # ---------------------------------------------------------------- the viewer section

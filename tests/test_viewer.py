@@ -265,7 +265,7 @@ def test_browser_matches_the_cpu_renderer(page, server, model_dir):
     # the page's fragment is the view it shows, and the canvas is tone-mapped like --png
     state = page.evaluate("location.hash")
     assert "exposure=1.5" in state and "resolution=200,150" in state
-    shot = page.locator("canvas").screenshot()
+    shot = page.locator("#view").screenshot()
     from io import BytesIO
 
     from PIL import Image
@@ -287,7 +287,7 @@ def test_browser_aovs_and_interaction(page, server, model_dir):
     _, target, _ = _reference(model_dir)
     frag = fragment(EYE, target, LIGHT, INTENSITY, (W, H), FOV, exposure=1.0, ui=False)
     _load(page, url_of(server, frag) + "&aov=1")  # the panel would be in the screenshot
-    shot = page.locator("canvas").screenshot()
+    shot = page.locator("#view").screenshot()
     from io import BytesIO
 
     from PIL import Image
@@ -308,7 +308,7 @@ def test_browser_aovs_and_interaction(page, server, model_dir):
     assert agree > 0.99, agree
     # dragging orbits the camera and the fragment follows
     before = page.evaluate("location.hash")
-    box = page.locator("canvas").bounding_box()
+    box = page.locator("#view").bounding_box()
     page.mouse.move(box["x"] + 100, box["y"] + 75)
     page.mouse.down()
     page.mouse.move(box["x"] + 140, box["y"] + 80, steps=4)
@@ -382,3 +382,174 @@ def test_browser_cast_shadows_match_the_shadow_rays(page, tmp_path):
     finally:
         srv.shutdown()
         srv.server_close()
+
+
+# ------------------------------------------------------------------ input photographs
+PW, PH = 160, 120
+#: a camera unlike the quick form's: fx != fy, off-centre principal point
+PCAM = Camera("PINHOLE", PW, PH, 150.0, 140.0, 84.3, 55.1)
+
+
+def _rolled(eye, target, degrees):
+    """look_at with the camera rolled about its axis (a pose the quick form cannot give)."""
+    w2c = look_at(eye, target)
+    a = np.radians(degrees)
+    roll = np.eye(4)
+    roll[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    return roll @ w2c
+
+
+@pytest.fixture(scope="module")
+def capture_doc(model_dir, tmp_path_factory):
+    """Two calibrated views of the test model; each photograph is the CPU rendering plus a
+    background gradient (so the photo pane shows the photo, not the model)."""
+    from lumitexel.capture import Capture, Light, View
+    from lumitexel.imageio import write_exr
+
+    root = tmp_path_factory.mktemp("photos")
+    model = Model.load(model_dir)
+    model.mesh.save_ply(root / "mesh.ply")
+    target = model.mesh.vertices.mean(axis=0)
+    rend = ModelRenderer(model)
+    views = []
+    grad = np.linspace(0.0, 0.3, PW, dtype=np.float32)[None, :, None] * np.array([1, 0.5, 0.2])
+    for vid, eye, light, inten, roll in (("v0", (2.4, -1.4, 1.2), (1.5, -2.5, 2.0),
+                                          (14.0, 11.0, 8.0), 12.0),
+                                         ("v1", (-1.0, 2.6, 0.8), (0.5, 2.5, 2.4),
+                                          (9.0, 10.0, 12.0), -20.0)):  # fmt: skip
+        w2c = _rolled(eye, target, roll)
+        img = rend.render(PCAM, w2c, np.asarray(light), np.asarray(inten))["radiance"]
+        img = img + np.where(img.max(axis=2, keepdims=True) > 0, 0, grad).astype(np.float32)
+        write_exr(root / f"{vid}.exr", img)
+        views.append(View(vid, "cam0", w2c, root / f"{vid}.exr", None,
+                          Light(np.asarray(light, float), np.asarray(inten, float))))  # fmt: skip
+    Capture(root, root / "mesh.ply", {"cam0": PCAM}, views).save(root / "capture.json")
+    return root / "capture.json"
+
+
+def test_capture_photos_downscale_by_blocks_and_scale_the_camera(capture_doc):
+    from lumitexel.capture import load_capture
+    from lumitexel.geometry import project_points
+    from lumitexel.viewer import capture_photos
+
+    cap = load_capture(capture_doc)
+    full = capture_photos(capture_doc, 512)
+    assert [e["id"] for e, _ in full] == ["v0", "v1"]
+    e, img = full[1]
+    np.testing.assert_array_equal(img, cap.read_image(cap.views[1]))  # 160 <= 512: as is
+    assert (e["width"], e["height"], e["fx"], e["cx"]) == (PW, PH, 150.0, 84.3)
+    np.testing.assert_allclose(e["intensity"], [9, 10, 12])
+    small = capture_photos(capture_doc, 64)  # 160 / 64 -> factor 3: 53 x 40
+    e, img = small[0]
+    assert img.shape == (40, 53, 3)
+    ref = cap.read_image(cap.views[0]).astype(np.float64)
+    np.testing.assert_allclose(img[7, 11], ref[21:24, 33:36].mean(axis=(0, 1)), rtol=1e-6)
+    # the scaled camera sees a world point at the same place in the downscaled image:
+    # pixel u of the full image is (u + 0.5) / 3 - 0.5 there
+    pts = np.random.default_rng(0).normal(size=(20, 3)) * 0.5
+    cam3 = Camera("PINHOLE", e["width"], e["height"], e["fx"], e["fy"], e["cx"], e["cy"])
+    w2c = np.asarray(e["world_to_camera"])
+    uv_full, _ = project_points(PCAM, w2c, pts)
+    uv_small, _ = project_points(cam3, w2c, pts)
+    np.testing.assert_allclose(uv_small, (uv_full + 0.5) / 3 - 0.5, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def photo_server(model_dir, capture_doc):
+    from lumitexel.viewer import capture_photos
+
+    b = build_bundle(Model.load(model_dir), photos=capture_photos(capture_doc))
+    srv = make_server(b, 0)
+    th = threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    th.start()
+    yield srv, b
+    srv.shutdown()
+    srv.server_close()
+
+
+def _photo_pane(page):
+    b64 = page.evaluate("""() => { const c = document.getElementById('photo');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        let s = ''; for (let i = 0; i < d.length; i += 32768)
+          s += String.fromCharCode.apply(null, d.subarray(i, i + 32768));
+        return btoa(s); }""")
+    return np.frombuffer(base64.b64decode(b64), np.uint8).reshape(PH, PW, 4)[..., :3]
+
+
+def test_browser_photo_beside_the_model_from_its_camera(page, photo_server, model_dir,
+                                                        capture_doc):  # fmt: skip
+    """``#photo=v1``: the model pane is the model from v1's camera (rolled, fx != fy,
+    off-centre) under v1's RGB light, as ``ModelRenderer`` renders that view (< 2 %); the
+    photo pane is the photograph tone-mapped like ``lumitexel render --png``."""
+    from lumitexel.capture import load_capture
+    from lumitexel.report import tone_map
+
+    srv, bundle = photo_server
+    assert [p["id"] for p in bundle.manifest["photos"]] == ["v0", "v1"]
+    cap = load_capture(capture_doc)
+    model = Model.load(model_dir)
+    for i, vid in ((1, "v1"), (0, "v0")):
+        v = cap.views[i]
+        res = ModelRenderer(model).render(PCAM, v.world_to_camera, v.light.position,
+                                          v.light.intensity, aovs=("normal",))  # fmt: skip
+        ref, hit = res["radiance"], np.isfinite(res["normal"]).all(axis=2)
+        if i == 1:
+            _load(page, url_of(srv, f"exposure=1.3&ui=0&photo={vid}"))
+        else:  # the page follows a fragment change to another photograph
+            page.evaluate("location.hash = location.hash.replace('photo=v1', 'photo=v0')")
+        page.wait_for_function(f"window.lumitexel.photoShown === '{vid}'", timeout=20000)
+        img = np.frombuffer(base64.b64decode(page.evaluate("window.lumitexel.renderLinear()")),
+                            "<f4").reshape(PH, PW, 4)  # fmt: skip
+        mad, _, mask = _compare(img, ref, hit)
+        print(
+            f"\n{vid}: model pane vs ModelRenderer of the view {100 * mad:.3f} %, "
+            f"{int(np.sum(mask != hit))} pixels differ in coverage"
+        )
+        assert mad < 0.02
+        assert np.sum(mask != hit) <= 0.01 * hit.sum()
+        # the photo pane: the photograph (float16 in the bundle) tone-mapped at 1.3
+        photo = cap.read_image(v).astype(np.float16).astype(np.float32)
+        got = _photo_pane(page).astype(int)
+        want = tone_map(photo, 1.3).astype(int)
+        assert np.abs(got - want).max() <= 1
+        assert np.mean(got != want) < 0.01
+        frag = page.evaluate("location.hash")
+        assert f"photo={vid}" in frag
+        eye = [float(x) for x in frag.split("eye=")[1].split("&")[0].split(",")]
+        np.testing.assert_allclose(eye, v.camera_centre, rtol=1e-5, atol=1e-6)
+    # orbiting leaves the photograph's camera: the photo pane goes, the fragment follows
+    page.evaluate("window.lumitexel.state.ui = true")
+    box = page.locator("#view").bounding_box()
+    page.mouse.move(box["x"] + 80, box["y"] + 60)
+    page.mouse.down()
+    page.mouse.move(box["x"] + 100, box["y"] + 60, steps=3)
+    page.mouse.up()
+    page.wait_for_timeout(200)
+    assert page.evaluate("document.getElementById('photo').hidden") is True
+    assert "photo=" not in page.evaluate("location.hash")
+
+
+def test_cli_view_takes_the_capture_the_model_records(model_dir, capture_doc, tmp_path):
+    """``--capture`` puts the photographs into the static bundle; without it the capture
+    in the model's provenance is used where it exists; ``--no-photos`` leaves them out."""
+    import json
+
+    from lumitexel.cli import main
+
+    def photos(d):
+        text = (d / "data" / "manifest.js").read_text()
+        return [p["id"] for p in json.loads(text.split("=", 1)[1].rstrip().rstrip(";"))["photos"]]
+
+    assert main(["view", str(model_dir), "--capture", str(capture_doc), "--export",
+                 str(tmp_path / "a"), "-q"]) == 0  # fmt: skip
+    assert photos(tmp_path / "a") == ["v0", "v1"] and (tmp_path / "a/data/photo1.js").is_file()
+    m = Model.load(model_dir)
+    m.provenance = {"capture": str(capture_doc)}
+    m.save(tmp_path / "m")
+    assert main(["view", str(tmp_path / "m"), "--export", str(tmp_path / "b"), "-q"]) == 0
+    assert photos(tmp_path / "b") == ["v0", "v1"]
+    assert main(["view", str(tmp_path / "m"), "--no-photos", "--export", str(tmp_path / "c"),
+                 "-q"]) == 0  # fmt: skip
+    assert photos(tmp_path / "c") == []
+    assert main(["view", str(model_dir), "--export", str(tmp_path / "d"), "-q"]) == 0
+    assert photos(tmp_path / "d") == []  # the test model records no capture

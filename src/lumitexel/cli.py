@@ -865,10 +865,21 @@ def _build_synthetic(sub):
 def _cmd_view(args) -> int:
     from .model import Model
     from .options import ViewOptions
-    from .viewer import build_bundle, export_bundle, serve
+    from .viewer import build_bundle, capture_photos, export_bundle, serve
 
     o = _options(args, ViewOptions)
-    bundle = build_bundle(Model.load(args.model), title=Path(args.model).resolve().name)
+    model = Model.load(args.model)
+    photos = []
+    if o.photos:
+        cap = o.capture
+        if cap is None:  # the capture the model was made from, where it still exists
+            rec = model.provenance.get("capture")
+            cap = rec if isinstance(rec, str) and Path(rec).exists() else None
+        if cap is not None:
+            photos = capture_photos(cap, o.photo_size)
+            if not args.quiet:
+                print(f"{len(photos)} photographs of {cap}", file=sys.stderr)
+    bundle = build_bundle(model, title=Path(args.model).resolve().name, photos=photos)
     if o.export is not None:
         index = export_bundle(bundle, o.export)
         if not args.quiet:
@@ -889,7 +900,8 @@ def _build_view(sub):
 
     vw = sub.add_parser("view", help="interactive relighting viewer of a model (WebGL2, local)",
                         epilog="examples: lumitexel view model/   (prints the URL to open)\n"
-                               "          lumitexel view model/ --export site/",
+                               "          lumitexel view model/ --export site/\n"
+                               "          lumitexel view model/ --capture cap/capture.json",
                         formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     vw.add_argument("model", type=Path, help="model directory")
     _add_options(vw, ViewOptions)

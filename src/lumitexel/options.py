@@ -837,6 +837,14 @@ class ViewOptions(Options):
     export: str | None = option(None, "write a static bundle (HTML + JS + data, opens from "
                                 "disk or any web server) to this directory instead of "
                                 "serving", metavar="DIR")  # fmt: skip
+    capture: str | None = option(None, "capture.json whose input photographs the page shows "
+                                 "beside the model from their cameras and lights (default: "
+                                 "the capture the model records, where it exists)",
+                                 metavar="CAPTURE")  # fmt: skip
+    photos: bool = option(True, "put the capture's photographs into the page (--no-photos: "
+                          "the model only)")  # fmt: skip
+    photo_size: int = option(512, "longer side of the photographs in the page at most (each "
+                             "downscaled by an integer factor)", low=16, high=8192)  # fmt: skip
 
 
 # -------------------------------------------------------------------- batch (issue 21)

@@ -224,7 +224,8 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     out.mkdir(parents=True, exist_ok=True)
     if embed_viewer:
         say("report: viewer bundle")
-    sections.append(viewer_section(work / "model", model, out if embed_viewer else None))
+    sections.append(viewer_section(work / "model", model, out if embed_viewer else None,
+                                   capture=cap))  # fmt: skip
     say("report: capture")
     photos = [cap.read_image(v) for v in cap.views]
     expo = auto_exposure(photos)
@@ -272,12 +273,17 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
 _VIEWER_DIRS = ("viewer/", "report/viewer/")
 
 
-def viewer_section(model_dir, model, embed_dir=None):
+#: longer side of the input photographs in the embedded viewer
+VIEWER_PHOTO_SIZE = 256
+
+
+def viewer_section(model_dir, model, embed_dir=None, capture=None):
     """The report's viewer section: the ``lumitexel view`` command for ``model_dir`` and,
     with ``embed_dir``, the static bundle of ``model`` written to ``embed_dir/viewer``
-    (:func:`lumitexel.viewer.export_bundle`) and embedded as an iframe.  The page looks
-    for the bundle beside itself, then in ``report/viewer/`` (a script that loads the
-    bundle's ``data/manifest.js`` decides: it works from ``file://`` too).
+    (:func:`lumitexel.viewer.export_bundle`; with ``capture``, its photographs at most
+    :data:`VIEWER_PHOTO_SIZE` pixels, shown beside the model) and embedded as an iframe.
+    The page looks for the bundle beside itself, then in ``report/viewer/`` (a script
+    that loads the bundle's ``data/manifest.js`` decides: it works from ``file://`` too).
 
     Returns ``(title, html)``."""
     cmd = "lumitexel view " + shlex.quote(str(Path(model_dir).resolve()))
@@ -285,9 +291,10 @@ def viewer_section(model_dir, model, embed_dir=None):
              f"<code>{html.escape(cmd)}</code> (prints a local URL; <code>--export DIR</code> "
              f"writes a static bundle instead).</p>"]  # fmt: skip
     if embed_dir is not None:
-        from .viewer import build_bundle, export_bundle
+        from .viewer import build_bundle, capture_photos, export_bundle
 
-        export_bundle(build_bundle(model, title=Path(model_dir).resolve().name),
+        photos = [] if capture is None else capture_photos(capture, VIEWER_PHOTO_SIZE)
+        export_bundle(build_bundle(model, title=Path(model_dir).resolve().name, photos=photos),
                       Path(embed_dir) / "viewer")  # fmt: skip
         dirs = ", ".join(f'"{d}"' for d in _VIEWER_DIRS)
         parts.append(

@@ -5,13 +5,16 @@ library, no network) renders the model exactly as :class:`lumitexel.render.Model
 does, per pixel: the texel of the surface point, the trilinearly filtered weight texture
 and tangent-space normal (the same mip pyramid, :func:`lumitexel.render.mip_pyramid`,
 the same level ``log2`` of the pixel footprint), the weighted sum of every basis
-Lafortune BRDF in the frame of the normal-mapped normal, times ``u_z I / d^2``.  Cast
-shadows are not rendered; a point whose interpolated mesh normal faces away from the
-light is dark, as the CPU renderer's shadow ray makes it (docs/viewer.md).
+Lafortune BRDF in the frame of the normal-mapped normal, times ``u_z I / d^2``, with cast
+shadows from a shadow map where the CPU renderer traces shadow rays (docs/viewer.md).
+With a capture (:func:`capture_photos`) the page also shows each input photograph
+(downscaled, linear, tone-mapped like the model) beside the model seen from that
+photograph's camera under its light.
 
 :func:`build_bundle` converts a model into what JavaScript reads without parsing EXR: a
 JSON manifest and float32 blobs (the mesh expanded per corner with its tangent frames,
-the mip pyramids packed into one texture atlas per 4 channels).  :func:`serve` serves
+the mip pyramids packed into one texture atlas per 4 channels; the photographs as
+float16 RGB).  :func:`serve` serves
 them and the assets from memory on 127.0.0.1 (only those names: nothing else can be
 requested); :func:`export_bundle` writes a static bundle whose data are JavaScript files,
 so that the page works from ``file://`` as well as from any web server.
@@ -26,7 +29,7 @@ from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from pathlib import Path
-from urllib.parse import unquote, urlsplit
+from urllib.parse import quote, unquote, urlsplit
 
 import numpy as np
 
@@ -35,7 +38,8 @@ from .files import atomic_write
 from .model import Model, corner_tangents
 from .render import mip_pyramid
 
-__all__ = ["ASSETS", "Bundle", "build_bundle", "export_bundle", "make_server", "serve"]
+__all__ = ["ASSETS", "Bundle", "build_bundle", "capture_photos", "export_bundle", "make_server",
+           "serve"]  # fmt: skip
 
 #: the page's files (package data in ``lumitexel/viewer_assets``)
 ASSETS = ("index.html", "viewer.js")
@@ -113,12 +117,72 @@ def _mip_atlas(texture: np.ndarray):
     return img, rects
 
 
-def build_bundle(model: Model, title: str = "") -> Bundle:
+def _downscale(img: np.ndarray, k: int) -> np.ndarray:
+    """Mean of ``k x k`` pixel blocks of an (H, W, 3) image (the right / bottom
+    remainder dropped)."""
+    if k == 1:
+        return img
+    h, w = img.shape[0] // k * k, img.shape[1] // k * k
+    x = np.asarray(img[:h, :w], np.float64).reshape(h // k, k, w // k, k, -1)
+    return x.mean(axis=(1, 3))
+
+
+def capture_photos(capture, photo_size: int = 512) -> list:
+    """The input photographs of a capture for the page: per calibrated view with an
+    image, the linear radiance downscaled by the smallest integer factor ``k`` that makes
+    its longer side at most ``photo_size`` (mean of ``k x k`` blocks), with the camera
+    scaled to match (``f / k``, ``(c + 0.5) / k - 0.5``: OpenCV pixel centres), its pose
+    and light.
+
+    Parameters
+    ----------
+    capture : Path or :class:`lumitexel.capture.Capture`
+    photo_size : int
+
+    Returns
+    -------
+    list of (dict, (h, w, 3) float32)
+        The manifest entry (``id``, ``width``, ``height``, ``fx``, ``fy``, ``cx``, ``cy``,
+        ``distortion`` (5,), ``world_to_camera`` (4, 4), ``light`` (3,), ``intensity``
+        (3,)) and the image.
+    """
+    from .capture import Capture, load_capture
+
+    cap = capture if isinstance(capture, Capture) else load_capture(capture, require_images=False)
+    out = []
+    for v in cap.views:
+        if (v.world_to_camera is None or v.light.position is None or v.light.intensity is None
+                or v.image is None or not Path(v.image).is_file()):  # fmt: skip
+            continue
+        cam = cap.cameras[v.camera]
+        img = cap.read_image(v)
+        k = max(1, -(-max(img.shape[0], img.shape[1]) // max(int(photo_size), 1)))
+        small = np.asarray(_downscale(img, k), np.float32)
+        entry = {
+            "id": v.id,
+            "width": int(small.shape[1]),
+            "height": int(small.shape[0]),
+            "fx": cam.fx / k,
+            "fy": cam.fy / k,
+            "cx": (cam.cx + 0.5) / k - 0.5,
+            "cy": (cam.cy + 0.5) / k - 0.5,
+            "distortion": [float(x) for x in cam.distortion],
+            "world_to_camera": np.asarray(v.world_to_camera, np.float64).tolist(),
+            "light": [float(x) for x in v.light.position],
+            "intensity": [float(x) for x in np.broadcast_to(v.light.intensity, (3,))],
+        }
+        out.append((entry, small))
+    return out
+
+
+def build_bundle(model: Model, title: str = "", photos=()) -> Bundle:
     """Convert a loaded model into the page's manifest and float32 blobs.
 
     Texture layers: layer ``j < ceil(K / 4)`` holds weight channels ``4j .. 4j + 3``
     (RGBA, zero-padded), the last layer the tangent-space normal (RGB); every layer is
-    the mip atlas of :func:`_mip_atlas`.
+    the mip atlas of :func:`_mip_atlas`.  ``photos`` (:func:`capture_photos`) become
+    ``manifest["photos"]`` and the blobs ``photo<i>`` (float16 RGB rows, top first),
+    which the page loads when a photograph is shown.
     """
     params = np.asarray(model.basis_params(), dtype=np.float64)  # (K, 3, 1 + 3L)
     k = params.shape[0]
@@ -167,6 +231,13 @@ def build_bundle(model: Model, title: str = "") -> Bundle:
         data = np.ascontiguousarray(arr, dtype="<f4").tobytes()
         out[name] = data
         manifest["blobs"][name] = {"bytes": len(data), "shape": list(arr.shape)}
+    manifest["photos"] = []
+    for i, (entry, img) in enumerate(photos):
+        name = f"photo{i}"
+        half = np.clip(np.nan_to_num(np.asarray(img, np.float64)), 0.0, 65504.0)
+        data = np.ascontiguousarray(half, dtype="<f2").tobytes()
+        out[name] = data
+        manifest["photos"].append(dict(entry, blob=name, bytes=len(data)))
     return Bundle(manifest, out)
 
 
@@ -267,8 +338,11 @@ def serve(bundle: Bundle, port: int = 0, quiet: bool = False, on_ready=None) -> 
         server.server_close()
 
 
-def fragment(eye, target, light, intensity, resolution, fov, exposure=None, ui=None) -> str:
-    """The URL fragment of a view, in the names of ``lumitexel render``'s quick form."""
+def fragment(eye, target, light, intensity, resolution, fov, exposure=None, ui=None,
+             photo=None) -> str:  # fmt: skip
+    """The URL fragment of a view, in the names of ``lumitexel render``'s quick form;
+    ``photo``: show that input view's photograph beside the model seen from its camera
+    under its light (which then replace ``eye``, ``light``, ... on the page)."""
 
     def xyz(a):
         return ",".join(repr(float(x)) for x in a)
@@ -286,6 +360,8 @@ def fragment(eye, target, light, intensity, resolution, fov, exposure=None, ui=N
         parts.append(f"exposure={float(exposure)!r}")
     if ui is not None:
         parts.append(f"ui={int(bool(ui))}")
+    if photo is not None:
+        parts.append(f"photo={quote(str(photo), safe='')}")
     if not all(math.isfinite(float(x)) for x in (*eye, *target, *light, intensity, fov)):
         raise InputError("the view has non-finite numbers")
     return "&".join(parts)

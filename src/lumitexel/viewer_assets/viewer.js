@@ -47,6 +47,8 @@ layout(location = 4) in vec3 a_fn;
 layout(location = 5) in float a_tpm;
 uniform vec3 u_eye, u_rx, u_ry, u_rz;
 uniform vec2 u_f, u_c, u_nf;
+uniform vec4 u_dist;  // OpenCV k1, k2, p1, p2
+uniform float u_k3;
 out vec3 v_pos, v_nrm, v_tan, v_fn;
 out vec2 v_uv;
 out float v_sign, v_tpm;
@@ -54,7 +56,13 @@ void main() {
   vec3 d = a_pos - u_eye;
   vec3 c = vec3(dot(u_rx, d), dot(u_ry, d), dot(u_rz, d));
   float n = u_nf.x, f = u_nf.y;
-  gl_Position = vec4(u_f.x * c.x + u_c.x * c.z, -(u_f.y * c.y + u_c.y * c.z),
+  // OpenCV lens distortion of the vertex (the triangle between stays straight)
+  vec2 xy = c.xy / c.z;
+  float r2 = dot(xy, xy);
+  float rad = 1.0 + r2 * (u_dist.x + r2 * (u_dist.y + r2 * u_k3));
+  xy = xy * rad + vec2(2.0 * u_dist.z * xy.x * xy.y + u_dist.w * (r2 + 2.0 * xy.x * xy.x),
+                       u_dist.z * (r2 + 2.0 * xy.y * xy.y) + 2.0 * u_dist.w * xy.x * xy.y);
+  gl_Position = vec4((u_f.x * xy.x + u_c.x) * c.z, -(u_f.y * xy.y + u_c.y) * c.z,
                      (f + n) / (f - n) * c.z - 2.0 * f * n / (f - n), c.z);
   v_pos = a_pos; v_nrm = a_nrm; v_tan = a_tan.xyz; v_sign = a_tan.w; v_uv = a_uv;
   v_fn = a_fn; v_tpm = a_tpm;
@@ -74,8 +82,8 @@ uniform vec2 u_sf;
 uniform float u_stexel;
 uniform ivec3 u_levels[${MAX_LEVELS}];
 uniform vec3 u_palette[${MAX_CLUSTERS}];
-uniform vec3 u_eye, u_light;
-uniform float u_intensity, u_focal, u_exposure;
+uniform vec3 u_eye, u_light, u_intensity;
+uniform float u_focal, u_exposure;
 in vec3 v_pos, v_nrm, v_tan, v_fn;
 in vec2 v_uv;
 in float v_sign, v_tpm;
@@ -248,6 +256,7 @@ void main() {
     const out = {};
     const q = new URLSearchParams(hash.replace(/^#/, ""));
     for (const [key, value] of q) {
+      if (key === "photo") { out.photo = value; continue; }
       const nums = value.split(",").map(Number);
       if (nums.some((x) => !Number.isFinite(x))) continue;
       if (NAMES3.includes(key) && nums.length === 3) out[key] = nums;
@@ -267,12 +276,14 @@ void main() {
   function fragmentOf(s) {
     const parts = [`eye=${s.eye.map(fmt)}`, `target=${s.target.map(fmt)}`,
       `light=${(s.atCamera ? s.eye : s.light).map(fmt)}`, `intensity=${fmt(s.intensity)}`];
+    if (s.view) parts[1] = `target=${add(s.eye, s.view.rows[2]).map(fmt)}`;
     if (s.fixedResolution) parts.push(`resolution=${s.resolution.join(",")}`);
     parts.push(`fov=${fmt(s.fov)}`);
     if (s.exposure !== null) parts.push(`exposure=${fmt(s.exposure)}`);
     if (!s.ui) parts.push("ui=0");
     if (s.aov) parts.push(`aov=${s.aov}`);
     if (!s.shadows) parts.push("shadows=0");
+    if (s.view) parts.push(`photo=${encodeURIComponent(s.view.id)}`);
     return parts.join("&");
   }
 
@@ -518,9 +529,13 @@ void main() {
     gl.viewport(0, 0, w, h);
     gl.clearColor(0, 0, 0, fbo ? 0 : 1);
     gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
+    // a photograph's camera (its intrinsics, pose, distortion), else the quick form's
+    const v = s.view;
     const f = 0.5 * w / Math.tan(s.fov * Math.PI / 360);
-    const cx = (w - 1) / 2, cy = (h - 1) / 2;
-    const [rx, ry, rz] = lookAt(s.eye, s.target);
+    const fx = v ? v.fx : f, fy = v ? v.fy : f;
+    const cx = v ? v.cx : (w - 1) / 2, cy = v ? v.cy : (h - 1) / 2;
+    const [rx, ry, rz] = v ? v.rows : lookAt(s.eye, s.target);
+    const dist5 = v ? v.distortion : [0, 0, 0, 0, 0];
     const dist = norm(sub(s.eye, s.centre));
     const near = Math.max(dist - 2 * s.radius, 1e-4 * dist);
     const far = dist + 2 * s.radius;
@@ -528,12 +543,14 @@ void main() {
     gl.uniform3fv(U.u_rx, rx);
     gl.uniform3fv(U.u_ry, ry);
     gl.uniform3fv(U.u_rz, rz);
-    gl.uniform2f(U.u_f, 2 * f / w, 2 * f / h);
+    gl.uniform2f(U.u_f, 2 * fx / w, 2 * fy / h);
     gl.uniform2f(U.u_c, (2 * cx + 1 - w) / w, (2 * cy + 1 - h) / h);
+    gl.uniform4f(U.u_dist, dist5[0], dist5[1], dist5[2], dist5[3]);
+    gl.uniform1f(U.u_k3, dist5[4]);
     gl.uniform2f(U.u_nf, near, far);
-    gl.uniform1f(U.u_focal, f);
+    gl.uniform1f(U.u_focal, Math.sqrt(fx * fy));
     gl.uniform3fv(U.u_light, light);
-    gl.uniform1f(U.u_intensity, s.intensity);
+    gl.uniform3fv(U.u_intensity, s.rgb ? s.rgb : [s.intensity, s.intensity, s.intensity]);
     gl.uniform1f(U.u_exposure, s.exposure === null ? 1 : s.exposure);
     gl.uniform1i(U.u_tonemap, tonemap ? 1 : 0);
     gl.uniform1i(U.u_mode, tonemap ? s.aov : 0);
@@ -587,6 +604,38 @@ void main() {
     return 0.9 / q;
   }
 
+  // IEEE half floats (the photographs' storage) -> float32
+  let HALF = null;
+  function halfToFloat(h16) {
+    if (!HALF) {
+      HALF = new Float32Array(65536);
+      for (let h = 0; h < 65536; h++) {
+        const sgn = h & 0x8000 ? -1 : 1, e = (h >> 10) & 31, f = h & 1023;
+        HALF[h] = e === 0 ? sgn * f * 2 ** -24
+          : e === 31 ? (f ? NaN : sgn * Infinity) : sgn * (1 + f / 1024) * 2 ** (e - 15);
+      }
+    }
+    const out = new Float32Array(h16.length);
+    for (let i = 0; i < h16.length; i++) out[i] = HALF[h16[i]];
+    return out;
+  }
+
+  // report.tone_map: rint(255 srgb(clip(e L, 0, 1))), NaN as 0, of RGB rows top-down
+  function toneMapRGB(px, w, h, e) {
+    const img = new ImageData(w, h);
+    const srgb1 = (x) => {
+      x = Math.min(Math.max(Number.isNaN(x) ? 0 : x * e, 0), 1);
+      return x <= 0.0031308 ? 12.92 * x : 1.055 * x ** (1 / 2.4) - 0.055;
+    };
+    for (let i = 0, j = 0; i < w * h; i++, j += 3) {
+      img.data[4 * i] = Math.round(255 * srgb1(px[j]));
+      img.data[4 * i + 1] = Math.round(255 * srgb1(px[j + 1]));
+      img.data[4 * i + 2] = Math.round(255 * srgb1(px[j + 2]));
+      img.data[4 * i + 3] = 255;
+    }
+    return img;
+  }
+
   function toBase64(f32) {
     const bytes = new Uint8Array(f32.buffer);
     let s = "";
@@ -618,6 +667,87 @@ void main() {
       (frag.light ? 10 : dot(sub(s.light, s.target), sub(s.light, s.target)));
     document.body.classList.toggle("noui", !s.ui);
     const ctx = setup(canvas, data);
+    s.userFixed = s.fixedResolution;
+
+    // ------------------------------------------------ input photographs (side by side)
+    const photos = m.photos || [];
+    const photoCanvas = document.getElementById("photo");
+    const photoSelect = document.getElementById("photo-select");
+    for (const p of photos) {
+      const o = document.createElement("option");
+      o.value = p.id;
+      o.textContent = p.id;
+      photoSelect.appendChild(o);
+    }
+    document.getElementById("photo-row").hidden = photos.length === 0;
+    async function photoPixels(p) {
+      if (p.pixels) return p.pixels;
+      let buf;
+      if (m.blob_format === "js") {
+        await loadScript(`data/${p.blob}.js`);
+        buf = pending[p.blob];
+        delete pending[p.blob];
+      } else {
+        const r = await fetch(`data/${p.blob}.bin`);
+        if (!r.ok) throw new Error(`data/${p.blob}.bin: HTTP ${r.status}`);
+        buf = await r.arrayBuffer();
+      }
+      const h16 = new Uint16Array(buf);
+      if (h16.length !== 3 * p.width * p.height) throw new Error(`${p.blob}: ${h16.length} values`);
+      p.pixels = halfToFloat(h16);
+      return p.pixels;
+    }
+    function drawPhoto() {
+      const p = s.view && s.view.photo;
+      if (!p || !p.pixels) return;
+      photoCanvas.width = p.width;
+      photoCanvas.height = p.height;
+      photoCanvas.getContext("2d").putImageData(toneMapRGB(p.pixels, p.width, p.height,
+        s.exposure), 0, 0);
+      window.lumitexel.photoShown = p.id;
+    }
+    // the model from the photograph's camera (pose, intrinsics, distortion) under its light
+    async function selectPhoto(id) {
+      const p = photos.find((q) => q.id === id);
+      if (!p) {
+        if (id) status.textContent = `no photograph ${id}`;
+        leaveView();
+        return;
+      }
+      const wc = p.world_to_camera;
+      const rows = [0, 1, 2].map((i) => wc[i].slice(0, 3));
+      const t = [wc[0][3], wc[1][3], wc[2][3]];
+      s.view = { id: p.id, photo: p, rows, fx: p.fx, fy: p.fy, cx: p.cx, cy: p.cy,
+        distortion: p.distortion };
+      // eye = -R^T t
+      s.eye = [0, 1, 2].map((j) => -(rows[0][j] * t[0] + rows[1][j] * t[1] + rows[2][j] * t[2]));
+      s.light = p.light.slice();
+      s.atCamera = false;
+      s.rgb = p.intensity.slice();
+      s.intensity = (s.rgb[0] + s.rgb[1] + s.rgb[2]) / 3;
+      s.resolution = [p.width, p.height];
+      s.fixedResolution = true;
+      window.lumitexel.photoShown = null;
+      photoSelect.value = p.id;
+      photoCanvas.hidden = false;
+      resize();
+      changed();
+      await photoPixels(p);
+      if (s.view && s.view.photo === p) drawPhoto();
+    }
+    // back to the orbit camera where the photograph's camera is
+    function leaveView() {
+      const v = s.view;
+      if (!v) return;
+      s.view = null;
+      s.target = add(s.eye, scale(v.rows[2], norm(sub(s.centre, s.eye))));
+      s.fov = 2 * Math.atan(0.5 * s.resolution[0] / v.fx) * 180 / Math.PI;
+      s.fixedResolution = s.userFixed;
+      photoSelect.value = "";
+      photoCanvas.hidden = true;
+      window.lumitexel.photoShown = null;
+      resize();
+    }
 
     function resize() {
       if (!s.fixedResolution) s.resolution = [window.innerWidth, window.innerHeight];
@@ -649,10 +779,18 @@ void main() {
         history.replaceState(null, "", "#" + fragmentOf(s));
       });
     }
-    function changed() { syncUi(); redraw(); }
+    function changed() { syncUi(); redraw(); drawPhoto(); }
 
     el("exposure").addEventListener("input", (e) => { s.exposure = 2 ** +e.target.value; changed(); });
-    el("intensity").addEventListener("input", (e) => { s.intensity = 2 ** +e.target.value; changed(); });
+    el("intensity").addEventListener("input", (e) => {
+      s.intensity = 2 ** +e.target.value;
+      s.rgb = null;
+      changed();
+    });
+    photoSelect.addEventListener("change", (e) => {
+      if (e.target.value) selectPhoto(e.target.value);
+      else { leaveView(); changed(); }
+    });
     el("at-camera").addEventListener("change", (e) => {
       s.atCamera = e.target.checked;
       if (!s.atCamera) s.light = s.eye.slice();
@@ -674,6 +812,11 @@ void main() {
       if (f.resolution) { s.resolution = f.resolution; s.fixedResolution = true; resize(); }
       if (f.shadows !== undefined) s.shadows = f.shadows;
       if (f.ui !== undefined) { s.ui = f.ui; document.body.classList.toggle("noui", !s.ui); }
+      if (f.photo) {
+        if (!s.view || s.view.id !== f.photo) { selectPhoto(f.photo); return; }
+      } else if (s.view) {
+        leaveView();
+      }
       changed();
     });
 
@@ -701,6 +844,7 @@ void main() {
         if (s.atCamera) { s.atCamera = false; s.light = s.eye.slice(); }
         s.light = orbit(s.light, dx, dy);
       } else {
+        leaveView();
         s.eye = orbit(s.eye, dx, dy);
       }
       changed();
@@ -708,15 +852,18 @@ void main() {
     canvas.addEventListener("pointerup", () => { drag = null; });
     canvas.addEventListener("wheel", (e) => {
       e.preventDefault();
+      leaveView();
       const d = sub(s.eye, s.target);
       s.eye = add(s.target, scale(d, Math.exp(e.deltaY * 0.001)));
       changed();
     }, { passive: false });
 
+    window.lumitexel.photoShown = null;
+    if (frag.photo) await selectPhoto(frag.photo);
     syncUi();
     draw(ctx, s, true, null);
     history.replaceState(null, "", "#" + fragmentOf(s));
-    status.textContent = "";
+    if (!frag.photo || s.view) status.textContent = "";
     window.lumitexel.state = s;
     window.lumitexel.renderLinear = () => toBase64(renderLinear(ctx, s));
     window.lumitexel.draw = () => draw(ctx, s, true, null);
