@@ -118,3 +118,51 @@ def test_strong_lobes_export_without_overflow_and_nan_is_refused(tmp_path):
     with pytest.raises(InputError, match="weights hold non-finite"):
         export_gltf(m, tmp_path / "nan.glb")
     assert not (tmp_path / "nan.glb").exists()
+
+
+def test_ggx_albedo_against_quadrature_and_three_js_table():
+    """The directional albedo behind three.js's multiple-scattering factor: against a
+    scipy quadrature over the light hemisphere, and against three.js's own 16 x 16 DFG
+    table (tests/js/node_modules, where installed) within its resolution."""
+    import re
+    from pathlib import Path
+
+    from scipy.integrate import dblquad
+
+    from lumitexel.export import ggx_albedo, gltf_brdf
+
+    for r, mu in ((0.8, 0.3), (0.5, 0.9), (0.3, 0.6)):
+        v = np.array([[math.sqrt(1 - mu * mu), 0.0, mu]])
+
+        def f(theta, phi, r=r, v=v):  # D V cos(theta_l) sin(theta_l), F = 1
+            u = np.array([[math.sin(theta) * math.cos(phi), math.sin(theta) * math.sin(phi),
+                           math.cos(theta)]])  # fmt: skip
+            spec = gltf_brdf(np.zeros(3), np.ones(3), 1.0, r, u, v)[0, 0]
+            return spec * math.cos(theta) * math.sin(theta)
+
+        want, _ = dblquad(f, 0.0, 2 * math.pi, 0.0, math.pi / 2, epsabs=1e-7)
+        assert ggx_albedo(r, [mu])[0] == pytest.approx(want, abs=2e-3)
+    lut = Path(__file__).parent / "js/node_modules/three/src/renderers/shaders/DFGLUTData.js"
+    if not lut.is_file():
+        pytest.skip("three.js is not installed (npm ci --prefix tests/js): table not compared")
+    text = lut.read_text().split("new Uint16Array")[1].split("]")[0]
+    data = np.array([int(x, 16) for x in re.findall(r"0x[0-9a-f]{4}", text)], np.uint16)
+    table = data.view(np.float16).astype(np.float64).reshape(16, 16, 2).sum(axis=2)
+    centres = (np.arange(16) + 0.5) / 16  # texel centres: row = n.v, column = roughness
+    # three.js's table (Monte Carlo, 4096 samples, half floats) agrees within 0.012 for
+    # n.v >= 0.15 (rows 2..15); at the most grazing row it is off by up to 0.06
+    ours = np.array([[ggx_albedo(r, [mu])[0] for r in centres] for mu in centres])
+    assert np.abs(ours - table)[2:].max() < 0.012
+    assert np.abs(ours - table).mean() < 0.005
+
+
+def test_fit_is_never_worse_than_the_closed_form():
+    """Per basis the export takes the fit or the closed form, whichever is closer to the
+    Lafortune BRDF over the image pairs; on a strong and a coloured lobe the fit is."""
+    from lumitexel.export import fit_gltf
+
+    for b in (SHINY, Lafortune.modified_phong([0.05, 0.25, 0.30], [8.0], ks=0.5)):
+        f = fit_gltf(b)
+        assert f["error"] == min(f["fit_error"], f["closed_form_error"])
+        assert f["source"] == "fit" and f["fit_error"] < 0.8 * f["closed_form_error"]
+        assert np.all(f["f0"] <= f["f90"] + 1e-12) and 0.045 <= f["roughness"] <= 1.0

@@ -28,10 +28,10 @@ from lumitexel.studio import look_at
 
 JS = Path(__file__).resolve().parent / "js"
 CHROMIUM = Path(os.environ.get("LUMITEXEL_CHROMIUM", "/usr/bin/chromium"))
-#: mean |three.js - ModelRenderer| over the object / its mean: measured 30.5 % for the fit
-#: (39.8 % for the closed-form export) with three 0.187 (docs/model-format.md); the bound
-#: guards the measured figure, not a goal
-THRESHOLD = 0.35
+#: mean |three.js - ModelRenderer| over the object / its mean, both views: measured 28.9 %
+#: for the fit (38.7 % for the closed-form export) with three 0.187 (docs/model-format.md);
+#: the bound guards the measured figure, not a goal
+THRESHOLD = 0.32
 
 
 def _need(pkg):
@@ -86,19 +86,25 @@ def page():
         browser.close()
 
 
-def _reference(model):
+#: the views of the comparison: the camera and light of tests/test_viewer.py, above the
+#: equator (material 0, the upper half, faces them), and the same mirrored below it
+#: (material 1 faces them), so that each material is seen lit from the front once
+VIEWS = {"above": (EYE, LIGHT), "below": (EYE[:2] + (-EYE[2],), LIGHT[:2] + (-LIGHT[2],))}
+
+
+def _reference(model, eye=EYE, light=LIGHT):
     f = 0.5 * W / np.tan(np.radians(FOV) / 2)
     cam = Camera("PINHOLE", W, H, f, f, (W - 1) / 2, (H - 1) / 2)
     target = model.mesh.vertices.mean(axis=0)
-    res = ModelRenderer(model).render(cam, look_at(EYE, target), np.asarray(LIGHT),
+    res = ModelRenderer(model).render(cam, look_at(eye, target), np.asarray(light),
                                       np.full(3, INTENSITY), aovs=("cluster",))  # fmt: skip
     return res["radiance"], res["cluster"], target, f
 
 
-def _three(page, server, name, target, f, drop_tangents=False):
+def _three(page, server, name, target, f, drop_tangents=False, eye=EYE, light=LIGHT):
     fovy = float(np.degrees(2 * np.arctan(0.5 * H / f)))
-    q = {"url": f"{server}/{name}", "width": W, "height": H, "fovy": fovy, "eye": list(EYE),
-         "target": [float(x) for x in target], "light": list(LIGHT), "intensity": INTENSITY,
+    q = {"url": f"{server}/{name}", "width": W, "height": H, "fovy": fovy, "eye": list(eye),
+         "target": [float(x) for x in target], "light": list(light), "intensity": INTENSITY,
          "dropTangents": drop_tangents}  # fmt: skip
     page.goto("about:blank")
     page.goto(f"{server}/render.html#" + quote(json.dumps(q)))
@@ -109,32 +115,47 @@ def _three(page, server, name, target, f, drop_tangents=False):
     return np.frombuffer(raw, "<f4").reshape(H, W, 4)
 
 
-def _errors(img, ref, cluster):
-    obj = np.isfinite(cluster)  # every pixel on the object, lit or not
-    out = {"all": float(np.mean(np.abs(img[..., :3][obj] - ref[obj])) / np.mean(ref[obj]))}
-    for c in (0, 1):
-        m = obj & (cluster == c)
-        out[f"material {c}"] = float(np.mean(np.abs(img[..., :3][m] - ref[m])) / np.mean(ref[m]))
+def _sums(img, ref, cluster):
+    """Sum |diff| and sum of the reference per region (all, each material, over every
+    pixel on the object, lit or not) and the pixels that differ in coverage."""
+    obj = np.isfinite(cluster)
+    out = {}
+    for key, m in (("all", obj), ("material 0", obj & (cluster == 0)),
+                   ("material 1", obj & (cluster == 1))):  # fmt: skip
+        out[key] = np.array([np.abs(img[..., :3][m] - ref[m]).sum(), ref[m].sum()])
     return out, int(np.sum((img[..., 3] > 0) != obj))
 
 
+def _errors(parts):
+    """Mean |diff| / mean reference per region over the summed views."""
+    tot = {k: sum(p[k] for p in parts) for k in parts[0]}
+    return {k: float(d / r) for k, (d, r) in tot.items()}
+
+
 def test_three_js_matches_the_cpu_renderer(page, server, model):
-    ref, cluster, target, f = _reference(model)
-    rows = {}
-    for name in ("closed.glb", "fit.glb"):
-        rows[name], silhouette = _errors(_three(page, server, name, target, f), ref, cluster)
-        assert silhouette <= 0.01 * np.sum(np.isfinite(cluster))
-    # the normal-map convention: viewers that derive their own tangents (three.js without
-    # a TANGENT attribute, MikkTSpace-like) see the same normals
-    rows["fit.glb, derived tangents"], _ = _errors(
-        _three(page, server, "fit.glb", target, f, drop_tangents=True), ref, cluster
-    )
+    rows = {"closed.glb": {}, "fit.glb": {}, "fit.glb, derived tangents": {}}
+    for view, (eye, light) in VIEWS.items():
+        ref, cluster, target, f = _reference(model, eye, light)
+        for name in rows:
+            img = _three(page, server, name.split(",")[0], target, f, eye=eye, light=light,
+                         drop_tangents="derived" in name)  # fmt: skip
+            # the normal-map convention: viewers that derive their own tangents (three.js
+            # without a TANGENT attribute, MikkTSpace-like) see the same normals
+            rows[name][view], silhouette = _sums(img, ref, cluster)
+            assert silhouette <= 0.01 * np.sum(np.isfinite(cluster))
     print("\nthree.js 0.187 vs ModelRenderer, mean |diff| / mean over the object:")
-    for name, r in rows.items():
-        print(f"  {name:28s} " + "  ".join(f"{k} {100 * v:5.1f} %" for k, v in r.items()))
-    assert rows["fit.glb"]["all"] < THRESHOLD
-    assert rows["fit.glb"]["all"] < rows["closed.glb"]["all"]
-    assert rows["fit.glb, derived tangents"]["all"] < THRESHOLD + 0.02
+    table = {}
+    for name, per in rows.items():
+        for view in VIEWS:
+            table[f"{name}, {view}"] = _errors([per[view]])
+        table[f"{name}, both"] = _errors(list(per.values()))
+    for key, r in table.items():
+        print(f"  {key:36s} " + "  ".join(f"{k} {100 * v:5.1f} %" for k, v in r.items()))
+    fit, closed = table["fit.glb, both"], table["closed.glb, both"]
+    assert fit["all"] < THRESHOLD
+    for k in fit:  # the fit is better than the closed form on every material
+        assert fit[k] < closed[k], k
+    assert table["fit.glb, derived tangents, both"]["all"] < THRESHOLD + 0.02
 
 
 def test_glb_passes_the_khronos_validator(site):

@@ -4,15 +4,18 @@ What ordinary viewers show (core glTF, metallic-roughness):
 
 - ``baseColorTexture`` (sRGB), ``metallicRoughnessTexture`` (G roughness, metallic 0) and
   ``KHR_materials_specular`` (specular colour, sRGB; specular in A): per basis BRDF a
-  least-squares fit of glTF's BRDF (:func:`gltf_brdf`, :func:`fit_gltf`), blended per
-  texel by the weights (:func:`material_maps`; docs/model-format.md has the details and
-  the error measured in three.js);
+  robust least-squares fit of glTF's BRDF as three.js renders it for a point light
+  (:func:`gltf_brdf` with the multiple-scattering factor, :func:`fit_gltf`) over the
+  light/view pairs a camera with a point light sees (:func:`_image_directions`), or the
+  closed form where that is closer, blended per texel by the weights
+  (:func:`material_maps`; docs/model-format.md has the details and the error measured
+  in three.js);
 - ``normalTexture``: the model's tangent-space normal map in glTF's +Y-up convention
   (``y`` and the ``TANGENT`` handedness flipped: the same world normal), with a
   ``TANGENT`` attribute from the model's UV tangent frames (``lumitexel.model``).
 
-Closed-form mapping (``approximation="closed-form"``, :func:`closed_form_maps`, kept for
-comparison): a Lafortune lobe with ``C_x = -C_z`` is a Phong lobe; Phong ``N`` ~
+Closed-form mapping (``approximation="closed-form"``, :func:`closed_form_maps`, core
+material only): a Lafortune lobe with ``C_x = -C_z`` is a Phong lobe; Phong ``N`` ~
 Blinn-Phong ``4N`` ~ Beckmann ``alpha = sqrt(2 / (4N + 2))`` (Walter et al. 2007, Eq. 25
 inverted); roughness ``sqrt(alpha)``, weighted per texel by the lobes' strength.
 
@@ -27,6 +30,7 @@ the model's row 0, ``v = 0``).
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import math
@@ -41,7 +45,7 @@ from .brdf.lafortune import Lafortune
 from .errors import InputError
 from .files import atomic_write
 from .imageio import srgb_encode
-from .lumitexels import hemisphere_pairs, tangent_frame
+from .lumitexels import tangent_frame
 from .model import Model, corner_tangents
 from .options import ExportOptions
 
@@ -108,17 +112,24 @@ def closed_form_maps(model: Model):
 MIN_ROUGHNESS = 0.045
 #: Bound on the reflectance samples the fit sees (a lobe Cz^N can overflow a float)
 _MAX_TARGET = 1e6
-#: Light directions of the fit (Fibonacci, uniform in solid angle over cos in [0.05, 1])
-_FIT_LIGHTS = 24
-#: View directions of the uniform part of the fit
-_FIT_VIEWS = 160
+#: View directions of the fit (cosine-distributed Fibonacci set)
+_FIT_VIEWS = 48
+#: Angles between light and view in the fit (uniform in [0, 90°])
+_PHASES = 8
+#: Light azimuths around the view per angle
+_AZIMUTHS = 8
+#: Roughness values of the fit's first search (log-spaced in [0.045, 1])
+_ROUGHNESS_GRID = 10
 
 
-def gltf_brdf(base, f0, f90, roughness, u, v) -> np.ndarray:
+def gltf_brdf(base, f0, f90, roughness, u, v, multiscatter: bool = False) -> np.ndarray:
     """glTF 2.0's dielectric BRDF (spec Appendix B with KHR_materials_specular, Fresnel per
     channel as three.js evaluates it) for local unit directions ``u, v`` (z the normal):
     ``(1 - F) base / pi + F D V`` with GGX ``D``, height-correlated Smith-GGX ``V``
-    and Schlick ``F = f0 + (f90 - f0)(1 - v.h)^5``; ``alpha = roughness^2``.
+    and Schlick ``F = f0 + (f90 - f0)(1 - v.h)^5``; ``alpha = roughness^2``.  With
+    ``multiscatter`` the specular term is scaled as three.js (0.187) scales it for point
+    lights: ``1 + f0 (1 / E(roughness, v_z) - 1)`` with ``E`` the directional albedo of
+    ``D V`` (:func:`ggx_albedo`; Turquin 2019, Eq. 16).
 
     ``base, f0`` (3,), ``f90``, ``roughness`` scalars; returns (n, 3), 0 below the
     horizon."""
@@ -126,48 +137,74 @@ def gltf_brdf(base, f0, f90, roughness, u, v) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     uz, vz = u[:, 2], v[:, 2]
     dv, s5 = _ggx_terms(roughness, u, v)
-    f = (
-        np.asarray(f0, np.float64)[None]
-        + (float(f90) - np.asarray(f0, np.float64)[None]) * s5[:, None]
-    )
-    out = (1.0 - f) * np.asarray(base, np.float64)[None] / math.pi + f * dv[:, None]
+    f0 = np.asarray(f0, np.float64)[None]
+    f = f0 + (float(f90) - f0) * s5[:, None]
+    spec = f * dv[:, None]
+    if multiscatter:
+        spec = spec * (1.0 + f0 * (1.0 / ggx_albedo(roughness, vz)[:, None] - 1.0))
+    out = (1.0 - f) * np.asarray(base, np.float64)[None] / math.pi + spec
     return np.where(((uz > 0) & (vz > 0))[:, None], out, 0.0)
 
 
-def _fibonacci(n, min_cos=0.05):
-    return hemisphere_pairs(n, min_cos)[1][:n]
+#: cosines of the view direction at which :func:`ggx_albedo` is tabulated
+_ALBEDO_MU = np.linspace(0.0, 1.0, 17)
 
 
-def _fit_directions(brdf: Lafortune):
-    """Light/view pairs and quadrature weights (solid angle of the view sample): a uniform
-    Fibonacci set, with the cone of radius ``R`` around each mirror direction replaced by
-    rings resolving the lobe (``R`` = 4 / sqrt(N), at most 0.6 rad)."""
-    us = _fibonacci(_FIT_LIGHTS)
-    vs = _fibonacci(_FIT_VIEWS, 0.0)
-    n = float(_LUMA @ brdf.n[0]) if brdf.lobes else 1.0
-    big = min(4.0 / math.sqrt(max(n, 1.0)), 0.6)
-    rings, az = 6, 12
-    delta = (np.arange(rings) + 0.5) * big / rings
-    phi = (np.arange(az) + 0.5) * 2 * math.pi / az
-    area = 2 * math.pi * np.sin(delta) * (big / rings) / az
-    uu, vv, ww = [], [], []
-    for u in us:
-        r = np.array([-u[0], -u[1], u[2]])  # mirror direction
-        keep = vs @ r < math.cos(big)
-        uu.append(np.repeat(u[None], keep.sum(), axis=0))
-        vv.append(vs[keep])
-        ww.append(np.full(keep.sum(), 2 * math.pi / _FIT_VIEWS))
-        t = tangent_frame(r[None])
-        a, b = t[0][0], t[1][0]
-        dd, pp = np.meshgrid(delta, phi, indexing="ij")
-        side = np.cos(pp)[..., None] * a + np.sin(pp)[..., None] * b
-        dirs = (np.cos(dd)[..., None] * r + np.sin(dd)[..., None] * side).reshape(-1, 3)
-        wt = np.repeat(area, az)
-        up = dirs[:, 2] > 0
-        uu.append(np.repeat(u[None], up.sum(), axis=0))
-        vv.append(dirs[up])
-        ww.append(wt[up])
-    return np.concatenate(uu), np.concatenate(vv), np.concatenate(ww)
+@functools.lru_cache(maxsize=256)
+def _albedo_table(roughness: float) -> np.ndarray:
+    a = max(roughness, MIN_ROUGHNESS) ** 2
+    a2 = a * a
+    n = 48
+    xi = (np.arange(n) + 0.5) / n
+    th = np.arctan(a * np.sqrt(xi / (1.0 - xi)))  # GGX half vectors: pdf D cos(theta_h)
+    ph = (np.arange(n) + 0.5) / n * 2.0 * math.pi
+    tt, pp = np.meshgrid(th, ph, indexing="ij")
+    h = np.stack([np.sin(tt) * np.cos(pp), np.sin(tt) * np.sin(pp), np.cos(tt)], -1).reshape(-1, 3)
+    out = np.empty(_ALBEDO_MU.size)
+    for i, mu in enumerate(np.maximum(_ALBEDO_MU, 1e-3)):
+        v = np.array([math.sqrt(1.0 - mu * mu), 0.0, mu])
+        vh = h @ v
+        nl = 2.0 * vh * h[:, 2] - mu
+        ok = (nl > 0) & (vh > 0)
+        nl = np.where(ok, nl, 1.0)
+        vis = 0.5 / (nl * math.sqrt(a2 + (1 - a2) * mu * mu) + mu * np.sqrt(a2 + (1 - a2) * nl**2))
+        out[i] = np.mean(np.where(ok, vis * nl * 4.0 * vh / h[:, 2], 0.0))
+    return out
+
+
+def ggx_albedo(roughness, mu) -> np.ndarray:
+    """Directional albedo ``E = int D V (n.l) dl`` (``F = 1``) of :func:`gltf_brdf`'s
+    specular term for view cosines ``mu`` (n,): quadrature over GGX-distributed half
+    vectors (48 x 48), tabulated over ``mu`` (17 values, linear interpolation); three.js
+    reads the same quantity from its 16 x 16 DFG table (Monte Carlo: within 0.012 for
+    ``mu >= 0.15``, tests/test_export.py)."""
+    r = round(max(float(roughness), MIN_ROUGHNESS), 6)
+    return np.interp(np.clip(np.asarray(mu, np.float64), 0.0, 1.0), _ALBEDO_MU, _albedo_table(r))
+
+
+def _image_directions():
+    """Light/view pairs as a camera with a point light sees them on a convex object: the
+    angle between light and view uniform in [0, 90°] (:data:`_PHASES` values), the view
+    cosine-distributed over the hemisphere (its share of the image: the projected area,
+    :data:`_FIT_VIEWS` Fibonacci directions), the light on the cone around the view
+    (:data:`_AZIMUTHS` azimuths); pairs with the light below the horizon (unlit on every
+    renderer) left out.  Equal weights: each pair stands for the same image area."""
+    i = np.arange(_FIT_VIEWS) + 0.5
+    z = np.sqrt(1.0 - i / _FIT_VIEWS)
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    r = np.sqrt(1.0 - z * z)
+    v = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    a, b = tangent_frame(v)
+    g = (np.arange(_PHASES) + 0.5) / _PHASES * (0.5 * math.pi)
+    psi = (np.arange(_AZIMUTHS) + 0.5) / _AZIMUTHS * 2.0 * math.pi
+    gg, pp = np.meshgrid(g, psi, indexing="ij")
+    gg, pp = gg.ravel(), pp.ravel()
+    side = np.cos(pp)[None, :, None] * a[:, None] + np.sin(pp)[None, :, None] * b[:, None]
+    u = np.cos(gg)[None, :, None] * v[:, None] + np.sin(gg)[None, :, None] * side
+    vv = np.broadcast_to(v[:, None], u.shape)
+    u, vv = u.reshape(-1, 3), vv.reshape(-1, 3)
+    keep = u[:, 2] > 1e-3
+    return u[keep], np.ascontiguousarray(vv[keep])
 
 
 def _ggx_terms(roughness, u, v):
@@ -184,81 +221,105 @@ def _ggx_terms(roughness, u, v):
     return d * vis, (1.0 - vh) ** 5
 
 
-def _fit_at(roughness, u, v, w, target, base0):
-    """Best ``base, f0, f90`` at a fixed roughness (bounded nonlinear least squares with
-    the analytic Jacobian; ``f0 = t f90``, ``t, f90, base`` in [0, 1]) and the weighted
-    squared error."""
+def _solve_at(roughness, u, v, target, x0, scale):
+    """Best ``base (3), t (3), f90`` (``f0 = t f90``; all in [0, 1]) at a fixed roughness:
+    bounded robust least squares (``soft_l1`` with ``f_scale = scale``: about the mean
+    absolute error, which the image comparison measures) of :func:`gltf_brdf` with
+    three.js's multiple-scattering factor, analytic Jacobian.  Returns the solution and
+    its cost."""
     from scipy.optimize import least_squares
 
     dv, s5 = _ggx_terms(roughness, u, v)
+    kk = 1.0 / ggx_albedo(roughness, v[:, 2]) - 1.0
     uz = u[:, 2]
-    sw = np.sqrt(w)[:, None]
+    g = dv * uz  # D V u_z
 
     def parts(x):
         b, t, f90 = x[0:3], x[3:6], x[6]
-        fr = f90 * (t[None] + (1.0 - t[None]) * s5[:, None])
-        return b, t, f90, fr, (dv[:, None] - b[None] / math.pi) * uz[:, None]
+        q = t[None] + (1.0 - t[None]) * s5[:, None]  # F / f90
+        fr = f90 * q
+        m = 1.0 + f90 * t[None] * kk[:, None]
+        return b, t, f90, q, fr, m
 
     def resid(x):
-        b, _, _, fr, g = parts(x)
-        pred = b[None] / math.pi * uz[:, None] + fr * g
-        return ((pred - target) * sw).ravel()
+        b, _, _, _, fr, m = parts(x)
+        pred = (1.0 - fr) * b[None] / math.pi * uz[:, None] + fr * g[:, None] * m
+        return (pred - target).ravel()
 
     def jac(x):
-        b, t, f90, fr, g = parts(x)
+        b, t, f90, q, fr, m = parts(x)
         n = uz.size
         jm = np.zeros((n, 3, 7))
         for c in range(3):
+            spec = g * m[:, c] - b[c] / math.pi * uz
             jm[:, c, c] = (1.0 - fr[:, c]) * uz / math.pi
-            jm[:, c, 3 + c] = f90 * (1.0 - s5) * g[:, c]
-            jm[:, c, 6] = (t[c] * (1.0 - s5) + s5) * g[:, c]
-        return (jm * sw[:, :, None]).reshape(3 * n, 7)
+            jm[:, c, 3 + c] = f90 * (1.0 - s5) * spec + fr[:, c] * g * f90 * kk
+            jm[:, c, 6] = q[:, c] * spec + fr[:, c] * g * t[c] * kk
+        return jm.reshape(3 * n, 7)
 
-    x0 = np.concatenate([base0, [0.5] * 3, [0.5]])
-    sol = least_squares(resid, x0, jac=jac, bounds=(0.0, 1.0), xtol=1e-6, ftol=1e-8)
-    b, t, f90 = sol.x[0:3], sol.x[3:6], float(sol.x[6])
-    return b, t * f90, f90, 2.0 * float(sol.cost)
+    sol = least_squares(resid, x0, jac=jac, bounds=(0.0, 1.0), loss="soft_l1", f_scale=scale,
+                        xtol=1e-6, ftol=1e-8, max_nfev=200, tr_solver="lsmr")  # fmt: skip
+    return sol.x, float(sol.cost)
 
 
-def _linear_fit_error(roughness, u, v, w, target) -> float:
-    """Squared error of the linear model ``base uz / pi + (f0 (1 - s5) + f90 s5) D V uz``
-    (unbounded least squares, 7 unknowns): the roughness search of :func:`fit_gltf`."""
-    dv, s5 = _ggx_terms(roughness, u, v)
-    uz = u[:, 2]
-    sw = np.sqrt(w)
-    n = uz.size
-    a = np.zeros((3 * n, 7))
-    for c in range(3):
-        rows = slice(c * n, (c + 1) * n)
-        a[rows, c] = uz / math.pi * sw
-        a[rows, 3 + c] = (1.0 - s5) * dv * uz * sw
-        a[rows, 6] = s5 * dv * uz * sw
-    y = (target * sw[:, None]).T.ravel()
-    x, *_ = np.linalg.lstsq(a, y, rcond=None)
-    return float(np.sum((a @ x - y) ** 2))
+def _image_error(params, brdf_target, u, v) -> float:
+    """Mean |glTF - Lafortune| / mean Lafortune (of ``f u_z``) over the image pairs, with
+    three.js's multiple-scattering factor: the measure :func:`fit_gltf` chooses by."""
+    pred = gltf_brdf(params["base"], params["f0"], params["f90"], params["roughness"], u, v,
+                     multiscatter=True) * u[:, 2:3]  # fmt: skip
+    den = float(np.mean(brdf_target))
+    return float(np.mean(np.abs(pred - brdf_target)) / den) if den > 0 else 0.0
+
+
+def _closed_form_params(brdf: Lafortune) -> dict:
+    """The closed-form mapping of one basis BRDF as glTF parameters (core material:
+    ``f0 = 0.04``, ``f90 = 1``)."""
+    albedo, n, strength = _basis_summary(brdf)
+    rough = float(lobe_roughness(n)) if strength > 0 else 1.0
+    return {"base": np.clip(albedo, 0.0, 1.0), "f0": np.full(3, 0.04), "f90": 1.0,
+            "roughness": rough}  # fmt: skip
 
 
 def fit_gltf(brdf: Lafortune) -> dict:
     """glTF parameters ``base`` (3,), ``f0`` (3,), ``f90``, ``roughness`` of one Lafortune
-    BRDF (see the module doc): weighted least squares of the reflectance samples
-    ``f u_z`` per channel over :func:`_fit_directions`, each weighted by its solid angle
-    times ``v_z`` (the share of the image a surface element facing the viewer takes);
-    bounded to what glTF holds (``base, f90`` in [0, 1], ``f0 <= f90``, roughness in
-    [0.045, 1]). Roughness: the best of a log grid for the model without the ``(1 - F)`` diffuse
-    factor (linear), then all of it at that roughness."""
-    u, v, w = _fit_directions(brdf)
-    w = w * v[:, 2]
+    BRDF (see the module doc): robust least squares of :func:`gltf_brdf` (with three.js's
+    multiple-scattering factor) to the reflectance samples ``f u_z`` over the pairs a
+    camera and a point light see (:func:`_image_directions`); bounded to what glTF holds
+    (``base, f90`` in [0, 1], ``f0 <= f90``, roughness in [0.045, 1]).  Roughness: the
+    best of a log grid, refined by a bounded scalar search between its neighbours.  The
+    result is the fit or, where it is lower, the closed-form mapping
+    (:func:`_closed_form_params`), by the mean absolute error of each
+    (:func:`_image_error`); ``error`` and ``closed_form_error`` are those errors,
+    ``source`` says which was taken."""
+    from scipy.optimize import minimize_scalar
+
+    u, v = _image_directions()
     with np.errstate(over="ignore", invalid="ignore"):  # Cz > 1 with a large N: bounded
         target = brdf.evaluate_local(u, v) * u[:, 2:3]
     target = np.clip(np.nan_to_num(target, nan=0.0, posinf=_MAX_TARGET), 0.0, _MAX_TARGET)
-    base0 = np.clip(math.pi * brdf.rho_d, 0.0, 1.0)
-    grid = np.geomspace(MIN_ROUGHNESS, 1.0, 24)
-    errs = [_linear_fit_error(r, u, v, w, target) for r in grid]
-    r = float(grid[int(np.argmin(errs))])
-    base, f0, f90, err = _fit_at(r, u, v, w, target, base0)
-    scale = float(np.sum(w[:, None] * target**2))
-    return {"base": base, "f0": f0, "f90": f90, "roughness": r,
-            "relative_rms": math.sqrt(err / scale) if scale > 0 else 0.0}  # fmt: skip
+    closed = _closed_form_params(brdf)
+    closed_err = _image_error(closed, target, u, v)
+    scale = max(0.1 * float(np.mean(target)), 1e-12)
+    x0 = np.concatenate([closed["base"], [0.5] * 3, [0.5]])
+    grid = np.geomspace(MIN_ROUGHNESS, 1.0, _ROUGHNESS_GRID)
+    costs = [_solve_at(r, u, v, target, x0, scale)[1] for r in grid]
+    i = int(np.argmin(costs))
+    lo, hi = math.log(grid[max(i - 1, 0)]), math.log(grid[min(i + 1, grid.size - 1)])
+    best = minimize_scalar(lambda lr: _solve_at(math.exp(lr), u, v, target, x0, scale)[1],
+                           bounds=(lo, hi), method="bounded",
+                           options={"xatol": 0.02, "maxiter": 12})  # fmt: skip
+    r = float(math.exp(best.x)) if best.fun < costs[i] else float(grid[i])
+    x, _ = _solve_at(r, u, v, target, x0, scale)
+    fit = {"base": x[0:3], "f0": x[3:6] * x[6], "f90": float(x[6]), "roughness": r}
+    fit_err = _image_error(fit, target, u, v)
+    out = fit if fit_err <= closed_err else closed
+    return dict(
+        out,
+        error=min(fit_err, closed_err),
+        closed_form_error=closed_err,
+        fit_error=fit_err,
+        source="fit" if fit_err <= closed_err else "closed-form",
+    )
 
 
 def material_maps(model: Model) -> dict:
@@ -316,10 +377,11 @@ def _check_finite(model: Model) -> None:
 def export_gltf(model: Model, path, approximation: str | None = None) -> Path:
     """Write ``model`` as a glTF 2.0 binary file (atomically); returns the path.
 
-    ``approximation``: ``"closed-form"`` (the default: core material only) or ``"fit"``
-    (least squares to glTF's BRDF, KHR_materials_specular; lower error over the object
-    in three.js but worse on strong specular, docs/model-format.md); the default and
-    the choices are :class:`lumitexel.options.ExportOptions`'.
+    ``approximation``: ``"fit"`` (the default: least squares to glTF's BRDF as three.js
+    renders it, KHR_materials_specular; lower error than the closed form on every
+    material of the three.js comparison, docs/model-format.md) or ``"closed-form"``
+    (core material only); the default and the choices are
+    :class:`lumitexel.options.ExportOptions`'.
 
     :class:`~lumitexel.errors.InputError` for a model holding NaN or inf values."""
     approximation = ExportOptions.resolve(

@@ -879,7 +879,9 @@ class ExportOptions(Options):
     _where = "export"
 
     approximation: str = option(
-        "closed-form", "metallic-roughness approximation of the Lafortune bases: closed-form "
-        "(core material) or fit (least squares to glTF's BRDF with KHR_materials_specular: "
-        "in three.js 30.5 vs 39.8 % mean error over a 2-material test object, but 42 vs "
-        "13.5 % on its strong-specular material)", choices=("closed-form", "fit"))  # fmt: skip
+        "fit", "metallic-roughness approximation of the Lafortune bases: fit (robust least "
+        "squares to glTF's BRDF as three.js renders it, with KHR_materials_specular; per "
+        "basis the closed form where that is closer) or closed-form (Phong -> Beckmann "
+        "roughness, core material only); in three.js 28.9 vs 38.7 % mean error over a "
+        "2-material test object, better on each material (docs/model-format.md)",
+        choices=("closed-form", "fit"))  # fmt: skip
