@@ -233,6 +233,59 @@ def test_write_report_summary_matches_an_independent_recomputation(reconstructio
     # with the capture's photographs (12 views of 128 x 96: at most 256, so as they are)
     assert manifest.count('"blob": "photo') == 12 and '"width": 128' in manifest
     assert (out / "viewer" / "data" / "photo11.js").is_file()
+    _embedded_photo_matches_the_renderer(out, work, cap / "capture.json", ids[-1])
+
+
+def _embedded_photo_matches_the_renderer(out, work, capture_doc, vid):
+    """In Chromium, the report's embedded viewer shows studio view ``vid`` beside the
+    model seen from its camera under its light: the model pane within 2 % of
+    ``ModelRenderer`` for that view (over every pixel the CPU ray hits), the photo pane
+    the photograph tone-mapped (within 1 of 255)."""
+    from test_viewer import CHROMIUM, _browser
+
+    from lumitexel.capture import load_capture
+    from lumitexel.model import Model
+    from lumitexel.render import ModelRenderer
+
+    cap = load_capture(capture_doc)
+    v = next(x for x in cap.views if x.id == vid)
+    camera = cap.cameras[v.camera]
+    res = ModelRenderer(Model.load(work / "model")).render(
+        camera, v.world_to_camera, v.light.position, v.light.intensity, aovs=("normal",)
+    )
+    ref, hit = res["radiance"], np.isfinite(res["normal"]).all(axis=2)
+    h, w = ref.shape[:2]
+    sync_playwright = _browser()
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM),
+                                    args=["--no-sandbox", "--use-angle=swiftshader",
+                                          "--enable-unsafe-swiftshader",
+                                          "--allow-file-access-from-files"])  # fmt: skip
+        pg = browser.new_page(viewport={"width": 1000, "height": 700})
+        pg.goto((out / "report.html").as_uri())
+        pg.wait_for_function("document.getElementById('lumitexel-viewer').src !== ''",
+                             timeout=20000)  # fmt: skip
+        frame = next(f for f in pg.frames if f.url.split("#")[0].endswith("index.html"))
+        frame.wait_for_function("window.lumitexel && (window.lumitexel.ready || "
+                                "window.lumitexel.error)", timeout=30000)  # fmt: skip
+        assert frame.evaluate("window.lumitexel.error") is None
+        frame.evaluate(f"location.hash = 'exposure=2&ui=0&photo={vid}'")
+        frame.wait_for_function(f"window.lumitexel.photoShown === '{vid}'", timeout=20000)
+        lin = np.frombuffer(base64.b64decode(frame.evaluate("window.lumitexel.renderLinear()")),
+                            "<f4").reshape(h, w, 4)  # fmt: skip
+        b64 = frame.evaluate("""() => { const c = document.getElementById('photo');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let s = ''; for (let i = 0; i < d.length; i += 32768)
+              s += String.fromCharCode.apply(null, d.subarray(i, i + 32768));
+            return btoa(s); }""")
+        browser.close()
+    mad = np.abs(lin[..., :3][hit] - ref[hit]).mean() / ref[hit].mean()
+    print(f"\nreport viewer, studio view {vid}: model pane vs ModelRenderer {100 * mad:.2f} %")
+    assert mad < 0.02
+    assert np.sum((lin[..., 3] > 0) != hit) <= 0.01 * hit.sum()
+    got = np.frombuffer(base64.b64decode(b64), np.uint8).reshape(h, w, 4)[..., :3].astype(int)
+    photo = cap.read_image(v).astype(np.float16).astype(np.float32)
+    assert np.abs(got - tone_map(photo, 2.0).astype(int)).max() <= 1
 
 
 # ---------------------------------------------------------------- the viewer section
