@@ -553,3 +553,6 @@ def test_cli_view_takes_the_capture_the_model_records(model_dir, capture_doc, tm
     assert photos(tmp_path / "c") == []
     assert main(["view", str(model_dir), "--export", str(tmp_path / "d"), "-q"]) == 0
     assert photos(tmp_path / "d") == []  # the test model records no capture
+    # a capture given that is not there is an input error (exit 2), not a silent default
+    assert main(["view", str(model_dir), "--capture", str(tmp_path / "nope.json"), "--export",
+                 str(tmp_path / "e"), "-q"]) == 2  # fmt: skip
