@@ -859,9 +859,14 @@ void main() {
     }, { passive: false });
 
     window.lumitexel.photoShown = null;
-    if (frag.photo) await selectPhoto(frag.photo);
+    if (frag.photo) {
+      await selectPhoto(frag.photo);
+      // auto exposure of the photograph's view (the first one was of the default view)
+      if (!frag.exposure && s.view) s.exposure = autoExposure(renderLinear(ctx, s));
+    }
     syncUi();
     draw(ctx, s, true, null);
+    drawPhoto();
     history.replaceState(null, "", "#" + fragmentOf(s));
     if (!frag.photo || s.view) status.textContent = "";
     window.lumitexel.state = s;
