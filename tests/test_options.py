@@ -163,8 +163,10 @@ def test_plan_and_events(tmp_path):
     with pytest.raises(InputError, match="capture document"):
         plan(tmp_path)
     (tmp_path / "light_directions.txt").write_text("0 0 1\n")  # a photometric-stereo folder
-    assert plan(tmp_path) == ["resample", "cluster", "project", "normals", "model", "report"]
+    assert plan(tmp_path) == ["resample", "cluster", "project", "normals", "heldout", "model",
+                              "report"]  # fmt: skip
     assert "normals" not in plan(tmp_path, ReconstructConfig(normals=False))
+    assert "heldout" not in plan(tmp_path, ReconstructConfig(heldout=False))
     ev = Event("cluster: done in 1 s", "cluster", "done", 3, 6)
     assert ev == "cluster: done in 1 s" and ev.startswith("cluster") and ev.kind == "done"
     assert (ev.stage, ev.index, ev.total, ev.message) == ("cluster", 3, 6, str(ev))

@@ -67,18 +67,27 @@ def test_end_to_end_reconstruction(finished):
         assert (work / "model" / name).is_file(), name
     cfg = json.loads((work / "config.json").read_text())
     assert cfg["materials"] == 2 and cfg["version"] == 1
-    for stage in ("resample", "cluster", "project", "normals", "model", "report"):
+    for stage in ("resample", "cluster", "project", "normals", "heldout", "model", "report"):
         man = json.loads((work / stage / "manifest.json").read_text())
         assert man["stage"] == stage and man["seconds"] >= 0 and len(man["key"]) == 64
     page = (work / "report.html").read_text()
     srcs = re.findall(r'<img src="([^"]*)"', page)
     assert len(srcs) >= 15 and all(s.startswith("data:image/png;base64,") and len(s) > 100
                                    for s in srcs)  # fmt: skip
-    for heading in ("Error chain", "Capture", "Materials", "Held-out views", "Normal map",
-                    "Samples", "Time and memory"):  # fmt: skip
+    for heading in ("Error chain", "Held-out error per stage", "Capture", "Materials",
+                    "Held-out views", "Normal map", "Samples", "Time and memory"):  # fmt: skip
         assert heading in page
     s = json.loads((work / "summary.json").read_text())
     assert s["error_chain"] == summary["error_chain"] and "stages" in s
+    # the held-out stage: the same stages refitted without 20 % of the 12 views (2 views)
+    ho = s["heldout_chain"]
+    assert [st["stage"] for st in ho["stages"]] == ["1", "C", "F", "NF"]
+    assert len(ho["split"]["heldout_images"]) == 2
+    for st in ho["stages"]:
+        assert 0 < st["train"]["relative_rms"] < 1 and 0 < st["heldout"]["relative_rms"] < 1
+    # the training fit's own chain falls stage by stage, like the full fit's
+    fitted = [st["train"]["rms"] for st in ho["stages"]]
+    assert fitted[0] > fitted[1] > fitted[2]
     nf = s["normal_fit"]  # the normal stage's outcome, also stated in the report
     assert nf["iterations"] == 3 and nf["clustering_normals"] in ("mesh", "rushmeier")
     assert nf["fitted"] + nf["kept"] + nf["few_samples"] == summary["lumitexels"]
@@ -92,7 +101,7 @@ def test_rerun_skips_every_stage(finished, capture):
     before = {p: p.stat().st_mtime_ns for p in work.rglob("manifest.json")}
     lines = []
     reconstruct(capture, work, ReconstructConfig(**CFG), progress=lines.append)
-    assert sum("up to date, skipped" in m for m in lines) == 6
+    assert sum("up to date, skipped" in m for m in lines) == 7
     assert before == {p: p.stat().st_mtime_ns for p in work.rglob("manifest.json")}
 
 
@@ -106,7 +115,7 @@ def test_changed_option_redoes_only_downstream_stages(finished, capture, tmp_pat
     skipped = {m.split(":")[0] for m in lines if "up to date" in m}
     done = {m.split(":")[0] for m in lines if ": done" in m}
     assert skipped == {"resample", "cluster"}
-    assert done == {"project", "normals", "model", "report"}
+    assert done == {"project", "normals", "heldout", "model", "report"}
     lines.clear()
     reconstruct(capture, work, ReconstructConfig(**{**CFG, "basis": 2}), force="model",
                 progress=lines.append)  # fmt: skip

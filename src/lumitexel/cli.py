@@ -430,6 +430,7 @@ def _reconstruct_classes() -> tuple:
     """The option classes of ``lumitexel reconstruct``, in the order of its flags."""
     from .options import (
         ClusterOptions,
+        HeldoutOptions,
         NormalOptions,
         ProjectOptions,
         ReconstructConfig,
@@ -438,7 +439,7 @@ def _reconstruct_classes() -> tuple:
     )
 
     return (ClusterOptions, ProjectOptions, ReconstructConfig, NormalOptions, ResampleOptions,
-            ReportOptions)  # fmt: skip
+            HeldoutOptions, ReportOptions)  # fmt: skip
 
 
 def _reconstruct_config(args):
@@ -527,6 +528,12 @@ def _print_headline(summary, work, seconds, extra=()):
             f"  held-out relighting error: relative RMS {summary['heldout_rms_mean']:.1%}, "
             f"relative mean absolute {summary['heldout_mae_mean']:.1%}"
         )
+    stages = summary.get("heldout_chain", {}).get("stages")
+    if stages:
+        keys = "/".join(st["stage"] for st in stages)
+        fitted = " / ".join(f"{st['train']['relative_rms']:.1%}" for st in stages)
+        held = " / ".join(f"{st['heldout']['relative_rms']:.1%}" for st in stages)
+        lines.append(f"  {keys} relative RMS, fitted {fitted}; held-out views {held}")
     lines += list(extra)
     lines += [f"  model:  {work / 'model'}", f"  report: {work / 'report.html'}"]
     print("\n".join(lines))
@@ -584,7 +591,7 @@ def _cmd_demo(args) -> int:
     t0 = time.perf_counter()
     with _progress(args.quiet, verbose=False, bar=True) as say:
         summary, extra = run_demo(args.output, quick=o.quick, seed=o.seed, flash=o.flash,
-                                  progress=say)  # fmt: skip
+                                  heldout=o.heldout, progress=say)  # fmt: skip
     if not args.quiet:
         work = Path(args.output) / ("work-flash" if o.flash else "work")
         _print_headline(summary, work, time.perf_counter() - t0, extra)

@@ -72,6 +72,7 @@ def run_demo(
     progress=None,
     overrides=None,
     flash: bool = False,
+    heldout: bool = False,
 ):
     """Capture, reconstruct and score the demo object in ``out_dir``.
 
@@ -84,6 +85,9 @@ def run_demo(
     light of every view is a flash at its camera (Nam et al. 2018); the capture is then
     calibrated (``raw`` is ignored: the mirror spheres locate lamps, not a flash) and
     lives in ``out_dir/capture-flash``, so a lamp demo and a flash demo share a folder.
+    ``heldout`` runs the pipeline's held-out stage (every stage measured on views a second
+    fit leaves out, :mod:`lumitexel.heldout`); off by default, since the demo compares
+    re-renderings with its true held-out views anyway and the second fit doubles the time.
 
     Returns
     -------
@@ -108,7 +112,8 @@ def run_demo(
     # relative weighting separates the three equal studio sectors (uniform: 39 k / 46 k /
     # 57 k lumitexels for 45 k each)
     cfg = ReconstructConfig(materials=3, texture_size=256 if quick else 512,
-                            weighting="relative", seed=seed, **(overrides or {}))  # fmt: skip
+                            weighting="relative", seed=seed,
+                            **{"heldout": heldout, **(overrides or {})})  # fmt: skip
     summary = reconstruct(cap_dir, work, cfg, progress=say)
     model = Model.load(work / "model")
     nerr = normal_errors(model, bump_normals)

@@ -45,6 +45,7 @@ __all__ = [
     "SyntheticOptions",
     "VERSION",
     "ClusterOptions",
+    "HeldoutOptions",
     "NormalOptions",
     "Options",
     "ProjectOptions",
@@ -70,7 +71,7 @@ AOVS = ("normal", "cluster", "weights")
 #: Version of :meth:`Options.to_json`.
 VERSION = 1
 #: The stages of :func:`lumitexel.pipeline.reconstruct`, in order.
-STAGES = ("calibrate", "resample", "cluster", "project", "normals", "model", "report")
+STAGES = ("calibrate", "resample", "cluster", "project", "normals", "heldout", "model", "report")
 
 
 def option(
@@ -483,6 +484,21 @@ class ReportOptions(Options):
                         name="report_views")  # fmt: skip
 
 
+@dataclass
+class HeldoutOptions(Options):
+    """The held-out error per stage (:func:`lumitexel.heldout.heldout_chain`)."""
+
+    _where = "heldout"
+
+    enabled: bool = option(True, "measure every stage on held-out views (lights of single-view "
+                           "data): a second fit without them, in the report beside the error "
+                           "chain", name="heldout")  # fmt: skip
+    fraction: float = option(0.2, "share of the views (lights) held out of that fit",
+                             low=0.0, high=1.0, low_open=True, high_open=True,
+                             name="heldout_fraction")  # fmt: skip
+    seed: int = option(0, "seed of the held-out split", low=0)
+
+
 # ------------------------------------------------------------ the other commands
 _XYZ = ("X", "Y", "Z")
 _RES = f"at most {MAX_IMAGE_SIDE} per side and {MAX_PIXELS} pixels"
@@ -598,6 +614,9 @@ class DemoOptions(Options):
     flash: bool = option(False, "a flash on the camera (calibrated capture, light at each "
                          "camera: the setup of Nam et al. 2018) instead of the raw lab "
                          "with lamps beside the cameras")  # fmt: skip
+    heldout: bool = option(False, "also measure every stage on views a second fit leaves out "
+                           "(doubles the fit time; the demo's true held-out views are "
+                           "compared in any case)")  # fmt: skip
 
 
 @dataclass
@@ -656,6 +675,7 @@ STAGE_OPTIONS = {
     "cluster": ClusterOptions,
     "project": ProjectOptions,
     "normal_fit": NormalOptions,
+    "heldout_chain": HeldoutOptions,
     "report": ReportOptions,
 }
 
@@ -680,6 +700,7 @@ class ReconstructConfig(Options):
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
     project: ProjectOptions = field(default_factory=ProjectOptions)
     normal_fit: NormalOptions = field(default_factory=NormalOptions)
+    heldout_chain: HeldoutOptions = field(default_factory=HeldoutOptions)
     report: ReportOptions = field(default_factory=ReportOptions)
     normals: bool = option(True, "fit a normal map (§9)")
 

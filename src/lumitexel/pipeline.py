@@ -13,6 +13,8 @@ resample   images -> lumitexels (§5)               ``resample/lumitexels.npz``,
 cluster    split-recluster-fit (§7)                ``cluster/clusters.json``, labels
 project    basis BRDFs, NNLS, PFA (§8)             ``project/svbrdf.json``, weights
 normals    normal fit, refit, re-project (§9)      ``normals/svbrdf.json``, normals
+heldout    the same fit without some views         ``heldout/heldout.json``: every stage's
+           (lights); every stage measured on them  error on them (``--no-heldout``: off)
 model      textures over the atlas (§10)           ``model/`` (docs/model-format.md)
 report     error chain, figures (§11)              ``report/``; ``report.html`` and
                                                    ``summary.json`` in ``work_dir``
@@ -64,6 +66,7 @@ from .clustering import Clustering, cluster
 from .errors import InputError
 from .files import atomic_write, read_json, write_json
 from .geometry import atlas_uvs, load_mesh, read_obj
+from .heldout import heldout_chain
 from .lumitexels import LumitexelSet
 from .model import build_model
 from .normals import fit_normals
@@ -265,6 +268,8 @@ def _plan(config: ReconstructConfig, calibrate: bool) -> list[str]:
     skip = {"calibrate"} if not calibrate else set()
     if not config.normals:
         skip.add("normals")
+    if not config.heldout_chain.enabled:
+        skip.add("heldout")
     return [s for s in STAGES if s not in skip]
 
 
@@ -365,15 +370,23 @@ def reconstruct(
                     lambda out: _normals(lt_path, work / "project", work / "cluster", out,
                                          cfg.normal_fit, say))  # fmt: skip
             fit_dir, k_fit = work / "normals", k_nf
+        heldout = None
+        if cfg.heldout_chain.enabled:
+            p_ho = cfg.heldout_chain.asdict()
+            k_ho = _key("heldout", p_ho, p_cl, p_pr, cfg.normal_fit.asdict() if cfg.normals
+                        else None, k_res)  # fmt: skip
+            run.run("heldout", k_ho, p_ho, {"resample": k_res},
+                    lambda out: _heldout(lt_path, out, cfg, say))  # fmt: skip
+            heldout = work / "heldout" / "heldout.json"
         k_mo = _key("model", k_fit, k_res)
         run.run("model", k_mo, {}, {"fit": k_fit, "resample": k_res},
                 lambda out: _model(work / "resample", fit_dir, out, cfg, doc_cal))  # fmt: skip
         p_rep = cfg.report.asdict()
-        k_rep = _key("report", p_rep, k_mo, up)
+        k_rep = _key("report", p_rep, k_mo, up, k_ho if heldout else None)
         truth = None if photometric else doc.parent / "truth"
         run.run("report", k_rep, p_rep, {"model": k_mo},
                 lambda out: _report(work, doc_cal, out, cfg, run.manifests, say,
-                                    truth))  # fmt: skip
+                                    truth, heldout))  # fmt: skip
         rep = work / "report"
         for name in ("report.html", "summary.json"):
             data = (rep / name).read_bytes()
@@ -494,6 +507,22 @@ def _normals(lt_path, pr_dir, cl_dir, out, opts, say):
     return {f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}
 
 
+def _heldout(lt_path, out, cfg, say):
+    """The held-out chain (:func:`lumitexel.heldout.heldout_chain`) with the fit's options;
+    a capture with a single view (light) is recorded as not measured."""
+    ho = cfg.heldout_chain
+    try:
+        result = heldout_chain(LumitexelSet.load(lt_path), cfg.cluster, cfg.project,
+                               cfg.normal_fit, normals=cfg.normals, fraction=ho.fraction,
+                               seed=ho.seed, progress=say)  # fmt: skip
+    except InputError as exc:  # nothing to hold out (a single view or light)
+        say(f"held-out chain not measured: {exc}")
+        result = {"skipped": str(exc)}
+    write_json(out / "heldout.json", {"format": "lumitexel-heldout", "version": 1, **result})
+    return {s["stage"] + "-RMS held out": round(s["heldout"]["rms"], 6)
+            for s in result.get("stages", [])}  # fmt: skip
+
+
 def _model(res_dir, fit_dir, out, cfg, doc):
     lt = LumitexelSet.load(res_dir / "lumitexels.npz")
     sv = SVBRDF.load(fit_dir)
@@ -510,6 +539,6 @@ def _model(res_dir, fit_dir, out, cfg, doc):
     return {"texture_size": size, **model.to_json()["coverage"]}
 
 
-def _report(work, doc, out, cfg, manifests, say, truth):
+def _report(work, doc, out, cfg, manifests, say, truth, heldout=None):
     return write_report(work, doc, out, views=cfg.report.views, manifests=manifests,
-                        truth_dir=truth, progress=say)  # fmt: skip
+                        truth_dir=truth, heldout=heldout, progress=say)  # fmt: skip

@@ -167,7 +167,7 @@ def _polar(basis, title):
 
 
 def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=None,
-                 truth_dir=None, progress=None) -> dict:  # fmt: skip
+                 truth_dir=None, heldout=None, progress=None) -> dict:  # fmt: skip
     """Write ``report.html`` and ``summary.json`` for a reconstruction work directory.
 
     Parameters
@@ -184,6 +184,10 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     truth_dir : Path, optional
         A virtual-studio ``truth/`` directory (default: beside ``capture_doc``); its
         ``heldout.json`` views are rendered and compared too.
+    heldout : Path, optional
+        A ``heldout.json`` of :func:`lumitexel.heldout.heldout_chain` (the pipeline's
+        ``heldout/``): its per-stage training and held-out errors go beside the error
+        chain (``summary["heldout_chain"]``).
 
     Returns
     -------
@@ -214,6 +218,10 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     sections = []
     say("report: error chain")
     sections.append(_error_chain_section(summary["error_chain"]))
+    if heldout is not None and Path(heldout).is_file():
+        ho = read_json(heldout)
+        summary["heldout_chain"] = {k: ho[k] for k in ("split", "stages", "skipped") if k in ho}
+        sections.append(_heldout_chain_section(ho, summary["error_chain"]))
     say("report: capture")
     photos = [cap.read_image(v) for v in cap.views]
     expo = auto_exposure(photos)
@@ -259,7 +267,7 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
 def _manifests(work, manifests):
     """``manifests`` completed by the stages' ``manifest.json`` files in ``work``."""
     manifests = dict(manifests or {})
-    for st in ("calibrate", "resample", "cluster", "project", "normals", "model"):
+    for st in ("calibrate", "resample", "cluster", "project", "normals", "heldout", "model"):
         mp = work / st / "manifest.json"
         if st not in manifests and mp.is_file():
             manifests[st] = read_json(mp)
@@ -276,6 +284,43 @@ def _error_chain_section(chain):
     return ("Error chain", _table(["", *[f"{k}-RMS" for k in chain]],
                                   [["this capture", *[f"{v:.5f}" for v in chain.values()]]])
             + _img(_uri_fig(fig)))  # fmt: skip
+
+
+def _heldout_chain_section(ho, chain):
+    """Every stage's error on the views (lights) a second fit left out, beside its error
+    on the samples it was fitted to (:mod:`lumitexel.heldout`)."""
+    if "stages" not in ho:
+        return ("Held-out error per stage", f"<p>Not measured: {html.escape(ho['skipped'])}</p>")
+    sp = ho["split"]
+
+    def pct(x):
+        return "–" if x is None else f"{x:.2%}"
+
+    rows = [[f"{st['stage']}-RMS", st["name"], f"{chain.get(st['stage'], float('nan')):.5f}",
+             f"{st['train']['rms']:.5f}", f"{st['heldout']['rms']:.5f}",
+             pct(st["train"]["relative_rms"]), pct(st["heldout"]["relative_rms"]),
+             pct(st["train"]["relative_mae"]), pct(st["heldout"]["relative_mae"])]
+            for st in ho["stages"]]  # fmt: skip
+    fig = _figure(4.0, 2.4)
+    ax = fig.add_subplot()
+    x = np.arange(len(ho["stages"]))
+    ax.bar(x - 0.2, [st["train"]["relative_rms"] or 0.0 for st in ho["stages"]], 0.4,
+           color="#4477aa", label="fitted samples")  # fmt: skip
+    ax.bar(x + 0.2, [st["heldout"]["relative_rms"] or 0.0 for st in ho["stages"]], 0.4,
+           color="#ee6677", label="held out")  # fmt: skip
+    ax.set_xticks(x, [f"{st['stage']}" for st in ho["stages"]])
+    ax.set_ylabel("relative RMS")
+    ax.legend(fontsize=7)
+    ax.set_title("held-out error per stage", fontsize=10)
+    note = (f"<p>A second fit with the same options on {sp['train_samples']} samples, "
+            f"without image(s) {', '.join(str(i) for i in sp['heldout_images'])} "
+            f"({sp['validation_samples']} held-out samples; {sp['unpredictable_samples']} more "
+            "belong to lumitexels with no fitted sample and are not scored). A stage whose "
+            "held-out error rises while its fitted error falls overfits.</p>")  # fmt: skip
+    table = _table(["stage", "predicts with", "chain (all samples)", "fitted RMS",
+                    "held-out RMS", "fitted rel. RMS", "held-out rel. RMS", "fitted rel. MAE",
+                    "held-out rel. MAE"], rows)  # fmt: skip
+    return ("Held-out error per stage", note + table + _img(_uri_fig(fig)))
 
 
 def _capture_section(cap, photos, expo):

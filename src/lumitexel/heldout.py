@@ -1,0 +1,180 @@
+"""Held-out error per stage: the error chain of Table II measured on samples left out.
+
+The error chain (``1``, ``C``, ``P``, ``F``, ``NF``; §11, Table II) measures how well each
+stage fits the samples it was fitted to; it falls with every stage whether or not the
+model generalizes.  :func:`heldout_chain` holds out whole images (views of a multi-view
+capture, lights of a single-view set: :func:`lumitexel.validation.split_samples`), runs
+the same stages with the same options on the remaining samples, and measures every stage
+of *that* fit on both its training samples and the held-out ones:
+
+========  ==========================================================================
+stage     prediction of a held-out sample of lumitexel ``i``
+========  ==========================================================================
+``1``     one BRDF fitted to every training sample, under the mesh normal
+``C``     the BRDF of ``i``'s cluster (§7), under the mesh normal
+``P``     ``i``'s blend of the initial basis BRDFs (§8.1), under the mesh normal
+``F``     ``i``'s blend of the PFA-optimized bases (§8.2), under the mesh normal
+``NF``    ``i``'s blend after the normal fit (§9), under ``i``'s fitted normal
+========  ==========================================================================
+
+(``P`` is reported only when PFA is off: with PFA the final weights are of the optimized
+bases.)  A stage that lowers the training error but raises the held-out one overfits: the
+report shows both columns side by side, so a user sees where generalization is lost.
+Held-out samples of lumitexels that kept no training sample are predicted by no model
+and are counted, not scored.
+
+Three measures per stage: the chain's plain RMS, ``sqrt(sum (pred - obs)^2 / 3S)`` over
+samples and channels (comparable with the error chain), the relative RMS
+``sqrt(sum (pred - obs)^2 / sum obs^2)`` and the relative mean absolute error
+``sum |pred - obs| / sum |obs|`` (comparable with the report's image errors; the RMS is
+dominated by the few brightest samples, highlights, the mean absolute error is not).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+
+from .brdf.lafortune import predict
+from .clustering import cluster
+from .fitting import fit_brdf
+from .lumitexels import LumitexelSet
+from .normals import fit_normals, replace_normals
+from .options import ClusterOptions, NormalOptions, ProjectOptions
+from .projection import project
+from .validation import split_samples
+
+__all__ = ["STAGE_NAMES", "heldout_chain"]
+
+#: What each stage of the held-out chain predicts with (the report's row labels).
+STAGE_NAMES = {
+    "1": "one BRDF",
+    "C": "cluster BRDFs",
+    "P": "projection (initial bases)",
+    "F": "projection after PFA",
+    "NF": "fitted normals",
+}
+
+
+def _blend(lt: LumitexelSet, labels, bases, weights) -> np.ndarray:
+    """Predicted samples (S, 3): lumitexel ``i``'s blend ``sum_k weights[i, k] f_k u_z`` of
+    its cluster's ``bases[labels[i]]``, under the set's normals."""
+    owner = lt.sample_lumitexel()
+    pred = np.zeros((lt.n_samples, 3))
+    for c, basis in enumerate(bases):
+        sel = np.flatnonzero(labels[owner] == c)
+        if sel.size == 0:
+            continue
+        light, view, normal = lt.light[sel], lt.view[sel], lt.normal[owner[sel]]
+        for k, b in enumerate(basis):
+            pred[sel] += weights[owner[sel], k : k + 1] * predict(b.to_params(), light, view,
+                                                                  normal)  # fmt: skip
+    return pred
+
+
+def _measures(pred: np.ndarray, lt: LumitexelSet) -> dict:
+    """``rms`` (the chain's measure), ``relative_rms`` and ``relative_mae`` of ``pred``."""
+    obs = lt.reflectance.astype(np.float64)
+    res = pred - obs
+    sse = float(np.einsum("ij,ij->", res, res))
+    energy = float(np.einsum("ij,ij->", obs, obs))
+    absolute = float(np.abs(obs).sum())
+    return {
+        "rms": math.sqrt(sse / (3.0 * lt.n_samples)),
+        "relative_rms": math.sqrt(sse / energy) if energy > 0 else None,
+        "relative_mae": float(np.abs(res).sum()) / absolute if absolute > 0 else None,
+    }
+
+
+def _single(labels, brdfs):
+    """Per-cluster BRDFs as one-BRDF bases with weight 1."""
+    return [[b] for b in brdfs], np.ones((labels.size, 1))
+
+
+def heldout_chain(
+    lumitexels: LumitexelSet,
+    cluster_options: ClusterOptions | None = None,
+    project_options: ProjectOptions | None = None,
+    normal_options: NormalOptions | None = None,
+    *,
+    normals: bool = True,
+    fraction: float = 0.2,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Fit the stages on a training split and measure each on the held-out images.
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+        With per-sample image ids (``image``) of at least two images.
+    cluster_options, project_options, normal_options : options dataclasses, optional
+        The stages' options (defaults: the dataclasses' defaults), as for the full fit.
+    normals : bool
+        Run the normal fit (§9) and measure ``NF``.
+    fraction : float
+        Share of the images held out (:func:`lumitexel.validation.split_samples`).
+    seed : int
+        Seed of the split.
+    progress : callable, optional
+
+    Returns
+    -------
+    dict
+        ``split`` (held-out image ids, sample counts), ``stages``: a list of
+        ``{"stage", "name", "train": {"rms", "relative_rms", "relative_mae"},
+        "heldout": {...}}`` in chain order, and ``seconds``.
+
+    Raises
+    ------
+    InputError
+        The set has no image ids, a single image, or no held-out sample of a training
+        lumitexel.
+    """
+    say = progress or (lambda msg: None)
+    t0 = time.perf_counter()
+    cl_opts = cluster_options or ClusterOptions()
+    pr_opts = project_options or ProjectOptions()
+    split = split_samples(lumitexels, fraction, seed)
+    tr, val = split.train, split.validation
+    rows = split.validation_in_train
+    say(
+        f"held-out chain: {split.heldout_images.size} image(s) held out, "
+        f"{tr.n_samples} training / {val.n_samples} held-out samples"
+    )
+    stages = []
+
+    def add(stage, fitted_tr, fitted_val, labels, bases, weights):
+        """Score a stage's model on its training samples and on the held-out ones."""
+        stages.append({
+            "stage": stage,
+            "name": STAGE_NAMES[stage],
+            "train": _measures(_blend(fitted_tr, labels, bases, weights), fitted_tr),
+            "heldout": _measures(_blend(fitted_val, labels[rows], bases, weights[rows]),
+                                 fitted_val),
+        })  # fmt: skip
+        say(f"held-out {stage}: relative RMS {stages[-1]['heldout']['relative_rms']:.4g} "
+            f"(fitted {stages[-1]['train']['relative_rms']:.4g})")  # fmt: skip
+
+    one = fit_brdf(tr).brdf
+    zeros = np.zeros(tr.n_lumitexels, dtype=np.int64)
+    add("1", tr, val, zeros, *_single(zeros, [one]))
+    clus = cluster(tr, options=cl_opts)
+    add("C", tr, val, clus.labels, *_single(clus.labels, clus.brdfs))
+    # the chain's 1-/C-RMS of the training fit are the rows above: not computed again
+    sv = project(tr, clus, options=replace(pr_opts, error_chain=False))
+    add("F" if pr_opts.pfa else "P", tr, val, sv.labels, sv.bases, sv.weights)
+    if normals:
+        sv_n = fit_normals(tr, sv, normal_options, clustering=clus.parameters)
+        # a held-out sample is seen under the normal its lumitexel was given in the fit
+        add("NF", replace_normals(tr, sv_n.normals), replace_normals(val, sv_n.normals[rows]),
+            sv_n.labels, sv_n.bases, sv_n.weights)  # fmt: skip
+    return {
+        "split": {**split.summary(), "fraction": float(fraction), "seed": int(seed)},
+        "stages": stages,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
