@@ -7,7 +7,7 @@ import pytest
 
 from lumitexel.brdf.lafortune import Lafortune, predict_each
 from lumitexel.errors import InputError
-from lumitexel.heldout import heldout_chain
+from lumitexel.heldout import cluster_svbrdf, heldout_chain, select_stage
 from lumitexel.options import ClusterOptions, NormalOptions, ProjectOptions
 from lumitexel.synthetic import synthetic_lumitexels
 
@@ -110,3 +110,25 @@ def test_deterministic_for_a_seed_and_needs_images():
     lt.image = None
     with pytest.raises(InputError, match="no per-sample image ids"):
         heldout_chain(lt, CL, PR, normals=False)
+
+
+def test_select_stage_takes_the_lowest_held_out_error_ties_to_the_later_stage():
+    def doc(errors):
+        return {"stages": [{"stage": k, "heldout": {"relative_rms": v}} for k, v in errors]}
+
+    assert select_stage(doc([("1", 0.01), ("C", 0.3), ("F", 0.2), ("NF", 0.25)]))[0] == "F"
+    assert select_stage(doc([("1", 0.5), ("C", 0.3), ("F", 0.3), ("NF", 0.3)]))[0] == "NF"
+    assert select_stage(doc([("1", 0.5), ("C", 0.1), ("P", 0.3)])) == ("C", {"C": 0.1, "P": 0.3})
+    with pytest.raises(ValueError):
+        select_stage(doc([("1", 0.5)]))
+
+
+def test_cluster_svbrdf_predicts_the_cluster_brdfs():
+    from lumitexel.clustering import cluster
+    from lumitexel.fitting import rms_error
+
+    lt, _ = _set(0.05, seed=7, n=300)
+    clus = cluster(lt, options=CL)
+    sv = cluster_svbrdf(clus, {"C": 1.0})
+    assert sv.basis_size == 1 and sv.rms == {"C": 1.0}
+    assert sv.rms_error(lt) == pytest.approx(rms_error(lt, clus.brdfs, clus.labels), rel=1e-9)

@@ -88,6 +88,12 @@ def test_end_to_end_reconstruction(finished):
     # the training fit's own chain falls stage by stage, like the full fit's
     fitted = [st["train"]["rms"] for st in ho["stages"]]
     assert fitted[0] > fitted[1] > fitted[2]
+    # the model is built from the stage with the lowest held-out error
+    held = {st["stage"]: st["heldout"]["relative_rms"] for st in ho["stages"][1:]}
+    assert s["model_stage"] == min(held, key=held.get)
+    man = json.loads((work / "model" / "manifest.json").read_text())
+    assert json.dumps(s["model_stage"]) in json.dumps(man)
+    assert f"built from stage {s['model_stage']}" in page
     nf = s["normal_fit"]  # the normal stage's outcome, also stated in the report
     assert nf["iterations"] == 3 and nf["clustering_normals"] in ("mesh", "rushmeier")
     assert nf["fitted"] + nf["kept"] + nf["few_samples"] == summary["lumitexels"]

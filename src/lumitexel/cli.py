@@ -534,6 +534,9 @@ def _print_headline(summary, work, seconds, extra=()):
         fitted = " / ".join(f"{st['train']['relative_rms']:.1%}" for st in stages)
         held = " / ".join(f"{st['heldout']['relative_rms']:.1%}" for st in stages)
         lines.append(f"  {keys} relative RMS, fitted {fitted}; held-out views {held}")
+        if summary.get("model_stage"):
+            lines.append(f"  model built from stage {summary['model_stage']} (the best on the "
+                         "held-out views)")  # fmt: skip
     lines += list(extra)
     lines += [f"  model:  {work / 'model'}", f"  report: {work / 'report.html'}"]
     print("\n".join(lines))

@@ -19,7 +19,9 @@ stage     prediction of a held-out sample of lumitexel ``i``
 
 (``P`` is reported only when PFA is off: with PFA the final weights are of the optimized
 bases.)  A stage that lowers the training error but raises the held-out one overfits: the
-report shows both columns side by side, so a user sees where generalization is lost.
+report shows both columns side by side, so a user sees where generalization is lost, and
+:func:`select_stage` picks the stage whose model predicts the held-out images best (the
+pipeline then builds the model from that stage of the fit on all samples).
 Held-out samples of lumitexels that kept no training sample are predicted by no model
 and are counted, not scored.
 
@@ -45,10 +47,10 @@ from .fitting import fit_brdf
 from .lumitexels import LumitexelSet
 from .normals import fit_normals, replace_normals
 from .options import ClusterOptions, NormalOptions, ProjectOptions
-from .projection import project
+from .projection import SVBRDF, project
 from .validation import split_samples
 
-__all__ = ["STAGE_NAMES", "heldout_chain"]
+__all__ = ["STAGE_NAMES", "cluster_svbrdf", "heldout_chain", "select_stage"]
 
 #: What each stage of the held-out chain predicts with (the report's row labels).
 STAGE_NAMES = {
@@ -178,3 +180,45 @@ def heldout_chain(
         "stages": stages,
         "seconds": round(time.perf_counter() - t0, 3),
     }
+
+
+#: The stages a model can be built from, most complete first (ties go to the first).
+MODEL_STAGES = ("NF", "F", "P", "C")
+
+
+def select_stage(result: dict) -> tuple[str, dict]:
+    """The stage of a :func:`heldout_chain` result with the lowest held-out relative RMS.
+
+    Candidates are the stages a model can be built from (``C``, ``P``/``F``, ``NF``; not
+    the single average BRDF); on a tie the more complete model (later stage) wins.
+
+    Returns
+    -------
+    stage : str
+    errors : dict
+        Held-out relative RMS of every candidate.
+    """
+    errors = {
+        st["stage"]: st["heldout"]["relative_rms"]
+        for st in result["stages"]
+        if st["stage"] in MODEL_STAGES and st["heldout"]["relative_rms"] is not None
+    }
+    if not errors:
+        raise ValueError("select_stage: the result measures no model stage")
+    order = [s for s in MODEL_STAGES if s in errors]
+    best = min(order, key=lambda s: (errors[s], order.index(s)))
+    return best, errors
+
+
+def cluster_svbrdf(clustering, rms: dict | None = None) -> SVBRDF:
+    """The ``C`` stage as an SVBRDF: every lumitexel its cluster's BRDF with weight 1
+    (a basis of one BRDF per cluster), under the mesh normals."""
+    labels = np.asarray(clustering.labels, dtype=np.int32)
+    return SVBRDF(
+        labels,
+        [[b] for b in clustering.brdfs],
+        np.ones((labels.size, 1), dtype=np.float32),
+        rms=dict(rms or {}),
+        cluster_brdfs=list(clustering.brdfs),
+        parameters={"stage": "C"},
+    )

@@ -497,6 +497,9 @@ class HeldoutOptions(Options):
                              low=0.0, high=1.0, low_open=True, high_open=True,
                              name="heldout_fraction")  # fmt: skip
     seed: int = option(0, "seed of the held-out split", low=0)
+    select: bool = option(True, "build the model from the stage (cluster BRDFs, projection, "
+                          "normals) whose fit predicts the held-out views best, instead of "
+                          "from the last stage", name="select_by_heldout")  # fmt: skip
 
 
 # ------------------------------------------------------------ the other commands

@@ -66,7 +66,7 @@ from .clustering import Clustering, cluster
 from .errors import InputError
 from .files import atomic_write, read_json, write_json
 from .geometry import atlas_uvs, load_mesh, read_obj
-from .heldout import heldout_chain
+from .heldout import STAGE_NAMES, cluster_svbrdf, heldout_chain, select_stage
 from .lumitexels import LumitexelSet
 from .model import build_model
 from .normals import fit_normals
@@ -378,15 +378,21 @@ def reconstruct(
             run.run("heldout", k_ho, p_ho, {"resample": k_res},
                     lambda out: _heldout(lt_path, out, cfg, say))  # fmt: skip
             heldout = work / "heldout" / "heldout.json"
+        choice = None
+        if heldout is not None and cfg.heldout_chain.select:
+            choice = _choose_stage(heldout, say)
+            if choice is not None:
+                k_fit = _key("choice", choice, k_cl, k_pr, k_fit, k_ho)
         k_mo = _key("model", k_fit, k_res)
         run.run("model", k_mo, {}, {"fit": k_fit, "resample": k_res},
-                lambda out: _model(work / "resample", fit_dir, out, cfg, doc_cal))  # fmt: skip
+                lambda out: _model(work / "resample", _fit_svbrdf(work, fit_dir, choice), out,
+                                   cfg, doc_cal))  # fmt: skip
         p_rep = cfg.report.asdict()
         k_rep = _key("report", p_rep, k_mo, up, k_ho if heldout else None)
         truth = None if photometric else doc.parent / "truth"
         run.run("report", k_rep, p_rep, {"model": k_mo},
-                lambda out: _report(work, doc_cal, out, cfg, run.manifests, say,
-                                    truth, heldout))  # fmt: skip
+                lambda out: _report(work, doc_cal, out, cfg, run.manifests, say, truth,
+                                    heldout, _fit_svbrdf(work, fit_dir, choice)))  # fmt: skip
         rep = work / "report"
         for name in ("report.html", "summary.json"):
             data = (rep / name).read_bytes()
@@ -523,9 +529,33 @@ def _heldout(lt_path, out, cfg, say):
             for s in result.get("stages", [])}  # fmt: skip
 
 
-def _model(res_dir, fit_dir, out, cfg, doc):
+def _choose_stage(heldout, say):
+    """The stage the held-out chain prefers (None where it was not measured)."""
+    doc = read_json(heldout)
+    if "stages" not in doc:
+        return None
+    stage, errors = select_stage(doc)
+    say(f"model from stage {stage} ({STAGE_NAMES[stage]}): held-out relative RMS "
+        + ", ".join(f"{k} {v:.2%}" for k, v in errors.items()))  # fmt: skip
+    return stage
+
+
+def _fit_svbrdf(work, fit_dir, choice):
+    """The SVBRDF the model is built from: the last stage's (``fit_dir``), or the stage
+    ``choice`` of :func:`lumitexel.heldout.select_stage` (recorded in its parameters)."""
+    if choice is None:
+        return SVBRDF.load(fit_dir)
+    if choice == "C":
+        last = SVBRDF.load(fit_dir)
+        sv = cluster_svbrdf(Clustering.load(work / "cluster"), last.rms)
+    else:
+        sv = SVBRDF.load(work / ("normals" if choice == "NF" else "project"))
+    sv.parameters = {**sv.parameters, "model_stage": choice}
+    return sv
+
+
+def _model(res_dir, sv, out, cfg, doc):
     lt = LumitexelSet.load(res_dir / "lumitexels.npz")
-    sv = SVBRDF.load(fit_dir)
     atlas = res_dir / "lumitexels.atlas.obj"
     if atlas.is_file():
         mesh = read_obj(atlas)
@@ -536,9 +566,12 @@ def _model(res_dir, fit_dir, out, cfg, doc):
         size = cfg.resample.texture_size
     model = build_model(lt, sv, mesh, size, provenance={"capture": str(doc)})
     model.save(out)
-    return {"texture_size": size, **model.to_json()["coverage"]}
+    stage = sv.parameters.get("model_stage")
+    return {"texture_size": size, **model.to_json()["coverage"],
+            **({"model_stage": stage} if stage else {})}  # fmt: skip
 
 
-def _report(work, doc, out, cfg, manifests, say, truth, heldout=None):
+def _report(work, doc, out, cfg, manifests, say, truth, heldout=None, svbrdf=None):
     return write_report(work, doc, out, views=cfg.report.views, manifests=manifests,
-                        truth_dir=truth, heldout=heldout, progress=say)  # fmt: skip
+                        truth_dir=truth, heldout=heldout, svbrdf=svbrdf,
+                        progress=say)  # fmt: skip

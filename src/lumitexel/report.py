@@ -167,7 +167,7 @@ def _polar(basis, title):
 
 
 def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=None,
-                 truth_dir=None, heldout=None, progress=None) -> dict:  # fmt: skip
+                 truth_dir=None, heldout=None, svbrdf=None, progress=None) -> dict:  # fmt: skip
     """Write ``report.html`` and ``summary.json`` for a reconstruction work directory.
 
     Parameters
@@ -188,6 +188,9 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
         A ``heldout.json`` of :func:`lumitexel.heldout.heldout_chain` (the pipeline's
         ``heldout/``): its per-stage training and held-out errors go beside the error
         chain (``summary["heldout_chain"]``).
+    svbrdf : SVBRDF, optional
+        The fit the model was built from (default: ``normals/`` if present, else
+        ``project/``); its ``parameters["model_stage"]``, when set, is reported.
 
     Returns
     -------
@@ -198,8 +201,10 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     work, out = Path(work_dir), Path(out_dir)
     manifests = _manifests(work, manifests)
     cap = load_capture(capture_doc)
-    fit_dir = work / "normals" if (work / "normals" / "svbrdf.json").is_file() else work / "project"
-    sv = SVBRDF.load(fit_dir)
+    if svbrdf is None:
+        normals = work / "normals" / "svbrdf.json"
+        svbrdf = SVBRDF.load(work / "normals" if normals.is_file() else work / "project")
+    sv = svbrdf
     model = Model.load(work / "model")
     res_summary = read_json(work / "resample" / "lumitexels.summary.json")
     rend = ModelRenderer(model)
@@ -221,7 +226,10 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     if heldout is not None and Path(heldout).is_file():
         ho = read_json(heldout)
         summary["heldout_chain"] = {k: ho[k] for k in ("split", "stages", "skipped") if k in ho}
-        sections.append(_heldout_chain_section(ho, summary["error_chain"]))
+        if sv.parameters.get("model_stage"):
+            summary["model_stage"] = sv.parameters["model_stage"]
+        sections.append(_heldout_chain_section(ho, summary["error_chain"],
+                                               summary.get("model_stage")))  # fmt: skip
     say("report: capture")
     photos = [cap.read_image(v) for v in cap.views]
     expo = auto_exposure(photos)
@@ -246,7 +254,11 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     say("report: normals")
     n_mesh = ModelRenderer(flat_normals(model)).render(cam0, v0.world_to_camera, v0.light.position,
                                         v0.light.intensity, aovs=("normal",))["normal"]  # fmt: skip
-    sections.append(_normals_section(n_mesh, res0["normal"], sv.parameters, summary))
+    params = sv.parameters
+    if "normal_fit" not in params and (work / "normals" / "svbrdf.json").is_file():
+        # the model was built from an earlier stage: report the normal fit that was run
+        params = {**SVBRDF.load(work / "normals").parameters, "normals_unused": True}
+    sections.append(_normals_section(n_mesh, res0["normal"], params, summary))
     hist = res_summary.get("samples_per_lumitexel_histogram", [])
     sections.append(_samples_section(hist, summary["dropped"]))
     summary["stages"] = {k: {"seconds": m.get("seconds"), "peak_rss_mib": m.get("peak_rss_mib")}
@@ -286,7 +298,7 @@ def _error_chain_section(chain):
             + _img(_uri_fig(fig)))  # fmt: skip
 
 
-def _heldout_chain_section(ho, chain):
+def _heldout_chain_section(ho, chain, model_stage=None):
     """Every stage's error on the views (lights) a second fit left out, beside its error
     on the samples it was fitted to (:mod:`lumitexel.heldout`)."""
     if "stages" not in ho:
@@ -317,6 +329,10 @@ def _heldout_chain_section(ho, chain):
             f"({sp['validation_samples']} held-out samples; {sp['unpredictable_samples']} more "
             "belong to lumitexels with no fitted sample and are not scored). A stage whose "
             "held-out error rises while its fitted error falls overfits.</p>")  # fmt: skip
+    if model_stage:
+        note += (f"<p><b>The model is built from stage {html.escape(model_stage)}</b> of the "
+                 "fit on all samples: its fit predicts the held-out views best "
+                 "(<code>--no-select-by-heldout</code>: always the last stage).</p>")  # fmt: skip
     table = _table(["stage", "predicts with", "chain (all samples)", "fitted RMS",
                     "held-out RMS", "fitted rel. RMS", "held-out rel. RMS", "fitted rel. MAE",
                     "held-out rel. MAE"], rows)  # fmt: skip
@@ -422,6 +438,11 @@ def _normals_section(n_mesh, n_fit, parameters, summary):
                 + (f"; materials clustered under the {html.escape(nf['clustering_normals'])} "
                    "normals" if "clustering_normals" in nf else "")
                 + ".</p>")  # fmt: skip
+        if parameters.get("normals_unused"):
+            nf["used_by_model"] = False
+            note += ("<p>The model does not use the fitted normal map: the fit without it "
+                     "predicts the held-out views better (see the held-out error per stage); "
+                     "the map shown is the model's, the mesh normals.</p>")  # fmt: skip
     return ("Normal map (before / after, Fig. 10)", note + "<div class='row'>"
             + _img(_uri_png(_thumb(normal_image(n_mesh), 300)), "mesh normals")
             + _img(_uri_png(_thumb(normal_image(n_fit), 300)), "fitted normal map")
