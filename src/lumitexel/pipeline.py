@@ -573,5 +573,5 @@ def _model(res_dir, sv, out, cfg, doc):
 
 def _report(work, doc, out, cfg, manifests, say, truth, heldout=None, svbrdf=None):
     return write_report(work, doc, out, views=cfg.report.views, manifests=manifests,
-                        truth_dir=truth, heldout=heldout, svbrdf=svbrdf,
-                        progress=say)  # fmt: skip
+                        truth_dir=truth, heldout=heldout, svbrdf=svbrdf, progress=say,
+                        embed_viewer=cfg.report.embed_viewer)  # fmt: skip
