@@ -22,7 +22,8 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "lumitexel"
 #: its own layer or lower ones; inside the stage layer only in the listed order.
 LAYERS = [
     ["errors", "_version", "constants", "files"],
-    ["lumitexels", "options", "imageio", "geometry", "brdf", "brdf.lafortune", "brdf.ggx"],
+    ["lumitexels", "store", "options", "imageio", "geometry", "brdf", "brdf.lafortune",
+     "brdf.ggx"],
     ["kernels", "kernels.vecmath", "kernels.samples", "kernels.nnls", "kernels.lm",
      "kernels.projection", "kernels.normal_fit", "kernels.smooth"],
     ["capture", "importers", "baselines", "synthetic", "validation"],

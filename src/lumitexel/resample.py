@@ -71,6 +71,7 @@ from .geometry import (
 from .imageio import RAW_EXTENSIONS
 from .lumitexels import LumitexelSet
 from .options import ResampleOptions
+from .store import BLOCK, StoreWriter
 
 __all__ = ["ResampleSummary", "resample", "write_resampled"]
 
@@ -233,6 +234,8 @@ def resample(
     *,
     options: ResampleOptions | None = None,
     progress: Callable[[str], None] | None = None,
+    store=None,
+    block: int = BLOCK,
     **overrides,
 ):
     """Turn a calibrated capture into a lumitexel set (see the module docstring).
@@ -249,10 +252,17 @@ def resample(
         ``min_samples`` (defaults and checks: :class:`lumitexel.options.ResampleOptions`);
         keyword arguments of the same names override its fields.
     progress : callable, optional
+    store : path, optional
+        Write the set into this chunked Zarr store (:mod:`lumitexel.store`, a ``.zarr``
+        directory) view by view instead of returning it in memory: only one view's
+        samples are held at a time (the views' ray-cast maps still are); the arrays are
+        those of the in-memory set, bit for bit.
+    block : int
+        Lumitexels per chunk of ``store``.
 
     Returns
     -------
-    lumitexels : LumitexelSet
+    lumitexels : LumitexelSet, or LumitexelStore with ``store``
         With ``image`` (view index per sample) and ``origin`` (view, x, y).
     summary : ResampleSummary
     """
@@ -288,13 +298,24 @@ def resample(
         raise InputError(f"{capture.mesh}: no surface point is seen by any view ({why})")
     say(f"{n} lumitexels")
     stats = [dict.fromkeys(RULES + ("horizon_light", "horizon_view"), 0) for _ in views]
-    samples = [_view_samples(j, vd, pos, nrm, rc, stats[j], depth_filter=depth_filter,
-                             shadow_filter=shadow_filter, saturation=saturation,
-                             visibility_tol=visibility_tol)
-               for j, vd in enumerate(views)]  # fmt: skip
+    writer = None if store is None else StoreWriter(store, n, block)
+    samples, sizes, positive = [], [], []
+    for j, vd in enumerate(views):
+        smp = _view_samples(j, vd, pos, nrm, rc, stats[j], depth_filter=depth_filter,
+                            shadow_filter=shadow_filter, saturation=saturation,
+                            visibility_tol=visibility_tol)  # fmt: skip
+        sizes.append(int(smp[0].size))
+        positive.append(bool((smp[3] > 0).any()))
+        if writer is None:
+            samples.append(smp)
+        else:  # this view's samples go to the spool, not into memory
+            writer.add_view(j, *smp)
     dropped = {k: sum(st[k] for st in stats) for k in RULES}
-    per_view = _check_views(views, stats, samples, mesh, rc, capture)
-    lt, counts = _assemble(pos, nrm, origin, texel, samples, min_samples)
+    per_view = _check_views(views, stats, sizes, positive, mesh, rc, capture)
+    if writer is None:
+        lt, counts = _assemble(pos, nrm, origin, texel, samples, min_samples)
+    else:
+        lt, counts = writer.finish(pos, nrm, origin, texel, min_samples)
     hist = np.bincount(counts).tolist()
     texels = texel is not None
     summary = ResampleSummary(lt.n_lumitexels, lt.n_samples, dropped, hist,
@@ -312,13 +333,13 @@ def _outside_paths(capture):
     return sorted(p for p in out if not Path(p).is_relative_to(root))
 
 
-def _check_views(views, stats, samples, mesh, rc, capture):
+def _check_views(views, stats, sizes, positive, mesh, rc, capture):
     """Per-view summary entries; warnings for views that keep no sample or dropped
     non-finite pixels; an :class:`InputError` naming each view's likely reason when no
     view keeps a sample or every sample is zero."""
     per_view = []
-    for vd, st, smp in zip(views, stats, samples, strict=True):
-        per_view.append({"id": vd.view.id, "samples": int(smp[0].size),
+    for vd, st, size in zip(views, stats, sizes, strict=True):
+        per_view.append({"id": vd.view.id, "samples": size,
                          "dropped": {k: st[k] for k in RULES},
                          "nonfinite_pixels": vd.nonfinite_pixels})  # fmt: skip
         if st["nonfinite"]:
@@ -327,13 +348,13 @@ def _check_views(views, stats, samples, mesh, rc, capture):
                 f"pixels of {vd.view.image} ({vd.nonfinite_pixels} such pixels)",
                 stacklevel=3,
             )
-    empty = [_why_empty(vd, st, mesh, rc) for vd, st, smp in zip(views, stats, samples,
-             strict=True) if smp[0].size == 0]  # fmt: skip
+    empty = [_why_empty(vd, st, mesh, rc) for vd, st, size in zip(views, stats, sizes,
+             strict=True) if size == 0]  # fmt: skip
     if len(empty) == len(views):
         raise InputError("no view keeps a sample: " + "; ".join(empty))
     if empty:
         warnings.warn("views without samples: " + "; ".join(empty), stacklevel=3)
-    if not any((smp[3] > 0).any() for smp in samples):
+    if not any(positive):
         black = [vd.view.id for vd in views if vd.all_zero]
         why = (f"the images of views {', '.join(black)} are all zero" if black else
                "the images are zero wherever the object is seen")  # fmt: skip
