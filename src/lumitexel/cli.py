@@ -455,11 +455,14 @@ def _reconstruct_config(args):
 
 def _cmd_reconstruct(args) -> int:
     cfg = _reconstruct_config(args)
+    from .options import ScaleOutOptions
     from .pipeline import reconstruct
 
+    scale = _options(args, ScaleOutOptions)
     t0 = time.perf_counter()
     with _progress(args.quiet, args.verbose, bar=True) as say:
-        summary = reconstruct(args.capture, args.output, cfg, force=args.force, progress=say)
+        summary = reconstruct(args.capture, args.output, cfg, force=args.force, progress=say,
+                              scale=scale)  # fmt: skip
     if not args.quiet:
         _print_headline(summary, Path(args.output), time.perf_counter() - t0)
     return 0
@@ -755,13 +758,18 @@ def _build_reconstruct(sub):
                     "The options can also be given in a --config file (the same names with\n"
                     "underscores: materials = 3, normal_iterations = 2); the command line wins.",
         epilog="examples:\n  lumitexel reconstruct cap/ -o work/ --materials 3\n"
-               "  lumitexel reconstruct cap/ -o work/ --config recon.toml --force normals",
+               "  lumitexel reconstruct cap/ -o work/ --config recon.toml --force normals\n"
+               "  lumitexel reconstruct cap/ -o work/ --materials 3 --workers 2 "
+               "--memory-budget 512",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
     rc.add_argument("capture", type=Path, help="capture directory or capture.json")
     rc.add_argument("-o", "--output", type=Path, required=True, help="work directory")
     rc.add_argument("--config", type=Path, help="TOML or JSON file with these options")
     _add_options(rc, *_reconstruct_classes(), require=False)
+    from .options import ScaleOutOptions
+
+    _add_options(rc, ScaleOutOptions)
     rc.add_argument("--force", metavar="STAGE",
                     help=f"redo this stage and the later ones ({', '.join(STAGES)})")  # fmt: skip
     rc.add_argument("--quiet", "-q", action="store_true", help="no progress output")

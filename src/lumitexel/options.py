@@ -51,6 +51,7 @@ __all__ = [
     "ReconstructConfig",
     "ReportOptions",
     "ResampleOptions",
+    "ScaleOutOptions",
     "load_config",
     "option",
     "public_name",
@@ -849,6 +850,41 @@ class BatchOptions(Options):
     scheduler: str = option("", "address of a running Dask scheduler (tcp://HOST:8786) "
                             "instead of local workers; its workers must reach the captures "
                             "and OUT_DIR at the same paths", metavar="ADDRESS")  # fmt: skip
+
+    def validate(self, where: str | None = None):
+        super().validate(where)
+        where = where or self._where
+        if self.scheduler and self.workers:
+            raise InputError(f"{where}: give either a scheduler address or a number of local "
+                             "workers, not both")  # fmt: skip
+        return self
+
+
+@dataclass
+class ScaleOutOptions(Options):
+    """``lumitexel reconstruct`` on Dask workers (:mod:`lumitexel.scaleout`,
+    docs/scale-out.md): the lumitexels in a chunked Zarr store, projection and normal
+    fitting per block of lumitexels as tasks.  Neither ``workers`` nor ``scheduler``:
+    the single-process run, unchanged."""
+
+    _where = "scale-out"
+
+    workers: int = option(0, "run the stages on this many local Dask worker processes, one "
+                          "thread each, over a chunked lumitexel store (0: in this process, "
+                          "the default)", low=0)  # fmt: skip
+    scheduler: str = option("", "address of a running Dask scheduler (tcp://HOST:8786) whose "
+                            "workers run the stages; they must reach the capture and the work "
+                            "directory at the same paths", metavar="ADDRESS")  # fmt: skip
+    memory_budget: float | None = option(
+        None, "MiB of lumitexel data one task may hold: sets the lumitexels per block task, "
+        "and a cluster refit larger than it runs chunk by chunk (default: 1 GiB blocks)",
+        low=0.0, low_open=True, metavar="MIB")  # fmt: skip
+    block: int | None = option(None, "lumitexels per block task (default: from the memory "
+                               "budget)", low=1, cli=False)  # fmt: skip
+
+    @property
+    def active(self) -> bool:
+        return bool(self.workers or self.scheduler)
 
     def validate(self, where: str | None = None):
         super().validate(where)

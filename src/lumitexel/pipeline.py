@@ -67,7 +67,7 @@ from .geometry import atlas_uvs, load_mesh, read_obj
 from .lumitexels import LumitexelSet
 from .model import build_model
 from .normals import fit_normals
-from .options import STAGES, ReconstructConfig, load_config
+from .options import STAGES, ReconstructConfig, ScaleOutOptions, load_config
 from .photometric import (
     load_photometric_stereo,
     photometric_capture,
@@ -77,6 +77,7 @@ from .photometric import (
 from .projection import SVBRDF, project
 from .report import write_report
 from .resample import resample, write_resampled
+from .store import open_store, write_store
 
 __all__ = ["STAGES", "Event", "ReconstructConfig", "load_config", "plan", "reconstruct"]
 
@@ -283,6 +284,7 @@ def reconstruct(
     *,
     force: str | None = None,
     progress: Callable[[str], None] | None = None,
+    scale: ScaleOutOptions | None = None,
 ) -> dict:
     """Run every stage from a capture to a model and its report (see the module doc).
 
@@ -297,6 +299,12 @@ def reconstruct(
     progress : callable, optional
         Called with every progress message, an :class:`Event` (a ``str`` with the
         stage, the kind of message and the place in the :func:`plan`).
+    scale : ScaleOutOptions, optional
+        With ``workers`` or ``scheduler``: resample into a chunked store
+        (``resample/lumitexels.zarr``) and run clustering, projection and the normal fit
+        as Dask tasks over it (:mod:`lumitexel.scaleout`, docs/scale-out.md); the
+        outputs equal the single-process run's (per-lumitexel results bit for bit).
+        Without: the single-process run.
 
     Returns
     -------
@@ -323,6 +331,7 @@ def reconstruct(
         if progress is not None:
             progress(ev)
 
+    dist = _Distributed(scale, work) if scale is not None and scale.active else None
     try:
         if note:
             emit(Event(note))
@@ -340,30 +349,37 @@ def reconstruct(
         else:
             doc_cal, up = doc, cap_hash
         p_res = cfg.resample.asdict()
-        k_res = _key("resample", p_res, up, __version__)
+        # the chunked run keeps the set in a Zarr store: its own key (outputs in another form)
+        k_res = _key("resample", p_res, up, __version__, *(["zarr"] if dist else []))
         if photometric:
             run.run("resample", k_res, p_res, {"capture": up},
-                    lambda out: _resample_photometric(doc, out, say))  # fmt: skip
+                    lambda out: _resample_photometric(doc, out, say, dist))  # fmt: skip
             doc_cal = work / "resample" / "capture" / "capture.json"
+        elif dist:
+            run.run("resample", k_res, p_res, {"capture": up},
+                    lambda out: dist.resample(doc_cal, out, cfg.resample, say))  # fmt: skip
         else:
             run.run("resample", k_res, p_res, {"capture": up},
                     lambda out: _resample(doc_cal, out, cfg.resample, say))  # fmt: skip
-        lt_path = work / "resample" / "lumitexels.npz"
+        lt_path = work / "resample" / ("lumitexels.zarr" if dist else "lumitexels.npz")
         p_cl = cfg.cluster.asdict()
         k_cl = _key("cluster", p_cl, k_res)
+        cl = dist.cluster if dist else _cluster
         run.run("cluster", k_cl, p_cl, {"resample": k_res},
-                lambda out: _cluster(lt_path, out, cfg.cluster, say))  # fmt: skip
+                lambda out: cl(lt_path, out, cfg.cluster, say))  # fmt: skip
         p_pr = cfg.project.asdict()
         k_pr = _key("project", p_pr, k_cl)
+        pr = dist.project if dist else _project
         run.run("project", k_pr, p_pr, {"cluster": k_cl},
-                lambda out: _project(lt_path, work / "cluster", out, cfg.project, say))  # fmt: skip
+                lambda out: pr(lt_path, work / "cluster", out, cfg.project, say))  # fmt: skip
         fit_dir, k_fit = work / "project", k_pr
         if cfg.normals:
             p_nf = cfg.normal_fit.asdict()
             k_nf = _key("normals", p_nf, k_pr)
+            nf = dist.normals if dist else _normals
             run.run("normals", k_nf, p_nf, {"project": k_pr},
-                    lambda out: _normals(lt_path, work / "project", work / "cluster", out,
-                                         cfg.normal_fit, say))  # fmt: skip
+                    lambda out: nf(lt_path, work / "project", work / "cluster", out,
+                                   cfg.normal_fit, say))  # fmt: skip
             fit_dir, k_fit = work / "normals", k_nf
         k_mo = _key("model", k_fit, k_res)
         run.run("model", k_mo, {}, {"fit": k_fit, "resample": k_res},
@@ -382,8 +398,80 @@ def reconstruct(
         run.event("finished", f"finished: model in {work / 'model'}, report {work / 'report.html'}")
         return summary
     finally:
+        if dist is not None:
+            dist.close()
         log.close()
         _unlock(lock)
+
+
+class _Distributed:
+    """The stages of a run on Dask workers (:mod:`lumitexel.scaleout`); the client (a
+    LocalCluster of ``workers`` processes, or the scheduler's) starts with the first
+    stage that runs."""
+
+    def __init__(self, scale: ScaleOutOptions, work: Path):
+        self.scale, self.work = scale, work
+        self.client = self.local = None
+
+    def _client(self, say):
+        if self.client is None:
+            from .scaleout import open_client
+
+            self.client, self.local, where = open_client(self.scale.workers,
+                                                           self.scale.scheduler)  # fmt: skip
+            say(f"Dask: {where}")
+        return self.client
+
+    def close(self):
+        if self.client is not None:
+            self.client.close()
+        if self.local is not None:
+            self.local.close()
+
+    def chunked(self, store, say):
+        from .scaleout import Chunked, block_size
+
+        client = self._client(say)
+        st = open_store(store)
+        budget = self.scale.memory_budget
+        block = self.scale.block or block_size(budget or 1024.0, st.n_samples / st.n_lumitexels)
+        return Chunked(client, store, block, budget, progress=say)
+
+    def _summary(self, extra):
+        from .scaleout import worker_peak_rss
+
+        peaks = worker_peak_rss(self.client) if self.client is not None else {}
+        return {**extra, "worker_peak_rss_mib": max(peaks.values(), default=0.0)}
+
+    def resample(self, doc, out, opts, say):
+        cap = load_capture(doc)
+        st, summary = resample(cap, options=opts, progress=say, store=out / "lumitexels.zarr")
+        write_resampled(out / "lumitexels.zarr", st, summary)
+        return {"lumitexels": st.n_lumitexels, "samples": st.n_samples,
+                "texture_size": summary.texture_size}  # fmt: skip
+
+    def cluster(self, store, out, opts, say):
+        ch = self.chunked(store, say)
+        c = ch.cluster(opts.asdict())
+        c.save(out)
+        return self._summary({"clusters": c.n_clusters, "sizes": [int(x) for x in c.counts]})
+
+    def project(self, store, cl_dir, out, opts, say):
+        from .scaleout import project_chunked
+
+        ch = self.chunked(store, say)
+        sv = project_chunked(ch, Clustering.load(cl_dir), opts)
+        sv.save(out)
+        return self._summary({f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()})
+
+    def normals(self, store, pr_dir, cl_dir, out, opts, say):
+        from .scaleout import fit_normals_chunked
+
+        ch = self.chunked(store, say)
+        sv = fit_normals_chunked(ch, SVBRDF.load(pr_dir), opts,
+                                 clustering=Clustering.load(cl_dir).parameters)  # fmt: skip
+        sv.save(out)
+        return self._summary({f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()})
 
 
 # ---------------------------------------------------------------------------- lock
@@ -453,7 +541,7 @@ def _resample(doc, out, opts, say):
             "texture_size": summary.texture_size}  # fmt: skip
 
 
-def _resample_photometric(src, out, say):
+def _resample_photometric(src, out, say, dist=None):
     """Photometric-stereo data: lumitexels per mask pixel (Woodham start normals), the
     image plane as mesh and atlas, and the data set as a native capture for the model
     and the report (:func:`lumitexel.photometric.photometric_capture`)."""
@@ -468,7 +556,11 @@ def _resample_photometric(src, out, say):
     hist = np.bincount(lt.counts).tolist()
     summary = {"lumitexels": lt.n_lumitexels, "samples": lt.n_samples, "dropped": {},
                "samples_per_lumitexel_histogram": hist, "texture_size": size}  # fmt: skip
-    write_resampled(out / "lumitexels.npz", lt, summary, atlas=photometric_mesh(ps.mask))
+    if dist is not None:  # the chunked run: the set as a store
+        lt = write_store(lt, out / "lumitexels.zarr")
+        lt = open_store(lt)
+    write_resampled(out / ("lumitexels.zarr" if dist else "lumitexels.npz"), lt, summary,
+                    atlas=photometric_mesh(ps.mask))  # fmt: skip
     photometric_capture(ps, out / "capture")
     say(f"{ps.name}: {ps.images.shape[0]} images, {lt!r}")
     return {"lumitexels": lt.n_lumitexels, "samples": lt.n_samples, "texture_size": size}
@@ -495,7 +587,12 @@ def _normals(lt_path, pr_dir, cl_dir, out, opts, say):
 
 
 def _model(res_dir, fit_dir, out, cfg, doc):
-    lt = LumitexelSet.load(res_dir / "lumitexels.npz")
+    store = res_dir / "lumitexels.zarr"  # a chunked run's set, read whole (not chunked yet)
+    lt = (
+        open_store(store).load()
+        if store.is_dir()
+        else LumitexelSet.load(res_dir / "lumitexels.npz")
+    )
     sv = SVBRDF.load(fit_dir)
     atlas = res_dir / "lumitexels.atlas.obj"
     if atlas.is_file():

@@ -71,7 +71,7 @@ from .geometry import (
 from .imageio import RAW_EXTENSIONS
 from .lumitexels import LumitexelSet
 from .options import ResampleOptions
-from .store import BLOCK, StoreWriter
+from .store import BLOCK, LumitexelStore, StoreWriter
 
 __all__ = ["ResampleSummary", "resample", "write_resampled"]
 
@@ -601,9 +601,12 @@ def write_resampled(path, lumitexels, summary, atlas=None) -> Path:
     (``.summary.json``), for ``lumitexel resample`` and the pipeline's resample stage.
 
     ``summary`` is a :class:`ResampleSummary` (its ``atlas`` is
-    written unless ``atlas`` is given) or its JSON dict; returns the ``.npz`` path.
+    written unless ``atlas`` is given) or its JSON dict; returns the ``.npz`` path (a
+    :class:`~lumitexel.store.LumitexelStore` from ``resample(store=...)`` is written
+    already: its path).
     """
-    path = lumitexels.save(path)
+    # a store (resample(store=...)) is written already
+    path = lumitexels.path if isinstance(lumitexels, LumitexelStore) else lumitexels.save(path)
     obj = summary if isinstance(summary, dict) else summary.to_json()
     if atlas is None and not isinstance(summary, dict):
         atlas = summary.atlas

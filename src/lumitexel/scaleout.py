@@ -1,25 +1,133 @@
-"""The LM normal equations accumulated per lumitexel chunk on Dask workers (issue 21,
-part 2, first step).
+"""One capture larger than a machine: the per-lumitexel stages as Dask tasks over a
+chunked lumitexel store (issue 21, part 2; docs/scale-out.md).
 
-:class:`DaskProblem` is a :class:`lumitexel.kernels.samples.Problem` whose
-:meth:`~DaskProblem.evaluate` runs each chunk's kernel call (``accumulate``: chi², the
-gradient ``J^T M r`` and the Gauss–Newton matrix ``J^T M J``, summed over the chunk's
-blocks) as one task on the workers of a ``dask.distributed`` client, and reduces the
-chunks' sums on the client *in chunk order* — the same additions in the same order as
-the single-process :class:`Problem`, so the results are bit-identical
-(``tests/test_batch.py``).  The lumitexel arrays are scattered to every worker once.
-:func:`lumitexel.kernels.lm.lm_solve` takes it unchanged.
+The set lives in a :mod:`lumitexel.store` (``resample/lumitexels.zarr``); the client
+holds only per-lumitexel arrays (labels, weights, normals: tens of bytes a lumitexel)
+and every task reads its own block of lumitexels from the store:
+
+- *projection* (§8, :func:`project_chunked`): per block of lumitexels the NNLS weights
+  in each cluster's basis (:func:`lumitexel.projection.project_weights`, and
+  :func:`~lumitexel.projection.normal_equations` for the few-sample prior), the error
+  sums of the error chain; PFA (Eq. 13) once per cluster on its ``pfa_lumitexels``
+  selection, gathered from the store into one task (the clusters in parallel);
+- *normal fitting* (§9, :func:`fit_normals_chunked`): per block
+  :func:`lumitexel.normals.normal_fit` (and the Rushmeier normals of
+  ``cluster_normals``), then the cluster refits as Levenberg–Marquardt with the normal
+  equations (``J^T M J``, ``J^T M r``, chi²) accumulated per chunk on the workers and
+  reduced on the client (:class:`StoreProblem`; :class:`DaskProblem` for a set in
+  memory), or, where a cluster's samples fit the memory budget, one task per cluster;
+- *clustering* (§7) and the one-BRDF fit of the error chain stay single tasks that load
+  the whole set (clustering's subset search is small; its growth phase over all
+  lumitexels is the part not yet chunked).
+
+Equality with the single-process run (``tests/test_scaleout.py``): every per-lumitexel
+result (weights, fallbacks, normals, outcomes) is computed by the same kernels on the
+same samples and is bit-identical; so are the PFA bases and the cluster refits (the same
+chunks of ``CHUNK`` lumitexels, reduced in chunk order, or the same fit in one task);
+the RMS figures sum per block instead of per cluster and agree to rounding (1e-12
+relative).
+
+Options not supported here (they couple lumitexels across blocks or use a global mean)
+are refused with an :class:`~lumitexel.errors.InputError`: ``smoothness`` other than 0,
+``weighting="observed"``, ``refit_weighting="relative"``.
 """
 
 from __future__ import annotations
 
-from .kernels.samples import Problem, chunk_sums, chunks
+import math
+import os
+import resource
+import signal
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
 
-__all__ = ["DaskProblem"]
+import numpy as np
+
+from . import baselines
+from .brdf.lafortune import Lafortune, stack_params
+from .clustering import Clustering, cluster, highlight_scores
+from .errors import InputError
+from .fitting import fit_brdf
+from .kernels.lm import clamp_params, lm_solve, observed_fmax
+from .kernels.normal_fit import FEW, FITTED, KEPT
+from .kernels.projection import FEW_SAMPLES, RANK_DEFICIENT
+from .kernels.samples import CHUNK, Problem, chunk_sums, chunks, prepare
+from .lumitexels import LumitexelSet
+from .normals import AUTO_MARGIN, normal_fit
+from .options import ClusterOptions, NormalOptions, ProjectOptions
+from .projection import (
+    SVBRDF,
+    cluster_prior_weights,
+    initial_bases,
+    normal_equations,
+    project_weights,
+)
+from .store import open_store
+
+__all__ = [
+    "Chunked",
+    "DaskProblem",
+    "StoreProblem",
+    "block_size",
+    "fit_normals_chunked",
+    "open_client",
+    "project_chunked",
+    "worker_peak_rss",
+]
+
+#: Bytes of working memory per reflectance sample of a block task (the stored 40 bytes,
+#: their float64 copies in the kernels' gathers and the decompressed Zarr chunks);
+#: measured peak per-task growth on the studio captures was below this
+#: (benchmarks/scaleout.py).
+BYTES_PER_SAMPLE = 400
 
 
+def block_size(memory_budget_mib: float, mean_samples: float) -> int:
+    """Lumitexels per block task so that a task stays within ``memory_budget_mib``."""
+    per = BYTES_PER_SAMPLE * max(mean_samples, 1.0)
+    return max(64, int(memory_budget_mib * 2**20 / per))
+
+
+# ---------------------------------------------------------------------- the client
+def open_client(workers: int = 0, scheduler: str = "", n_tasks: int | None = None):
+    """``(client, cluster or None, description)``: a client of the scheduler at
+    ``scheduler``, else of a new :class:`~distributed.LocalCluster` of ``workers``
+    processes with one thread each (0: one per CPU core, at most ``n_tasks``)."""
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout="30s")
+        except (OSError, TimeoutError) as exc:
+            raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+        return client, None, f"scheduler {scheduler}"
+    n = workers or min(os.cpu_count() or 1, max(n_tasks or os.cpu_count() or 1, 1))
+    cluster_ = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                            dashboard_address=":0")  # fmt: skip
+    try:
+        client = Client(cluster_)
+    except BaseException:
+        cluster_.close()
+        raise
+    return client, cluster_, f"{n} local worker process{'es' if n > 1 else ''}"
+
+
+def _peak_rss_mib():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def worker_peak_rss(client) -> dict:
+    """Peak resident memory (MiB) of every worker process so far, by worker address."""
+    return {k: round(v, 1) for k, v in client.run(_peak_rss_mib).items()}
+
+
+# ---------------------------------------------------------------- in-memory LM (DaskProblem)
 class DaskProblem(Problem):
-    """:class:`Problem` evaluated chunk by chunk on Dask workers (``client``)."""
+    """:class:`~lumitexel.kernels.samples.Problem` evaluated chunk by chunk on Dask
+    workers: each chunk's :func:`~lumitexel.kernels.samples.chunk_sums` is one task, the
+    sums are reduced on the client *in chunk order* (the additions of ``Problem``, so
+    bit-identical).  The set's arrays are scattered to every worker once."""
 
     def __init__(self, client, lt, lum, lum_w, s, chunk, blend=None):
         super().__init__(lt, lum, lum_w, s, chunk, blend)
@@ -47,3 +155,449 @@ class DaskProblem(Problem):
             for a, b in chunks(self.lum.size, self.chunk)
         ]
         return self.reduce(self.client.gather(futures), params, mode)  # in chunk order
+
+
+# ----------------------------------------------------------------------- worker side
+_STORES: dict = {}
+
+
+def _store(path):
+    """The store at ``path``, opened once per worker process (keyed by its metadata's
+    modification time, so a rewritten store is opened again)."""
+    p = Path(path)
+    key = (str(p), (p / "zarr.json").stat().st_mtime_ns)
+    st = _STORES.get(key)
+    if st is None:
+        _STORES.clear()
+        st = _STORES[key] = open_store(p)
+    return st
+
+
+def _test_kill_worker():
+    """Testing hook: with ``LUMITEXEL_KILL_WORKER_ONCE`` = a path that does not exist yet,
+    the worker running this task creates it and SIGKILLs itself (Dask reruns the task)."""
+    marker = os.environ.get("LUMITEXEL_KILL_WORKER_ONCE")
+    if marker:
+        try:
+            fd = os.open(marker, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            return
+        os.close(fd)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _block(path, a, b, normals):
+    _test_kill_worker()
+    return _store(path).read(a, b, normals)
+
+
+def _t_highlight(path, a, b, normals):
+    return highlight_scores(_block(path, a, b, normals))
+
+
+def _t_project(path, a, b, normals, labels, bases, basis_size, s, priors):
+    """Weights of lumitexels ``a:b`` in their clusters' bases (``_project_all`` of
+    :mod:`lumitexel.projection` for one block; ``priors`` per cluster or None)."""
+    lt = _block(path, a, b, normals)
+    weights = np.zeros((b - a, basis_size), dtype=np.float32)
+    few_n = rank_n = 0
+    for c, basis in enumerate(bases):
+        idx = np.flatnonzero(labels == c)
+        if idx.size == 0:
+            continue
+        w, _, status = project_weights(lt, basis, idx, s)
+        few = idx[status == FEW_SAMPLES]
+        if priors is not None and few.size:
+            p = priors[c]
+            g, h, _ = normal_equations(lt, basis, few, s)
+            den = np.einsum("i,kij,j->k", p, g, p)
+            scale = np.where(den > 0, np.maximum(h @ p, 0.0) / np.where(den > 0, den, 1.0), 0.0)
+            w[status == FEW_SAMPLES] = scale[:, None] * p[None, :]
+        weights[idx, : len(basis)] = w
+        few_n += int(np.sum(status == FEW_SAMPLES))
+        rank_n += int(np.sum(status == RANK_DEFICIENT))
+    return weights, few_n, rank_n
+
+
+def _t_sse(path, a, b, normals, labels, bases, weights):
+    """Sum over the block's samples and channels of squared blended-prediction errors."""
+    lt = _block(path, a, b, normals)
+    sse = 0.0
+    for c, basis in enumerate(bases):
+        idx = np.flatnonzero(labels == c)
+        if idx.size:
+            params = stack_params(basis)
+            w = np.asarray(weights[idx, : len(basis)], dtype=np.float64)
+            prob = Problem(lt, idx.astype(np.int64), np.ones(idx.size), 1.0, CHUNK, blend=w)
+            sse += prob.evaluate(params, 0)[0]
+    return sse
+
+
+def _t_pfa(path, idx, normals, basis, s, max_iter):
+    """PFA of one cluster on its selected lumitexels, gathered from the store (the
+    ``_pfa`` of :mod:`lumitexel.projection` on the same lumitexels, in the same order)."""
+    _test_kill_worker()
+    lt = _store(path).take(idx, normals)
+    lum, lum_w = prepare(lt, None)
+    params = clamp_params(stack_params(basis))
+    prob = Problem(lt, lum, lum_w, s, CHUNK, blend=np.zeros((lum.size, params.shape[0])))
+    prob.fmax = observed_fmax(lt, lum)
+    params = clamp_params(params, prob.fmax)
+
+    def reproject(p):
+        prob.blend = project_weights(lt, p, lum, s)[0]
+
+    params, *_ = lm_solve(prob, params, max_iter, 1e-9, 1e-8, [], reproject)
+    return [Lafortune.from_params(p) for p in params]
+
+
+def _t_normal_fit(path, a, b, labels, bases, weights, starts, opts):
+    lt = _block(path, a, b, None)  # the stored (mesh) normals are the start
+    sv = SVBRDF(labels, bases, weights)
+    normals, _, status, _ = normal_fit(lt, sv, opts, starts=starts)
+    return normals, status
+
+
+def _t_photometric(path, a, b, normals, which, check_faces):
+    """Per-lumitexel photometric-stereo normals of the block (``baselines.<which>``);
+    with ``check_faces`` only those that face every light and view of the lumitexel."""
+    lt = _block(path, a, b, normals)
+    est, _, ok = getattr(baselines, which)(lt)
+    if check_faces:
+        owner = lt.sample_lumitexel()
+        nrm = np.asarray(est, dtype=np.float64)[owner]
+        lit = np.einsum("ij,ij->i", lt.light, nrm) > 0.0
+        seen = np.einsum("ij,ij->i", lt.view, nrm) > 0.0
+        ok &= np.logical_and.reduceat(lit & seen, lt.offsets[:-1])
+    return est, ok
+
+
+def _t_cluster(path, normals, params):
+    """:func:`lumitexel.cluster` of the whole set (under ``normals`` when given)."""
+    _test_kill_worker()
+    st = _store(path)
+    lt = st.read(0, st.n_lumitexels, normals)
+    return cluster(lt, **params)
+
+
+def _t_one_rms(path):
+    """The 1-RMS of the error chain: one BRDF fitted to the whole set."""
+    st = _store(path)
+    lt = st.load()
+    one = fit_brdf(lt)
+    prob = Problem(lt, np.arange(lt.n_lumitexels), np.ones(lt.n_lumitexels), 1.0, CHUNK,
+                   blend=np.ones((lt.n_lumitexels, 1)))  # fmt: skip
+    chi = prob.evaluate(one.brdf.to_params()[None], 0)[0]
+    return math.sqrt(chi / (3.0 * lt.n_samples))
+
+
+def _t_refit(path, idx, normals, init, s):
+    """:func:`lumitexel.fitting.fit_brdf` of one cluster gathered from the store."""
+    _test_kill_worker()
+    lt = _store(path).take(idx, normals)
+    return fit_brdf(lt, init=init, s=s).brdf
+
+
+def _t_chunk_sums(path, lum, normals, lum_w, params, blend, hetero, wparams, floor, s, mode):
+    """One chunk of a :class:`StoreProblem`: its lumitexels gathered from the store and
+    :func:`~lumitexel.kernels.samples.chunk_sums` over them, in the same order."""
+    _test_kill_worker()
+    lt = _store(path).take(lum, normals)
+    local = np.arange(lum.size, dtype=np.int64)
+    return chunk_sums(lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, local, lum_w,
+                      params, blend, hetero, wparams, floor, s, mode)  # fmt: skip
+
+
+def _t_fmax(path, lum, normals):
+    """:func:`~lumitexel.kernels.lm.observed_fmax` of one chunk (inf: no sample with
+    ``u_z >= 0.1``); over all chunks it is the largest finite one (``peak_factor`` times
+    the largest ``r / u_z``: the same product)."""
+    lt = _store(path).take(lum, normals)
+    return observed_fmax(lt, np.arange(lum.size, dtype=np.int64))
+
+
+# ----------------------------------------------------------------------- client side
+class StoreProblem(Problem):
+    """A :class:`~lumitexel.kernels.samples.Problem` over lumitexels of a store: each
+    chunk of ``chunk`` lumitexels is a task that reads them from the store and returns
+    its normal-equation sums, reduced on the client in chunk order (the same sums, in
+    the same order, as ``Problem`` on the set in memory: bit-identical for the same
+    ``chunk``).  Only ``lum``, ``lum_w`` and the blend weights live on the client."""
+
+    def __init__(self, chunked, lum, s, chunk=CHUNK, normals=None, blend=None):
+        self.ch, self.normals = chunked, normals
+        self.lum = np.ascontiguousarray(lum, dtype=np.int64)
+        counts = chunked.store.counts[self.lum]
+        self.lum_w = 1.0 / counts.astype(np.float64)  # as kernels.samples.prepare
+        self.s, self.chunk = float(s), int(chunk)
+        self.blend = np.zeros((self.lum.size, 0)) if blend is None else blend
+        self.hetero, self.wparams, self.floor = False, None, 1.0
+        self.n_samples = int(counts.sum())
+        parts = chunked.map(_t_fmax, [(chunked.path, self.lum[a:b], self._normals(a, b))
+                                      for a, b in chunks(self.lum.size, self.chunk)])  # fmt: skip
+        finite = [f for f in parts if math.isfinite(f)]
+        self.fmax = max(finite) if finite else math.inf
+
+    def _normals(self, a, b):
+        return None if self.normals is None else self.normals[self.lum[a:b]]
+
+    def evaluate(self, params, mode):
+        params, wparams, blend = self.arguments(params)
+        args = [(self.ch.path, self.lum[a:b], self._normals(a, b), self.lum_w[a:b], params,
+                 blend[a:b], self.hetero, wparams, self.floor, self.s, mode)
+                for a, b in chunks(self.lum.size, self.chunk)]  # fmt: skip
+        return self.reduce(self.ch.map(_t_chunk_sums, args), params, mode)
+
+
+@dataclass
+class Chunked:
+    """A lumitexel store and the Dask client whose workers read it.
+
+    Attributes
+    ----------
+    client : distributed.Client
+    path : str
+        The ``.zarr`` store; the workers must reach it at this path (a shared file
+        system, docs/scale-out.md).
+    block : int
+        Lumitexels per block task.
+    memory_budget : float or None
+        MiB a task may use: a cluster refit whose samples exceed it runs as a
+        :class:`StoreProblem` (chunk by chunk) instead of one task.
+    lm_chunk : int
+        Lumitexels per chunk of a :class:`StoreProblem` (``CHUNK``: bit-identical sums).
+    progress : callable, optional
+    """
+
+    client: object
+    path: str
+    block: int
+    memory_budget: float | None = None
+    lm_chunk: int = CHUNK
+    progress: Callable[[str], None] | None = None
+
+    def __post_init__(self):
+        self.path = str(self.path)
+        self.store = open_store(self.path)
+        self.ranges = self.store.blocks(self.block)
+        self._positions = None
+
+    def say(self, msg):
+        if self.progress is not None:
+            self.progress(msg)
+
+    def map(self, fn, args: list) -> list:
+        """``fn(*a)`` for each ``a`` of ``args`` as Dask tasks; the results in order."""
+        futures = [self.client.submit(fn, *a, pure=False) for a in args]
+        return self.client.gather(futures)
+
+    def _norm(self, normals, a, b):
+        return None if normals is None else normals[a:b]
+
+    def per_block(self, fn, normals, *per_lumitexel, extra=()) -> list:
+        """``fn(path, a, b, normals[a:b], x[a:b] for x in per_lumitexel, *extra)`` for
+        every block, in block order."""
+        return self.map(fn, [(self.path, a, b, self._norm(normals, a, b),
+                              *(x[a:b] for x in per_lumitexel), *extra)
+                             for a, b in self.ranges])  # fmt: skip
+
+    def positions(self) -> LumitexelSet:
+        """A set with the stored positions and normals and one dummy sample each (for
+        :func:`~lumitexel.projection.initial_bases`, which reads positions only)."""
+        if self._positions is None:
+            st = self.store
+            nrm = st.per_lumitexel("normal")
+            n = st.n_lumitexels
+            self._positions = LumitexelSet(
+                offsets=np.arange(n + 1), position=st.per_lumitexel("position"), normal=nrm,
+                light=nrm, view=nrm, reflectance=np.zeros((n, 3), np.float32))  # fmt: skip
+        return self._positions
+
+    def rms(self, bases, labels, weights, normals=None) -> float:
+        """Plain RMS of the blended predictions (:meth:`SVBRDF.rms_error`), summed per
+        block."""
+        args = [(self.path, a, b, self._norm(normals, a, b), np.asarray(labels)[a:b], bases,
+                 np.asarray(weights)[a:b]) for a, b in self.ranges]  # fmt: skip
+        total = sum(self.map(_t_sse, args))
+        return math.sqrt(total / (3.0 * self.store.n_samples))
+
+    def cluster(self, params: dict, normals=None) -> Clustering:
+        """:func:`lumitexel.cluster` of the whole set, as one task."""
+        return self.map(_t_cluster, [(self.path, normals, params)])[0]
+
+    def highlight(self, normals=None) -> np.ndarray:
+        return np.concatenate(self.per_block(_t_highlight, normals))
+
+    def refit(self, idx, init, s, normals=None) -> Lafortune:
+        """``fit_brdf(set, idx, init=init, s=s).brdf`` (uniform weighting): one task when
+        the lumitexels' samples fit the memory budget, else LM over a
+        :class:`StoreProblem` (the same iterations and sums as ``fit_brdf``)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        samples = int(self.store.counts[idx].sum())
+        fits = (
+            self.memory_budget is None or samples * BYTES_PER_SAMPLE <= self.memory_budget * 2**20
+        )
+        if fits:
+            nrm = None if normals is None else normals[idx]
+            return self.map(_t_refit, [(self.path, idx, nrm, init, s)])[0]
+        prob = StoreProblem(self, idx, s, self.lm_chunk, normals)
+        params = clamp_params(init.to_params()[None], prob.fmax)
+        params, *_ = lm_solve(prob, params, 200, 1e-9, 1e-9, [])
+        return Lafortune.from_params(params[0])
+
+
+def _select(scores, size, seed, uniform_share=0.1):
+    """:func:`lumitexel.clustering.select_lumitexels` from the lumitexels' highlight
+    scores (the same weighted draw; ``tests/test_scaleout.py`` checks it against it)."""
+    n = scores.size
+    if size >= n:
+        return np.arange(n, dtype=np.int64)
+    w = uniform_share + scores
+    rng = np.random.default_rng(seed)
+    keys = np.log(rng.random(n)) / w
+    return np.sort(np.argpartition(-keys, size - 1)[:size]).astype(np.int64)
+
+
+def _weights(ch, labels, bases, basis_size, s, normals, priors=None):
+    parts = ch.map(_t_project, [(ch.path, a, b, ch._norm(normals, a, b), labels[a:b], bases,
+                                 basis_size, s, priors) for a, b in ch.ranges])  # fmt: skip
+    weights = np.concatenate([p[0] for p in parts])
+    fallback = {"few_samples": sum(p[1] for p in parts),
+                "rank_deficient": sum(p[2] for p in parts)}  # fmt: skip
+    return weights, fallback
+
+
+def project_chunked(
+    ch: Chunked,
+    clustering: Clustering,
+    options: ProjectOptions | None = None,
+    normals=None,
+    **overrides,
+) -> SVBRDF:
+    """:func:`lumitexel.project` over the store of ``ch`` (see the module docstring);
+    ``normals`` (n, 3), when given, replace the stored ones."""
+    opts = ProjectOptions.resolve(options, overrides, where="project")
+    if opts.smoothness != "0":
+        raise InputError("project.smoothness: only 0 with --workers/--scheduler (the coupled "
+                         "weights need neighbours across blocks)")  # fmt: skip
+    basis_size, s = opts.basis_size, opts.s
+    labels = np.asarray(clustering.labels)
+    n = ch.store.n_lumitexels
+    if labels.shape != (n,):
+        raise InputError(f"clustering has {labels.size} labels, the store {n} lumitexels")
+    rms = {}
+    if opts.error_chain:
+        rms["1"] = ch.map(_t_one_rms, [(ch.path,)])[0]
+        rms["C"] = ch.rms([[b] for b in clustering.brdfs], labels, np.ones((n, 1)), normals)
+        ch.say(f"1-RMS {rms['1']:.5g}, C-RMS {rms['C']:.5g}")
+    bases = initial_bases(ch.positions(), clustering, basis_size, opts.variant, opts.neighbours)
+    weights, fallback = _weights(ch, labels, bases, basis_size, s, normals)
+    rms["P"] = ch.rms(bases, labels, weights, normals)
+    ch.say(f"P-RMS {rms['P']:.5g} ({fallback['few_samples']} + {fallback['rank_deficient']} "
+           f"fallbacks, {len(ch.ranges)} blocks)")  # fmt: skip
+    if opts.pfa:
+        scores = None
+        args = []
+        for c, basis in enumerate(bases):
+            idx = np.flatnonzero(labels == c)
+            if idx.size > opts.pfa_lumitexels:
+                scores = ch.highlight(normals) if scores is None else scores
+                idx = idx[_select(scores[idx], opts.pfa_lumitexels, opts.seed)]
+            nrm = None if normals is None else normals[idx]
+            args.append((ch.path, idx, nrm, basis, s, opts.pfa_iterations))
+        bases = ch.map(_t_pfa, args)  # one task per cluster, in parallel
+        ch.say(f"PFA: {len(bases)} clusters on {sum(a[1].size for a in args)} lumitexels")
+        priors = None
+        if opts.few_sample_prior:
+            priors = [cluster_prior_weights(b, clustering.brdfs[c]) for c, b in enumerate(bases)]
+        weights, fallback = _weights(ch, labels, bases, basis_size, s, normals, priors)
+        rms["F"] = ch.rms(bases, labels, weights, normals)
+        ch.say(f"F-RMS {rms['F']:.5g}")
+    result = SVBRDF(labels.astype(np.int32), bases, weights, rms, fallback)
+    result.cluster_brdfs = list(clustering.brdfs)
+    result.parameters = opts.asdict()
+    return result
+
+
+def _unit(normals):
+    nrm = np.asarray(normals, dtype=np.float64)
+    return nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+
+
+def fit_normals_chunked(
+    ch: Chunked,
+    svbrdf: SVBRDF,
+    options: NormalOptions | None = None,
+    *,
+    clustering: dict | None = None,
+    **overrides,
+) -> SVBRDF:
+    """:func:`lumitexel.fit_normals` over the store of ``ch`` (see the module docstring):
+    the same rounds of normal fit, cluster refit and re-projection."""
+    opts = NormalOptions.resolve(options, overrides, where="fit_normals")
+    if opts.weighting != "uniform":
+        raise InputError("normal_fit.weighting: only 'uniform' with --workers/--scheduler")
+    if opts.refit_weighting != "uniform":
+        raise InputError("normal_fit.refit_weighting: only 'uniform' with --workers/--scheduler")
+    if svbrdf.cluster_brdfs is None:
+        raise InputError("the SVBRDF holds no cluster BRDFs (needed for the refit)")
+    s = opts.s
+    use_pfa = bool(svbrdf.parameters.get("pfa", True)) if opts.pfa is None else bool(opts.pfa)
+    params = dict(svbrdf.parameters)
+    mesh = ch.store.per_lumitexel("normal").astype(np.float64)
+    cp = ClusterOptions.pick(clustering or svbrdf.parameters.get("clustering") or {})
+    cp.setdefault("materials", len(svbrdf.cluster_brdfs))
+    cp.setdefault("s", s)
+    proj = {**ProjectOptions.pick(params), "basis_size": svbrdf.basis_size, "pfa": use_pfa,
+            "s": s, "error_chain": False}  # fmt: skip
+    starts = None
+    if opts.starts is not None:
+        parts = ch.per_block(_t_photometric, None, extra=(opts.starts, False))
+        est, ok = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        starts = np.where(ok[:, None], est, 0.0)
+    current = svbrdf
+    if opts.cluster_normals != "mesh":
+        parts = ch.per_block(_t_photometric, None, extra=("rushmeier", True))
+        est, ok = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        if starts is None:
+            starts = np.where(ok[:, None], est, 0.0)
+        rush = np.where(ok[:, None], est, mesh)  # normalized where read, as replace_normals
+        svr = project_chunked(ch, ch.cluster(cp, rush), normals=rush, **proj)
+        f_mesh = ch.rms(svbrdf.bases, svbrdf.labels, svbrdf.weights)
+        f_rush = ch.rms(svr.bases, svr.labels, svr.weights, rush)
+        use = opts.cluster_normals == "rushmeier" or f_rush < (1.0 - AUTO_MARGIN) * f_mesh
+        ch.say(f"clustering under Rushmeier normals: F-RMS {f_rush:.5g} (mesh normals "
+               f"{f_mesh:.5g}); using the {'Rushmeier' if use else 'mesh'} clustering")  # fmt: skip
+        if use:
+            current = svr
+        params["normal_fit_clustering"] = {"normals": "rushmeier" if use else "mesh",
+                                           "F_rushmeier": f_rush}  # fmt: skip
+    fitted = mesh
+    counts = {}
+    for it in range(opts.iterations):
+        labels = current.labels
+        parts = ch.map(_t_normal_fit, [(ch.path, a, b, labels[a:b], current.bases,
+                                        current.weights[a:b],
+                                        None if starts is None else starts[a:b], opts)
+                                       for a, b in ch.ranges])  # fmt: skip
+        fitted = np.concatenate([p[0] for p in parts])  # normalized where read
+        status = np.concatenate([p[1] for p in parts])
+        counts = {"fitted": int(np.sum(status == FITTED)), "kept": int(np.sum(status == KEPT)),
+                  "few_samples": int(np.sum(status == FEW))}  # fmt: skip
+        ch.say(f"normal fit {it + 1}: {counts['fitted']} fitted, {counts['kept']} kept, "
+               f"{counts['few_samples']} with too few samples")  # fmt: skip
+        if opts.recluster:
+            clus = ch.cluster(cp, fitted)
+        else:
+            brdfs = []
+            for c, brdf in enumerate(current.cluster_brdfs):
+                idx = np.flatnonzero(labels == c)
+                brdfs.append(ch.refit(idx, brdf, s, fitted) if idx.size else brdf)
+            clus = Clustering(labels, brdfs, np.zeros(len(brdfs)),
+                              np.bincount(labels, minlength=len(brdfs)))  # fmt: skip
+        current = project_chunked(ch, clus, normals=fitted, **proj)
+    rms = dict(svbrdf.rms)
+    rms["NF"] = ch.rms(current.bases, current.labels, current.weights, fitted)
+    ch.say(f"NF-RMS {rms['NF']:.5g}")
+    params["normal_fit"] = {**opts.asdict(), **counts}
+    return replace(current, rms=rms, normals=_unit(fitted).astype(np.float32), parameters=params)
