@@ -1,16 +1,33 @@
-"""The LM normal equations accumulated per chunk on 2 Dask worker processes and reduced
-in chunk order: bit-identical to the single-process Problem, and so is an LM fit."""
+"""On a LocalCluster of 2 worker processes: the LM normal equations accumulated per chunk
+and reduced in chunk order (bit-identical to the single-process Problem, in memory and
+over a Zarr store); a studio capture reconstructed on the workers with blocks of 64
+lumitexels equal to the single-process run (labels, weights, bases, normals, model
+textures bit for bit; RMS sums in another order, 1e-12 relative); a worker killed in a
+task (Dask reruns it); a whole run killed after a stage and resumed."""
 
+import json
+import os
+import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import make_set
 
 from lumitexel.brdf.lafortune import Lafortune
+from lumitexel.cli import main
+from lumitexel.clustering import Clustering, select_lumitexels
+from lumitexel.fitting import fit_brdf
 from lumitexel.kernels.lm import clamp_params, lm_solve, observed_fmax
-from lumitexel.kernels.samples import Problem, prepare
-from lumitexel.scaleout import DaskProblem
+from lumitexel.kernels.samples import CHUNK, Problem, prepare
+from lumitexel.options import ReconstructConfig, ScaleOutOptions
+from lumitexel.pipeline import reconstruct
+from lumitexel.projection import SVBRDF
+from lumitexel.scaleout import Chunked, DaskProblem, StoreProblem, _select, project_chunked
+from lumitexel.store import write_store
 
 
 @pytest.fixture(scope="module")
@@ -51,3 +68,145 @@ def test_lm_fit_on_workers_is_bit_identical(client):
     assert np.array_equal(r1[0], r2[0]) and r1[1] == r2[1] and r1[4] == r2[4]
     assert np.array_equal(r1[3], r2[3])
     print(f"LM {r1[4]} iterations: one process {t1 - t0:.3f} s, 2 workers {t2 - t1:.3f} s")
+
+
+# ------------------------------------------------------------- the chunked capture
+CFG = dict(materials=2, texture_size=48, report_views=1, normal_iterations=1)
+#: blocks of 64 lumitexels (the capture has ~700: 11 blocks); a budget so small that every
+#: cluster refit runs as a StoreProblem, chunk by chunk on the workers
+SCALE = dict(block=64, memory_budget=1e-3)
+
+
+def test_select_is_select_lumitexels():
+    from lumitexel.clustering import highlight_scores
+
+    lt = make_set(Lafortune.modified_phong([0.2, 0.2, 0.2], [30.0]), n=900, k=8, seed=5)
+    for size, seed in ((100, 0), (450, 7), (2000, 1)):
+        ref = select_lumitexels(lt, size, seed)
+        assert np.array_equal(_select(highlight_scores(lt), size, seed), ref)
+
+
+def test_store_problem_sums_and_refit_equal_the_in_memory_ones(client, tmp_path):
+    truth = Lafortune.modified_phong([0.15, 0.3, 0.1], [20.0])
+    lt = make_set(truth, n=1200, k=10, seed=3, noise=0.01)
+    ch = Chunked(client, write_store(lt, tmp_path / "s.zarr", block=100), 100,
+                 memory_budget=1e-3, lm_chunk=256)  # fmt: skip
+    idx = np.flatnonzero(np.arange(lt.n_lumitexels) % 3 != 1)  # a scattered "cluster"
+    lum, lum_w = prepare(lt, idx)
+    one, many = Problem(lt, lum, lum_w, 0.8, 256), StoreProblem(ch, idx, 0.8, 256)
+    one.fmax = observed_fmax(lt, lum)
+    assert many.fmax == one.fmax and np.array_equal(many.lum_w, lum_w)
+    params = clamp_params(Lafortune.modified_phong([0.3, 0.3, 0.3], [8.0]).to_params()[None])
+    for mode in (0, 1, 2):
+        a, b = one.evaluate(params, mode), many.evaluate(params, mode)
+        assert a[0] == b[0]
+        for x, y in zip(a[1:], b[1:], strict=True):
+            assert (x is None and y is None) or np.array_equal(x, y)
+    # a refit too large for the budget: LM over the store, as fit_brdf on the set
+    init = Lafortune.modified_phong([0.2, 0.25, 0.1], [12.0])
+    ch.lm_chunk = CHUNK
+    got = ch.refit(idx, init, 1.0)
+    ref = fit_brdf(lt, idx, init=init, s=1.0).brdf
+    assert np.array_equal(got.to_params(), ref.to_params())
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    cap = tmp_path_factory.mktemp("cap") / "sphere"
+    assert main(["synth", "sphere", "-o", str(cap), "--views", "10", "--resolution", "128", "96",
+                 "--materials", "2", "--heldout", "1", "--seed", "1", "-q"]) == 0  # fmt: skip
+    return cap
+
+
+@pytest.fixture(scope="module")
+def single(capture, tmp_path_factory):
+    work = tmp_path_factory.mktemp("single") / "work"
+    reconstruct(capture, work, ReconstructConfig(**CFG))
+    return work
+
+
+def _same_outputs(a: Path, b: Path):
+    """The chunked run's outputs against the single-process run's: labels, weights,
+    bases, normals and the model's textures bit for bit, the RMS figures to 1e-12."""
+    ca, cb = Clustering.load(a / "cluster"), Clustering.load(b / "cluster")
+    assert np.array_equal(ca.labels, cb.labels)
+    assert [x.to_json() for x in ca.brdfs] == [x.to_json() for x in cb.brdfs]
+    for stage in ("project", "normals"):
+        sa, sb = SVBRDF.load(a / stage), SVBRDF.load(b / stage)
+        assert np.array_equal(sa.labels, sb.labels) and np.array_equal(sa.weights, sb.weights)
+        assert (sa.normals is None) == (sb.normals is None)
+        assert sa.normals is None or np.array_equal(sa.normals, sb.normals)
+        assert [[x.to_json() for x in basis] for basis in sa.bases] == \
+               [[x.to_json() for x in basis] for basis in sb.bases]  # fmt: skip
+        assert sa.fallback == sb.fallback and sa.rms.keys() == sb.rms.keys()
+        for k in sa.rms:
+            assert sb.rms[k] == pytest.approx(sa.rms[k], rel=1e-12, abs=0.0), (stage, k)
+    files = sorted(p.relative_to(a / "model") for p in (a / "model").rglob("*") if p.is_file())
+    assert files and files == sorted(p.relative_to(b / "model") for p in (b / "model").rglob("*")
+                                     if p.is_file())  # fmt: skip
+    for f in files:
+        if f.suffix == ".exr" or f.suffix == ".npy":
+            assert (a / "model" / f).read_bytes() == (b / "model" / f).read_bytes(), f
+
+
+def test_reconstruct_on_the_scheduler_equals_the_single_process_run(client, capture, single,
+                                                                    tmp_path):  # fmt: skip
+    work = tmp_path / "work"
+    scale = ScaleOutOptions(scheduler=client.scheduler.address, **SCALE)
+    summary = reconstruct(capture, work, ReconstructConfig(**CFG), scale=scale)
+    assert (work / "resample" / "lumitexels.zarr").is_dir()
+    assert not (work / "resample" / "lumitexels.npz").exists()
+    man = json.loads((work / "normals" / "manifest.json").read_text())
+    assert man["summary"]["worker_peak_rss_mib"] > 0
+    _same_outputs(single, work)
+    ref = json.loads((single / "summary.json").read_text())
+    assert summary["lumitexels"] == ref["lumitexels"] and summary["samples"] == ref["samples"]
+
+
+def test_a_worker_killed_mid_run_is_replaced_and_the_result_is_unchanged(client, capture, single,
+                                                                         tmp_path):  # fmt: skip
+    from lumitexel.capture import load_capture
+    from lumitexel.resample import resample
+
+    st, _ = resample(load_capture(capture), texture_size=CFG["texture_size"],
+                     store=tmp_path / "s.zarr")  # fmt: skip
+    clus = Clustering.load(single / "cluster")
+    marker = tmp_path / "killed"
+    before = set(client.scheduler_info()["workers"])
+    key, value = "LUMITEXEL_KILL_WORKER_ONCE", str(marker)
+    client.run(lambda: os.environ.__setitem__(key, value))  # a lambda: sent by value
+    try:
+        sv = project_chunked(Chunked(client, st.path, 64), clus, ReconstructConfig(**CFG).project)
+    finally:
+        client.run(lambda: os.environ.pop(key, None))
+    assert marker.exists()  # a worker did die in a task
+    client.wait_for_workers(2, timeout=60)
+    assert set(client.scheduler_info()["workers"]) != before  # and was replaced
+    ref = SVBRDF.load(single / "project")
+    assert np.array_equal(sv.weights, ref.weights) and np.array_equal(sv.labels, ref.labels)
+    assert [[x.to_json() for x in b] for b in sv.bases] == \
+           [[x.to_json() for x in b] for b in ref.bases]  # fmt: skip
+
+
+def test_a_stopped_run_resumes_and_ends_equal(capture, single, tmp_path):
+    work = tmp_path / "work"
+    cmd = [sys.executable, "-m", "lumitexel", "reconstruct", str(capture), "-o", str(work),
+           "--materials", "2", "--texture-size", "48", "--report-views", "1",
+           "--normal-iterations", "1", "--workers", "2", "-q"]  # fmt: skip
+    env = {**os.environ, "LUMITEXEL_KILL_AFTER": "project"}
+    proc = subprocess.Popen(cmd, env=env, start_new_session=True)
+    try:
+        assert proc.wait(timeout=600) == -signal.SIGKILL  # the whole run stops after project
+    finally:
+        try:  # its worker processes (same process group) go too
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    assert (work / "project" / "manifest.json").is_file()
+    assert not (work / "normals").exists()
+    events = []
+    reconstruct(capture, work, ReconstructConfig(**CFG), progress=events.append,
+                scale=ScaleOutOptions(workers=2))  # fmt: skip
+    skipped = {e.stage for e in events if e.kind == "skipped"}
+    assert {"resample", "cluster", "project"} <= skipped and "normals" not in skipped
+    _same_outputs(single, work)
