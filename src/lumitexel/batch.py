@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import html
-import os
 import re
 import time
 import uuid
@@ -187,24 +186,11 @@ def _up_to_date(work: Path, entry: dict | None, cfg_json: dict, fingerprint: str
 
 
 def _client(options: BatchOptions, n_tasks: int):
-    """(client, cluster or None, description) for ``options``."""
-    from distributed import Client, LocalCluster
+    """(client, cluster or None, description) for ``options``: at most one local worker
+    per capture to run (:func:`lumitexel.scaleout.open_client`)."""
+    from .scaleout import open_client
 
-    if options.scheduler:
-        try:
-            client = Client(options.scheduler, timeout="30s")
-        except (OSError, TimeoutError) as exc:
-            raise InputError(f"--scheduler {options.scheduler}: cannot connect ({exc})") from None
-        return client, None, f"scheduler {options.scheduler}"
-    n = options.workers or min(os.cpu_count() or 1, max(n_tasks, 1))
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=":0")  # fmt: skip
-    try:
-        client = Client(cluster)
-    except BaseException:
-        cluster.close()
-        raise
-    return client, cluster, f"{n} local worker process{'es' if n > 1 else ''}"
+    return open_client(options.workers, options.scheduler, n_tasks)
 
 
 def run_batch(

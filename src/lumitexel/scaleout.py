@@ -102,7 +102,8 @@ def open_client(workers: int = 0, scheduler: str = "", n_tasks: int | None = Non
         except (OSError, TimeoutError) as exc:
             raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
         return client, None, f"scheduler {scheduler}"
-    n = workers or min(os.cpu_count() or 1, max(n_tasks or os.cpu_count() or 1, 1))
+    cores = os.cpu_count() or 1
+    n = workers or min(cores, cores if n_tasks is None else max(n_tasks, 1))
     cluster_ = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                             dashboard_address=":0")  # fmt: skip
     try:
