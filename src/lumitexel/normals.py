@@ -83,6 +83,7 @@ def normal_fit(
     options: NormalOptions | None = None,
     *,
     starts=None,
+    sample_weights=None,
     **overrides,
 ):
     """One pass of per-lumitexel normal fitting (§9, Eq. 16), without refits.
@@ -115,6 +116,9 @@ def normal_fit(
         Extra start normals (e.g. a photometric-stereo estimate); rows of zeros are
         skipped.  The mesh normal and the half vector of each lumitexel's brightest
         sample are always tried; the lowest error wins.
+    sample_weights : (S,) float, optional
+        Extra per-sample weights (multiplying those of ``weighting``; the robust fit of
+        :mod:`lumitexel.robust`).
 
     Returns
     -------
@@ -166,6 +170,8 @@ def normal_fit(
         sweight = 1.0 / np.maximum(y, 0.05 * y.mean()) ** 2
     else:
         raise InputError(f"weighting must be 'uniform' or 'observed', got {weighting!r}")
+    if sample_weights is not None:  # robust fit (lumitexel.robust): per-sample weights
+        sweight = sweight * _check_weights(sample_weights, lt.n_samples)
     if starts is None:
         starts = np.zeros((n, 3))
     starts = np.ascontiguousarray(starts, dtype=np.float64)
@@ -181,6 +187,13 @@ def normal_fit(
         outs = (out_n[a:b], out_w[a:b], status[a:b], err[a:b, 0], err[a:b, 1])
         vp_kernel(*args, float(xtol), float(penalty), *outs)
     return out_n, out_w, status, err
+
+
+def _check_weights(w, n):
+    w = np.asarray(w, dtype=np.float64)
+    if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise InputError(f"sample_weights must be ({n},) finite and >= 0")
+    return w
 
 
 def outcome_counts(status) -> dict:
@@ -201,6 +214,7 @@ def fit_normals(
     starts=None,
     clustering: dict | None = None,
     progress: Callable[[str], None] | None = None,
+    sample_weights=None,
     **overrides,
 ) -> SVBRDF:
     """Fit a normal per lumitexel, refit the clusters and project again (§9).
@@ -241,6 +255,8 @@ def fit_normals(
     clustering : dict, optional
         Parameters of :func:`lumitexel.cluster` for the re-clustering (default: those
         recorded in ``svbrdf.parameters["clustering"]``, else the number of clusters).
+    sample_weights : (S,) float, optional
+        Per-sample weights of the normal fits (:func:`normal_fit`; the robust fit).
 
     Returns
     -------
@@ -288,7 +304,9 @@ def fit_normals(
         # every round starts afresh from the mesh normals (and is bounded around them),
         # with the same candidates: starting from the previous round's normals instead
         # keeps errors the earlier, worse BRDFs caused (narrow lobes, recluster: 2.4 vs 2.0)
-        normals, _, status, _ = normal_fit(lt, current, opts, starts=starts)
+        normals, _, status, _ = normal_fit(
+            lt, current, opts, starts=starts, sample_weights=sample_weights
+        )
         counts = outcome_counts(status)
         say(f"normal fit {it + 1}: {counts['fitted']} fitted, {counts['kept']} kept, "
             f"{counts['few_samples']} with too few samples")  # fmt: skip

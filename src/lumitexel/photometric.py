@@ -233,6 +233,7 @@ def photometric_lumitexels(
     normals: str | np.ndarray = "woodham",
     saturation: float = SATURATION,
     min_samples: int = 3,
+    min_code: float = 0.0,
 ) -> LumitexelSet:
     """One lumitexel per mask pixel with one sample per unsaturated, lit image.
 
@@ -246,6 +247,10 @@ def photometric_lumitexels(
         Samples with any channel at or above this value are dropped.
     min_samples : int
         Pixels with fewer usable samples are left out.
+    min_code : float
+        Samples whose brightest channel is below this many codes of the images' bit
+        depth (``min_code / (2^bit_depth - 1)``) are dropped as well (coarsely quantized
+        dark samples, mostly shadow); 0 keeps every non-black sample.
 
     Returns
     -------
@@ -255,7 +260,9 @@ def photometric_lumitexels(
     k, h, w, _ = ps.images.shape
     rows, cols = np.nonzero(ps.mask)
     vals = ps.images[:, rows, cols, :].transpose(1, 0, 2).astype(np.float64)  # (n, k, 3)
+    dark = max(float(min_code), 0.0) / (2.0 ** int(ps.bit_depth) - 1.0)
     usable = (vals.max(axis=2) < saturation) & (vals.max(axis=2) > 0.0)
+    usable &= vals.max(axis=2) >= dark
     keep = usable.sum(axis=1) >= min_samples
     rows, cols, vals, usable = rows[keep], cols[keep], vals[keep], usable[keep]
     if rows.size == 0:

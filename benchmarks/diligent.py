@@ -1,0 +1,196 @@
+"""DiLiGenT (real photographs, ground-truth normals): ours against Lambertian photometric stereo.
+
+For each object (the five in ``../shared/data/DiLiGenT`` and any DiLiGenT-layout folder
+given with ``--folders``, 16-bit originals included):
+
+(a) least-squares Lambertian photometric stereo (Woodham) on the same samples and
+    lights (every unsaturated, non-black sample of all lights), and
+(b) ours: lumitexels with Woodham start normals, ``cluster`` (``--materials``, default
+    3), ``project`` (+ PFA) and ``fit_normals`` with the library defaults — the
+    ``lumitexel fit --materials 3 --normals`` of the issue — with every light in the fit;
+
+mean and median angular error against ``Normal_gt.mat`` over the fitted pixels.  Then
+held-out-light relighting: 12 lights held out (every 8th, starting with the 4th:
+indices 3, 11, 19, ..., 91), both models fitted on the other lights, and the relative
+RMS ``sqrt(sum |pred - obs|^2 / sum |obs|^2)`` over the held-out samples (the samples
+of ours' lumitexel set; the Lambertian prediction is ``albedo_c max(0, l . n)``), ours
+and the ratio ours / Lambertian.  Printed as the README's markdown table: our row and
+the Woodham row measured here, the published rows beside them.
+
+``--stride K`` keeps the pixels with ``row % K == 0`` and ``column % K == 0`` (K^2 fewer)
+for quick runs; ``--robust`` and ``--min-code`` select the robust fit and the dark-sample
+handling of ``lumitexel.robust`` (docs/robust-fitting.md).
+
+Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
+      [--folders PATH ...] [--robust off|cauchy|tukey|auto] [--no-heldout]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from lumitexel.baselines import woodham
+from lumitexel.options import NormalOptions
+from lumitexel.photometric import load_photometric_stereo, photometric_lumitexels
+from lumitexel.robust import fit_photometric, predict_samples
+
+ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "DiLiGenT"
+OBJECTS = ("ball", "cat", "pot1", "goblet", "reading")
+#: Published mean angular errors (degrees) on the 16-bit data (DiLiGenT paper, table 2).
+PUBLISHED = {
+    "least squares (Woodham)": (4.10, 8.41, 8.89, 18.50, 19.80),
+    "Goldman et al. 2010": (3.21, 8.22, 8.53, 14.22, 19.07),
+    "Alldrin et al. 2008": (2.71, 6.53, 7.23, 13.93, 14.17),
+    "Shi et al. 2014": (1.74, 6.12, 6.51, 10.09, 13.63),
+    "Ikehata and Aizawa 2014": (3.34, 6.74, 6.64, 9.71, 14.19),
+}
+HELDOUT = np.arange(3, 96, 8)  # 12 lights: 3, 11, ..., 91
+
+
+def angular(n, gt):
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.sum(n * gt, axis=1), -1.0, 1.0)))
+
+
+def subsample(ps, stride):
+    if stride > 1:
+        rows, cols = np.indices(ps.mask.shape)
+        ps.mask = ps.mask & (rows % stride == 0) & (cols % stride == 0)
+    return ps
+
+
+def pixel_of(lt, shape):
+    return lt.texel[:, 1].astype(np.int64) * shape[1] + lt.texel[:, 0].astype(np.int64)
+
+
+def lambert_predict(lt, normal, albedo):
+    """``albedo_c max(0, l . n)`` of every sample of ``lt`` with per-lumitexel normals."""
+    owner = lt.sample_lumitexel()
+    cos = np.maximum(np.einsum("ij,ij->i", lt.light, normal[owner]), 0.0)
+    return albedo[owner] * cos[:, None]
+
+
+def rel_rms(pred, obs):
+    return float(np.sqrt(np.sum((pred - obs) ** 2) / np.sum(obs.astype(np.float64) ** 2)))
+
+
+def run_object(folder, args):
+    t0 = time.perf_counter()
+    ps = subsample(load_photometric_stereo(folder), args.stride)
+    if ps.normals is None:
+        raise SystemExit(f"{folder}: no Normal_gt.mat / normal.txt")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        flat = photometric_lumitexels(ps, normals="flat", min_code=args.min_code)
+        lt = photometric_lumitexels(ps, normals="woodham", min_code=args.min_code)
+    shape = ps.mask.shape
+    gt_flat = ps.normals.reshape(-1, 3)
+    # (a) least squares Lambertian on every light
+    n_ls, _, _ = woodham(flat)
+    e_ls = angular(n_ls, gt_flat[pixel_of(flat, shape)])
+    # (b) ours, every light in the fit
+    t = time.perf_counter()
+    sv, info = fit_photometric(lt, args.materials, robust=args.robust, normal_options=args.no)
+    t_fit = time.perf_counter() - t
+    e_ours = angular(sv.normals.astype(np.float64), gt_flat[pixel_of(lt, shape)])
+    res = {"name": ps.name, "pixels": lt.n_lumitexels, "ls": e_ls, "ours": e_ours,
+           "t_fit": t_fit, "info": info}  # fmt: skip
+    if not args.no_heldout:
+        held = np.isin(lt.image, HELDOUT)
+        train, tr_idx = lt.select_samples(~held)
+        sv_tr, _ = fit_photometric(train, args.materials, robust=args.robust,
+                                   normal_options=args.no)  # fmt: skip
+        has = np.zeros(lt.n_lumitexels, bool)
+        has[tr_idx] = True
+        val_mask = held & has[lt.sample_lumitexel()]
+        val, val_idx = lt.select_samples(val_mask)
+        pos = np.full(lt.n_lumitexels, -1)
+        pos[tr_idx] = np.arange(tr_idx.size)
+        pred = predict_samples(val, sv_tr, lumitexels=pos[val_idx])
+        # Lambertian on the training lights of the flat set, looked up by pixel
+        fl_train, fl_idx = flat.select_samples(~np.isin(flat.image, HELDOUT))
+        n_l, a_l, _ = woodham(fl_train)
+        lookup = {p: i for i, p in enumerate(pixel_of(fl_train, shape))}
+        li = np.array([lookup.get(p, -1) for p in pixel_of(val, shape)])
+        ok = li >= 0
+        obs = val.reflectance.astype(np.float64)
+        owner_ok = ok[val.sample_lumitexel()]
+        lam = lambert_predict(val, np.where(ok[:, None], n_l[np.maximum(li, 0)], 0.0),
+                              np.where(ok[:, None], a_l[np.maximum(li, 0)], 0.0))  # fmt: skip
+        res["held_ours"] = rel_rms(pred[owner_ok], obs[owner_ok])
+        res["held_ls"] = rel_rms(lam[owner_ok], obs[owner_ok])
+        res["held_samples"] = int(owner_ok.sum())
+    res["t_total"] = time.perf_counter() - t0
+    return res
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--stride", type=int, default=1, help="keep pixels with row, col % K == 0")
+    ap.add_argument("--objects", nargs="*", default=list(OBJECTS))
+    ap.add_argument("--folders", nargs="*", default=[], type=Path,
+                    help="further DiLiGenT-layout folders")  # fmt: skip
+    ap.add_argument("--materials", type=int, default=3)
+    ap.add_argument("--robust", default="off", choices=("off", "cauchy", "tukey", "auto"))
+    ap.add_argument(
+        "--min-code",
+        type=float,
+        default=0.0,
+        help="drop samples darker than this many 8-bit codes (0: keep all)",
+    )
+    ap.add_argument("--no-heldout", action="store_true")
+    args = ap.parse_args()
+    args.no = NormalOptions()
+    folders = []
+    for obj in args.objects:
+        f = ROOT / f"{obj}PNG"
+        if not f.is_dir():
+            raise SystemExit(f"{f}: not found (../shared is absent?)")
+        folders.append(f)
+    folders += list(args.folders)
+    results = []
+    for f in folders:
+        r = run_object(f, args)
+        results.append(r)
+        line = (f"{r['name']}: {r['pixels']} pixels; Lambertian mean {r['ls'].mean():.2f} "
+                f"median {np.median(r['ls']):.2f}; ours mean {r['ours'].mean():.2f} median "
+                f"{np.median(r['ours']):.2f} deg")  # fmt: skip
+        if "held_ours" in r:
+            line += (f"; held-out rel. RMS ours {r['held_ours']:.4f}, Lambertian "
+                     f"{r['held_ls']:.4f}, ratio {r['held_ours'] / r['held_ls']:.3f}")  # fmt: skip
+        line += f"; fit {r['t_fit']:.0f} s, total {r['t_total']:.0f} s"
+        if r["info"]:
+            line += f"; robust {r['info']}"
+        print(line, flush=True)
+    names = [r["name"].replace("PNG", "") for r in results]
+    print()
+    print(f"stride {args.stride}, robust {args.robust}, min_code {args.min_code}, "
+          f"materials {args.materials}; mean angular error (degrees)")  # fmt: skip
+    print("| method | " + " | ".join(names) + " | mean |")
+    print("|---" * (len(names) + 2) + "|")
+
+    def row(label, vals):
+        vals = list(vals)
+        cells = ["" if v is None else f"{v:.2f}" for v in vals]
+        known = [v for v in vals if v is not None]
+        mean = f"{np.mean(known):.2f}" if len(known) == len(vals) else ""
+        print(f"| {label} | " + " | ".join(cells) + f" | {mean} |")
+
+    row("least squares (measured here)", [r["ls"].mean() for r in results])
+    row("**ours**", [r["ours"].mean() for r in results])
+    row("ours, median", [float(np.median(r["ours"])) for r in results])
+    for label, vals in PUBLISHED.items():
+        pub = dict(zip(OBJECTS, vals, strict=True))
+        row(f"{label} (published, 16-bit)", [pub.get(n) for n in names])
+    if all("held_ours" in r for r in results):
+        row("held-out rel. RMS, ours / Lambertian", [r["held_ours"] / r["held_ls"]
+                                                     for r in results])  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

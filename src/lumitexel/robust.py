@@ -1,0 +1,278 @@
+"""Robust fitting: samples the reflection model cannot explain, found and left out.
+
+Real photographs hold samples that are not direct reflection of the light: cast
+shadows (much darker than the model predicts), interreflection in concave regions
+(brighter), and on single-view data there is no mesh whose shadow rays would find
+them (§5).  They enter a least-squares fit as if they were reflectance and pull the
+BRDFs and, most, the normals.  This module detects them by iteratively reweighted
+fitting (IRLS) on the relative residual of each sample against the current model,
+
+.. math::  r_i = (\\bar y_i - \\bar p_i) / \\max(\\bar p_i, \\phi \\langle \\bar p \\rangle_L),
+
+(``ybar`` / ``pbar``: the mean over the colour channels of the observed / predicted
+sample, ``<pbar>_L`` the mean prediction of the sample's lumitexel, ``phi`` =
+:data:`FLOOR`), scaled by a robust global scale ``sigma = 1.4826 MAD(r)`` and weighted
+by Tukey's biweight (``c = 4.685``) or the Cauchy weight (``c = 2.385``) of
+``r / sigma`` (:func:`robust_weights`).
+
+The fits take the weights as follows: a sample whose weight is below
+:data:`LEAVE_OUT` is left out of every fit (the LM cluster fits, the NNLS
+projection and the normal fit, which have no per-sample weight input, see
+docs/robust-fitting.md); the normal fit (whose kernel takes per-sample weights) weights
+the remaining samples by ``w``.  Every lumitexel keeps at least ``min_keep`` samples
+(its best-fitting ones), so no pixel loses its estimate.  :func:`fit_photometric` runs
+the outer loop: fit, weights, refit on the kept samples, ``rounds`` times.
+
+Per-light scales (:func:`light_scales`): data without calibrated light intensities
+(psmImages) are fitted, then each light's RGB scale is the least-squares ratio of the
+observed to the predicted samples of that light over all pixels, normalized to mean 1
+per channel; dividing the samples by it and refitting is one round of the joint
+estimate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .brdf.lafortune import predict, stack_params
+from .clustering import cluster
+from .errors import InputError
+from .lumitexels import LumitexelSet
+from .normals import fit_normals
+from .options import NormalOptions
+from .projection import SVBRDF, project
+
+__all__ = [
+    "FLOOR",
+    "LEAVE_OUT",
+    "ROBUST",
+    "fit_photometric",
+    "light_scales",
+    "mad_scale",
+    "predict_samples",
+    "relative_residuals",
+    "robust_weights",
+]
+
+#: Robust loss functions and their tuning constants (95 % efficiency under Gaussian noise).
+ROBUST = {"tukey": 4.685, "cauchy": 2.385}
+#: The prediction floor of the relative residual, relative to the lumitexel's mean.
+FLOOR = 0.1
+#: Samples with a robust weight below this are left out of every fit.
+LEAVE_OUT = 0.25
+
+
+def predict_samples(
+    lumitexels: LumitexelSet, svbrdf: SVBRDF, lumitexels_in_svbrdf=None, normals=None
+) -> np.ndarray:
+    """The SVBRDF's prediction ``f u_z`` of every sample (reflectance-sample units).
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+    svbrdf : SVBRDF
+    lumitexels_in_svbrdf : (n,) int, optional
+        Row of the SVBRDF of each lumitexel (default: the same index).
+    normals : (n, 3) float, optional
+        Normals per lumitexel (default: the SVBRDF's fitted normals, else the set's).
+
+    Returns
+    -------
+    pred : (S, 3) float64
+    """
+    lt = lumitexels
+    n = lt.n_lumitexels
+    rows = np.arange(n) if lumitexels_in_svbrdf is None else np.asarray(lumitexels_in_svbrdf)
+    if rows.shape != (n,) or rows.min() < 0 or rows.max() >= svbrdf.labels.size:
+        raise InputError(f"lumitexels_in_svbrdf must be ({n},) rows of the SVBRDF")
+    if normals is None:
+        normals = svbrdf.normals[rows] if svbrdf.normals is not None else lt.normal
+    normals = np.asarray(normals, dtype=np.float64)
+    owner = lt.sample_lumitexel()
+    srow = rows[owner]
+    lab = svbrdf.labels[srow]
+    pred = np.zeros((lt.n_samples, 3))
+    for c, basis in enumerate(svbrdf.bases):
+        sel = np.flatnonzero(lab == c)
+        if sel.size == 0:
+            continue
+        params = stack_params(basis)
+        for k in range(len(basis)):
+            w = svbrdf.weights[srow[sel], k].astype(np.float64)
+            if not np.any(w):
+                continue
+            p = predict(params[k], lt.light[sel], lt.view[sel], normals[owner[sel]])
+            pred[sel] += w[:, None] * p
+    return pred
+
+
+def relative_residuals(lumitexels: LumitexelSet, pred, floor: float = FLOOR) -> np.ndarray:
+    """``r = (ybar - pbar) / max(pbar, floor <pbar>_L)`` per sample (module docstring).
+
+    Returns
+    -------
+    r : (S,) float64
+    """
+    lt = lumitexels
+    y = lt.reflectance.astype(np.float64).mean(axis=1)
+    p = np.asarray(pred, dtype=np.float64).mean(axis=1)
+    owner = lt.sample_lumitexel()
+    mean_p = np.bincount(owner, weights=p, minlength=lt.n_lumitexels) / np.maximum(lt.counts, 1)
+    den = np.maximum(p, floor * mean_p[owner])
+    den = np.maximum(den, 1e-12)
+    return (y - p) / den
+
+
+def mad_scale(r) -> float:
+    """Robust scale ``1.4826 median |r - median r|`` (consistent for Gaussian noise)."""
+    r = np.asarray(r, dtype=np.float64)
+    med = np.median(r)
+    return float(1.4826 * np.median(np.abs(r - med)))
+
+
+def robust_weights(r, kind: str = "tukey", scale: float | None = None) -> np.ndarray:
+    """Tukey biweight ``(1 - (r / c sigma)^2)^2`` (0 beyond ``c sigma``) or Cauchy weight
+    ``1 / (1 + (r / c sigma)^2)`` of residuals ``r``; ``sigma`` defaults to
+    :func:`mad_scale`.
+
+    Returns
+    -------
+    w : (S,) float64 in [0, 1]
+    """
+    if kind not in ROBUST:
+        raise InputError(f"robust must be one of {', '.join(ROBUST)}, got {kind!r}")
+    r = np.asarray(r, dtype=np.float64)
+    sigma = mad_scale(r) if scale is None else float(scale)
+    if not sigma > 0.0:
+        return np.ones_like(r)
+    u = r / (ROBUST[kind] * sigma)
+    if kind == "tukey":
+        return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+    return 1.0 / (1.0 + u * u)
+
+
+def _keep_mask(lt: LumitexelSet, w, min_keep: int) -> np.ndarray:
+    """``w >= LEAVE_OUT``, plus each lumitexel's ``min_keep`` highest-weight samples."""
+    owner = lt.sample_lumitexel()
+    order = np.lexsort((-w, owner))
+    rank = np.empty(lt.n_samples, dtype=np.int64)
+    rank[order] = np.arange(lt.n_samples) - lt.offsets[owner[order]]
+    return (w >= LEAVE_OUT) | (rank < min_keep)
+
+
+def _fit(lt, materials, normal_options, sample_weights=None):
+    c = cluster(lt, materials)
+    sv = project(lt, c)
+    sv.parameters["clustering"] = c.parameters
+    sv = fit_normals(lt, sv, normal_options, clustering=c.parameters,
+                     sample_weights=sample_weights)  # fmt: skip
+    return sv
+
+
+def fit_photometric(
+    lumitexels: LumitexelSet,
+    materials: int = 3,
+    robust: str = "off",
+    normal_options: NormalOptions | None = None,
+    rounds: int = 2,
+    min_keep: int = 6,
+) -> tuple[SVBRDF, dict]:
+    """Cluster, project and fit normals (the ``fit --normals`` chain), with the robust
+    outer loop of the module docstring unless ``robust="off"``.
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+    materials : int
+    robust : {"off", "tukey", "cauchy"}
+    normal_options : NormalOptions, optional
+    rounds : int
+        Reweighting rounds after the first (plain) fit.
+    min_keep : int
+        Samples every lumitexel keeps (its best-fitting ones).
+
+    Returns
+    -------
+    svbrdf : SVBRDF
+        On all lumitexels of the input (fitted to the kept samples).
+    info : dict
+        Empty for ``"off"``; else the fraction of samples left out (``left_out``), the
+        mean weight of the kept ones (``mean_weight``), the per-lumitexel fraction left
+        out (``left_out_per_lumitexel``, (n,) array) and the scale of each round.
+    """
+    if robust not in ("off", *ROBUST):
+        raise InputError(f"robust must be 'off' or one of {', '.join(ROBUST)}, got {robust!r}")
+    lt = lumitexels
+    sv = _fit(lt, materials, normal_options)
+    if robust == "off":
+        return sv, {}
+    scales = []
+    keep = np.ones(lt.n_samples, dtype=bool)
+    w = np.ones(lt.n_samples)
+    for _ in range(int(rounds)):
+        r = relative_residuals(lt, predict_samples(lt, sv))
+        sigma = mad_scale(r)
+        scales.append(sigma)
+        w = robust_weights(r, robust, sigma)
+        keep = _keep_mask(lt, w, min_keep)
+        sub, idx = lt.select_samples(keep)
+        if idx.size != lt.n_lumitexels:  # cannot happen with min_keep >= 1
+            raise InputError("robust fit: a lumitexel lost every sample")
+        sv = _fit(sub, materials, normal_options, sample_weights=np.maximum(w[keep], LEAVE_OUT))
+    owner = lt.sample_lumitexel()
+    per = 1.0 - np.bincount(owner, weights=keep, minlength=lt.n_lumitexels) / lt.counts
+    info = {
+        "robust": robust,
+        "left_out": float(1.0 - keep.mean()),
+        "mean_weight": float(w[keep].mean()),
+        "left_out_per_lumitexel": per,
+        "scales": [round(s, 4) for s in scales],
+    }
+    return sv, info
+
+
+def light_scales(lumitexels: LumitexelSet, pred, weights=None) -> np.ndarray:
+    """Per-image RGB scale: the least-squares ``k_jc`` of ``obs ~ k_jc pred`` over the
+    samples of image ``j``, normalized to mean 1 per channel over the images.
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+        With per-sample image ids.
+    pred : (S, 3) float
+    weights : (S,) float, optional
+
+    Returns
+    -------
+    scales : (k, 3) float64
+        ``k`` = largest image id + 1; images without samples get 1.
+    """
+    lt = lumitexels
+    if lt.image is None:
+        raise InputError("light_scales: the lumitexel set has no per-sample image ids")
+    img = lt.image.astype(np.int64)
+    k = int(img.max()) + 1
+    w = np.ones(lt.n_samples) if weights is None else np.asarray(weights, dtype=np.float64)
+    obs = lt.reflectance.astype(np.float64)
+    pred = np.asarray(pred, dtype=np.float64)
+    out = np.ones((k, 3))
+    for c in range(3):
+        num = np.bincount(img, weights=w * obs[:, c] * pred[:, c], minlength=k)
+        den = np.bincount(img, weights=w * pred[:, c] ** 2, minlength=k)
+        has = den > 0
+        out[has, c] = num[has] / den[has]
+        out[:, c] /= out[has, c].mean() if has.any() else 1.0
+    if not np.all(np.isfinite(out)) or np.any(out <= 0):
+        raise InputError("light_scales: a light's scale is not positive")
+    return out
+
+
+def scale_lights(lumitexels: LumitexelSet, scales) -> LumitexelSet:
+    """The set with every sample divided by its image's RGB scale."""
+    lt = lumitexels
+    s = np.asarray(scales, dtype=np.float64)[lt.image.astype(np.int64)]
+    return LumitexelSet(
+        offsets=lt.offsets, position=lt.position, normal=lt.normal, light=lt.light,
+        view=lt.view, reflectance=(lt.reflectance / s).astype(lt.reflectance.dtype),
+        texel=lt.texel, image=lt.image,
+    )  # fmt: skip
