@@ -111,7 +111,7 @@ def run_object(folder, args):
         val, val_idx = lt.select_samples(val_mask)
         pos = np.full(lt.n_lumitexels, -1)
         pos[tr_idx] = np.arange(tr_idx.size)
-        pred = predict_samples(val, sv_tr, lumitexels=pos[val_idx])
+        pred = predict_samples(val, sv_tr, lumitexels_in_svbrdf=pos[val_idx])
         # Lambertian on the training lights of the flat set, looked up by pixel
         fl_train, fl_idx = flat.select_samples(~np.isin(flat.image, HELDOUT))
         n_l, a_l, _ = woodham(fl_train)

@@ -34,11 +34,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from .baselines import woodham
 from .brdf.lafortune import predict, stack_params
 from .clustering import cluster
 from .errors import InputError
 from .lumitexels import LumitexelSet
-from .normals import fit_normals
+from .normals import fit_normals, replace_normals
 from .options import NormalOptions
 from .projection import SVBRDF, project
 
@@ -46,12 +47,14 @@ __all__ = [
     "FLOOR",
     "LEAVE_OUT",
     "ROBUST",
+    "estimate_light_scales",
     "fit_photometric",
     "light_scales",
     "mad_scale",
     "predict_samples",
     "relative_residuals",
     "robust_weights",
+    "scale_lights",
 ]
 
 #: Robust loss functions and their tuning constants (95 % efficiency under Gaussian noise).
@@ -176,6 +179,7 @@ def fit_photometric(
     normal_options: NormalOptions | None = None,
     rounds: int = 2,
     min_keep: int = 6,
+    restart: str = "fitted",
 ) -> tuple[SVBRDF, dict]:
     """Cluster, project and fit normals (the ``fit --normals`` chain), with the robust
     outer loop of the module docstring unless ``robust="off"``.
@@ -218,6 +222,12 @@ def fit_photometric(
         sub, idx = lt.select_samples(keep)
         if idx.size != lt.n_lumitexels:  # cannot happen with min_keep >= 1
             raise InputError("robust fit: a lumitexel lost every sample")
+        if restart == "fitted":
+            sub = replace_normals(sub, sv.normals.astype(np.float64))
+        elif restart == "lambert":
+            est, _, ok = woodham(sub)
+            ok &= est[:, 2] < -0.05
+            sub = replace_normals(sub, np.where(ok[:, None], est, sub.normal))
         sv = _fit(sub, materials, normal_options, sample_weights=np.maximum(w[keep], LEAVE_OUT))
     owner = lt.sample_lumitexel()
     per = 1.0 - np.bincount(owner, weights=keep, minlength=lt.n_lumitexels) / lt.counts
@@ -265,6 +275,40 @@ def light_scales(lumitexels: LumitexelSet, pred, weights=None) -> np.ndarray:
     if not np.all(np.isfinite(out)) or np.any(out <= 0):
         raise InputError("light_scales: a light's scale is not positive")
     return out
+
+
+def estimate_light_scales(
+    lumitexels: LumitexelSet,
+    materials: int = 3,
+    rounds: int = 2,
+    robust: str = "off",
+    normal_options: NormalOptions | None = None,
+) -> tuple[np.ndarray, SVBRDF, LumitexelSet]:
+    """Per-light RGB scales estimated jointly with the model (uncalibrated intensities).
+
+    Alternates ``rounds`` times: fit (:func:`fit_photometric`), the scales of
+    :func:`light_scales` from the fit's predictions, the samples divided by the product
+    of the scales so far.
+
+    Returns
+    -------
+    scales : (k, 3) float64
+        Mean 1 per channel; the samples of image ``j`` were ``scales[j]`` too bright.
+    svbrdf : SVBRDF
+        The fit to the rescaled samples.
+    lumitexels : LumitexelSet
+        The rescaled set.
+    """
+    lt = lumitexels
+    total = None
+    for _ in range(int(rounds)):
+        sv, _ = fit_photometric(lt, materials, robust=robust, normal_options=normal_options)
+        sc = light_scales(lt, predict_samples(lt, sv))
+        total = sc if total is None else total * sc
+        total /= total.mean(axis=0)
+        lt = scale_lights(lumitexels, total)
+    sv, _ = fit_photometric(lt, materials, robust=robust, normal_options=normal_options)
+    return total, sv, lt
 
 
 def scale_lights(lumitexels: LumitexelSet, scales) -> LumitexelSet:

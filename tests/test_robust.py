@@ -1,0 +1,175 @@
+"""Robust fitting (lumitexel.robust): weights, predictions, per-light scales, and a
+synthetic photometric-stereo sphere with injected cast shadows and interreflection."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from scipy.stats import median_abs_deviation
+
+from lumitexel.brdf.lafortune import Lafortune, predict, predict_each
+from lumitexel.errors import InputError
+from lumitexel.photometric import PhotometricStereo, photometric_lumitexels
+from lumitexel.robust import (
+    ROBUST,
+    estimate_light_scales,
+    fit_photometric,
+    light_scales,
+    mad_scale,
+    predict_samples,
+    relative_residuals,
+    robust_weights,
+    scale_lights,
+)
+
+BRDF = Lafortune(
+    np.array([0.5, 0.4, 0.3]),
+    np.full((1, 3), -0.7),
+    np.full((1, 3), 0.7),
+    np.full((1, 3), 25.0),
+)
+
+
+def sphere(size=24, k=40, seed=0, corrupt=True, scales=None):
+    """A glossy sphere under ``k`` lights (OpenCV frame), 1 % noise; with ``corrupt``
+    the pixels with ``n_x < -0.1`` are in cast shadow (3 % of the light) for the lights
+    with ``l_x > 0.25`` and those with ``n_y > 0.2`` get interreflected light (+0.06,
+    about 10-30 % of their value) from the lights with ``l_y < -0.3``."""
+    rng = np.random.default_rng(seed)
+    ys, xs = np.indices((size, size))
+    x = (xs + 0.5 - size / 2) / (size / 2 * 0.95)
+    y = (ys + 0.5 - size / 2) / (size / 2 * 0.95)
+    mask = x**2 + y**2 < 0.9
+    normals = np.stack([x, y, -np.sqrt(np.clip(1 - x**2 - y**2, 0, 1))], -1)
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    th = np.radians(rng.uniform(10, 50, k))
+    ph = rng.uniform(0, 2 * np.pi, k)
+    lights = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), -np.cos(th)], 1)
+    imgs = np.zeros((k, size, size, 3))
+    r, c = np.nonzero(mask)
+    n = normals[r, c]
+    for j in range(k):
+        val = np.clip(predict(BRDF.to_params(), np.broadcast_to(lights[j], n.shape),
+                              np.broadcast_to([0, 0, -1.0], n.shape), n), 0, None)  # fmt: skip
+        if corrupt:
+            val[(n[:, 0] < -0.1) & (lights[j, 0] > 0.25)] *= 0.03
+            val[(n[:, 1] > 0.2) & (lights[j, 1] < -0.3)] += 0.06
+        imgs[j, r, c] = val
+    imgs *= 0.8 / imgs.max()
+    imgs *= np.exp(rng.normal(0, 0.01, imgs.shape))
+    if scales is not None:
+        imgs *= scales[:, None, None, :]
+    imgs = np.clip(imgs, 0, 0.98).astype(np.float32)
+    return PhotometricStereo(imgs, mask, lights, np.ones((k, 3)), normals, "sphere", 16)
+
+
+def lumitexels(ps):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return photometric_lumitexels(ps)
+
+
+def angles(lt, ps, normals):
+    gt = ps.normals[lt.texel[:, 1].astype(int), lt.texel[:, 0].astype(int)]
+    n = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.sum(n * gt, axis=1), -1, 1))), gt
+
+
+def test_weights_closed_form():
+    r = np.linspace(-3, 3, 61)
+    sigma = 0.5
+    u = r / (ROBUST["tukey"] * sigma)
+    want = np.where(np.abs(u) < 1, (1 - u**2) ** 2, 0.0)
+    np.testing.assert_allclose(robust_weights(r, "tukey", sigma), want, rtol=0, atol=1e-15)
+    u = r / (ROBUST["cauchy"] * sigma)
+    np.testing.assert_allclose(robust_weights(r, "cauchy", sigma), 1 / (1 + u**2), rtol=1e-15)
+    assert robust_weights(np.array([0.0]), "tukey", sigma)[0] == 1.0
+    with pytest.raises(InputError, match="robust"):
+        robust_weights(r, "huber")
+
+
+def test_mad_scale_matches_scipy():
+    r = np.random.default_rng(1).standard_t(3, 1001)
+    want = median_abs_deviation(r, scale="normal")
+    assert mad_scale(r) == pytest.approx(want, rel=1e-4)  # 1.4826 vs 1/Phi^-1(3/4)
+
+
+def test_predict_samples_matches_per_row_evaluation():
+    ps = sphere(size=12, k=8, corrupt=False)
+    lt = lumitexels(ps)
+    sv, _ = fit_photometric(lt, 1)
+    pred = predict_samples(lt, sv)
+    owner = lt.sample_lumitexel()
+    want = np.zeros((lt.n_samples, 3))
+    normals = sv.normals.astype(np.float64)[owner]
+    for q, b in enumerate(sv.bases[0]):
+        params = np.broadcast_to(b.to_params(), (lt.n_samples, *b.to_params().shape))
+        want += sv.weights[owner, q, None] * predict_each(params, lt.light, lt.view, normals)
+    np.testing.assert_allclose(pred, want, rtol=1e-9, atol=1e-12)
+    # a well-fitted clean sphere: small relative residuals
+    r = relative_residuals(lt, pred)
+    assert np.median(np.abs(r)) < 0.03
+
+
+def test_light_scales_exact_for_a_known_model():
+    rng = np.random.default_rng(2)
+    ps = sphere(size=12, k=10, corrupt=False)
+    lt = lumitexels(ps)
+    pred = np.abs(rng.normal(0.3, 0.1, (lt.n_samples, 3)))
+    true = rng.uniform(0.6, 1.5, (10, 3))
+    true /= true.mean(axis=0)
+    # scale_lights divides each sample by its image's scale (float32 storage: 1e-6)
+    scaled = scale_lights(lt, 1.0 / true)
+    np.testing.assert_allclose(scaled.reflectance, lt.reflectance * true[lt.image], rtol=1e-6)
+    # samples exactly pred * scale: the least-squares scales are the true ones
+    lt2 = scale_lights(lt, np.ones((10, 3)))
+    lt2.reflectance[:] = pred * true[lt.image]
+    obs = lt2.reflectance.astype(np.float64)  # float32-rounded: recovery to 1e-6
+    assert np.abs(obs / (pred * true[lt.image]) - 1).max() < 1e-6
+    np.testing.assert_allclose(light_scales(lt2, pred), true, rtol=1e-6)
+
+
+def test_light_scales_estimated_jointly():
+    rng = np.random.default_rng(3)
+    true = rng.uniform(0.7, 1.3, (40, 3))
+    true /= true.mean(axis=0)
+    ps = sphere(corrupt=False, scales=true)
+    lt = lumitexels(ps)
+    est, sv, fixed = estimate_light_scales(lt, materials=1, rounds=2)
+    err = np.abs(est / true - 1)
+    before = np.abs(1 / true - 1)  # the scales vary by +-30 %: 14 % mean, 30 % max
+    assert err.mean() < 0.2 * before.mean()
+    assert err.max() < 0.1
+    ang, _ = angles(fixed, ps, sv.normals.astype(np.float64))
+    plain, _ = fit_photometric(lt, 1)
+    ang0, _ = angles(lt, ps, plain.normals.astype(np.float64))
+    assert ang.mean() < ang0.mean()
+    # the fit explains the images far better (1 % noise against 14 % scale errors)
+    assert sv.rms["NF"] < 0.5 * plain.rms["NF"]
+
+
+def test_robust_fit_recovers_normals_under_shadows_and_interreflection():
+    ps = sphere()
+    lt = lumitexels(ps)
+    plain, info0 = fit_photometric(lt, 1, robust="off")
+    rob, info = fit_photometric(lt, 1, robust="tukey")
+    assert info0 == {}
+    a0, gt = angles(lt, ps, plain.normals.astype(np.float64))
+    a1, _ = angles(lt, ps, rob.normals.astype(np.float64))
+    bad = (gt[:, 0] < -0.1) | (gt[:, 1] > 0.2)
+    clean = ~bad
+    # the plain fit is pulled 10-20 degrees off where samples are corrupted ...
+    assert a0[bad].mean() > 10.0
+    # ... the robust fit much less, and the clean part stays as good
+    assert a1[bad].mean() < 0.4 * a0[bad].mean()
+    assert np.median(a1[bad]) < 2.0
+    assert a1[clean].mean() < max(1.5 * a0[clean].mean(), 0.3)
+    # the injected samples are the ones left out
+    owner = lt.sample_lumitexel()
+    assert 0.1 < info["left_out"] < 0.5
+    per = info["left_out_per_lumitexel"]
+    assert per.shape == (lt.n_lumitexels,)
+    assert per[clean].mean() < 0.5 * per[bad].mean()
+    assert owner.size == lt.n_samples
