@@ -27,8 +27,8 @@ LAYERS = [
      "kernels.projection", "kernels.normal_fit", "kernels.smooth"],
     ["capture", "importers", "baselines", "synthetic", "validation"],
     ["fitting", "clustering", "projection", "normals", "resample", "photometric"],
-    ["model", "render", "export", "report", "studio", "viewer", "calibrate", "calibrate.hdr",
-     "calibrate.intrinsics", "calibrate.registration", "calibrate.spheres"],
+    ["model", "render", "export", "report", "studio", "viewer", "robust", "calibrate",
+     "calibrate.hdr", "calibrate.intrinsics", "calibrate.registration", "calibrate.spheres"],
     ["pipeline", "demo", "batch", "scaleout"],
     ["cli", "__main__", ""],
 ]  # fmt: skip

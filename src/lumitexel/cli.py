@@ -196,9 +196,10 @@ def _cmd_fit(args) -> int:
         clusters = cluster(lt, options=co, progress=say)
         svbrdf = project(lt, clusters, options=po, progress=say)
         if args.normals:
-            from .normals import fit_normals
+            from .robust import fit_normals_robust  # robust "off": fit_normals
 
-            svbrdf = fit_normals(lt, svbrdf, no, clustering=clusters.parameters, progress=say)
+            svbrdf, _ = fit_normals_robust(lt, svbrdf, no, clustering=clusters.parameters,
+                                           progress=say)  # fmt: skip
     svbrdf.parameters["clustering"] = clusters.parameters
     out = svbrdf.save(args.output)
     if not args.quiet:

@@ -471,6 +471,14 @@ class NormalOptions(Options):
     recluster: bool = option(False, "after each normal fit cluster again under the fitted "
                              "normals instead of refitting the clusters with fixed labels "
                              "(the paper)")  # fmt: skip
+    robust: str = option(
+        "off", "robust loss of the fit (lumitexel.robust): samples the model cannot explain "
+        "(cast shadow, interreflection) are found by iteratively reweighted fitting with a "
+        "Tukey or Cauchy weight of the relative residual and left out / down-weighted; off "
+        "(plain least squares)", choices=("off", "tukey", "cauchy"),
+    )  # fmt: skip
+    robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "
+                                "project, normal fit again)", low=0, high=10)  # fmt: skip
 
 
 @dataclass

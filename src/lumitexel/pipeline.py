@@ -62,11 +62,10 @@ from .calibrate import calibrate_capture
 from .capture import load_capture
 from .clustering import Clustering, cluster
 from .errors import InputError
-from .files import atomic_write, read_json, write_json
+from .files import atomic_write, read_json, save_npy, write_json
 from .geometry import atlas_uvs, load_mesh, read_obj
 from .lumitexels import LumitexelSet
 from .model import build_model
-from .normals import fit_normals
 from .options import STAGES, ReconstructConfig, load_config
 from .photometric import (
     load_photometric_stereo,
@@ -77,6 +76,7 @@ from .photometric import (
 from .projection import SVBRDF, project
 from .report import write_report
 from .resample import resample, write_resampled
+from .robust import fit_normals_robust
 
 __all__ = ["STAGES", "Event", "ReconstructConfig", "load_config", "plan", "reconstruct"]
 
@@ -488,10 +488,19 @@ def _project(lt_path, cl_dir, out, opts, say):
 
 def _normals(lt_path, pr_dir, cl_dir, out, opts, say):
     lt = LumitexelSet.load(lt_path)
-    sv = fit_normals(lt, SVBRDF.load(pr_dir), opts, clustering=Clustering.load(cl_dir).parameters,
-                     progress=say)  # fmt: skip
+    sv, info = fit_normals_robust(
+        lt,
+        SVBRDF.load(pr_dir),
+        opts,  # robust: off = fit_normals
+        clustering=Clustering.load(cl_dir).parameters,
+        progress=say,
+    )
     sv.save(out)
-    return {f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}
+    extra = {}
+    if info:  # the robust fit: fraction of samples left out, per lumitexel as well
+        save_npy(out / "left_out.npy", info["left_out_per_lumitexel"].astype(np.float32))
+        extra = {"robust_left_out": round(info["left_out"], 5)}
+    return {**{f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}, **extra}
 
 
 def _model(res_dir, fit_dir, out, cfg, doc):

@@ -40,7 +40,7 @@ from .clustering import cluster
 from .errors import InputError
 from .lumitexels import LumitexelSet
 from .normals import fit_normals, replace_normals
-from .options import NormalOptions
+from .options import ClusterOptions, NormalOptions, ProjectOptions
 from .projection import SVBRDF, project
 
 __all__ = [
@@ -48,6 +48,7 @@ __all__ = [
     "LEAVE_OUT",
     "ROBUST",
     "estimate_light_scales",
+    "fit_normals_robust",
     "fit_photometric",
     "light_scales",
     "mad_scale",
@@ -163,62 +164,76 @@ def _keep_mask(lt: LumitexelSet, w, min_keep: int) -> np.ndarray:
     return (w >= LEAVE_OUT) | (rank < min_keep)
 
 
-def _fit(lt, materials, normal_options, sample_weights=None):
-    c = cluster(lt, materials)
-    sv = project(lt, c)
-    sv.parameters["clustering"] = c.parameters
-    sv = fit_normals(lt, sv, normal_options, clustering=c.parameters,
-                     sample_weights=sample_weights)  # fmt: skip
-    return sv
-
-
-def fit_photometric(
+def fit_normals_robust(
     lumitexels: LumitexelSet,
-    materials: int = 3,
-    robust: str = "off",
-    normal_options: NormalOptions | None = None,
-    rounds: int = 2,
-    min_keep: int = 6,
+    svbrdf: SVBRDF,
+    options: NormalOptions | None = None,
+    *,
+    clustering: dict | None = None,
+    progress=None,
     restart: str = "fitted",
+    min_keep: int = 6,
 ) -> tuple[SVBRDF, dict]:
-    """Cluster, project and fit normals (the ``fit --normals`` chain), with the robust
-    outer loop of the module docstring unless ``robust="off"``.
+    """:func:`lumitexel.normals.fit_normals`, then ``options.robust_rounds`` rounds of the
+    robust outer loop (module docstring) when ``options.robust`` is not ``"off"``: the
+    weights from the current fit, then clustering (the parameters ``clustering``, as
+    ``fit_normals`` re-clusters), projection and normal fit on the kept samples, with
+    the kept samples' weights in the normal fit.
 
     Parameters
     ----------
     lumitexels : LumitexelSet
-    materials : int
-    robust : {"off", "tukey", "cauchy"}
-    normal_options : NormalOptions, optional
-    rounds : int
-        Reweighting rounds after the first (plain) fit.
+    svbrdf : SVBRDF
+        The projection of ``lumitexels`` (:func:`lumitexel.project`).
+    options : NormalOptions
+        ``robust`` and ``robust_rounds`` select the loop; the rest go to ``fit_normals``.
+    clustering : dict, optional
+        Parameters of :func:`lumitexel.cluster` (default: ``svbrdf.parameters``'s).
+    restart : {"fitted", "input", "lambert"}
+        Start (and bound centre) of the normal fits of the robust rounds: the previous
+        round's fitted normals (default: the first fit is bounded around Lambertian
+        normals that the outliers pulled off), the input normals, or Woodham's normals
+        from the kept samples.
     min_keep : int
         Samples every lumitexel keeps (its best-fitting ones).
 
     Returns
     -------
     svbrdf : SVBRDF
-        On all lumitexels of the input (fitted to the kept samples).
+        On all lumitexels of the input (fitted to the kept samples); its
+        ``parameters["robust"]`` holds the summary of ``info``.
     info : dict
         Empty for ``"off"``; else the fraction of samples left out (``left_out``), the
-        mean weight of the kept ones (``mean_weight``), the per-lumitexel fraction left
-        out (``left_out_per_lumitexel``, (n,) array) and the scale of each round.
+        mean weight of the kept ones (``mean_weight``), quantiles of the per-lumitexel
+        fraction left out, the per-lumitexel fraction (``left_out_per_lumitexel``, (n,)
+        array) and the scale of each round.
     """
+    opts = NormalOptions.resolve(options, {}, where="fit_normals_robust")
+    robust, rounds = opts.robust, opts.robust_rounds
     if robust not in ("off", *ROBUST):
         raise InputError(f"robust must be 'off' or one of {', '.join(ROBUST)}, got {robust!r}")
+    if restart not in ("fitted", "input", "lambert"):
+        raise InputError(f"restart must be 'fitted', 'input' or 'lambert', got {restart!r}")
+    say = progress or (lambda msg: None)
     lt = lumitexels
-    sv = _fit(lt, materials, normal_options)
-    if robust == "off":
+    cp = ClusterOptions.pick(clustering or svbrdf.parameters.get("clustering") or {})
+    cp.setdefault("materials", len(svbrdf.bases))
+    proj = {**ProjectOptions.pick(svbrdf.parameters), "basis_size": svbrdf.basis_size,
+            "pfa": bool(svbrdf.parameters.get("pfa", True))}  # fmt: skip
+    sv = fit_normals(lt, svbrdf, opts, clustering=cp, progress=progress)
+    if robust == "off" or rounds == 0:
         return sv, {}
     scales = []
     keep = np.ones(lt.n_samples, dtype=bool)
     w = np.ones(lt.n_samples)
-    for _ in range(int(rounds)):
+    for it in range(int(rounds)):
         r = relative_residuals(lt, predict_samples(lt, sv))
         sigma = mad_scale(r)
         scales.append(sigma)
         w = robust_weights(r, robust, sigma)
         keep = _keep_mask(lt, w, min_keep)
+        say(f"robust round {it + 1}: scale {sigma:.4g}, {1.0 - keep.mean():.1%} of the "
+            "samples left out")  # fmt: skip
         sub, idx = lt.select_samples(keep)
         if idx.size != lt.n_lumitexels:  # cannot happen with min_keep >= 1
             raise InputError("robust fit: a lumitexel lost every sample")
@@ -228,17 +243,52 @@ def fit_photometric(
             est, _, ok = woodham(sub)
             ok &= est[:, 2] < -0.05
             sub = replace_normals(sub, np.where(ok[:, None], est, sub.normal))
-        sv = _fit(sub, materials, normal_options, sample_weights=np.maximum(w[keep], LEAVE_OUT))
+        c = cluster(sub, **cp)
+        sv = project(sub, c, **proj)
+        sv.parameters["clustering"] = c.parameters
+        sv = fit_normals(sub, sv, opts, clustering=cp, progress=progress,
+                         sample_weights=np.maximum(w[keep], LEAVE_OUT))  # fmt: skip
     owner = lt.sample_lumitexel()
     per = 1.0 - np.bincount(owner, weights=keep, minlength=lt.n_lumitexels) / lt.counts
     info = {
         "robust": robust,
+        "rounds": int(rounds),
         "left_out": float(1.0 - keep.mean()),
         "mean_weight": float(w[keep].mean()),
-        "left_out_per_lumitexel": per,
-        "scales": [round(s, 4) for s in scales],
+        "left_out_per_lumitexel_quantiles": {
+            q: float(np.quantile(per, float(q))) for q in ("0.1", "0.5", "0.9", "0.99")
+        },
+        "scales": [round(float(x), 5) for x in scales],
     }
+    sv.parameters["robust"] = dict(info)
+    info["left_out_per_lumitexel"] = per
     return sv, info
+
+
+def fit_photometric(
+    lumitexels: LumitexelSet,
+    materials: int = 3,
+    robust: str = "off",
+    normal_options: NormalOptions | None = None,
+    rounds: int = 2,
+    **kwargs,
+) -> tuple[SVBRDF, dict]:
+    """The ``lumitexel fit --materials M --normals`` chain (cluster, project, normal fit)
+    with the robust loop of :func:`fit_normals_robust` (``robust``, ``rounds``; keyword
+    arguments go to it).
+
+    Returns
+    -------
+    svbrdf : SVBRDF
+    info : dict
+        See :func:`fit_normals_robust`.
+    """
+    opts = NormalOptions.resolve(normal_options, {"robust": robust, "robust_rounds": rounds},
+                                 where="fit_photometric")  # fmt: skip
+    c = cluster(lumitexels, materials)
+    sv = project(lumitexels, c)
+    sv.parameters["clustering"] = c.parameters
+    return fit_normals_robust(lumitexels, sv, opts, clustering=c.parameters, **kwargs)
 
 
 def light_scales(lumitexels: LumitexelSet, pred, weights=None) -> np.ndarray:
