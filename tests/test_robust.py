@@ -173,3 +173,22 @@ def test_robust_fit_recovers_normals_under_shadows_and_interreflection():
     assert per.shape == (lt.n_lumitexels,)
     assert per[clean].mean() < 0.5 * per[bad].mean()
     assert owner.size == lt.n_samples
+
+
+def test_robust_off_is_the_plain_normal_fit():
+    from lumitexel.clustering import cluster
+    from lumitexel.normals import fit_normals
+    from lumitexel.options import NormalOptions
+    from lumitexel.projection import project
+    from lumitexel.robust import fit_normals_robust
+
+    lt = lumitexels(sphere(size=12, k=10))
+    c = cluster(lt, 1)
+    sv = project(lt, c)
+    want = fit_normals(lt, sv, clustering=c.parameters)
+    got, info = fit_normals_robust(lt, sv, NormalOptions(), clustering=c.parameters)
+    assert info == {}
+    np.testing.assert_array_equal(got.normals, want.normals)
+    np.testing.assert_array_equal(got.weights, want.weights)
+    with pytest.raises(InputError, match="robust"):
+        fit_photometric(lt, 1, robust="huber")
