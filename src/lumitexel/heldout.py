@@ -45,9 +45,10 @@ from .brdf.lafortune import predict
 from .clustering import cluster
 from .fitting import fit_brdf
 from .lumitexels import LumitexelSet
-from .normals import fit_normals, replace_normals
+from .normals import replace_normals
 from .options import ClusterOptions, NormalOptions, ProjectOptions
 from .projection import SVBRDF, project
+from .robust import fit_normals_robust
 from .validation import split_samples
 
 __all__ = ["STAGE_NAMES", "cluster_svbrdf", "heldout_chain", "select_stage"]
@@ -171,7 +172,8 @@ def heldout_chain(
     sv = project(tr, clus, options=replace(pr_opts, error_chain=False))
     add("F" if pr_opts.pfa else "P", tr, val, sv.labels, sv.bases, sv.weights)
     if normals:
-        sv_n = fit_normals(tr, sv, normal_options, clustering=clus.parameters)
+        # the normals stage's fit, robust outer loop included when the options ask for it
+        sv_n, _ = fit_normals_robust(tr, sv, normal_options, clustering=clus.parameters)
         # a held-out sample is seen under the normal its lumitexel was given in the fit
         add("NF", replace_normals(tr, sv_n.normals), replace_normals(val, sv_n.normals[rows]),
             sv_n.labels, sv_n.bases, sv_n.weights)  # fmt: skip
