@@ -79,13 +79,22 @@ def _tangent(n, rng):
     return t / np.linalg.norm(t, axis=1, keepdims=True)
 
 
-def cat_set():
+def cat_set(step=1):
+    """The cat's lumitexels (every ``step``-th pixel) and its ground-truth normals (n, 3)."""
     from lumitexel.photometric import load_photometric_stereo, photometric_lumitexels
 
     ps = load_photometric_stereo(CAT)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return photometric_lumitexels(ps, normals="woodham")
+        lt = photometric_lumitexels(ps, normals="woodham")
+    if step > 1:
+        lt = lt.subset(np.arange(0, lt.n_lumitexels, step))
+    gt = None
+    if ps.normals is not None:
+        col, row = lt.texel[:, 0].astype(int), lt.texel[:, 1].astype(int)
+        gt = ps.normals[row, col]
+        gt = gt / np.linalg.norm(gt, axis=1, keepdims=True)
+    return lt, gt
 
 
 # ------------------------------------------------------------------------ numpy pass
@@ -277,6 +286,72 @@ def print_table(title, prof, unit, lt):
                   f"{it or '':>7} | {touched or '':>18} |")  # fmt: skip
 
 
+# ------------------------------------------------------------------ accuracy figures
+def _angles(a, b):
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0)))
+
+
+def summary(c, sv, nf, gt=None):
+    """The accuracy figures of one run (arrays and numbers, for ``--save`` / ``--compare``)."""
+    out = {
+        "labels_clustering": np.asarray(c.labels),
+        "labels_final": np.asarray(nf.labels),
+        "brdfs_clustering": np.stack([b.to_params() for b in c.brdfs]),
+        "brdfs_final": np.stack([b.to_params() for b in nf.cluster_brdfs]),
+        "normals": np.asarray(nf.normals, dtype=np.float64),
+        "rms": json.dumps(
+            {
+                **{f"{k} (projection)": v for k, v in sv.rms.items()},
+                **{f"{k} (final)": v for k, v in nf.rms.items()},
+            }
+        ),  # fmt: skip
+        "choice": str(nf.parameters.get("normal_fit_clustering", {}).get("normals", "mesh")),
+    }
+    if gt is not None:
+        out["gt"] = np.asarray(gt, dtype=np.float64)
+    return out
+
+
+def print_summary(title, now, ref=None):
+    """Accuracy of this run, beside a reference run's (``--compare``) when given."""
+    rms = json.loads(str(now["rms"]))
+    rref = json.loads(str(ref["rms"])) if ref is not None else {}
+    print(f"\naccuracy, {title}" + (" (reference: --compare file)" if ref is not None else ""))
+    print("| figure | this run | reference |")
+    print("|---|---|---|")
+    for k, v in rms.items():
+        print(f"| {k}-RMS | {v:.6g} | {rref[k]:.6g} |" if k in rref else f"| {k}-RMS | {v:.6g} | |")
+    print(f"| clustering-normals choice | {now['choice']} | "
+          f"{ref['choice'] if ref is not None else ''} |")  # fmt: skip
+    if "gt" in now:
+        e = _angles(now["normals"], now["gt"])
+        line = (
+            f"| normal error vs ground truth, mean / median deg | {e.mean():.3f} / "
+            f"{np.median(e):.3f} |"
+        )
+        if ref is not None:
+            r = _angles(ref["normals"], ref["gt"])
+            line += f" {r.mean():.3f} / {np.median(r):.3f} |"
+        print(line if ref is not None else line + " |")
+    if ref is None:
+        return
+    for key in ("labels_clustering", "labels_final"):
+        same = float(np.mean(np.asarray(now[key]) == np.asarray(ref[key])))
+        print(f"| {key.replace('_', ' ')}: equal to the reference | {same:.4%} | |")
+    for key in ("brdfs_clustering", "brdfs_final"):
+        a, b = np.asarray(now[key]), np.asarray(ref[key])
+        if a.shape == b.shape:
+            d = np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-6))
+            print(f"| {key.replace('_', ' ')}: largest relative parameter change | {d:.2e} | |")
+    d = _angles(now["normals"], ref["normals"])
+    print(f"| normals: angle to the reference's, mean / max deg | {d.mean():.4f} / "
+          f"{d.max():.4f} | |")  # fmt: skip
+
+
 # ------------------------------------------------------------------ kernel timings
 def kernel_times(n_lumitexels, repeats=2):
     """Seconds of the three kernels (best of ``repeats``, after a warm-up) and the numpy
@@ -369,6 +444,9 @@ def main():
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-cat", action="store_true")
     ap.add_argument("--no-threads", action="store_true")
+    ap.add_argument("--cat-step", type=int, default=1, help="every n-th pixel of the cat")
+    ap.add_argument("--save", help="write the cat run's accuracy figures (.npz)")
+    ap.add_argument("--compare", help="print the cat run's accuracy beside this --save file")
     ap.add_argument("--sweep", action="store_true", help="cost vs samples, 1e5 .. --sweep-max")
     ap.add_argument("--sweep-max", type=float, default=1e7)
     ap.add_argument("--_kernels", type=int, default=0, help=argparse.SUPPRESS)
@@ -391,14 +469,24 @@ def main():
         if not CAT.is_dir():
             print(f"\nDiLiGenT cat: {CAT} not found (../shared is absent); skipped")
         else:
-            lt = cat_set()
+            lt, gt = cat_set(args.cat_step)
             if args.no_synthetic:
-                run_pipeline(lt.subset(np.arange(0, lt.n_lumitexels, 40)), 3, Profile())
+                warm = max(1, 40 // args.cat_step)  # JIT compilation outside the profile
+                run_pipeline(lt.subset(np.arange(0, lt.n_lumitexels, warm)), 3, Profile())
             prof = Profile()
             unit = numpy_pass(lt)
-            run_pipeline(lt, 3, prof)
-            print_table("DiLiGenT cat (3 materials, Woodham normals as mesh normals)", prof,
-                        unit, lt)  # fmt: skip
+            load0 = os.getloadavg()[0]
+            c, sv, nf = run_pipeline(lt, 3, prof)
+            step = f", every {args.cat_step}th pixel" if args.cat_step > 1 else ""
+            title = f"DiLiGenT cat{step} (3 materials, Woodham normals as mesh normals)"
+            print_table(title, prof, unit, lt)
+            print(f"load average (1 min) {load0:.2f} at the start, {os.getloadavg()[0]:.2f} "
+                  "at the end")  # fmt: skip
+            now = summary(c, sv, nf, gt)
+            ref = dict(np.load(args.compare, allow_pickle=False)) if args.compare else None
+            print_summary(f"DiLiGenT cat{step}", now, ref)
+            if args.save:
+                np.savez(args.save, **now)
     if not args.no_threads:
         threads(min(args.lumitexels, 150_000))
     if args.sweep:

@@ -182,12 +182,27 @@ def batch_sums(params, blend, hetero, wparams, floor, alpha, mode, m, uz, dxy, z
             wjac[a, i] = wj
             acc += wj * me[c, i]
         gb[a] += acc
-    for a in range(ptot):
-        for b in range(a, ptot):
-            acc = 0.0
-            for i in range(m):
-                acc += wjac[a, i] * jac[b, i]
-            hb[a, b] += acc
+    # With s = 1 (alpha = 0) M is the identity: the entries of parameters of different
+    # channels are multiplied by M = 0 in Problem.reduce (coupling), so they are skipped
+    # (a third of the pairs remain; the kept entries are the same sums, bit for bit).
+    nbas = params.shape[0]
+    if alpha == 0.0:
+        for a in range(ptot):
+            ca = (a % p) // pc
+            for q in range(a // p, nbas):
+                lo = max(a, q * p + ca * pc)
+                for b in range(lo, q * p + ca * pc + pc):
+                    acc = 0.0
+                    for i in range(m):
+                        acc += wjac[a, i] * jac[b, i]
+                    hb[a, b] += acc
+    else:
+        for a in range(ptot):
+            for b in range(a, ptot):
+                acc = 0.0
+                for i in range(m):
+                    acc += wjac[a, i] * jac[b, i]
+                hb[a, b] += acc
     if mode == 2:
         for a in range(ptot):
             c = (a % p) // pc
