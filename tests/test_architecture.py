@@ -22,13 +22,15 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "lumitexel"
 #: its own layer or lower ones; inside the stage layer only in the listed order.
 LAYERS = [
     ["errors", "_version", "constants", "files"],
-    ["lumitexels", "options", "imageio", "geometry", "brdf", "brdf.lafortune", "brdf.ggx"],
+    ["lumitexels", "store", "options", "imageio", "geometry", "brdf", "brdf.lafortune",
+     "brdf.ggx"],
     ["kernels", "kernels.vecmath", "kernels.samples", "kernels.nnls", "kernels.lm",
      "kernels.projection", "kernels.normal_fit", "kernels.smooth"],
     ["capture", "importers", "baselines", "synthetic", "validation"],
     ["fitting", "clustering", "projection", "normals", "resample", "photometric"],
-    ["model", "render", "export", "report", "studio", "viewer", "calibrate", "calibrate.hdr",
-     "calibrate.intrinsics", "calibrate.registration", "calibrate.spheres"],
+    ["model", "render", "export", "report", "studio", "viewer", "robust", "heldout",
+     "calibrate",
+     "calibrate.hdr", "calibrate.intrinsics", "calibrate.registration", "calibrate.spheres"],
     ["pipeline", "demo", "batch", "scaleout"],
     ["cli", "__main__", ""],
 ]  # fmt: skip

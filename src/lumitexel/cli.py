@@ -196,9 +196,10 @@ def _cmd_fit(args) -> int:
         clusters = cluster(lt, options=co, progress=say)
         svbrdf = project(lt, clusters, options=po, progress=say)
         if args.normals:
-            from .normals import fit_normals
+            from .robust import fit_normals_robust  # robust "off": fit_normals
 
-            svbrdf = fit_normals(lt, svbrdf, no, clustering=clusters.parameters, progress=say)
+            svbrdf, _ = fit_normals_robust(lt, svbrdf, no, clustering=clusters.parameters,
+                                           progress=say)  # fmt: skip
     svbrdf.parameters["clustering"] = clusters.parameters
     out = svbrdf.save(args.output)
     if not args.quiet:
@@ -430,6 +431,7 @@ def _reconstruct_classes() -> tuple:
     """The option classes of ``lumitexel reconstruct``, in the order of its flags."""
     from .options import (
         ClusterOptions,
+        HeldoutOptions,
         NormalOptions,
         ProjectOptions,
         ReconstructConfig,
@@ -438,7 +440,7 @@ def _reconstruct_classes() -> tuple:
     )
 
     return (ClusterOptions, ProjectOptions, ReconstructConfig, NormalOptions, ResampleOptions,
-            ReportOptions)  # fmt: skip
+            HeldoutOptions, ReportOptions)  # fmt: skip
 
 
 def _reconstruct_config(args):
@@ -455,11 +457,14 @@ def _reconstruct_config(args):
 
 def _cmd_reconstruct(args) -> int:
     cfg = _reconstruct_config(args)
+    from .options import ScaleOutOptions
     from .pipeline import reconstruct
 
+    scale = _options(args, ScaleOutOptions)
     t0 = time.perf_counter()
     with _progress(args.quiet, args.verbose, bar=True) as say:
-        summary = reconstruct(args.capture, args.output, cfg, force=args.force, progress=say)
+        summary = reconstruct(args.capture, args.output, cfg, force=args.force, progress=say,
+                              scale=scale)  # fmt: skip
     if not args.quiet:
         _print_headline(summary, Path(args.output), time.perf_counter() - t0)
     return 0
@@ -527,6 +532,15 @@ def _print_headline(summary, work, seconds, extra=()):
             f"  held-out relighting error: relative RMS {summary['heldout_rms_mean']:.1%}, "
             f"relative mean absolute {summary['heldout_mae_mean']:.1%}"
         )
+    stages = summary.get("heldout_chain", {}).get("stages")
+    if stages:
+        keys = "/".join(st["stage"] for st in stages)
+        fitted = " / ".join(f"{st['train']['relative_rms']:.1%}" for st in stages)
+        held = " / ".join(f"{st['heldout']['relative_rms']:.1%}" for st in stages)
+        lines.append(f"  {keys} relative RMS, fitted {fitted}; held-out views {held}")
+        if summary.get("model_stage"):
+            lines.append(f"  model built from stage {summary['model_stage']} (the best on the "
+                         "held-out views)")  # fmt: skip
     lines += list(extra)
     lines += [f"  model:  {work / 'model'}", f"  report: {work / 'report.html'}"]
     print("\n".join(lines))
@@ -584,7 +598,7 @@ def _cmd_demo(args) -> int:
     t0 = time.perf_counter()
     with _progress(args.quiet, verbose=False, bar=True) as say:
         summary, extra = run_demo(args.output, quick=o.quick, seed=o.seed, flash=o.flash,
-                                  progress=say)  # fmt: skip
+                                  heldout=o.heldout, progress=say)  # fmt: skip
     if not args.quiet:
         work = Path(args.output) / ("work-flash" if o.flash else "work")
         _print_headline(summary, work, time.perf_counter() - t0, extra)
@@ -755,13 +769,18 @@ def _build_reconstruct(sub):
                     "The options can also be given in a --config file (the same names with\n"
                     "underscores: materials = 3, normal_iterations = 2); the command line wins.",
         epilog="examples:\n  lumitexel reconstruct cap/ -o work/ --materials 3\n"
-               "  lumitexel reconstruct cap/ -o work/ --config recon.toml --force normals",
+               "  lumitexel reconstruct cap/ -o work/ --config recon.toml --force normals\n"
+               "  lumitexel reconstruct cap/ -o work/ --materials 3 --workers 2 "
+               "--memory-budget 512",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
     rc.add_argument("capture", type=Path, help="capture directory or capture.json")
     rc.add_argument("-o", "--output", type=Path, required=True, help="work directory")
     rc.add_argument("--config", type=Path, help="TOML or JSON file with these options")
     _add_options(rc, *_reconstruct_classes(), require=False)
+    from .options import ScaleOutOptions
+
+    _add_options(rc, ScaleOutOptions)
     rc.add_argument("--force", metavar="STAGE",
                     help=f"redo this stage and the later ones ({', '.join(STAGES)})")  # fmt: skip
     rc.add_argument("--quiet", "-q", action="store_true", help="no progress output")

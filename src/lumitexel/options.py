@@ -45,12 +45,14 @@ __all__ = [
     "SyntheticOptions",
     "VERSION",
     "ClusterOptions",
+    "HeldoutOptions",
     "NormalOptions",
     "Options",
     "ProjectOptions",
     "ReconstructConfig",
     "ReportOptions",
     "ResampleOptions",
+    "ScaleOutOptions",
     "load_config",
     "option",
     "public_name",
@@ -70,7 +72,7 @@ AOVS = ("normal", "cluster", "weights")
 #: Version of :meth:`Options.to_json`.
 VERSION = 1
 #: The stages of :func:`lumitexel.pipeline.reconstruct`, in order.
-STAGES = ("calibrate", "resample", "cluster", "project", "normals", "model", "report")
+STAGES = ("calibrate", "resample", "cluster", "project", "normals", "heldout", "model", "report")
 
 
 def option(
@@ -471,6 +473,14 @@ class NormalOptions(Options):
     recluster: bool = option(False, "after each normal fit cluster again under the fitted "
                              "normals instead of refitting the clusters with fixed labels "
                              "(the paper)")  # fmt: skip
+    robust: str = option(
+        "off", "robust loss of the fit (lumitexel.robust): samples the model cannot explain "
+        "(cast shadow, interreflection) are found by iteratively reweighted fitting with a "
+        "Tukey or Cauchy weight of the relative residual and left out / down-weighted; off "
+        "(plain least squares)", choices=("off", "tukey", "cauchy"),
+    )  # fmt: skip
+    robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "
+                                "project, normal fit again)", low=0, high=10)  # fmt: skip
 
 
 @dataclass
@@ -484,6 +494,24 @@ class ReportOptions(Options):
     embed_viewer: bool = option(False, "also write the viewer's static bundle to "
                                 "report/viewer/ and embed it in report.html (the page always "
                                 "names the lumitexel view command)")  # fmt: skip
+
+
+@dataclass
+class HeldoutOptions(Options):
+    """The held-out error per stage (:func:`lumitexel.heldout.heldout_chain`)."""
+
+    _where = "heldout"
+
+    enabled: bool = option(True, "measure every stage on held-out views (lights of single-view "
+                           "data): a second fit without them, in the report beside the error "
+                           "chain", name="heldout")  # fmt: skip
+    fraction: float = option(0.2, "share of the views (lights) held out of that fit",
+                             low=0.0, high=1.0, low_open=True, high_open=True,
+                             name="heldout_fraction")  # fmt: skip
+    seed: int = option(0, "seed of the held-out split", low=0)
+    select: bool = option(True, "build the model from the stage (cluster BRDFs, projection, "
+                          "normals) whose fit predicts the held-out views best, instead of "
+                          "from the last stage", name="select_by_heldout")  # fmt: skip
 
 
 # ------------------------------------------------------------ the other commands
@@ -601,6 +629,9 @@ class DemoOptions(Options):
     flash: bool = option(False, "a flash on the camera (calibrated capture, light at each "
                          "camera: the setup of Nam et al. 2018) instead of the raw lab "
                          "with lamps beside the cameras")  # fmt: skip
+    heldout: bool = option(False, "also measure every stage on views a second fit leaves out "
+                           "(doubles the fit time; the demo's true held-out views are "
+                           "compared in any case)")  # fmt: skip
 
 
 @dataclass
@@ -659,6 +690,7 @@ STAGE_OPTIONS = {
     "cluster": ClusterOptions,
     "project": ProjectOptions,
     "normal_fit": NormalOptions,
+    "heldout_chain": HeldoutOptions,
     "report": ReportOptions,
 }
 
@@ -684,6 +716,7 @@ class ReconstructConfig(Options):
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
     project: ProjectOptions = field(default_factory=ProjectOptions)
     normal_fit: NormalOptions = field(default_factory=NormalOptions)
+    heldout_chain: HeldoutOptions = field(default_factory=HeldoutOptions)
     report: ReportOptions = field(default_factory=ReportOptions)
     normals: bool = option(True, "fit a normal map (§9)")
 
@@ -861,6 +894,41 @@ class BatchOptions(Options):
     scheduler: str = option("", "address of a running Dask scheduler (tcp://HOST:8786) "
                             "instead of local workers; its workers must reach the captures "
                             "and OUT_DIR at the same paths", metavar="ADDRESS")  # fmt: skip
+
+    def validate(self, where: str | None = None):
+        super().validate(where)
+        where = where or self._where
+        if self.scheduler and self.workers:
+            raise InputError(f"{where}: give either a scheduler address or a number of local "
+                             "workers, not both")  # fmt: skip
+        return self
+
+
+@dataclass
+class ScaleOutOptions(Options):
+    """``lumitexel reconstruct`` on Dask workers (:mod:`lumitexel.scaleout`,
+    docs/scale-out.md): the lumitexels in a chunked Zarr store, projection and normal
+    fitting per block of lumitexels as tasks.  Neither ``workers`` nor ``scheduler``:
+    the single-process run, unchanged."""
+
+    _where = "scale-out"
+
+    workers: int = option(0, "run the stages on this many local Dask worker processes, one "
+                          "thread each, over a chunked lumitexel store (0: in this process, "
+                          "the default)", low=0)  # fmt: skip
+    scheduler: str = option("", "address of a running Dask scheduler (tcp://HOST:8786) whose "
+                            "workers run the stages; they must reach the capture and the work "
+                            "directory at the same paths", metavar="ADDRESS")  # fmt: skip
+    memory_budget: float | None = option(
+        None, "MiB of lumitexel data one task may hold: sets the lumitexels per block task, "
+        "and a cluster refit larger than it runs chunk by chunk (default: 1 GiB blocks)",
+        low=0.0, low_open=True, metavar="MIB")  # fmt: skip
+    block: int | None = option(None, "lumitexels per block task (default: from the memory "
+                               "budget)", low=1, cli=False)  # fmt: skip
+
+    @property
+    def active(self) -> bool:
+        return bool(self.workers or self.scheduler)
 
     def validate(self, where: str | None = None):
         super().validate(where)

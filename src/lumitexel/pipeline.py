@@ -13,6 +13,8 @@ resample   images -> lumitexels (§5)               ``resample/lumitexels.npz``,
 cluster    split-recluster-fit (§7)                ``cluster/clusters.json``, labels
 project    basis BRDFs, NNLS, PFA (§8)             ``project/svbrdf.json``, weights
 normals    normal fit, refit, re-project (§9)      ``normals/svbrdf.json``, normals
+heldout    the same fit without some views         ``heldout/heldout.json``: every stage's
+           (lights); every stage measured on them  error on them (``--no-heldout``: off)
 model      textures over the atlas (§10)           ``model/`` (docs/model-format.md)
 report     error chain, figures (§11)              ``report/``; ``report.html`` and
                                                    ``summary.json`` in ``work_dir``
@@ -62,12 +64,12 @@ from .calibrate import calibrate_capture
 from .capture import load_capture
 from .clustering import Clustering, cluster
 from .errors import InputError
-from .files import atomic_write, read_json, write_json
+from .files import atomic_write, read_json, save_npy, write_json
 from .geometry import atlas_uvs, load_mesh, read_obj
+from .heldout import STAGE_NAMES, cluster_svbrdf, heldout_chain, select_stage
 from .lumitexels import LumitexelSet
 from .model import build_model
-from .normals import fit_normals
-from .options import STAGES, ReconstructConfig, load_config
+from .options import STAGES, ReconstructConfig, ScaleOutOptions, load_config
 from .photometric import (
     load_photometric_stereo,
     photometric_capture,
@@ -77,6 +79,8 @@ from .photometric import (
 from .projection import SVBRDF, project
 from .report import write_report
 from .resample import resample, write_resampled
+from .robust import fit_normals_robust
+from .store import open_store, write_store
 
 __all__ = ["STAGES", "Event", "ReconstructConfig", "load_config", "plan", "reconstruct"]
 
@@ -265,6 +269,8 @@ def _plan(config: ReconstructConfig, calibrate: bool) -> list[str]:
     skip = {"calibrate"} if not calibrate else set()
     if not config.normals:
         skip.add("normals")
+    if not config.heldout_chain.enabled:
+        skip.add("heldout")
     return [s for s in STAGES if s not in skip]
 
 
@@ -283,6 +289,7 @@ def reconstruct(
     *,
     force: str | None = None,
     progress: Callable[[str], None] | None = None,
+    scale: ScaleOutOptions | None = None,
 ) -> dict:
     """Run every stage from a capture to a model and its report (see the module doc).
 
@@ -297,6 +304,12 @@ def reconstruct(
     progress : callable, optional
         Called with every progress message, an :class:`Event` (a ``str`` with the
         stage, the kind of message and the place in the :func:`plan`).
+    scale : ScaleOutOptions, optional
+        With ``workers`` or ``scheduler``: resample into a chunked store
+        (``resample/lumitexels.zarr``) and run clustering, projection and the normal fit
+        as Dask tasks over it (:mod:`lumitexel.scaleout`, docs/scale-out.md); the
+        outputs equal the single-process run's (per-lumitexel results bit for bit).
+        Without: the single-process run.
 
     Returns
     -------
@@ -323,6 +336,7 @@ def reconstruct(
         if progress is not None:
             progress(ev)
 
+    dist = _Distributed(scale, work) if scale is not None and scale.active else None
     try:
         if note:
             emit(Event(note))
@@ -340,40 +354,61 @@ def reconstruct(
         else:
             doc_cal, up = doc, cap_hash
         p_res = cfg.resample.asdict()
-        k_res = _key("resample", p_res, up, __version__)
+        # the chunked run keeps the set in a Zarr store: its own key (outputs in another form)
+        k_res = _key("resample", p_res, up, __version__, *(["zarr"] if dist else []))
         if photometric:
             run.run("resample", k_res, p_res, {"capture": up},
-                    lambda out: _resample_photometric(doc, out, say))  # fmt: skip
+                    lambda out: _resample_photometric(doc, out, say, dist))  # fmt: skip
             doc_cal = work / "resample" / "capture" / "capture.json"
+        elif dist:
+            run.run("resample", k_res, p_res, {"capture": up},
+                    lambda out: dist.resample(doc_cal, out, cfg.resample, say))  # fmt: skip
         else:
             run.run("resample", k_res, p_res, {"capture": up},
                     lambda out: _resample(doc_cal, out, cfg.resample, say))  # fmt: skip
-        lt_path = work / "resample" / "lumitexels.npz"
+        lt_path = work / "resample" / ("lumitexels.zarr" if dist else "lumitexels.npz")
         p_cl = cfg.cluster.asdict()
         k_cl = _key("cluster", p_cl, k_res)
+        cl = dist.cluster if dist else _cluster
         run.run("cluster", k_cl, p_cl, {"resample": k_res},
-                lambda out: _cluster(lt_path, out, cfg.cluster, say))  # fmt: skip
+                lambda out: cl(lt_path, out, cfg.cluster, say))  # fmt: skip
         p_pr = cfg.project.asdict()
         k_pr = _key("project", p_pr, k_cl)
+        pr = dist.project if dist else _project
         run.run("project", k_pr, p_pr, {"cluster": k_cl},
-                lambda out: _project(lt_path, work / "cluster", out, cfg.project, say))  # fmt: skip
+                lambda out: pr(lt_path, work / "cluster", out, cfg.project, say))  # fmt: skip
         fit_dir, k_fit = work / "project", k_pr
         if cfg.normals:
             p_nf = cfg.normal_fit.asdict()
             k_nf = _key("normals", p_nf, k_pr)
+            nf = dist.normals if dist else _normals
             run.run("normals", k_nf, p_nf, {"project": k_pr},
-                    lambda out: _normals(lt_path, work / "project", work / "cluster", out,
-                                         cfg.normal_fit, say))  # fmt: skip
+                    lambda out: nf(lt_path, work / "project", work / "cluster", out,
+                                   cfg.normal_fit, say))  # fmt: skip
             fit_dir, k_fit = work / "normals", k_nf
+        heldout = None
+        if cfg.heldout_chain.enabled:
+            p_ho = cfg.heldout_chain.asdict()
+            k_ho = _key("heldout", p_ho, p_cl, p_pr, cfg.normal_fit.asdict() if cfg.normals
+                        else None, k_res)  # fmt: skip
+            run.run("heldout", k_ho, p_ho, {"resample": k_res},
+                    lambda out: _heldout(lt_path, out, cfg, say))  # fmt: skip
+            heldout = work / "heldout" / "heldout.json"
+        choice = None
+        if heldout is not None and cfg.heldout_chain.select:
+            choice = _choose_stage(heldout, say)
+            if choice is not None:
+                k_fit = _key("choice", choice, k_cl, k_pr, k_fit, k_ho)
         k_mo = _key("model", k_fit, k_res)
         run.run("model", k_mo, {}, {"fit": k_fit, "resample": k_res},
-                lambda out: _model(work / "resample", fit_dir, out, cfg, doc_cal))  # fmt: skip
+                lambda out: _model(work / "resample", _fit_svbrdf(work, fit_dir, choice), out,
+                                   cfg, doc_cal))  # fmt: skip
         p_rep = cfg.report.asdict()
-        k_rep = _key("report", p_rep, k_mo, up)
+        k_rep = _key("report", p_rep, k_mo, up, k_ho if heldout else None)
         truth = None if photometric else doc.parent / "truth"
         run.run("report", k_rep, p_rep, {"model": k_mo},
-                lambda out: _report(work, doc_cal, out, cfg, run.manifests, say,
-                                    truth))  # fmt: skip
+                lambda out: _report(work, doc_cal, out, cfg, run.manifests, say, truth,
+                                    heldout, _fit_svbrdf(work, fit_dir, choice)))  # fmt: skip
         rep = work / "report"
         for name in ("report.html", "summary.json"):
             data = (rep / name).read_bytes()
@@ -382,8 +417,80 @@ def reconstruct(
         run.event("finished", f"finished: model in {work / 'model'}, report {work / 'report.html'}")
         return summary
     finally:
+        if dist is not None:
+            dist.close()
         log.close()
         _unlock(lock)
+
+
+class _Distributed:
+    """The stages of a run on Dask workers (:mod:`lumitexel.scaleout`); the client (a
+    LocalCluster of ``workers`` processes, or the scheduler's) starts with the first
+    stage that runs."""
+
+    def __init__(self, scale: ScaleOutOptions, work: Path):
+        self.scale, self.work = scale, work
+        self.client = self.local = None
+
+    def _client(self, say):
+        if self.client is None:
+            from .scaleout import open_client
+
+            self.client, self.local, where = open_client(self.scale.workers,
+                                                           self.scale.scheduler)  # fmt: skip
+            say(f"Dask: {where}")
+        return self.client
+
+    def close(self):
+        if self.client is not None:
+            self.client.close()
+        if self.local is not None:
+            self.local.close()
+
+    def chunked(self, store, say):
+        from .scaleout import Chunked, block_size
+
+        client = self._client(say)
+        st = open_store(store)
+        budget = self.scale.memory_budget
+        block = self.scale.block or block_size(budget or 1024.0, st.n_samples / st.n_lumitexels)
+        return Chunked(client, store, block, budget, progress=say)
+
+    def _summary(self, extra):
+        from .scaleout import worker_peak_rss
+
+        peaks = worker_peak_rss(self.client) if self.client is not None else {}
+        return {**extra, "worker_peak_rss_mib": max(peaks.values(), default=0.0)}
+
+    def resample(self, doc, out, opts, say):
+        cap = load_capture(doc)
+        st, summary = resample(cap, options=opts, progress=say, store=out / "lumitexels.zarr")
+        write_resampled(out / "lumitexels.zarr", st, summary)
+        return {"lumitexels": st.n_lumitexels, "samples": st.n_samples,
+                "texture_size": summary.texture_size}  # fmt: skip
+
+    def cluster(self, store, out, opts, say):
+        ch = self.chunked(store, say)
+        c = ch.cluster(opts.asdict())
+        c.save(out)
+        return self._summary({"clusters": c.n_clusters, "sizes": [int(x) for x in c.counts]})
+
+    def project(self, store, cl_dir, out, opts, say):
+        from .scaleout import project_chunked
+
+        ch = self.chunked(store, say)
+        sv = project_chunked(ch, Clustering.load(cl_dir), opts)
+        sv.save(out)
+        return self._summary({f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()})
+
+    def normals(self, store, pr_dir, cl_dir, out, opts, say):
+        from .scaleout import fit_normals_chunked
+
+        ch = self.chunked(store, say)
+        sv = fit_normals_chunked(ch, SVBRDF.load(pr_dir), opts,
+                                 clustering=Clustering.load(cl_dir).parameters)  # fmt: skip
+        sv.save(out)
+        return self._summary({f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()})
 
 
 # ---------------------------------------------------------------------------- lock
@@ -453,7 +560,7 @@ def _resample(doc, out, opts, say):
             "texture_size": summary.texture_size}  # fmt: skip
 
 
-def _resample_photometric(src, out, say):
+def _resample_photometric(src, out, say, dist=None):
     """Photometric-stereo data: lumitexels per mask pixel (Woodham start normals), the
     image plane as mesh and atlas, and the data set as a native capture for the model
     and the report (:func:`lumitexel.photometric.photometric_capture`)."""
@@ -468,7 +575,11 @@ def _resample_photometric(src, out, say):
     hist = np.bincount(lt.counts).tolist()
     summary = {"lumitexels": lt.n_lumitexels, "samples": lt.n_samples, "dropped": {},
                "samples_per_lumitexel_histogram": hist, "texture_size": size}  # fmt: skip
-    write_resampled(out / "lumitexels.npz", lt, summary, atlas=photometric_mesh(ps.mask))
+    if dist is not None:  # the chunked run: the set as a store
+        lt = write_store(lt, out / "lumitexels.zarr")
+        lt = open_store(lt)
+    write_resampled(out / ("lumitexels.zarr" if dist else "lumitexels.npz"), lt, summary,
+                    atlas=photometric_mesh(ps.mask))  # fmt: skip
     photometric_capture(ps, out / "capture")
     say(f"{ps.name}: {ps.images.shape[0]} images, {lt!r}")
     return {"lumitexels": lt.n_lumitexels, "samples": lt.n_samples, "texture_size": size}
@@ -488,15 +599,72 @@ def _project(lt_path, cl_dir, out, opts, say):
 
 def _normals(lt_path, pr_dir, cl_dir, out, opts, say):
     lt = LumitexelSet.load(lt_path)
-    sv = fit_normals(lt, SVBRDF.load(pr_dir), opts, clustering=Clustering.load(cl_dir).parameters,
-                     progress=say)  # fmt: skip
+    sv, info = fit_normals_robust(
+        lt,
+        SVBRDF.load(pr_dir),
+        opts,  # robust: off = fit_normals
+        clustering=Clustering.load(cl_dir).parameters,
+        progress=say,
+    )
     sv.save(out)
-    return {f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}
+    extra = {}
+    if info:  # the robust fit: fraction of samples left out, per lumitexel as well
+        save_npy(out / "left_out.npy", info["left_out_per_lumitexel"].astype(np.float32))
+        extra = {"robust_left_out": round(info["left_out"], 5)}
+    return {**{f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}, **extra}
 
 
-def _model(res_dir, fit_dir, out, cfg, doc):
-    lt = LumitexelSet.load(res_dir / "lumitexels.npz")
-    sv = SVBRDF.load(fit_dir)
+def _heldout(lt_path, out, cfg, say):
+    """The held-out chain (:func:`lumitexel.heldout.heldout_chain`) with the fit's options;
+    a capture with a single view (light) is recorded as not measured."""
+    ho = cfg.heldout_chain
+    try:
+        result = heldout_chain(_load_set(lt_path), cfg.cluster, cfg.project,
+                               cfg.normal_fit, normals=cfg.normals, fraction=ho.fraction,
+                               seed=ho.seed, progress=say)  # fmt: skip
+    except InputError as exc:  # nothing to hold out (a single view or light)
+        say(f"held-out chain not measured: {exc}")
+        result = {"skipped": str(exc)}
+    write_json(out / "heldout.json", {"format": "lumitexel-heldout", "version": 1, **result})
+    return {s["stage"] + "-RMS held out": round(s["heldout"]["rms"], 6)
+            for s in result.get("stages", [])}  # fmt: skip
+
+
+def _choose_stage(heldout, say):
+    """The stage the held-out chain prefers (None where it was not measured)."""
+    doc = read_json(heldout)
+    if "stages" not in doc:
+        return None
+    stage, errors = select_stage(doc)
+    say(f"model from stage {stage} ({STAGE_NAMES[stage]}): held-out relative RMS "
+        + ", ".join(f"{k} {v:.2%}" for k, v in errors.items()))  # fmt: skip
+    return stage
+
+
+def _fit_svbrdf(work, fit_dir, choice):
+    """The SVBRDF the model is built from: the last stage's (``fit_dir``), or the stage
+    ``choice`` of :func:`lumitexel.heldout.select_stage` (recorded in its parameters)."""
+    if choice is None:
+        return SVBRDF.load(fit_dir)
+    if choice == "C":
+        last = SVBRDF.load(fit_dir)
+        sv = cluster_svbrdf(Clustering.load(work / "cluster"), last.rms)
+    else:
+        sv = SVBRDF.load(work / ("normals" if choice == "NF" else "project"))
+    sv.parameters = {**sv.parameters, "model_stage": choice}
+    return sv
+
+
+def _load_set(path):
+    """The lumitexel set at ``path``: a ``.npz`` file or a chunked run's Zarr store (read
+    whole)."""
+    path = Path(path)
+    return open_store(path).load() if path.is_dir() else LumitexelSet.load(path)
+
+
+def _model(res_dir, sv, out, cfg, doc):
+    store = res_dir / "lumitexels.zarr"  # a chunked run's set, read whole (not chunked yet)
+    lt = _load_set(store if store.is_dir() else res_dir / "lumitexels.npz")
     atlas = res_dir / "lumitexels.atlas.obj"
     if atlas.is_file():
         mesh = read_obj(atlas)
@@ -507,10 +675,12 @@ def _model(res_dir, fit_dir, out, cfg, doc):
         size = cfg.resample.texture_size
     model = build_model(lt, sv, mesh, size, provenance={"capture": str(doc)})
     model.save(out)
-    return {"texture_size": size, **model.to_json()["coverage"]}
+    stage = sv.parameters.get("model_stage")
+    return {"texture_size": size, **model.to_json()["coverage"],
+            **({"model_stage": stage} if stage else {})}  # fmt: skip
 
 
-def _report(work, doc, out, cfg, manifests, say, truth):
+def _report(work, doc, out, cfg, manifests, say, truth, heldout=None, svbrdf=None):
     return write_report(work, doc, out, views=cfg.report.views, manifests=manifests,
-                        truth_dir=truth, progress=say,
+                        truth_dir=truth, heldout=heldout, svbrdf=svbrdf, progress=say,
                         embed_viewer=cfg.report.embed_viewer)  # fmt: skip
