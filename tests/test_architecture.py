@@ -158,6 +158,9 @@ def test_fit_normals_calls_sibling_stages_only_through_public_functions():
         if callee in stages and caller in stages and callee != caller:
             calls[(caller, callee, frame.f_code.co_name)] += 1
 
+    # compile (or load) the kernels first: numba's compiler is Python, and under the
+    # profile hook a cold compile takes minutes (a fresh clone has no kernel cache)
+    fit_normals(lt, sv, iterations=1, cluster_normals="mesh")
     sys.setprofile(profile)
     try:
         fit_normals(lt, sv, iterations=1, cluster_normals="mesh")

@@ -14,7 +14,8 @@ from lumitexel.files import check_id
 from lumitexel.options import STAGES, BatchOptions, ReconstructConfig
 from lumitexel.pipeline import reconstruct
 
-CFG = dict(materials=2, texture_size=32, report_views=1, normal_iterations=1)
+# the held-out stage is off: these tests are of the batch, not of the second fit
+CFG = dict(materials=2, texture_size=32, report_views=1, normal_iterations=1, heldout=False)
 
 
 def _synth(path: Path, seed: int) -> Path:

@@ -71,7 +71,8 @@ def test_lm_fit_on_workers_is_bit_identical(client):
 
 
 # ------------------------------------------------------------- the chunked capture
-CFG = dict(materials=2, texture_size=48, report_views=1, normal_iterations=1)
+# the held-out stage is off: these tests are of the chunked path, not of the second fit
+CFG = dict(materials=2, texture_size=48, report_views=1, normal_iterations=1, heldout=False)
 #: blocks of 64 lumitexels (the capture has ~700: 11 blocks); a budget so small that every
 #: cluster refit runs as a StoreProblem, chunk by chunk on the workers
 SCALE = dict(block=64, memory_budget=1e-3)

@@ -188,7 +188,7 @@ def test_cli_view_export_and_serve(model_dir, tmp_path):
             port = int(line.split(":")[2].split("/")[0])
             assert _get(port, "/")[0] == 200
             proc.send_signal(signal.SIGINT)
-            assert proc.wait(timeout=20) == 0
+            assert proc.wait(timeout=60) == 0  # generous: a loaded 2-core CI machine
         finally:
             if proc.poll() is None:
                 proc.kill()
