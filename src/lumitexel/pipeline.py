@@ -644,13 +644,15 @@ def _choose_stage(heldout, say):
 def _fit_svbrdf(work, fit_dir, choice):
     """The SVBRDF the model is built from: the last stage's (``fit_dir``), or the stage
     ``choice`` of :func:`lumitexel.heldout.select_stage` (recorded in its parameters)."""
+    last = SVBRDF.load(fit_dir)
     if choice is None:
-        return SVBRDF.load(fit_dir)
+        return last
     if choice == "C":
-        last = SVBRDF.load(fit_dir)
-        sv = cluster_svbrdf(Clustering.load(work / "cluster"), last.rms)
+        sv = cluster_svbrdf(Clustering.load(work / "cluster"))
     else:
         sv = SVBRDF.load(work / ("normals" if choice == "NF" else "project"))
+    # the error chain stays that of every stage run (Table II), whichever the model uses
+    sv.rms = dict(last.rms)
     sv.parameters = {**sv.parameters, "model_stage": choice}
     return sv
 
