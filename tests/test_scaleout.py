@@ -210,3 +210,18 @@ def test_a_stopped_run_resumes_and_ends_equal(capture, single, tmp_path):
     skipped = {e.stage for e in events if e.kind == "skipped"}
     assert {"resample", "cluster", "project"} <= skipped and "normals" not in skipped
     _same_outputs(single, work)
+
+
+def test_scale_out_options_and_block_size():
+    from lumitexel.errors import InputError
+    from lumitexel.scaleout import BYTES_PER_SAMPLE, block_size
+
+    assert not ScaleOutOptions().active  # the default: the single-process run
+    assert ScaleOutOptions(workers=2).active and ScaleOutOptions(scheduler="tcp://h:1").active
+    with pytest.raises(InputError, match="either a scheduler address or a number"):
+        ScaleOutOptions(workers=2, scheduler="tcp://h:1").validate()
+    with pytest.raises(InputError, match="memory_budget"):
+        ScaleOutOptions.from_public({"memory_budget": -1.0}, "scale-out")
+    # a block of b lumitexels with m samples each holds b m BYTES_PER_SAMPLE bytes
+    assert block_size(100.0, 10.0) == int(100 * 2**20 / (BYTES_PER_SAMPLE * 10))
+    assert block_size(1e-6, 10.0) == 64  # never below 64 lumitexels
