@@ -225,3 +225,16 @@ def test_scale_out_options_and_block_size():
     # a block of b lumitexels with m samples each holds b m BYTES_PER_SAMPLE bytes
     assert block_size(100.0, 10.0) == int(100 * 2**20 / (BYTES_PER_SAMPLE * 10))
     assert block_size(1e-6, 10.0) == 64  # never below 64 lumitexels
+
+
+def test_a_photometric_stereo_folder_on_the_workers_equals_the_single_run(client, tmp_path):
+    from test_photometric import _sphere_folder
+
+    (tmp_path / "ps").mkdir()
+    _sphere_folder(tmp_path / "ps")
+    cfg = dict(materials=1, report_views=1, normal_iterations=1)
+    reconstruct(tmp_path / "ps", tmp_path / "one", ReconstructConfig(**cfg))
+    scale = ScaleOutOptions(scheduler=client.scheduler.address, block=500)
+    reconstruct(tmp_path / "ps", tmp_path / "many", ReconstructConfig(**cfg), scale=scale)
+    assert (tmp_path / "many" / "resample" / "lumitexels.zarr").is_dir()
+    _same_outputs(tmp_path / "one", tmp_path / "many")

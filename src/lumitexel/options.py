@@ -880,7 +880,7 @@ class ScaleOutOptions(Options):
         "and a cluster refit larger than it runs chunk by chunk (default: 1 GiB blocks)",
         low=0.0, low_open=True, metavar="MIB")  # fmt: skip
     block: int | None = option(None, "lumitexels per block task (default: from the memory "
-                               "budget)", low=1, cli=False)  # fmt: skip
+                               "budget)", low=1)  # fmt: skip
 
     @property
     def active(self) -> bool:

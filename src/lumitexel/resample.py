@@ -149,6 +149,7 @@ class _ViewData:
         org, dirs = camera_rays(cam, self.w2c, pix)
         t, face, bary = rc.intersect(org, dirs)
         hit = face >= 0
+        self.seen_pixels = int(hit.sum())
         self.face = face.reshape(h, w)
         self.bary = bary.reshape(h, w, 2)
         pts = org + np.where(hit, t, 0.0)[:, None] * dirs
@@ -197,6 +198,17 @@ class _ViewData:
             if m is None or m.shape != (h, w):
                 raise InputError(f"{view.mask}: unreadable or not {w}x{h}")
             self.mask = m > 127
+
+
+class _ViewFrame:
+    """A view's camera (for the projected areas and the diagnosis) without its ray-cast
+    maps; after sampling (``data``) also the counts :func:`_check_views` reports."""
+
+    def __init__(self, capture, view, data=None):
+        self.view, self.cam, self.w2c = view, capture.cameras[view.camera], view.world_to_camera
+        if data is not None:
+            self.seen_pixels, self.nonfinite_pixels = data.seen_pixels, data.nonfinite_pixels
+            self.all_zero = data.all_zero
 
 
 def _bilinear(img, uv):
@@ -282,9 +294,16 @@ def resample(
     mesh = load_mesh(capture.mesh)
     rc = Raycaster(mesh)
     step = 0.02 * mesh.scale if depth_step is None else float(depth_step)
-    views = [_ViewData(capture, v, rc, filter_size, step, max_code_saturated)
-             for v in capture.views]  # fmt: skip
-    say(f"ray cast {len(views)} views")
+    # into a store with texel sampling every view is ray cast when its samples are taken and
+    # then slimmed (only one view's maps in memory); otherwise all are kept (pixel sampling
+    # needs all of them to make the lumitexels)
+    lazy = store is not None and sampling != "pixels"
+    if lazy:
+        views = [_ViewFrame(capture, v) for v in capture.views]
+    else:
+        views = [_ViewData(capture, v, rc, filter_size, step, max_code_saturated)
+                 for v in capture.views]  # fmt: skip
+        say(f"ray cast {len(views)} views")
     area = _projected_areas(views, mesh)
     texel = None
     origin = None
@@ -301,6 +320,8 @@ def resample(
     writer = None if store is None else StoreWriter(store, n, block)
     samples, sizes, positive = [], [], []
     for j, vd in enumerate(views):
+        if lazy:
+            vd = _ViewData(capture, vd.view, rc, filter_size, step, max_code_saturated)
         smp = _view_samples(j, vd, pos, nrm, rc, stats[j], depth_filter=depth_filter,
                             shadow_filter=shadow_filter, saturation=saturation,
                             visibility_tol=visibility_tol)  # fmt: skip
@@ -310,6 +331,9 @@ def resample(
             samples.append(smp)
         else:  # this view's samples go to the spool, not into memory
             writer.add_view(j, *smp)
+        if lazy:  # what the diagnosis needs of the view, without its maps
+            views[j] = _ViewFrame(capture, vd.view, vd)
+            del vd, smp
     dropped = {k: sum(st[k] for st in stats) for k in RULES}
     per_view = _check_views(views, stats, sizes, positive, mesh, rc, capture)
     if writer is None:
@@ -370,7 +394,7 @@ def _why_empty(vd, st, mesh, rc):
     candidates, with what it likely means, and the counts of every rule."""
     vid = vd.view.id
     counts = ", ".join(f"{k} {st[k]}" for k in RULES if st[k])
-    if not (vd.face >= 0).any():
+    if not vd.seen_pixels:
         return f"view {vid}: {_not_in_view(vd, mesh)}"
     last = [k for k in RULES if st[k]]
     if not last:
@@ -401,7 +425,7 @@ def _why_empty(vd, st, mesh, rc):
     elif rule == "saturated":
         why = f"the image {vd.view.image} is saturated on the object"
     else:
-        seen = int((vd.face >= 0).sum())
+        seen = vd.seen_pixels
         why = (f"every sample is at a {rule.replace('_', ' ')}: the object covers {seen} "
                "pixels of the view (too far, or filter_size too large?)")  # fmt: skip
     return f"view {vid}: {why} ({counts})"
