@@ -14,9 +14,9 @@ B. Chunked capture: one sphere reconstructed by ``lumitexel reconstruct`` in one
 R. Resample memory: a larger sphere (``--big-*``) resampled in memory vs into the Zarr
    store, each in a fresh process: seconds and peak resident memory (``ru_maxrss``);
    its lumitexel data (40 bytes a sample + 36 a lumitexel) against ``--budget`` MiB.
-C. Memory budget: that sphere reconstructed in this process and on 1 worker with
-   ``memory_budget=--budget``: the peak memory of the worker and of the client per stage
-   against the single-process run's.
+C. Memory budget: that sphere reconstructed in one process and on 1 and on 2 workers
+   with ``--memory-budget``: seconds and the peak memory of the client and of every
+   worker per stage against the single-process run's; the speed-up of 2 vs 1 workers.
 
 The machine is shared (2 cores for 4 engineers): timings are noisy; the figures printed
 are one run each, the baseline always measured in the same run.
@@ -234,21 +234,28 @@ def resample_part(root, cap, cfg, budget):
 
 
 def budget_part(root, cap, cfg, budget):
-    print(f"C. memory budget {budget:g} MiB")
+    print(f"C. the larger capture under --memory-budget {budget:g} MiB, 1 and 2 workers")
     base = root / "big-single"
     total, smp = _reconstruct(cap, base, _cfg_args(cfg))
     print(f"   single process: {total:.1f} s")
     print(smp.table(_seconds(base)))
-    client, local, _ = open_client(1)
-    try:
-        work = root / "big-chunked"
-        total, smp = _reconstruct(cap, work, _cfg_args(cfg), client, budget=budget)
-        print(f"   1 worker, --memory-budget {budget:g}: {total:.1f} s (equal: "
-              f"{_equal(base, work)})")  # fmt: skip
-        print(smp.table(_seconds(work)))
-    finally:
-        client.close()
-        local.close()
+    times, stage_s = {}, {}
+    for w in (1, 2):
+        client, local, _ = open_client(w)
+        try:
+            work = root / f"big-chunked{w}"
+            times[w], smp = _reconstruct(cap, work, _cfg_args(cfg), client, budget=budget)
+            stage_s[w] = _seconds(work)
+            print(f"   {w} worker{'s' if w > 1 else ''}, --memory-budget {budget:g}: "
+                  f"{times[w]:.1f} s (equal: {_equal(base, work)})")  # fmt: skip
+            print(smp.table(stage_s[w]))
+        finally:
+            client.close()
+            local.close()
+    chunked = ("project", "normals")
+    per = {w: sum(stage_s[w][st] for st in chunked) for w in (1, 2)}
+    print(f"   speed-up 2 vs 1 workers: whole run {times[1] / times[2]:.2f}x, project + normals "
+          f"{per[1] / per[2]:.2f}x ({per[1]:.1f} -> {per[2]:.1f} s)")  # fmt: skip
 
 
 def main():
