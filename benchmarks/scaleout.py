@@ -3,8 +3,7 @@ chunked path's memory under a memory budget smaller than the capture's lumitexel
 
 A. Batch: ``--captures`` studio spheres (``lumitexel synth sphere``), ``run_batch`` with
    1 and with 2 local worker processes: wall time, speed-up, the peak resident memory of
-   the workers (the largest ``peak_rss_mib`` of the reconstructions' stage manifests: each
-   is its worker process's peak).
+   the largest worker (child processes of this one, sampled every 0.25 s).
 B. Chunked capture: one sphere reconstructed by ``lumitexel reconstruct`` in one process
    (the baseline) and with ``--scheduler`` of a LocalCluster of 1 and of 2 workers
    (``--block`` lumitexels per task), each in a fresh process: per stage the seconds and
@@ -157,15 +156,43 @@ def _equal(a: Path, b: Path) -> bool:
     return bool(ok)
 
 
+class ChildSampler:
+    """Peak resident memory of every child process of this one (the batch's workers)."""
+
+    def __init__(self):
+        self.peaks, self.stop = {}, False
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop = True
+        self.thread.join()
+
+    def _run(self):
+        me = psutil.Process()
+        while not self.stop:
+            for p in me.children(recursive=True):
+                try:
+                    mib = p.memory_info().rss / 2**20
+                except psutil.NoSuchProcess:
+                    continue
+                self.peaks[p.pid] = max(self.peaks.get(p.pid, 0.0), mib)
+            time.sleep(0.25)
+
+
 def batch_part(root, caps, cfg):
     print(f"A. batch of {len(caps)} captures")
     res = {}
     for w in (1, 2):
         out = root / f"batch{w}"
         t = time.perf_counter()
-        doc = run_batch(caps, out, cfg, BatchOptions(workers=w))
+        with ChildSampler() as smp:
+            doc = run_batch(caps, out, cfg, BatchOptions(workers=w))
         secs = time.perf_counter() - t
-        peak = max(json.loads(m.read_text())["peak_rss_mib"] for m in out.glob("*/*/manifest.json"))
+        peak = max(smp.peaks.values())  # the largest worker (the other children are small)
         done = sum(c["status"] == "done" for c in doc["captures"])
         res[w] = secs
         print(f"   {w} worker{'s' if w > 1 else ' '}: {secs:6.1f} s, {done} done, peak per worker "

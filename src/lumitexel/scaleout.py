@@ -115,6 +115,16 @@ def open_client(workers: int = 0, scheduler: str = "", n_tasks: int | None = Non
 
 
 def _peak_rss_mib():
+    """This process's peak resident memory (MiB) since it started: ``VmHWM`` of
+    ``/proc/self/status`` on Linux (``ru_maxrss`` there also counts the peak of the process
+    that spawned a worker, kept across ``exec``), else ``ru_maxrss``."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
