@@ -238,3 +238,18 @@ def test_a_photometric_stereo_folder_on_the_workers_equals_the_single_run(client
     reconstruct(tmp_path / "ps", tmp_path / "many", ReconstructConfig(**cfg), scale=scale)
     assert (tmp_path / "many" / "resample" / "lumitexels.zarr").is_dir()
     _same_outputs(tmp_path / "one", tmp_path / "many")
+
+
+def test_resample_per_view_on_the_workers_writes_the_in_memory_set(client, capture, tmp_path):
+    from lumitexel.capture import load_capture
+    from lumitexel.resample import resample
+    from lumitexel.scaleout import task_map
+
+    cap = load_capture(capture)
+    lt, s1 = resample(cap, texture_size=CFG["texture_size"])
+    st, s2 = resample(cap, texture_size=CFG["texture_size"], store=tmp_path / "v.zarr",
+                      block=100, map_views=task_map(client))  # fmt: skip
+    got = st.load()
+    for name, x in lt.arrays().items():
+        assert np.array_equal(getattr(got, name), x), name
+    assert s1.to_json() == s2.to_json()

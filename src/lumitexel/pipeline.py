@@ -444,8 +444,11 @@ class _Distributed:
         return {**extra, "worker_peak_rss_mib": max(peaks.values(), default=0.0)}
 
     def resample(self, doc, out, opts, say):
+        from .scaleout import task_map
+
         cap = load_capture(doc)
-        st, summary = resample(cap, options=opts, progress=say, store=out / "lumitexels.zarr")
+        st, summary = resample(cap, options=opts, progress=say, store=out / "lumitexels.zarr",
+                               map_views=task_map(self._client(say)))  # fmt: skip
         write_resampled(out / "lumitexels.zarr", st, summary)
         return {"lumitexels": st.n_lumitexels, "samples": st.n_samples,
                 "texture_size": summary.texture_size}  # fmt: skip

@@ -71,7 +71,7 @@ from .geometry import (
 from .imageio import RAW_EXTENSIONS
 from .lumitexels import LumitexelSet
 from .options import ResampleOptions
-from .store import BLOCK, LumitexelStore, StoreWriter
+from .store import BLOCK, LumitexelStore, StoreWriter, spool_view
 
 __all__ = ["ResampleSummary", "resample", "write_resampled"]
 
@@ -202,13 +202,41 @@ class _ViewData:
 
 class _ViewFrame:
     """A view's camera (for the projected areas and the diagnosis) without its ray-cast
-    maps; after sampling (``data``) also the counts :func:`_check_views` reports."""
+    maps; after sampling (``data``: a :class:`_ViewData` or its ``(seen_pixels,
+    nonfinite_pixels, all_zero)``) also the counts :func:`_check_views` reports."""
 
     def __init__(self, capture, view, data=None):
         self.view, self.cam, self.w2c = view, capture.cameras[view.camera], view.world_to_camera
-        if data is not None:
+        if isinstance(data, tuple):
+            self.seen_pixels, self.nonfinite_pixels, self.all_zero = data
+        elif data is not None:
             self.seen_pixels, self.nonfinite_pixels = data.seen_pixels, data.nonfinite_pixels
             self.all_zero = data.all_zero
+
+
+#: per process: the ray caster of the last mesh a :func:`_sample_view` task used
+_RAYCASTER: dict = {}
+
+
+def _sample_view(capture, pos, nrm, filter_size, step, max_code_saturated, depth_filter,
+                 shadow_filter, saturation, visibility_tol, spool, edges, n, j):  # fmt: skip
+    """One view of :func:`resample` with ``map_views``, where it runs: ray cast, sample,
+    spool (:func:`lumitexel.store.spool_view`); returns the view's rule counts, sample
+    count, whether a sample is above zero, ``(seen, non-finite, all-zero)`` and the
+    spool's counts and ranges."""
+    key = str(Path(capture.mesh).resolve())
+    if key not in _RAYCASTER:
+        _RAYCASTER.clear()
+        _RAYCASTER[key] = Raycaster(load_mesh(capture.mesh))
+    rc = _RAYCASTER[key]
+    vd = _ViewData(capture, capture.views[j], rc, filter_size, step, max_code_saturated)
+    st = dict.fromkeys(RULES + ("horizon_light", "horizon_view"), 0)
+    smp = _view_samples(j, vd, pos, nrm, rc, st, depth_filter=depth_filter,
+                        shadow_filter=shadow_filter, saturation=saturation,
+                        visibility_tol=visibility_tol)  # fmt: skip
+    counts, ranges = spool_view(spool, j, *smp, n, edges)
+    return (st, int(smp[0].size), bool((smp[3] > 0).any()),
+            (vd.seen_pixels, vd.nonfinite_pixels, vd.all_zero), counts, ranges)  # fmt: skip
 
 
 def _bilinear(img, uv):
@@ -248,6 +276,7 @@ def resample(
     progress: Callable[[str], None] | None = None,
     store=None,
     block: int = BLOCK,
+    map_views: Callable | None = None,
     **overrides,
 ):
     """Turn a calibrated capture into a lumitexel set (see the module docstring).
@@ -271,6 +300,12 @@ def resample(
         those of the in-memory set, bit for bit.
     block : int
         Lumitexels per chunk of ``store``.
+    map_views : callable, optional
+        With ``store`` and texel sampling: ``map_views(fn, shared, items)`` runs
+        ``fn(*shared, *item)`` for every item (one per view, e.g. as Dask tasks:
+        :func:`lumitexel.scaleout.task_map`) and yields ``(index, result)`` as they
+        finish; each view is then ray cast, sampled and spooled where it runs (the
+        capture, the mesh and the store's path reachable there).
 
     Returns
     -------
@@ -318,22 +353,32 @@ def resample(
     say(f"{n} lumitexels")
     stats = [dict.fromkeys(RULES + ("horizon_light", "horizon_view"), 0) for _ in views]
     writer = None if store is None else StoreWriter(store, n, block)
-    samples, sizes, positive = [], [], []
-    for j, vd in enumerate(views):
-        if lazy:
-            vd = _ViewData(capture, vd.view, rc, filter_size, step, max_code_saturated)
-        smp = _view_samples(j, vd, pos, nrm, rc, stats[j], depth_filter=depth_filter,
-                            shadow_filter=shadow_filter, saturation=saturation,
-                            visibility_tol=visibility_tol)  # fmt: skip
-        sizes.append(int(smp[0].size))
-        positive.append(bool((smp[3] > 0).any()))
-        if writer is None:
-            samples.append(smp)
-        else:  # this view's samples go to the spool, not into memory
-            writer.add_view(j, *smp)
-        if lazy:  # what the diagnosis needs of the view, without its maps
-            views[j] = _ViewFrame(capture, vd.view, vd)
-            del vd, smp
+    samples, sizes, positive = [], [0] * len(views), [False] * len(views)
+    if lazy and map_views is not None:  # every view where map_views runs it
+        shared = (capture, pos, nrm, filter_size, step, max_code_saturated, depth_filter,
+                  shadow_filter, saturation, visibility_tol, str(writer.spool_path),
+                  writer.edges, n)  # fmt: skip
+        done = map_views(_sample_view, shared, [(j,) for j in range(len(views))])
+        for j, (st, kept, above, frame, counts, ranges) in done:
+            stats[j], sizes[j], positive[j] = st, kept, above
+            views[j] = _ViewFrame(capture, views[j].view, frame)
+            writer.add_spooled(j, counts, ranges)
+            say(f"view {views[j].view.id}: {kept} samples")
+    else:
+        for j, vd in enumerate(views):
+            if lazy:
+                vd = _ViewData(capture, vd.view, rc, filter_size, step, max_code_saturated)
+            smp = _view_samples(j, vd, pos, nrm, rc, stats[j], depth_filter=depth_filter,
+                                shadow_filter=shadow_filter, saturation=saturation,
+                                visibility_tol=visibility_tol)  # fmt: skip
+            sizes[j], positive[j] = int(smp[0].size), bool((smp[3] > 0).any())
+            if writer is None:
+                samples.append(smp)
+            else:  # this view's samples go to the spool, not into memory
+                writer.add_view(j, *smp)
+            if lazy:  # what the diagnosis needs of the view, without its maps
+                views[j] = _ViewFrame(capture, vd.view, vd)
+                del vd, smp
     dropped = {k: sum(st[k] for st in stats) for k in RULES}
     per_view = _check_views(views, stats, sizes, positive, mesh, rc, capture)
     if writer is None:

@@ -73,6 +73,7 @@ __all__ = [
     "fit_normals_chunked",
     "open_client",
     "project_chunked",
+    "task_map",
     "worker_peak_rss",
 ]
 
@@ -112,6 +113,24 @@ def open_client(workers: int = 0, scheduler: str = "", n_tasks: int | None = Non
         cluster_.close()
         raise
     return client, cluster_, f"{n} local worker process{'es' if n > 1 else ''}"
+
+
+def task_map(client):
+    """``map_views`` of :func:`lumitexel.resample.resample` on ``client``'s workers:
+    ``run(fn, shared, items)`` scatters the array arguments of ``shared`` to every worker
+    once, submits ``fn(*shared, *item)`` per item and yields ``(index, result)`` as the
+    tasks finish (each result released once yielded)."""
+    from distributed import as_completed
+
+    def run(fn, shared, items):
+        args = [client.scatter(a, broadcast=True) if isinstance(a, np.ndarray) else a
+                for a in shared]  # fmt: skip
+        futures = {client.submit(fn, *args, *item, pure=False): k for k, item in enumerate(items)}
+        for fut in as_completed(list(futures)):
+            yield futures[fut], fut.result()
+            fut.release()
+
+    return run
 
 
 def _peak_rss_mib():

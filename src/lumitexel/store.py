@@ -282,6 +282,28 @@ def open_store(path) -> LumitexelStore:
     return LumitexelStore(path)
 
 
+def spool_view(spool_path, j, owner, light, view, reflectance, image, n_points, edges):
+    """Write view ``j``'s samples into the spool of a :class:`StoreWriter` (group
+    ``view<j>``; any process that reaches the path may do it).  Returns the samples per
+    point ``(n_points,)`` and, per point block of ``edges``, where the view's samples of
+    that block start (``owner`` increasing)."""
+    zarr = _zarr()
+    owner = np.asarray(owner, dtype=np.int64)
+    if owner.size and np.any(np.diff(owner) <= 0):
+        raise InputError(f"view {j}: sample owners must increase strictly")
+    g = zarr.open_group(str(spool_path), mode="a").create_group(f"view{j}")
+    k = owner.size
+    if k:
+        chunk = min(SPOOL_CHUNK, k)
+        for key, a in (("owner", owner), ("light", light), ("view", view),
+                       ("reflectance", reflectance), ("image", image)):  # fmt: skip
+            tail = () if key in ("owner", "image") else (3,)
+            dtype = np.int64 if key == "owner" else DTYPES[key]
+            arr = g.create_array(key, shape=(k, *tail), chunks=(chunk, *tail), dtype=dtype)
+            arr[:] = np.asarray(a).astype(dtype, copy=False)
+    return np.bincount(owner, minlength=int(n_points)), np.searchsorted(owner, edges)
+
+
 class StoreWriter:
     """Build a store from samples that arrive view by view (see the module docstring).
 
@@ -308,26 +330,20 @@ class StoreWriter:
         self.spool = zarr.open_group(str(self.spool_path), mode="w")
         self.counts = np.zeros(self.n, dtype=np.int64)
         self.edges = np.arange(0, self.n + self.block, self.block).clip(max=self.n)
-        self.views = []  # per view: its group name and sample ranges per point block
+        self.views = {}  # view index -> its sample ranges per point block
 
     def add_view(self, j, owner, light, view, reflectance, image):
-        """Spool one view's samples (``owner`` increasing: the points they belong to)."""
-        owner = np.asarray(owner, dtype=np.int64)
-        if owner.size and np.any(np.diff(owner) <= 0):
-            raise InputError(f"view {j}: sample owners must increase strictly")
-        name = f"view{len(self.views)}"
-        g = self.spool.create_group(name)
-        k = owner.size
-        if k:
-            chunk = min(SPOOL_CHUNK, k)
-            for key, a in (("owner", owner), ("light", light), ("view", view),
-                           ("reflectance", reflectance), ("image", image)):  # fmt: skip
-                tail = () if key in ("owner", "image") else (3,)
-                dtype = np.int64 if key == "owner" else DTYPES[key]
-                arr = g.create_array(key, shape=(k, *tail), chunks=(chunk, *tail), dtype=dtype)
-                arr[:] = np.asarray(a).astype(dtype, copy=False)
-            self.counts += np.bincount(owner, minlength=self.n)
-        self.views.append((name, np.searchsorted(owner, self.edges)))
+        """Spool view ``j``'s samples (``owner`` increasing: the points they belong to)."""
+        counts, ranges = spool_view(self.spool_path, j, owner, light, view, reflectance, image,
+                                    self.n, self.edges)  # fmt: skip
+        self.add_spooled(j, counts, ranges)
+
+    def add_spooled(self, j, counts, ranges):
+        """Count in view ``j`` spooled elsewhere (:func:`spool_view`, e.g. on a worker)."""
+        if j in self.views:
+            raise InputError(f"view {j} spooled twice")
+        self.counts += counts
+        self.views[j] = ranges
 
     def finish(self, position, normal, origin=None, texel=None, min_samples: int = 1):
         """Write the store: points with at least ``min_samples`` samples, in point order,
@@ -353,10 +369,11 @@ class StoreWriter:
         for blk in range(self.edges.size - 1):
             a, b = int(self.edges[blk]), int(self.edges[blk + 1])
             parts = {k: [] for k in ("owner", "light", "view", "reflectance", "image")}
-            for name, ranges in self.views:
+            for j in sorted(self.views):  # view order inside a lumitexel
+                ranges = self.views[j]
                 lo, hi = int(ranges[blk]), int(ranges[blk + 1])
                 if hi > lo:
-                    g = self.spool[name]
+                    g = self.spool[f"view{j}"]
                     for key in parts:
                         parts[key].append(np.asarray(g[key][lo:hi]))
             keep = np.flatnonzero(alive[a:b]) + a
