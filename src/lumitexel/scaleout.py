@@ -2,9 +2,11 @@
 chunked lumitexel store (issue 21, part 2; docs/scale-out.md).
 
 The set lives in a :mod:`lumitexel.store` (``resample/lumitexels.zarr``); the client
-holds only per-lumitexel arrays (labels, weights, normals: tens of bytes a lumitexel)
+holds only per-lumitexel arrays (labels, weights, normals: ~150 bytes a lumitexel)
 and every task reads its own block of lumitexels from the store:
 
+- *resampling* (§5): one task per view (:func:`task_map` as ``map_views`` of
+  :func:`lumitexel.resample.resample`) ray casts, samples and spools the view;
 - *projection* (§8, :func:`project_chunked`): per block of lumitexels the NNLS weights
   in each cluster's basis (:func:`lumitexel.projection.project_weights`, and
   :func:`~lumitexel.projection.normal_equations` for the few-sample prior), the error
