@@ -211,3 +211,46 @@ def test_a_stopped_run_resumes_and_ends_equal(capture, single, tmp_path):
     skipped = {e.stage for e in events if e.kind == "skipped"}
     assert {"resample", "cluster", "project"} <= skipped and "normals" not in skipped
     _same_outputs(single, work)
+
+
+def test_scale_out_options_and_block_size():
+    from lumitexel.errors import InputError
+    from lumitexel.scaleout import BYTES_PER_SAMPLE, block_size
+
+    assert not ScaleOutOptions().active  # the default: the single-process run
+    assert ScaleOutOptions(workers=2).active and ScaleOutOptions(scheduler="tcp://h:1").active
+    with pytest.raises(InputError, match="either a scheduler address or a number"):
+        ScaleOutOptions(workers=2, scheduler="tcp://h:1").validate()
+    with pytest.raises(InputError, match="memory_budget"):
+        ScaleOutOptions.from_public({"memory_budget": -1.0}, "scale-out")
+    # a block of b lumitexels with m samples each holds b m BYTES_PER_SAMPLE bytes
+    assert block_size(100.0, 10.0) == int(100 * 2**20 / (BYTES_PER_SAMPLE * 10))
+    assert block_size(1e-6, 10.0) == 64  # never below 64 lumitexels
+
+
+def test_a_photometric_stereo_folder_on_the_workers_equals_the_single_run(client, tmp_path):
+    from test_photometric import _sphere_folder
+
+    (tmp_path / "ps").mkdir()
+    _sphere_folder(tmp_path / "ps")
+    cfg = dict(materials=1, report_views=1, normal_iterations=1)
+    reconstruct(tmp_path / "ps", tmp_path / "one", ReconstructConfig(**cfg))
+    scale = ScaleOutOptions(scheduler=client.scheduler.address, block=500)
+    reconstruct(tmp_path / "ps", tmp_path / "many", ReconstructConfig(**cfg), scale=scale)
+    assert (tmp_path / "many" / "resample" / "lumitexels.zarr").is_dir()
+    _same_outputs(tmp_path / "one", tmp_path / "many")
+
+
+def test_resample_per_view_on_the_workers_writes_the_in_memory_set(client, capture, tmp_path):
+    from lumitexel.capture import load_capture
+    from lumitexel.resample import resample
+    from lumitexel.scaleout import task_map
+
+    cap = load_capture(capture)
+    lt, s1 = resample(cap, texture_size=CFG["texture_size"])
+    st, s2 = resample(cap, texture_size=CFG["texture_size"], store=tmp_path / "v.zarr",
+                      block=100, map_views=task_map(client))  # fmt: skip
+    got = st.load()
+    for name, x in lt.arrays().items():
+        assert np.array_equal(getattr(got, name), x), name
+    assert s1.to_json() == s2.to_json()

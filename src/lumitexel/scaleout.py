@@ -2,9 +2,11 @@
 chunked lumitexel store (issue 21, part 2; docs/scale-out.md).
 
 The set lives in a :mod:`lumitexel.store` (``resample/lumitexels.zarr``); the client
-holds only per-lumitexel arrays (labels, weights, normals: tens of bytes a lumitexel)
+holds only per-lumitexel arrays (labels, weights, normals: ~150 bytes a lumitexel)
 and every task reads its own block of lumitexels from the store:
 
+- *resampling* (§5): one task per view (:func:`task_map` as ``map_views`` of
+  :func:`lumitexel.resample.resample`) ray casts, samples and spools the view;
 - *projection* (§8, :func:`project_chunked`): per block of lumitexels the NNLS weights
   in each cluster's basis (:func:`lumitexel.projection.project_weights`, and
   :func:`~lumitexel.projection.normal_equations` for the few-sample prior), the error
@@ -73,6 +75,7 @@ __all__ = [
     "fit_normals_chunked",
     "open_client",
     "project_chunked",
+    "task_map",
     "worker_peak_rss",
 ]
 
@@ -114,7 +117,35 @@ def open_client(workers: int = 0, scheduler: str = "", n_tasks: int | None = Non
     return client, cluster_, f"{n} local worker process{'es' if n > 1 else ''}"
 
 
+def task_map(client):
+    """``map_views`` of :func:`lumitexel.resample.resample` on ``client``'s workers:
+    ``run(fn, shared, items)`` scatters the array arguments of ``shared`` to every worker
+    once, submits ``fn(*shared, *item)`` per item and yields ``(index, result)`` as the
+    tasks finish (each result released once yielded)."""
+    from distributed import as_completed
+
+    def run(fn, shared, items):
+        args = [client.scatter(a, broadcast=True) if isinstance(a, np.ndarray) else a
+                for a in shared]  # fmt: skip
+        futures = {client.submit(fn, *args, *item, pure=False): k for k, item in enumerate(items)}
+        for fut in as_completed(list(futures)):
+            yield futures[fut], fut.result()
+            fut.release()
+
+    return run
+
+
 def _peak_rss_mib():
+    """This process's peak resident memory (MiB) since it started: ``VmHWM`` of
+    ``/proc/self/status`` on Linux (``ru_maxrss`` there also counts the peak of the process
+    that spawned a worker, kept across ``exec``), else ``ru_maxrss``."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
