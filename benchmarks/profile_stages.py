@@ -171,7 +171,7 @@ def wrapped(prof, module, names, label):
             t0 = time.perf_counter()
             res = fn(*args, **kwargs)
             dt = time.perf_counter() - t0
-            it = getattr(res, "iterations", 0)
+            it = res[2] if n == "_pfa" else getattr(res, "iterations", 0)
             prof.add(f"{prof.prefix()}: {label(n)}", dt, int(it or 0), _touched(args, kwargs))
             return res
 
@@ -195,9 +195,10 @@ def run_pipeline(lt, materials, prof):
     from lumitexel.projection import project
 
     labels = {"fit_brdf": "LM fits (fit_brdf)", "lumitexel_errors": "Eq. 6 errors (assign)"}
+    pfa_labels = {"fit_brdf": "1-RMS LM (fit_brdf)", "_pfa": "PFA LM (per cluster)"}
     with (
         wrapped(prof, clustering, ["fit_brdf", "lumitexel_errors"], labels.get),
-        wrapped(prof, projection, ["fit_brdf"], lambda n: "PFA LM (fit_brdf)"),
+        wrapped(prof, projection, ["fit_brdf", "_pfa"], pfa_labels.get),
     ):
         marks = []
         with prof.stage("clustering"):
@@ -260,6 +261,7 @@ def run_pipeline(lt, materials, prof):
         with (
             wrapped(prof, normals, names, lab.get),
             wrapped(prof, clustering, ["fit_brdf", "lumitexel_errors"], labels.get),
+            wrapped(prof, projection, ["_pfa"], pfa_labels.get),
             prof.stage("normals"),
         ):
             nf = fit_normals(lt, sv, cluster_normals="auto")

@@ -166,3 +166,19 @@ def test_paper_five_materials():
         # the paper reports < 0.2 % error; the 1-sigma uncertainty here is ~0.07 %
         np.testing.assert_allclose(c.brdfs[r].rho_d, syn.brdfs[k].rho_d, rtol=2e-3)
         np.testing.assert_allclose(c.brdfs[r].n.mean(), syn.brdfs[k].n.mean(), rtol=2e-3)
+
+
+def test_subset_bound_by_samples():
+    """``subset_samples`` bounds the splitting subset by samples (``subset_samples`` over the
+    mean samples per lumitexel, at least twice ``materials x min_cluster_size``)."""
+    brdfs = [Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0]),
+             Lafortune.modified_phong([0.1, 0.5, 0.1], [50.0])]  # fmt: skip
+    syn = synthetic_lumitexels(brdfs, n_lumitexels=2000, noise=0.02, seed=3, layout="random")
+    lt = syn.lumitexels
+    per = lt.n_samples / lt.n_lumitexels
+    c = cluster(lt, 2, seed=1, subset=1500, subset_samples=3000)
+    assert c.history[0]["lumitexels"] == int(3000 / per)
+    acc, _ = _match(c.labels, syn.labels, 2)
+    assert acc >= 0.99
+    tiny = cluster(lt, 2, seed=1, subset=1500, subset_samples=10)
+    assert tiny.history[0]["lumitexels"] == 2 * 2 * 10

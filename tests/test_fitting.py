@@ -209,3 +209,30 @@ def test_lobe_peak_bound_scales_only_overshooting_lobes():
     untouched[0, 0] = False
     np.testing.assert_array_equal(q[:, 1:][np.repeat(untouched, 3, axis=1)],
                                   p[:, 1:][np.repeat(untouched, 3, axis=1)])  # fmt: skip
+
+
+def test_bound_constrained_optimum_matches_scipy_trf():
+    """The exponent of the blue lobe wants to go below ``n_min = 1``: the active-set LM
+    holds it at the bound and reaches scipy's bounded least-squares optimum (trf), the
+    plain clamped step (``active_set=False``) no lower objective."""
+    true = Lafortune([0.10, 0.12, 0.08], [[-0.7, -0.7, -0.6]], [[0.7, 0.7, 0.6]],
+                     [[6.0, 3.0, 0.6]])  # fmt: skip
+    lt = make_set(true, n=300, k=12, seed=5, noise=0.02)
+    res = fit_brdf(lt, init=Lafortune.modified_phong([0.1, 0.1, 0.1], [4.0]))
+    nrm, w = _dense(lt)
+    sw = np.sqrt(w)[:, None]
+
+    def resid(x):
+        return ((predict(x.reshape(3, -1), lt.light, lt.view, nrm) - lt.reflectance) * sw).ravel()
+
+    lo = np.tile([0.0, -np.inf, 1e-6, 1.0], 3)
+    hi = np.tile([np.inf, np.inf, np.inf, 1e4], 3)
+    x0 = np.clip(Lafortune.modified_phong([0.1, 0.1, 0.1], [4.0]).to_params().ravel(), lo, hi)
+    ref = least_squares(resid, x0, bounds=(lo, hi), method="trf", xtol=1e-15, ftol=1e-15,
+                        gtol=1e-15)  # fmt: skip
+    chi_ref = float(ref.fun @ ref.fun)
+    assert res.brdf.n[0, 2] == 1.0 and abs(ref.x[11] - 1.0) < 1e-9  # the bound is active
+    np.testing.assert_allclose(res.error, chi_ref, rtol=1e-8)
+    np.testing.assert_allclose(res.brdf.to_params().ravel(), ref.x, rtol=1e-4, atol=1e-7)
+    plain = fit_brdf(lt, init=Lafortune.modified_phong([0.1, 0.1, 0.1], [4.0]), active_set=False)
+    assert plain.error >= res.error * (1.0 - 1e-12)

@@ -314,3 +314,34 @@ def test_clustering_under_rushmeier_normals_rescues_narrow_lobes():
         assert auto.rms[k] == sv.rms[k]
     with pytest.raises(InputError, match="cluster_normals"):
         fit_normals(lt, sv, cluster_normals="woodham")
+
+
+def test_auto_choice_on_a_subset_gives_the_full_choice():
+    """``auto_samples``: the F-RMS test on a random subset first.  Narrow lobes: the subset
+    picks the Rushmeier normals and the full run follows (the same result as deciding on
+    all); exact mesh normals: the subset keeps the mesh clustering (as the full test does)."""
+    mats = [((0.45, 0.12, 0.08), 20.0), ((0.10, 0.30, 0.12), 40.0), ((0.12, 0.15, 0.45), 80.0)]
+    vs = varying_lumitexels(n_lumitexels=2000, materials=3, base_materials=mats, drift=0.1,
+                            transition=0, dust=0, bumps=(5, 20), seed=4)  # fmt: skip
+    lt = vs.lumitexels
+    cl = cluster(lt, 3)
+    sv = project(lt, cl, basis_size=4)
+    kw = {"iterations": 1, "cluster_normals": "auto", "clustering": cl.parameters}
+    full = fit_normals(lt, sv, auto_samples=0, **kw)
+    sub = fit_normals(lt, sv, auto_samples=lt.n_samples // 2, **kw)
+    info = sub.parameters["normal_fit_clustering"]
+    assert info["normals"] == full.parameters["normal_fit_clustering"]["normals"] == "rushmeier"
+    assert 0 < info["subset_lumitexels"] < lt.n_lumitexels
+    assert info["subset_F_rushmeier"] < 0.75 * info["subset_F_mesh"]
+    np.testing.assert_array_equal(sub.normals, full.normals)
+    assert sub.rms == full.rms
+    flat = varying_lumitexels(n_lumitexels=1500, materials=2, seed=2).lumitexels
+    cf = cluster(flat, 2)
+    svf = project(flat, cf, basis_size=3)
+    kw = {"iterations": 1, "clustering": cf.parameters}
+    fulla = fit_normals(flat, svf, cluster_normals="auto", auto_samples=0, **kw)
+    suba = fit_normals(flat, svf, cluster_normals="auto", auto_samples=flat.n_samples // 2, **kw)
+    assert fulla.parameters["normal_fit_clustering"]["normals"] == "mesh"
+    assert suba.parameters["normal_fit_clustering"]["normals"] == "mesh"
+    np.testing.assert_array_equal(suba.normals, fulla.normals)
+    assert suba.rms["NF"] == fulla.rms["NF"]

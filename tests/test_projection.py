@@ -270,3 +270,24 @@ def test_few_sample_fallback_after_pfa_is_the_scaled_cluster_brdf(varying):
             scale = max(blend @ obs / (blend @ blend), 0.0)
             np.testing.assert_allclose(sv.weights[i, : len(basis)], scale * p, rtol=1e-4,
                                        atol=1e-6 * scale)  # fmt: skip
+
+
+def test_pfa_sample_bound_and_warm_start(varying):
+    """``pfa_samples`` bounds the PFA's lumitexels by samples (``samples / mean count``);
+    ``start_bases`` starts the PFA there (no iterations: the start comes back unchanged)."""
+    vs, c = varying
+    lt = vs.lumitexels
+    msgs = []
+    sv = project(lt, c, basis_size=3, pfa_samples=600, pfa_iterations=2, progress=msgs.append)
+    for j in range(c.n_clusters):
+        counts = lt.counts[c.labels == j]
+        want = min(counts.size, int(600 / counts.mean()))
+        assert any(m.startswith(f"PFA cluster {j}:") and m.endswith(f"on {want} lumitexels")
+                   for m in msgs), msgs  # fmt: skip
+    same = project(lt, c, basis_size=3, pfa_iterations=0, start_bases=sv.bases)
+    for x, y in zip(same.bases, sv.bases, strict=True):
+        for f, g in zip(x, y, strict=True):
+            np.testing.assert_array_equal(f.to_params(), g.to_params())
+    assert same.rms["P"] == sv.rms["P"]  # P is always the initial bases'
+    with pytest.raises(InputError, match="start_bases"):
+        project(lt, c, basis_size=3, start_bases=[b[:2] for b in sv.bases])

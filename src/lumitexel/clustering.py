@@ -286,6 +286,11 @@ def cluster(
         Additional splits beyond ``materials`` (§7.4, to absorb noise).
     subset : int
         Lumitexels used while splitting (§7.1); all are used for the final fits.
+    subset_samples : int
+        With a value > 0, the splitting subset holds at most about this many samples
+        (``subset_samples`` over the mean samples per lumitexel, at least twice
+        ``materials x min_cluster_size`` lumitexels): dense data then splits on fewer
+        lumitexels.
     split_step, split_candidates, covariance
         See :func:`split_brdf`; the ``split_candidates`` leading eigenvectors are tried.
     max_local_iterations : int
@@ -330,6 +335,9 @@ def cluster(
         lumitexels, s, weighting, dict(fit_options or {}), covariance, progress, fit_iterations
     )
     t0 = time.perf_counter()
+    if opts.subset_samples > 0 and lumitexels.n_samples > opts.subset_samples:
+        per = lumitexels.n_samples / lumitexels.n_lumitexels
+        subset = min(subset, max(2 * target * min_cluster_size, int(opts.subset_samples / per)))
     sub = select_lumitexels(lumitexels, subset, seed)
     first = run.fit(sub, None, lobes)
     fits = [first]

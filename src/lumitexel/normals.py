@@ -279,10 +279,11 @@ def fit_normals(
         ok &= _faces_all(lt, est)  # never cluster under a normal a sample is behind
         if starts is None:  # the Rushmeier normals are start candidates as well
             starts = np.where(ok[:, None], est, 0.0)
-        current, chosen, f_rush = _recluster_rushmeier(
-            lt, svbrdf, np.where(ok[:, None], est, lt.normal), cluster_normals, cp, proj, say
-        )
-        params["normal_fit_clustering"] = {"normals": chosen, "F_rushmeier": f_rush}
+        current, chosen, f_rush, decided = _recluster_rushmeier(
+            lt, svbrdf, np.where(ok[:, None], est, lt.normal), cluster_normals, cp, proj, say,
+            opts.auto_samples,
+        )  # fmt: skip
+        params["normal_fit_clustering"] = {"normals": chosen, "F_rushmeier": f_rush, **decided}
     fitted = lt
     for it in range(iterations):
         # every round starts afresh from the mesh normals (and is bounded around them),
@@ -311,7 +312,8 @@ def fit_normals(
                 np.zeros(len(brdfs)),
                 np.bincount(current.labels, minlength=len(brdfs)),
             )
-        current = project(fitted, clus, **proj)
+        warm = opts.pfa_warm_start and use_pfa and not recluster
+        current = project(fitted, clus, **proj, start_bases=current.bases if warm else None)
     rms = dict(svbrdf.rms)
     rms["NF"] = current.rms_error(fitted)
     say(f"NF-RMS {rms['NF']:.5g}")
@@ -335,15 +337,41 @@ def _faces_all(lt, normals):
     return np.logical_and.reduceat(lit & seen, lt.offsets[:-1])
 
 
-def _recluster_rushmeier(lt, svbrdf, rush, mode, cp, proj, say):
-    """Cluster and project under the Rushmeier normals ``rush``; pick by F-RMS (``auto``)."""
+def _recluster_rushmeier(lt, svbrdf, rush, mode, cp, proj, say, auto_samples=0):
+    """Cluster and project under the Rushmeier normals ``rush``; pick by F-RMS (``auto``).
+
+    With ``auto_samples > 0`` (mode ``auto``, a set with more samples) the F-RMS test runs
+    first on a random subset of lumitexels (seeded by the clustering's seed) holding about
+    that many samples: the Rushmeier clustering and projection of the subset against the
+    input SVBRDF on the same lumitexels.  Only when the subset picks the Rushmeier normals
+    do the clustering and projection of all lumitexels follow (and decide), so a mesh
+    choice costs the subset alone and a Rushmeier choice gives the full run's result.
+    """
+    n = lt.n_lumitexels
+    decided = {}
+    if mode == "auto" and auto_samples > 0 and lt.n_samples > auto_samples:
+        k = max(1, int(auto_samples * n / lt.n_samples))
+        sub = np.sort(np.random.default_rng(cp.get("seed", 0)).choice(n, k, replace=False))
+        lts = lt.subset(sub)
+        ltr = replace_normals(lts, rush[sub])
+        svr = project(ltr, cluster(ltr, **cp), **proj)
+        own = SVBRDF(svbrdf.labels[sub], svbrdf.bases, svbrdf.weights[sub])
+        f_mesh, f_rush = float(own.rms_error(lts)), float(svr.rms_error(ltr))
+        use = f_rush < (1.0 - AUTO_MARGIN) * f_mesh
+        decided = {"subset_lumitexels": int(k), "subset_F_mesh": f_mesh,
+                   "subset_F_rushmeier": f_rush}  # fmt: skip
+        say(f"clustering under Rushmeier normals, {k} of {n} lumitexels: F-RMS {f_rush:.5g} "
+            f"(mesh normals {f_mesh:.5g})")  # fmt: skip
+        if not use:
+            say("using the mesh clustering")
+            return svbrdf, "mesh", f_rush, decided
     ltr = replace_normals(lt, rush)
     svr = project(ltr, cluster(ltr, **cp), **proj)
     f_mesh, f_rush = float(svbrdf.rms_error(lt)), float(svr.rms_error(ltr))
     use = mode == "rushmeier" or f_rush < (1.0 - AUTO_MARGIN) * f_mesh
     say(f"clustering under Rushmeier normals: F-RMS {f_rush:.5g} (mesh normals {f_mesh:.5g}); "
         f"using the {'Rushmeier' if use else 'mesh'} clustering")  # fmt: skip
-    return (svr, "rushmeier", f_rush) if use else (svbrdf, "mesh", f_rush)
+    return (svr, "rushmeier", f_rush, decided) if use else (svbrdf, "mesh", f_rush, decided)
 
 
 def replace_normals(lumitexels: LumitexelSet, normals) -> LumitexelSet:

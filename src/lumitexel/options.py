@@ -366,6 +366,9 @@ class ClusterOptions(Options):
     min_cluster_size: int = option(10, "smaller clusters are dissolved, splits making one "
                                    "rejected", low=1, cli=False)  # fmt: skip
     fit_iterations: int = option(30, "LM iterations of the intermediate fits", low=1, cli=False)
+    subset_samples: int = option(0, "the splitting subset holds at most about this many "
+                                 "samples (0: no bound; binds on dense data)", low=0,
+                                 cli=False)  # fmt: skip
 
 
 @dataclass
@@ -388,6 +391,10 @@ class ProjectOptions(Options):
     pfa_iterations: int = option(30, "LM iterations of the PFA per cluster", low=0, cli=False)
     pfa_lumitexels: int = option(20000, "PFA runs on at most this many lumitexels per "
                                  "cluster", low=1, cli=False)  # fmt: skip
+    pfa_samples: int = option(200000, "PFA runs on lumitexels holding at most about this "
+                              "many samples per cluster (0: no bound; binds on dense data, "
+                              "e.g. 90 samples per lumitexel; 20 000 lumitexels of 6.5 "
+                              "samples are 130 000)", low=0, cli=False)  # fmt: skip
     seed: int = option(0, "seed of the PFA's lumitexel selection and of the validation "
                        "split", low=0)  # fmt: skip
     smoothness: str = option(
@@ -471,6 +478,14 @@ class NormalOptions(Options):
     recluster: bool = option(False, "after each normal fit cluster again under the fitted "
                              "normals instead of refitting the clusters with fixed labels "
                              "(the paper)")  # fmt: skip
+    auto_samples: int = option(200000, "cluster_normals auto decides on a random subset of "
+                               "lumitexels with about this many samples (the same F-RMS test "
+                               "on both clusterings; the full run follows only when it picks "
+                               "the Rushmeier normals; 0: on all)", low=0,
+                               cli=False)  # fmt: skip
+    pfa_warm_start: bool = option(True, "the rounds' PFA starts from the previous round's "
+                                  "bases (same labels) instead of the initial bases",
+                                  cli=False)  # fmt: skip
 
 
 @dataclass

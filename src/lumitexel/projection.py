@@ -489,8 +489,18 @@ def _pfa(lt, idx, basis, s, max_iter):
         prob.blend = project_weights(lt, p, lum, s)[0]
 
     history = []
-    params, *_ = lm_solve(prob, params, max_iter, 1e-9, 1e-8, history, reproject)
-    return [Lafortune.from_params(p) for p in params], history
+    params, _, _, _, iterations, _ = lm_solve(prob, params, max_iter, 1e-9, 1e-8, history,
+                                              reproject)  # fmt: skip
+    return [Lafortune.from_params(p) for p in params], history, iterations
+
+
+def _pfa_size(counts, lumitexels, samples):
+    """Lumitexels of a cluster PFA runs on: at most ``lumitexels``, and with ``samples > 0``
+    at most about ``samples`` samples (``samples`` over the mean count, at least 1)."""
+    size = int(lumitexels)
+    if samples > 0 and counts.size and int(counts.sum()) > samples:
+        size = min(size, max(1, int(samples / float(np.mean(counts)))))
+    return size
 
 
 def project(
@@ -501,6 +511,7 @@ def project(
     *,
     options: ProjectOptions | None = None,
     progress: Callable[[str], None] | None = None,
+    start_bases: list | None = None,
     **overrides,
 ) -> SVBRDF:
     """Give every lumitexel its own BRDF as a blend of basis BRDFs (§8).
@@ -528,7 +539,15 @@ def project(
     pfa_lumitexels : int
         PFA runs on at most this many lumitexels per cluster (highlight-preferring
         selection as in §7.1, drawn from ``seed``); projection always uses all.
+    pfa_samples : int
+        With a value > 0, PFA also takes at most about this many samples per cluster
+        (``pfa_samples`` over the cluster's mean samples per lumitexel lumitexels): dense
+        data (90 samples per lumitexel) then runs PFA on fewer lumitexels.
     progress : callable, optional
+    start_bases : list of list of Lafortune, optional
+        Start of the PFA per cluster (e.g. a previous PFA's bases for the same labels:
+        :func:`lumitexel.fit_normals` warm-starts its rounds so); default the initial
+        bases.  ``P`` is always that of the initial bases.
 
     Returns
     -------
@@ -555,6 +574,14 @@ def project(
         rms = {"1": _one_rms(lt), "C": _cluster_rms(lt, clustering)}
         say(f"1-RMS {rms['1']:.5g}, C-RMS {rms['C']:.5g}")
     bases = initial_bases(lt, clustering, basis_size, variant, neighbours)
+    if start_bases is not None and (
+        len(start_bases) != len(bases)
+        or any(len(a) != len(b) for a, b in zip(start_bases, bases, strict=True))
+    ):
+        raise InputError(
+            f"start_bases: {[len(b) for b in start_bases]} basis BRDFs per cluster, the "
+            f"initial bases have {[len(b) for b in bases]}"
+        )
     weights, fallback = _project_all(lt, labels, bases, basis_size, s)
     result = SVBRDF(labels.astype(np.int32), bases, weights, rms, fallback)
     result.cluster_brdfs = list(clustering.brdfs)
@@ -566,10 +593,12 @@ def project(
         new_bases = []
         for c, basis in enumerate(bases):
             idx = np.flatnonzero(labels == c)
-            if idx.size > pfa_lumitexels:
-                sub = select_lumitexels(lt.subset(idx), pfa_lumitexels, seed)
+            size = _pfa_size(lt.counts[idx], pfa_lumitexels, opts.pfa_samples)
+            if idx.size > size:
+                sub = select_lumitexels(lt.subset(idx), size, seed)
                 idx = idx[sub]
-            opt, _ = _pfa(lt, idx, basis, s, pfa_iterations)
+            start = basis if start_bases is None else start_bases[c]
+            opt, _, _ = _pfa(lt, idx, start, s, pfa_iterations)
             new_bases.append(opt)
             say(f"PFA cluster {c}: {len(basis)} basis BRDFs on {idx.size} lumitexels")
         prior = clustering.brdfs if opts.few_sample_prior else None
@@ -591,8 +620,15 @@ def project(
     return result
 
 
-def _one_rms(lt):
-    one = fit_brdf(lt)
+def _one_rms(lt, samples=200000, seed=0):
+    """RMS of one BRDF fitted to all lumitexels.  A set of more than ``samples`` samples is
+    fitted first on a highlight-preferring subset of about that many (§7.1), whose BRDF
+    starts the fit of all: the same optimum, with fewer iterations over all samples."""
+    init = None
+    if samples > 0 and lt.n_samples > 2 * samples:
+        k = max(1, int(samples * lt.n_lumitexels / lt.n_samples))
+        init = fit_brdf(lt, select_lumitexels(lt, k, seed)).brdf
+    one = fit_brdf(lt, init=init)
     return math.sqrt(_blend_sse(lt, np.arange(lt.n_lumitexels), one.brdf.to_params()[None],
                                 np.ones((lt.n_lumitexels, 1))) / (3.0 * lt.n_samples))  # fmt: skip
 

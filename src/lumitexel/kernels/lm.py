@@ -59,7 +59,27 @@ def observed_fmax(lt, lum) -> float:
     return float(tol.peak_factor * max(float(f.max()), 1e-300))
 
 
-def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None):
+def bounds(params):
+    """Lower and upper bounds of every parameter of :func:`clamp_params` (without the
+    lobe-peak bound): ``rho_d >= 0``, ``Cz >= cz_min``, ``n_min <= N <= n_max``, ``Cx``
+    free.  Returns ``lo, hi`` shaped like ``params``."""
+    lo = np.full(params.shape, -np.inf)
+    hi = np.full(params.shape, np.inf)
+    lo[..., 0] = 0.0
+    lo[..., 2::3] = tol.cz_min
+    lo[..., 3::3] = tol.n_min
+    hi[..., 3::3] = tol.n_max
+    return lo, hi
+
+
+def active_set(params, g, lo, hi):
+    """(P,) bool: parameters held at a bound that the descent direction ``-g`` pushes
+    outwards (the KKT test: at the lower bound with ``g > 0``, at the upper with ``g < 0``)."""
+    p = params.ravel()
+    return ((p <= lo.ravel()) & (g > 0.0)) | ((p >= hi.ravel()) & (g < 0.0))
+
+
+def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active=True):
     """Projected Levenberg–Marquardt with Marquardt scaling and Nielsen's damping update.
 
     ``reproject(params)``, if given, recomputes ``prob.blend`` for trial parameters
@@ -78,6 +98,11 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None):
     history : list
         Receives the objective after every accepted step.
     reproject : callable, optional
+    active : bool
+        Hold parameters at their bounds out of the step while the gradient pushes them
+        outwards (an active-set projected LM: the step of the free parameters is solved
+        alone instead of being clamped afterwards, which crawls along a bound with many
+        rejected trials); False: the plain clamped step.
 
     Returns
     -------
@@ -97,14 +122,18 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None):
     converged = False
     it = 0
     pshape = params.shape
+    lo, hi = bounds(params)
     while it < max_iter:
         it += 1
         d = np.maximum(np.diag(h), 1e-12 * max(np.max(np.diag(h)), 1e-300))
         a = h + lam * np.diag(d)
+        free = ~active_set(params, g, lo, hi) if active else np.ones(g.size, dtype=bool)
+        step = np.zeros(g.size)
+        af, gf = a[np.ix_(free, free)], g[free]
         try:
-            step = -np.linalg.solve(a, g)
+            step[free] = -np.linalg.solve(af, gf)
         except np.linalg.LinAlgError:
-            step = -np.linalg.lstsq(a, g, rcond=None)[0]
+            step[free] = -np.linalg.lstsq(af, gf, rcond=None)[0]
         trial = clamp_params(params + step.reshape(pshape), prob.fmax)
         delta = (trial - params).ravel()
         if not np.all(np.isfinite(delta)):
