@@ -57,9 +57,9 @@ BIRD = 1_900_000
 DISTINCT = 200_000
 
 
-def synthetic_set(n, seed=0, normal_error_deg=5.0):
+def synthetic_set(n, seed=0, normal_error_deg=5.0, truth=False):
     """``n`` lumitexels: at most :data:`DISTINCT` distinct ones, repeated up to ``n``, each
-    copy with its own mesh-normal error."""
+    copy with its own mesh-normal error (``truth``: also the true normals (n, 3))."""
 
     from lumitexel.normals import replace_normals
     from lumitexel.synthetic import paper_brdfs, synthetic_lumitexels
@@ -70,7 +70,8 @@ def synthetic_set(n, seed=0, normal_error_deg=5.0):
         lt = lt.subset(np.arange(n) % k)
     rng = np.random.default_rng(seed + 1)
     nrm = lt.normal + np.tan(np.radians(normal_error_deg)) * _tangent(lt.normal, rng)
-    return replace_normals(lt, nrm)
+    out = replace_normals(lt, nrm)
+    return (out, np.asarray(lt.normal, dtype=np.float64)) if truth else out
 
 
 def _tangent(n, rng):
@@ -171,7 +172,10 @@ def wrapped(prof, module, names, label):
             t0 = time.perf_counter()
             res = fn(*args, **kwargs)
             dt = time.perf_counter() - t0
-            it = res[2] if n == "_pfa" else getattr(res, "iterations", 0)
+            if n == "_pfa":  # (bases, history, iterations)
+                it = res[2] if len(res) > 2 else len(res[1])
+            else:
+                it = getattr(res, "iterations", 0)
             prof.add(f"{prof.prefix()}: {label(n)}", dt, int(it or 0), _touched(args, kwargs))
             return res
 
@@ -341,14 +345,23 @@ def print_summary(title, now, ref=None):
         print(line if ref is not None else line + " |")
     if ref is None:
         return
-    for key in ("labels_clustering", "labels_final"):
-        same = float(np.mean(np.asarray(now[key]) == np.asarray(ref[key])))
-        print(f"| {key.replace('_', ' ')}: equal to the reference | {same:.4%} | |")
-    for key in ("brdfs_clustering", "brdfs_final"):
-        a, b = np.asarray(now[key]), np.asarray(ref[key])
-        if a.shape == b.shape:
-            d = np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-6))
-            print(f"| {key.replace('_', ' ')}: largest relative parameter change | {d:.2e} | |")
+    from scipy.optimize import linear_sum_assignment
+
+    for lab, brd in (("labels_clustering", "brdfs_clustering"), ("labels_final", "brdfs_final")):
+        a, b = np.asarray(now[lab]), np.asarray(ref[lab])
+        k = int(max(a.max(), b.max())) + 1
+        conf = np.zeros((k, k), dtype=np.int64)
+        np.add.at(conf, (a, b), 1)
+        rows, cols = linear_sum_assignment(-conf)  # cluster order may differ between runs
+        same = conf[rows, cols].sum() / a.size
+        name = lab.replace("_", " ")
+        print(f"| {name}: equal to the reference (clusters matched) | {same:.4%} | |")
+        pa, pb = np.asarray(now[brd]), np.asarray(ref[brd])
+        if pa.shape == pb.shape:
+            order = np.empty(k, dtype=np.int64)
+            order[cols] = rows  # reference cluster j is this run's cluster order[j]
+            d = np.max(np.abs(pa[order] - pb) / np.maximum(np.abs(pb), 1e-3))
+            print(f"| {brd.replace('_', ' ')}: largest relative parameter change | {d:.2e} | |")
     d = _angles(now["normals"], ref["normals"])
     print(f"| normals: angle to the reference's, mean / max deg | {d.mean():.4f} / "
           f"{d.max():.4f} | |")  # fmt: skip
@@ -438,6 +451,23 @@ def sweep(max_samples):
 
 
 # ------------------------------------------------------------------------------ main
+def _max_rss_gb():
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # kB on Linux
+
+
+def _accuracy(args, name, c, sv, nf, gt, title=None):
+    """Print the run's accuracy (beside ``--compare PREFIX-name.npz``); ``--save`` it."""
+    now = summary(c, sv, nf, gt)
+    ref = None
+    if args.compare and Path(f"{args.compare}-{name}.npz").is_file():
+        ref = dict(np.load(f"{args.compare}-{name}.npz", allow_pickle=False))
+    print_summary(title or name, now, ref)
+    if args.save:
+        np.savez(f"{args.save}-{name}.npz", **now)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--lumitexels", type=int, default=150_000)
@@ -447,8 +477,17 @@ def main():
     ap.add_argument("--no-cat", action="store_true")
     ap.add_argument("--no-threads", action="store_true")
     ap.add_argument("--cat-step", type=int, default=1, help="every n-th pixel of the cat")
-    ap.add_argument("--save", help="write the cat run's accuracy figures (.npz)")
-    ap.add_argument("--compare", help="print the cat run's accuracy beside this --save file")
+    ap.add_argument(
+        "--save",
+        metavar="PREFIX",
+        help="write each run's accuracy figures to PREFIX-{synthetic,cat}.npz",
+    )
+    ap.add_argument(
+        "--compare",
+        metavar="PREFIX",
+        help="print each run's accuracy beside PREFIX-{synthetic,cat}.npz "
+        "(an earlier --save, e.g. of the previous commit)",
+    )
     ap.add_argument("--sweep", action="store_true", help="cost vs samples, 1e5 .. --sweep-max")
     ap.add_argument("--sweep-max", type=float, default=1e7)
     ap.add_argument("--_kernels", type=int, default=0, help=argparse.SUPPRESS)
@@ -459,14 +498,18 @@ def main():
     if not args.no_synthetic:
         n = BIRD if args.bird else args.lumitexels
         t0 = time.perf_counter()
-        lt = synthetic_set(n)
+        lt, gt = synthetic_set(n, truth=True)
         print(f"synthetic set built in {time.perf_counter() - t0:.1f} s")
         warm = synthetic_set(3000, seed=7)  # JIT compilation outside the profile
         run_pipeline(warm, args.materials, Profile())
         prof = Profile()
         unit = numpy_pass(lt)
-        run_pipeline(lt, args.materials, prof)
+        load0 = os.getloadavg()[0]
+        c, sv, nf = run_pipeline(lt, args.materials, prof)
         print_table(f"synthetic ({args.materials} materials)", prof, unit, lt)
+        print(f"load average (1 min) {load0:.2f} at the start, {os.getloadavg()[0]:.2f} "
+              f"at the end; peak memory (max RSS) {_max_rss_gb():.2f} GB")  # fmt: skip
+        _accuracy(args, "synthetic", c, sv, nf, gt)
     if not args.no_cat:
         if not CAT.is_dir():
             print(f"\nDiLiGenT cat: {CAT} not found (../shared is absent); skipped")
@@ -484,11 +527,7 @@ def main():
             print_table(title, prof, unit, lt)
             print(f"load average (1 min) {load0:.2f} at the start, {os.getloadavg()[0]:.2f} "
                   "at the end")  # fmt: skip
-            now = summary(c, sv, nf, gt)
-            ref = dict(np.load(args.compare, allow_pickle=False)) if args.compare else None
-            print_summary(f"DiLiGenT cat{step}", now, ref)
-            if args.save:
-                np.savez(args.save, **now)
+            _accuracy(args, "cat", c, sv, nf, gt, f"DiLiGenT cat{step}")
     if not args.no_threads:
         threads(min(args.lumitexels, 150_000))
     if args.sweep:

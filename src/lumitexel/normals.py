@@ -238,6 +238,14 @@ def fit_normals(
         parameters) instead of refitting each cluster's BRDF with its labels fixed:
         labels found under wrong normals can then change (narrow lobes, 4 rounds: 2.34 ->
         1.98 degrees mean, docs/normals.md); costs one clustering per round.
+    pfa_warm_start, warm_pfa_iterations
+        With PFA and fixed labels, each round's PFA starts from the previous round's
+        bases and runs ``warm_pfa_iterations`` (10) LM iterations instead of starting
+        again from the initial bases with the projection's ``pfa_iterations`` (30).
+    auto_samples : int
+        ``cluster_normals="auto"`` runs its F-RMS test on a random subset of about this
+        many samples first and on all lumitexels only when the subset picks the
+        Rushmeier normals (0: on all at once, as before).
     clustering : dict, optional
         Parameters of :func:`lumitexel.cluster` for the re-clustering (default: those
         recorded in ``svbrdf.parameters["clustering"]``, else the number of clusters).
@@ -313,7 +321,11 @@ def fit_normals(
                 np.bincount(current.labels, minlength=len(brdfs)),
             )
         warm = opts.pfa_warm_start and use_pfa and not recluster
-        current = project(fitted, clus, **proj, start_bases=current.bases if warm else None)
+        if warm:  # PFA goes on from the previous round's bases (the same labels)
+            kw = {**proj, "pfa_iterations": opts.warm_pfa_iterations}
+            current = project(fitted, clus, **kw, start_bases=current.bases)
+        else:
+            current = project(fitted, clus, **proj)
     rms = dict(svbrdf.rms)
     rms["NF"] = current.rms_error(fitted)
     say(f"NF-RMS {rms['NF']:.5g}")

@@ -417,8 +417,9 @@ class ProjectOptions(Options):
         "PFA moved); measured: quick demo held-out 62.7 -> 54.6 %, benchmarks/relighting.py "
         "3.27 -> 3.29 %, so off by default (docs/projection.md)")  # fmt: skip
     error_chain: bool = option(
-        True, "compute the 1- and C-RMS of Table II (a one-BRDF fit and the cluster BRDFs' "
-        "errors); the normal fit's re-projections skip them (their chain is the input's)",
+        True, "compute the error chain of Table II (1-RMS: a one-BRDF fit, C-, P-, F-RMS; with "
+        "PFA the projection into the initial bases is only made for P); the normal fit's "
+        "re-projections skip it (their chain is the input's)",
         cli=False)  # fmt: skip
 
     @classmethod
@@ -483,9 +484,12 @@ class NormalOptions(Options):
                                "on both clusterings; the full run follows only when it picks "
                                "the Rushmeier normals; 0: on all)", low=0,
                                cli=False)  # fmt: skip
-    pfa_warm_start: bool = option(True, "the rounds' PFA starts from the previous round's "
+    pfa_warm_start: bool = option(False, "the rounds' PFA starts from the previous round's "
                                   "bases (same labels) instead of the initial bases",
                                   cli=False)  # fmt: skip
+    warm_pfa_iterations: int = option(10, "LM iterations of a warm-started round's PFA (a "
+                                      "cold start: the projection's pfa_iterations)", low=0,
+                                      cli=False)  # fmt: skip
 
 
 @dataclass

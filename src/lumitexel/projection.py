@@ -552,7 +552,9 @@ def project(
     Returns
     -------
     SVBRDF
-        With the error chain ``rms = {"1", "C", "P", "F"}``.
+        With the error chain ``rms = {"1", "C", "P", "F"}`` (empty with
+        ``error_chain=False``: the normal fit's re-projections skip the initial
+        projection, P-RMS and F-RMS as well, none of which they use).
     """
     if basis_size is not None:
         overrides["basis_size"] = basis_size
@@ -582,13 +584,15 @@ def project(
             f"start_bases: {[len(b) for b in start_bases]} basis BRDFs per cluster, the "
             f"initial bases have {[len(b) for b in bases]}"
         )
-    weights, fallback = _project_all(lt, labels, bases, basis_size, s)
-    result = SVBRDF(labels.astype(np.int32), bases, weights, rms, fallback)
-    result.cluster_brdfs = list(clustering.brdfs)
-    rms["P"] = result.rms_error(lt)
-    say(
-        f"P-RMS {rms['P']:.5g} ({fallback['few_samples']} + {fallback['rank_deficient']} fallbacks)"
-    )
+    chain = opts.error_chain
+    if chain or not pfa:  # without the chain, PFA's result alone is needed
+        weights, fallback = _project_all(lt, labels, bases, basis_size, s)
+        result = SVBRDF(labels.astype(np.int32), bases, weights, rms, fallback)
+        result.cluster_brdfs = list(clustering.brdfs)
+    if chain:
+        rms["P"] = result.rms_error(lt)
+        say(f"P-RMS {rms['P']:.5g} ({fallback['few_samples']} + {fallback['rank_deficient']} "
+            "fallbacks)")  # fmt: skip
     if pfa:
         new_bases = []
         for c, basis in enumerate(bases):
@@ -605,17 +609,19 @@ def project(
         weights, fallback = _project_all(lt, labels, new_bases, basis_size, s, prior)
         result = SVBRDF(labels.astype(np.int32), new_bases, weights, rms, fallback)
         result.cluster_brdfs = list(clustering.brdfs)
-        rms["F"] = result.rms_error(lt)
+        if chain:
+            rms["F"] = result.rms_error(lt)
     if opts.smoothness != "0":
         smoothing = _smoothing(
             lt, labels, result.bases, result.weights, opts, say, clustering.brdfs
         )
         result.weights = smoothing.pop("weights")
-        rms["F" if pfa else "P"] = result.rms_error(lt)
+        if chain:
+            rms["F" if pfa else "P"] = result.rms_error(lt)
     result.parameters = opts.asdict()
     if opts.smoothness != "0":
         result.parameters["smoothing"] = smoothing
-    if pfa:
+    if pfa and chain:
         say(f"F-RMS {rms['F']:.5g}")
     return result
 

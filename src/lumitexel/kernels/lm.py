@@ -104,6 +104,10 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
         alone instead of being clamped afterwards, which crawls along a bound with many
         rejected trials); False: the plain clamped step.
 
+    For a stack of several BRDFs (PFA) every trial is scored by ``chi`` alone (mode 0)
+    and the normal equations are accumulated only for an accepted one: the same iterates
+    (``chi`` is the same sum in both modes), a rejected trial at a fraction of the cost.
+
     Returns
     -------
     params : (nb, 3, pc) float64
@@ -123,6 +127,9 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
     it = 0
     pshape = params.shape
     lo, hi = bounds(params)
+    # a stack of basis BRDFs (PFA): the normal equations cost many times chi and about
+    # half of the trials are rejected, so a trial is scored by chi alone first
+    chi_first = params.shape[0] > 1
     while it < max_iter:
         it += 1
         d = np.maximum(np.diag(h), 1e-12 * max(np.max(np.diag(h)), 1e-300))
@@ -143,7 +150,12 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
         saved = prob.blend
         if reproject is not None:
             reproject(trial)
-        chi_t, g_t, h_t, _ = prob.evaluate(trial, 1)
+        if chi_first:  # score the trial alone; the normal equations only once accepted
+            chi_t, g_t, h_t, _ = prob.evaluate(trial, 0)
+            if chi - chi_t > 0.0 and np.isfinite(chi_t):
+                chi_t, g_t, h_t, _ = prob.evaluate(trial, 1)  # the same chi (same sums)
+        else:
+            chi_t, g_t, h_t, _ = prob.evaluate(trial, 1)
         predicted = -(2.0 * delta @ g + delta @ h @ delta)
         actual = chi - chi_t
         if actual > 0.0 and np.isfinite(chi_t):
