@@ -240,7 +240,7 @@ def fit_normals(
         1.98 degrees mean, docs/normals.md); costs one clustering per round.
     pfa_warm_start, warm_pfa_iterations
         With PFA and fixed labels, each round's PFA starts from the previous round's
-        bases and runs ``warm_pfa_iterations`` (10) LM iterations instead of starting
+        bases and runs ``warm_pfa_iterations`` (30) LM iterations instead of starting
         again from the initial bases with the projection's ``pfa_iterations`` (30).
     auto_samples : int
         ``cluster_normals="auto"`` runs its F-RMS test on a random subset of about this
