@@ -368,6 +368,9 @@ class ClusterOptions(Options):
     min_cluster_size: int = option(10, "smaller clusters are dissolved, splits making one "
                                    "rejected", low=1, cli=False)  # fmt: skip
     fit_iterations: int = option(30, "LM iterations of the intermediate fits", low=1, cli=False)
+    subset_samples: int = option(0, "the splitting subset holds at most about this many "
+                                 "samples (0: no bound; binds on dense data)", low=0,
+                                 cli=False)  # fmt: skip
 
 
 @dataclass
@@ -390,6 +393,10 @@ class ProjectOptions(Options):
     pfa_iterations: int = option(30, "LM iterations of the PFA per cluster", low=0, cli=False)
     pfa_lumitexels: int = option(20000, "PFA runs on at most this many lumitexels per "
                                  "cluster", low=1, cli=False)  # fmt: skip
+    pfa_samples: int = option(200000, "PFA runs on lumitexels holding at most about this "
+                              "many samples per cluster (0: no bound; binds on dense data, "
+                              "e.g. 90 samples per lumitexel; 20 000 lumitexels of 6.5 "
+                              "samples are 130 000)", low=0, cli=False)  # fmt: skip
     seed: int = option(0, "seed of the PFA's lumitexel selection and of the validation "
                        "split", low=0)  # fmt: skip
     smoothness: str = option(
@@ -412,8 +419,9 @@ class ProjectOptions(Options):
         "PFA moved); measured: quick demo held-out 62.7 -> 54.6 %, benchmarks/relighting.py "
         "3.27 -> 3.29 %, so off by default (docs/projection.md)")  # fmt: skip
     error_chain: bool = option(
-        True, "compute the 1- and C-RMS of Table II (a one-BRDF fit and the cluster BRDFs' "
-        "errors); the normal fit's re-projections skip them (their chain is the input's)",
+        True, "compute the error chain of Table II (1-RMS: a one-BRDF fit, C-, P-, F-RMS; with "
+        "PFA the projection into the initial bases is only made for P); the normal fit's "
+        "re-projections skip it (their chain is the input's)",
         cli=False)  # fmt: skip
 
     @classmethod
@@ -481,6 +489,17 @@ class NormalOptions(Options):
     )  # fmt: skip
     robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "
                                 "project, normal fit again)", low=0, high=10)  # fmt: skip
+    auto_samples: int = option(200000, "cluster_normals auto decides on a random subset of "
+                               "lumitexels with about this many samples (the same F-RMS test "
+                               "on both clusterings; the full run follows only when it picks "
+                               "the Rushmeier normals; 0: on all)", low=0,
+                               cli=False)  # fmt: skip
+    pfa_warm_start: bool = option(True, "the rounds' PFA starts from the previous round's "
+                                  "bases (same labels) instead of the initial bases",
+                                  cli=False)  # fmt: skip
+    warm_pfa_iterations: int = option(30, "LM iterations of a warm-started round's PFA (a "
+                                      "cold start: the projection's pfa_iterations)", low=0,
+                                      cli=False)  # fmt: skip
 
 
 @dataclass
