@@ -41,7 +41,7 @@ from .kernels.lm import clamp_params
 from .lumitexels import LumitexelSet
 from .options import ClusterOptions
 
-__all__ = ["Clustering", "cluster", "select_lumitexels", "split_brdf"]
+__all__ = ["Clustering", "cluster", "select_from_scores", "select_lumitexels", "split_brdf"]
 
 FORMAT = "lumitexel-clusters"
 VERSION = 1
@@ -195,7 +195,23 @@ def select_lumitexels(
         return np.arange(n, dtype=np.int64)
     if size < 1:
         raise InputError(f"subset size must be >= 1, got {size}")
-    w = uniform_share + highlight_scores(lumitexels, exponent)
+    return select_from_scores(highlight_scores(lumitexels, exponent), size, seed, uniform_share)
+
+
+def select_from_scores(scores, size: int, seed: int = 0, uniform_share: float = 0.1):
+    """The draw of :func:`select_lumitexels` from the lumitexels' highlight scores
+    ``scores`` (n,) (e.g. computed block by block: :mod:`lumitexel.scaleout`).
+
+    Returns
+    -------
+    indices : (min(size, n),) int64, sorted
+    """
+    n = scores.size
+    if size >= n:
+        return np.arange(n, dtype=np.int64)
+    if size < 1:
+        raise InputError(f"subset size must be >= 1, got {size}")
+    w = uniform_share + scores
     rng = np.random.default_rng(seed)
     keys = np.log(rng.random(n)) / w
     return np.sort(np.argpartition(-keys, size - 1)[:size]).astype(np.int64)

@@ -55,7 +55,6 @@ from dataclasses import replace
 import numpy as np
 
 from . import baselines
-from .baselines import rushmeier
 from .brdf.lafortune import stack_params
 from .clustering import Clustering, cluster
 from .errors import InputError
@@ -64,9 +63,16 @@ from .kernels.normal_fit import FEW, FITTED, KEPT, vp_kernel
 from .kernels.samples import CHUNK, chunks
 from .lumitexels import LumitexelSet
 from .options import ClusterOptions, NormalOptions, ProjectOptions
-from .projection import SVBRDF, project
+from .projection import SVBRDF, SetOps, project
 
-__all__ = ["fit_normals", "outcome_counts", "normal_fit"]
+__all__ = [
+    "NormalOps",
+    "fit_normals",
+    "fit_normals_with",
+    "normal_fit",
+    "outcome_counts",
+    "subset_f_rms",
+]
 
 #: ``cluster_normals="auto"`` takes the Rushmeier clustering only when its F-RMS is at
 #: least this fraction lower.  Measured F ratios (Rushmeier / mesh) and what the
@@ -278,6 +284,29 @@ def fit_normals(
     opts = NormalOptions.resolve(options, overrides, where="fit_normals")
     if starts is None:
         starts = opts.starts
+    return fit_normals_with(NormalOps(lumitexels), svbrdf, opts, starts=starts,
+                            clustering=clustering, progress=progress,
+                            sample_weights=sample_weights)  # fmt: skip
+
+
+def fit_normals_with(
+    ops,
+    svbrdf: SVBRDF,
+    opts: NormalOptions,
+    *,
+    starts=None,
+    clustering: dict | None = None,
+    progress: Callable[[str], None] | None = None,
+    sample_weights=None,
+) -> SVBRDF:
+    """The rounds of :func:`fit_normals` with the per-lumitexel work done by ``ops``.
+
+    ``ops`` is a :class:`NormalOps` (a set in memory, :func:`fit_normals`) or an object
+    with the same methods over another home of the lumitexels
+    (:class:`lumitexel.scaleout.ChunkedOps`: a chunked store, the work as Dask tasks), so
+    both run the same steps.  ``starts``: an (n, 3) array, a photometric-stereo method's
+    name or None.
+    """
     iterations, s, refit_weighting = opts.iterations, opts.s, opts.refit_weighting
     pfa, cluster_normals, recluster = opts.pfa, opts.cluster_normals, opts.recluster
     say = progress or (lambda msg: None)
@@ -286,10 +315,9 @@ def fit_normals(
     use_pfa = bool(svbrdf.parameters.get("pfa", True)) if pfa is None else bool(pfa)
     params = dict(svbrdf.parameters)
     current = svbrdf
-    lt = lumitexels
     counts = {}
     if isinstance(starts, str):
-        est, _, ok = getattr(baselines, starts)(lumitexels)
+        est, ok = ops.photometric(starts, False)
         starts = np.where(ok[:, None], est, 0.0)
     cp = ClusterOptions.pick(clustering or svbrdf.parameters.get("clustering") or {})
     cp.setdefault("materials", len(svbrdf.cluster_brdfs))
@@ -299,39 +327,32 @@ def fit_normals(
     proj = {**ProjectOptions.pick(params), "basis_size": svbrdf.basis_size, "pfa": use_pfa,
             "s": s, "error_chain": False}  # fmt: skip
     if cluster_normals != "mesh":
-        est, _, ok = rushmeier(lt)
-        ok &= _faces_all(lt, est)  # never cluster under a normal a sample is behind
+        # never cluster under a normal a sample is behind
+        est, ok = ops.photometric("rushmeier", True)
         if starts is None:  # the Rushmeier normals are start candidates as well
             starts = np.where(ok[:, None], est, 0.0)
         current, chosen, f_rush, decided = _recluster_rushmeier(
-            lt, svbrdf, np.where(ok[:, None], est, lt.normal), cluster_normals, cp, proj, say,
-            opts.auto_samples,
+            ops, svbrdf, np.where(ok[:, None], est, ops.normals()), cluster_normals, cp, proj,
+            say, opts.auto_samples,
         )  # fmt: skip
         params["normal_fit_clustering"] = {"normals": chosen, "F_rushmeier": f_rush, **decided}
-    fitted = lt
+    fitted = ops
     for it in range(iterations):
         # every round starts afresh from the mesh normals (and is bounded around them),
         # with the same candidates: starting from the previous round's normals instead
         # keeps errors the earlier, worse BRDFs caused (narrow lobes, recluster: 2.4 vs 2.0)
-        normals, _, status, _ = normal_fit(
-            lt, current, opts, starts=starts, sample_weights=sample_weights
-        )
+        normals, status = ops.normal_fit(current, opts, starts, sample_weights)
         counts = outcome_counts(status)
         say(f"normal fit {it + 1}: {counts['fitted']} fitted, {counts['kept']} kept, "
             f"{counts['few_samples']} with too few samples")  # fmt: skip
-        fitted = replace_normals(lt, normals)
+        fitted = ops.with_normals(normals)
         if recluster:  # materials clustered again under the fitted normals
-            clus = cluster(fitted, **cp)
+            clus = fitted.cluster(cp)
         else:  # refit the cluster BRDFs with the new normals (§9)
             brdfs = []
             for c, brdf in enumerate(current.cluster_brdfs):
                 idx = np.flatnonzero(current.labels == c)
-                fit = (
-                    fit_brdf(fitted, idx, init=brdf, s=s, weighting=refit_weighting)
-                    if idx.size
-                    else None
-                )
-                brdfs.append(fit.brdf if fit is not None else brdf)
+                brdfs.append(fitted.refit(idx, brdf, s, refit_weighting) if idx.size else brdf)
             clus = Clustering(
                 current.labels,
                 brdfs,
@@ -341,11 +362,11 @@ def fit_normals(
         warm = opts.pfa_warm_start and use_pfa and not recluster
         if warm:  # PFA goes on from the previous round's bases (the same labels)
             kw = {**proj, "pfa_iterations": opts.warm_pfa_iterations}
-            current = project(fitted, clus, **kw, start_bases=current.bases)
+            current = fitted.project(clus, kw, start_bases=current.bases)
         else:
-            current = project(fitted, clus, **proj)
+            current = fitted.project(clus, proj)
     rms = dict(svbrdf.rms)
-    rms["NF"] = current.rms_error(fitted)
+    rms["NF"] = fitted.rms(current.bases, current.labels, current.weights)
     say(f"NF-RMS {rms['NF']:.5g}")
     params["normal_fit"] = {**opts.asdict(), **counts}
     if "smoothing" in current.parameters:  # the final projection's choice
@@ -353,9 +374,75 @@ def fit_normals(
     return replace(
         current,
         rms=rms,
-        normals=fitted.normal.astype(np.float32),
+        normals=fitted.normals().astype(np.float32),
         parameters=params,
     )
+
+
+class NormalOps(SetOps):
+    """The per-lumitexel work of :func:`fit_normals_with` on a set in memory (and that of
+    :func:`~lumitexel.projection.project_with`); over a chunked store:
+    :class:`lumitexel.scaleout.ChunkedOps`, whose tasks call these on blocks."""
+
+    @property
+    def n_lumitexels(self) -> int:
+        return self.lumitexels.n_lumitexels
+
+    @property
+    def n_samples(self) -> int:
+        return self.lumitexels.n_samples
+
+    def normals(self) -> np.ndarray:
+        """(n, 3) the set's normals."""
+        return self.lumitexels.normal
+
+    def photometric(self, which: str, check_faces: bool):
+        """``(normals (n, 3), ok (n,) bool)``: the photometric-stereo normals
+        ``baselines.<which>``; with ``check_faces`` ok only where the normal faces every
+        light and view of the lumitexel."""
+        est, _, ok = getattr(baselines, which)(self.lumitexels)
+        if check_faces:
+            ok &= _faces_all(self.lumitexels, est)
+        return est, ok
+
+    def normal_fit(self, svbrdf, opts, starts=None, sample_weights=None):
+        """``(normals, status)`` of :func:`normal_fit` from the set's normals."""
+        normals, _, status, _ = normal_fit(
+            self.lumitexels, svbrdf, opts, starts=starts, sample_weights=sample_weights
+        )
+        return normals, status
+
+    def rms(self, bases, labels, weights) -> float:
+        """Plain RMS of the blended predictions (:meth:`SVBRDF.rms_error`)."""
+        return SVBRDF(np.asarray(labels), bases, weights).rms_error(self.lumitexels)
+
+    def with_normals(self, normals) -> NormalOps:
+        """The same lumitexels under other normals (:func:`replace_normals`)."""
+        return NormalOps(replace_normals(self.lumitexels, normals))
+
+    def cluster(self, params: dict) -> Clustering:
+        return cluster(self.lumitexels, **params)
+
+    def refit(self, idx, init, s, weighting="uniform"):
+        """The BRDF of :func:`~lumitexel.fitting.fit_brdf` on lumitexels ``idx``."""
+        return fit_brdf(self.lumitexels, idx, init=init, s=s, weighting=weighting).brdf
+
+    def project(self, clustering: Clustering, options: dict, start_bases=None) -> SVBRDF:
+        return project(self.lumitexels, clustering, **options, start_bases=start_bases)
+
+    def subset_f_rms(self, sub, rush, svbrdf, cp, proj):
+        """The ``auto`` test on lumitexels ``sub``: :func:`subset_f_rms`."""
+        return subset_f_rms(self.lumitexels.subset(sub), rush, svbrdf, sub, cp, proj)
+
+
+def subset_f_rms(lts, rush, svbrdf, sub, cp, proj):
+    """``(F mesh, F Rushmeier)`` on a subset ``lts`` (lumitexels ``sub`` of a set, under
+    its mesh normals): the plain RMS of ``svbrdf`` on them against that of the clustering
+    and projection of ``lts`` under the Rushmeier normals ``rush`` (k, 3)."""
+    ltr = replace_normals(lts, rush)
+    svr = project(ltr, cluster(ltr, **cp), **proj)
+    own = SVBRDF(svbrdf.labels[sub], svbrdf.bases, svbrdf.weights[sub])
+    return float(own.rms_error(lts)), float(svr.rms_error(ltr))
 
 
 def _faces_all(lt, normals):
@@ -367,7 +454,7 @@ def _faces_all(lt, normals):
     return np.logical_and.reduceat(lit & seen, lt.offsets[:-1])
 
 
-def _recluster_rushmeier(lt, svbrdf, rush, mode, cp, proj, say, auto_samples=0):
+def _recluster_rushmeier(ops, svbrdf, rush, mode, cp, proj, say, auto_samples=0):
     """Cluster and project under the Rushmeier normals ``rush``; pick by F-RMS (``auto``).
 
     With ``auto_samples > 0`` (mode ``auto``, a set with more samples) the F-RMS test runs
@@ -377,16 +464,12 @@ def _recluster_rushmeier(lt, svbrdf, rush, mode, cp, proj, say, auto_samples=0):
     do the clustering and projection of all lumitexels follow (and decide), so a mesh
     choice costs the subset alone and a Rushmeier choice gives the full run's result.
     """
-    n = lt.n_lumitexels
+    n = ops.n_lumitexels
     decided = {}
-    if mode == "auto" and auto_samples > 0 and lt.n_samples > auto_samples:
-        k = max(1, int(auto_samples * n / lt.n_samples))
+    if mode == "auto" and auto_samples > 0 and ops.n_samples > auto_samples:
+        k = max(1, int(auto_samples * n / ops.n_samples))
         sub = np.sort(np.random.default_rng(cp.get("seed", 0)).choice(n, k, replace=False))
-        lts = lt.subset(sub)
-        ltr = replace_normals(lts, rush[sub])
-        svr = project(ltr, cluster(ltr, **cp), **proj)
-        own = SVBRDF(svbrdf.labels[sub], svbrdf.bases, svbrdf.weights[sub])
-        f_mesh, f_rush = float(own.rms_error(lts)), float(svr.rms_error(ltr))
+        f_mesh, f_rush = ops.subset_f_rms(sub, rush[sub], svbrdf, cp, proj)
         use = f_rush < (1.0 - AUTO_MARGIN) * f_mesh
         decided = {"subset_lumitexels": int(k), "subset_F_mesh": f_mesh,
                    "subset_F_rushmeier": f_rush}  # fmt: skip
@@ -395,9 +478,10 @@ def _recluster_rushmeier(lt, svbrdf, rush, mode, cp, proj, say, auto_samples=0):
         if not use:
             say("using the mesh clustering")
             return svbrdf, "mesh", f_rush, decided
-    ltr = replace_normals(lt, rush)
-    svr = project(ltr, cluster(ltr, **cp), **proj)
-    f_mesh, f_rush = float(svbrdf.rms_error(lt)), float(svr.rms_error(ltr))
+    opr = ops.with_normals(rush)
+    svr = opr.project(opr.cluster(cp), proj)
+    f_mesh = float(ops.rms(svbrdf.bases, svbrdf.labels, svbrdf.weights))
+    f_rush = float(opr.rms(svr.bases, svr.labels, svr.weights))
     use = mode == "rushmeier" or f_rush < (1.0 - AUTO_MARGIN) * f_mesh
     say(f"clustering under Rushmeier normals: F-RMS {f_rush:.5g} (mesh normals {f_mesh:.5g}); "
         f"using the {'Rushmeier' if use else 'mesh'} clustering")  # fmt: skip

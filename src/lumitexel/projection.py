@@ -64,6 +64,7 @@ from .validation import split_samples
 
 __all__ = [
     "SVBRDF",
+    "SetOps",
     "brdf_distance",
     "coupled_weights",
     "initial_bases",
@@ -71,6 +72,7 @@ __all__ = [
     "normal_equations",
     "project",
     "project_weights",
+    "project_with",
 ]
 
 #: Relative coupling strengths (smoothness, cluster prior) tried by ``smoothness="auto"``.
@@ -458,13 +460,7 @@ class SVBRDF:
             raise InputError(
                 f"the set has {lumitexels.n_lumitexels} lumitexels, the SVBRDF {self.labels.size}"
             )
-        sse = 0.0
-        for c, basis in enumerate(self.bases):
-            idx = np.flatnonzero(self.labels == c)
-            if idx.size:
-                sse += _blend_sse(
-                    lumitexels, idx, stack_params(basis), self.weights[idx, : len(basis)]
-                )
+        sse = SetOps(lumitexels).sse(self.bases, self.labels, self.weights)
         return math.sqrt(sse / (3.0 * lumitexels.n_samples))
 
 
@@ -561,21 +557,39 @@ def project(
     if pfa is not None:
         overrides["pfa"] = pfa
     opts = ProjectOptions.resolve(options, overrides, where="project")
+    labels = np.asarray(clustering.labels)
+    if labels.shape != (lumitexels.n_lumitexels,):
+        raise InputError(
+            f"clustering has {labels.size} labels, the lumitexel set "
+            f"{lumitexels.n_lumitexels} lumitexels"
+        )
+    return project_with(SetOps(lumitexels), clustering, opts, progress, start_bases)
+
+
+def project_with(
+    ops,
+    clustering: Clustering,
+    opts: ProjectOptions,
+    progress: Callable[[str], None] | None = None,
+    start_bases: list | None = None,
+) -> SVBRDF:
+    """The steps of :func:`project` with the per-lumitexel work done by ``ops``.
+
+    ``ops`` is a :class:`SetOps` (a set in memory: :func:`project`) or an object with the
+    same methods over another home of the lumitexels (:class:`lumitexel.scaleout.ChunkedOps`:
+    a chunked store, the work as Dask tasks), so both run the same sequence of steps.
+    Smoothing (``opts.smoothness`` other than 0) needs ``ops.lumitexels``, a set in memory.
+    """
     basis_size, pfa, s, variant = opts.basis_size, opts.pfa, opts.s, opts.variant
     neighbours, pfa_iterations = opts.neighbours, opts.pfa_iterations
     pfa_lumitexels, seed = opts.pfa_lumitexels, opts.seed
-    lt = lumitexels
     labels = np.asarray(clustering.labels)
-    if labels.shape != (lt.n_lumitexels,):
-        raise InputError(
-            f"clustering has {labels.size} labels, the lumitexel set {lt.n_lumitexels} lumitexels"
-        )
     say = progress or (lambda msg: None)
     rms = {}
     if opts.error_chain:
-        rms = {"1": _one_rms(lt), "C": _cluster_rms(lt, clustering)}
+        rms = {"1": ops.one_rms(), "C": ops.cluster_rms(clustering)}
         say(f"1-RMS {rms['1']:.5g}, C-RMS {rms['C']:.5g}")
-    bases = initial_bases(lt, clustering, basis_size, variant, neighbours)
+    bases = initial_bases(ops.positions(), clustering, basis_size, variant, neighbours)
     if start_bases is not None and (
         len(start_bases) != len(bases)
         or any(len(a) != len(b) for a, b in zip(start_bases, bases, strict=True))
@@ -586,32 +600,33 @@ def project(
         )
     chain = opts.error_chain
     if chain or not pfa:  # without the chain, PFA's result alone is needed
-        weights, fallback = _project_all(lt, labels, bases, basis_size, s)
+        weights, fallback = ops.weights(labels, bases, basis_size, s)
         result = SVBRDF(labels.astype(np.int32), bases, weights, rms, fallback)
         result.cluster_brdfs = list(clustering.brdfs)
     if chain:
-        rms["P"] = result.rms_error(lt)
+        rms["P"] = ops.rms(bases, labels, weights)
         say(f"P-RMS {rms['P']:.5g} ({fallback['few_samples']} + {fallback['rank_deficient']} "
             "fallbacks)")  # fmt: skip
     if pfa:
-        new_bases = []
+        counts = ops.counts
+        jobs = []
         for c, basis in enumerate(bases):
             idx = np.flatnonzero(labels == c)
-            size = _pfa_size(lt.counts[idx], pfa_lumitexels, opts.pfa_samples)
+            size = _pfa_size(counts[idx], pfa_lumitexels, opts.pfa_samples)
             if idx.size > size:
-                sub = select_lumitexels(lt.subset(idx), size, seed)
-                idx = idx[sub]
-            start = basis if start_bases is None else start_bases[c]
-            opt, _, _ = _pfa(lt, idx, start, s, pfa_iterations)
-            new_bases.append(opt)
-            say(f"PFA cluster {c}: {len(basis)} basis BRDFs on {idx.size} lumitexels")
+                idx = idx[ops.select(idx, size, seed)]
+            jobs.append((idx, basis if start_bases is None else start_bases[c]))
+        new_bases = ops.pfa(jobs, s, pfa_iterations)
+        for c, (idx, _) in enumerate(jobs):
+            say(f"PFA cluster {c}: {len(bases[c])} basis BRDFs on {idx.size} lumitexels")
         prior = clustering.brdfs if opts.few_sample_prior else None
-        weights, fallback = _project_all(lt, labels, new_bases, basis_size, s, prior)
+        weights, fallback = ops.weights(labels, new_bases, basis_size, s, prior)
         result = SVBRDF(labels.astype(np.int32), new_bases, weights, rms, fallback)
         result.cluster_brdfs = list(clustering.brdfs)
         if chain:
-            rms["F"] = result.rms_error(lt)
+            rms["F"] = ops.rms(new_bases, labels, weights)
     if opts.smoothness != "0":
+        lt = ops.lumitexels
         smoothing = _smoothing(
             lt, labels, result.bases, result.weights, opts, say, clustering.brdfs
         )
@@ -624,6 +639,64 @@ def project(
     if pfa and chain:
         say(f"F-RMS {rms['F']:.5g}")
     return result
+
+
+class SetOps:
+    """The per-lumitexel work of :func:`project_with` on a set in memory.
+
+    The same methods over a chunked store, as Dask tasks, are
+    :class:`lumitexel.scaleout.ChunkedOps` (whose tasks call these on a block or a
+    gathered subset of lumitexels, so both compute the same numbers).
+    """
+
+    def __init__(self, lumitexels: LumitexelSet):
+        self.lumitexels = lumitexels
+
+    @property
+    def counts(self) -> np.ndarray:
+        """(n,) samples per lumitexel."""
+        return self.lumitexels.counts
+
+    def positions(self) -> LumitexelSet:
+        """A set with the lumitexels' positions (:func:`initial_bases` reads no more)."""
+        return self.lumitexels
+
+    def one_rms(self) -> float:
+        """The 1-RMS of the error chain (one BRDF fitted to all lumitexels)."""
+        return _one_rms(self.lumitexels)
+
+    def cluster_rms(self, clustering: Clustering) -> float:
+        """The C-RMS of the error chain (every lumitexel its cluster's BRDF)."""
+        return _cluster_rms(self.lumitexels, clustering)
+
+    def sse(self, bases, labels, weights) -> float:
+        """Sum over samples and channels of the squared errors of the blended predictions
+        (``weights`` (n, m) into the basis of each lumitexel's cluster ``labels``)."""
+        sse = 0.0
+        for c, basis in enumerate(bases):
+            idx = np.flatnonzero(labels == c)
+            if idx.size:
+                sse += _blend_sse(self.lumitexels, idx, stack_params(basis),
+                                  weights[idx, : len(basis)])  # fmt: skip
+        return sse
+
+    def rms(self, bases, labels, weights) -> float:
+        """Plain RMS of the blended predictions (:meth:`SVBRDF.rms_error`)."""
+        return SVBRDF(np.asarray(labels), bases, weights).rms_error(self.lumitexels)
+
+    def weights(self, labels, bases, basis_size, s, brdfs=None):
+        """``(weights (n, basis_size) float32, fallback counts)``: every lumitexel
+        projected into its cluster's basis (``brdfs``: the few-sample prior)."""
+        return _project_all(self.lumitexels, labels, bases, basis_size, s, brdfs)
+
+    def select(self, idx, size, seed) -> np.ndarray:
+        """Positions in ``idx`` of ``size`` of its lumitexels (:func:`select_lumitexels`)."""
+        return select_lumitexels(self.lumitexels.subset(idx), size, seed)
+
+    def pfa(self, jobs, s, max_iter) -> list:
+        """The PFA bases of every ``(indices, start basis)`` of ``jobs`` (indices None:
+        all lumitexels)."""
+        return [_pfa(self.lumitexels, idx, start, s, max_iter)[0] for idx, start in jobs]
 
 
 def _one_rms(lt, samples=200000, seed=0):

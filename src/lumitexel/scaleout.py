@@ -41,34 +41,26 @@ import os
 import resource
 import signal
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from . import baselines
-from .brdf.lafortune import Lafortune, stack_params
-from .clustering import Clustering, cluster, highlight_scores
+from .brdf.lafortune import Lafortune
+from .clustering import Clustering, cluster, highlight_scores, select_from_scores
 from .errors import InputError
 from .fitting import fit_brdf
 from .kernels.lm import clamp_params, lm_solve, observed_fmax
-from .kernels.normal_fit import FEW, FITTED, KEPT
-from .kernels.projection import FEW_SAMPLES, RANK_DEFICIENT
-from .kernels.samples import CHUNK, Problem, chunk_sums, chunks, prepare
+from .kernels.samples import CHUNK, Problem, chunk_sums, chunks
 from .lumitexels import LumitexelSet
-from .normals import AUTO_MARGIN, normal_fit
-from .options import ClusterOptions, NormalOptions, ProjectOptions
-from .projection import (
-    SVBRDF,
-    cluster_prior_weights,
-    initial_bases,
-    normal_equations,
-    project_weights,
-)
+from .normals import NormalOps, fit_normals_with, subset_f_rms
+from .options import NormalOptions, ProjectOptions
+from .projection import SVBRDF, SetOps, project_with
 from .store import open_store
 
 __all__ = [
     "Chunked",
+    "ChunkedOps",
     "DaskProblem",
     "StoreProblem",
     "block_size",
@@ -227,81 +219,41 @@ def _t_highlight(path, a, b, normals):
     return highlight_scores(_block(path, a, b, normals))
 
 
-def _t_project(path, a, b, normals, labels, bases, basis_size, s, priors):
-    """Weights of lumitexels ``a:b`` in their clusters' bases (``_project_all`` of
-    :mod:`lumitexel.projection` for one block; ``priors`` per cluster or None)."""
-    lt = _block(path, a, b, normals)
-    weights = np.zeros((b - a, basis_size), dtype=np.float32)
-    few_n = rank_n = 0
-    for c, basis in enumerate(bases):
-        idx = np.flatnonzero(labels == c)
-        if idx.size == 0:
-            continue
-        w, _, status = project_weights(lt, basis, idx, s)
-        few = idx[status == FEW_SAMPLES]
-        if priors is not None and few.size:
-            p = priors[c]
-            g, h, _ = normal_equations(lt, basis, few, s)
-            den = np.einsum("i,kij,j->k", p, g, p)
-            scale = np.where(den > 0, np.maximum(h @ p, 0.0) / np.where(den > 0, den, 1.0), 0.0)
-            w[status == FEW_SAMPLES] = scale[:, None] * p[None, :]
-        weights[idx, : len(basis)] = w
-        few_n += int(np.sum(status == FEW_SAMPLES))
-        rank_n += int(np.sum(status == RANK_DEFICIENT))
-    return weights, few_n, rank_n
+def _t_project(path, a, b, normals, labels, bases, basis_size, s, brdfs):
+    """Weights of lumitexels ``a:b`` in their clusters' bases and the fallback counts
+    (:meth:`lumitexel.projection.SetOps.weights` of the block)."""
+    return SetOps(_block(path, a, b, normals)).weights(labels, bases, basis_size, s, brdfs)
 
 
 def _t_sse(path, a, b, normals, labels, bases, weights):
     """Sum over the block's samples and channels of squared blended-prediction errors."""
-    lt = _block(path, a, b, normals)
-    sse = 0.0
-    for c, basis in enumerate(bases):
-        idx = np.flatnonzero(labels == c)
-        if idx.size:
-            params = stack_params(basis)
-            w = np.asarray(weights[idx, : len(basis)], dtype=np.float64)
-            prob = Problem(lt, idx.astype(np.int64), np.ones(idx.size), 1.0, CHUNK, blend=w)
-            sse += prob.evaluate(params, 0)[0]
-    return sse
+    return SetOps(_block(path, a, b, normals)).sse(bases, labels, weights)
 
 
 def _t_pfa(path, idx, normals, basis, s, max_iter):
-    """PFA of one cluster on its selected lumitexels, gathered from the store (the
-    ``_pfa`` of :mod:`lumitexel.projection` on the same lumitexels, in the same order)."""
+    """PFA of one cluster on its selected lumitexels, gathered from the store
+    (:meth:`lumitexel.projection.SetOps.pfa` on the same lumitexels, in the same order)."""
     _test_kill_worker()
     lt = _store(path).take(idx, normals)
-    lum, lum_w = prepare(lt, None)
-    params = clamp_params(stack_params(basis))
-    prob = Problem(lt, lum, lum_w, s, CHUNK, blend=np.zeros((lum.size, params.shape[0])))
-    prob.fmax = observed_fmax(lt, lum)
-    params = clamp_params(params, prob.fmax)
-
-    def reproject(p):
-        prob.blend = project_weights(lt, p, lum, s)[0]
-
-    params, *_ = lm_solve(prob, params, max_iter, 1e-9, 1e-8, [], reproject)
-    return [Lafortune.from_params(p) for p in params]
+    return SetOps(lt).pfa([(None, basis)], s, max_iter)[0]
 
 
 def _t_normal_fit(path, a, b, labels, bases, weights, starts, opts):
     lt = _block(path, a, b, None)  # the stored (mesh) normals are the start
-    sv = SVBRDF(labels, bases, weights)
-    normals, _, status, _ = normal_fit(lt, sv, opts, starts=starts)
-    return normals, status
+    return NormalOps(lt).normal_fit(SVBRDF(labels, bases, weights), opts, starts)
 
 
 def _t_photometric(path, a, b, normals, which, check_faces):
-    """Per-lumitexel photometric-stereo normals of the block (``baselines.<which>``);
-    with ``check_faces`` only those that face every light and view of the lumitexel."""
-    lt = _block(path, a, b, normals)
-    est, _, ok = getattr(baselines, which)(lt)
-    if check_faces:
-        owner = lt.sample_lumitexel()
-        nrm = np.asarray(est, dtype=np.float64)[owner]
-        lit = np.einsum("ij,ij->i", lt.light, nrm) > 0.0
-        seen = np.einsum("ij,ij->i", lt.view, nrm) > 0.0
-        ok &= np.logical_and.reduceat(lit & seen, lt.offsets[:-1])
-    return est, ok
+    """Per-lumitexel photometric-stereo normals of the block
+    (:meth:`lumitexel.normals.NormalOps.photometric`)."""
+    return NormalOps(_block(path, a, b, normals)).photometric(which, check_faces)
+
+
+def _t_subset_f_rms(path, sub, rush, svbrdf, cp, proj):
+    """The ``cluster_normals="auto"`` test on lumitexels ``sub`` gathered from the store
+    (:func:`lumitexel.normals.subset_f_rms`)."""
+    _test_kill_worker()
+    return subset_f_rms(_store(path).take(sub), rush, svbrdf, sub, cp, proj)
 
 
 def _t_cluster(path, normals, params):
@@ -314,13 +266,7 @@ def _t_cluster(path, normals, params):
 
 def _t_one_rms(path):
     """The 1-RMS of the error chain: one BRDF fitted to the whole set."""
-    st = _store(path)
-    lt = st.load()
-    one = fit_brdf(lt)
-    prob = Problem(lt, np.arange(lt.n_lumitexels), np.ones(lt.n_lumitexels), 1.0, CHUNK,
-                   blend=np.ones((lt.n_lumitexels, 1)))  # fmt: skip
-    chi = prob.evaluate(one.brdf.to_params()[None], 0)[0]
-    return math.sqrt(chi / (3.0 * lt.n_samples))
+    return SetOps(_store(path).load()).one_rms()
 
 
 def _t_refit(path, idx, normals, init, s):
@@ -478,25 +424,102 @@ class Chunked:
         return Lafortune.from_params(params[0])
 
 
-def _select(scores, size, seed, uniform_share=0.1):
-    """:func:`lumitexel.clustering.select_lumitexels` from the lumitexels' highlight
-    scores (the same weighted draw; ``tests/test_scaleout.py`` checks it against it)."""
-    n = scores.size
-    if size >= n:
-        return np.arange(n, dtype=np.int64)
-    w = uniform_share + scores
-    rng = np.random.default_rng(seed)
-    keys = np.log(rng.random(n)) / w
-    return np.sort(np.argpartition(-keys, size - 1)[:size]).astype(np.int64)
+#: the weighted draw of :func:`lumitexel.clustering.select_lumitexels` from the scores
+_select = select_from_scores
 
 
-def _weights(ch, labels, bases, basis_size, s, normals, priors=None):
-    parts = ch.map(_t_project, [(ch.path, a, b, ch._norm(normals, a, b), labels[a:b], bases,
-                                 basis_size, s, priors) for a, b in ch.ranges])  # fmt: skip
-    weights = np.concatenate([p[0] for p in parts])
-    fallback = {"few_samples": sum(p[1] for p in parts),
-                "rank_deficient": sum(p[2] for p in parts)}  # fmt: skip
-    return weights, fallback
+class ChunkedOps:
+    """The per-lumitexel work of :func:`lumitexel.projection.project_with` and
+    :func:`lumitexel.normals.fit_normals_with` over the store of ``ch``, as Dask tasks:
+    the methods of :class:`lumitexel.normals.NormalOps` (whose tasks call those on a
+    block, or on lumitexels gathered from the store), so that the single-process and the
+    chunked run take the same steps.  ``normals`` (n, 3), when given, replace the stored
+    ones (normalized where read)."""
+
+    def __init__(self, ch: Chunked, normals=None):
+        self.ch, self._nrm = ch, normals
+        self.n_lumitexels, self.n_samples = ch.store.n_lumitexels, ch.store.n_samples
+        self._scores = None
+
+    @property
+    def counts(self):
+        return self.ch.store.counts
+
+    def normals(self) -> np.ndarray:
+        if self._nrm is None:
+            return self.ch.store.per_lumitexel("normal")
+        return _unit(self._nrm)
+
+    def positions(self) -> LumitexelSet:
+        return self.ch.positions()
+
+    def one_rms(self) -> float:
+        return self.ch.map(_t_one_rms, [(self.ch.path,)])[0]
+
+    def cluster_rms(self, clustering: Clustering) -> float:
+        n = self.n_lumitexels
+        return self.rms([[b] for b in clustering.brdfs], clustering.labels, np.ones((n, 1)))
+
+    def rms(self, bases, labels, weights) -> float:
+        return self.ch.rms(bases, labels, weights, self._nrm)
+
+    def weights(self, labels, bases, basis_size, s, brdfs=None):
+        ch = self.ch
+        args = [(ch.path, a, b, ch._norm(self._nrm, a, b), labels[a:b], bases, basis_size, s,
+                 brdfs) for a, b in ch.ranges]  # fmt: skip
+        parts = ch.map(_t_project, args)
+        weights = np.concatenate([p[0] for p in parts])
+        fallback = {k: sum(p[1][k] for p in parts) for k in parts[0][1]}
+        return weights, fallback
+
+    def select(self, idx, size, seed) -> np.ndarray:
+        if self._scores is None:
+            self._scores = self.ch.highlight(self._nrm)
+        return select_from_scores(self._scores[idx], size, seed)
+
+    def pfa(self, jobs, s, max_iter) -> list:
+        nrm = self._nrm
+        args = [(self.ch.path, idx, None if nrm is None else nrm[idx], start, s, max_iter)
+                for idx, start in jobs]  # fmt: skip
+        return self.ch.map(_t_pfa, args)  # one task per cluster, in parallel
+
+    def photometric(self, which, check_faces):
+        parts = self.ch.per_block(_t_photometric, self._nrm, extra=(which, check_faces))
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+    def normal_fit(self, svbrdf, opts, starts=None, sample_weights=None):
+        if sample_weights is not None:
+            raise InputError("normal_fit: no per-sample weights with --workers/--scheduler")
+        if self._nrm is not None:
+            raise InputError("normal_fit: the chunked fit starts from the stored normals")
+        ch, labels = self.ch, svbrdf.labels
+        parts = ch.map(_t_normal_fit, [(ch.path, a, b, labels[a:b], svbrdf.bases,
+                                        svbrdf.weights[a:b],
+                                        None if starts is None else starts[a:b], opts)
+                                       for a, b in ch.ranges])  # fmt: skip
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+    def with_normals(self, normals) -> ChunkedOps:
+        return ChunkedOps(self.ch, np.asarray(normals, dtype=np.float64))
+
+    def cluster(self, params: dict) -> Clustering:
+        return self.ch.cluster(params, self._nrm)
+
+    def refit(self, idx, init, s, weighting="uniform"):
+        if weighting != "uniform":
+            raise InputError("normal_fit.refit_weighting: only 'uniform' with "
+                             "--workers/--scheduler")  # fmt: skip
+        return self.ch.refit(idx, init, s, self._nrm)
+
+    def project(self, clustering: Clustering, options: dict, start_bases=None) -> SVBRDF:
+        return project_chunked(self.ch, clustering, normals=self._nrm, start_bases=start_bases,
+                               **options)  # fmt: skip
+
+    def subset_f_rms(self, sub, rush, svbrdf, cp, proj):
+        if self._nrm is not None:
+            raise InputError("the auto test runs under the stored normals")
+        own = SVBRDF(svbrdf.labels, svbrdf.bases, svbrdf.weights)
+        return self.ch.map(_t_subset_f_rms, [(self.ch.path, sub, rush, own, cp, proj)])[0]
 
 
 def project_chunked(
@@ -504,51 +527,22 @@ def project_chunked(
     clustering: Clustering,
     options: ProjectOptions | None = None,
     normals=None,
+    start_bases: list | None = None,
     **overrides,
 ) -> SVBRDF:
-    """:func:`lumitexel.project` over the store of ``ch`` (see the module docstring);
-    ``normals`` (n, 3), when given, replace the stored ones."""
+    """:func:`lumitexel.project` over the store of ``ch``: the steps of
+    :func:`lumitexel.projection.project_with` with :class:`ChunkedOps`; ``normals``
+    (n, 3), when given, replace the stored ones."""
     opts = ProjectOptions.resolve(options, overrides, where="project")
     if opts.smoothness != "0":
         raise InputError("project.smoothness: only 0 with --workers/--scheduler (the coupled "
                          "weights need neighbours across blocks)")  # fmt: skip
-    basis_size, s = opts.basis_size, opts.s
     labels = np.asarray(clustering.labels)
     n = ch.store.n_lumitexels
     if labels.shape != (n,):
         raise InputError(f"clustering has {labels.size} labels, the store {n} lumitexels")
-    rms = {}
-    if opts.error_chain:
-        rms["1"] = ch.map(_t_one_rms, [(ch.path,)])[0]
-        rms["C"] = ch.rms([[b] for b in clustering.brdfs], labels, np.ones((n, 1)), normals)
-        ch.say(f"1-RMS {rms['1']:.5g}, C-RMS {rms['C']:.5g}")
-    bases = initial_bases(ch.positions(), clustering, basis_size, opts.variant, opts.neighbours)
-    weights, fallback = _weights(ch, labels, bases, basis_size, s, normals)
-    rms["P"] = ch.rms(bases, labels, weights, normals)
-    ch.say(f"P-RMS {rms['P']:.5g} ({fallback['few_samples']} + {fallback['rank_deficient']} "
-           f"fallbacks, {len(ch.ranges)} blocks)")  # fmt: skip
-    if opts.pfa:
-        scores = None
-        args = []
-        for c, basis in enumerate(bases):
-            idx = np.flatnonzero(labels == c)
-            if idx.size > opts.pfa_lumitexels:
-                scores = ch.highlight(normals) if scores is None else scores
-                idx = idx[_select(scores[idx], opts.pfa_lumitexels, opts.seed)]
-            nrm = None if normals is None else normals[idx]
-            args.append((ch.path, idx, nrm, basis, s, opts.pfa_iterations))
-        bases = ch.map(_t_pfa, args)  # one task per cluster, in parallel
-        ch.say(f"PFA: {len(bases)} clusters on {sum(a[1].size for a in args)} lumitexels")
-        priors = None
-        if opts.few_sample_prior:
-            priors = [cluster_prior_weights(b, clustering.brdfs[c]) for c, b in enumerate(bases)]
-        weights, fallback = _weights(ch, labels, bases, basis_size, s, normals, priors)
-        rms["F"] = ch.rms(bases, labels, weights, normals)
-        ch.say(f"F-RMS {rms['F']:.5g}")
-    result = SVBRDF(labels.astype(np.int32), bases, weights, rms, fallback)
-    result.cluster_brdfs = list(clustering.brdfs)
-    result.parameters = opts.asdict()
-    return result
+    ops = ChunkedOps(ch, None if normals is None else np.asarray(normals, dtype=np.float64))
+    return project_with(ops, clustering, opts, ch.say, start_bases)
 
 
 def _unit(normals):
@@ -564,72 +558,12 @@ def fit_normals_chunked(
     clustering: dict | None = None,
     **overrides,
 ) -> SVBRDF:
-    """:func:`lumitexel.fit_normals` over the store of ``ch`` (see the module docstring):
-    the same rounds of normal fit, cluster refit and re-projection."""
+    """:func:`lumitexel.fit_normals` over the store of ``ch``: the rounds of
+    :func:`lumitexel.normals.fit_normals_with` with :class:`ChunkedOps`."""
     opts = NormalOptions.resolve(options, overrides, where="fit_normals")
     if opts.weighting != "uniform":
         raise InputError("normal_fit.weighting: only 'uniform' with --workers/--scheduler")
     if opts.refit_weighting != "uniform":
         raise InputError("normal_fit.refit_weighting: only 'uniform' with --workers/--scheduler")
-    if svbrdf.cluster_brdfs is None:
-        raise InputError("the SVBRDF holds no cluster BRDFs (needed for the refit)")
-    s = opts.s
-    use_pfa = bool(svbrdf.parameters.get("pfa", True)) if opts.pfa is None else bool(opts.pfa)
-    params = dict(svbrdf.parameters)
-    mesh = ch.store.per_lumitexel("normal").astype(np.float64)
-    cp = ClusterOptions.pick(clustering or svbrdf.parameters.get("clustering") or {})
-    cp.setdefault("materials", len(svbrdf.cluster_brdfs))
-    cp.setdefault("s", s)
-    proj = {**ProjectOptions.pick(params), "basis_size": svbrdf.basis_size, "pfa": use_pfa,
-            "s": s, "error_chain": False}  # fmt: skip
-    starts = None
-    if opts.starts is not None:
-        parts = ch.per_block(_t_photometric, None, extra=(opts.starts, False))
-        est, ok = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-        starts = np.where(ok[:, None], est, 0.0)
-    current = svbrdf
-    if opts.cluster_normals != "mesh":
-        parts = ch.per_block(_t_photometric, None, extra=("rushmeier", True))
-        est, ok = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-        if starts is None:
-            starts = np.where(ok[:, None], est, 0.0)
-        rush = np.where(ok[:, None], est, mesh)  # normalized where read, as replace_normals
-        svr = project_chunked(ch, ch.cluster(cp, rush), normals=rush, **proj)
-        f_mesh = ch.rms(svbrdf.bases, svbrdf.labels, svbrdf.weights)
-        f_rush = ch.rms(svr.bases, svr.labels, svr.weights, rush)
-        use = opts.cluster_normals == "rushmeier" or f_rush < (1.0 - AUTO_MARGIN) * f_mesh
-        ch.say(f"clustering under Rushmeier normals: F-RMS {f_rush:.5g} (mesh normals "
-               f"{f_mesh:.5g}); using the {'Rushmeier' if use else 'mesh'} clustering")  # fmt: skip
-        if use:
-            current = svr
-        params["normal_fit_clustering"] = {"normals": "rushmeier" if use else "mesh",
-                                           "F_rushmeier": f_rush}  # fmt: skip
-    fitted = mesh
-    counts = {}
-    for it in range(opts.iterations):
-        labels = current.labels
-        parts = ch.map(_t_normal_fit, [(ch.path, a, b, labels[a:b], current.bases,
-                                        current.weights[a:b],
-                                        None if starts is None else starts[a:b], opts)
-                                       for a, b in ch.ranges])  # fmt: skip
-        fitted = np.concatenate([p[0] for p in parts])  # normalized where read
-        status = np.concatenate([p[1] for p in parts])
-        counts = {"fitted": int(np.sum(status == FITTED)), "kept": int(np.sum(status == KEPT)),
-                  "few_samples": int(np.sum(status == FEW))}  # fmt: skip
-        ch.say(f"normal fit {it + 1}: {counts['fitted']} fitted, {counts['kept']} kept, "
-               f"{counts['few_samples']} with too few samples")  # fmt: skip
-        if opts.recluster:
-            clus = ch.cluster(cp, fitted)
-        else:
-            brdfs = []
-            for c, brdf in enumerate(current.cluster_brdfs):
-                idx = np.flatnonzero(labels == c)
-                brdfs.append(ch.refit(idx, brdf, s, fitted) if idx.size else brdf)
-            clus = Clustering(labels, brdfs, np.zeros(len(brdfs)),
-                              np.bincount(labels, minlength=len(brdfs)))  # fmt: skip
-        current = project_chunked(ch, clus, normals=fitted, **proj)
-    rms = dict(svbrdf.rms)
-    rms["NF"] = ch.rms(current.bases, current.labels, current.weights, fitted)
-    ch.say(f"NF-RMS {rms['NF']:.5g}")
-    params["normal_fit"] = {**opts.asdict(), **counts}
-    return replace(current, rms=rms, normals=_unit(fitted).astype(np.float32), parameters=params)
+    return fit_normals_with(ChunkedOps(ch), svbrdf, opts, starts=opts.starts,
+                            clustering=clustering, progress=ch.say)  # fmt: skip
