@@ -254,3 +254,31 @@ def test_resample_per_view_on_the_workers_writes_the_in_memory_set(client, captu
     for name, x in lt.arrays().items():
         assert np.array_equal(getattr(got, name), x), name
     assert s1.to_json() == s2.to_json()
+
+
+def test_chunked_stages_take_the_single_process_steps(client, tmp_path):
+    """project_chunked / fit_normals_chunked against project / fit_normals on a set whose
+    PFA sample bound binds and whose ``cluster_normals="auto"`` test runs on a subset:
+    labels, weights, bases and normals bit for bit, RMS to 1e-12 relative."""
+    from lumitexel import cluster, fit_normals, project
+    from lumitexel.scaleout import fit_normals_chunked
+
+    lt = make_set(Lafortune.modified_phong([0.15, 0.3, 0.1], [20.0]), n=500, k=8, seed=3,
+                  noise=0.01)  # fmt: skip
+    ch = Chunked(client, write_store(lt, tmp_path / "s.zarr", block=64), 64)
+    clus = cluster(lt, 2, seed=1)
+    popts = dict(basis_size=3, pfa_iterations=5, pfa_samples=1200, few_sample_prior=True)
+    nopts = dict(iterations=2, cluster_normals="auto", auto_samples=1500, starts="rushmeier")
+    ref = project(lt, clus, **popts)
+    got = project_chunked(ch, clus, **popts)
+    ref_n, got_n = fit_normals(lt, ref, **nopts), fit_normals_chunked(ch, got, **nopts)
+    assert "subset_lumitexels" in ref_n.parameters["normal_fit_clustering"]
+    assert ref_n.parameters == got_n.parameters
+    for a, b in ((ref, got), (ref_n, got_n)):
+        assert np.array_equal(a.labels, b.labels) and np.array_equal(a.weights, b.weights)
+        assert [[x.to_json() for x in basis] for basis in a.bases] == \
+               [[x.to_json() for x in basis] for basis in b.bases]  # fmt: skip
+        assert a.fallback == b.fallback and a.rms.keys() == b.rms.keys()
+        for k in a.rms:
+            assert b.rms[k] == pytest.approx(a.rms[k], rel=1e-12, abs=0.0), k
+    assert np.array_equal(ref_n.normals, got_n.normals)
