@@ -6,15 +6,20 @@ holds only per-lumitexel arrays (labels, weights, normals: ~150 bytes a lumitexe
 and every task reads its own block of lumitexels from the store:
 
 - *resampling* (§5): one task per view (:func:`task_map` as ``map_views`` of
-  :func:`lumitexel.resample.resample`) ray casts, samples and spools the view;
-- *projection* (§8, :func:`project_chunked`): per block of lumitexels the NNLS weights
-  in each cluster's basis (:func:`lumitexel.projection.project_weights`, and
-  :func:`~lumitexel.projection.normal_equations` for the few-sample prior), the error
-  sums of the error chain; PFA (Eq. 13) once per cluster on its ``pfa_lumitexels``
-  selection, gathered from the store into one task (the clusters in parallel);
-- *normal fitting* (§9, :func:`fit_normals_chunked`): per block
-  :func:`lumitexel.normals.normal_fit` (and the Rushmeier normals of
-  ``cluster_normals``), then the cluster refits as Levenberg–Marquardt with the normal
+  :func:`lumitexel.resample.resample`) ray casts, samples and spools the view.
+
+The stages take the steps of the single-process ones: :func:`project_chunked` and
+:func:`fit_normals_chunked` run :func:`lumitexel.projection.project_with` and
+:func:`lumitexel.normals.fit_normals_with` (the drivers of ``project`` and
+``fit_normals``) with :class:`ChunkedOps`, whose work is:
+
+- *projection* (§8): per block of lumitexels the NNLS weights in each cluster's basis
+  and the error sums of the error chain (:class:`lumitexel.projection.SetOps` on the
+  block); PFA (Eq. 13) once per cluster on its selection, gathered from the store into
+  one task (the clusters in parallel);
+- *normal fitting* (§9): per block :func:`lumitexel.normals.normal_fit` (and the
+  Rushmeier normals of ``cluster_normals``; its ``auto`` test on a subset: one task),
+  then the cluster refits as Levenberg–Marquardt with the normal
   equations (``J^T M J``, ``J^T M r``, chi²) accumulated per chunk on the workers and
   reduced on the client (:class:`StoreProblem`; :class:`DaskProblem` for a set in
   memory), or, where a cluster's samples fit the memory budget, one task per cluster;
