@@ -54,7 +54,6 @@ import numpy as np
 from .brdf.lafortune import Lafortune
 from .clustering import Clustering, cluster, highlight_scores, select_from_scores
 from .errors import InputError
-from .fitting import fit_brdf
 from .kernels.lm import clamp_params, lm_solve, observed_fmax
 from .kernels.samples import CHUNK, Problem, chunk_sums, chunks
 from .lumitexels import LumitexelSet
@@ -275,10 +274,10 @@ def _t_one_rms(path):
 
 
 def _t_refit(path, idx, normals, init, s):
-    """:func:`lumitexel.fitting.fit_brdf` of one cluster gathered from the store."""
+    """The refit of one cluster gathered from the store
+    (:meth:`lumitexel.normals.NormalOps.refit`: :func:`~lumitexel.fitting.fit_brdf`)."""
     _test_kill_worker()
-    lt = _store(path).take(idx, normals)
-    return fit_brdf(lt, init=init, s=s).brdf
+    return NormalOps(_store(path).take(idx, normals)).refit(None, init, s)
 
 
 def _t_chunk_sums(path, lum, normals, lum_w, params, blend, hetero, wparams, floor, s, mode):
