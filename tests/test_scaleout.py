@@ -282,3 +282,17 @@ def test_chunked_stages_take_the_single_process_steps(client, tmp_path):
         for k in a.rms:
             assert b.rms[k] == pytest.approx(a.rms[k], rel=1e-12, abs=0.0), k
     assert np.array_equal(ref_n.normals, got_n.normals)
+
+
+def test_options_the_chunked_normal_fit_cannot_honour_are_refused():
+    from lumitexel.errors import InputError
+    from lumitexel.options import NormalOptions
+    from lumitexel.scaleout import fit_normals_chunked
+
+    sv = SVBRDF(np.zeros(1, np.int32), [[Lafortune.modified_phong([0.2] * 3, [9.0])]],
+                np.ones((1, 1), np.float32))  # fmt: skip
+    for field, value in (("weighting", "observed"), ("refit_weighting", "relative"),
+                         ("robust", "tukey")):  # fmt: skip
+        opts = NormalOptions(**{field: value})
+        with pytest.raises(InputError, match=f"normal_fit.{field}: only"):
+            fit_normals_chunked(None, sv, opts)

@@ -36,7 +36,7 @@ relative).
 
 Options not supported here (they couple lumitexels across blocks or use a global mean)
 are refused with an :class:`~lumitexel.errors.InputError`: ``smoothness`` other than 0,
-``weighting="observed"``, ``refit_weighting="relative"``.
+``weighting="observed"``, ``refit_weighting="relative"``, ``robust`` other than off.
 """
 
 from __future__ import annotations
@@ -569,5 +569,7 @@ def fit_normals_chunked(
         raise InputError("normal_fit.weighting: only 'uniform' with --workers/--scheduler")
     if opts.refit_weighting != "uniform":
         raise InputError("normal_fit.refit_weighting: only 'uniform' with --workers/--scheduler")
+    if opts.robust != "off":
+        raise InputError("normal_fit.robust: only 'off' with --workers/--scheduler")
     return fit_normals_with(ChunkedOps(ch), svbrdf, opts, starts=opts.starts,
                             clustering=clustering, progress=ch.say)  # fmt: skip
