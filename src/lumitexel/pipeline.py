@@ -391,6 +391,9 @@ def reconstruct(
             p_ho = cfg.heldout_chain.asdict()
             k_ho = _key("heldout", p_ho, p_cl, p_pr, cfg.normal_fit.asdict() if cfg.normals
                         else None, k_res)  # fmt: skip
+            if dist:
+                say("held-out stage: the second fit runs in this process on the whole set "
+                    "(--no-heldout for a capture larger than its memory)")  # fmt: skip
             run.run("heldout", k_ho, p_ho, {"resample": k_res},
                     lambda out: _heldout(lt_path, out, cfg, say))  # fmt: skip
             heldout = work / "heldout" / "heldout.json"
