@@ -239,9 +239,11 @@ def fit_normals(
         labels found under wrong normals can then change (narrow lobes, 4 rounds: 2.34 ->
         1.98 degrees mean, docs/normals.md); costs one clustering per round.
     pfa_warm_start, warm_pfa_iterations
-        With PFA and fixed labels, each round's PFA starts from the previous round's
-        bases and runs ``warm_pfa_iterations`` (30) LM iterations instead of starting
-        again from the initial bases with the projection's ``pfa_iterations`` (30).
+        With ``pfa_warm_start`` (off), PFA and fixed labels, each round's PFA starts from
+        the previous round's bases and runs ``warm_pfa_iterations`` (30) LM iterations
+        instead of starting again from the initial bases: a lower fit error, but the
+        bases over-fit the input views (demo held-out relighting error 22.8 -> 43.1 %,
+        docs/performance.md).
     auto_samples : int
         ``cluster_normals="auto"`` runs its F-RMS test on a random subset of about this
         many samples first and on all lumitexels only when the subset picks the

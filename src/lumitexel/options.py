@@ -484,8 +484,9 @@ class NormalOptions(Options):
                                "on both clusterings; the full run follows only when it picks "
                                "the Rushmeier normals; 0: on all)", low=0,
                                cli=False)  # fmt: skip
-    pfa_warm_start: bool = option(True, "the rounds' PFA starts from the previous round's "
-                                  "bases (same labels) instead of the initial bases",
+    pfa_warm_start: bool = option(False, "the rounds' PFA starts from the previous round's "
+                                  "bases (same labels) instead of the initial bases (lower "
+                                  "fit error, but the demo's held-out error 22.8 -> 43.1 %)",
                                   cli=False)  # fmt: skip
     warm_pfa_iterations: int = option(30, "LM iterations of a warm-started round's PFA (a "
                                       "cold start: the projection's pfa_iterations)", low=0,
