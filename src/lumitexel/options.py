@@ -391,6 +391,9 @@ class ProjectOptions(Options):
     pfa_iterations: int = option(30, "LM iterations of the PFA per cluster", low=0, cli=False)
     pfa_lumitexels: int = option(20000, "PFA runs on at most this many lumitexels per "
                                  "cluster", low=1, cli=False)  # fmt: skip
+    pfa_active_set: bool = option(False, "the PFA's LM holds basis parameters at a bound out "
+                                  "of the step (as fit_brdf's active_set) instead of "
+                                  "clamping the step", cli=False)  # fmt: skip
     pfa_samples: int = option(200000, "PFA runs on lumitexels holding at most about this "
                               "many samples per cluster (0: no bound; binds on dense data, "
                               "e.g. 90 samples per lumitexel; 20 000 lumitexels of 6.5 "

@@ -477,7 +477,7 @@ def _blend_sse(lt, idx, params, weights):
 
 
 # ---------------------------------------------------------------------------- driver
-def _pfa(lt, idx, basis, s, max_iter):
+def _pfa(lt, idx, basis, s, max_iter, active=False):
     """Principal function analysis of one cluster: LM on all basis BRDFs at once."""
     lum, lum_w = prepare(lt, idx)
     params = clamp_params(stack_params(basis))
@@ -489,8 +489,9 @@ def _pfa(lt, idx, basis, s, max_iter):
         prob.blend = project_weights(lt, p, lum, s)[0]
 
     history = []
-    params, _, _, _, iterations, _ = lm_solve(prob, params, max_iter, 1e-9, 1e-8, history,
-                                              reproject)  # fmt: skip
+    params, _, _, _, iterations, _ = lm_solve(
+        prob, params, max_iter, 1e-9, 1e-8, history, reproject, active=active
+    )
     return [Lafortune.from_params(p) for p in params], history, iterations
 
 
@@ -602,7 +603,7 @@ def project(
                 sub = select_lumitexels(lt.subset(idx), size, seed)
                 idx = idx[sub]
             start = basis if start_bases is None else start_bases[c]
-            opt, _, _ = _pfa(lt, idx, start, s, pfa_iterations)
+            opt, _, _ = _pfa(lt, idx, start, s, pfa_iterations, opts.pfa_active_set)
             new_bases.append(opt)
             say(f"PFA cluster {c}: {len(basis)} basis BRDFs on {idx.size} lumitexels")
         prior = clustering.brdfs if opts.few_sample_prior else None
