@@ -394,10 +394,10 @@ class ProjectOptions(Options):
     pfa_active_set: bool = option(False, "the PFA's LM holds basis parameters at a bound out "
                                   "of the step (as fit_brdf's active_set) instead of "
                                   "clamping the step", cli=False)  # fmt: skip
-    pfa_samples: int = option(200000, "PFA runs on lumitexels holding at most about this "
-                              "many samples per cluster (0: no bound; binds on dense data, "
-                              "e.g. 90 samples per lumitexel; 20 000 lumitexels of 6.5 "
-                              "samples are 130 000)", low=0, cli=False)  # fmt: skip
+    pfa_samples: int = option(0, "PFA runs on lumitexels holding at most about this "
+                              "many samples per cluster (0: no bound; 200000 on the DiLiGenT "
+                              "cat: 286 -> 154 s, normal error 7.01 -> 7.40 deg)", low=0,
+                              cli=False)  # fmt: skip
     seed: int = option(0, "seed of the PFA's lumitexel selection and of the validation "
                        "split", low=0)  # fmt: skip
     smoothness: str = option(
