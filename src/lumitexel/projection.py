@@ -541,9 +541,10 @@ def project(
         PFA runs on at most this many lumitexels per cluster (highlight-preferring
         selection as in §7.1, drawn from ``seed``); projection always uses all.
     pfa_samples : int
-        With a value > 0 (default 0: off), PFA also takes at most about this many samples per cluster
-        (``pfa_samples`` over the cluster's mean samples per lumitexel lumitexels): dense
-        data (90 samples per lumitexel) then runs PFA on fewer lumitexels.
+        With a value > 0 (default 0: off), PFA also takes at most about this many samples
+        per cluster (``pfa_samples`` over the cluster's mean samples per lumitexel
+        lumitexels): dense data (90 samples per lumitexel) then runs PFA on fewer
+        lumitexels.
     progress : callable, optional
     start_bases : list of list of Lafortune, optional
         Start of the PFA per cluster (e.g. a previous PFA's bases for the same labels:
