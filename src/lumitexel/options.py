@@ -393,10 +393,13 @@ class ProjectOptions(Options):
     pfa_iterations: int = option(30, "LM iterations of the PFA per cluster", low=0, cli=False)
     pfa_lumitexels: int = option(20000, "PFA runs on at most this many lumitexels per "
                                  "cluster", low=1, cli=False)  # fmt: skip
-    pfa_samples: int = option(200000, "PFA runs on lumitexels holding at most about this "
-                              "many samples per cluster (0: no bound; binds on dense data, "
-                              "e.g. 90 samples per lumitexel; 20 000 lumitexels of 6.5 "
-                              "samples are 130 000)", low=0, cli=False)  # fmt: skip
+    pfa_active_set: bool = option(False, "the PFA's LM holds basis parameters at a bound out "
+                                  "of the step (as fit_brdf's active_set) instead of "
+                                  "clamping the step", cli=False)  # fmt: skip
+    pfa_samples: int = option(0, "PFA runs on lumitexels holding at most about this "
+                              "many samples per cluster (0: no bound; 200000 on the DiLiGenT "
+                              "cat: 286 -> 154 s, normal error 7.01 -> 7.40 deg)", low=0,
+                              cli=False)  # fmt: skip
     seed: int = option(0, "seed of the PFA's lumitexel selection and of the validation "
                        "split", low=0)  # fmt: skip
     smoothness: str = option(
@@ -494,8 +497,9 @@ class NormalOptions(Options):
                                "on both clusterings; the full run follows only when it picks "
                                "the Rushmeier normals; 0: on all)", low=0,
                                cli=False)  # fmt: skip
-    pfa_warm_start: bool = option(True, "the rounds' PFA starts from the previous round's "
-                                  "bases (same labels) instead of the initial bases",
+    pfa_warm_start: bool = option(False, "the rounds' PFA starts from the previous round's "
+                                  "bases (same labels) instead of the initial bases (lower "
+                                  "fit error, but the demo's held-out error 22.8 -> 43.1 %)",
                                   cli=False)  # fmt: skip
     warm_pfa_iterations: int = option(30, "LM iterations of a warm-started round's PFA (a "
                                       "cold start: the projection's pfa_iterations)", low=0,

@@ -477,7 +477,7 @@ def _blend_sse(lt, idx, params, weights):
 
 
 # ---------------------------------------------------------------------------- driver
-def _pfa(lt, idx, basis, s, max_iter):
+def _pfa(lt, idx, basis, s, max_iter, active=False):
     """Principal function analysis of one cluster: LM on all basis BRDFs at once."""
     lum, lum_w = prepare(lt, idx)
     params = clamp_params(stack_params(basis))
@@ -489,8 +489,9 @@ def _pfa(lt, idx, basis, s, max_iter):
         prob.blend = project_weights(lt, p, lum, s)[0]
 
     history = []
-    params, _, _, _, iterations, _ = lm_solve(prob, params, max_iter, 1e-9, 1e-8, history,
-                                              reproject)  # fmt: skip
+    params, _, _, _, iterations, _ = lm_solve(
+        prob, params, max_iter, 1e-9, 1e-8, history, reproject, active=active
+    )
     return [Lafortune.from_params(p) for p in params], history, iterations
 
 
@@ -540,9 +541,10 @@ def project(
         PFA runs on at most this many lumitexels per cluster (highlight-preferring
         selection as in §7.1, drawn from ``seed``); projection always uses all.
     pfa_samples : int
-        With a value > 0, PFA also takes at most about this many samples per cluster
-        (``pfa_samples`` over the cluster's mean samples per lumitexel lumitexels): dense
-        data (90 samples per lumitexel) then runs PFA on fewer lumitexels.
+        With a value > 0 (default 0: off), PFA also takes at most about this many samples
+        per cluster (``pfa_samples`` over the cluster's mean samples per lumitexel
+        lumitexels): dense data (90 samples per lumitexel) then runs PFA on fewer
+        lumitexels.
     progress : callable, optional
     start_bases : list of list of Lafortune, optional
         Start of the PFA per cluster (e.g. a previous PFA's bases for the same labels:
@@ -602,7 +604,7 @@ def project(
                 sub = select_lumitexels(lt.subset(idx), size, seed)
                 idx = idx[sub]
             start = basis if start_bases is None else start_bases[c]
-            opt, _, _ = _pfa(lt, idx, start, s, pfa_iterations)
+            opt, _, _ = _pfa(lt, idx, start, s, pfa_iterations, opts.pfa_active_set)
             new_bases.append(opt)
             say(f"PFA cluster {c}: {len(basis)} basis BRDFs on {idx.size} lumitexels")
         prior = clustering.brdfs if opts.few_sample_prior else None
