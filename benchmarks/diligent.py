@@ -18,11 +18,12 @@ and the ratio ours / Lambertian.  Printed as the README's markdown table: our ro
 the Woodham row measured here, the published rows beside them.
 
 ``--stride K`` keeps the pixels with ``row % K == 0`` and ``column % K == 0`` (K^2 fewer)
-for quick runs; ``--robust`` and ``--min-code`` select the robust fit and the dark-sample
-handling of ``lumitexel.robust`` (docs/robust-fitting.md).
+for quick runs; ``--robust``, ``--shadows`` and ``--min-code`` select the robust fit, the
+cast shadows of the integrated depth and the dark-sample handling (docs/robust-fitting.md).
 
 Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
-      [--folders PATH ...] [--robust off|cauchy|tukey|auto] [--no-heldout]
+      [--folders PATH ...] [--robust off|cauchy|tukey] [--shadows] [--min-code K]
+      [--no-heldout]
 """
 
 from __future__ import annotations
@@ -95,7 +96,9 @@ def run_object(folder, args):
     e_ls = angular(n_ls, gt_flat[pixel_of(flat, shape)])
     # (b) ours, every light in the fit
     t = time.perf_counter()
-    sv, info = fit_photometric(lt, args.materials, robust=args.robust, normal_options=args.no)
+    sv, info = fit_photometric(
+        lt, args.materials, robust=args.robust, normal_options=args.no, shadows=args.shadows
+    )
     t_fit = time.perf_counter() - t
     e_ours = angular(sv.normals.astype(np.float64), gt_flat[pixel_of(lt, shape)])
     res = {"name": ps.name, "pixels": lt.n_lumitexels, "ls": e_ls, "ours": e_ours,
@@ -104,7 +107,7 @@ def run_object(folder, args):
         held = np.isin(lt.image, HELDOUT)
         train, tr_idx = lt.select_samples(~held)
         sv_tr, _ = fit_photometric(train, args.materials, robust=args.robust,
-                                   normal_options=args.no)  # fmt: skip
+                                   normal_options=args.no, shadows=args.shadows)  # fmt: skip
         has = np.zeros(lt.n_lumitexels, bool)
         has[tr_idx] = True
         val_mask = held & has[lt.sample_lumitexel()]
@@ -136,12 +139,17 @@ def main():
     ap.add_argument("--folders", nargs="*", default=[], type=Path,
                     help="further DiLiGenT-layout folders")  # fmt: skip
     ap.add_argument("--materials", type=int, default=3)
-    ap.add_argument("--robust", default="off", choices=("off", "cauchy", "tukey", "auto"))
+    ap.add_argument("--robust", default="off", choices=("off", "cauchy", "tukey"))
     ap.add_argument(
         "--min-code",
         type=float,
         default=0.0,
         help="drop samples darker than this many 8-bit codes (0: keep all)",
+    )
+    ap.add_argument(
+        "--shadows",
+        action="store_true",
+        help="robust rounds leave out cast shadows of the integrated depth",
     )
     ap.add_argument("--no-heldout", action="store_true")
     args = ap.parse_args()
@@ -165,11 +173,13 @@ def main():
                      f"{r['held_ls']:.4f}, ratio {r['held_ours'] / r['held_ls']:.3f}")  # fmt: skip
         line += f"; fit {r['t_fit']:.0f} s, total {r['t_total']:.0f} s"
         if r["info"]:
-            line += f"; robust {r['info']}"
+            info = {k: v for k, v in r["info"].items() if k != "left_out_per_lumitexel"}
+            line += f"; robust {info}"
         print(line, flush=True)
     names = [r["name"].replace("PNG", "") for r in results]
     print()
-    print(f"stride {args.stride}, robust {args.robust}, min_code {args.min_code}, "
+    print(f"stride {args.stride}, robust {args.robust}, shadows {args.shadows}, "
+          f"min_code {args.min_code}, "
           f"materials {args.materials}; mean angular error (degrees)")  # fmt: skip
     print("| method | " + " | ".join(names) + " | mean |")
     print("|---" * (len(names) + 2) + "|")

@@ -479,6 +479,11 @@ class NormalOptions(Options):
     )  # fmt: skip
     robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "
                                 "project, normal fit again)", low=0, high=10)  # fmt: skip
+    robust_shadows: bool = option(
+        False, "single-view data: each robust round integrates the fitted normals into a "
+        "height field (lumitexel.depth) and leaves out the samples whose light it blocks "
+        "(cast shadow)",
+    )  # fmt: skip
 
 
 @dataclass

@@ -37,6 +37,7 @@ import numpy as np
 from .baselines import woodham
 from .brdf.lafortune import predict, stack_params
 from .clustering import cluster
+from .depth import cast_shadows
 from .errors import InputError
 from .lumitexels import LumitexelSet
 from .normals import fit_normals, replace_normals
@@ -186,7 +187,9 @@ def fit_normals_robust(
     svbrdf : SVBRDF
         The projection of ``lumitexels`` (:func:`lumitexel.project`).
     options : NormalOptions
-        ``robust`` and ``robust_rounds`` select the loop; the rest go to ``fit_normals``.
+        ``robust``, ``robust_rounds`` and ``robust_shadows`` (cast shadows of the height
+        field integrated from the current normals, :func:`lumitexel.depth.cast_shadows`,
+        left out as well) select the loop; the rest go to ``fit_normals``.
     clustering : dict, optional
         Parameters of :func:`lumitexel.cluster` (default: ``svbrdf.parameters``'s).
     restart : {"fitted", "input", "lambert"}
@@ -221,8 +224,13 @@ def fit_normals_robust(
     proj = {**ProjectOptions.pick(svbrdf.parameters), "basis_size": svbrdf.basis_size,
             "pfa": bool(svbrdf.parameters.get("pfa", True))}  # fmt: skip
     sv = fit_normals(lt, svbrdf, opts, clustering=cp, progress=progress)
-    if robust == "off" or rounds == 0:
+    shadows = bool(opts.robust_shadows)
+    if (robust == "off" and not shadows) or rounds == 0:
         return sv, {}
+    if shadows and not np.allclose(lt.view, [0.0, 0.0, -1.0], atol=1e-6):
+        raise InputError("robust_shadows needs a single-view photometric-stereo set "
+                         "(every view direction (0, 0, -1))")  # fmt: skip
+    shadowed = np.zeros(lt.n_samples, dtype=bool)
     scales = []
     keep = np.ones(lt.n_samples, dtype=bool)
     w = np.ones(lt.n_samples)
@@ -230,7 +238,10 @@ def fit_normals_robust(
         r = relative_residuals(lt, predict_samples(lt, sv))
         sigma = mad_scale(r)
         scales.append(sigma)
-        w = robust_weights(r, robust, sigma)
+        w = robust_weights(r, robust, sigma) if robust != "off" else np.ones(lt.n_samples)
+        if shadows:  # cast shadows of the height field of the current normals
+            shadowed = cast_shadows(lt, sv.normals.astype(np.float64))[0]
+            w = np.where(shadowed, 0.0, w)
         keep = _keep_mask(lt, w, min_keep)
         say(f"robust round {it + 1}: scale {sigma:.4g}, {1.0 - keep.mean():.1%} of the "
             "samples left out")  # fmt: skip
@@ -259,6 +270,7 @@ def fit_normals_robust(
             q: float(np.quantile(per, float(q))) for q in ("0.1", "0.5", "0.9", "0.99")
         },
         "scales": [round(float(x), 5) for x in scales],
+        "cast_shadow": float(shadowed.mean()),
     }
     sv.parameters["robust"] = dict(info)
     info["left_out_per_lumitexel"] = per
@@ -271,6 +283,7 @@ def fit_photometric(
     robust: str = "off",
     normal_options: NormalOptions | None = None,
     rounds: int = 2,
+    shadows: bool = False,
     **kwargs,
 ) -> tuple[SVBRDF, dict]:
     """The ``lumitexel fit --materials M --normals`` chain (cluster, project, normal fit)
@@ -283,7 +296,8 @@ def fit_photometric(
     info : dict
         See :func:`fit_normals_robust`.
     """
-    opts = NormalOptions.resolve(normal_options, {"robust": robust, "robust_rounds": rounds},
+    opts = NormalOptions.resolve(normal_options, {"robust": robust, "robust_rounds": rounds,
+                                 "robust_shadows": shadows},
                                  where="fit_photometric")  # fmt: skip
     c = cluster(lumitexels, materials)
     sv = project(lumitexels, c)
