@@ -192,3 +192,27 @@ def test_robust_off_is_the_plain_normal_fit():
     np.testing.assert_array_equal(got.weights, want.weights)
     with pytest.raises(InputError, match="robust"):
         fit_photometric(lt, 1, robust="huber")
+
+
+def test_reconstruct_with_the_robust_fit_reports_what_it_left_out(tmp_path):
+    """`reconstruct --robust tukey` on a DiLiGenT-layout Lambertian sphere: the normals
+    stage writes the per-lumitexel fraction left out and its summary the total."""
+    import json
+
+    from test_photometric import _sphere_folder
+
+    from lumitexel.lumitexels import LumitexelSet
+    from lumitexel.options import ReconstructConfig
+    from lumitexel.pipeline import reconstruct
+
+    (tmp_path / "ps").mkdir()
+    _sphere_folder(tmp_path / "ps")
+    cfg = ReconstructConfig(materials=1, report_views=1, robust="tukey", robust_rounds=1)
+    reconstruct(tmp_path / "ps", tmp_path / "w", cfg)
+    n = LumitexelSet.load(tmp_path / "w" / "resample" / "lumitexels.npz").n_lumitexels
+    per = np.load(tmp_path / "w" / "normals" / "left_out.npy")
+    assert per.shape == (n,) and np.all((per >= 0) & (per <= 1))
+    man = json.loads((tmp_path / "w" / "normals" / "manifest.json").read_text())
+    # a clean Lambertian sphere: Tukey at 4.685 MAD leaves out few samples
+    assert man["summary"]["robust_left_out"] < 0.1
+    assert man["parameters"]["robust"] == "tukey"
