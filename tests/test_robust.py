@@ -216,3 +216,5 @@ def test_reconstruct_with_the_robust_fit_reports_what_it_left_out(tmp_path):
     # a clean Lambertian sphere: Tukey at 4.685 MAD leaves out few samples
     assert man["summary"]["robust_left_out"] < 0.1
     assert man["parameters"]["robust"] == "tukey"
+    rep = json.loads((tmp_path / "w" / "summary.json").read_text())
+    assert rep["robust"]["left_out"] == pytest.approx(man["summary"]["robust_left_out"], abs=1e-5)

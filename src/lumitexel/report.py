@@ -241,6 +241,8 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     sections.append(_normals_section(n_mesh, res0["normal"], sv.parameters, summary))
     hist = res_summary.get("samples_per_lumitexel_histogram", [])
     sections.append(_samples_section(hist, summary["dropped"]))
+    if "robust" in sv.parameters:  # the robust fit's left-out fractions (lumitexel.robust)
+        summary["robust"] = sv.parameters["robust"]
     summary["stages"] = {k: {"seconds": m.get("seconds"), "peak_rss_mib": m.get("peak_rss_mib")}
                          for k, m in manifests.items()}  # fmt: skip
     sections.append(_stages_section(summary["stages"]))
