@@ -139,7 +139,7 @@ def main():
     ap.add_argument("--folders", nargs="*", default=[], type=Path,
                     help="further DiLiGenT-layout folders")  # fmt: skip
     ap.add_argument("--materials", type=int, default=3)
-    ap.add_argument("--robust", default="off", choices=("off", "cauchy", "tukey"))
+    ap.add_argument("--robust", default="off", choices=("off", "cauchy", "tukey", "auto"))
     ap.add_argument(
         "--min-code",
         type=float,

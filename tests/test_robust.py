@@ -218,3 +218,9 @@ def test_reconstruct_with_the_robust_fit_reports_what_it_left_out(tmp_path):
     assert man["parameters"]["robust"] == "tukey"
     rep = json.loads((tmp_path / "w" / "summary.json").read_text())
     assert rep["robust"]["left_out"] == pytest.approx(man["summary"]["robust_left_out"], abs=1e-5)
+
+
+def test_auto_is_tukey_on_single_view_data():
+    lt = lumitexels(sphere(size=12, k=10))
+    _, info = fit_photometric(lt, 1, robust="auto", rounds=1)
+    assert info["robust"] == "tukey"

@@ -475,7 +475,8 @@ class NormalOptions(Options):
         "off", "robust loss of the fit (lumitexel.robust): samples the model cannot explain "
         "(cast shadow, interreflection) are found by iteratively reweighted fitting with a "
         "Tukey or Cauchy weight of the relative residual and left out / down-weighted; off "
-        "(plain least squares)", choices=("off", "tukey", "cauchy"),
+        "(plain least squares), auto (tukey on single-view photometric data, else off)",
+        choices=("off", "tukey", "cauchy", "auto"),
     )  # fmt: skip
     robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "
                                 "project, normal fit again)", low=0, high=10)  # fmt: skip

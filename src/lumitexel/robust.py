@@ -187,7 +187,8 @@ def fit_normals_robust(
     svbrdf : SVBRDF
         The projection of ``lumitexels`` (:func:`lumitexel.project`).
     options : NormalOptions
-        ``robust``, ``robust_rounds`` and ``robust_shadows`` (cast shadows of the height
+        ``robust`` (``"auto"``: Tukey on a single-view set, every view ``(0, 0, -1)``,
+        else off), ``robust_rounds`` and ``robust_shadows`` (cast shadows of the height
         field integrated from the current normals, :func:`lumitexel.depth.cast_shadows`,
         left out as well) select the loop; the rest go to ``fit_normals``.
     clustering : dict, optional
@@ -213,6 +214,9 @@ def fit_normals_robust(
     """
     opts = NormalOptions.resolve(options, {}, where="fit_normals_robust")
     robust, rounds = opts.robust, opts.robust_rounds
+    single_view = bool(np.allclose(lumitexels.view, [0.0, 0.0, -1.0], atol=1e-6))
+    if robust == "auto":  # measured on DiLiGenT (single view); multi-view: not measured
+        robust = "tukey" if single_view else "off"
     if robust not in ("off", *ROBUST):
         raise InputError(f"robust must be 'off' or one of {', '.join(ROBUST)}, got {robust!r}")
     if restart not in ("fitted", "input", "lambert"):
@@ -227,7 +231,7 @@ def fit_normals_robust(
     shadows = bool(opts.robust_shadows)
     if (robust == "off" and not shadows) or rounds == 0:
         return sv, {}
-    if shadows and not np.allclose(lt.view, [0.0, 0.0, -1.0], atol=1e-6):
+    if shadows and not single_view:
         raise InputError("robust_shadows needs a single-view photometric-stereo set "
                          "(every view direction (0, 0, -1))")  # fmt: skip
     shadowed = np.zeros(lt.n_samples, dtype=bool)
