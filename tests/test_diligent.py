@@ -93,3 +93,15 @@ def test_per_light_scales_recover_the_calibrated_intensities():
     _, n = lambert_pred(lt)
     # measured 7.8 degrees: 17.5 with the unit intensities, 3.5 with the calibrated ones
     assert errors(lt, ps, n).mean() < 9.0
+
+
+def test_min_code_drops_the_dark_samples():
+    ps = load()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        all_ = photometric_lumitexels(ps, normals="flat")
+        dark = photometric_lumitexels(ps, normals="flat", min_code=3)
+    codes = np.rint(all_.reflectance * ps.intensities[all_.image] * 255).max(axis=1)
+    assert (codes < 3).sum() > 100  # the 8-bit crops have dark samples
+    assert dark.n_samples == int((codes >= 3).sum())
+    assert np.rint(dark.reflectance * ps.intensities[dark.image] * 255).max(axis=1).min() >= 3

@@ -262,7 +262,9 @@ def _cmd_resample(args) -> int:
 
     po = _options(args, PhotometricOptions)
     ps = load_photometric_stereo(args.capture)
-    lt = photometric_lumitexels(ps, normals=po.normals, min_samples=po.min_samples)
+    lt = photometric_lumitexels(
+        ps, normals=po.normals, min_samples=po.min_samples, min_code=po.min_code
+    )
     path = lt.save(args.output)
     if not args.quiet:
         print(

@@ -587,6 +587,9 @@ class PhotometricOptions(Options):
         choices=("woodham", "rushmeier", "flat"),
     )
     min_samples: int = option(3, "photometric stereo: drop pixels with fewer samples", low=1)
+    min_code: float = option(0.0, "photometric stereo: drop samples darker than this many "
+                             "codes of the images' bit depth (coarse 8-bit dark samples, "
+                             "mostly shadow; 0 keeps all)", low=0.0)  # fmt: skip
 
 
 @dataclass
