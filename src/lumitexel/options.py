@@ -488,7 +488,8 @@ class NormalOptions(Options):
         "off", "robust loss of the fit (lumitexel.robust): samples the model cannot explain "
         "(cast shadow, interreflection) are found by iteratively reweighted fitting with a "
         "Tukey or Cauchy weight of the relative residual and left out / down-weighted; off "
-        "(plain least squares)", choices=("off", "tukey", "cauchy"),
+        "(plain least squares), auto (tukey on single-view photometric data, else off)",
+        choices=("off", "tukey", "cauchy", "auto"),
     )  # fmt: skip
     robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "
                                 "project, normal fit again)", low=0, high=10)  # fmt: skip
@@ -504,6 +505,11 @@ class NormalOptions(Options):
     warm_pfa_iterations: int = option(30, "LM iterations of a warm-started round's PFA (a "
                                       "cold start: the projection's pfa_iterations)", low=0,
                                       cli=False)  # fmt: skip
+    robust_shadows: bool = option(
+        False, "single-view data: each robust round integrates the fitted normals into a "
+        "height field (lumitexel.depth) and leaves out the samples whose light it blocks "
+        "(cast shadow)",
+    )  # fmt: skip
 
 
 @dataclass
@@ -627,6 +633,9 @@ class PhotometricOptions(Options):
         choices=("woodham", "rushmeier", "flat"),
     )
     min_samples: int = option(3, "photometric stereo: drop pixels with fewer samples", low=1)
+    min_code: float = option(0.0, "photometric stereo: drop samples darker than this many "
+                             "codes of the images' bit depth (coarse 8-bit dark samples, "
+                             "mostly shadow; 0 keeps all)", low=0.0)  # fmt: skip
 
 
 @dataclass
