@@ -351,3 +351,13 @@ def html_unescape(s):
     import html
 
     return html.unescape(s)
+
+
+def test_report_with_no_input_views(reconstruction, tmp_path):
+    """``report_views = 0`` compares no input view: no mean of an empty list (a
+    RuntimeWarning, an error under filterwarnings) and none in the summary."""
+    cap, work = reconstruction
+    ret = write_report(work, cap / "capture.json", tmp_path / "rep", views=0)
+    assert ret["input_view_rms_mean"] is None
+    summary = json.loads((tmp_path / "rep" / "summary.json").read_text())
+    assert summary["input_view_rms"] == {}

@@ -274,8 +274,8 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     sections.append(_normals_section(n_mesh, res0["normal"], params, summary))
     hist = res_summary.get("samples_per_lumitexel_histogram", [])
     sections.append(_samples_section(hist, summary["dropped"]))
-    if "robust" in sv.parameters:  # the robust fit's left-out fractions (lumitexel.robust)
-        summary["robust"] = sv.parameters["robust"]
+    if "robust" in params:  # the robust fit's left-out fractions (lumitexel.robust)
+        summary["robust"] = params["robust"]
     summary["stages"] = {k: {"seconds": m.get("seconds"), "peak_rss_mib": m.get("peak_rss_mib")}
                          for k, m in manifests.items()}  # fmt: skip
     sections.append(_stages_section(summary["stages"]))
@@ -287,7 +287,11 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     return {
         "heldout_rms_mean": summary.get("heldout_rms_mean"),
         "heldout_mae_mean": summary.get("heldout_mae_mean"),
-        "input_view_rms_mean": float(np.mean(list(summary["input_view_rms"].values()))),
+        "input_view_rms_mean": (
+            float(np.mean(list(summary["input_view_rms"].values())))
+            if summary["input_view_rms"]
+            else None
+        ),  # report_views = 0
     }
 
 
