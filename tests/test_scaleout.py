@@ -267,8 +267,16 @@ def test_chunked_stages_take_the_single_process_steps(client, tmp_path):
                   noise=0.01)  # fmt: skip
     ch = Chunked(client, write_store(lt, tmp_path / "s.zarr", block=64), 64)
     clus = cluster(lt, 2, seed=1)
-    popts = dict(basis_size=3, pfa_iterations=5, pfa_samples=1200, few_sample_prior=True)
-    nopts = dict(iterations=2, cluster_normals="auto", auto_samples=1500, starts="rushmeier")
+    popts = dict(
+        basis_size=3, pfa_iterations=5, pfa_samples=1200, few_sample_prior=True, pfa_active_set=True
+    )
+    nopts = dict(
+        iterations=2,
+        cluster_normals="auto",
+        auto_samples=1500,
+        starts="rushmeier",
+        pfa_warm_start=True,
+    )
     ref = project(lt, clus, **popts)
     got = project_chunked(ch, clus, **popts)
     ref_n, got_n = fit_normals(lt, ref, **nopts), fit_normals_chunked(ch, got, **nopts)

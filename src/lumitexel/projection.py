@@ -473,7 +473,7 @@ def _blend_sse(lt, idx, params, weights):
 
 
 # ---------------------------------------------------------------------------- driver
-def _pfa(lt, idx, basis, s, max_iter):
+def _pfa(lt, idx, basis, s, max_iter, active=False):
     """Principal function analysis of one cluster: LM on all basis BRDFs at once."""
     lum, lum_w = prepare(lt, idx)
     params = clamp_params(stack_params(basis))
@@ -485,8 +485,9 @@ def _pfa(lt, idx, basis, s, max_iter):
         prob.blend = project_weights(lt, p, lum, s)[0]
 
     history = []
-    params, _, _, _, iterations, _ = lm_solve(prob, params, max_iter, 1e-9, 1e-8, history,
-                                              reproject)  # fmt: skip
+    params, _, _, _, iterations, _ = lm_solve(
+        prob, params, max_iter, 1e-9, 1e-8, history, reproject, active=active
+    )
     return [Lafortune.from_params(p) for p in params], history, iterations
 
 
@@ -536,9 +537,10 @@ def project(
         PFA runs on at most this many lumitexels per cluster (highlight-preferring
         selection as in §7.1, drawn from ``seed``); projection always uses all.
     pfa_samples : int
-        With a value > 0, PFA also takes at most about this many samples per cluster
-        (``pfa_samples`` over the cluster's mean samples per lumitexel lumitexels): dense
-        data (90 samples per lumitexel) then runs PFA on fewer lumitexels.
+        With a value > 0 (default 0: off), PFA also takes at most about this many samples
+        per cluster (``pfa_samples`` over the cluster's mean samples per lumitexel
+        lumitexels): dense data (90 samples per lumitexel) then runs PFA on fewer
+        lumitexels.
     progress : callable, optional
     start_bases : list of list of Lafortune, optional
         Start of the PFA per cluster (e.g. a previous PFA's bases for the same labels:
@@ -616,7 +618,7 @@ def project_with(
             if idx.size > size:
                 idx = idx[ops.select(idx, size, seed)]
             jobs.append((idx, basis if start_bases is None else start_bases[c]))
-        new_bases = ops.pfa(jobs, s, pfa_iterations)
+        new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set)
         for c, (idx, _) in enumerate(jobs):
             say(f"PFA cluster {c}: {len(bases[c])} basis BRDFs on {idx.size} lumitexels")
         prior = clustering.brdfs if opts.few_sample_prior else None
@@ -693,10 +695,10 @@ class SetOps:
         """Positions in ``idx`` of ``size`` of its lumitexels (:func:`select_lumitexels`)."""
         return select_lumitexels(self.lumitexels.subset(idx), size, seed)
 
-    def pfa(self, jobs, s, max_iter) -> list:
+    def pfa(self, jobs, s, max_iter, active=False) -> list:
         """The PFA bases of every ``(indices, start basis)`` of ``jobs`` (indices None:
-        all lumitexels)."""
-        return [_pfa(self.lumitexels, idx, start, s, max_iter)[0] for idx, start in jobs]
+        all lumitexels; ``active``: the active-set LM step)."""
+        return [_pfa(self.lumitexels, idx, start, s, max_iter, active)[0] for idx, start in jobs]
 
 
 def _one_rms(lt, samples=200000, seed=0):

@@ -234,12 +234,12 @@ def _t_sse(path, a, b, normals, labels, bases, weights):
     return SetOps(_block(path, a, b, normals)).sse(bases, labels, weights)
 
 
-def _t_pfa(path, idx, normals, basis, s, max_iter):
+def _t_pfa(path, idx, normals, basis, s, max_iter, active):
     """PFA of one cluster on its selected lumitexels, gathered from the store
     (:meth:`lumitexel.projection.SetOps.pfa` on the same lumitexels, in the same order)."""
     _test_kill_worker()
     lt = _store(path).take(idx, normals)
-    return SetOps(lt).pfa([(None, basis)], s, max_iter)[0]
+    return SetOps(lt).pfa([(None, basis)], s, max_iter, active)[0]
 
 
 def _t_normal_fit(path, a, b, labels, bases, weights, starts, opts):
@@ -481,10 +481,10 @@ class ChunkedOps:
             self._scores = self.ch.highlight(self._nrm)
         return select_from_scores(self._scores[idx], size, seed)
 
-    def pfa(self, jobs, s, max_iter) -> list:
+    def pfa(self, jobs, s, max_iter, active=False) -> list:
         nrm = self._nrm
-        args = [(self.ch.path, idx, None if nrm is None else nrm[idx], start, s, max_iter)
-                for idx, start in jobs]  # fmt: skip
+        args = [(self.ch.path, idx, None if nrm is None else nrm[idx], start, s, max_iter,
+                 active) for idx, start in jobs]  # fmt: skip
         return self.ch.map(_t_pfa, args)  # one task per cluster, in parallel
 
     def photometric(self, which, check_faces):
@@ -571,5 +571,7 @@ def fit_normals_chunked(
         raise InputError("normal_fit.refit_weighting: only 'uniform' with --workers/--scheduler")
     if opts.robust != "off":
         raise InputError("normal_fit.robust: only 'off' with --workers/--scheduler")
+    if opts.robust_shadows:
+        raise InputError("normal_fit.robust_shadows: not with --workers/--scheduler")
     return fit_normals_with(ChunkedOps(ch), svbrdf, opts, starts=opts.starts,
                             clustering=clustering, progress=ch.say)  # fmt: skip
