@@ -304,3 +304,5 @@ def test_options_the_chunked_normal_fit_cannot_honour_are_refused():
         opts = NormalOptions(**{field: value})
         with pytest.raises(InputError, match=f"normal_fit.{field}: only"):
             fit_normals_chunked(None, sv, opts)
+    with pytest.raises(InputError, match="normal_fit.robust_shadows: not with"):
+        fit_normals_chunked(None, sv, NormalOptions(robust_shadows=True))

@@ -36,7 +36,8 @@ relative).
 
 Options not supported here (they couple lumitexels across blocks or use a global mean)
 are refused with an :class:`~lumitexel.errors.InputError`: ``smoothness`` other than 0,
-``weighting="observed"``, ``refit_weighting="relative"``, ``robust`` other than off.
+``weighting="observed"``, ``refit_weighting="relative"``, ``robust`` other than off,
+``robust_shadows``.
 """
 
 from __future__ import annotations
