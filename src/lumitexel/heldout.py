@@ -42,7 +42,7 @@ from dataclasses import replace
 import numpy as np
 
 from .brdf.lafortune import predict
-from .clustering import cluster
+from .clustering import cluster, select_lumitexels
 from .fitting import fit_brdf
 from .lumitexels import LumitexelSet
 from .normals import replace_normals
@@ -52,6 +52,9 @@ from .robust import fit_normals_robust
 from .validation import split_samples
 
 __all__ = ["STAGE_NAMES", "cluster_svbrdf", "heldout_chain", "select_stage"]
+
+#: Samples of the subset fit that starts the one-BRDF fit of a large set.
+ONE_START_SAMPLES = 200_000
 
 #: What each stage of the held-out chain predicts with (the report's row labels).
 STAGE_NAMES = {
@@ -163,7 +166,13 @@ def heldout_chain(
         say(f"held-out {stage}: relative RMS {stages[-1]['heldout']['relative_rms']:.4g} "
             f"(fitted {stages[-1]['train']['relative_rms']:.4g})")  # fmt: skip
 
-    one = fit_brdf(tr).brdf
+    # as the chain's 1-RMS: a large set is fitted first on a highlight-preferring subset of
+    # about ONE_START_SAMPLES samples, whose BRDF starts the fit of all (same optimum)
+    init = None
+    if tr.n_samples > 2 * ONE_START_SAMPLES:
+        k = max(1, int(ONE_START_SAMPLES * tr.n_lumitexels / tr.n_samples))
+        init = fit_brdf(tr, select_lumitexels(tr, k, 0)).brdf
+    one = fit_brdf(tr, init=init).brdf
     zeros = np.zeros(tr.n_lumitexels, dtype=np.int64)
     add("1", tr, val, zeros, *_single(zeros, [one]))
     clus = cluster(tr, options=cl_opts)
