@@ -155,3 +155,21 @@ def test_output_path_refuses_names_that_leave_the_directory(tmp_path, bad):
 def test_output_path_keeps_safe_names_inside(tmp_path, good):
     path = output_path(tmp_path, good, ".exr")
     assert path == tmp_path / f"{good}.exr" and path.resolve().parent == tmp_path.resolve()
+
+
+def test_replace_dir_swaps_in_the_new_directory(tmp_path):
+    from lumitexel.files import replace_dir
+
+    final, new = tmp_path / "stage", tmp_path / ".stage.partial"
+    final.mkdir()
+    (final / "a.txt").write_text("old")
+    new.mkdir()
+    (new / "b.txt").write_text("new")
+    assert replace_dir(new, final, old=tmp_path / ".stage.old") == final
+    assert sorted(p.name for p in final.iterdir()) == ["b.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["stage"]
+    # a stale old directory from a crash is discarded; a missing target is fine
+    (tmp_path / "other.old").mkdir()
+    (tmp_path / "tmp2").mkdir()
+    replace_dir(tmp_path / "tmp2", tmp_path / "other")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other", "stage"]

@@ -6,6 +6,7 @@ import json
 import os
 import re
 import secrets
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -20,6 +21,7 @@ __all__ = [
     "load_npy",
     "output_path",
     "read_json",
+    "replace_dir",
     "save_npy",
     "write_json",
 ]
@@ -82,6 +84,23 @@ def atomic_write(path, write: Callable) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    return path
+
+
+def replace_dir(tmp, path, old=None) -> Path:
+    """Put the finished directory ``tmp`` in the place of ``path`` (which may exist): the
+    old one is renamed to ``old`` (default ``path.old``) first and removed after, so that
+    a crash leaves either the old or the new directory in place (and at most the ``old``
+    one to discard)."""
+    tmp, path = Path(tmp), Path(path)
+    old = path.with_name(path.name + ".old") if old is None else Path(old)
+    if old.exists():
+        shutil.rmtree(old)
+    if path.exists():
+        path.rename(old)
+    tmp.rename(path)
+    if old.exists():
+        shutil.rmtree(old)
     return path
 
 

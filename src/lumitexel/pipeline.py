@@ -64,7 +64,7 @@ from .calibrate import calibrate_capture
 from .capture import load_capture
 from .clustering import Clustering, cluster
 from .errors import InputError
-from .files import atomic_write, read_json, save_npy, write_json
+from .files import atomic_write, read_json, replace_dir, save_npy, write_json
 from .geometry import atlas_uvs, load_mesh, read_obj
 from .heldout import STAGE_NAMES, cluster_svbrdf, heldout_chain, select_stage
 from .lumitexels import LumitexelSet
@@ -225,14 +225,7 @@ class _Runner:
             "summary": summary,
         }
         write_json(partial / "manifest.json", man, default=str)
-        old = self.work / f".{name}.old"
-        if old.exists():
-            shutil.rmtree(old)
-        if final.exists():
-            final.rename(old)
-        partial.rename(final)
-        if old.exists():
-            shutil.rmtree(old)
+        replace_dir(partial, final, old=self.work / f".{name}.old")
         self.manifests[name] = man
         line = ", ".join(f"{k} {v}" for k, v in summary.items() if not isinstance(v, dict | list))
         self.event("done", f"{name}: done in {man['seconds']:.1f} s" + (f" ({line})" if line

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .files import replace_dir
 from .lumitexels import OPTIONAL, REQUIRED, LumitexelSet
 
 __all__ = ["BLOCK", "LumitexelStore", "StoreWriter", "open_store", "write_store"]
@@ -130,19 +131,8 @@ def write_store(lumitexels: LumitexelSet, path, block: int = BLOCK) -> Path:
     arrays["offsets"][:] = lt.offsets
     for name in names:
         arrays[name][:] = getattr(lt, name)
-    _replace(tmp, path)
+    replace_dir(tmp, path)
     return path
-
-
-def _replace(tmp: Path, path: Path):
-    old = path.with_name(path.name + ".old")
-    if old.exists():
-        shutil.rmtree(old)
-    if path.exists():
-        path.rename(old)
-    tmp.rename(path)
-    if old.exists():
-        shutil.rmtree(old)
 
 
 class LumitexelStore:
@@ -389,6 +379,6 @@ class StoreWriter:
                 out[key].add(np.concatenate(parts[key])[take])
         for app in out.values():
             app.close()
-        _replace(tmp, self.path)
+        replace_dir(tmp, self.path)
         shutil.rmtree(self.spool_path)
         return open_store(self.path), counts
