@@ -179,16 +179,19 @@ def test_cli_view_export_and_serve(model_dir, tmp_path):
     import signal
 
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
+    # a test run started in the background (``cmd &``, nohup) ignores SIGINT, and children
+    # inherit that: give the server the default disposition, as in a terminal
     with subprocess.Popen([sys.executable, "-m", "lumitexel", "view", str(model_dir)],
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                          env=env) as proc:  # fmt: skip
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+                          ) as proc:  # fmt: skip
         try:
             line = proc.stdout.readline()
             assert line.startswith("http://127.0.0.1:"), line + proc.stderr.read()
             port = int(line.split(":")[2].split("/")[0])
             assert _get(port, "/")[0] == 200
             proc.send_signal(signal.SIGINT)
-            assert proc.wait(timeout=60) == 0  # generous: a loaded 2-core CI machine
+            assert proc.wait(timeout=30) == 0
         finally:
             if proc.poll() is None:
                 proc.kill()
