@@ -913,6 +913,13 @@ class ViewOptions(Options):
 
 
 # -------------------------------------------------------------------- batch (issue 21)
+def _workers_or_scheduler(opts, where: str) -> None:
+    """Local workers or a scheduler address (Dask), not both."""
+    if opts.scheduler and opts.workers:
+        raise InputError(f"{where}: give either a scheduler address or a number of local "
+                         "workers, not both")  # fmt: skip
+
+
 @dataclass
 class BatchOptions(Options):
     """``lumitexel batch``: where the reconstructions of a collection run
@@ -929,10 +936,7 @@ class BatchOptions(Options):
 
     def validate(self, where: str | None = None):
         super().validate(where)
-        where = where or self._where
-        if self.scheduler and self.workers:
-            raise InputError(f"{where}: give either a scheduler address or a number of local "
-                             "workers, not both")  # fmt: skip
+        _workers_or_scheduler(self, where or self._where)
         return self
 
 
@@ -964,10 +968,7 @@ class ScaleOutOptions(Options):
 
     def validate(self, where: str | None = None):
         super().validate(where)
-        where = where or self._where
-        if self.scheduler and self.workers:
-            raise InputError(f"{where}: give either a scheduler address or a number of local "
-                             "workers, not both")  # fmt: skip
+        _workers_or_scheduler(self, where or self._where)
         return self
 
 
