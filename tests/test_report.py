@@ -241,7 +241,7 @@ def _embedded_photo_matches_the_renderer(out, work, capture_doc, vid):
     model seen from its camera under its light: the model pane within 2 % of
     ``ModelRenderer`` for that view (over every pixel the CPU ray hits), the photo pane
     the photograph tone-mapped (within 1 of 255)."""
-    from test_viewer import CHROMIUM, _browser
+    from test_viewer import _browser, _launch
 
     from lumitexel.capture import load_capture
     from lumitexel.model import Model
@@ -257,10 +257,7 @@ def _embedded_photo_matches_the_renderer(out, work, capture_doc, vid):
     h, w = ref.shape[:2]
     sync_playwright = _browser()
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM),
-                                    args=["--no-sandbox", "--use-angle=swiftshader",
-                                          "--enable-unsafe-swiftshader",
-                                          "--allow-file-access-from-files"])  # fmt: skip
+        browser = _launch(p)
         pg = browser.new_page(viewport={"width": 1000, "height": 700})
         pg.goto((out / "report.html").as_uri())
         pg.wait_for_function("document.getElementById('lumitexel-viewer').src !== ''",
@@ -296,7 +293,7 @@ def test_viewer_section_names_the_command_and_embeds_the_bundle(tmp_path):
     headless Chromium from ``file://`` (skips without Chromium / Playwright)."""
     import shlex
 
-    from test_viewer import CHROMIUM, _browser, _model
+    from test_viewer import _browser, _launch, _model
 
     from lumitexel.model import Model
     from lumitexel.report import viewer_section
@@ -323,10 +320,7 @@ def test_viewer_section_names_the_command_and_embeds_the_bundle(tmp_path):
 
     sync_playwright = _browser()
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM),
-                                    args=["--no-sandbox", "--use-angle=swiftshader",
-                                          "--enable-unsafe-swiftshader",
-                                          "--allow-file-access-from-files"])  # fmt: skip
+        browser = _launch(p)
         pg = browser.new_page(viewport={"width": 1000, "height": 700})
         for doc, want in ((out / "report.html", "viewer/index.html"),
                           (work / "report.html", "report/viewer/index.html")):  # fmt: skip

@@ -209,15 +209,20 @@ def _browser():
     return sync_playwright
 
 
+def _launch(p):
+    """Headless Chromium with software WebGL2 (SwiftShader), reading ``file://`` bundles."""
+    return p.chromium.launch(
+        executable_path=str(CHROMIUM),
+        args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+              "--allow-file-access-from-files"],
+    )  # fmt: skip
+
+
 @pytest.fixture(scope="module")
 def page():
     sync_playwright = _browser()
     with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=str(CHROMIUM),
-            args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                  "--allow-file-access-from-files"],
-        )  # fmt: skip
+        browser = _launch(p)
         pg = browser.new_page(viewport={"width": W + 40, "height": H + 40})
         errors = []
         pg.on("pageerror", lambda e: errors.append(str(e)))
