@@ -128,6 +128,23 @@ def test_changed_option_redoes_only_downstream_stages(finished, capture, tmp_pat
     assert {m.split(":")[0] for m in lines if ": done" in m} == {"model", "report"}
 
 
+def test_turning_off_the_selection_keeps_the_held_out_fit(finished, capture, tmp_path):
+    """``--no-select-by-heldout`` rebuilds the model from the last stage (NF) and reuses
+    the held-out stage: its key does not hold the choice."""
+    import shutil
+
+    work = tmp_path / "w"
+    shutil.copytree(finished[0], work)
+    lines = []
+    summary = reconstruct(capture, work, ReconstructConfig(**CFG, select_by_heldout=False),
+                          progress=lines.append)  # fmt: skip
+    skipped = {m.split(":")[0] for m in lines if "up to date" in m}
+    assert {"resample", "cluster", "project", "normals", "heldout"} <= skipped
+    assert "model_stage" not in summary or summary.get("model_stage") is None
+    man = json.loads((work / "model" / "manifest.json").read_text())
+    assert "model_stage" not in json.dumps(man["summary"])
+
+
 def _cli(capture, work, env):
     code = "import sys; from lumitexel.cli import main; sys.exit(main(sys.argv[1:]))"
     args = [sys.executable, "-c", code, "reconstruct", str(capture), "-o", str(work), "-k", "2",

@@ -381,7 +381,8 @@ def reconstruct(
             fit_dir, k_fit = work / "normals", k_nf
         heldout = None
         if cfg.heldout_chain.enabled:
-            p_ho = cfg.heldout_chain.asdict()
+            # whether the model uses the result is the model stage's business, not a key here
+            p_ho = {k: v for k, v in cfg.heldout_chain.asdict().items() if k != "select"}
             k_ho = _key("heldout", p_ho, p_cl, p_pr, cfg.normal_fit.asdict() if cfg.normals
                         else None, k_res)  # fmt: skip
             if dist:
