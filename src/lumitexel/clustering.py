@@ -41,7 +41,16 @@ from .kernels.lm import clamp_params
 from .lumitexels import LumitexelSet
 from .options import ClusterOptions
 
-__all__ = ["Clustering", "cluster", "select_from_scores", "select_lumitexels", "split_brdf"]
+__all__ = [
+    "ClusterOps",
+    "Clustering",
+    "cluster",
+    "cluster_with",
+    "select_from_scores",
+    "select_lumitexels",
+    "split_brdf",
+    "split_phase",
+]
 
 FORMAT = "lumitexel-clusters"
 VERSION = 1
@@ -333,68 +342,91 @@ def cluster(
     if materials is not None:
         overrides["materials"] = materials
     opts = ClusterOptions.resolve(options, overrides, where="cluster")
+    return cluster_with(ClusterOps(lumitexels), opts, fit_options, progress)
+
+
+class ClusterOps:
+    """The per-lumitexel work of :func:`cluster_with` on a set in memory.
+
+    The same methods over a chunked store, as Dask tasks, are those of
+    :class:`lumitexel.scaleout.ChunkedOps` (whose tasks call these on a block of
+    lumitexels, or on lumitexels gathered from the store), so that both runs take the
+    same steps and compute the same numbers.
+    """
+
+    def __init__(self, lumitexels: LumitexelSet):
+        self.lumitexels = lumitexels
+
+    @property
+    def n_lumitexels(self) -> int:
+        return self.lumitexels.n_lumitexels
+
+    @property
+    def n_samples(self) -> int:
+        return self.lumitexels.n_samples
+
+    def mean_reflectance(self) -> float:
+        """Mean observed value over all samples and channels (the relative floor)."""
+        return float(np.mean(self.lumitexels.reflectance, dtype=np.float64))
+
+    def subset(self, size: int, seed: int) -> np.ndarray:
+        """The splitting subset (§7.1): :func:`select_lumitexels`."""
+        return select_lumitexels(self.lumitexels, size, seed)
+
+    def errors(self, idx, brdfs, s, floor) -> np.ndarray:
+        """(k, K) Eq. 6 errors of lumitexels ``idx`` under ``brdfs``
+        (:func:`~lumitexel.fitting.lumitexel_errors`)."""
+        return lumitexel_errors(self.lumitexels, brdfs, idx, s, floor)
+
+    def fit(self, idx, init, lobes, **options) -> FitResult:
+        """:func:`~lumitexel.fitting.fit_brdf` of lumitexels ``idx`` from ``init``."""
+        return fit_brdf(self.lumitexels, idx, lobes=lobes, init=init, **options)
+
+    def split_phase(self, run, sub, lobes, target, opts):
+        """The splitting on the subset ``sub`` (:func:`split_phase`), in this process."""
+        return split_phase(run, sub, lobes, target, opts)
+
+
+def cluster_with(
+    ops,
+    opts: ClusterOptions,
+    fit_options: dict | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Clustering:
+    """The steps of :func:`cluster` with the per-lumitexel work done by ``ops``.
+
+    ``ops`` is a :class:`ClusterOps` (a set in memory: :func:`cluster`) or an object with
+    the same methods over another home of the lumitexels
+    (:class:`lumitexel.scaleout.ChunkedOps`: a chunked store, the splitting on the subset
+    in one task, the assignments of the growth phase per block of lumitexels and the
+    refits over all lumitexels as chunked LM), so both run the same sequence of steps.
+    """
+    n = ops.n_lumitexels
     materials, lobes, seed, s = opts.materials, opts.lobes, opts.seed, opts.s
-    weighting, extra_clusters, subset = opts.weighting, opts.extra_clusters, opts.subset
-    split_step, split_candidates = opts.split_step, opts.split_candidates
-    covariance = opts.covariance
-    max_local_iterations, max_global_rounds = opts.max_local_iterations, opts.max_global_rounds
-    epsilon, min_cluster_size = opts.epsilon, opts.min_cluster_size
-    fit_iterations = opts.fit_iterations
-    target = int(materials) + int(extra_clusters)
-    if target * min_cluster_size > lumitexels.n_lumitexels:
+    weighting, subset = opts.weighting, opts.subset
+    max_global_rounds, epsilon = opts.max_global_rounds, opts.epsilon
+    min_cluster_size = opts.min_cluster_size
+    target = int(materials) + int(opts.extra_clusters)
+    if target * min_cluster_size > n:
         raise InputError(
-            f"{lumitexels.n_lumitexels} lumitexels cannot form {target} clusters of at least "
+            f"{n} lumitexels cannot form {target} clusters of at least "
             f"{min_cluster_size} lumitexels (min_cluster_size)"
         )
-    params = opts.asdict()
-    run = _Run(
-        lumitexels, s, weighting, dict(fit_options or {}), covariance, progress, fit_iterations
-    )
+    fit_options = dict(fit_options or {})
+    floor = 0.0  # relative weighting: assignment errors divided by the predicted intensity^2
+    if weighting == "relative":
+        rel = fit_options.get("relative_floor", 0.05)
+        floor = max(rel * ops.mean_reflectance(), 1e-12)
+    run = _Run(ops, s, weighting, fit_options, opts.covariance, progress, opts.fit_iterations,
+               floor)  # fmt: skip
     t0 = time.perf_counter()
-    if opts.subset_samples > 0 and lumitexels.n_samples > opts.subset_samples:
-        per = lumitexels.n_samples / lumitexels.n_lumitexels
+    if opts.subset_samples > 0 and ops.n_samples > opts.subset_samples:
+        per = ops.n_samples / n
         subset = min(subset, max(2 * target * min_cluster_size, int(opts.subset_samples / per)))
-    sub = select_lumitexels(lumitexels, subset, seed)
-    first = run.fit(sub, None, lobes)
-    fits = [first]
-    labels = np.zeros(sub.size, dtype=np.int64)
-    run.log(sub, labels, fits, "initial fit", t0)
-    unsplittable: set[int] = set()
-    guard = 0
-    while len(fits) < target and guard < 4 * target:
-        guard += 1
-        err = run.errors(sub, fits)
-        own = err[np.arange(sub.size), labels]
-        e_c = np.bincount(labels, weights=own, minlength=len(fits))
-        cand = [
-            j for j in np.argsort(-e_c)
-            if j not in unsplittable and np.sum(labels == j) >= 2 * min_cluster_size
-        ]  # fmt: skip
-        if not cand:
-            run.say(f"no cluster can be split further; stopping at {len(fits)} clusters")
-            break
-        j = int(cand[0])
-        members = np.flatnonzero(labels == j)
-        best = None
-        for which in range(max(1, split_candidates)):
-            res = run.split(sub, members, fits[j], which, split_step, max_local_iterations,
-                            min_cluster_size)  # fmt: skip
-            if res is not None and (best is None or res[0] < best[0]):
-                best = res
-        if best is None:
-            unsplittable.add(j)
-            run.say(f"cluster {j} could not be split (a side fell below {min_cluster_size})")
-            continue
-        _, assign, f1, f2 = best
-        fits[j] = f1
-        fits.append(f2)
-        labels[members[assign == 1]] = len(fits) - 1
-        unsplittable.clear()
-        run.log(sub, labels, fits, f"split cluster {j}", t0)
-        labels, fits = run.recluster(sub, labels, fits, max_global_rounds, epsilon,
-                                     min_cluster_size, t0)  # fmt: skip
+    sub = ops.subset(subset, seed)
+    labels, fits = ops.split_phase(run, sub, lobes, target, opts)
     # growth: all lumitexels, refit, global reclustering on the full set
-    everything = np.arange(lumitexels.n_lumitexels, dtype=np.int64)
+    everything = np.arange(n, dtype=np.int64)
     if sub.size < everything.size:
         all_labels = np.argmin(run.errors(everything, fits), axis=1)
         fits = [run.fit(everything[all_labels == j], f.brdf, lobes) for j, f in enumerate(fits)]
@@ -416,25 +448,79 @@ def cluster(
         errors=np.bincount(all_labels, weights=own, minlength=k),
         counts=np.bincount(all_labels, minlength=k).astype(np.int64),
         history=run.history,
-        parameters=params,
+        parameters=opts.asdict(),
         covariances=[f.covariance for f in fits],
     )
 
 
-class _Run:
-    """State shared by the steps of one clustering run."""
+def split_phase(run, sub, lobes, target, opts):
+    """Steps 2–5 of :func:`cluster` on the subset ``sub`` (indices for ``run``'s ops):
+    the first fit, then split, recluster–fit and global reclustering until ``target``
+    clusters exist.  Returns the subset's labels (``sub.size``,) and the clusters'
+    :class:`~lumitexel.fitting.FitResult`."""
+    t0 = time.perf_counter()
+    min_cluster_size = opts.min_cluster_size
+    first = run.fit(sub, None, lobes)
+    fits = [first]
+    labels = np.zeros(sub.size, dtype=np.int64)
+    run.log(sub, labels, fits, "initial fit", t0)
+    unsplittable: set[int] = set()
+    guard = 0
+    while len(fits) < target and guard < 4 * target:
+        guard += 1
+        err = run.errors(sub, fits)
+        own = err[np.arange(sub.size), labels]
+        e_c = np.bincount(labels, weights=own, minlength=len(fits))
+        cand = [
+            j for j in np.argsort(-e_c)
+            if j not in unsplittable and np.sum(labels == j) >= 2 * min_cluster_size
+        ]  # fmt: skip
+        if not cand:
+            run.say(f"no cluster can be split further; stopping at {len(fits)} clusters")
+            break
+        j = int(cand[0])
+        members = np.flatnonzero(labels == j)
+        best = None
+        for which in range(max(1, opts.split_candidates)):
+            res = run.split(sub, members, fits[j], which, opts.split_step,
+                            opts.max_local_iterations, min_cluster_size)  # fmt: skip
+            if res is not None and (best is None or res[0] < best[0]):
+                best = res
+        if best is None:
+            unsplittable.add(j)
+            run.say(f"cluster {j} could not be split (a side fell below {min_cluster_size})")
+            continue
+        _, assign, f1, f2 = best
+        fits[j] = f1
+        fits.append(f2)
+        labels[members[assign == 1]] = len(fits) - 1
+        unsplittable.clear()
+        run.log(sub, labels, fits, f"split cluster {j}", t0)
+        labels, fits = run.recluster(sub, labels, fits, opts.max_global_rounds, opts.epsilon,
+                                     min_cluster_size, t0)  # fmt: skip
+    return labels, fits
 
-    def __init__(self, lt, s, weighting, fit_options, covariance, progress, fit_iterations=30):
-        self.lt, self.s, self.weighting = lt, s, weighting
+
+class _Run:
+    """State shared by the steps of one clustering run; the per-lumitexel work is
+    ``ops``'s (:class:`ClusterOps`, or a chunked store's)."""
+
+    def __init__(self, ops, s, weighting, fit_options, covariance, progress, fit_iterations=30,
+                 floor=0.0):  # fmt: skip
+        self.ops, self.s, self.weighting = ops, s, weighting
         self.fit_iterations = int(fit_iterations)
         self.fit_options = fit_options
         self.covariance = covariance
         self.progress = progress
+        self.floor = floor
         self.history: list[dict] = []
-        # relative weighting: assignment errors divided by the predicted intensity^2
-        mean_obs = float(np.mean(lt.reflectance, dtype=np.float64))
-        rel = fit_options.get("relative_floor", 0.05)
-        self.floor = max(rel * mean_obs, 1e-12) if weighting == "relative" else 0.0
+        self._last = None  # the last errors computed: (idx, BRDF parameters, errors)
+
+    def settings(self) -> dict:
+        """The arguments that make a :class:`_Run` with the same choices elsewhere."""
+        return {"s": self.s, "weighting": self.weighting, "fit_options": self.fit_options,
+                "covariance": self.covariance, "fit_iterations": self.fit_iterations,
+                "floor": self.floor}  # fmt: skip
 
     def say(self, msg):
         if self.progress is not None:
@@ -444,17 +530,22 @@ class _Run:
         opts = dict(self.fit_options)
         if not final:  # intermediate fits are warm-started and need not converge fully
             opts.setdefault("max_iter", self.fit_iterations)
-        return fit_brdf(
-            self.lt, idx, lobes=lobes, init=init, s=self.s, weighting=self.weighting,
-            robust_covariance=self.covariance == "robust", **opts,
-        )  # fmt: skip
+        return self.ops.fit(idx, init, lobes, s=self.s, weighting=self.weighting,
+                            robust_covariance=self.covariance == "robust", **opts)  # fmt: skip
 
     def errors(self, idx, fits):
         return self.brdf_errors(idx, [f.brdf for f in fits])
 
     def brdf_errors(self, idx, brdfs):
-        """Eq. 6 errors used for assignment (relative when ``weighting="relative"``)."""
-        return lumitexel_errors(self.lt, brdfs, idx, self.s, self.floor)
+        """Eq. 6 errors used for assignment (relative when ``weighting="relative"``).  The
+        errors of the last call are kept: a log followed by a reclustering round with the
+        same BRDFs computes them once (one pass over a chunked store instead of two)."""
+        key = b"".join(b.to_params().tobytes() for b in brdfs)
+        if self._last is not None and self._last[0] is idx and self._last[1] == key:
+            return self._last[2]
+        err = self.ops.errors(idx, brdfs, self.s, self.floor)
+        self._last = (idx, key, err)
+        return err
 
     def log(self, idx, labels, fits, step, t0, changed=None):
         err = self.errors(idx, fits)

@@ -44,7 +44,16 @@ from .kernels.samples import (
 )
 from .lumitexels import LumitexelSet
 
-__all__ = ["FitResult", "fit_brdf", "initial_brdf", "lumitexel_errors", "rms_error"]
+__all__ = [
+    "FitResult",
+    "fit_brdf",
+    "fit_problem",
+    "initial_brdf",
+    "initial_from_sums",
+    "initial_sums",
+    "lumitexel_errors",
+    "rms_error",
+]
 
 #: Exponents of the synthetic lobes tried when building the average start BRDF.
 INIT_EXPONENTS = (2.0, 5.0, 12.0, 30.0, 75.0, 190.0, 480.0)
@@ -105,32 +114,48 @@ def initial_brdf(lumitexels: LumitexelSet, indices=None, lobes: int = 1, chunk: 
 
     Per channel, non-negative least squares of the samples on ``rho_d u_z`` and ``L``
     normalized modified-Phong lobes whose exponents are chosen, among
-    :data:`INIT_EXPONENTS`, to give the lowest error.  One pass over the samples.
+    :data:`INIT_EXPONENTS`, to give the lowest error.  One pass over the samples, a chunk
+    of ``chunk`` lumitexels at a time (:func:`initial_sums`, reduced in chunk order by
+    :func:`initial_from_sums`: a chunked store does the same per task,
+    :mod:`lumitexel.scaleout`).
 
     Returns
     -------
     brdf : Lafortune
     """
     lobes = _check_lobes(lobes)
-    lt = lumitexels
-    lum, lum_w = prepare(lt, indices)
+    lum, lum_w = prepare(lumitexels, indices)
+    sums = (initial_sums(lumitexels, lum[a:b], lum_w[a:b]) for a, b in chunks(lum.size, chunk))
+    return initial_from_sums(sums, lobes)
+
+
+def initial_sums(lt: LumitexelSet, lum, lum_w):
+    """One chunk's Gram sums of :func:`initial_brdf`: ``(gram, rhs, rr)`` over the samples
+    of lumitexels ``lum`` (weights ``lum_w``)."""
+    exps = np.asarray(INIT_EXPONENTS, dtype=np.float64)
+    nbas = exps.size + 1
+    nblk = -(-lum.size // BLOCK)
+    gb = np.zeros((nblk, nbas, nbas))
+    rb = np.zeros((nblk, nbas, 3))
+    qb = np.zeros((nblk, 5))
+    init_gram(lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, lum, lum_w, exps, gb,
+              rb, qb)  # fmt: skip
+    return gb.sum(0), rb.sum(0), qb.sum(0)
+
+
+def initial_from_sums(sums, lobes: int = 1):
+    """The start BRDF of :func:`initial_brdf` from its chunks' :func:`initial_sums`
+    (added in the order given)."""
+    lobes = _check_lobes(lobes)
     exps = np.asarray(INIT_EXPONENTS, dtype=np.float64)
     nbas = exps.size + 1
     gram = np.zeros((nbas, nbas))
     rhs = np.zeros((nbas, 3))
     rr = np.zeros(5)
-    for a, b in chunks(lum.size, chunk):
-        nblk = -(-(b - a) // BLOCK)
-        gb = np.zeros((nblk, nbas, nbas))
-        rb = np.zeros((nblk, nbas, 3))
-        qb = np.zeros((nblk, 5))
-        init_gram(
-            lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, lum[a:b], lum_w[a:b],
-            exps, gb, rb, qb,
-        )  # fmt: skip
-        gram += gb.sum(0)
-        rhs += rb.sum(0)
-        rr += qb.sum(0)
+    for g, r, q in sums:
+        gram += g
+        rhs += r
+        rr += q
     best = None
     for combo in itertools.combinations(range(exps.size), lobes):
         sel = [0] + [c + 1 for c in combo]
@@ -230,6 +255,39 @@ def fit_brdf(
     brdf = init.copy() if init is not None else initial_brdf(lumitexels, lum, lobes, chunk)
     prob = Problem(lumitexels, lum, lum_w, s, chunk)
     prob.fmax = observed_fmax(lumitexels, lum)
+    mean_obs = None
+    if weighting == "relative":
+        mean_obs = float(
+            np.einsum(
+                "ij->", lumitexels.reflectance[sample_index(lumitexels, lum)], dtype=np.float64
+            )
+        ) / (3.0 * prob.n_samples)
+    return fit_problem(prob, brdf, weighting=weighting, reweight_rounds=reweight_rounds,
+                       relative_floor=relative_floor, max_iter=max_iter, ftol=ftol, xtol=xtol,
+                       robust_covariance=robust_covariance, active_set=active_set,
+                       mean_obs=mean_obs)  # fmt: skip
+
+
+def fit_problem(
+    prob: Problem,
+    brdf: Lafortune,
+    *,
+    weighting: str = "uniform",
+    reweight_rounds: int = 3,
+    relative_floor: float = 0.05,
+    max_iter: int = 200,
+    ftol: float = 1e-9,
+    xtol: float = 1e-9,
+    robust_covariance: bool = False,
+    active_set: bool = True,
+    mean_obs: float | None = None,
+) -> FitResult:
+    """The LM fit of :func:`fit_brdf` on a prepared objective ``prob`` (a
+    :class:`~lumitexel.kernels.samples.Problem` with its ``fmax``, or one evaluated
+    elsewhere: :class:`lumitexel.scaleout.StoreProblem`) from ``brdf``; the options as
+    :func:`fit_brdf`'s (``mean_obs``: the mean observed value of the fit's samples, for
+    ``weighting="relative"``)."""
+    lum = prob.lum
     params = clamp_params(brdf.to_params()[None], prob.fmax)
     total_iter = 0
     history = []
@@ -237,11 +295,8 @@ def fit_brdf(
                                            active=active_set)  # fmt: skip
     total_iter += it
     if weighting == "relative":
-        mean_obs = float(
-            np.einsum(
-                "ij->", lumitexels.reflectance[sample_index(lumitexels, lum)], dtype=np.float64
-            )
-        ) / (3.0 * prob.n_samples)
+        if mean_obs is None:
+            raise InputError("fit_problem: weighting='relative' needs mean_obs")
         prob.floor = max(relative_floor * mean_obs, 1e-12)
         prob.hetero = True
         for _ in range(reweight_rounds):
