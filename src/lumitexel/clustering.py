@@ -50,6 +50,7 @@ __all__ = [
     "select_lumitexels",
     "split_brdf",
     "split_phase",
+    "split_set",
 ]
 
 FORMAT = "lumitexel-clusters"
@@ -499,6 +500,18 @@ def split_phase(run, sub, lobes, target, opts):
         labels, fits = run.recluster(sub, labels, fits, opts.max_global_rounds, opts.epsilon,
                                      min_cluster_size, t0)  # fmt: skip
     return labels, fits
+
+
+def split_set(lumitexels: LumitexelSet, settings: dict, lobes, target, opts):
+    """:func:`split_phase` on every lumitexel of ``lumitexels`` (a splitting subset
+    gathered from a store, in one task: :mod:`lumitexel.scaleout`) with the choices
+    ``settings`` of the run (:meth:`_Run.settings`).  Returns ``(labels, fits, history,
+    messages)``: the history entries and progress messages for the caller's run."""
+    messages: list[str] = []
+    run = _Run(ClusterOps(lumitexels), progress=messages.append, **settings)
+    sub = np.arange(lumitexels.n_lumitexels, dtype=np.int64)
+    labels, fits = split_phase(run, sub, lobes, target, opts)
+    return labels, fits, run.history, messages
 
 
 class _Run:

@@ -470,8 +470,10 @@ class _Distributed:
                 "texture_size": summary.texture_size}  # fmt: skip
 
     def cluster(self, store, out, opts, say):
+        from .scaleout import cluster_chunked
+
         ch = self.chunked(store, say)
-        c = ch.cluster(opts.asdict())
+        c = cluster_chunked(ch, opts)
         c.save(out)
         return self._summary({"clusters": c.n_clusters, "sizes": [int(x) for x in c.counts]})
 

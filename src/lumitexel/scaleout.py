@@ -53,13 +53,21 @@ from pathlib import Path
 import numpy as np
 
 from .brdf.lafortune import Lafortune
-from .clustering import Clustering, cluster, highlight_scores, select_from_scores
+from .clustering import (
+    Clustering,
+    ClusterOps,
+    cluster_with,
+    highlight_scores,
+    select_from_scores,
+    split_set,
+)
 from .errors import InputError
+from .fitting import FitResult, fit_problem, initial_from_sums, initial_sums
 from .kernels.lm import clamp_params, lm_solve, observed_fmax
 from .kernels.samples import CHUNK, Problem, chunk_sums, chunks
 from .lumitexels import LumitexelSet
 from .normals import NormalOps, fit_normals_with, subset_f_rms
-from .options import NormalOptions, ProjectOptions
+from .options import ClusterOptions, NormalOptions, ProjectOptions
 from .projection import SVBRDF, SetOps, project_with
 from .store import open_store
 
@@ -67,6 +75,7 @@ __all__ = [
     "Chunked",
     "ChunkedOps",
     "DaskProblem",
+    "cluster_chunked",
     "StoreProblem",
     "block_size",
     "fit_normals_chunked",
@@ -75,6 +84,10 @@ __all__ = [
     "task_map",
     "worker_peak_rss",
 ]
+
+#: Samples of the subset fit that starts the 1-RMS's fit of a large set
+#: (``projection._one_rms``, ``heldout.ONE_START_SAMPLES``).
+ONE_START_SAMPLES = 200_000
 
 #: Bytes of working memory per reflectance sample of a block task (the stored 40 bytes,
 #: their float64 copies in the kernels' gathers and the decompressed Zarr chunks);
@@ -261,17 +274,36 @@ def _t_subset_f_rms(path, sub, rush, svbrdf, cp, proj):
     return subset_f_rms(_store(path).take(sub), rush, svbrdf, sub, cp, proj)
 
 
-def _t_cluster(path, normals, params):
-    """:func:`lumitexel.cluster` of the whole set (under ``normals`` when given)."""
+def _t_split(path, sub, normals, settings, lobes, target, opts):
+    """The clustering's splitting (§7.2–7.4) on its subset ``sub``, gathered from the store
+    (:func:`lumitexel.clustering.split_set`: the steps of the single-process run)."""
     _test_kill_worker()
-    st = _store(path)
-    lt = st.read(0, st.n_lumitexels, normals)
-    return cluster(lt, **params)
+    return split_set(_store(path).take(sub, normals), settings, lobes, target, opts)
 
 
-def _t_one_rms(path):
-    """The 1-RMS of the error chain: one BRDF fitted to the whole set."""
-    return SetOps(_store(path).load()).one_rms()
+def _t_errors(path, a, b, normals, brdfs, s, floor):
+    """(b - a, K) Eq. 6 errors of the block's lumitexels under ``brdfs``
+    (:meth:`lumitexel.clustering.ClusterOps.errors`)."""
+    return ClusterOps(_block(path, a, b, normals)).errors(None, brdfs, s, floor)
+
+
+def _t_take_errors(path, idx, normals, brdfs, s, floor):
+    """Eq. 6 errors of lumitexels ``idx`` gathered from the store."""
+    return ClusterOps(_store(path).take(idx, normals)).errors(None, brdfs, s, floor)
+
+
+def _t_fit(path, idx, normals, init, lobes, options):
+    """:func:`~lumitexel.fitting.fit_brdf` of lumitexels ``idx`` gathered from the store
+    (:meth:`lumitexel.clustering.ClusterOps.fit` on the same lumitexels, in order)."""
+    _test_kill_worker()
+    return ClusterOps(_store(path).take(idx, normals)).fit(None, init, lobes, **options)
+
+
+def _t_initial_sums(path, lum, normals):
+    """One chunk's :func:`~lumitexel.fitting.initial_sums` (the start BRDF of §6.2),
+    its lumitexels gathered from the store."""
+    lt = _store(path).take(lum, normals)
+    return initial_sums(lt, np.arange(lum.size, dtype=np.int64), 1.0 / lt.counts)
 
 
 def _t_refit(path, idx, normals, init, s):
@@ -404,9 +436,34 @@ class Chunked:
         total = sum(self.map(_t_sse, args))
         return math.sqrt(total / (3.0 * self.store.n_samples))
 
-    def cluster(self, params: dict, normals=None) -> Clustering:
-        """:func:`lumitexel.cluster` of the whole set, as one task."""
-        return self.map(_t_cluster, [(self.path, normals, params)])[0]
+    def fits_budget(self, idx) -> bool:
+        """Whether the samples of lumitexels ``idx`` fit one task's memory budget."""
+        samples = int(self.store.counts[idx].sum())
+        return (
+            self.memory_budget is None or samples * BYTES_PER_SAMPLE <= self.memory_budget * 2**20
+        )
+
+    def fit(self, idx, init, lobes=1, normals=None, **options) -> FitResult:
+        """``fit_brdf(set, idx, lobes=lobes, init=init, **options)``: one task when the
+        lumitexels' samples fit the memory budget, else :func:`~lumitexel.fitting.fit_problem`
+        over a :class:`StoreProblem` (the same iterations and sums as ``fit_brdf``: the
+        same result, covariances included), from the start BRDF of §6.2 summed per chunk
+        when ``init`` is None.  Uniform weighting only."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if options.get("weighting", "uniform") != "uniform":
+            raise InputError("cluster.weighting: only 'uniform' with --workers/--scheduler")
+        if self.fits_budget(idx):
+            nrm = None if normals is None else normals[idx]
+            return self.map(_t_fit, [(self.path, idx, nrm, init, lobes, options)])[0]
+        opts = {k: v for k, v in options.items() if k not in ("s", "chunk", "weighting")}
+        chunk = int(options.get("chunk", self.lm_chunk))
+        if init is None:
+            parts = self.map(_t_initial_sums, [(self.path, idx[a:b], None if normals is None
+                                                else normals[idx[a:b]])
+                                               for a, b in chunks(idx.size, chunk)])  # fmt: skip
+            init = initial_from_sums(parts, lobes)
+        prob = StoreProblem(self, idx, options.get("s", 1.0), chunk, normals)
+        return fit_problem(prob, init, **opts)
 
     def highlight(self, normals=None) -> np.ndarray:
         return np.concatenate(self.per_block(_t_highlight, normals))
@@ -416,11 +473,7 @@ class Chunked:
         the lumitexels' samples fit the memory budget, else LM over a
         :class:`StoreProblem` (the same iterations and sums as ``fit_brdf``)."""
         idx = np.asarray(idx, dtype=np.int64)
-        samples = int(self.store.counts[idx].sum())
-        fits = (
-            self.memory_budget is None or samples * BYTES_PER_SAMPLE <= self.memory_budget * 2**20
-        )
-        if fits:
+        if self.fits_budget(idx):
             nrm = None if normals is None else normals[idx]
             return self.map(_t_refit, [(self.path, idx, nrm, init, s)])[0]
         prob = StoreProblem(self, idx, s, self.lm_chunk, normals)
@@ -458,8 +511,57 @@ class ChunkedOps:
     def positions(self) -> LumitexelSet:
         return self.ch.positions()
 
-    def one_rms(self) -> float:
-        return self.ch.map(_t_one_rms, [(self.ch.path,)])[0]
+    def one_rms(self, samples: int = ONE_START_SAMPLES, seed: int = 0) -> float:
+        """The 1-RMS of the error chain: the steps of ``projection._one_rms`` (a set of more
+        than ``2 samples`` samples is fitted first on a highlight-preferring subset of
+        about ``samples``, whose BRDF starts the fit of all), the fit of all lumitexels
+        chunked (:meth:`Chunked.fit`), the RMS summed per block."""
+        one = self.one_brdf(samples, seed)
+        n = self.n_lumitexels
+        return self.rms([[one]], np.zeros(n, dtype=np.int64), np.ones((n, 1)))
+
+    def one_brdf(self, samples: int = ONE_START_SAMPLES, seed: int = 0) -> Lafortune:
+        """One BRDF fitted to all lumitexels (uniform weighting, ``s = 1``)."""
+        init = None
+        if samples > 0 and self.n_samples > 2 * samples:
+            k = max(1, int(samples * self.n_lumitexels / self.n_samples))
+            init = self.fit(self.subset(k, seed), None, 1).brdf
+        everything = np.arange(self.n_lumitexels, dtype=np.int64)
+        return self.fit(everything, init, 1).brdf
+
+    # the clustering's work (lumitexel.clustering.cluster_with)
+    def mean_reflectance(self) -> float:
+        raise InputError("cluster.weighting: only 'uniform' with --workers/--scheduler")
+
+    def subset(self, size: int, seed: int) -> np.ndarray:
+        """:func:`~lumitexel.clustering.select_lumitexels` from highlight scores computed
+        per block."""
+        if self._scores is None:
+            self._scores = self.ch.highlight(self._nrm)
+        return select_from_scores(self._scores, size, seed)
+
+    def errors(self, idx, brdfs, s, floor) -> np.ndarray:
+        """Eq. 6 errors of lumitexels ``idx`` under ``brdfs``: per block when ``idx`` is
+        every lumitexel (the growth phase), else in one task on the gathered lumitexels."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.size == self.n_lumitexels:  # sorted and unique: every lumitexel, in order
+            return np.concatenate(self.ch.per_block(_t_errors, self._nrm, extra=(brdfs, s, floor)))
+        nrm = None if self._nrm is None else self._nrm[idx]
+        return self.ch.map(_t_take_errors, [(self.ch.path, idx, nrm, brdfs, s, floor)])[0]
+
+    def fit(self, idx, init, lobes, **options) -> FitResult:
+        return self.ch.fit(idx, init, lobes, self._nrm, **options)
+
+    def split_phase(self, run, sub, lobes, target, opts):
+        """The splitting on the subset ``sub``, in one task on the lumitexels gathered
+        from the store; its history and messages join ``run``'s."""
+        nrm = None if self._nrm is None else self._nrm[sub]
+        args = (self.ch.path, sub, nrm, run.settings(), lobes, target, opts)
+        labels, fits, history, messages = self.ch.map(_t_split, [args])[0]
+        run.history.extend(history)
+        for msg in messages:
+            run.say(msg)
+        return labels, fits
 
     def cluster_rms(self, clustering: Clustering) -> float:
         n = self.n_lumitexels
@@ -508,7 +610,7 @@ class ChunkedOps:
         return ChunkedOps(self.ch, np.asarray(normals, dtype=np.float64))
 
     def cluster(self, params: dict) -> Clustering:
-        return self.ch.cluster(params, self._nrm)
+        return cluster_chunked(self.ch, normals=self._nrm, **params)
 
     def refit(self, idx, init, s, weighting="uniform"):
         if weighting != "uniform":
@@ -548,6 +650,24 @@ def project_chunked(
         raise InputError(f"clustering has {labels.size} labels, the store {n} lumitexels")
     ops = ChunkedOps(ch, None if normals is None else np.asarray(normals, dtype=np.float64))
     return project_with(ops, clustering, opts, ch.say, start_bases)
+
+
+def cluster_chunked(
+    ch: Chunked,
+    options: ClusterOptions | None = None,
+    normals=None,
+    **overrides,
+) -> Clustering:
+    """:func:`lumitexel.cluster` over the store of ``ch``: the steps of
+    :func:`lumitexel.clustering.cluster_with` with :class:`ChunkedOps` (the splitting on
+    its subset in one task, the growth phase's assignments per block, its refits over
+    all lumitexels as chunked LM); ``normals`` (n, 3), when given, replace the stored
+    ones."""
+    opts = ClusterOptions.resolve(options, overrides, where="cluster")
+    if opts.weighting != "uniform":
+        raise InputError("cluster.weighting: only 'uniform' with --workers/--scheduler")
+    ops = ChunkedOps(ch, None if normals is None else np.asarray(normals, dtype=np.float64))
+    return cluster_with(ops, opts, None, ch.say)
 
 
 def _unit(normals):
