@@ -433,8 +433,9 @@ class _Distributed:
         if self.client is None:
             from .scaleout import open_client
 
-            self.client, self.local, where = open_client(self.scale.workers,
-                                                           self.scale.scheduler)  # fmt: skip
+            self.client, self.local, where = open_client(
+                self.scale.workers, self.scale.scheduler, memory_budget=self.scale.memory_budget
+            )
             say(f"Dask: {where}")
         return self.client
 
@@ -457,7 +458,10 @@ class _Distributed:
         from .scaleout import worker_peak_rss
 
         peaks = worker_peak_rss(self.client) if self.client is not None else {}
-        return {**extra, "worker_peak_rss_mib": max(peaks.values(), default=0.0)}
+        limits = [w.get("memory_limit") or 0 for w in
+                  self.client.scheduler_info()["workers"].values()] if self.client else []  # fmt: skip
+        return {**extra, "worker_peak_rss_mib": max(peaks.values(), default=0.0),
+                "worker_memory_limit_mib": round(max(limits, default=0) / 2**20, 1)}  # fmt: skip
 
     def resample(self, doc, out, opts, say):
         from .scaleout import task_map

@@ -62,9 +62,9 @@ from .clustering import (
     split_set,
 )
 from .errors import InputError
-from .fitting import FitResult, fit_problem, initial_from_sums, initial_sums
+from .fitting import INIT_EXPONENTS, FitResult, fit_problem, initial_from_sums
 from .kernels.lm import clamp_params, lm_solve, observed_fmax
-from .kernels.samples import CHUNK, Problem, chunk_sums, chunks
+from .kernels.samples import BLOCK, CHUNK, Problem, accumulate, chunk_sums, chunks, init_gram
 from .lumitexels import LumitexelSet
 from .normals import NormalOps, fit_normals_with, subset_f_rms
 from .options import ClusterOptions, NormalOptions, ProjectOptions
@@ -82,6 +82,7 @@ __all__ = [
     "open_client",
     "project_chunked",
     "task_map",
+    "worker_memory_limit",
     "worker_peak_rss",
 ]
 
@@ -96,6 +97,22 @@ ONE_START_SAMPLES = 200_000
 BYTES_PER_SAMPLE = 400
 
 
+#: MiB of a worker process besides its task's lumitexel data: Python, NumPy, distributed,
+#: the package, the compiled numba kernels and their per-thread buffers (measured 290–313
+#: MiB with the kernels loaded, benchmarks/scaleout.py), with room for Dask's thresholds
+#: (it pauses a worker at 80 % of its memory limit and restarts it at 95 %).
+WORKER_BASE_MIB = 768
+
+
+def worker_memory_limit(memory_budget_mib: float | None) -> int | str:
+    """Dask's ``memory_limit`` of a local worker under ``--memory-budget``: the budget of
+    one task (one thread a worker) plus :data:`WORKER_BASE_MIB`, in bytes; without a
+    budget ``"auto"`` (Dask's default: the machine's memory shared by the workers)."""
+    if memory_budget_mib is None:
+        return "auto"
+    return int((float(memory_budget_mib) + WORKER_BASE_MIB) * 2**20)
+
+
 def block_size(memory_budget_mib: float, mean_samples: float) -> int:
     """Lumitexels per block task so that a task stays within ``memory_budget_mib``."""
     per = BYTES_PER_SAMPLE * max(mean_samples, 1.0)
@@ -103,10 +120,14 @@ def block_size(memory_budget_mib: float, mean_samples: float) -> int:
 
 
 # ---------------------------------------------------------------------- the client
-def open_client(workers: int = 0, scheduler: str = "", n_tasks: int | None = None):
+def open_client(workers: int = 0, scheduler: str = "", n_tasks: int | None = None,
+                memory_budget: float | None = None):  # fmt: skip
     """``(client, cluster or None, description)``: a client of the scheduler at
     ``scheduler``, else of a new :class:`~distributed.LocalCluster` of ``workers``
-    processes with one thread each (0: one per CPU core, at most ``n_tasks``)."""
+    processes with one thread each (0: one per CPU core, at most ``n_tasks``), each with
+    Dask's memory limit :func:`worker_memory_limit` of ``memory_budget`` (MiB).  The
+    workers of a scheduler keep their own limits (``dask worker --memory-limit``); one
+    below that of the budget is named in the description."""
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -114,17 +135,31 @@ def open_client(workers: int = 0, scheduler: str = "", n_tasks: int | None = Non
             client = Client(scheduler, timeout="30s")
         except (OSError, TimeoutError) as exc:
             raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
-        return client, None, f"scheduler {scheduler}"
+        where = f"scheduler {scheduler}"
+        want = worker_memory_limit(memory_budget)
+        if isinstance(want, int):
+            limits = [w.get("memory_limit") or 0 for w in
+                      client.scheduler_info()["workers"].values()]  # fmt: skip
+            low = [x for x in limits if 0 < x < want]
+            if low:
+                mib = want / 2**20
+                where += (f" ({len(low)} worker(s) with a memory limit below the {mib:.0f} "
+                          f"MiB of --memory-budget {memory_budget:g})")  # fmt: skip
+        return client, None, where
     cores = os.cpu_count() or 1
     n = workers or min(cores, cores if n_tasks is None else max(n_tasks, 1))
+    limit = worker_memory_limit(memory_budget)
     cluster_ = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                            dashboard_address=":0")  # fmt: skip
+                            dashboard_address=":0", memory_limit=limit)  # fmt: skip
     try:
         client = Client(cluster_)
     except BaseException:
         cluster_.close()
         raise
-    return client, cluster_, f"{n} local worker process{'es' if n > 1 else ''}"
+    where = f"{n} local worker process{'es' if n > 1 else ''}"
+    if isinstance(limit, int):
+        where += f", memory limit {limit / 2**20:.0f} MiB each"
+    return client, cluster_, where
 
 
 def task_map(client):
@@ -299,13 +334,6 @@ def _t_fit(path, idx, normals, init, lobes, options):
     return ClusterOps(_store(path).take(idx, normals)).fit(None, init, lobes, **options)
 
 
-def _t_initial_sums(path, lum, normals):
-    """One chunk's :func:`~lumitexel.fitting.initial_sums` (the start BRDF of §6.2),
-    its lumitexels gathered from the store."""
-    lt = _store(path).take(lum, normals)
-    return initial_sums(lt, np.arange(lum.size, dtype=np.int64), 1.0 / lt.counts)
-
-
 def _t_refit(path, idx, normals, init, s):
     """The refit of one cluster gathered from the store
     (:meth:`lumitexel.normals.NormalOps.refit`: :func:`~lumitexel.fitting.fit_brdf`)."""
@@ -313,14 +341,51 @@ def _t_refit(path, idx, normals, init, s):
     return NormalOps(_store(path).take(idx, normals)).refit(None, init, s)
 
 
-def _t_chunk_sums(path, lum, normals, lum_w, params, blend, hetero, wparams, floor, s, mode):
-    """One chunk of a :class:`StoreProblem`: its lumitexels gathered from the store and
-    :func:`~lumitexel.kernels.samples.chunk_sums` over them, in the same order."""
+def _t_block_sums(path, lum, normals, lum_w, params, blend, hetero, wparams, floor, s, mode):
+    """A part of one chunk of a :class:`StoreProblem` (whole kernel blocks of ``BLOCK``
+    lumitexels from the chunk's start): its lumitexels gathered from the store and the
+    per-block arrays ``(chi, h, g, meat)`` that
+    :func:`~lumitexel.kernels.samples.chunk_sums` fills (``accumulate``) before it sums
+    them over the chunk's blocks (:func:`_chunk_from_blocks`)."""
     _test_kill_worker()
     lt = _store(path).take(lum, normals)
     local = np.arange(lum.size, dtype=np.int64)
-    return chunk_sums(lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, local, lum_w,
-                      params, blend, hetero, wparams, floor, s, mode)  # fmt: skip
+    p = params.shape[0] * 3 * params.shape[2]
+    nblk = -(-lum.size // BLOCK)  # the arrays of chunk_sums
+    h = np.zeros((nblk, p, p)) if mode else np.zeros((1, 1, 1))
+    g = np.zeros((nblk, p)) if mode else np.zeros((1, 1))
+    meat = np.zeros((nblk, p, p)) if mode == 2 else np.zeros((1, 1, 1))
+    chi = np.zeros(nblk)
+    accumulate(lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, local, lum_w, params,
+               blend, hetero, wparams, floor, s, mode, h, g, meat, chi)  # fmt: skip
+    return chi, h if mode else None, g if mode else None, meat if mode == 2 else None
+
+
+def _chunk_from_blocks(parts, mode):
+    """The return value of :func:`~lumitexel.kernels.samples.chunk_sums` for a chunk from
+    the per-block arrays of its parts (:func:`_t_block_sums`, in order): the same sums of
+    the same arrays, so bit-identical however the chunk was cut into parts."""
+    chi = np.concatenate([q[0] for q in parts])
+    if not mode:
+        return chi.sum(), None, None, None
+    h = np.concatenate([q[1] for q in parts])
+    g = np.concatenate([q[2] for q in parts])
+    meat = np.concatenate([q[3] for q in parts]).sum(axis=0) if mode == 2 else None
+    return chi.sum(), h.sum(axis=0), g.sum(axis=0), meat
+
+
+def _t_initial_blocks(path, lum, normals):
+    """A part of one chunk of the start-BRDF sums (:func:`~lumitexel.fitting.initial_sums`,
+    whole kernel blocks): the per-block Gram arrays of its lumitexels gathered from the
+    store."""
+    _test_kill_worker()
+    lt = _store(path).take(lum, normals)
+    exps = np.asarray(INIT_EXPONENTS, dtype=np.float64)
+    nbas, nblk = exps.size + 1, -(-lum.size // BLOCK)
+    gb, rb, qb = np.zeros((nblk, nbas, nbas)), np.zeros((nblk, nbas, 3)), np.zeros((nblk, 5))
+    init_gram(lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance,
+              np.arange(lum.size, dtype=np.int64), 1.0 / lt.counts, exps, gb, rb, qb)  # fmt: skip
+    return gb, rb, qb
 
 
 def _t_fmax(path, lum, normals):
@@ -333,11 +398,14 @@ def _t_fmax(path, lum, normals):
 
 # ----------------------------------------------------------------------- client side
 class StoreProblem(Problem):
-    """A :class:`~lumitexel.kernels.samples.Problem` over lumitexels of a store: each
-    chunk of ``chunk`` lumitexels is a task that reads them from the store and returns
-    its normal-equation sums, reduced on the client in chunk order (the same sums, in
-    the same order, as ``Problem`` on the set in memory: bit-identical for the same
-    ``chunk``).  Only ``lum``, ``lum_w`` and the blend weights live on the client."""
+    """A :class:`~lumitexel.kernels.samples.Problem` over lumitexels of a store, evaluated
+    on the workers: each chunk of ``chunk`` lumitexels is cut into parts of whole kernel
+    blocks that fit a task's memory budget (``Chunked.part`` lumitexels); a task reads
+    its part from the store and returns its per-block normal-equation sums, and the
+    client sums each chunk's blocks as ``chunk_sums`` does and reduces the chunks in
+    chunk order (the same sums, in the same order, as ``Problem`` on the set in memory:
+    bit-identical for the same ``chunk``).  Only ``lum``, ``lum_w``, the blend weights
+    and one chunk's block sums at a time live on the client."""
 
     def __init__(self, chunked, lum, s, chunk=CHUNK, normals=None, blend=None):
         self.ch, self.normals = chunked, normals
@@ -349,19 +417,40 @@ class StoreProblem(Problem):
         self.hetero, self.wparams, self.floor = False, None, 1.0
         self.n_samples = int(counts.sum())
         parts = chunked.map(_t_fmax, [(chunked.path, self.lum[a:b], self._normals(a, b))
-                                      for a, b in chunks(self.lum.size, self.chunk)])  # fmt: skip
+                                      for _, (a, b) in self.parts()])  # fmt: skip
         finite = [f for f in parts if math.isfinite(f)]
         self.fmax = max(finite) if finite else math.inf
+
+    def parts(self):
+        """``(chunk number, (a, b))`` of every part, in order."""
+        return _parts(self.lum.size, self.chunk, self.ch.part)
 
     def _normals(self, a, b):
         return None if self.normals is None else self.normals[self.lum[a:b]]
 
     def evaluate(self, params, mode):
         params, wparams, blend = self.arguments(params)
-        args = [(self.ch.path, self.lum[a:b], self._normals(a, b), self.lum_w[a:b], params,
-                 blend[a:b], self.hetero, wparams, self.floor, self.s, mode)
-                for a, b in chunks(self.lum.size, self.chunk)]  # fmt: skip
-        return self.reduce(self.ch.map(_t_chunk_sums, args), params, mode)
+        client, futures = self.ch.client, {}
+        for c, (a, b) in self.parts():
+            futures.setdefault(c, []).append(client.submit(
+                _t_block_sums, self.ch.path, self.lum[a:b], self._normals(a, b),
+                self.lum_w[a:b], params, blend[a:b], self.hetero, wparams, self.floor, self.s,
+                mode, pure=False))  # fmt: skip
+
+        def sums():  # chunk by chunk, in order: one chunk's block sums held at a time
+            for c in sorted(futures):
+                yield _chunk_from_blocks(client.gather(futures.pop(c)), mode)
+
+        return self.reduce(sums(), params, mode)
+
+
+def _parts(n, chunk, part):
+    """``(chunk number, (a, b))``: the chunks of :func:`~lumitexel.kernels.samples.chunks`
+    cut into runs of ``part`` lumitexels (a multiple of ``BLOCK``) from each chunk's start."""
+    out = []
+    for c, (a, b) in enumerate(chunks(n, chunk)):
+        out += [(c, (x, min(x + part, b))) for x in range(a, b, part)]
+    return out
 
 
 @dataclass
@@ -396,6 +485,8 @@ class Chunked:
         self.store = open_store(self.path)
         self.ranges = self.store.blocks(self.block)
         self._positions = None
+        #: lumitexels per task of a StoreProblem: whole kernel blocks, about one block
+        self.part = max(BLOCK, self.block // BLOCK * BLOCK)
 
     def say(self, msg):
         if self.progress is not None:
@@ -457,11 +548,16 @@ class Chunked:
             return self.map(_t_fit, [(self.path, idx, nrm, init, lobes, options)])[0]
         opts = {k: v for k, v in options.items() if k not in ("s", "chunk", "weighting")}
         chunk = int(options.get("chunk", self.lm_chunk))
-        if init is None:
-            parts = self.map(_t_initial_sums, [(self.path, idx[a:b], None if normals is None
-                                                else normals[idx[a:b]])
-                                               for a, b in chunks(idx.size, chunk)])  # fmt: skip
-            init = initial_from_sums(parts, lobes)
+        if init is None:  # the start BRDF of §6.2: initial_brdf's chunk sums, in parts
+            cut = _parts(idx.size, chunk, self.part)
+            parts = self.map(_t_initial_blocks, [(self.path, idx[a:b], None if normals is None
+                                                  else normals[idx[a:b]])
+                                                 for _, (a, b) in cut])  # fmt: skip
+            per_chunk = [[q for (c, _), q in zip(cut, parts, strict=True) if c == k]
+                         for k in range(cut[-1][0] + 1)]  # fmt: skip
+            init = initial_from_sums([tuple(np.concatenate(arrays).sum(0) for arrays
+                                            in zip(*qs, strict=True)) for qs in per_chunk],
+                                     lobes)  # fmt: skip
         prob = StoreProblem(self, idx, options.get("s", 1.0), chunk, normals)
         return fit_problem(prob, init, **opts)
 
