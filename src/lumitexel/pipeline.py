@@ -458,8 +458,8 @@ class _Distributed:
         from .scaleout import worker_peak_rss
 
         peaks = worker_peak_rss(self.client) if self.client is not None else {}
-        limits = [w.get("memory_limit") or 0 for w in
-                  self.client.scheduler_info()["workers"].values()] if self.client else []  # fmt: skip
+        workers = self.client.scheduler_info()["workers"] if self.client is not None else {}
+        limits = [w.get("memory_limit") or 0 for w in workers.values()]
         return {**extra, "worker_peak_rss_mib": max(peaks.values(), default=0.0),
                 "worker_memory_limit_mib": round(max(limits, default=0) / 2**20, 1)}  # fmt: skip
 
