@@ -13,9 +13,12 @@ B. Chunked capture: one sphere reconstructed by ``lumitexel reconstruct`` in one
 R. Resample memory: a larger sphere (``--big-*``) resampled in memory vs into the Zarr
    store, each in a fresh process: seconds and peak resident memory (``ru_maxrss``);
    its lumitexel data (40 bytes a sample + 36 a lumitexel) against ``--budget`` MiB.
-C. Memory budget: that sphere reconstructed in one process and on 1 and on 2 workers
-   with ``--memory-budget``: seconds and the peak memory of the client and of every
-   worker per stage against the single-process run's; the speed-up of 2 vs 1 workers.
+C. Memory budget: that sphere reconstructed in one process and with ``--workers 1`` and
+   ``--workers 2 --memory-budget``, each in a fresh process whose LocalCluster gives its
+   workers Dask's memory limit from the budget (``scaleout.worker_memory_limit``): per
+   stage the seconds and the peak resident memory of the client and of every worker
+   process (its child processes, psutil, every 0.25 s) against the single-process run's,
+   the workers' memory limit and restarts; the speed-up of 2 vs 1 workers.
 
 The machine is shared (2 cores for 4 engineers): timings are noisy; the figures printed
 are one run each, the baseline always measured in the same run.
@@ -45,7 +48,7 @@ from lumitexel.options import BatchOptions, ReconstructConfig
 from lumitexel.projection import SVBRDF
 from lumitexel.scaleout import open_client
 
-STAGES = ("resample", "cluster", "project", "normals", "model", "report")
+STAGES = ("resample", "cluster", "project", "normals", "heldout", "model", "report")
 
 
 def _rss_mib():
@@ -54,10 +57,12 @@ def _rss_mib():
 
 class Sampler:
     """Peak resident memory per stage of a ``reconstruct`` subprocess (``pid``; its stage
-    read from the work directory's log) and of every worker of ``client``, every 0.25 s."""
+    read from the work directory's log) and of every worker of ``client`` or, with
+    ``children``, of every worker process it started itself (``--workers``), every 0.25 s."""
 
-    def __init__(self, pid, log: Path, client=None):
+    def __init__(self, pid, log: Path, client=None, children=False):
         self.proc, self.log, self.client = psutil.Process(pid), log, client
+        self.children, self.workers = children, {}  # worker pid -> its number
         self.stage, self.peaks, self.stop, self.seen = "start", {}, False, 0
         self.thread = threading.Thread(target=self._run, daemon=True)
 
@@ -98,7 +103,26 @@ class Sampler:
                     rss = {}
                 for i, (_, mib) in enumerate(sorted(rss.items())):
                     self._note(f"worker {i}", mib)
+            if self.children:
+                self._children()
             time.sleep(0.25)
+
+    def _children(self):
+        """The Dask worker processes among the children (multiprocessing's spawn), each
+        numbered once by first appearance (a restarted worker gets a new number)."""
+        try:
+            kids = self.proc.children(recursive=True)
+        except psutil.NoSuchProcess:
+            return
+        for k in kids:
+            try:
+                if k.pid not in self.workers:
+                    if "spawn_main" not in " ".join(k.cmdline()):
+                        continue
+                    self.workers[k.pid] = len(self.workers)
+                self._note(f"worker {self.workers[k.pid]}", k.memory_info().rss / 2**20)
+            except psutil.NoSuchProcess:
+                continue
 
     def table(self, seconds):
         whos = sorted({w for _, w in self.peaks})
@@ -112,20 +136,22 @@ class Sampler:
         return "\n".join(lines)
 
 
-def _reconstruct(cap, work, cfg_args, client=None, budget=None, block=None):
-    """``lumitexel reconstruct`` in a fresh process (on ``client``'s scheduler when given),
-    sampled: (wall seconds, Sampler)."""
+def _reconstruct(cap, work, cfg_args, client=None, budget=None, block=None, workers=0):
+    """``lumitexel reconstruct`` in a fresh process (on ``client``'s scheduler when given,
+    else on ``workers`` local workers of its own), sampled: (wall seconds, Sampler)."""
     cmd = [sys.executable, "-m", "lumitexel", "reconstruct", str(cap), "-o", str(work),
            *cfg_args, "-q"]  # fmt: skip
     if client is not None:
         cmd += ["--scheduler", client.scheduler.address]
+    if workers:
+        cmd += ["--workers", str(workers)]
     if budget is not None:
         cmd += ["--memory-budget", str(budget)]
     if block is not None:
         cmd += ["--block", str(block)]
     t = time.perf_counter()
     proc = subprocess.Popen(cmd)
-    with Sampler(proc.pid, Path(work) / "reconstruct.log", client) as smp:
+    with Sampler(proc.pid, Path(work) / "reconstruct.log", client, bool(workers)) as smp:
         if proc.wait() != 0:
             raise RuntimeError(f"{cmd}: exit {proc.returncode}")
     return time.perf_counter() - t, smp
@@ -264,25 +290,28 @@ def budget_part(root, cap, cfg, budget):
     print(f"C. the larger capture under --memory-budget {budget:g} MiB, 1 and 2 workers")
     base = root / "big-single"
     total, smp = _reconstruct(cap, base, _cfg_args(cfg))
+    st = json.loads((base / "resample" / "manifest.json").read_text())["summary"]
+    data = (40 * st["samples"] + 36 * st["lumitexels"]) / 2**20
+    print(f"   {st['lumitexels']} lumitexels, {st['samples']} samples: {data:.1f} MiB of "
+          f"lumitexel data, {data / budget:.1f}x the budget")  # fmt: skip
     print(f"   single process: {total:.1f} s")
     print(smp.table(_seconds(base)))
     times, stage_s = {}, {}
     for w in (1, 2):
-        client, local, _ = open_client(w)
-        try:
-            work = root / f"big-chunked{w}"
-            times[w], smp = _reconstruct(cap, work, _cfg_args(cfg), client, budget=budget)
-            stage_s[w] = _seconds(work)
-            print(f"   {w} worker{'s' if w > 1 else ''}, --memory-budget {budget:g}: "
-                  f"{times[w]:.1f} s (equal: {_equal(base, work)})")  # fmt: skip
-            print(smp.table(stage_s[w]))
-        finally:
-            client.close()
-            local.close()
-    chunked = ("project", "normals")
+        work = root / f"big-chunked{w}"
+        times[w], smp = _reconstruct(cap, work, _cfg_args(cfg), budget=budget, workers=w)
+        stage_s[w] = _seconds(work)
+        man = json.loads((work / "normals" / "manifest.json").read_text())["summary"]
+        peak = max(v for (_, who), v in smp.peaks.items() if who != "client")
+        print(f"   --workers {w} --memory-budget {budget:g}: {times[w]:.1f} s (equal: "
+              f"{_equal(base, work)}); worker memory limit {man['worker_memory_limit_mib']:.0f} "
+              f"MiB, peak of any worker {peak:.0f} MiB, {len(smp.workers)} worker processes "
+              f"seen ({len(smp.workers) - w} restarts)")  # fmt: skip
+        print(smp.table(stage_s[w]))
+    chunked = ("cluster", "project", "normals")
     per = {w: sum(stage_s[w][st] for st in chunked) for w in (1, 2)}
-    print(f"   speed-up 2 vs 1 workers: whole run {times[1] / times[2]:.2f}x, project + normals "
-          f"{per[1] / per[2]:.2f}x ({per[1]:.1f} -> {per[2]:.1f} s)")  # fmt: skip
+    print(f"   speed-up 2 vs 1 workers: whole run {times[1] / times[2]:.2f}x, cluster + project "
+          f"+ normals {per[1] / per[2]:.2f}x ({per[1]:.1f} -> {per[2]:.1f} s)")  # fmt: skip
 
 
 def main():

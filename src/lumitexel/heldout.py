@@ -51,7 +51,17 @@ from .projection import SVBRDF, project
 from .robust import fit_normals_robust
 from .validation import split_samples
 
-__all__ = ["STAGE_NAMES", "cluster_svbrdf", "heldout_chain", "select_stage"]
+__all__ = [
+    "STAGE_NAMES",
+    "SplitOps",
+    "cluster_svbrdf",
+    "heldout_chain",
+    "heldout_with",
+    "measure_sums",
+    "measures_from_sums",
+    "select_stage",
+    "stage_sums",
+]
 
 #: Samples of the subset fit that starts the one-BRDF fit of a large set.
 ONE_START_SAMPLES = 200_000
@@ -82,18 +92,33 @@ def _blend(lt: LumitexelSet, labels, bases, weights) -> np.ndarray:
     return pred
 
 
-def _measures(pred: np.ndarray, lt: LumitexelSet) -> dict:
-    """``rms`` (the chain's measure), ``relative_rms`` and ``relative_mae`` of ``pred``."""
+def measure_sums(pred: np.ndarray, lt: LumitexelSet) -> np.ndarray:
+    """``(sse, sum obs^2, sum |pred - obs|, sum |obs|, samples)`` of ``pred`` (S, 3): the
+    sums of :func:`measures_from_sums` (added over blocks of a chunked store)."""
     obs = lt.reflectance.astype(np.float64)
     res = pred - obs
-    sse = float(np.einsum("ij,ij->", res, res))
-    energy = float(np.einsum("ij,ij->", obs, obs))
-    absolute = float(np.abs(obs).sum())
+    sse, energy = float(np.einsum("ij,ij->", res, res)), float(np.einsum("ij,ij->", obs, obs))
+    return np.array([sse, energy, float(np.abs(res).sum()), float(np.abs(obs).sum()),
+                     float(lt.n_samples)])  # fmt: skip
+
+
+def measures_from_sums(sums) -> dict:
+    """The three measures of :func:`measure_sums`'s sums."""
+    sse, energy, abs_res, absolute, n_samples = (float(x) for x in sums)
     return {
-        "rms": math.sqrt(sse / (3.0 * lt.n_samples)),
+        "rms": math.sqrt(sse / (3.0 * n_samples)),
         "relative_rms": math.sqrt(sse / energy) if energy > 0 else None,
-        "relative_mae": float(np.abs(res).sum()) / absolute if absolute > 0 else None,
+        "relative_mae": abs_res / absolute if absolute > 0 else None,
     }
+
+
+def stage_sums(lt: LumitexelSet, labels, bases, weights, normals=None) -> np.ndarray:
+    """:func:`measure_sums` of a stage's blend on ``lt`` (under ``normals`` (n, 3) when
+    given: a held-out sample is seen under the normal its lumitexel was given in the
+    fit)."""
+    if normals is not None:
+        lt = replace_normals(lt, normals)
+    return measure_sums(_blend(lt, labels, bases, weights), lt)
 
 
 def _single(labels, brdfs):
@@ -141,53 +166,103 @@ def heldout_chain(
         The set has no image ids, a single image, or no held-out sample of a training
         lumitexel.
     """
-    say = progress or (lambda msg: None)
     t0 = time.perf_counter()
+    split = split_samples(lumitexels, fraction, seed)
+    return heldout_with(SplitOps(split), cluster_options, project_options, normal_options,
+                        normals=normals, fraction=fraction, seed=seed, progress=progress,
+                        t0=t0)  # fmt: skip
+
+
+class SplitOps:
+    """The work of :func:`heldout_with` on a split in memory
+    (:func:`lumitexel.validation.split_samples`); over chunked stores of the two sides:
+    :class:`lumitexel.scaleout.ChunkedSplit`, whose stages are the chunked ones."""
+
+    def __init__(self, split):
+        self.split = split
+        self.train, self.validation = split.train, split.validation
+        self.rows = split.validation_in_train
+        self.n_train = split.train.n_lumitexels
+
+    def summary(self) -> dict:
+        return self.split.summary()
+
+    def one_brdf(self):
+        """One BRDF fitted to every training sample: as the chain's 1-RMS, a large set is
+        fitted first on a highlight-preferring subset of about ``ONE_START_SAMPLES``
+        samples, whose BRDF starts the fit of all (same optimum)."""
+        tr, init = self.train, None
+        if tr.n_samples > 2 * ONE_START_SAMPLES:
+            k = max(1, int(ONE_START_SAMPLES * tr.n_lumitexels / tr.n_samples))
+            init = fit_brdf(tr, select_lumitexels(tr, k, 0)).brdf
+        return fit_brdf(tr, init=init).brdf
+
+    def cluster(self, options):
+        return cluster(self.train, options=options)
+
+    def project(self, clustering, options):
+        return project(self.train, clustering, options=options)
+
+    def fit_normals(self, svbrdf, options, clustering):
+        # the normals stage's fit, robust outer loop included when the options ask for it
+        return fit_normals_robust(self.train, svbrdf, options, clustering=clustering)[0]
+
+    def measure(self, labels, bases, weights, normals=None):
+        """``(train sums, held-out sums)`` (:func:`stage_sums`) of a stage's model."""
+        rows = self.rows
+        return (stage_sums(self.train, labels, bases, weights, normals),
+                stage_sums(self.validation, labels[rows], bases, weights[rows],
+                           None if normals is None else normals[rows]))  # fmt: skip
+
+
+def heldout_with(
+    ops,
+    cluster_options: ClusterOptions | None = None,
+    project_options: ProjectOptions | None = None,
+    normal_options: NormalOptions | None = None,
+    *,
+    normals: bool = True,
+    fraction: float = 0.2,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+    t0: float | None = None,
+) -> dict:
+    """The steps of :func:`heldout_chain` on a split held by ``ops`` (:class:`SplitOps`,
+    in memory, or :class:`lumitexel.scaleout.ChunkedSplit`: the same stages chunked)."""
+    say = progress or (lambda msg: None)
+    t0 = time.perf_counter() if t0 is None else t0
     cl_opts = cluster_options or ClusterOptions()
     pr_opts = project_options or ProjectOptions()
-    split = split_samples(lumitexels, fraction, seed)
-    tr, val = split.train, split.validation
-    rows = split.validation_in_train
+    summary = ops.summary()
     say(
-        f"held-out chain: {split.heldout_images.size} image(s) held out, "
-        f"{tr.n_samples} training / {val.n_samples} held-out samples"
+        f"held-out chain: {len(summary['heldout_images'])} image(s) held out, "
+        f"{summary['train_samples']} training / {summary['validation_samples']} held-out "
+        "samples"
     )
     stages = []
 
-    def add(stage, fitted_tr, fitted_val, labels, bases, weights):
+    def add(stage, labels, bases, weights, fitted_normals=None):
         """Score a stage's model on its training samples and on the held-out ones."""
-        stages.append({
-            "stage": stage,
-            "name": STAGE_NAMES[stage],
-            "train": _measures(_blend(fitted_tr, labels, bases, weights), fitted_tr),
-            "heldout": _measures(_blend(fitted_val, labels[rows], bases, weights[rows]),
-                                 fitted_val),
-        })  # fmt: skip
+        train, held = ops.measure(labels, bases, weights, fitted_normals)
+        stages.append({"stage": stage, "name": STAGE_NAMES[stage],
+                       "train": measures_from_sums(train),
+                       "heldout": measures_from_sums(held)})  # fmt: skip
         say(f"held-out {stage}: relative RMS {stages[-1]['heldout']['relative_rms']:.4g} "
             f"(fitted {stages[-1]['train']['relative_rms']:.4g})")  # fmt: skip
 
-    # as the chain's 1-RMS: a large set is fitted first on a highlight-preferring subset of
-    # about ONE_START_SAMPLES samples, whose BRDF starts the fit of all (same optimum)
-    init = None
-    if tr.n_samples > 2 * ONE_START_SAMPLES:
-        k = max(1, int(ONE_START_SAMPLES * tr.n_lumitexels / tr.n_samples))
-        init = fit_brdf(tr, select_lumitexels(tr, k, 0)).brdf
-    one = fit_brdf(tr, init=init).brdf
-    zeros = np.zeros(tr.n_lumitexels, dtype=np.int64)
-    add("1", tr, val, zeros, *_single(zeros, [one]))
-    clus = cluster(tr, options=cl_opts)
-    add("C", tr, val, clus.labels, *_single(clus.labels, clus.brdfs))
+    one = ops.one_brdf()
+    zeros = np.zeros(ops.n_train, dtype=np.int64)
+    add("1", zeros, *_single(zeros, [one]))
+    clus = ops.cluster(cl_opts)
+    add("C", clus.labels, *_single(clus.labels, clus.brdfs))
     # the chain's 1-/C-RMS of the training fit are the rows above: not computed again
-    sv = project(tr, clus, options=replace(pr_opts, error_chain=False))
-    add("F" if pr_opts.pfa else "P", tr, val, sv.labels, sv.bases, sv.weights)
+    sv = ops.project(clus, replace(pr_opts, error_chain=False))
+    add("F" if pr_opts.pfa else "P", sv.labels, sv.bases, sv.weights)
     if normals:
-        # the normals stage's fit, robust outer loop included when the options ask for it
-        sv_n, _ = fit_normals_robust(tr, sv, normal_options, clustering=clus.parameters)
-        # a held-out sample is seen under the normal its lumitexel was given in the fit
-        add("NF", replace_normals(tr, sv_n.normals), replace_normals(val, sv_n.normals[rows]),
-            sv_n.labels, sv_n.bases, sv_n.weights)  # fmt: skip
+        sv_n = ops.fit_normals(sv, normal_options, clus.parameters)
+        add("NF", sv_n.labels, sv_n.bases, sv_n.weights, sv_n.normals)
     return {
-        "split": {**split.summary(), "fraction": float(fraction), "seed": int(seed)},
+        "split": {**summary, "fraction": float(fraction), "seed": int(seed)},
         "stages": stages,
         "seconds": round(time.perf_counter() - t0, 3),
     }

@@ -385,11 +385,9 @@ def reconstruct(
             p_ho = {k: v for k, v in cfg.heldout_chain.asdict().items() if k != "select"}
             k_ho = _key("heldout", p_ho, p_cl, p_pr, cfg.normal_fit.asdict() if cfg.normals
                         else None, k_res)  # fmt: skip
-            if dist:
-                say("held-out stage: the second fit runs in this process on the whole set "
-                    "(--no-heldout for a capture larger than its memory)")  # fmt: skip
+            ho = dist.heldout if dist else _heldout
             run.run("heldout", k_ho, p_ho, {"resample": k_res},
-                    lambda out: _heldout(lt_path, out, cfg, say))  # fmt: skip
+                    lambda out: ho(lt_path, out, cfg, say))  # fmt: skip
             heldout = work / "heldout" / "heldout.json"
         choice = None
         if heldout is not None and cfg.heldout_chain.select:
@@ -488,6 +486,17 @@ class _Distributed:
         sv = project_chunked(ch, Clustering.load(cl_dir), opts)
         sv.save(out)
         return self._summary({f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()})
+
+    def heldout(self, store, out, cfg, say):
+        """The held-out chain chunked (:func:`lumitexel.scaleout.heldout_chunked`: the
+        split written into ``out/split`` block by block, removed afterwards)."""
+        from functools import partial
+
+        from .scaleout import heldout_chunked
+
+        ch = self.chunked(store, say)
+        chain = partial(heldout_chunked, ch, directory=out / "split")
+        return {**_heldout(store, out, cfg, say, chain), **self._summary({})}
 
     def normals(self, store, pr_dir, cl_dir, out, opts, say):
         from .scaleout import fit_normals_chunked
@@ -620,14 +629,19 @@ def _normals(lt_path, pr_dir, cl_dir, out, opts, say):
     return {**{f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}, **extra}
 
 
-def _heldout(lt_path, out, cfg, say):
-    """The held-out chain (:func:`lumitexel.heldout.heldout_chain`) with the fit's options;
-    a capture with a single view (light) is recorded as not measured."""
+def _heldout(lt_path, out, cfg, say, chain=None):
+    """The held-out chain (:func:`lumitexel.heldout.heldout_chain`, or ``chain`` with its
+    arguments: the chunked one) with the fit's options; a capture with a single view
+    (light) is recorded as not measured."""
     ho = cfg.heldout_chain
     try:
-        result = heldout_chain(_load_set(lt_path), cfg.cluster, cfg.project,
-                               cfg.normal_fit, normals=cfg.normals, fraction=ho.fraction,
-                               seed=ho.seed, progress=say)  # fmt: skip
+        if chain is None:
+            result = heldout_chain(_load_set(lt_path), cfg.cluster, cfg.project,
+                                   cfg.normal_fit, normals=cfg.normals, fraction=ho.fraction,
+                                   seed=ho.seed, progress=say)  # fmt: skip
+        else:
+            result = chain(cfg.cluster, cfg.project, cfg.normal_fit, normals=cfg.normals,
+                           fraction=ho.fraction, seed=ho.seed, progress=say)  # fmt: skip
     except InputError as exc:  # nothing to hold out (a single view or light)
         say(f"held-out chain not measured: {exc}")
         result = {"skipped": str(exc)}

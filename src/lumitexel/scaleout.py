@@ -45,7 +45,9 @@ from __future__ import annotations
 import math
 import os
 import resource
+import shutil
 import signal
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,19 +65,22 @@ from .clustering import (
 )
 from .errors import InputError
 from .fitting import INIT_EXPONENTS, FitResult, fit_problem, initial_from_sums
+from .heldout import heldout_with, stage_sums
 from .kernels.lm import clamp_params, lm_solve, observed_fmax
 from .kernels.samples import BLOCK, CHUNK, Problem, accumulate, chunk_sums, chunks, init_gram
 from .lumitexels import LumitexelSet
 from .normals import NormalOps, fit_normals_with, subset_f_rms
 from .options import ClusterOptions, NormalOptions, ProjectOptions
 from .projection import SVBRDF, SetOps, project_with
-from .store import open_store
+from .store import SetAppender, open_store
 
 __all__ = [
     "Chunked",
     "ChunkedOps",
     "DaskProblem",
+    "ChunkedSplit",
     "cluster_chunked",
+    "heldout_chunked",
     "StoreProblem",
     "block_size",
     "fit_normals_chunked",
@@ -764,6 +769,131 @@ def cluster_chunked(
         raise InputError("cluster.weighting: only 'uniform' with --workers/--scheduler")
     ops = ChunkedOps(ch, None if normals is None else np.asarray(normals, dtype=np.float64))
     return cluster_with(ops, opts, None, ch.say)
+
+
+def heldout_images(images, fraction: float, seed: int) -> np.ndarray:
+    """The image ids :func:`lumitexel.validation.split_samples` holds out of the distinct
+    (sorted) ``images``: the same checks and the same draw."""
+    if not 0.0 < fraction < 1.0:
+        raise InputError(f"split_samples: fraction must be in (0, 1), got {fraction!r}")
+    if images.size < 2:
+        raise InputError(f"split_samples: {images.size} image(s), at least 2 needed")
+    n_hold = min(max(1, int(round(fraction * images.size))), images.size - 1)
+    return np.sort(np.random.default_rng(seed).permutation(images)[:n_hold])
+
+
+def _t_stage_sums(path, a, b, labels, bases, weights, normals):
+    """:func:`lumitexel.heldout.stage_sums` of lumitexels ``a:b`` of a store."""
+    return stage_sums(_block(path, a, b, None), labels, bases, weights, normals)
+
+
+class ChunkedSplit:
+    """The work of :func:`lumitexel.heldout.heldout_with` on the split of the store of
+    ``ch`` that :func:`lumitexel.validation.split_samples` makes in memory (the same
+    held-out images, the same training and held-out sets), written block by block into
+    two stores under ``directory`` (the client holds one block at a time); the stages
+    run chunked over the training store (:func:`cluster_chunked`,
+    :func:`project_chunked`, :func:`fit_normals_chunked`, the one-BRDF fit of
+    :meth:`ChunkedOps.one_brdf`) and the measures are sums over blocks."""
+
+    def __init__(self, ch: Chunked, fraction: float, seed: int, directory):
+        st, directory = ch.store, Path(directory)
+        if "image" not in st.names:
+            raise InputError("split_samples: the lumitexel set has no per-sample image ids")
+        ranges = st.blocks(ch.block)
+        images = np.unique(np.concatenate([
+            np.unique(np.asarray(st.arrays["image"][int(st.offsets[a]):int(st.offsets[b])]))
+            for a, b in ranges]))  # fmt: skip
+        self.held = heldout_images(images, fraction, seed)
+        directory.mkdir(parents=True, exist_ok=True)
+        names = [k for k in st.names if k != "offsets"]
+        n, s = st.n_lumitexels, st.n_samples
+        train = SetAppender(directory / "train.zarr", names, n, s, st.block)
+        val = SetAppender(directory / "validation.zarr", names, n, s, st.block)
+        rows, base, unpredictable, train_samples = [], 0, 0, 0
+        for a, b in ranges:  # split_samples, block by block
+            blk = st.read(a, b)
+            val_mask = np.isin(blk.image, self.held)
+            train_mask = ~val_mask
+            if not train_mask.any():
+                unpredictable += int(val_mask.sum())
+                continue
+            tr_blk, tkeep = blk.select_samples(train_mask)
+            has_train = np.zeros(b - a, dtype=bool)
+            has_train[tkeep] = True
+            predictable = val_mask & has_train[blk.sample_lumitexel()]
+            unpredictable += int(val_mask.sum() - predictable.sum())
+            if predictable.any():
+                val_blk, vkeep = blk.select_samples(predictable)
+                position = np.full(b - a, -1, dtype=np.int64)
+                position[tkeep] = base + np.arange(tkeep.size)
+                rows.append(position[vkeep])
+                val.add(val_blk)
+            train.add(tr_blk)
+            base += tkeep.size
+            train_samples += int(train_mask.sum())
+        if val.n == 0:
+            raise InputError("split_samples: no held-out sample belongs to a training lumitexel")
+        self.train = Chunked(ch.client, train.close(), ch.block, ch.memory_budget, ch.lm_chunk)
+        self.validation = open_store(val.close())
+        self.rows = np.concatenate(rows)
+        self.n_train = self.train.store.n_lumitexels
+        self._summary = {
+            "heldout_images": [int(i) for i in self.held],
+            "train_samples": train_samples,
+            "validation_samples": int(self.validation.n_samples),
+            "unpredictable_samples": unpredictable,
+        }
+
+    def summary(self) -> dict:
+        return dict(self._summary)
+
+    def one_brdf(self) -> Lafortune:
+        return ChunkedOps(self.train).one_brdf(ONE_START_SAMPLES, 0)
+
+    def cluster(self, options) -> Clustering:
+        return cluster_chunked(self.train, options)
+
+    def project(self, clustering, options) -> SVBRDF:
+        return project_chunked(self.train, clustering, options)
+
+    def fit_normals(self, svbrdf, options, clustering) -> SVBRDF:
+        return fit_normals_chunked(self.train, svbrdf, options, clustering=clustering)
+
+    def _sums(self, path, ranges, labels, bases, weights, normals):
+        args = [(path, a, b, labels[a:b], bases, weights[a:b],
+                 None if normals is None else normals[a:b]) for a, b in ranges]  # fmt: skip
+        total = np.zeros(5)
+        for part in self.train.map(_t_stage_sums, args):  # in block order
+            total += part
+        return total
+
+    def measure(self, labels, bases, weights, normals=None):
+        """``(train sums, held-out sums)`` of :func:`lumitexel.heldout.stage_sums`, per
+        block of the two stores."""
+        labels, weights, rows = np.asarray(labels), np.asarray(weights), self.rows
+        tr = self._sums(self.train.path, self.train.ranges, labels, bases, weights, normals)
+        val = self._sums(str(self.validation.path), self.validation.blocks(self.train.block),
+                         labels[rows], bases, weights[rows],
+                         None if normals is None else np.asarray(normals)[rows])  # fmt: skip
+        return tr, val
+
+
+def heldout_chunked(ch: Chunked, cluster_options=None, project_options=None,
+                    normal_options=None, *, normals: bool = True, fraction: float = 0.2,
+                    seed: int = 0, directory, progress=None) -> dict:  # fmt: skip
+    """:func:`lumitexel.heldout.heldout_chain` over the store of ``ch``: the split
+    written into stores under ``directory`` (removed afterwards) and the steps of
+    :func:`lumitexel.heldout.heldout_with` with :class:`ChunkedSplit`."""
+    t0 = time.perf_counter()
+    directory = Path(directory)
+    try:
+        ops = ChunkedSplit(ch, fraction, seed, directory)
+        return heldout_with(ops, cluster_options, project_options, normal_options,
+                            normals=normals, fraction=fraction, seed=seed, progress=progress,
+                            t0=t0)  # fmt: skip
+    finally:
+        shutil.rmtree(directory, ignore_errors=True)
 
 
 def _unit(normals):

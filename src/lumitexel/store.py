@@ -37,7 +37,7 @@ from .errors import InputError
 from .files import replace_dir
 from .lumitexels import OPTIONAL, REQUIRED, LumitexelSet
 
-__all__ = ["BLOCK", "LumitexelStore", "StoreWriter", "open_store", "write_store"]
+__all__ = ["BLOCK", "LumitexelStore", "SetAppender", "StoreWriter", "open_store", "write_store"]
 
 FORMAT = "lumitexel-store"
 VERSION = 1
@@ -86,10 +86,10 @@ class _Appender:
         rest = data[count:]
         self.parts, self.held = ([rest] if len(rest) else []), len(rest)
 
-    def close(self):
+    def close(self, exact: bool = True):
         if self.held:
             self._write(self.held)
-        if self.at != self.arr.shape[0]:
+        if exact and self.at != self.arr.shape[0]:
             raise RuntimeError(f"{self.arr.name}: wrote {self.at} rows of {self.arr.shape[0]}")
 
 
@@ -133,6 +133,49 @@ def write_store(lumitexels: LumitexelSet, path, block: int = BLOCK) -> Path:
         arrays[name][:] = getattr(lt, name)
     replace_dir(tmp, path)
     return path
+
+
+class SetAppender:
+    """Write a store from consecutive sets (blocks of lumitexels, in order; e.g. the two
+    sides of a validation split made block by block, :mod:`lumitexel.scaleout`) holding
+    at most ``n_max`` lumitexels and ``s_max`` samples in all: the arrays are created with
+    those bounds, filled a whole chunk at a time and shrunk to what was written by
+    :meth:`close` (which renames ``path.partial`` into place)."""
+
+    def __init__(self, path, names, n_max: int, s_max: int, block: int = BLOCK):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(self.path.name + ".partial")
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)
+        self.names = [k for k in names if k != "offsets"]
+        self.group, self.arrays = _new_group(self.tmp, max(int(n_max), 1), max(int(s_max), 1),
+                                             int(block), self.names)  # fmt: skip
+        self.out = {k: _Appender(a) for k, a in self.arrays.items()}
+        self.n = self.s = 0
+
+    def add(self, lumitexels: LumitexelSet):
+        """Append the lumitexels of a set (with the arrays ``names``)."""
+        lt = lumitexels
+        self.out["offsets"].add(lt.offsets[:-1] + self.s)
+        for k in self.names:
+            self.out[k].add(np.asarray(getattr(lt, k)).astype(DTYPES[k], copy=False))
+        self.n += lt.n_lumitexels
+        self.s += lt.n_samples
+
+    def close(self) -> Path:
+        """Finish the store (the arrays shrunk to what was added) and move it into place."""
+        if self.n == 0:
+            raise InputError(f"{self.path}: no lumitexel written")
+        self.out["offsets"].add(np.array([self.s], dtype=np.int64))
+        for app in self.out.values():
+            app.close(exact=False)  # the arrays were made for the bounds
+        self.arrays["offsets"].resize((self.n + 1,))
+        for k in self.names:
+            rows = self.s if k in PER_SAMPLE else self.n
+            self.arrays[k].resize((rows, *self.arrays[k].shape[1:]))
+        self.group.attrs.update({"n_lumitexels": int(self.n), "n_samples": int(self.s)})
+        replace_dir(self.tmp, self.path)
+        return self.path
 
 
 class LumitexelStore:
