@@ -1,9 +1,14 @@
 """On a LocalCluster of 2 worker processes: the LM normal equations accumulated per chunk
 and reduced in chunk order (bit-identical to the single-process Problem, in memory and
-over a Zarr store); a studio capture reconstructed on the workers with blocks of 64
+over a Zarr store, with a chunk's blocks split over several tasks); the chunked
+clustering (growth phase per block, refits as StoreProblems) and the one-BRDF fit
+bit-identical to the in-memory ones; the chunked held-out chain (the split written block
+by block) equal to the in-memory one (the same fits; its measures, sums over blocks, to
+1e-12 relative); a studio capture reconstructed on the workers with blocks of 64
 lumitexels equal to the single-process run (labels, weights, bases, normals, model
 textures bit for bit; RMS sums in another order, 1e-12 relative); a worker killed in a
-task (Dask reruns it); a whole run killed after a stage and resumed."""
+task (Dask reruns it); a whole run killed after a stage and resumed, its workers under
+the memory limit of --memory-budget."""
 
 import json
 import os
@@ -20,6 +25,7 @@ from conftest import make_set
 from lumitexel.brdf.lafortune import Lafortune
 from lumitexel.cli import main
 from lumitexel.clustering import Clustering, select_lumitexels
+from lumitexel.errors import InputError
 from lumitexel.fitting import fit_brdf
 from lumitexel.kernels.lm import clamp_params, lm_solve, observed_fmax
 from lumitexel.kernels.samples import CHUNK, Problem, prepare
@@ -28,6 +34,7 @@ from lumitexel.pipeline import reconstruct
 from lumitexel.projection import SVBRDF
 from lumitexel.scaleout import Chunked, DaskProblem, StoreProblem, _select, project_chunked
 from lumitexel.store import write_store
+from lumitexel.validation import split_samples
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +116,89 @@ def test_store_problem_sums_and_refit_equal_the_in_memory_ones(client, tmp_path)
     got = ch.refit(idx, init, 1.0)
     ref = fit_brdf(lt, idx, init=init, s=1.0).brdf
     assert np.array_equal(got.to_params(), ref.to_params())
+
+
+def _same_fit(a, b):
+    """Two FitResults: the BRDF and both covariances bit for bit."""
+    assert np.array_equal(a.brdf.to_params(), b.brdf.to_params())
+    assert np.array_equal(a.covariance, b.covariance)
+    assert (a.robust_covariance is None) == (b.robust_covariance is None)
+    assert a.robust_covariance is None or np.array_equal(a.robust_covariance, b.robust_covariance)
+
+
+def test_chunked_clustering_and_one_brdf_fit_are_bit_identical(client, tmp_path):
+    """cluster_chunked against cluster() on a set whose splitting subset is a fifth of it
+    (so the growth phase assigns per block and refits every cluster over all lumitexels)
+    with every refit a StoreProblem (tasks of 128 lumitexels); the one-BRDF fit of the
+    1-RMS with and without its subset start, and a fit from the average start BRDF with
+    chunks of 256 lumitexels cut into two tasks each: all bit for bit."""
+    from lumitexel import cluster
+    from lumitexel.projection import _one_rms
+    from lumitexel.scaleout import ChunkedOps, cluster_chunked
+    from lumitexel.synthetic import synthetic_lumitexels
+
+    brdfs = [Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0]),
+             Lafortune.modified_phong([0.1, 0.5, 0.1], [50.0]),
+             Lafortune.modified_phong([0.1, 0.1, 0.5], [100.0])]  # fmt: skip
+    lt = synthetic_lumitexels(brdfs, n_lumitexels=1500, noise=0.03, seed=3,
+                              layout="random").lumitexels  # fmt: skip
+    ch = Chunked(client, write_store(lt, tmp_path / "s.zarr", block=100), 100, memory_budget=1e-3)
+    assert ch.part == 128
+    opts = dict(materials=3, seed=4, subset=300)
+    ref, got = cluster(lt, **opts), cluster_chunked(ch, **opts)
+    assert any(h["step"] == "grown to all lumitexels" for h in ref.history)
+    assert np.array_equal(ref.labels, got.labels)
+    assert [b.to_json() for b in ref.brdfs] == [b.to_json() for b in got.brdfs]
+    assert np.array_equal(ref.errors, got.errors) and np.array_equal(ref.counts, got.counts)
+    assert [(h["step"], h["error"]) for h in ref.history] == \
+           [(h["step"], h["error"]) for h in got.history]  # fmt: skip
+    for a, b in zip(ref.covariances, got.covariances, strict=True):
+        assert np.array_equal(a, b)
+    ops = ChunkedOps(ch)
+    for samples in (3000, 10**9):  # a subset start (the set has 2 x 3000 < S samples) or not
+        assert lt.n_samples > 2 * 3000
+        assert ops.one_rms(samples) == _one_rms(lt, samples)  # the same BRDF: the same sums
+    idx = np.flatnonzero(np.arange(lt.n_lumitexels) % 3 != 1)
+    _same_fit(
+        fit_brdf(lt, idx, chunk=256, robust_covariance=True),
+        ch.fit(idx, None, 1, chunk=256, robust_covariance=True),
+    )
+    with pytest.raises(InputError, match="cluster.weighting: only 'uniform'"):
+        cluster_chunked(ch, materials=2, weighting="relative")
+
+
+def test_chunked_heldout_chain_equals_the_in_memory_one(client, capture, tmp_path):
+    """The held-out chain on the workers: the split written block by block (the same
+    images, sets and rows as split_samples), the stages chunked over the training store:
+    the same fits, so the same predictions; the measures are sums over blocks (1e-12)."""
+    from lumitexel.capture import load_capture
+    from lumitexel.heldout import heldout_chain
+    from lumitexel.resample import resample
+    from lumitexel.scaleout import ChunkedSplit, heldout_chunked
+
+    st, _ = resample(load_capture(capture), texture_size=CFG["texture_size"],
+                     store=tmp_path / "s.zarr")  # fmt: skip
+    lt = st.load()
+    cfg = ReconstructConfig(**CFG)
+    ch = Chunked(client, st.path, 128, memory_budget=1e-3)
+    split = ChunkedSplit(ch, 0.2, 0, tmp_path / "split")
+    ref = split_samples(lt, 0.2, 0)
+    assert split.summary() == ref.summary()
+    assert np.array_equal(split.rows, ref.validation_in_train)
+    for mine, theirs in ((split.train.store.load(), ref.train),
+                         (split.validation.load(), ref.validation)):  # fmt: skip
+        for name, x in theirs.arrays().items():
+            assert np.array_equal(getattr(mine, name), x), name
+    args = (cfg.cluster, cfg.project, cfg.normal_fit)
+    want = heldout_chain(lt, *args, normals=True)
+    got = heldout_chunked(ch, *args, normals=True, directory=tmp_path / "split2")
+    assert not (tmp_path / "split2").exists()  # the split stores are removed
+    assert got["split"] == want["split"]
+    assert [s["stage"] for s in got["stages"]] == [s["stage"] for s in want["stages"]]
+    for a, b in zip(want["stages"], got["stages"], strict=True):
+        for side in ("train", "heldout"):
+            for k, v in a[side].items():
+                assert b[side][k] == pytest.approx(v, rel=1e-12, abs=0.0), (a["stage"], side, k)
 
 
 @pytest.fixture(scope="module")
@@ -193,7 +283,7 @@ def test_a_stopped_run_resumes_and_ends_equal(capture, single, tmp_path):
     work = tmp_path / "work"
     cmd = [sys.executable, "-m", "lumitexel", "reconstruct", str(capture), "-o", str(work),
            "--materials", "2", "--texture-size", "48", "--report-views", "1",
-           "--normal-iterations", "1", "--workers", "2", "-q"]  # fmt: skip
+           "--normal-iterations", "1", "--workers", "2", "--memory-budget", "64", "-q"]  # fmt: skip
     env = {**os.environ, "LUMITEXEL_KILL_AFTER": "project"}
     proc = subprocess.Popen(cmd, env=env, start_new_session=True)
     try:
@@ -205,6 +295,10 @@ def test_a_stopped_run_resumes_and_ends_equal(capture, single, tmp_path):
             pass
     assert (work / "project" / "manifest.json").is_file()
     assert not (work / "normals").exists()
+    # the local workers ran under Dask's memory limit from --memory-budget (64 + 768 MiB)
+    man = json.loads((work / "project" / "manifest.json").read_text())["summary"]
+    assert man["worker_memory_limit_mib"] == 64 + 768
+    assert 0 < man["worker_peak_rss_mib"] < 64 + 768
     events = []
     reconstruct(capture, work, ReconstructConfig(**CFG), progress=events.append,
                 scale=ScaleOutOptions(workers=2))  # fmt: skip
@@ -226,6 +320,10 @@ def test_scale_out_options_and_block_size():
     # a block of b lumitexels with m samples each holds b m BYTES_PER_SAMPLE bytes
     assert block_size(100.0, 10.0) == int(100 * 2**20 / (BYTES_PER_SAMPLE * 10))
     assert block_size(1e-6, 10.0) == 64  # never below 64 lumitexels
+    from lumitexel.scaleout import WORKER_BASE_MIB, worker_memory_limit
+
+    assert worker_memory_limit(None) == "auto"  # Dask's default without a budget
+    assert worker_memory_limit(100.0) == (100 + WORKER_BASE_MIB) * 2**20
 
 
 def test_a_photometric_stereo_folder_on_the_workers_equals_the_single_run(client, tmp_path):
@@ -239,6 +337,15 @@ def test_a_photometric_stereo_folder_on_the_workers_equals_the_single_run(client
     reconstruct(tmp_path / "ps", tmp_path / "many", ReconstructConfig(**cfg), scale=scale)
     assert (tmp_path / "many" / "resample" / "lumitexels.zarr").is_dir()
     _same_outputs(tmp_path / "one", tmp_path / "many")
+    # the held-out stage ran chunked (the split written block by block) and measured the same
+    ha, hb = (json.loads((tmp_path / w / "heldout" / "heldout.json").read_text())
+              for w in ("one", "many"))  # fmt: skip
+    assert ha["split"] == hb["split"] and len(ha["stages"]) == len(hb["stages"]) == 4
+    for a, b in zip(ha["stages"], hb["stages"], strict=True):
+        for side in ("train", "heldout"):
+            for k, v in a[side].items():
+                assert b[side][k] == pytest.approx(v, rel=1e-12, abs=0.0), (a["stage"], side, k)
+    assert not (tmp_path / "many" / "heldout" / "split").exists()
 
 
 def test_resample_per_view_on_the_workers_writes_the_in_memory_set(client, capture, tmp_path):

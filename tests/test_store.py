@@ -120,3 +120,21 @@ def test_resample_into_a_store_is_bit_identical_to_the_in_memory_set(tmp_path, s
     assert st.block == 29 and st.n_lumitexels == lt.n_lumitexels > 100
     _equal_sets(st.load(), lt)
     assert s1.to_json() == s2.to_json()
+
+
+def test_set_appender_writes_consecutive_blocks_as_one_store(ragged, tmp_path):
+    """Blocks appended in order (with arrays made for larger bounds and shrunk on close)
+    give the store of the whole set; the ids, texels and origins travel along."""
+    from lumitexel.store import SetAppender
+
+    names = [k for k in ragged.arrays() if k != "offsets"]
+    app = SetAppender(tmp_path / "a.zarr", names, 2 * ragged.n_lumitexels,
+                      3 * ragged.n_samples, block=50)  # fmt: skip
+    for a in range(0, ragged.n_lumitexels, 71):  # blocks not aligned with the chunks
+        app.add(ragged.subset(np.arange(a, min(a + 71, ragged.n_lumitexels))))
+    st = open_store(app.close())
+    assert (st.n_lumitexels, st.n_samples) == (ragged.n_lumitexels, ragged.n_samples)
+    assert not (tmp_path / "a.zarr.partial").exists()
+    _equal_sets(st.load(), ragged)
+    with pytest.raises(InputError, match="no lumitexel written"):
+        SetAppender(tmp_path / "b.zarr", names, 10, 10).close()
