@@ -299,9 +299,10 @@ def reconstruct(
         stage, the kind of message and the place in the :func:`plan`).
     scale : ScaleOutOptions, optional
         With ``workers`` or ``scheduler``: resample into a chunked store
-        (``resample/lumitexels.zarr``) and run clustering, projection and the normal fit
-        as Dask tasks over it (:mod:`lumitexel.scaleout`, docs/scale-out.md); the
-        outputs equal the single-process run's (per-lumitexel results bit for bit).
+        (``resample/lumitexels.zarr``) and run clustering, projection, the normal fit
+        and the held-out chain as Dask tasks over it (:mod:`lumitexel.scaleout`,
+        docs/scale-out.md); the outputs equal the single-process run's (per-lumitexel
+        results and cluster BRDFs bit for bit).
         Without: the single-process run.
 
     Returns

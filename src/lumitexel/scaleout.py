@@ -8,36 +8,49 @@ and every task reads its own block of lumitexels from the store:
 - *resampling* (§5): one task per view (:func:`task_map` as ``map_views`` of
   :func:`lumitexel.resample.resample`) ray casts, samples and spools the view.
 
-The stages take the steps of the single-process ones: :func:`project_chunked` and
-:func:`fit_normals_chunked` run :func:`lumitexel.projection.project_with` and
-:func:`lumitexel.normals.fit_normals_with` (the drivers of ``project`` and
-``fit_normals``) with :class:`ChunkedOps`, whose work is:
+The stages take the steps of the single-process ones: :func:`cluster_chunked`,
+:func:`project_chunked`, :func:`fit_normals_chunked` and :func:`heldout_chunked` run
+:func:`lumitexel.clustering.cluster_with`, :func:`lumitexel.projection.project_with`,
+:func:`lumitexel.normals.fit_normals_with` and :func:`lumitexel.heldout.heldout_with`
+(the drivers of ``cluster``, ``project``, ``fit_normals`` and ``heldout_chain``) with
+:class:`ChunkedOps` / :class:`ChunkedSplit`, whose work is:
 
+- *clustering* (§7): the splitting on its subset (§7.1, a few thousand lumitexels) in one
+  task on the subset gathered from the store; the growth phase's assignments (Eq. 6
+  errors of every lumitexel under every cluster BRDF, Eq. 10) per block, the refits of
+  the cluster BRDFs over all their lumitexels as :class:`StoreProblem` LM fits
+  (:meth:`Chunked.fit`: :func:`lumitexel.fitting.fit_problem`, covariances included);
 - *projection* (§8): per block of lumitexels the NNLS weights in each cluster's basis
   and the error sums of the error chain (:class:`lumitexel.projection.SetOps` on the
   block); PFA (Eq. 13) once per cluster on its selection, gathered from the store into
-  one task (the clusters in parallel);
+  one task (the clusters in parallel); the one-BRDF fit of the 1-RMS as a
+  :class:`StoreProblem` fit;
 - *normal fitting* (§9): per block :func:`lumitexel.normals.normal_fit` (and the
   Rushmeier normals of ``cluster_normals``; its ``auto`` test on a subset: one task),
   then the cluster refits as Levenberg–Marquardt with the normal
   equations (``J^T M J``, ``J^T M r``, chi²) accumulated per chunk on the workers and
   reduced on the client (:class:`StoreProblem`; :class:`DaskProblem` for a set in
   memory), or, where a cluster's samples fit the memory budget, one task per cluster;
-- *clustering* (§7) and the one-BRDF fit of the error chain stay single tasks that load
-  the whole set (clustering's subset search is small; its growth phase over all
-  lumitexels is the part not yet chunked).
+- *the held-out chain*: the split of :func:`lumitexel.validation.split_samples` written
+  block by block into two stores (:class:`ChunkedSplit`), the stages above on the
+  training store, the measures summed per block.
+
+A :class:`StoreProblem` task holds whole kernel blocks of about one block of the memory
+budget (``Chunked.part`` lumitexels), not a whole chunk of ``CHUNK``: the client sums a
+chunk's per-block sums as ``chunk_sums`` does, so the cut changes no bit.
 
 Equality with the single-process run (``tests/test_scaleout.py``): every per-lumitexel
-result (weights, fallbacks, normals, outcomes) is computed by the same kernels on the
-same samples and is bit-identical; so are the PFA bases and the cluster refits (the same
-chunks of ``CHUNK`` lumitexels, reduced in chunk order, or the same fit in one task);
-the RMS figures sum per block instead of per cluster and agree to rounding (1e-12
+result (labels, weights, fallbacks, normals, outcomes) is computed by the same kernels on
+the same samples and is bit-identical; so are the cluster BRDFs, the PFA bases and the
+cluster refits (the same chunks of ``CHUNK`` lumitexels, reduced in chunk order, or the
+same fit in one task); the RMS figures of the error chain and the held-out measures sum
+per block instead of per cluster or over the whole set and agree to rounding (1e-12
 relative).
 
 Options not supported here (they couple lumitexels across blocks or use a global mean)
 are refused with an :class:`~lumitexel.errors.InputError`: ``smoothness`` other than 0,
 ``weighting="observed"``, ``refit_weighting="relative"``, ``robust`` other than off,
-``robust_shadows``.
+``robust_shadows``, the clustering's ``weighting="relative"``.
 """
 
 from __future__ import annotations
