@@ -18,7 +18,10 @@ C. Memory budget: that sphere reconstructed in one process and with ``--workers 
    workers Dask's memory limit from the budget (``scaleout.worker_memory_limit``): per
    stage the seconds and the peak resident memory of the client and of every worker
    process (its child processes, psutil, every 0.25 s) against the single-process run's,
-   the workers' memory limit and restarts; the speed-up of 2 vs 1 workers.
+   the workers' memory limit and restarts; the speed-up of 2 vs 1 workers.  The process
+   of a ``--workers`` run also holds the LocalCluster's scheduler and nannies; a last run
+   on a scheduler of this process (2 workers, the same memory limit) samples the client
+   alone.
 
 The machine is shared (2 cores for 4 engineers): timings are noisy; the figures printed
 are one run each, the baseline always measured in the same run.
@@ -308,6 +311,18 @@ def budget_part(root, cap, cfg, budget):
               f"MiB, peak of any worker {peak:.0f} MiB, {len(smp.workers)} worker processes "
               f"seen ({len(smp.workers) - w} restarts)")  # fmt: skip
         print(smp.table(stage_s[w]))
+    # the client alone: the same run on a scheduler of this process (its LocalCluster with
+    # the memory limit --workers gives), so that the reconstruct process holds no scheduler
+    client, local, where = open_client(2, memory_budget=budget)
+    try:
+        work = root / "big-scheduler2"
+        secs, smp = _reconstruct(cap, work, _cfg_args(cfg), client, budget=budget)
+        print(f"   --scheduler of 2 workers ({where}), --memory-budget {budget:g}: {secs:.1f} s "
+              f"(equal: {_equal(base, work)}); the client process alone")  # fmt: skip
+        print(smp.table(_seconds(work)))
+    finally:
+        client.close()
+        local.close()
     chunked = ("cluster", "project", "normals")
     per = {w: sum(stage_s[w][st] for st in chunked) for w in (1, 2)}
     print(f"   speed-up 2 vs 1 workers: whole run {times[1] / times[2]:.2f}x, cluster + project "
