@@ -307,6 +307,21 @@ def test_a_stopped_run_resumes_and_ends_equal(capture, single, tmp_path):
     _same_outputs(single, work)
 
 
+def test_a_scheduler_whose_workers_have_less_memory_than_the_budget_is_named(client):
+    from lumitexel.scaleout import open_client
+
+    limits = [w["memory_limit"] for w in client.scheduler_info()["workers"].values()]
+    budget = max(limits) / 2**20  # MiB: the workers' limits are below budget + 768 MiB
+    c, local, where = open_client(scheduler=client.scheduler.address, memory_budget=budget)
+    try:
+        assert local is None and "2 worker(s) with a memory limit below" in where
+    finally:
+        c.close()
+    c, _, where = open_client(scheduler=client.scheduler.address, memory_budget=1.0)
+    c.close()
+    assert where == f"scheduler {client.scheduler.address}"  # theirs are large enough
+
+
 def test_scale_out_options_and_block_size():
     from lumitexel.errors import InputError
     from lumitexel.scaleout import BYTES_PER_SAMPLE, block_size

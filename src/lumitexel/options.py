@@ -957,7 +957,8 @@ class ScaleOutOptions(Options):
                             "directory at the same paths", metavar="ADDRESS")  # fmt: skip
     memory_budget: float | None = option(
         None, "MiB of lumitexel data one task may hold: sets the lumitexels per block task, "
-        "and a cluster refit larger than it runs chunk by chunk (default: 1 GiB blocks)",
+        "and a cluster refit larger than it runs chunk by chunk (default: 1 GiB blocks); "
+        "with --workers also Dask's memory limit of each worker (the budget + 768 MiB)",
         low=0.0, low_open=True, metavar="MIB")  # fmt: skip
     block: int | None = option(None, "lumitexels per block task (default: from the memory "
                                "budget)", low=1)  # fmt: skip
