@@ -299,9 +299,10 @@ def reconstruct(
         stage, the kind of message and the place in the :func:`plan`).
     scale : ScaleOutOptions, optional
         With ``workers`` or ``scheduler``: resample into a chunked store
-        (``resample/lumitexels.zarr``) and run clustering, projection and the normal fit
-        as Dask tasks over it (:mod:`lumitexel.scaleout`, docs/scale-out.md); the
-        outputs equal the single-process run's (per-lumitexel results bit for bit).
+        (``resample/lumitexels.zarr``) and run clustering, projection, the normal fit
+        and the held-out chain as Dask tasks over it (:mod:`lumitexel.scaleout`,
+        docs/scale-out.md); the outputs equal the single-process run's (per-lumitexel
+        results and cluster BRDFs bit for bit).
         Without: the single-process run.
 
     Returns
@@ -385,11 +386,9 @@ def reconstruct(
             p_ho = {k: v for k, v in cfg.heldout_chain.asdict().items() if k != "select"}
             k_ho = _key("heldout", p_ho, p_cl, p_pr, cfg.normal_fit.asdict() if cfg.normals
                         else None, k_res)  # fmt: skip
-            if dist:
-                say("held-out stage: the second fit runs in this process on the whole set "
-                    "(--no-heldout for a capture larger than its memory)")  # fmt: skip
+            ho = dist.heldout if dist else _heldout
             run.run("heldout", k_ho, p_ho, {"resample": k_res},
-                    lambda out: _heldout(lt_path, out, cfg, say))  # fmt: skip
+                    lambda out: ho(lt_path, out, cfg, say))  # fmt: skip
             heldout = work / "heldout" / "heldout.json"
         choice = None
         if heldout is not None and cfg.heldout_chain.select:
@@ -433,8 +432,9 @@ class _Distributed:
         if self.client is None:
             from .scaleout import open_client
 
-            self.client, self.local, where = open_client(self.scale.workers,
-                                                           self.scale.scheduler)  # fmt: skip
+            self.client, self.local, where = open_client(
+                self.scale.workers, self.scale.scheduler, memory_budget=self.scale.memory_budget
+            )
             say(f"Dask: {where}")
         return self.client
 
@@ -457,7 +457,10 @@ class _Distributed:
         from .scaleout import worker_peak_rss
 
         peaks = worker_peak_rss(self.client) if self.client is not None else {}
-        return {**extra, "worker_peak_rss_mib": max(peaks.values(), default=0.0)}
+        workers = self.client.scheduler_info()["workers"] if self.client is not None else {}
+        limits = [w.get("memory_limit") or 0 for w in workers.values()]
+        return {**extra, "worker_peak_rss_mib": max(peaks.values(), default=0.0),
+                "worker_memory_limit_mib": round(max(limits, default=0) / 2**20, 1)}  # fmt: skip
 
     def resample(self, doc, out, opts, say):
         from .scaleout import task_map
@@ -470,8 +473,10 @@ class _Distributed:
                 "texture_size": summary.texture_size}  # fmt: skip
 
     def cluster(self, store, out, opts, say):
+        from .scaleout import cluster_chunked
+
         ch = self.chunked(store, say)
-        c = ch.cluster(opts.asdict())
+        c = cluster_chunked(ch, opts)
         c.save(out)
         return self._summary({"clusters": c.n_clusters, "sizes": [int(x) for x in c.counts]})
 
@@ -482,6 +487,17 @@ class _Distributed:
         sv = project_chunked(ch, Clustering.load(cl_dir), opts)
         sv.save(out)
         return self._summary({f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()})
+
+    def heldout(self, store, out, cfg, say):
+        """The held-out chain chunked (:func:`lumitexel.scaleout.heldout_chunked`: the
+        split written into ``out/split`` block by block, removed afterwards)."""
+        from functools import partial
+
+        from .scaleout import heldout_chunked
+
+        ch = self.chunked(store, say)
+        chain = partial(heldout_chunked, ch, directory=out / "split")
+        return {**_heldout(store, out, cfg, say, chain), **self._summary({})}
 
     def normals(self, store, pr_dir, cl_dir, out, opts, say):
         from .scaleout import fit_normals_chunked
@@ -614,14 +630,19 @@ def _normals(lt_path, pr_dir, cl_dir, out, opts, say):
     return {**{f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}, **extra}
 
 
-def _heldout(lt_path, out, cfg, say):
-    """The held-out chain (:func:`lumitexel.heldout.heldout_chain`) with the fit's options;
-    a capture with a single view (light) is recorded as not measured."""
+def _heldout(lt_path, out, cfg, say, chain=None):
+    """The held-out chain (:func:`lumitexel.heldout.heldout_chain`, or ``chain`` with its
+    arguments: the chunked one) with the fit's options; a capture with a single view
+    (light) is recorded as not measured."""
     ho = cfg.heldout_chain
     try:
-        result = heldout_chain(_load_set(lt_path), cfg.cluster, cfg.project,
-                               cfg.normal_fit, normals=cfg.normals, fraction=ho.fraction,
-                               seed=ho.seed, progress=say)  # fmt: skip
+        if chain is None:
+            result = heldout_chain(_load_set(lt_path), cfg.cluster, cfg.project,
+                                   cfg.normal_fit, normals=cfg.normals, fraction=ho.fraction,
+                                   seed=ho.seed, progress=say)  # fmt: skip
+        else:
+            result = chain(cfg.cluster, cfg.project, cfg.normal_fit, normals=cfg.normals,
+                           fraction=ho.fraction, seed=ho.seed, progress=say)  # fmt: skip
     except InputError as exc:  # nothing to hold out (a single view or light)
         say(f"held-out chain not measured: {exc}")
         result = {"skipped": str(exc)}

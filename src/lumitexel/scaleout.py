@@ -8,36 +8,49 @@ and every task reads its own block of lumitexels from the store:
 - *resampling* (§5): one task per view (:func:`task_map` as ``map_views`` of
   :func:`lumitexel.resample.resample`) ray casts, samples and spools the view.
 
-The stages take the steps of the single-process ones: :func:`project_chunked` and
-:func:`fit_normals_chunked` run :func:`lumitexel.projection.project_with` and
-:func:`lumitexel.normals.fit_normals_with` (the drivers of ``project`` and
-``fit_normals``) with :class:`ChunkedOps`, whose work is:
+The stages take the steps of the single-process ones: :func:`cluster_chunked`,
+:func:`project_chunked`, :func:`fit_normals_chunked` and :func:`heldout_chunked` run
+:func:`lumitexel.clustering.cluster_with`, :func:`lumitexel.projection.project_with`,
+:func:`lumitexel.normals.fit_normals_with` and :func:`lumitexel.heldout.heldout_with`
+(the drivers of ``cluster``, ``project``, ``fit_normals`` and ``heldout_chain``) with
+:class:`ChunkedOps` / :class:`ChunkedSplit`, whose work is:
 
+- *clustering* (§7): the splitting on its subset (§7.1, a few thousand lumitexels) in one
+  task on the subset gathered from the store; the growth phase's assignments (Eq. 6
+  errors of every lumitexel under every cluster BRDF, Eq. 10) per block, the refits of
+  the cluster BRDFs over all their lumitexels as :class:`StoreProblem` LM fits
+  (:meth:`Chunked.fit`: :func:`lumitexel.fitting.fit_problem`, covariances included);
 - *projection* (§8): per block of lumitexels the NNLS weights in each cluster's basis
   and the error sums of the error chain (:class:`lumitexel.projection.SetOps` on the
   block); PFA (Eq. 13) once per cluster on its selection, gathered from the store into
-  one task (the clusters in parallel);
+  one task (the clusters in parallel); the one-BRDF fit of the 1-RMS as a
+  :class:`StoreProblem` fit;
 - *normal fitting* (§9): per block :func:`lumitexel.normals.normal_fit` (and the
   Rushmeier normals of ``cluster_normals``; its ``auto`` test on a subset: one task),
   then the cluster refits as Levenberg–Marquardt with the normal
   equations (``J^T M J``, ``J^T M r``, chi²) accumulated per chunk on the workers and
   reduced on the client (:class:`StoreProblem`; :class:`DaskProblem` for a set in
   memory), or, where a cluster's samples fit the memory budget, one task per cluster;
-- *clustering* (§7) and the one-BRDF fit of the error chain stay single tasks that load
-  the whole set (clustering's subset search is small; its growth phase over all
-  lumitexels is the part not yet chunked).
+- *the held-out chain*: the split of :func:`lumitexel.validation.split_samples` written
+  block by block into two stores (:class:`ChunkedSplit`), the stages above on the
+  training store, the measures summed per block.
+
+A :class:`StoreProblem` task holds whole kernel blocks of about one block of the memory
+budget (``Chunked.part`` lumitexels), not a whole chunk of ``CHUNK``: the client sums a
+chunk's per-block sums as ``chunk_sums`` does, so the cut changes no bit.
 
 Equality with the single-process run (``tests/test_scaleout.py``): every per-lumitexel
-result (weights, fallbacks, normals, outcomes) is computed by the same kernels on the
-same samples and is bit-identical; so are the PFA bases and the cluster refits (the same
-chunks of ``CHUNK`` lumitexels, reduced in chunk order, or the same fit in one task);
-the RMS figures sum per block instead of per cluster and agree to rounding (1e-12
+result (labels, weights, fallbacks, normals, outcomes) is computed by the same kernels on
+the same samples and is bit-identical; so are the cluster BRDFs, the PFA bases and the
+cluster refits (the same chunks of ``CHUNK`` lumitexels, reduced in chunk order, or the
+same fit in one task); the RMS figures of the error chain and the held-out measures sum
+per block instead of per cluster or over the whole set and agree to rounding (1e-12
 relative).
 
 Options not supported here (they couple lumitexels across blocks or use a global mean)
 are refused with an :class:`~lumitexel.errors.InputError`: ``smoothness`` other than 0,
 ``weighting="observed"``, ``refit_weighting="relative"``, ``robust`` other than off,
-``robust_shadows``.
+``robust_shadows``, the clustering's ``weighting="relative"``.
 """
 
 from __future__ import annotations
@@ -45,7 +58,9 @@ from __future__ import annotations
 import math
 import os
 import resource
+import shutil
 import signal
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,34 +68,67 @@ from pathlib import Path
 import numpy as np
 
 from .brdf.lafortune import Lafortune
-from .clustering import Clustering, cluster, highlight_scores, select_from_scores
+from .clustering import (
+    Clustering,
+    ClusterOps,
+    cluster_with,
+    highlight_scores,
+    select_from_scores,
+    split_set,
+)
 from .errors import InputError
+from .fitting import INIT_EXPONENTS, FitResult, fit_problem, initial_from_sums
+from .heldout import heldout_with, stage_sums
 from .kernels.lm import clamp_params, lm_solve, observed_fmax
-from .kernels.samples import CHUNK, Problem, chunk_sums, chunks
+from .kernels.samples import BLOCK, CHUNK, Problem, accumulate, chunk_sums, chunks, init_gram
 from .lumitexels import LumitexelSet
 from .normals import NormalOps, fit_normals_with, subset_f_rms
-from .options import NormalOptions, ProjectOptions
+from .options import ClusterOptions, NormalOptions, ProjectOptions
 from .projection import SVBRDF, SetOps, project_with
-from .store import open_store
+from .store import SetAppender, open_store
 
 __all__ = [
     "Chunked",
     "ChunkedOps",
     "DaskProblem",
+    "ChunkedSplit",
+    "cluster_chunked",
+    "heldout_chunked",
     "StoreProblem",
     "block_size",
     "fit_normals_chunked",
     "open_client",
     "project_chunked",
     "task_map",
+    "worker_memory_limit",
     "worker_peak_rss",
 ]
+
+#: Samples of the subset fit that starts the 1-RMS's fit of a large set
+#: (``projection._one_rms``, ``heldout.ONE_START_SAMPLES``).
+ONE_START_SAMPLES = 200_000
 
 #: Bytes of working memory per reflectance sample of a block task (the stored 40 bytes,
 #: their float64 copies in the kernels' gathers and the decompressed Zarr chunks);
 #: measured peak per-task growth on the studio captures was below this
 #: (benchmarks/scaleout.py).
 BYTES_PER_SAMPLE = 400
+
+
+#: MiB of a worker process besides its task's lumitexel data: Python, NumPy, distributed,
+#: the package, the compiled numba kernels and their per-thread buffers (measured 290–313
+#: MiB with the kernels loaded, benchmarks/scaleout.py), with room for Dask's thresholds
+#: (it pauses a worker at 80 % of its memory limit and restarts it at 95 %).
+WORKER_BASE_MIB = 768
+
+
+def worker_memory_limit(memory_budget_mib: float | None) -> int | str:
+    """Dask's ``memory_limit`` of a local worker under ``--memory-budget``: the budget of
+    one task (one thread a worker) plus :data:`WORKER_BASE_MIB`, in bytes; without a
+    budget ``"auto"`` (Dask's default: the machine's memory shared by the workers)."""
+    if memory_budget_mib is None:
+        return "auto"
+    return int((float(memory_budget_mib) + WORKER_BASE_MIB) * 2**20)
 
 
 def block_size(memory_budget_mib: float, mean_samples: float) -> int:
@@ -90,10 +138,14 @@ def block_size(memory_budget_mib: float, mean_samples: float) -> int:
 
 
 # ---------------------------------------------------------------------- the client
-def open_client(workers: int = 0, scheduler: str = "", n_tasks: int | None = None):
+def open_client(workers: int = 0, scheduler: str = "", n_tasks: int | None = None,
+                memory_budget: float | None = None):  # fmt: skip
     """``(client, cluster or None, description)``: a client of the scheduler at
     ``scheduler``, else of a new :class:`~distributed.LocalCluster` of ``workers``
-    processes with one thread each (0: one per CPU core, at most ``n_tasks``)."""
+    processes with one thread each (0: one per CPU core, at most ``n_tasks``), each with
+    Dask's memory limit :func:`worker_memory_limit` of ``memory_budget`` (MiB).  The
+    workers of a scheduler keep their own limits (``dask worker --memory-limit``); one
+    below that of the budget is named in the description."""
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -101,17 +153,31 @@ def open_client(workers: int = 0, scheduler: str = "", n_tasks: int | None = Non
             client = Client(scheduler, timeout="30s")
         except (OSError, TimeoutError) as exc:
             raise InputError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
-        return client, None, f"scheduler {scheduler}"
+        where = f"scheduler {scheduler}"
+        want = worker_memory_limit(memory_budget)
+        if isinstance(want, int):
+            limits = [w.get("memory_limit") or 0 for w in
+                      client.scheduler_info()["workers"].values()]  # fmt: skip
+            low = [x for x in limits if 0 < x < want]
+            if low:
+                mib = want / 2**20
+                where += (f" ({len(low)} worker(s) with a memory limit below the {mib:.0f} "
+                          f"MiB of --memory-budget {memory_budget:g})")  # fmt: skip
+        return client, None, where
     cores = os.cpu_count() or 1
     n = workers or min(cores, cores if n_tasks is None else max(n_tasks, 1))
+    limit = worker_memory_limit(memory_budget)
     cluster_ = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                            dashboard_address=":0")  # fmt: skip
+                            dashboard_address=":0", memory_limit=limit)  # fmt: skip
     try:
         client = Client(cluster_)
     except BaseException:
         cluster_.close()
         raise
-    return client, cluster_, f"{n} local worker process{'es' if n > 1 else ''}"
+    where = f"{n} local worker process{'es' if n > 1 else ''}"
+    if isinstance(limit, int):
+        where += f", memory limit {limit / 2**20:.0f} MiB each"
+    return client, cluster_, where
 
 
 def task_map(client):
@@ -261,17 +327,29 @@ def _t_subset_f_rms(path, sub, rush, svbrdf, cp, proj):
     return subset_f_rms(_store(path).take(sub), rush, svbrdf, sub, cp, proj)
 
 
-def _t_cluster(path, normals, params):
-    """:func:`lumitexel.cluster` of the whole set (under ``normals`` when given)."""
+def _t_split(path, sub, normals, settings, lobes, target, opts):
+    """The clustering's splitting (§7.2–7.4) on its subset ``sub``, gathered from the store
+    (:func:`lumitexel.clustering.split_set`: the steps of the single-process run)."""
     _test_kill_worker()
-    st = _store(path)
-    lt = st.read(0, st.n_lumitexels, normals)
-    return cluster(lt, **params)
+    return split_set(_store(path).take(sub, normals), settings, lobes, target, opts)
 
 
-def _t_one_rms(path):
-    """The 1-RMS of the error chain: one BRDF fitted to the whole set."""
-    return SetOps(_store(path).load()).one_rms()
+def _t_errors(path, a, b, normals, brdfs, s, floor):
+    """(b - a, K) Eq. 6 errors of the block's lumitexels under ``brdfs``
+    (:meth:`lumitexel.clustering.ClusterOps.errors`)."""
+    return ClusterOps(_block(path, a, b, normals)).errors(None, brdfs, s, floor)
+
+
+def _t_take_errors(path, idx, normals, brdfs, s, floor):
+    """Eq. 6 errors of lumitexels ``idx`` gathered from the store."""
+    return ClusterOps(_store(path).take(idx, normals)).errors(None, brdfs, s, floor)
+
+
+def _t_fit(path, idx, normals, init, lobes, options):
+    """:func:`~lumitexel.fitting.fit_brdf` of lumitexels ``idx`` gathered from the store
+    (:meth:`lumitexel.clustering.ClusterOps.fit` on the same lumitexels, in order)."""
+    _test_kill_worker()
+    return ClusterOps(_store(path).take(idx, normals)).fit(None, init, lobes, **options)
 
 
 def _t_refit(path, idx, normals, init, s):
@@ -281,14 +359,51 @@ def _t_refit(path, idx, normals, init, s):
     return NormalOps(_store(path).take(idx, normals)).refit(None, init, s)
 
 
-def _t_chunk_sums(path, lum, normals, lum_w, params, blend, hetero, wparams, floor, s, mode):
-    """One chunk of a :class:`StoreProblem`: its lumitexels gathered from the store and
-    :func:`~lumitexel.kernels.samples.chunk_sums` over them, in the same order."""
+def _t_block_sums(path, lum, normals, lum_w, params, blend, hetero, wparams, floor, s, mode):
+    """A part of one chunk of a :class:`StoreProblem` (whole kernel blocks of ``BLOCK``
+    lumitexels from the chunk's start): its lumitexels gathered from the store and the
+    per-block arrays ``(chi, h, g, meat)`` that
+    :func:`~lumitexel.kernels.samples.chunk_sums` fills (``accumulate``) before it sums
+    them over the chunk's blocks (:func:`_chunk_from_blocks`)."""
     _test_kill_worker()
     lt = _store(path).take(lum, normals)
     local = np.arange(lum.size, dtype=np.int64)
-    return chunk_sums(lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, local, lum_w,
-                      params, blend, hetero, wparams, floor, s, mode)  # fmt: skip
+    p = params.shape[0] * 3 * params.shape[2]
+    nblk = -(-lum.size // BLOCK)  # the arrays of chunk_sums
+    h = np.zeros((nblk, p, p)) if mode else np.zeros((1, 1, 1))
+    g = np.zeros((nblk, p)) if mode else np.zeros((1, 1))
+    meat = np.zeros((nblk, p, p)) if mode == 2 else np.zeros((1, 1, 1))
+    chi = np.zeros(nblk)
+    accumulate(lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, local, lum_w, params,
+               blend, hetero, wparams, floor, s, mode, h, g, meat, chi)  # fmt: skip
+    return chi, h if mode else None, g if mode else None, meat if mode == 2 else None
+
+
+def _chunk_from_blocks(parts, mode):
+    """The return value of :func:`~lumitexel.kernels.samples.chunk_sums` for a chunk from
+    the per-block arrays of its parts (:func:`_t_block_sums`, in order): the same sums of
+    the same arrays, so bit-identical however the chunk was cut into parts."""
+    chi = np.concatenate([q[0] for q in parts])
+    if not mode:
+        return chi.sum(), None, None, None
+    h = np.concatenate([q[1] for q in parts])
+    g = np.concatenate([q[2] for q in parts])
+    meat = np.concatenate([q[3] for q in parts]).sum(axis=0) if mode == 2 else None
+    return chi.sum(), h.sum(axis=0), g.sum(axis=0), meat
+
+
+def _t_initial_blocks(path, lum, normals):
+    """A part of one chunk of the start-BRDF sums (:func:`~lumitexel.fitting.initial_sums`,
+    whole kernel blocks): the per-block Gram arrays of its lumitexels gathered from the
+    store."""
+    _test_kill_worker()
+    lt = _store(path).take(lum, normals)
+    exps = np.asarray(INIT_EXPONENTS, dtype=np.float64)
+    nbas, nblk = exps.size + 1, -(-lum.size // BLOCK)
+    gb, rb, qb = np.zeros((nblk, nbas, nbas)), np.zeros((nblk, nbas, 3)), np.zeros((nblk, 5))
+    init_gram(lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance,
+              np.arange(lum.size, dtype=np.int64), 1.0 / lt.counts, exps, gb, rb, qb)  # fmt: skip
+    return gb, rb, qb
 
 
 def _t_fmax(path, lum, normals):
@@ -301,11 +416,14 @@ def _t_fmax(path, lum, normals):
 
 # ----------------------------------------------------------------------- client side
 class StoreProblem(Problem):
-    """A :class:`~lumitexel.kernels.samples.Problem` over lumitexels of a store: each
-    chunk of ``chunk`` lumitexels is a task that reads them from the store and returns
-    its normal-equation sums, reduced on the client in chunk order (the same sums, in
-    the same order, as ``Problem`` on the set in memory: bit-identical for the same
-    ``chunk``).  Only ``lum``, ``lum_w`` and the blend weights live on the client."""
+    """A :class:`~lumitexel.kernels.samples.Problem` over lumitexels of a store, evaluated
+    on the workers: each chunk of ``chunk`` lumitexels is cut into parts of whole kernel
+    blocks that fit a task's memory budget (``Chunked.part`` lumitexels); a task reads
+    its part from the store and returns its per-block normal-equation sums, and the
+    client sums each chunk's blocks as ``chunk_sums`` does and reduces the chunks in
+    chunk order (the same sums, in the same order, as ``Problem`` on the set in memory:
+    bit-identical for the same ``chunk``).  Only ``lum``, ``lum_w``, the blend weights
+    and one chunk's block sums at a time live on the client."""
 
     def __init__(self, chunked, lum, s, chunk=CHUNK, normals=None, blend=None):
         self.ch, self.normals = chunked, normals
@@ -317,19 +435,40 @@ class StoreProblem(Problem):
         self.hetero, self.wparams, self.floor = False, None, 1.0
         self.n_samples = int(counts.sum())
         parts = chunked.map(_t_fmax, [(chunked.path, self.lum[a:b], self._normals(a, b))
-                                      for a, b in chunks(self.lum.size, self.chunk)])  # fmt: skip
+                                      for _, (a, b) in self.parts()])  # fmt: skip
         finite = [f for f in parts if math.isfinite(f)]
         self.fmax = max(finite) if finite else math.inf
+
+    def parts(self):
+        """``(chunk number, (a, b))`` of every part, in order."""
+        return _parts(self.lum.size, self.chunk, self.ch.part)
 
     def _normals(self, a, b):
         return None if self.normals is None else self.normals[self.lum[a:b]]
 
     def evaluate(self, params, mode):
         params, wparams, blend = self.arguments(params)
-        args = [(self.ch.path, self.lum[a:b], self._normals(a, b), self.lum_w[a:b], params,
-                 blend[a:b], self.hetero, wparams, self.floor, self.s, mode)
-                for a, b in chunks(self.lum.size, self.chunk)]  # fmt: skip
-        return self.reduce(self.ch.map(_t_chunk_sums, args), params, mode)
+        client, futures = self.ch.client, {}
+        for c, (a, b) in self.parts():
+            futures.setdefault(c, []).append(client.submit(
+                _t_block_sums, self.ch.path, self.lum[a:b], self._normals(a, b),
+                self.lum_w[a:b], params, blend[a:b], self.hetero, wparams, self.floor, self.s,
+                mode, pure=False))  # fmt: skip
+
+        def sums():  # chunk by chunk, in order: one chunk's block sums held at a time
+            for c in sorted(futures):
+                yield _chunk_from_blocks(client.gather(futures.pop(c)), mode)
+
+        return self.reduce(sums(), params, mode)
+
+
+def _parts(n, chunk, part):
+    """``(chunk number, (a, b))``: the chunks of :func:`~lumitexel.kernels.samples.chunks`
+    cut into runs of ``part`` lumitexels (a multiple of ``BLOCK``) from each chunk's start."""
+    out = []
+    for c, (a, b) in enumerate(chunks(n, chunk)):
+        out += [(c, (x, min(x + part, b))) for x in range(a, b, part)]
+    return out
 
 
 @dataclass
@@ -364,6 +503,8 @@ class Chunked:
         self.store = open_store(self.path)
         self.ranges = self.store.blocks(self.block)
         self._positions = None
+        #: lumitexels per task of a StoreProblem: whole kernel blocks, about one block
+        self.part = max(BLOCK, self.block // BLOCK * BLOCK)
 
     def say(self, msg):
         if self.progress is not None:
@@ -404,9 +545,39 @@ class Chunked:
         total = sum(self.map(_t_sse, args))
         return math.sqrt(total / (3.0 * self.store.n_samples))
 
-    def cluster(self, params: dict, normals=None) -> Clustering:
-        """:func:`lumitexel.cluster` of the whole set, as one task."""
-        return self.map(_t_cluster, [(self.path, normals, params)])[0]
+    def fits_budget(self, idx) -> bool:
+        """Whether the samples of lumitexels ``idx`` fit one task's memory budget."""
+        samples = int(self.store.counts[idx].sum())
+        return (
+            self.memory_budget is None or samples * BYTES_PER_SAMPLE <= self.memory_budget * 2**20
+        )
+
+    def fit(self, idx, init, lobes=1, normals=None, **options) -> FitResult:
+        """``fit_brdf(set, idx, lobes=lobes, init=init, **options)``: one task when the
+        lumitexels' samples fit the memory budget, else :func:`~lumitexel.fitting.fit_problem`
+        over a :class:`StoreProblem` (the same iterations and sums as ``fit_brdf``: the
+        same result, covariances included), from the start BRDF of §6.2 summed per chunk
+        when ``init`` is None.  Uniform weighting only."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if options.get("weighting", "uniform") != "uniform":
+            raise InputError("cluster.weighting: only 'uniform' with --workers/--scheduler")
+        if self.fits_budget(idx):
+            nrm = None if normals is None else normals[idx]
+            return self.map(_t_fit, [(self.path, idx, nrm, init, lobes, options)])[0]
+        opts = {k: v for k, v in options.items() if k not in ("s", "chunk", "weighting")}
+        chunk = int(options.get("chunk", self.lm_chunk))
+        if init is None:  # the start BRDF of §6.2: initial_brdf's chunk sums, in parts
+            cut = _parts(idx.size, chunk, self.part)
+            parts = self.map(_t_initial_blocks, [(self.path, idx[a:b], None if normals is None
+                                                  else normals[idx[a:b]])
+                                                 for _, (a, b) in cut])  # fmt: skip
+            per_chunk = [[q for (c, _), q in zip(cut, parts, strict=True) if c == k]
+                         for k in range(cut[-1][0] + 1)]  # fmt: skip
+            init = initial_from_sums([tuple(np.concatenate(arrays).sum(0) for arrays
+                                            in zip(*qs, strict=True)) for qs in per_chunk],
+                                     lobes)  # fmt: skip
+        prob = StoreProblem(self, idx, options.get("s", 1.0), chunk, normals)
+        return fit_problem(prob, init, **opts)
 
     def highlight(self, normals=None) -> np.ndarray:
         return np.concatenate(self.per_block(_t_highlight, normals))
@@ -416,11 +587,7 @@ class Chunked:
         the lumitexels' samples fit the memory budget, else LM over a
         :class:`StoreProblem` (the same iterations and sums as ``fit_brdf``)."""
         idx = np.asarray(idx, dtype=np.int64)
-        samples = int(self.store.counts[idx].sum())
-        fits = (
-            self.memory_budget is None or samples * BYTES_PER_SAMPLE <= self.memory_budget * 2**20
-        )
-        if fits:
+        if self.fits_budget(idx):
             nrm = None if normals is None else normals[idx]
             return self.map(_t_refit, [(self.path, idx, nrm, init, s)])[0]
         prob = StoreProblem(self, idx, s, self.lm_chunk, normals)
@@ -458,8 +625,57 @@ class ChunkedOps:
     def positions(self) -> LumitexelSet:
         return self.ch.positions()
 
-    def one_rms(self) -> float:
-        return self.ch.map(_t_one_rms, [(self.ch.path,)])[0]
+    def one_rms(self, samples: int = ONE_START_SAMPLES, seed: int = 0) -> float:
+        """The 1-RMS of the error chain: the steps of ``projection._one_rms`` (a set of more
+        than ``2 samples`` samples is fitted first on a highlight-preferring subset of
+        about ``samples``, whose BRDF starts the fit of all), the fit of all lumitexels
+        chunked (:meth:`Chunked.fit`), the RMS summed per block."""
+        one = self.one_brdf(samples, seed)
+        n = self.n_lumitexels
+        return self.rms([[one]], np.zeros(n, dtype=np.int64), np.ones((n, 1)))
+
+    def one_brdf(self, samples: int = ONE_START_SAMPLES, seed: int = 0) -> Lafortune:
+        """One BRDF fitted to all lumitexels (uniform weighting, ``s = 1``)."""
+        init = None
+        if samples > 0 and self.n_samples > 2 * samples:
+            k = max(1, int(samples * self.n_lumitexels / self.n_samples))
+            init = self.fit(self.subset(k, seed), None, 1).brdf
+        everything = np.arange(self.n_lumitexels, dtype=np.int64)
+        return self.fit(everything, init, 1).brdf
+
+    # the clustering's work (lumitexel.clustering.cluster_with)
+    def mean_reflectance(self) -> float:
+        raise InputError("cluster.weighting: only 'uniform' with --workers/--scheduler")
+
+    def subset(self, size: int, seed: int) -> np.ndarray:
+        """:func:`~lumitexel.clustering.select_lumitexels` from highlight scores computed
+        per block."""
+        if self._scores is None:
+            self._scores = self.ch.highlight(self._nrm)
+        return select_from_scores(self._scores, size, seed)
+
+    def errors(self, idx, brdfs, s, floor) -> np.ndarray:
+        """Eq. 6 errors of lumitexels ``idx`` under ``brdfs``: per block when ``idx`` is
+        every lumitexel (the growth phase), else in one task on the gathered lumitexels."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.size == self.n_lumitexels:  # sorted and unique: every lumitexel, in order
+            return np.concatenate(self.ch.per_block(_t_errors, self._nrm, extra=(brdfs, s, floor)))
+        nrm = None if self._nrm is None else self._nrm[idx]
+        return self.ch.map(_t_take_errors, [(self.ch.path, idx, nrm, brdfs, s, floor)])[0]
+
+    def fit(self, idx, init, lobes, **options) -> FitResult:
+        return self.ch.fit(idx, init, lobes, self._nrm, **options)
+
+    def split_phase(self, run, sub, lobes, target, opts):
+        """The splitting on the subset ``sub``, in one task on the lumitexels gathered
+        from the store; its history and messages join ``run``'s."""
+        nrm = None if self._nrm is None else self._nrm[sub]
+        args = (self.ch.path, sub, nrm, run.settings(), lobes, target, opts)
+        labels, fits, history, messages = self.ch.map(_t_split, [args])[0]
+        run.history.extend(history)
+        for msg in messages:
+            run.say(msg)
+        return labels, fits
 
     def cluster_rms(self, clustering: Clustering) -> float:
         n = self.n_lumitexels
@@ -508,7 +724,7 @@ class ChunkedOps:
         return ChunkedOps(self.ch, np.asarray(normals, dtype=np.float64))
 
     def cluster(self, params: dict) -> Clustering:
-        return self.ch.cluster(params, self._nrm)
+        return cluster_chunked(self.ch, normals=self._nrm, **params)
 
     def refit(self, idx, init, s, weighting="uniform"):
         if weighting != "uniform":
@@ -548,6 +764,149 @@ def project_chunked(
         raise InputError(f"clustering has {labels.size} labels, the store {n} lumitexels")
     ops = ChunkedOps(ch, None if normals is None else np.asarray(normals, dtype=np.float64))
     return project_with(ops, clustering, opts, ch.say, start_bases)
+
+
+def cluster_chunked(
+    ch: Chunked,
+    options: ClusterOptions | None = None,
+    normals=None,
+    **overrides,
+) -> Clustering:
+    """:func:`lumitexel.cluster` over the store of ``ch``: the steps of
+    :func:`lumitexel.clustering.cluster_with` with :class:`ChunkedOps` (the splitting on
+    its subset in one task, the growth phase's assignments per block, its refits over
+    all lumitexels as chunked LM); ``normals`` (n, 3), when given, replace the stored
+    ones."""
+    opts = ClusterOptions.resolve(options, overrides, where="cluster")
+    if opts.weighting != "uniform":
+        raise InputError("cluster.weighting: only 'uniform' with --workers/--scheduler")
+    ops = ChunkedOps(ch, None if normals is None else np.asarray(normals, dtype=np.float64))
+    return cluster_with(ops, opts, None, ch.say)
+
+
+def heldout_images(images, fraction: float, seed: int) -> np.ndarray:
+    """The image ids :func:`lumitexel.validation.split_samples` holds out of the distinct
+    (sorted) ``images``: the same checks and the same draw."""
+    if not 0.0 < fraction < 1.0:
+        raise InputError(f"split_samples: fraction must be in (0, 1), got {fraction!r}")
+    if images.size < 2:
+        raise InputError(f"split_samples: {images.size} image(s), at least 2 needed")
+    n_hold = min(max(1, int(round(fraction * images.size))), images.size - 1)
+    return np.sort(np.random.default_rng(seed).permutation(images)[:n_hold])
+
+
+def _t_stage_sums(path, a, b, labels, bases, weights, normals):
+    """:func:`lumitexel.heldout.stage_sums` of lumitexels ``a:b`` of a store."""
+    return stage_sums(_block(path, a, b, None), labels, bases, weights, normals)
+
+
+class ChunkedSplit:
+    """The work of :func:`lumitexel.heldout.heldout_with` on the split of the store of
+    ``ch`` that :func:`lumitexel.validation.split_samples` makes in memory (the same
+    held-out images, the same training and held-out sets), written block by block into
+    two stores under ``directory`` (the client holds one block at a time); the stages
+    run chunked over the training store (:func:`cluster_chunked`,
+    :func:`project_chunked`, :func:`fit_normals_chunked`, the one-BRDF fit of
+    :meth:`ChunkedOps.one_brdf`) and the measures are sums over blocks."""
+
+    def __init__(self, ch: Chunked, fraction: float, seed: int, directory):
+        st, directory = ch.store, Path(directory)
+        if "image" not in st.names:
+            raise InputError("split_samples: the lumitexel set has no per-sample image ids")
+        ranges = st.blocks(ch.block)
+        images = np.unique(np.concatenate([
+            np.unique(np.asarray(st.arrays["image"][int(st.offsets[a]):int(st.offsets[b])]))
+            for a, b in ranges]))  # fmt: skip
+        self.held = heldout_images(images, fraction, seed)
+        directory.mkdir(parents=True, exist_ok=True)
+        names = [k for k in st.names if k != "offsets"]
+        n, s = st.n_lumitexels, st.n_samples
+        train = SetAppender(directory / "train.zarr", names, n, s, st.block)
+        val = SetAppender(directory / "validation.zarr", names, n, s, st.block)
+        rows, base, unpredictable, train_samples = [], 0, 0, 0
+        for a, b in ranges:  # split_samples, block by block
+            blk = st.read(a, b)
+            val_mask = np.isin(blk.image, self.held)
+            train_mask = ~val_mask
+            if not train_mask.any():
+                unpredictable += int(val_mask.sum())
+                continue
+            tr_blk, tkeep = blk.select_samples(train_mask)
+            has_train = np.zeros(b - a, dtype=bool)
+            has_train[tkeep] = True
+            predictable = val_mask & has_train[blk.sample_lumitexel()]
+            unpredictable += int(val_mask.sum() - predictable.sum())
+            if predictable.any():
+                val_blk, vkeep = blk.select_samples(predictable)
+                position = np.full(b - a, -1, dtype=np.int64)
+                position[tkeep] = base + np.arange(tkeep.size)
+                rows.append(position[vkeep])
+                val.add(val_blk)
+            train.add(tr_blk)
+            base += tkeep.size
+            train_samples += int(train_mask.sum())
+        if val.n == 0:
+            raise InputError("split_samples: no held-out sample belongs to a training lumitexel")
+        self.train = Chunked(ch.client, train.close(), ch.block, ch.memory_budget, ch.lm_chunk)
+        self.validation = open_store(val.close())
+        self.rows = np.concatenate(rows)
+        self.n_train = self.train.store.n_lumitexels
+        self._summary = {
+            "heldout_images": [int(i) for i in self.held],
+            "train_samples": train_samples,
+            "validation_samples": int(self.validation.n_samples),
+            "unpredictable_samples": unpredictable,
+        }
+
+    def summary(self) -> dict:
+        return dict(self._summary)
+
+    def one_brdf(self) -> Lafortune:
+        return ChunkedOps(self.train).one_brdf(ONE_START_SAMPLES, 0)
+
+    def cluster(self, options) -> Clustering:
+        return cluster_chunked(self.train, options)
+
+    def project(self, clustering, options) -> SVBRDF:
+        return project_chunked(self.train, clustering, options)
+
+    def fit_normals(self, svbrdf, options, clustering) -> SVBRDF:
+        return fit_normals_chunked(self.train, svbrdf, options, clustering=clustering)
+
+    def _sums(self, path, ranges, labels, bases, weights, normals):
+        args = [(path, a, b, labels[a:b], bases, weights[a:b],
+                 None if normals is None else normals[a:b]) for a, b in ranges]  # fmt: skip
+        total = np.zeros(5)
+        for part in self.train.map(_t_stage_sums, args):  # in block order
+            total += part
+        return total
+
+    def measure(self, labels, bases, weights, normals=None):
+        """``(train sums, held-out sums)`` of :func:`lumitexel.heldout.stage_sums`, per
+        block of the two stores."""
+        labels, weights, rows = np.asarray(labels), np.asarray(weights), self.rows
+        tr = self._sums(self.train.path, self.train.ranges, labels, bases, weights, normals)
+        val = self._sums(str(self.validation.path), self.validation.blocks(self.train.block),
+                         labels[rows], bases, weights[rows],
+                         None if normals is None else np.asarray(normals)[rows])  # fmt: skip
+        return tr, val
+
+
+def heldout_chunked(ch: Chunked, cluster_options=None, project_options=None,
+                    normal_options=None, *, normals: bool = True, fraction: float = 0.2,
+                    seed: int = 0, directory, progress=None) -> dict:  # fmt: skip
+    """:func:`lumitexel.heldout.heldout_chain` over the store of ``ch``: the split
+    written into stores under ``directory`` (removed afterwards) and the steps of
+    :func:`lumitexel.heldout.heldout_with` with :class:`ChunkedSplit`."""
+    t0 = time.perf_counter()
+    directory = Path(directory)
+    try:
+        ops = ChunkedSplit(ch, fraction, seed, directory)
+        return heldout_with(ops, cluster_options, project_options, normal_options,
+                            normals=normals, fraction=fraction, seed=seed, progress=progress,
+                            t0=t0)  # fmt: skip
+    finally:
+        shutil.rmtree(directory, ignore_errors=True)
 
 
 def _unit(normals):
