@@ -25,7 +25,6 @@ from conftest import make_set
 from lumitexel.brdf.lafortune import Lafortune
 from lumitexel.cli import main
 from lumitexel.clustering import Clustering, select_lumitexels
-from lumitexel.errors import InputError
 from lumitexel.fitting import fit_brdf
 from lumitexel.kernels.lm import clamp_params, lm_solve, observed_fmax
 from lumitexel.kernels.samples import CHUNK, Problem, prepare
@@ -163,8 +162,11 @@ def test_chunked_clustering_and_one_brdf_fit_are_bit_identical(client, tmp_path)
         fit_brdf(lt, idx, chunk=256, robust_covariance=True),
         ch.fit(idx, None, 1, chunk=256, robust_covariance=True),
     )
-    with pytest.raises(InputError, match="cluster.weighting: only 'uniform'"):
-        cluster_chunked(ch, materials=2, weighting="relative")
+    # the relative weighting is not chunked: one task over the whole set, the same result
+    ref, got = (f(x, materials=2, seed=4, subset=300, weighting="relative")
+                for f, x in ((cluster, lt), (cluster_chunked, ch)))  # fmt: skip
+    assert np.array_equal(ref.labels, got.labels)
+    assert [b.to_json() for b in ref.brdfs] == [b.to_json() for b in got.brdfs]
 
 
 def test_chunked_heldout_chain_equals_the_in_memory_one(client, capture, tmp_path):

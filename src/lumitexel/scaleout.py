@@ -50,7 +50,8 @@ relative).
 Options not supported here (they couple lumitexels across blocks or use a global mean)
 are refused with an :class:`~lumitexel.errors.InputError`: ``smoothness`` other than 0,
 ``weighting="observed"``, ``refit_weighting="relative"``, ``robust`` other than off,
-``robust_shadows``, the clustering's ``weighting="relative"``.
+``robust_shadows``.  The clustering's ``weighting="relative"`` runs as one task over the
+whole set (its per-sample floors use set-wide means).
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ from .brdf.lafortune import Lafortune
 from .clustering import (
     Clustering,
     ClusterOps,
+    cluster,
     cluster_with,
     highlight_scores,
     select_from_scores,
@@ -284,6 +286,11 @@ def _test_kill_worker():
 def _block(path, a, b, normals):
     _test_kill_worker()
     return _store(path).read(a, b, normals)
+
+
+def _t_cluster_whole(path, normals, opts):
+    st = _store(path)
+    return cluster(_block(path, 0, st.n_lumitexels, normals), options=opts)
 
 
 def _t_highlight(path, a, b, normals):
@@ -779,7 +786,11 @@ def cluster_chunked(
     ones."""
     opts = ClusterOptions.resolve(options, overrides, where="cluster")
     if opts.weighting != "uniform":
-        raise InputError("cluster.weighting: only 'uniform' with --workers/--scheduler")
+        # the relative weighting's per-sample floors use set-wide means: not chunked, so
+        # the whole clustering runs in one task on one worker (as before it was chunked)
+        ch.say("cluster: weighting relative is not chunked: one task over the whole set")
+        n = None if normals is None else np.asarray(normals, dtype=np.float64)
+        return ch.map(_t_cluster_whole, [(ch.path, n, opts)])[0]
     ops = ChunkedOps(ch, None if normals is None else np.asarray(normals, dtype=np.float64))
     return cluster_with(ops, opts, None, ch.say)
 
