@@ -25,7 +25,7 @@ LAYERS = [
     ["lumitexels", "store", "options", "imageio", "geometry", "brdf", "brdf.lafortune",
      "brdf.ggx"],
     ["kernels", "kernels.vecmath", "kernels.samples", "kernels.nnls", "kernels.lm",
-     "kernels.projection", "kernels.normal_fit", "kernels.smooth"],
+     "kernels.projection", "kernels.normal_fit", "kernels.smooth", "kernels.normal_coupling"],
     ["capture", "importers", "baselines", "synthetic", "validation", "depth"],
     ["fitting", "clustering", "projection", "normals", "resample", "photometric"],
     ["model", "render", "export", "report", "studio", "viewer", "robust", "heldout",

@@ -59,14 +59,19 @@ from .brdf.lafortune import stack_params
 from .clustering import Clustering, cluster
 from .errors import InputError
 from .fitting import fit_brdf
+from .kernels.normal_coupling import coupled_sweep, data_curvature
 from .kernels.normal_fit import FEW, FITTED, KEPT, vp_kernel
 from .kernels.samples import CHUNK, chunks
+from .kernels.smooth import greedy_colours
 from .lumitexels import LumitexelSet
 from .options import ClusterOptions, NormalOptions, ProjectOptions
-from .projection import SVBRDF, SetOps, project
+from .projection import SVBRDF, SetOps, neighbour_graph, project
+from .validation import split_samples
 
 __all__ = [
     "NormalOps",
+    "choose_coupling",
+    "coupling_strength",
     "fit_normals",
     "fit_normals_with",
     "normal_fit",
@@ -81,6 +86,10 @@ __all__ = [
 #: synthetic lobes 0.88 (1.52 -> 1.73, worse), psmImages gray sphere 1.00 (4.73 -> 5.17,
 #: worse).
 AUTO_MARGIN = 0.25
+#: Relative strengths tried by ``normal_smoothness="auto"`` (:func:`choose_coupling`):
+#: the coupling to the neighbours, and the pull towards the mesh normal.
+SMOOTHNESS_GRID = (0.0, 0.1, 0.3, 1.0)
+PRIOR_GRID = (0.0, 0.3)
 
 
 def normal_fit(
@@ -137,13 +146,126 @@ def normal_fit(
         Eq. 6 error per sample before (mesh normal, start weights) and after; NaN where
         the mesh normal faces away from one of the lumitexel's lights or views.
     """
-    lt = lumitexels
+    opts = NormalOptions.resolve(options, overrides, where="normal_fit")
+    lam, mu = coupling_strength(opts)
+    out_n, out_w, status, err, tables = _independent_fit(
+        lumitexels, svbrdf, opts, starts, sample_weights
+    )
+    if lam > 0.0 or mu > 0.0:  # the coupled sweeps start from the independent fit
+        prob = _CoupledProblem(lumitexels, tables, opts)
+        out_n, out_w = prob.solve(out_n, out_w, lam, mu)
+    return out_n, out_w, status, err
+
+
+def _independent_fit(lt, svbrdf, opts, starts, sample_weights):
+    """:func:`normal_fit` without coupling; also returns the kernels' tables
+    ``(labels, rhos, lobs, sweight)``."""
     n = lt.n_lumitexels
     if svbrdf.labels.shape != (n,):
         raise InputError(f"the SVBRDF has {svbrdf.labels.size} lumitexels, the set {n}")
-    opts = NormalOptions.resolve(options, overrides, where="normal_fit")
     s, min_samples, max_angle, max_iter = opts.s, opts.min_samples, opts.max_angle, opts.max_iter
     ftol, xtol, weighting, penalty = opts.ftol, opts.xtol, opts.weighting, opts.penalty
+    m = svbrdf.basis_size
+    rhos, lobs, sweight = _fit_tables(lt, svbrdf, weighting, sample_weights)
+    weights = np.zeros((n, m))
+    weights[:] = svbrdf.weights
+    out_n = np.empty((n, 3))
+    out_w = np.empty((n, m))
+    status = np.empty(n, dtype=np.int8)
+    err = np.empty((n, 2))
+    lum = np.arange(n, dtype=np.int64)
+    labels = svbrdf.labels.astype(np.int64)
+    if starts is None:
+        starts = np.zeros((n, 3))
+    starts = np.ascontiguousarray(starts, dtype=np.float64)
+    if starts.shape != (n, 3):
+        raise InputError(f"starts has shape {starts.shape}, expected ({n}, 3)")
+    cos_max = math.cos(math.radians(max_angle))
+    for a, b in chunks(n, CHUNK):
+        args = (
+            lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, sweight, lum[a:b],
+            labels[a:b], rhos, lobs, weights[a:b], starts[a:b], float(s), int(min_samples), cos_max,
+            int(max_iter), ftol,
+        )  # fmt: skip
+        outs = (out_n[a:b], out_w[a:b], status[a:b], err[a:b, 0], err[a:b, 1])
+        vp_kernel(*args, float(xtol), float(penalty), *outs)
+    return out_n, out_w, status, err, (labels, rhos, lobs, sweight)
+
+
+def coupling_strength(opts: NormalOptions) -> tuple[float, float]:
+    """``(smoothness, mesh prior)`` of a resolved ``opts`` (relative strengths; a
+    ``normal_smoothness`` of ``"auto"`` must have been replaced by a number first)."""
+    if opts.normal_smoothness == "auto":
+        raise InputError("normal_smoothness: 'auto' is chosen by fit_normals (validation), "
+                         "not by a single normal_fit pass")  # fmt: skip
+    return float(opts.normal_smoothness), float(opts.normal_prior)
+
+
+class _CoupledProblem:
+    """The coupled normal fit of :mod:`lumitexel.kernels.normal_coupling` on a set: the
+    neighbour graph (``normal_neighbours`` nearest lumitexels in the same cluster,
+    :func:`lumitexel.projection.neighbour_graph`), its colouring and the per-cluster unit
+    of the strengths.  Every lumitexel with a sample takes part, also one with fewer than
+    ``min_samples`` (which the independent fit leaves at its mesh normal): its samples
+    hardly constrain a normal with free weights, so it follows its neighbours (and the
+    mesh-normal prior)."""
+
+    def __init__(self, lt, tables, opts):
+        self.labels, self.rhos, self.lobs, self.sweight = tables
+        self.lt, self.opts = lt, opts
+        self.fitted = lt.counts >= opts.min_samples
+        self.mesh_n = np.asarray(lt.normal, dtype=np.float64)
+        self.mesh_n = self.mesh_n / np.linalg.norm(self.mesh_n, axis=1, keepdims=True)
+        off, idx = neighbour_graph(lt.position, self.labels, opts.normal_neighbours)
+        self.off, self.idx = off, idx
+        colour = greedy_colours(off, idx)
+        self.order = np.argsort(colour, kind="stable").astype(np.int64)
+        self.colour_off = np.zeros(int(colour.max(initial=-1)) + 2, dtype=np.int64)
+        np.cumsum(np.bincount(colour), out=self.colour_off[1:])
+        self.unit = None
+
+    def scale(self, normals):
+        """(n,) the unit of the strengths per lumitexel: the median over its cluster (the
+        lumitexels with at least ``min_samples`` samples) of half the trace of the data
+        term's Gauss–Newton matrix at ``normals``."""
+        lt = self.lt
+        curv = np.empty(lt.n_lumitexels)
+        data_curvature(lt.offsets, normals, lt.light, lt.view, lt.reflectance, self.sweight,
+                       self.labels, self.rhos, self.lobs, float(self.opts.s), curv)  # fmt: skip
+        unit = np.zeros(lt.n_lumitexels)
+        for c in np.unique(self.labels):
+            sel = self.labels == c
+            ok = curv[sel & self.fitted]
+            ok = ok[np.isfinite(ok)]
+            unit[sel] = float(np.median(ok)) if ok.size else 0.0
+        return unit
+
+    def solve(self, normals, weights, lam, mu, sweeps=None):
+        """``normal_sweeps`` colour-ordered Gauss–Seidel sweeps from ``normals`` (n, 3),
+        ``weights`` (n, m); returns the new ``(normals, weights)``."""
+        lt, o = self.lt, self.opts
+        if self.unit is None:  # measured at the independent fit, shared by all strengths
+            self.unit = self.scale(np.ascontiguousarray(normals, dtype=np.float64))
+        nrm = np.array(normals, dtype=np.float64)
+        w = np.array(weights, dtype=np.float64)
+        lam_i = lam * self.unit
+        mu_i = mu * self.unit
+        cos_max = math.cos(math.radians(o.max_angle))
+        for _sweep in range(o.normal_sweeps if sweeps is None else sweeps):
+            for c in range(self.colour_off.size - 1):
+                coupled_sweep(
+                    lt.offsets, self.mesh_n, lt.light, lt.view, lt.reflectance, self.sweight,
+                    self.labels, self.rhos, self.lobs, float(o.s), cos_max, int(o.max_iter),
+                    float(o.ftol), float(o.xtol), self.off, self.idx, lam_i, mu_i, self.order,
+                    int(self.colour_off[c]), int(self.colour_off[c + 1]), nrm, w,
+                )  # fmt: skip
+        return nrm, w
+
+
+def _fit_tables(lt, svbrdf, weighting, sample_weights):
+    """``(rhos, lobs, sweight)``: the bases as the kernels' flat per-cluster tables
+    (``rho`` (c, 3 m); lobes ``Cx``, ``Cz``, ``N`` (c, 3, 3 m l)) and the per-sample
+    weights of ``weighting`` times ``sample_weights``."""
     m = svbrdf.basis_size
     lobes = {b.lobes for basis in svbrdf.bases for b in basis}
     if len(lobes) != 1:
@@ -161,14 +283,6 @@ def normal_fit(
             len(bases), 3, -1
         )
     )
-    weights = np.zeros((n, m))
-    weights[:] = svbrdf.weights
-    out_n = np.empty((n, 3))
-    out_w = np.empty((n, m))
-    status = np.empty(n, dtype=np.int8)
-    err = np.empty((n, 2))
-    lum = np.arange(n, dtype=np.int64)
-    labels = svbrdf.labels.astype(np.int64)
     if weighting == "uniform":
         sweight = np.ones(lt.n_samples)
     elif weighting == "observed":
@@ -178,21 +292,7 @@ def normal_fit(
         raise InputError(f"weighting must be 'uniform' or 'observed', got {weighting!r}")
     if sample_weights is not None:  # robust fit (lumitexel.robust): per-sample weights
         sweight = sweight * _check_weights(sample_weights, lt.n_samples)
-    if starts is None:
-        starts = np.zeros((n, 3))
-    starts = np.ascontiguousarray(starts, dtype=np.float64)
-    if starts.shape != (n, 3):
-        raise InputError(f"starts has shape {starts.shape}, expected ({n}, 3)")
-    cos_max = math.cos(math.radians(max_angle))
-    for a, b in chunks(n, CHUNK):
-        args = (
-            lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, sweight, lum[a:b],
-            labels[a:b], rhos, lobs, weights[a:b], starts[a:b], float(s), int(min_samples), cos_max,
-            int(max_iter), ftol,
-        )  # fmt: skip
-        outs = (out_n[a:b], out_w[a:b], status[a:b], err[a:b, 0], err[a:b, 1])
-        vp_kernel(*args, float(xtol), float(penalty), *outs)
-    return out_n, out_w, status, err
+    return rhos, lobs, sweight
 
 
 def _check_weights(w, n):
@@ -338,6 +438,7 @@ def fit_normals_with(
             say, opts.auto_samples,
         )  # fmt: skip
         params["normal_fit_clustering"] = {"normals": chosen, "F_rushmeier": f_rush, **decided}
+    opts, params["normal_coupling"] = _coupling(ops, current, opts, starts, sample_weights, say)
     fitted = ops
     for it in range(iterations):
         # every round starts afresh from the mesh normals (and is bounded around them),
@@ -435,6 +536,74 @@ class NormalOps(SetOps):
     def subset_f_rms(self, sub, rush, svbrdf, cp, proj):
         """The ``auto`` test on lumitexels ``sub``: :func:`subset_f_rms`."""
         return subset_f_rms(self.lumitexels.subset(sub), rush, svbrdf, sub, cp, proj)
+
+
+def _coupling(ops, svbrdf, opts, starts, sample_weights, say):
+    """``(options of the rounds, record)``: ``normal_smoothness`` ``"auto"`` replaced by
+    the validation's choice (:func:`choose_coupling`); on lumitexels not in memory (a
+    chunked store) the independent fit."""
+    auto = opts.normal_smoothness == "auto"
+    if not auto and coupling_strength(opts) == (0.0, 0.0):
+        return opts, {"smoothness": 0.0, "prior": 0.0}
+    lt = getattr(ops, "lumitexels", None)
+    if not isinstance(lt, LumitexelSet):
+        say("coupled normals need the lumitexels in memory: independent normal fits in the "
+            "chunked run")  # fmt: skip
+        off = NormalOptions.resolve(opts, {"normal_smoothness": "0", "normal_prior": 0.0})
+        return off, {"smoothness": 0.0, "prior": 0.0, "note": "chunked: independent fits"}
+    if not auto:
+        lam, mu = coupling_strength(opts)
+        return opts, {"smoothness": lam, "prior": mu}
+    try:
+        lam, mu, record = choose_coupling(lt, svbrdf, opts, starts, sample_weights)
+    except InputError as exc:  # no image ids or a single image: nothing to hold out
+        lam, mu, record = 0.0, 0.0, {"validation": str(exc)}
+    say(f"normal smoothness {lam:g}, mesh-normal prior {mu:g} (by validation)")
+    chosen = NormalOptions.resolve(opts, {"normal_smoothness": lam, "normal_prior": mu})
+    return chosen, {"smoothness": lam, "prior": mu, **record}
+
+
+def choose_coupling(lumitexels, svbrdf, options=None, starts=None, sample_weights=None):
+    """The coupling strengths of the normal fit chosen by held-out views.
+
+    The independent fit (:func:`normal_fit`) and, from it, the coupled fit of every
+    ``(smoothness, prior)`` of :data:`SMOOTHNESS_GRID` x :data:`PRIOR_GRID` run on the
+    training samples of :func:`lumitexel.validation.split_samples`
+    (``normal_validation_fraction``, ``normal_seed``); each candidate's lumitexels are
+    projected again into their bases under its normals (:meth:`SetOps.weights`) and
+    predict the held-out samples.  Returns ``(smoothness, prior, record)`` of the lowest
+    relative RMS there (ties: the weaker), ``record`` holding every candidate's error.
+    """
+    opts = NormalOptions.resolve(options, {}, where="choose_coupling")
+    lt = lumitexels
+    split = split_samples(lt, opts.normal_validation_fraction, opts.normal_seed)
+    tr, idx, vin = split.train, split.train_lumitexels, split.validation_in_train
+    labels = svbrdf.labels[idx]
+    sv_tr = SVBRDF(labels, svbrdf.bases, svbrdf.weights[idx])
+    sw = None if sample_weights is None else np.asarray(sample_weights)[split.train_mask]
+    st = None if starts is None else np.asarray(starts, dtype=np.float64)[idx]
+    n0, w0, _, _, tables = _independent_fit(tr, sv_tr, opts, st, sw)
+    prob = _CoupledProblem(tr, tables, opts)
+    obs = float(np.sum(split.validation.reflectance.astype(np.float64) ** 2))
+    cands, scores = [], []
+    for lam in SMOOTHNESS_GRID:
+        for mu in PRIOR_GRID:
+            nrm = n0 if lam == mu == 0.0 else prob.solve(n0, w0, lam, mu)[0]
+            w, _ = SetOps(replace_normals(tr, nrm)).weights(labels, svbrdf.bases,
+                                                           svbrdf.basis_size, opts.s)  # fmt: skip
+            val = replace_normals(split.validation, nrm[vin])
+            sse = SetOps(val).sse(svbrdf.bases, labels[vin], w[vin])
+            cands.append((lam, mu))
+            scores.append(math.sqrt(sse / obs) if obs > 0 else 0.0)
+    best = int(np.argmin(scores))
+    record = {
+        "candidates": [
+            {"smoothness": a, "prior": b, "validation_relative_rms": float(r)}
+            for (a, b), r in zip(cands, scores, strict=True)
+        ],  # fmt: skip
+        "validation": split.summary(),
+    }
+    return cands[best][0], cands[best][1], record
 
 
 def subset_f_rms(lts, rush, svbrdf, sub, cp, proj):

@@ -510,6 +510,31 @@ class NormalOptions(Options):
         "height field (lumitexel.depth) and leaves out the samples whose light it blocks "
         "(cast shadow)",
     )  # fmt: skip
+    normal_smoothness: str = option(
+        "0", "coupling of each fitted normal's deviation from the mesh normal to its "
+        "neighbours' in the same cluster (relative to the median stiffness of a lumitexel's "
+        "data term): a number >= 0 (0: independent per-lumitexel fits, the paper) or auto "
+        "(chosen by held-out views, with normal_prior)",
+    )  # fmt: skip
+    normal_prior: float = option(0.0, "pull of each fitted normal towards its mesh normal in "
+                                 "the coupled fit (relative as normal_smoothness; with "
+                                 "normal_smoothness auto chosen with it)", low=0.0)  # fmt: skip
+    normal_neighbours: int = option(6, "nearest lumitexels (3-D position, same cluster) a "
+                                    "normal is coupled to", low=1, cli=False)  # fmt: skip
+    normal_sweeps: int = option(8, "block Gauss-Seidel sweeps of the coupled normal fit",
+                                low=1, cli=False)  # fmt: skip
+    normal_validation_fraction: float = option(
+        0.2, "share of the views (lights of a single-view set) held out to choose "
+        "normal_smoothness auto", low=0.0, high=1.0, low_open=True, high_open=True, cli=False,
+    )  # fmt: skip
+    normal_seed: int = option(0, "seed of the validation split of normal_smoothness auto",
+                              low=0, cli=False)  # fmt: skip
+
+    @classmethod
+    def check(cls, name: str, value, label: str):
+        if name != "normal_smoothness":
+            return super().check(name, value, label)
+        return smoothness_value(value, label)
 
 
 @dataclass

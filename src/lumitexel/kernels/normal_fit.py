@@ -265,13 +265,33 @@ def accept_trial(n, w, n_trial, st):
 
 
 @nb.njit(cache=True)
+def add_prior(kp, pt, nrm, t1, t2, hh, gg):
+    """Add the quadratic pull ``kp |n - pt|^2`` of a coupled fit to an evaluation.
+
+    Its residual ``sqrt(kp) (n - pt)`` has the tangent Jacobian ``sqrt(kp) [t1 t2]``
+    (``t1``, ``t2`` orthonormal and orthogonal to ``n``), so ``hh`` (2, 2) gains ``kp I``
+    and ``gg`` (2,) ``kp [t1.(n - pt), t2.(n - pt)]``; returns ``kp |n - pt|^2``.
+    """
+    d0 = nrm[0] - pt[0]
+    d1 = nrm[1] - pt[1]
+    d2 = nrm[2] - pt[2]
+    gg[0] += kp * (t1[0] * d0 + t1[1] * d1 + t1[2] * d2)
+    gg[1] += kp * (t2[0] * d0 + t2[1] * d1 + t2[2] * d2)
+    hh[0, 0] += kp
+    hh[1, 1] += kp
+    return kp * (d0 * d0 + d1 * d1 + d2 * d2)
+
+
+@nb.njit(cache=True)
 def vp_lm(rho, lob, n, w, e_cur, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_iter, ftol, xtol,
-          wk, st):  # fmt: skip
+          wk, st, kp, pt):  # fmt: skip
     """LM over the normal's two tangent-plane parameters (weights by NNLS); in place.
 
     On entry ``n``, ``w``, ``e_cur`` and ``st``'s ``hh``, ``gg``, ``t1``, ``t2`` hold the
     evaluated start (:func:`vp_eval`); ``n`` and ``w`` receive the result.  Returns
-    the error.
+    the error.  With ``kp > 0`` the objective has the pull ``kp |n - pt|^2`` of
+    :func:`add_prior` added (the coupled fit, :mod:`lumitexel.kernels.normal_coupling`;
+    ``e_cur``, ``hh``, ``gg`` must then include it); ``kp = 0`` is the independent fit.
     """
     hh, gg, h2, g2, t1, t2 = st.hh, st.gg, st.h2, st.g2, st.t1, st.t2
     u1, u2, nt, wt = st.u1, st.u2, st.nt, st.wt
@@ -320,6 +340,8 @@ def vp_lm(rho, lob, n, w, e_cur, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_ite
         if nt[0] * n0[0] + nt[1] * n0[1] + nt[2] * n0[2] >= cos_max:  # max deviation
             u1[0], u1[1], u1[2], u2[0], u2[1], u2[2] = frame3(nt[0], nt[1], nt[2])
             e_t = vp_eval(rho, lob, nt, u1, u2, lt, vw, yw, sq, ns, gamma, wt, h2, g2, wk)
+            if kp > 0.0 and e_t >= 0.0:
+                e_t += add_prior(kp, pt, nt, u1, u2, h2, g2)
         # gain ratio: actual over predicted decrease, -2 d.g - d^T H d (Gauss-Newton model)
         pred = -2.0 * (da * gg[0] + db * gg[1]) - (
             da * da * hh[0, 0] + 2.0 * da * db * hh[0, 1] + db * db * hh[1, 1]
@@ -343,6 +365,28 @@ def vp_lm(rho, lob, n, w, e_cur, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_ite
             if size < xtol or lam > 1e12:
                 break
     return e_cur
+
+
+@nb.njit(cache=True)
+def load_samples(o, ns, light, view, refl, sweight, gamma, lt, vw, yw, sq):
+    """Copy samples ``o .. o + ns`` into ``lt``, ``vw`` (ns, 3), the whitened
+    observations ``yw`` (3 ns,) and the roots of their weights ``sq`` (ns,); returns the
+    index of the brightest sample."""
+    bright = 0
+    ybest = -1.0
+    for j in range(ns):
+        ysum = 0.0
+        for d in range(3):
+            lt[j, d] = light[o + j, d]
+            vw[j, d] = view[o + j, d]
+            ysum += np.float64(refl[o + j, d])
+        sq[j] = math.sqrt(sweight[o + j])
+        for d in range(3):
+            yw[3 * j + d] = sq[j] * (np.float64(refl[o + j, d]) - gamma * ysum)
+        if ysum > ybest:
+            ybest = ysum
+            bright = j
+    return bright
 
 
 @nb.njit(cache=True, parallel=True)
@@ -394,20 +438,7 @@ def vp_kernel(
             for q in range(nbas):
                 w0[q] = max(weights[ii, q], 0.0)
                 out_w[ii, q] = w0[q]
-            bright = 0
-            ybest = -1.0
-            for j in range(ns):
-                ysum = 0.0
-                for d in range(3):
-                    lt[j, d] = light[o + j, d]
-                    vw[j, d] = view[o + j, d]
-                    ysum += np.float64(refl[o + j, d])
-                sq[j] = math.sqrt(sweight[o + j])
-                for d in range(3):
-                    yw[3 * j + d] = sq[j] * (np.float64(refl[o + j, d]) - gamma * ysum)
-                if ysum > ybest:
-                    ybest = ysum
-                    bright = j
+            bright = load_samples(o, ns, light, view, refl, sweight, gamma, lt, vw, yw, sq)
             # the start: mesh normal with the projection weights (and with NNLS weights)
             t1[0], t1[1], t1[2], t2[0], t2[1], t2[2] = frame3(n0[0], n0[1], n0[2])
             e_nnls = vp_eval(rho, lob, n0, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk)
@@ -455,7 +486,7 @@ def vp_kernel(
                     e_cur = e1
                     accept_trial(n, w, cand[ci], st)
             e = vp_lm(rho, lob, n, w, e_cur, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_iter,
-                      ftol, xtol, wk, st)  # fmt: skip
+                      ftol, xtol, wk, st, 0.0, n0)  # fmt: skip
             # accept only a significant improvement (Akaike: two more parameters)
             if 0.0 <= e <= e_base * math.exp(-2.0 * penalty * 2.0 / (3.0 * ns)) and e < e_start:
                 status[ii] = FITTED
