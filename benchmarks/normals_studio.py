@@ -6,13 +6,16 @@ the smooth sphere (5 k triangles), so its normals miss the bumps.  24 views 200x
 1 % noise.  After resampling, clustering and projection the normals are fitted; the
 angular error against the analytic true normals is compared with the scan normals and
 the Woodham and Rushmeier baselines measured in the same run (lumitexels with >= 3
-samples), with the error chain.
+samples), with the error chain; then the same with the spatially coupled normals
+(``normal_smoothness``, each ``--smoothness`` value; ``auto``: chosen by held-out views).
 
-Run:  .venv/bin/python benchmarks/normals_studio.py
+Run:  .venv/bin/python benchmarks/normals_studio.py [--smoothness 0.03 auto]
+      [--modes mesh rushmeier auto] [--rounds 1 3]
 """
 
 from __future__ import annotations
 
+import argparse
 import tempfile
 import time
 
@@ -27,6 +30,13 @@ from lumitexel.studio import builtin_scene, bump_normals, studio_capture
 
 
 def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--smoothness", nargs="*", default=["0.03"],
+                    help="normal_smoothness of the coupled runs (auto, numbers)")  # fmt: skip
+    ap.add_argument("--modes", nargs="+", default=["mesh", "rushmeier", "auto"],
+                    choices=["mesh", "rushmeier", "auto"])  # fmt: skip
+    ap.add_argument("--rounds", nargs="+", type=int, default=[1, 3])
+    args = ap.parse_args()
     scene = builtin_scene("bumpy", 2)
     with tempfile.TemporaryDirectory() as tmp:
         cap = studio_capture(tmp, scene, n_views=24, width=200, height=150, focal=230.0,
@@ -48,16 +58,20 @@ def main():
     cl = cluster(lt, 2)
     sv = project(lt, cl, basis_size=4)
     sv.parameters["clustering"] = cl.parameters
-    for mode in ("mesh", "rushmeier", "auto"):
-        for it in (1, 3):
-            t = time.perf_counter()
-            out = fit_normals(lt, sv, iterations=it, cluster_normals=mode)
-            chain = ", ".join(f"{k} {v:.4f}" for k, v in out.rms.items())
-            used = out.parameters.get("normal_fit_clustering", {}).get("normals", "mesh")
-            print(
-                f"  ours, clustering {mode:<9} -> {used:<9} {it} round(s) "
-                f"({time.perf_counter() - t:.1f} s): {err(out.normals)}; {chain}"
-            )
+    runs = [(mode, it, "0") for mode in args.modes for it in args.rounds]
+    runs += [("auto", 3, v) for v in args.smoothness if v != "0"]
+    for mode, it, smooth in runs:
+        t = time.perf_counter()
+        out = fit_normals(lt, sv, iterations=it, cluster_normals=mode, normal_smoothness=smooth)
+        chain = ", ".join(f"{k} {v:.4f}" for k, v in out.rms.items())
+        used = out.parameters.get("normal_fit_clustering", {}).get("normals", "mesh")
+        coupled = ""
+        if smooth != "0":
+            coupled = f", coupled {smooth} ({out.parameters['normal_coupling']['smoothness']:g})"
+        print(
+            f"  ours, clustering {mode:<9} -> {used:<9} {it} round(s){coupled} "
+            f"({time.perf_counter() - t:.1f} s): {err(out.normals)}; {chain}"
+        )
 
 
 if __name__ == "__main__":

@@ -10,10 +10,14 @@ Reported per regime, measured in the same run: mean / median angular error of (a
 given normals, (b) Woodham, (c) Rushmeier (25 % brightest discarded), (d) ours after 1
 and 3 rounds of normal fit -> cluster refit -> projection, with the materials clustered
 under the mesh normals (the paper), under the Rushmeier normals, and "auto" (the
-latter where its F-RMS is >= 10 % lower), and the error chain 1/C/P/F/NF-RMS, with the
-time of the normal stage.
+latter where its F-RMS is >= 25 % lower), and the error chain 1/C/P/F/NF-RMS, with the
+time of the normal stage; then (e) the same as "auto, 3 rounds" with the spatially coupled
+normals of every ``--smoothness`` value (``normal_smoothness``; ``auto``: chosen by held-out
+samples, which needs image ids: the synthetic samples have none, so with ``auto`` every
+sample gets a random one of 10, seeded, and the split holds out 2 of them).
 
 Run:  .venv/bin/python benchmarks/normals_synthetic.py [--lumitexels 6000] [--seed 0]
+      [--smoothness 0.03 auto] [--modes mesh rushmeier auto] [--rounds 1 3]
 """
 
 from __future__ import annotations
@@ -53,6 +57,11 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--lumitexels", type=int, default=6000)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--smoothness", nargs="*", default=["0.03"],
+                    help="normal_smoothness of the coupled rows (auto, numbers)")  # fmt: skip
+    ap.add_argument("--modes", nargs="+", default=["mesh", "rushmeier", "auto"],
+                    choices=["mesh", "rushmeier", "auto"])  # fmt: skip
+    ap.add_argument("--rounds", nargs="+", type=int, default=[1, 3])
     args = ap.parse_args()
     warm = varying_lumitexels(n_lumitexels=300, materials=2, bumps=(5, 20), seed=99)
     warm_sv = project(warm.lumitexels, cluster(warm.lumitexels, 2), 4)
@@ -64,6 +73,9 @@ def main():
             transition=0.0, dust=0.0, bumps=(5.0, 20.0), seed=args.seed,
         )  # fmt: skip
         lt, true = vs.lumitexels, vs.true_normals
+        if "auto" in args.smoothness:  # validation needs image ids: a random one per sample
+            rng = np.random.default_rng(args.seed)
+            lt.image = rng.integers(0, 10, lt.n_samples).astype(np.int32)
         print(f"\n{name}: {lt.n_lumitexels} lumitexels, {lt.n_samples} samples")
         rows = [("given (mesh) normals", angles(lt.normal.astype(np.float64), true))]
         t = time.perf_counter()
@@ -73,20 +85,23 @@ def main():
         cl = cluster(lt, 3, seed=args.seed)
         sv = project(lt, cl, basis_size=4)
         chains = {}
-        for mode in ("mesh", "rushmeier", "auto"):
-            for it in (1, 3):
-                t = time.perf_counter()
-                out = fit_normals(
-                    lt, sv, iterations=it, cluster_normals=mode, clustering=cl.parameters
-                )
-                dt = time.perf_counter() - t
-                used = out.parameters.get("normal_fit_clustering", {}).get("normals", "mesh")
-                label = f"ours, {mode}{'->' + used if mode == 'auto' else ''}, {it} rd ({dt:.1f} s)"
-                rows.append((label, angles(out.normals, true)))
-                chains[label.split(" (")[0]] = out.rms
-        print(f"  {'normals':<40} {'mean deg':>9} {'median':>8} {'p90':>8}")
+        runs = [(mode, it, "0") for mode in args.modes for it in args.rounds]
+        runs += [("auto", 3, v) for v in args.smoothness if v != "0"]
+        for mode, it, smooth in runs:
+            t = time.perf_counter()
+            out = fit_normals(lt, sv, iterations=it, cluster_normals=mode,
+                              clustering=cl.parameters, normal_smoothness=smooth)  # fmt: skip
+            dt = time.perf_counter() - t
+            used = out.parameters.get("normal_fit_clustering", {}).get("normals", "mesh")
+            label = f"ours, {mode}{'->' + used if mode == 'auto' else ''}, {it} rd"
+            if smooth != "0":
+                lam = out.parameters["normal_coupling"]["smoothness"]
+                label += f", coupled {smooth}" + (f" ({lam:g})" if smooth == "auto" else "")
+            rows.append((f"{label} ({dt:.1f} s)", angles(out.normals, true)))
+            chains[label] = out.rms
+        print(f"  {'normals':<50} {'mean deg':>9} {'median':>8} {'p90':>8}")
         for label, a in rows:
-            print(f"  {label:<40} {a.mean():9.2f} {np.median(a):8.2f} {np.percentile(a, 90):8.2f}")
+            print(f"  {label:<50} {a.mean():9.2f} {np.median(a):8.2f} {np.percentile(a, 90):8.2f}")
         print(f"  (baselines together {t_base:.2f} s)")
         for label, r in chains.items():
             print(f"  error chain, {label}: " + ", ".join(f"{k} {v:.4f}" for k, v in r.items()))

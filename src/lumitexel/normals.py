@@ -88,8 +88,8 @@ __all__ = [
 AUTO_MARGIN = 0.25
 #: Relative strengths tried by ``normal_smoothness="auto"`` (:func:`choose_coupling`):
 #: the coupling to the neighbours, and the pull towards the mesh normal.
-SMOOTHNESS_GRID = (0.0, 0.1, 0.3, 1.0)
-PRIOR_GRID = (0.0, 0.3)
+SMOOTHNESS_GRID = (0.0, 0.03, 0.3, 3.0)
+PRIOR_GRID = (0.0,)
 
 
 def normal_fit(
@@ -251,13 +251,17 @@ class _CoupledProblem:
         lam_i = lam * self.unit
         mu_i = mu * self.unit
         cos_max = math.cos(math.radians(o.max_angle))
-        for _sweep in range(o.normal_sweeps if sweeps is None else sweeps):
-            for c in range(self.colour_off.size - 1):
+        changed = np.zeros(lt.n_lumitexels, dtype=np.int64)
+        solved = np.full(lt.n_lumitexels, -1, dtype=np.int64)
+        ncol = self.colour_off.size - 1
+        for sweep in range(o.normal_sweeps if sweeps is None else sweeps):
+            for c in range(ncol):
                 coupled_sweep(
                     lt.offsets, self.mesh_n, lt.light, lt.view, lt.reflectance, self.sweight,
                     self.labels, self.rhos, self.lobs, float(o.s), cos_max, int(o.max_iter),
                     float(o.ftol), float(o.xtol), self.off, self.idx, lam_i, mu_i, self.order,
-                    int(self.colour_off[c]), int(self.colour_off[c + 1]), nrm, w,
+                    int(self.colour_off[c]), int(self.colour_off[c + 1]), nrm, w, changed,
+                    solved, sweep * ncol + c + 1,
                 )  # fmt: skip
         return nrm, w
 

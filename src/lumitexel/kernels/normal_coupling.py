@@ -43,7 +43,7 @@ __all__ = ["coupled_sweep", "data_curvature"]
 @nb.njit(cache=True, parallel=True)
 def coupled_sweep(
     offsets, mesh_n, light, view, refl, sweight, basis_idx, rhos, lobs, s, cos_max, max_iter,
-    ftol, xtol, nbr_off, nbr_idx, lam, mu, order, a, b, normals, weights,
+    ftol, xtol, nbr_off, nbr_idx, lam, mu, order, a, b, normals, weights, changed, solved, step,
 ):  # fmt: skip
     """One colour of a Gauss–Seidel sweep: lumitexels ``order[a:b]`` (no two adjacent).
 
@@ -52,6 +52,12 @@ def coupled_sweep(
     absolute coupling and mesh-normal pull of each lumitexel; ``nbr_off``, ``nbr_idx``
     the symmetric CSR neighbour lists.  A lumitexel with ``K_L = 0`` or no samples, or
     whose current normal faces away from one of its samples, is left as it is.
+
+    ``changed`` (n,) int64: the ``step`` at which a lumitexel's normal last moved by more
+    than ``xtol``; ``solved`` (n,): the step of its last solve (-1: never).  A lumitexel
+    solved before none of whose neighbours has moved since is skipped (its solve would
+    return the same normal to within the LM's tolerance), so the later sweeps cost only
+    where the normals still change.
     """
     alpha = (1.0 - s) / 3.0
     gamma = (1.0 - math.sqrt(1.0 - 3.0 * alpha)) / 3.0
@@ -81,6 +87,13 @@ def coupled_sweep(
             kp = lam[i] * deg + mu[i]
             if ns == 0 or not kp > 0.0:
                 continue
+            if solved[i] >= 0:
+                stale = False
+                for e in range(nbr_off[i], nbr_off[i + 1]):
+                    stale = stale or changed[nbr_idx[e]] > solved[i]
+                if not stale:
+                    continue
+            solved[i] = step
             for d in range(3):
                 n0[d] = mesh_n[i, d]
                 n[d] = normals[i, d]
@@ -99,8 +112,12 @@ def coupled_sweep(
             e += add_prior(kp, pt, n, st.t1, st.t2, st.hh, st.gg)
             vp_lm(rho, lob, n, w, e, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_iter, ftol, xtol,
                   wk, st, kp, pt)  # fmt: skip
+            dn = 0.0
             for d in range(3):
+                dn += (n[d] - normals[i, d]) ** 2
                 normals[i, d] = n[d]
+            if dn > xtol * xtol:
+                changed[i] = step
             for q in range(nbas):
                 weights[i, q] = w[q]
 
