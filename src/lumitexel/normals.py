@@ -65,7 +65,14 @@ from .kernels.samples import CHUNK, chunks
 from .kernels.smooth import greedy_colours
 from .lumitexels import LumitexelSet
 from .options import ClusterOptions, NormalOptions, ProjectOptions
-from .projection import SVBRDF, SetOps, neighbour_graph, project
+from .projection import (
+    SVBRDF,
+    SetOps,
+    cluster_prior_weights,
+    neighbour_graph,
+    normal_equations,
+    project,
+)
 from .validation import split_samples
 
 __all__ = [
@@ -152,7 +159,7 @@ def normal_fit(
         lumitexels, svbrdf, opts, starts, sample_weights
     )
     if lam > 0.0 or mu > 0.0:  # the coupled sweeps start from the independent fit
-        prob = _CoupledProblem(lumitexels, tables, opts)
+        prob = _CoupledProblem(lumitexels, tables, opts, status)
         out_n, out_w = prob.solve(out_n, out_w, lam, mu)
     return out_n, out_w, status, err
 
@@ -205,15 +212,17 @@ class _CoupledProblem:
     """The coupled normal fit of :mod:`lumitexel.kernels.normal_coupling` on a set: the
     neighbour graph (``normal_neighbours`` nearest lumitexels in the same cluster,
     :func:`lumitexel.projection.neighbour_graph`), its colouring and the per-cluster unit
-    of the strengths.  Every lumitexel with a sample takes part, also one with fewer than
-    ``min_samples`` (which the independent fit leaves at its mesh normal): its samples
-    hardly constrain a normal with free weights, so it follows its neighbours (and the
-    mesh-normal prior)."""
+    of the strengths.  Every lumitexel with a sample takes part; one the independent fit
+    left at its mesh normal (``status`` other than fitted: fewer than ``min_samples``
+    samples, or a fit not significantly better) has samples that do not pin a normal down
+    with free weights, so its data term is left out and it takes its neighbours' mean
+    perturbation (with the mesh-normal prior's pull).  Without ``status``: every
+    lumitexel with at least ``min_samples`` samples keeps its data term."""
 
-    def __init__(self, lt, tables, opts):
+    def __init__(self, lt, tables, opts, status=None):
         self.labels, self.rhos, self.lobs, self.sweight = tables
         self.lt, self.opts = lt, opts
-        self.fitted = lt.counts >= opts.min_samples
+        self.free = lt.counts >= opts.min_samples if status is None else status == FITTED
         self.mesh_n = np.asarray(lt.normal, dtype=np.float64)
         self.mesh_n = self.mesh_n / np.linalg.norm(self.mesh_n, axis=1, keepdims=True)
         off, idx = neighbour_graph(lt.position, self.labels, opts.normal_neighbours)
@@ -226,7 +235,7 @@ class _CoupledProblem:
 
     def scale(self, normals):
         """(n,) the unit of the strengths per lumitexel: the median over its cluster (the
-        lumitexels with at least ``min_samples`` samples) of half the trace of the data
+        lumitexels whose data term counts) of half the trace of the data
         term's Gauss–Newton matrix at ``normals``."""
         lt = self.lt
         curv = np.empty(lt.n_lumitexels)
@@ -235,7 +244,7 @@ class _CoupledProblem:
         unit = np.zeros(lt.n_lumitexels)
         for c in np.unique(self.labels):
             sel = self.labels == c
-            ok = curv[sel & self.fitted]
+            ok = curv[sel & self.free]
             ok = ok[np.isfinite(ok)]
             unit[sel] = float(np.median(ok)) if ok.size else 0.0
         return unit
@@ -259,7 +268,8 @@ class _CoupledProblem:
                 coupled_sweep(
                     lt.offsets, self.mesh_n, lt.light, lt.view, lt.reflectance, self.sweight,
                     self.labels, self.rhos, self.lobs, float(o.s), cos_max, int(o.max_iter),
-                    float(o.ftol), float(o.xtol), self.off, self.idx, lam_i, mu_i, self.order,
+                    float(o.ftol), float(o.xtol), self.free, self.off, self.idx, lam_i,
+                    mu_i, self.order,
                     int(self.colour_off[c]), int(self.colour_off[c + 1]), nrm, w, changed,
                     solved, sweep * ncol + c + 1,
                 )  # fmt: skip
@@ -586,15 +596,17 @@ def choose_coupling(lumitexels, svbrdf, options=None, starts=None, sample_weight
     sv_tr = SVBRDF(labels, svbrdf.bases, svbrdf.weights[idx])
     sw = None if sample_weights is None else np.asarray(sample_weights)[split.train_mask]
     st = None if starts is None else np.asarray(starts, dtype=np.float64)[idx]
-    n0, w0, _, _, tables = _independent_fit(tr, sv_tr, opts, st, sw)
-    prob = _CoupledProblem(tr, tables, opts)
+    n0, w0, status, _, tables = _independent_fit(tr, sv_tr, opts, st, sw)
+    prob = _CoupledProblem(tr, tables, opts, status)
     obs = float(np.sum(split.validation.reflectance.astype(np.float64) ** 2))
+    brdfs = svbrdf.cluster_brdfs
+    priors = [np.eye(len(b))[0] if brdfs is None else cluster_prior_weights(b, brdfs[c])
+              for c, b in enumerate(svbrdf.bases)]  # fmt: skip
     cands, scores = [], []
     for lam in SMOOTHNESS_GRID:
         for mu in PRIOR_GRID:
             nrm = n0 if lam == mu == 0.0 else prob.solve(n0, w0, lam, mu)[0]
-            w, _ = SetOps(replace_normals(tr, nrm)).weights(labels, svbrdf.bases,
-                                                           svbrdf.basis_size, opts.s)  # fmt: skip
+            w = _scaled_prior_weights(replace_normals(tr, nrm), labels, svbrdf, priors, opts.s)
             val = replace_normals(split.validation, nrm[vin])
             sse = SetOps(val).sse(svbrdf.bases, labels[vin], w[vin])
             cands.append((lam, mu))
@@ -608,6 +620,23 @@ def choose_coupling(lumitexels, svbrdf, options=None, starts=None, sample_weight
         "validation": split.summary(),
     }
     return cands[best][0], cands[best][1], record
+
+
+def _scaled_prior_weights(lt, labels, svbrdf, priors, s):
+    """(n, m) weights ``a_L p_c``: the basis blend ``p_c`` closest to lumitexel ``L``'s
+    cluster BRDF (``priors[c]``), scaled to fit its samples best (least squares,
+    ``a_L >= 0``); the predictor of :func:`choose_coupling`."""
+    w = np.zeros((lt.n_lumitexels, svbrdf.basis_size))
+    for c, basis in enumerate(svbrdf.bases):
+        idx = np.flatnonzero(labels == c)
+        if idx.size == 0:
+            continue
+        g, h, _ = normal_equations(lt, basis, idx, s)
+        p = priors[c]
+        den = np.einsum("i,kij,j->k", p, g, p)
+        scale = np.maximum(h @ p, 0.0) / np.where(den > 0.0, den, np.inf)
+        w[idx, : len(basis)] = scale[:, None] * p[None, :]
+    return w
 
 
 def subset_f_rms(lts, rush, svbrdf, sub, cp, proj):

@@ -43,7 +43,8 @@ __all__ = ["coupled_sweep", "data_curvature"]
 @nb.njit(cache=True, parallel=True)
 def coupled_sweep(
     offsets, mesh_n, light, view, refl, sweight, basis_idx, rhos, lobs, s, cos_max, max_iter,
-    ftol, xtol, nbr_off, nbr_idx, lam, mu, order, a, b, normals, weights, changed, solved, step,
+    ftol, xtol, free, nbr_off, nbr_idx, lam, mu, order, a, b, normals, weights, changed,
+    solved, step,
 ):  # fmt: skip
     """One colour of a Gauss–Seidel sweep: lumitexels ``order[a:b]`` (no two adjacent).
 
@@ -51,7 +52,13 @@ def coupled_sweep(
     ``weights`` (n, m) their NNLS weights, updated in place; ``lam``, ``mu`` (n,) the
     absolute coupling and mesh-normal pull of each lumitexel; ``nbr_off``, ``nbr_idx``
     the symmetric CSR neighbour lists.  A lumitexel with ``K_L = 0`` or no samples, or
-    whose current normal faces away from one of its samples, is left as it is.
+    whose current normal faces away from one of its samples, is left as it is.  One whose
+    samples do not pin its normal down (``free[i]`` False: too few samples, or the
+    independent fit was not significantly better than the mesh normal; its free weights
+    fit its samples under almost any normal, and with a weak coupling LM drifts to where
+    a scale fitted to them explodes) has its data term left out: its block takes
+    ``normalize(p_L)`` (its neighbours' mean perturbation, with the prior's pull), where
+    that lies within ``cos_max`` of the mesh normal and faces all its samples.
 
     ``changed`` (n,) int64: the ``step`` at which a lumitexel's normal last moved by more
     than ``xtol``; ``solved`` (n,): the step of its last solve (-1: never).  A lumitexel
@@ -102,24 +109,37 @@ def coupled_sweep(
                     j = nbr_idx[e]
                     acc += normals[j, d] - mesh_n[j, d]
                 pt[d] = n0[d] + lam[i] * acc / kp
-            rho = rhos[basis_idx[i]]
-            lob = lobs[basis_idx[i]]
-            load_samples(o, ns, light, view, refl, sweight, gamma, lt, vw, yw, sq)
-            st.t1[0], st.t1[1], st.t1[2], st.t2[0], st.t2[1], st.t2[2] = frame3(n[0], n[1], n[2])
-            e = vp_eval(rho, lob, n, st.t1, st.t2, lt, vw, yw, sq, ns, gamma, w, st.hh, st.gg, wk)
-            if e < 0.0:
-                continue
-            e += add_prior(kp, pt, n, st.t1, st.t2, st.hh, st.gg)
-            vp_lm(rho, lob, n, w, e, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_iter, ftol, xtol,
-                  wk, st, kp, pt)  # fmt: skip
+            if not free[i]:  # the pull alone: n = normalize(p)
+                pn = math.sqrt(pt[0] ** 2 + pt[1] ** 2 + pt[2] ** 2)
+                ok = pn > 0.0
+                for d in range(3):
+                    n[d] = pt[d] / pn if ok else n0[d]
+                ok = ok and n[0] * n0[0] + n[1] * n0[1] + n[2] * n0[2] >= cos_max
+                for j in range(o, o + ns):
+                    ok = ok and light[j, 0] * n[0] + light[j, 1] * n[1] + light[j, 2] * n[2] > 0.0
+                    ok = ok and view[j, 0] * n[0] + view[j, 1] * n[1] + view[j, 2] * n[2] > 0.0
+                if not ok:
+                    continue
+            else:
+                rho = rhos[basis_idx[i]]
+                lob = lobs[basis_idx[i]]
+                load_samples(o, ns, light, view, refl, sweight, gamma, lt, vw, yw, sq)
+                t1, t2 = st.t1, st.t2
+                t1[0], t1[1], t1[2], t2[0], t2[1], t2[2] = frame3(n[0], n[1], n[2])
+                e = vp_eval(rho, lob, n, t1, t2, lt, vw, yw, sq, ns, gamma, w, st.hh, st.gg, wk)
+                if e < 0.0:
+                    continue
+                e += add_prior(kp, pt, n, t1, t2, st.hh, st.gg)
+                vp_lm(rho, lob, n, w, e, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_iter, ftol,
+                      xtol, wk, st, kp, pt)  # fmt: skip
+                for q in range(nbas):
+                    weights[i, q] = w[q]
             dn = 0.0
             for d in range(3):
                 dn += (n[d] - normals[i, d]) ** 2
                 normals[i, d] = n[d]
             if dn > xtol * xtol:
                 changed[i] = step
-            for q in range(nbas):
-                weights[i, q] = w[q]
 
 
 @nb.njit(cache=True, parallel=True)
