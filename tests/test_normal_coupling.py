@@ -197,3 +197,28 @@ def test_auto_choice_by_held_out_views():
         normal_fit(lt, sv, normal_smoothness="auto")
     with pytest.raises(InputError, match="normal_smoothness"):
         NormalOptions.resolve(None, {"normal_smoothness": -1})
+
+
+class _Opaque:
+    """The ops of a set whose lumitexels are not in memory (as a chunked store's)."""
+
+    def __init__(self, ops):
+        self._ops = ops
+
+    def __getattr__(self, name):
+        if name == "lumitexels":
+            raise AttributeError(name)
+        return getattr(self._ops, name)
+
+
+def test_lumitexels_not_in_memory_fit_independently_and_say_so():
+    from lumitexel.normals import NormalOps, fit_normals_with
+
+    lt, cl, sv = _today_set()
+    said = []
+    opts = NormalOptions(iterations=1, cluster_normals="mesh", normal_smoothness="0.03")
+    got = fit_normals_with(_Opaque(NormalOps(lt)), sv, opts, progress=said.append)
+    ref = fit_normals(lt, sv, opts, normal_smoothness="0")
+    np.testing.assert_array_equal(got.normals, ref.normals)
+    assert any("independent normal fits" in m for m in said)
+    assert got.parameters["normal_coupling"]["smoothness"] == 0.0

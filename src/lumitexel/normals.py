@@ -33,6 +33,11 @@ Safeguards (all counted in the result):
   normal parameters, ``penalty``), the mesh normal and the start weights are kept;
 - lumitexels with fewer than ``min_samples`` samples keep their normal untouched.
 
+Spatial coupling (``normal_smoothness``, issue 15; off by default): the independent fits
+are followed by block Gauss–Seidel sweeps over a neighbour graph that couple each normal's
+deviation from its mesh normal to its neighbours' in the same cluster
+(:mod:`lumitexel.kernels.normal_coupling`, docs/normals.md).
+
 Afterwards (§9) the cluster BRDFs are refitted with the new normals, the bases rebuilt,
 every lumitexel projected again (and PFA run again if the input used it); this can be
 iterated (``iterations``).  The RMS after the final projection is ``NF`` of Table II.
@@ -141,6 +146,15 @@ def normal_fit(
     sample_weights : (S,) float, optional
         Extra per-sample weights (multiplying those of ``weighting``; the robust fit of
         :mod:`lumitexel.robust`).
+    normal_smoothness, normal_prior : float
+        Relative strengths of the spatial coupling of the normals' deviations from the
+        mesh to their neighbours' and of the pull towards the mesh normal (both 0: the
+        independent fits above; else ``normal_sweeps`` block Gauss–Seidel sweeps from
+        them over the ``normal_neighbours`` nearest lumitexels of the same cluster,
+        :mod:`lumitexel.kernels.normal_coupling`; ``"auto"`` is resolved by
+        :func:`fit_normals`).  ``status`` and ``errors`` stay those of the independent
+        fit; ``weights`` are the coupled normals' NNLS weights (the input's where the
+        independent fit kept the mesh normal).
 
     Returns
     -------
@@ -387,6 +401,13 @@ def fit_normals(
         recorded in ``svbrdf.parameters["clustering"]``, else the number of clusters).
     sample_weights : (S,) float, optional
         Per-sample weights of the normal fits (:func:`normal_fit`; the robust fit).
+    normal_smoothness, normal_prior, normal_neighbours, normal_sweeps
+        The spatially coupled fit of every round (:func:`normal_fit`); a
+        ``normal_smoothness`` of ``"auto"`` is chosen once, before the first round, by
+        held-out views (:func:`choose_coupling`, ``normal_validation_fraction``,
+        ``normal_seed``); the strengths used and every candidate's validation error go to
+        ``parameters["normal_coupling"]``.  On lumitexels not in memory (a chunked run)
+        the fits stay independent, and the progress says so.
 
     Returns
     -------
