@@ -98,10 +98,9 @@ __all__ = [
 #: synthetic lobes 0.88 (1.52 -> 1.73, worse), psmImages gray sphere 1.00 (4.73 -> 5.17,
 #: worse).
 AUTO_MARGIN = 0.25
-#: Relative strengths tried by ``normal_smoothness="auto"`` (:func:`choose_coupling`):
-#: the coupling to the neighbours, and the pull towards the mesh normal.
+#: Relative strengths of the coupling to the neighbours tried by
+#: ``normal_smoothness="auto"`` (:func:`choose_coupling`; the prior stays as given).
 SMOOTHNESS_GRID = (0.0, 0.03, 0.3, 3.0)
-PRIOR_GRID = (0.0,)
 
 
 def normal_fit(
@@ -602,12 +601,15 @@ def choose_coupling(lumitexels, svbrdf, options=None, starts=None, sample_weight
     """The coupling strengths of the normal fit chosen by held-out views.
 
     The independent fit (:func:`normal_fit`) and, from it, the coupled fit of every
-    ``(smoothness, prior)`` of :data:`SMOOTHNESS_GRID` x :data:`PRIOR_GRID` run on the
+    smoothness of :data:`SMOOTHNESS_GRID` (with the given ``normal_prior``) run on the
     training samples of :func:`lumitexel.validation.split_samples`
-    (``normal_validation_fraction``, ``normal_seed``); each candidate's lumitexels are
-    projected again into their bases under its normals (:meth:`SetOps.weights`) and
-    predict the held-out samples.  Returns ``(smoothness, prior, record)`` of the lowest
-    relative RMS there (ties: the weaker), ``record`` holding every candidate's error.
+    (``normal_validation_fraction``, ``normal_seed``).  Each candidate predicts the
+    held-out samples with its normals and, per lumitexel, the basis blend closest to the
+    cluster BRDF scaled to fit the lumitexel's training samples (free weights fitted to a
+    few training samples extrapolate the bases' lobes: 1200-1600 % held-out error on the
+    demo, which drowns the normals' effect).  Returns ``(smoothness, prior, record)`` of
+    the lowest relative RMS there (ties: the weaker), ``record`` holding every
+    candidate's error and the split.
     """
     opts = NormalOptions.resolve(options, {}, where="choose_coupling")
     lt = lumitexels
@@ -624,14 +626,14 @@ def choose_coupling(lumitexels, svbrdf, options=None, starts=None, sample_weight
     priors = [np.eye(len(b))[0] if brdfs is None else cluster_prior_weights(b, brdfs[c])
               for c, b in enumerate(svbrdf.bases)]  # fmt: skip
     cands, scores = [], []
+    mu = float(opts.normal_prior)
     for lam in SMOOTHNESS_GRID:
-        for mu in PRIOR_GRID:
-            nrm = n0 if lam == mu == 0.0 else prob.solve(n0, w0, lam, mu)[0]
-            w = _scaled_prior_weights(replace_normals(tr, nrm), labels, svbrdf, priors, opts.s)
-            val = replace_normals(split.validation, nrm[vin])
-            sse = SetOps(val).sse(svbrdf.bases, labels[vin], w[vin])
-            cands.append((lam, mu))
-            scores.append(math.sqrt(sse / obs) if obs > 0 else 0.0)
+        nrm = n0 if lam == mu == 0.0 else prob.solve(n0, w0, lam, mu)[0]
+        w = _scaled_prior_weights(replace_normals(tr, nrm), labels, svbrdf, priors, opts.s)
+        val = replace_normals(split.validation, nrm[vin])
+        sse = SetOps(val).sse(svbrdf.bases, labels[vin], w[vin])
+        cands.append((lam, mu))
+        scores.append(math.sqrt(sse / obs) if obs > 0 else 0.0)
     best = int(np.argmin(scores))
     record = {
         "candidates": [

@@ -513,12 +513,13 @@ class NormalOptions(Options):
     normal_smoothness: str = option(
         "0", "coupling of each fitted normal's deviation from the mesh normal to its "
         "neighbours' in the same cluster (relative to the median stiffness of a lumitexel's "
-        "data term): a number >= 0 (0: independent per-lumitexel fits, the paper) or auto "
-        "(chosen by held-out views, with normal_prior)",
+        "data term): a number >= 0 (0: independent per-lumitexel fits, the paper; 0.03 "
+        "lowered the normal error on every benchmark of docs/normals.md) or auto (chosen "
+        "by held-out views)",
     )  # fmt: skip
     normal_prior: float = option(0.0, "pull of each fitted normal towards its mesh normal in "
-                                 "the coupled fit (relative as normal_smoothness; with "
-                                 "normal_smoothness auto chosen with it)", low=0.0)  # fmt: skip
+                                 "the coupled fit (relative as normal_smoothness)",
+                                 low=0.0)  # fmt: skip
     normal_neighbours: int = option(6, "nearest lumitexels (3-D position, same cluster) a "
                                     "normal is coupled to", low=1, cli=False)  # fmt: skip
     normal_sweeps: int = option(8, "block Gauss-Seidel sweeps of the coupled normal fit",
