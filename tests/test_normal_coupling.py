@@ -222,3 +222,19 @@ def test_lumitexels_not_in_memory_fit_independently_and_say_so():
     np.testing.assert_array_equal(got.normals, ref.normals)
     assert any("independent normal fits" in m for m in said)
     assert got.parameters["normal_coupling"]["smoothness"] == 0.0
+
+
+def test_coupled_fit_does_not_depend_on_the_thread_count():
+    import numba
+
+    lt, _, sv = _today_set()
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = normal_fit(lt, sv, normal_smoothness=0.3)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        many = normal_fit(lt, sv, normal_smoothness=0.3)
+    finally:
+        numba.set_num_threads(before)
+    for a, b in zip(one, many, strict=True):
+        np.testing.assert_array_equal(a, b)
