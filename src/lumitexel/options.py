@@ -514,8 +514,8 @@ class NormalOptions(Options):
         "0", "coupling of each fitted normal's deviation from the mesh normal to its "
         "neighbours' in the same cluster (relative to the median stiffness of a lumitexel's "
         "data term): a number >= 0 (0: independent per-lumitexel fits, the paper; 0.03 "
-        "lowered the normal error on every benchmark of docs/normals.md) or auto (chosen "
-        "by held-out views)",
+        "lowered the normal-map error on every benchmark of docs/normals.md) or auto "
+        "(chosen by held-out views)",
     )  # fmt: skip
     normal_prior: float = option(0.0, "pull of each fitted normal towards its mesh normal in "
                                  "the coupled fit (relative as normal_smoothness)",
