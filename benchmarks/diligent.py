@@ -139,7 +139,12 @@ def main():
     ap.add_argument("--folders", nargs="*", default=[], type=Path,
                     help="further DiLiGenT-layout folders")  # fmt: skip
     ap.add_argument("--materials", type=int, default=3)
-    ap.add_argument("--robust", default="off", choices=("off", "cauchy", "tukey", "auto"))
+    ap.add_argument(
+        "--robust",
+        default="auto",
+        choices=("off", "cauchy", "tukey", "auto"),
+        help="robust loss (default auto: the pipeline's default, cauchy)",
+    )
     ap.add_argument(
         "--min-code",
         type=float,

@@ -175,7 +175,7 @@ def test_robust_fit_recovers_normals_under_shadows_and_interreflection():
     assert owner.size == lt.n_samples
 
 
-def test_robust_off_is_the_plain_normal_fit():
+def test_robust_off_is_the_plain_normal_fit_and_auto_is_cauchy():
     from lumitexel.clustering import cluster
     from lumitexel.normals import fit_normals
     from lumitexel.options import NormalOptions
@@ -186,10 +186,14 @@ def test_robust_off_is_the_plain_normal_fit():
     c = cluster(lt, 1)
     sv = project(lt, c)
     want = fit_normals(lt, sv, clustering=c.parameters)
-    got, info = fit_normals_robust(lt, sv, NormalOptions(), clustering=c.parameters)
+    got, info = fit_normals_robust(lt, sv, NormalOptions(robust="off"), clustering=c.parameters)
     assert info == {}
     np.testing.assert_array_equal(got.normals, want.normals)
     np.testing.assert_array_equal(got.weights, want.weights)
+    auto, info = fit_normals_robust(lt, sv, NormalOptions(), clustering=c.parameters)
+    cauchy, _ = fit_normals_robust(lt, sv, NormalOptions(robust="cauchy"), clustering=c.parameters)
+    assert NormalOptions().robust == "auto" and info["robust"] == "cauchy"
+    np.testing.assert_array_equal(auto.normals, cauchy.normals)
     with pytest.raises(InputError, match="robust"):
         fit_photometric(lt, 1, robust="huber")
 
@@ -220,7 +224,7 @@ def test_reconstruct_with_the_robust_fit_reports_what_it_left_out(tmp_path):
     assert rep["robust"]["left_out"] == pytest.approx(man["summary"]["robust_left_out"], abs=1e-5)
 
 
-def test_auto_is_tukey_on_single_view_data():
+def test_auto_is_cauchy_on_single_view_data():
     lt = lumitexels(sphere(size=12, k=10))
     _, info = fit_photometric(lt, 1, robust="auto", rounds=1)
-    assert info["robust"] == "tukey"
+    assert info["robust"] == "cauchy"

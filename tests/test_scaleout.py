@@ -181,7 +181,7 @@ def test_chunked_heldout_chain_equals_the_in_memory_one(client, capture, tmp_pat
     st, _ = resample(load_capture(capture), texture_size=CFG["texture_size"],
                      store=tmp_path / "s.zarr")  # fmt: skip
     lt = st.load()
-    cfg = ReconstructConfig(**CFG)
+    cfg = ReconstructConfig(**CFG, robust="off")  # the in-memory chain's auto would be cauchy
     ch = Chunked(client, st.path, 128, memory_budget=1e-3)
     split = ChunkedSplit(ch, 0.2, 0, tmp_path / "split")
     ref = split_samples(lt, 0.2, 0)
@@ -214,7 +214,8 @@ def capture(tmp_path_factory):
 @pytest.fixture(scope="module")
 def single(capture, tmp_path_factory):
     work = tmp_path_factory.mktemp("single") / "work"
-    reconstruct(capture, work, ReconstructConfig(**CFG))
+    # robust off: a chunked run's robust "auto" (the default, CFG) is the plain fit
+    reconstruct(capture, work, ReconstructConfig(**CFG, robust="off"))
     return work
 
 
@@ -252,6 +253,8 @@ def test_reconstruct_on_the_scheduler_equals_the_single_process_run(client, capt
     man = json.loads((work / "normals" / "manifest.json").read_text())
     assert man["summary"]["worker_peak_rss_mib"] > 0
     _same_outputs(single, work)
+    assert "robust auto is off in a --workers/--scheduler run" in \
+           (work / "reconstruct.log").read_text()  # fmt: skip
     ref = json.loads((single / "summary.json").read_text())
     assert summary["lumitexels"] == ref["lumitexels"] and summary["samples"] == ref["samples"]
 
@@ -349,7 +352,8 @@ def test_a_photometric_stereo_folder_on_the_workers_equals_the_single_run(client
     (tmp_path / "ps").mkdir()
     _sphere_folder(tmp_path / "ps")
     cfg = dict(materials=1, report_views=1, normal_iterations=1)
-    reconstruct(tmp_path / "ps", tmp_path / "one", ReconstructConfig(**cfg))
+    # robust off in the single run: the chunked run's default auto is the plain fit
+    reconstruct(tmp_path / "ps", tmp_path / "one", ReconstructConfig(**cfg, robust="off"))
     scale = ScaleOutOptions(scheduler=client.scheduler.address, block=500)
     reconstruct(tmp_path / "ps", tmp_path / "many", ReconstructConfig(**cfg), scale=scale)
     assert (tmp_path / "many" / "resample" / "lumitexels.zarr").is_dir()

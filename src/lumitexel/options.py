@@ -485,10 +485,12 @@ class NormalOptions(Options):
                              "normals instead of refitting the clusters with fixed labels "
                              "(the paper)")  # fmt: skip
     robust: str = option(
-        "off", "robust loss of the fit (lumitexel.robust): samples the model cannot explain "
-        "(cast shadow, interreflection) are found by iteratively reweighted fitting with a "
-        "Tukey or Cauchy weight of the relative residual and left out / down-weighted; off "
-        "(plain least squares), auto (tukey on single-view photometric data, else off)",
+        "auto", "robust loss of the fit (lumitexel.robust): samples the model cannot explain "
+        "(cast shadow, interreflection, the scan's missing detail) are found by iteratively "
+        "reweighted fitting with a Tukey or Cauchy weight of the relative residual and left "
+        "out / down-weighted; off (plain least squares: 2-3x faster), auto (cauchy, which "
+        "lowered held-out error on 3 multi-view studio captures and 4 of 5 DiLiGenT objects, "
+        "docs/robust-fitting.md; off in a --workers/--scheduler run, which cannot run it)",
         choices=("off", "tukey", "cauchy", "auto"),
     )  # fmt: skip
     robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "

@@ -61,6 +61,11 @@ __all__ = [
 
 #: Robust loss functions and their tuning constants (95 % efficiency under Gaussian noise).
 ROBUST = {"tukey": 4.685, "cauchy": 2.385}
+#: The loss of ``robust="auto"`` (the default): Cauchy lowered the held-out error on the
+#: multi-view studio captures (bumpy 0.64x, bust 0.92x, the demo 0.96x of the plain fit)
+#: and on DiLiGenT (mean 0.75x of Lambertian's against 0.86x plain, Tukey 0.80x);
+#: ``benchmarks/robust_multiview.py``, ``benchmarks/diligent.py --robust cauchy``.
+AUTO = "cauchy"
 #: The prediction floor of the relative residual, relative to the lumitexel's mean.
 FLOOR = 0.1
 #: Samples with a robust weight below this are left out of every fit.
@@ -187,10 +192,11 @@ def fit_normals_robust(
     svbrdf : SVBRDF
         The projection of ``lumitexels`` (:func:`lumitexel.project`).
     options : NormalOptions
-        ``robust`` (``"auto"``: Tukey on a single-view set, every view ``(0, 0, -1)``,
-        else off), ``robust_rounds`` and ``robust_shadows`` (cast shadows of the height
-        field integrated from the current normals, :func:`lumitexel.depth.cast_shadows`,
-        left out as well) select the loop; the rest go to ``fit_normals``.
+        ``robust`` (``"auto"``: :data:`AUTO`, Cauchy, on single- and multi-view sets alike:
+        it lowered the held-out error on both, docs/robust-fitting.md), ``robust_rounds``
+        and ``robust_shadows`` (cast shadows of the height field integrated from the
+        current normals, :func:`lumitexel.depth.cast_shadows`, left out as well) select
+        the loop; the rest go to ``fit_normals``.
     clustering : dict, optional
         Parameters of :func:`lumitexel.cluster` (default: ``svbrdf.parameters``'s).
     restart : {"fitted", "input", "lambert"}
@@ -215,8 +221,8 @@ def fit_normals_robust(
     opts = NormalOptions.resolve(options, {}, where="fit_normals_robust")
     robust, rounds = opts.robust, opts.robust_rounds
     single_view = bool(np.allclose(lumitexels.view, [0.0, 0.0, -1.0], atol=1e-6))
-    if robust == "auto":  # measured on DiLiGenT (single view); multi-view: not measured
-        robust = "tukey" if single_view else "off"
+    if robust == "auto":  # held-out error, docs/robust-fitting.md: cauchy on both kinds
+        robust = AUTO
     if robust not in ("off", *ROBUST):
         raise InputError(f"robust must be 'off' or one of {', '.join(ROBUST)}, got {robust!r}")
     if restart not in ("fitted", "input", "lambert"):

@@ -940,9 +940,12 @@ def fit_normals_chunked(
         raise InputError("normal_fit.weighting: only 'uniform' with --workers/--scheduler")
     if opts.refit_weighting != "uniform":
         raise InputError("normal_fit.refit_weighting: only 'uniform' with --workers/--scheduler")
-    if opts.robust != "off":
-        raise InputError("normal_fit.robust: only 'off' with --workers/--scheduler")
     if opts.robust_shadows:
         raise InputError("normal_fit.robust_shadows: not with --workers/--scheduler")
+    if opts.robust == "auto":  # the robust rounds are not chunked: the plain fit
+        ch.say("fit_normals: robust auto is off in a --workers/--scheduler run (the robust "
+               "rounds are not chunked)")  # fmt: skip
+    elif opts.robust != "off":
+        raise InputError("normal_fit.robust: only 'off' or 'auto' with --workers/--scheduler")
     return fit_normals_with(ChunkedOps(ch), svbrdf, opts, starts=opts.starts,
                             clustering=clustering, progress=ch.say)  # fmt: skip
