@@ -193,7 +193,7 @@ def wrapped(prof, module, names, label):
 def run_pipeline(lt, materials, prof):
     """``fit --normals``: cluster, project + PFA, fit_normals (auto clustering normals)."""
 
-    from lumitexel import clustering, normals, projection
+    from lumitexel import baselines, clustering, normals, projection
     from lumitexel.clustering import cluster
     from lumitexel.normals import fit_normals
     from lumitexel.projection import project
@@ -256,7 +256,7 @@ def run_pipeline(lt, materials, prof):
         finally:
             prof.stack.pop()
 
-    names = ["rushmeier", "cluster", "project", "fit_brdf"]
+    names = ["cluster", "project", "fit_brdf"]
     lab = {"rushmeier": "Rushmeier normals", "cluster": "clustering", "project": "projection",
            "fit_brdf": "cluster refits (fit_brdf)"}  # fmt: skip
     prof.prefix = lambda: prof.stack[-1] if prof.stack and prof.stack[-1] != "normals" else phase()
@@ -264,6 +264,7 @@ def run_pipeline(lt, materials, prof):
     try:
         with (
             wrapped(prof, normals, names, lab.get),
+            wrapped(prof, baselines, ["rushmeier"], lab.get),
             wrapped(prof, clustering, ["fit_brdf", "lumitexel_errors"], labels.get),
             wrapped(prof, projection, ["_pfa"], pfa_labels.get),
             prof.stage("normals"),
