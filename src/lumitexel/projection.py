@@ -482,7 +482,10 @@ def _pfa(lt, idx, basis, s, max_iter, active=False):
     params = clamp_params(params, prob.fmax)
 
     def reproject(p):
-        prob.blend = project_weights(lt, p, lum, s)[0]
+        # the Eq. 6 errors of the projection are the objective's terms (weight 1 / |L|
+        # times the lumitexel's sum): chi = their sum, without a pass of its own
+        prob.blend, err, _ = project_weights(lt, p, lum, s)
+        return float(np.sum(err))
 
     history = []
     params, _, _, _, iterations, _ = lm_solve(

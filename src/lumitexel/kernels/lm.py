@@ -84,7 +84,11 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
 
     ``reproject(params)``, if given, recomputes ``prob.blend`` for trial parameters
     before they are scored (principal function analysis, §8.1); a rejected trial
-    restores the previous blend.
+    restores the previous blend.  When it returns a number, that is the objective
+    ``chi`` of the re-projected trial (the projection's per-lumitexel normal equations
+    give it as ``t^T G t - 2 h^T t + c``, the same sum of Eq. 6 errors): the trial is
+    scored by it, without a pass of its own, and the normal equations are accumulated
+    only for an accepted trial.
 
     Parameters
     ----------
@@ -104,9 +108,10 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
         alone instead of being clamped afterwards, which crawls along a bound with many
         rejected trials); False: the plain clamped step.
 
-    For a stack of several BRDFs (PFA) every trial is scored by ``chi`` alone (mode 0)
-    and the normal equations are accumulated only for an accepted one: the same iterates
-    (``chi`` is the same sum in both modes), a rejected trial at a fraction of the cost.
+    For a stack of several BRDFs (PFA) without a ``chi`` from ``reproject`` every trial
+    is scored by ``chi`` alone (mode 0) and the normal equations are accumulated only for
+    an accepted one: the same iterates (``chi`` is the same sum in both modes), a
+    rejected trial at a fraction of the cost.
 
     Returns
     -------
@@ -118,9 +123,10 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
     iterations : int
     converged : bool
     """
-    if reproject is not None:
-        reproject(params)
+    chi_r = reproject(params) if reproject is not None else None
     chi, g, h, _ = prob.evaluate(params, 1)
+    if chi_r is not None and np.isfinite(chi):
+        chi = float(chi_r)
     lam = 1e-3
     nu = 2.0
     converged = False
@@ -148,9 +154,14 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
             nu *= 2.0
             continue
         saved = prob.blend
-        if reproject is not None:
-            reproject(trial)
-        if chi_first:  # score the trial alone; the normal equations only once accepted
+        chi_r = reproject(trial) if reproject is not None else None
+        if chi_r is not None:  # scored by the re-projection; normal equations if accepted
+            chi_t = float(chi_r)
+            if chi - chi_t > 0.0 and np.isfinite(chi_t):
+                chi_e, g_t, h_t, _ = prob.evaluate(trial, 1)
+                if not np.isfinite(chi_e):
+                    chi_t = chi_e  # an unusable trial point (overflowing lobes)
+        elif chi_first:  # score the trial alone; the normal equations only once accepted
             chi_t, g_t, h_t, _ = prob.evaluate(trial, 0)
             if chi - chi_t > 0.0 and np.isfinite(chi_t):
                 chi_t, g_t, h_t, _ = prob.evaluate(trial, 1)  # the same chi (same sums)
