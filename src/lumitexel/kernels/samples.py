@@ -362,7 +362,9 @@ def batch_normal_eqs(basis, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, predall
                      gacc, hacc, racc):  # fmt: skip
     """Accumulate the per-lumitexel normal equations of one batch (M-weighted).
 
-    The products are formed in SIMD loops over the batch, then added per owner.
+    The batch holds the samples of its lumitexels in order (``owner`` non-decreasing),
+    so every sum is a SIMD reduction over one lumitexel's run of samples, added once per
+    run (instead of one indexed add per sample and entry).
     """
     nbas = basis.shape[0]
     bb, lb, xx, vob, s1, s2 = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4], bufs[5]
@@ -373,31 +375,39 @@ def batch_normal_eqs(basis, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, predall
         for i in range(m):
             sums[q, i] = predall[q, 0, i] + predall[q, 1, i] + predall[q, 2, i]
     for i in range(m):
-        so = obs[0, i] + obs[1, i] + obs[2, i]
-        sums[nbas, i] = so
-        tmp[i] = obs[0, i] ** 2 + obs[1, i] ** 2 + obs[2, i] ** 2 - alpha * so * so
-    for i in range(m):
-        racc[owner[i]] += tmp[i]
-    for q in range(nbas):
-        for i in range(m):
-            tmp[i] = (
-                predall[q, 0, i] * obs[0, i]
-                + predall[q, 1, i] * obs[1, i]
-                + predall[q, 2, i] * obs[2, i]
-                - alpha * sums[q, i] * sums[nbas, i]
-            )
-        for i in range(m):
-            hacc[owner[i], q] += tmp[i]
-        for r in range(q, nbas):
-            for i in range(m):
-                tmp[i] = (
-                    predall[q, 0, i] * predall[r, 0, i]
-                    + predall[q, 1, i] * predall[r, 1, i]
-                    + predall[q, 2, i] * predall[r, 2, i]
-                    - alpha * sums[q, i] * sums[r, i]
+        sums[nbas, i] = obs[0, i] + obs[1, i] + obs[2, i]
+    i0 = 0
+    while i0 < m:
+        o = owner[i0]
+        i1 = i0 + 1
+        while i1 < m and owner[i1] == o:
+            i1 += 1
+        acc = 0.0
+        for i in range(i0, i1):
+            so = sums[nbas, i]
+            acc += obs[0, i] ** 2 + obs[1, i] ** 2 + obs[2, i] ** 2 - alpha * so * so
+        racc[o] += acc
+        for q in range(nbas):
+            acc = 0.0
+            for i in range(i0, i1):
+                acc += (
+                    predall[q, 0, i] * obs[0, i]
+                    + predall[q, 1, i] * obs[1, i]
+                    + predall[q, 2, i] * obs[2, i]
+                    - alpha * sums[q, i] * sums[nbas, i]
                 )
-            for i in range(m):
-                gacc[owner[i], q, r] += tmp[i]
+            hacc[o, q] += acc
+            for r in range(q, nbas):
+                acc = 0.0
+                for i in range(i0, i1):
+                    acc += (
+                        predall[q, 0, i] * predall[r, 0, i]
+                        + predall[q, 1, i] * predall[r, 1, i]
+                        + predall[q, 2, i] * predall[r, 2, i]
+                        - alpha * sums[q, i] * sums[r, i]
+                    )
+                gacc[o, q, r] += acc
+        i0 = i1
 
 
 def prepare(lumitexels: LumitexelSet, indices):
