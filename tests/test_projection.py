@@ -10,6 +10,7 @@ from lumitexel.kernels.nnls import nnls
 from lumitexel.kernels.projection import FEW_SAMPLES, OK, RANK_DEFICIENT
 from lumitexel.projection import (
     SVBRDF,
+    _pfa,
     brdf_distance,
     cluster_adjacency,
     initial_bases,
@@ -207,6 +208,29 @@ def test_pfa_repairs_a_poor_basis(varying):
     )
     sv = project(lt, poor, basis_size=3, pfa=True, pfa_iterations=40)
     assert sv.rms["F"] < 0.5 * sv.rms["P"]
+
+
+def test_pfa_objective_is_the_direct_sum_of_its_samples(varying):
+    """PFA scores its trials by the re-projection's normal equations (t'Gt - 2h't + c);
+    the objective it reports must be Eq. 6 summed over the samples (weight 1/|L|) of the
+    returned bases and the weights re-projected into them, here summed in numpy."""
+    vs, c = varying
+    lt = vs.lumitexels
+    bases = initial_bases(lt, c, basis_size=4)
+    idx = np.flatnonzero(c.labels == 0)
+    new, history, iterations = _pfa(lt, idx, bases[0], 1.0, 8)
+    assert iterations == 8 and 0 < len(history) <= 8
+    assert all(a > b for a, b in zip(history, history[1:], strict=False))  # accepted steps
+    w, _, status = project_weights(lt, new, idx)
+    chi = 0.0
+    for i, t in zip(idx, w, strict=True):
+        sl = slice(lt.offsets[i], lt.offsets[i + 1])
+        n = np.repeat(lt.normal[i][None].astype(np.float64), sl.stop - sl.start, axis=0)
+        pred = sum(
+            tk * b.predict(lt.light[sl], lt.view[sl], n) for tk, b in zip(t, new, strict=True)
+        )
+        chi += np.sum((pred - lt.reflectance[sl]) ** 2) / (sl.stop - sl.start)
+    np.testing.assert_allclose(history[-1], chi, rtol=1e-9)
 
 
 def test_deterministic_and_roundtrip(tmp_path, varying):
