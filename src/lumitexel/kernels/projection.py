@@ -2,9 +2,16 @@
 
 For every lumitexel the ``m x m`` normal equations ``G = A^T M A``, ``h = A^T M r`` of
 its samples against the basis BRDFs are accumulated batch-wise
-(:func:`~lumitexel.kernels.samples.batch_normal_eqs`) and solved by the exact NNLS of
+(:func:`~lumitexel.kernels.samples.batch_normal_eqs`: a SIMD sum over each lumitexel's
+run of samples in the batch) and solved by the exact NNLS of
 :mod:`lumitexel.kernels.nnls`, with the fallbacks described in
-:mod:`lumitexel.projection`.
+:mod:`lumitexel.projection`.  The Eq. 6 error it returns, ``t^T G t - 2 h^T t + r^T M r``
+over the lumitexel's samples, is also the principal function analysis's objective term
+(its trials are scored by it).
+
+numba's cache keys a kernel on its own file only: a change to the batch functions of
+:mod:`lumitexel.kernels.samples` that these kernels inline needs this file touched too
+(or the ``__pycache__`` index files removed), or a stale compiled kernel is loaded.
 """
 
 from __future__ import annotations
