@@ -8,11 +8,14 @@ clustered, projected with PFA and normal-fitted; the reconstruction is rendered 
 held-out views and compared with their true images.  Baselines in the same run: one
 average BRDF and the per-cluster BRDFs (what clustering alone gives), rendered the same
 way.  Reported: relative RMS over object pixels, per model; the projection and normal fit
-once per ``--smoothness`` value (default ``0 auto``: today's independent weights beside
-the weights coupled to their neighbours with the strength chosen by held-out views),
-with the time of ``project``.
+once per ``--configs`` entry (default ``today new``: the projection options before issue
+15's lobe bounds and validated cluster prior, ``lobe_bounds="off", cluster_prior=0``,
+beside the current defaults; ``auto``: the defaults with ``smoothness=auto``, the weights
+coupled to their neighbours with the strength chosen by held-out views), with the time of
+``project`` and the prior / smoothness the validation chose.
 
 Run:  .venv/bin/python benchmarks/relighting.py [--views 16] [--heldout 4] [--drift 0.25]
+      [--configs today new auto]
 """
 
 from __future__ import annotations
@@ -32,6 +35,12 @@ from lumitexel.projection import SVBRDF, project
 from lumitexel.render import SVBRDFRenderer
 from lumitexel.resample import resample
 from lumitexel.studio import builtin_scene, look_at, render_view, studio_capture
+
+CONFIGS = {
+    "today": {"smoothness": "0", "cluster_prior": "0", "lobe_bounds": "off"},
+    "new": {},
+    "auto": {"smoothness": "auto"},
+}
 
 
 def heldout_views(n, distance=3.0):
@@ -53,7 +62,7 @@ def main():
     ap.add_argument("--heldout", type=int, default=4)
     ap.add_argument("--size", type=int, nargs=2, default=(160, 120))
     ap.add_argument("--drift", type=float, default=0.0, help="within-material variation")
-    ap.add_argument("--smoothness", nargs="+", default=["0", "auto"])
+    ap.add_argument("--configs", nargs="+", default=["today", "new"], choices=list(CONFIGS))
     args = ap.parse_args()
     w, h = args.size
     scene = builtin_scene("sphere", 2, drift=args.drift)
@@ -71,16 +80,16 @@ def main():
         "C (clusters)": SVBRDF(c.labels, [[b] for b in c.brdfs], np.ones((n, 1), np.float32)),
     }
     notes = []
-    for sm in args.smoothness:
+    for sm in args.configs:
         t0 = time.perf_counter()
-        sv = project(lt, c, basis_size=4, smoothness=sm)
+        sv = project(lt, c, basis_size=4, **CONFIGS[sm])
         t1 = time.perf_counter()
         nf = fit_normals(lt, sv, iterations=1, cluster_normals="mesh")
         t2 = time.perf_counter()
-        models[f"P+F smoothness={sm}"] = sv
-        models[f"NF  smoothness={sm}"] = nf
+        models[f"P+F {sm}"] = sv
+        models[f"NF  {sm}"] = nf
         rec = sv.parameters.get("smoothing", {})
-        notes.append(f"  smoothness={sm}: project {t1 - t0:.1f} s, fit_normals {t2 - t1:.1f} s"
+        notes.append(f"  {sm}: project {t1 - t0:.1f} s, fit_normals {t2 - t1:.1f} s"
                      + (f"; chose {rec['smoothness']:g} / prior {rec['cluster_prior']:g}, "
                         "validation RMS " + ", ".join(
                             f"{x['smoothness']:g}/{x['cluster_prior']:g}: "

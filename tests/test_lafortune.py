@@ -8,8 +8,10 @@ import pytest
 from lumitexel import InputError, Lafortune, tangent_frame
 from lumitexel.brdf import from_json
 from lumitexel.brdf.lafortune import (
+    bound_params,
     directional_albedo,
     evaluate_local,
+    lobe_albedo_bound,
     normal_gradient,
     param_jacobian,
     predict,
@@ -168,3 +170,61 @@ def test_json_roundtrip_and_errors(general):
     bad["rho_d"] = [0.1, "x", 0.2]
     with pytest.raises(InputError, match=r"brdf\.rho_d"):
         from_json(bad)
+
+
+THETAS = np.radians([0, 10, 20, 30, 45, 60, 75, 85])
+
+
+def _max_albedo(brdf, thetas=THETAS):
+    """Largest directional albedo over incidence angles, by numerical integration (the
+    Lafortune lobe is isotropic, so the azimuth of the light does not matter)."""
+    return np.max([directional_albedo(brdf, t, 384, 768) for t in thetas], axis=0)
+
+
+def test_lobe_albedo_bound_holds_and_is_tight_for_normalized_phong():
+    rng = np.random.default_rng(4)
+    for _ in range(12):
+        n = rng.uniform(1.0, 60.0)
+        cz = rng.uniform(0.6, 1.1)
+        cx = -cz * rng.uniform(0.5, 1.5) * rng.choice([-1.0, 1.0])
+        b = Lafortune(np.zeros(3), [[cx] * 3], [[cz] * 3], [[n] * 3])
+        bound = lobe_albedo_bound(b.to_params())[:, 0]
+        # the integral over the hemisphere never exceeds the closed-form bound (midpoint
+        # rule error on a lobe of N <= 60 at this resolution: well below 1 %)
+        assert np.all(_max_albedo(b) <= bound * 1.01)
+    # equality for the energy-normalized modified Phong lobe at normal incidence
+    for n in (1.0, 5.0, 40.0):
+        b = Lafortune.modified_phong(np.zeros(3), [n])
+        np.testing.assert_allclose(lobe_albedo_bound(b.to_params())[:, 0], 1.0, rtol=1e-12)
+        np.testing.assert_allclose(directional_albedo(b, 0.0, 384, 768), 1.0, atol=3e-3)
+
+
+def test_bound_params_respects_bounds_numerically():
+    rng = np.random.default_rng(5)
+    lobes = 2
+    p = np.empty((20, 3, 1 + 3 * lobes))
+    p[..., 0] = rng.uniform(-0.1, 0.5, size=(20, 3))
+    p[..., 1::3] = rng.uniform(-6.5, 2.0, size=(20, 3, lobes))
+    p[..., 2::3] = rng.uniform(0.2, 5.9, size=(20, 3, lobes))
+    p[..., 3::3] = rng.uniform(1.0, 4373.0, size=(20, 3, lobes))
+    q = bound_params(p, n_max=80.0, albedo_max=1.0)
+    assert q.shape == p.shape and np.all(q[..., 0] >= 0)
+    assert np.all(q[..., 3::3] <= 80.0) and np.all(q[..., 3::3] >= 1.0)
+    assert np.all(lobe_albedo_bound(q) <= 1.0 + 1e-9)
+    # |Cx|, Cz <= (N + 2) / (2 pi))^(1 / N) <= 1.07 for any N >= 1
+    assert np.all(np.abs(q[..., 1::3]) <= 1.07) and np.all(q[..., 2::3] <= 1.07)
+    # the lobes' shape (Cx / Cz) is kept; a plausible lobe is left as it is
+    np.testing.assert_allclose(q[..., 1::3] / q[..., 2::3], p[..., 1::3] / p[..., 2::3],
+                               rtol=1e-12)  # fmt: skip
+    ok = Lafortune.modified_phong([0.1, 0.2, 0.3], [20.0], ks=0.5).to_params()
+    np.testing.assert_array_equal(bound_params(ok, 80.0, 1.0), ok)
+    # numerically: no bounded BRDF's lobe reflects more than it receives
+    for j in range(0, 20, 4):
+        for lobe in range(lobes):
+            one = q[j][:, [0, 1 + 3 * lobe, 2 + 3 * lobe, 3 + 3 * lobe]].copy()
+            one[:, 0] = 0.0  # the lobe alone
+            assert np.all(_max_albedo(Lafortune.from_params(one)) <= 1.0 + 5e-3)
+    # an albedo unit > 1 (uncalibrated data) scales the bound
+    q3 = bound_params(p, n_max=80.0, albedo_max=3.0)
+    assert np.all(lobe_albedo_bound(q3) <= 3.0 + 1e-9)
+    assert np.any(lobe_albedo_bound(q3) > 1.0 + 1e-6)

@@ -13,8 +13,10 @@ from lumitexel.projection import (
     brdf_distance,
     cluster_adjacency,
     initial_bases,
+    lobe_bounds,
     project,
     project_weights,
+    sampling_spacing,
 )
 from lumitexel.synthetic import heldout_directions, synthetic_lumitexels, varying_lumitexels
 
@@ -205,7 +207,8 @@ def test_pfa_repairs_a_poor_basis(varying):
         c.errors,
         c.counts,
     )
-    sv = project(lt, poor, basis_size=3, pfa=True, pfa_iterations=40)
+    # (the PFA alone: no cluster prior, which would pull the weights back to the poor BRDFs)
+    sv = project(lt, poor, basis_size=3, pfa=True, pfa_iterations=40, cluster_prior=0)
     assert sv.rms["F"] < 0.5 * sv.rms["P"]
 
 
@@ -291,3 +294,56 @@ def test_pfa_sample_bound_and_warm_start(varying):
     assert same.rms["P"] == sv.rms["P"]  # P is always the initial bases'
     with pytest.raises(InputError, match="start_bases"):
         project(lt, c, basis_size=3, start_bases=[b[:2] for b in sv.bases])
+
+
+def test_sampling_spacing_of_a_single_view_is_the_light_spacing():
+    """One view along the normal, lights on a ring 8 degrees apart (and the pole): the
+    lobe variable's spacing is the angle between neighbouring lights (closed form)."""
+    from lumitexel.lumitexels import LumitexelSet
+
+    step = math.radians(8.0)
+    az = np.arange(12) * 2 * math.pi / 12
+    tilt = 12 * step / (2 * math.pi)  # ring radius so neighbours are `step` apart (small)
+    ring = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az),
+                     np.full(12, np.cos(tilt))], axis=1)  # fmt: skip
+    chord = 2 * math.asin(np.sin(tilt) * math.sin(math.pi / 12))  # neighbour angle on ring
+    lights = np.vstack([ring, [[0.0, 0.0, 1.0]]])
+    k = lights.shape[0]
+    lt = LumitexelSet(
+        offsets=np.array([0, k]), position=np.zeros((1, 3)), normal=np.array([[0.0, 0.0, 1.0]]),
+        light=lights.astype(np.float32), view=np.tile([0.0, 0.0, 1.0], (k, 1)).astype(np.float32),
+        reflectance=np.full((k, 3), 0.1, np.float32),
+    )  # fmt: skip
+    # ring lights: nearest neighbour min(chord, tilt); the pole: tilt; median of those
+    # (twice the half-vector angle is the light angle to first order: 1 % at 8 degrees)
+    expect = np.median([min(chord, tilt)] * 12 + [tilt])
+    got = sampling_spacing(lt, np.array([0]))
+    assert got == pytest.approx(expect, rel=1.5e-2)
+    # the exponent bound: a lobe of that full width at half maximum
+    lim = lobe_bounds(lt, np.array([0]), [Lafortune.modified_phong([0.1] * 3, [5.0])])
+    assert math.cos(got / 2) ** lim["n_max"] == pytest.approx(0.5, rel=1e-9)
+
+
+def test_pfa_bases_respect_the_lobe_bounds(varying):
+    """Every PFA basis lobe within lobe_bounds: N <= n_max, directional albedo <= the unit
+    (closed-form bound, and by integrating the lobe numerically)."""
+    from lumitexel.brdf.lafortune import directional_albedo, lobe_albedo_bound, stack_params
+
+    vs, c = varying
+    lt = vs.lumitexels
+    sv = project(lt, c, basis_size=4, pfa=True, pfa_iterations=15)
+    assert sv.parameters["lobe_bounds"] == "on"
+    start = initial_bases(lt, c, 4)
+    for k, basis in enumerate(sv.bases):
+        lim = lobe_bounds(lt, np.flatnonzero(c.labels == k), start[k])
+        p = stack_params(basis)
+        assert np.all(p[..., 3::3] <= lim["n_max"] * (1 + 1e-12))
+        assert np.all(lobe_albedo_bound(p) <= lim["albedo_max"] * (1 + 1e-9))
+        for b in basis:
+            lobe = Lafortune(np.zeros(3), b.cx, b.cz, b.n)
+            worst = max(directional_albedo(lobe, t, 256, 512).max()
+                        for t in np.radians([0.0, 30.0, 60.0]))  # fmt: skip
+            assert worst <= lim["albedo_max"] * (1 + 1e-2)
+    # off: the LM's own clamp only (a different result, the same chain keys)
+    off = project(lt, c, basis_size=4, pfa=True, pfa_iterations=15, lobe_bounds="off")
+    assert off.rms.keys() == sv.rms.keys() and off.parameters["lobe_bounds"] == "off"

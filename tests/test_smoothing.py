@@ -8,9 +8,11 @@ from lumitexel import InputError
 from lumitexel.clustering import cluster
 from lumitexel.options import ProjectOptions
 from lumitexel.projection import (
+    PRIOR_AUTO_GRID,
     coupled_weights,
     neighbour_graph,
     normal_equations,
+    prior_weights,
     project,
     project_weights,
 )
@@ -117,9 +119,15 @@ def test_coupled_solve_equals_dense_scipy_nnls():
 def test_zero_strength_reproduces_todays_weights(varying):
     vs, c = varying
     lt = vs.lumitexels
-    today = project(lt, c, basis_size=3, pfa=False)
-    zero = project(lt, c, basis_size=3, pfa=False, smoothness=0)
+    today = project(lt, c, basis_size=3, pfa=False, cluster_prior=0)
+    zero = project(lt, c, basis_size=3, pfa=False, smoothness=0, cluster_prior="0")
     np.testing.assert_array_equal(zero.weights, today.weights)
+    assert "smoothing" not in today.parameters
+    # prior 0 is the paper's NNLS, computed independently per cluster
+    for k, basis in enumerate(today.bases):
+        sel = np.flatnonzero(c.labels == k)
+        w = project_weights(lt, basis, sel)[0].astype(np.float32)
+        np.testing.assert_array_equal(today.weights[sel, : len(basis)], w)
     # the coupled solver with lam = mu = 0 returns its start exactly ...
     basis = today.bases[0]
     idx = np.flatnonzero(c.labels == 0)
@@ -170,6 +178,83 @@ def test_a_sharp_material_edge_is_kept():
     for side in (0, 1):
         sel = edge & (labels == side)
         np.testing.assert_allclose(kept[sel].mean(axis=0), truth[sel][0], atol=0.05)
+
+
+def test_prior_only_solve_equals_dense_scipy_nnls():
+    """No coupling (smoothness 0), prior mu > 0: each lumitexel's solve is the NNLS of its
+    data rows stacked on sqrt(mu) I t = sqrt(mu) p, exact in one sweep."""
+    a, r, pos, labels = _random_problem(k=20, seed=3)
+    k, rows, m = a.shape
+    g, h = np.einsum("kri,krj->kij", a, a), np.einsum("kri,kr->ki", a, r)
+    empty = (np.zeros(k + 1, dtype=np.int64), np.zeros(0, dtype=np.int64))
+    prior = np.array([0.2, 0.5, 0.3])
+    for mu in (0.05, 1.0, 30.0):
+        t = coupled_weights(g, h, np.zeros((k, m)), empty, 0.0, mu, prior, sweeps=1)
+        for i in range(k):
+            stacked = np.vstack([a[i], np.sqrt(mu) * np.eye(m)])
+            ref, _ = scipy_nnls(stacked, np.concatenate([r[i], np.sqrt(mu) * prior]))
+            np.testing.assert_allclose(t[i], ref, atol=1e-10)
+        # the same through prior_weights (the regularized-NNLS kernel), value kind
+        np.testing.assert_allclose(prior_weights(g, h, np.zeros((k, m)), mu, prior), t,
+                                   atol=1e-10)  # fmt: skip
+        # shape kind: the stacked rows sqrt(mu) (I - p p^T / p.p) t = 0
+        ts = prior_weights(g, h, np.zeros((k, m)), mu, prior, "shape")
+        proj = np.eye(m) - np.outer(prior, prior) / (prior @ prior)
+        for i in range(k):
+            stacked = np.vstack([a[i], np.sqrt(mu) * proj])
+            ref, _ = scipy_nnls(stacked, np.concatenate([r[i], np.zeros(m)]))
+            np.testing.assert_allclose(ts[i], ref, atol=1e-9)
+    # a strong prior pulls every lumitexel to the prior; the shape prior to its direction,
+    # with the scale of the lumitexel's own least-squares fit along it
+    t = coupled_weights(g, h, np.zeros((k, m)), empty, 0.0, 1e8, prior, sweeps=1)
+    np.testing.assert_allclose(t, np.broadcast_to(prior, t.shape), atol=1e-6)
+    ts = prior_weights(g, h, np.zeros((k, m)), 1e8, prior, "shape")
+    alpha = np.maximum(h @ prior, 0) / np.einsum("i,kij,j->k", prior, g, prior)
+    np.testing.assert_allclose(ts, alpha[:, None] * prior[None, :], atol=1e-5)
+
+
+def test_prior_auto_is_the_default_and_validated(varying):
+    vs, c = varying
+    lt = vs.lumitexels
+    assert ProjectOptions().cluster_prior == "auto" and ProjectOptions().smoothness == "0"
+    sv = project(lt, c, basis_size=3, pfa=False)
+    rec = sv.parameters["smoothing"]
+    cands = rec["candidates"]
+    grid = [b for b in PRIOR_AUTO_GRID if b > 0]
+    assert [(x["cluster_prior"], x["prior_kind"]) for x in cands] == [(0.0, "value")] + [
+        (b, "value") for b in grid] + [(b, "shape") for b in grid]  # fmt: skip
+    assert all(x["smoothness"] == 0.0 for x in cands)
+    errs = [x["validation_rms"] for x in cands]
+    assert rec["cluster_prior"] == cands[int(np.argmin(errs))]["cluster_prior"]
+    # the chosen prior's weights on all samples: each lumitexel's own regularized NNLS
+    # (independently: scipy on G + mu s I, h + mu s p through a Cholesky factor)
+    from lumitexel.projection import _scale
+
+    mu, kind = rec["cluster_prior"], rec["prior_kind"]
+    for k, basis in enumerate(sv.bases):
+        sel = np.flatnonzero(c.labels == k)
+        g, h, _ = normal_equations(lt, basis, sel)
+        reg = mu * _scale(g)
+        m = len(basis)
+        p = np.eye(m)[0]
+        rmat, rvec = (reg * np.eye(m), reg * p) if kind == "value" else (
+            reg * (np.eye(m) - np.outer(p, p)), np.zeros(m))  # fmt: skip
+        for j in range(0, sel.size, 97):
+            if reg == 0.0:
+                break
+            low = np.linalg.cholesky(g[j] + rmat)
+            ref, _ = scipy_nnls(low.T, np.linalg.solve(low, h[j] + rvec))
+            np.testing.assert_allclose(sv.weights[sel[j], : len(basis)], ref, rtol=1e-4,
+                                       atol=1e-6)  # fmt: skip
+    # few samples (3-6) per lumitexel, 3 basis BRDFs: the prior helps on held-out views
+    assert min(errs) < errs[0]
+    # a set without image ids keeps the paper's projection (the reason recorded)
+    lt2 = vs.lumitexels.subset(np.arange(lt.n_lumitexels))
+    lt2.image = None
+    sv2 = project(lt2, c, basis_size=3, pfa=False)
+    assert "image ids" in sv2.parameters["smoothing"]["validation"]
+    ref = project(lt2, c, basis_size=3, pfa=False, cluster_prior=0)
+    np.testing.assert_array_equal(sv2.weights, ref.weights)
 
 
 # ---------------------------------------------------------- by validation

@@ -407,9 +407,22 @@ class ProjectOptions(Options):
         "(relative to the median trace of the normal equations): a number >= 0 (0: the "
         "paper's independent projection) or auto (chosen by held-out views)",
     )  # fmt: skip
-    cluster_prior: float = option(0.0, "pull of the weights towards the cluster BRDF alone, "
-                                  "with a numeric smoothness (relative as smoothness)", low=0.0,
-                                  cli=False)  # fmt: skip
+    cluster_prior: str = option(
+        "auto", "pull of the weights towards the cluster BRDF (relative as smoothness; "
+        "strongest where a lumitexel has few samples): a number >= 0 (0: none, the paper) or "
+        "auto (chosen by held-out views from a few strengths, cheaply: with smoothness 0 every "
+        "lumitexel's solve is one NNLS; with smoothness auto both are chosen together)",
+    )  # fmt: skip
+    prior_kind: str = option(
+        "auto", "what the cluster prior pulls: value (the weights towards the cluster BRDF's "
+        "blend), shape (only the blend's shape; each lumitexel keeps its own scale: albedo "
+        "drift) or auto (cluster_prior auto with smoothness 0 tries both)",
+        choices=("auto", "value", "shape"), cli=False)  # fmt: skip
+    lobe_bounds: str = option(
+        "on", "keep the PFA bases physically plausible: on (every lobe's directional albedo "
+        "<= 1, in the data's units when uncalibrated, and N no sharper than the angular "
+        "sampling resolves or the cluster BRDFs' lobes), energy (the albedo bound alone) or "
+        "off (docs/projection.md)", choices=("on", "energy", "off"))  # fmt: skip
     validation_fraction: float = option(0.2, "share of the views (lights of a single-view "
                                         "set) held out to choose smoothness auto", low=0.0,
                                         high=1.0, low_open=True, high_open=True,
@@ -429,7 +442,7 @@ class ProjectOptions(Options):
 
     @classmethod
     def check(cls, name: str, value, label: str):
-        if name != "smoothness":
+        if name not in ("smoothness", "cluster_prior"):
             return super().check(name, value, label)
         return smoothness_value(value, label)
 

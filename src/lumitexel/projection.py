@@ -47,7 +47,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .brdf import from_json
-from .brdf.lafortune import Lafortune, predict, stack_params
+from .brdf.lafortune import Lafortune, bound_params, predict, stack_params
 from .clustering import Clustering, select_lumitexels
 from .constants import tol
 from .errors import InputError
@@ -56,8 +56,8 @@ from .fitting import fit_brdf
 from .kernels.lm import clamp_params, lm_solve, observed_fmax
 from .kernels.nnls import nnls
 from .kernels.projection import FEW_SAMPLES, RANK_DEFICIENT, normal_eqs_kernel, project_kernel
-from .kernels.samples import CHUNK, Problem, chunks, prepare
-from .kernels.smooth import greedy_colours, smooth_weights
+from .kernels.samples import CHUNK, Problem, chunks, prepare, sample_index
+from .kernels.smooth import greedy_colours, regularized_weights, smooth_weights
 from .lumitexels import LumitexelSet, hemisphere_pairs
 from .options import ProjectOptions
 from .validation import split_samples
@@ -65,19 +65,30 @@ from .validation import split_samples
 __all__ = [
     "SVBRDF",
     "SetOps",
+    "albedo_unit",
     "brdf_distance",
     "coupled_weights",
     "initial_bases",
+    "lobe_bounds",
     "neighbour_graph",
     "normal_equations",
+    "prior_weights",
     "project",
     "project_weights",
     "project_with",
+    "sampling_spacing",
 ]
 
 #: Relative coupling strengths (smoothness, cluster prior) tried by ``smoothness="auto"``.
 SMOOTHNESS_GRID = (0.0, 0.03, 0.3, 3.0)
 PRIOR_GRID = (0.0, 0.1, 1.0, 10.0)
+#: Cluster-prior strengths tried by ``cluster_prior="auto"`` (a numeric smoothness).
+PRIOR_AUTO_GRID = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
+
+#: Lumitexels of a cluster whose sampling sets the lobe-exponent bound (:func:`lobe_bounds`).
+BOUND_LUMITEXELS = 2000
+#: A PFA lobe may be this many times as sharp as the start basis' sharpest (:func:`lobe_bounds`).
+BASIS_N_FACTOR = 3.0
 
 FORMAT = "lumitexel-svbrdf"
 VERSION = 1
@@ -473,21 +484,113 @@ def _blend_sse(lt, idx, params, weights):
 
 
 # ---------------------------------------------------------------------------- driver
-def _pfa(lt, idx, basis, s, max_iter, active=False):
-    """Principal function analysis of one cluster: LM on all basis BRDFs at once."""
+def sampling_spacing(lt, lum, max_lumitexels: int = BOUND_LUMITEXELS) -> float:
+    """Angular spacing (radians) of the lumitexels' samples in the lobe's variable.
+
+    A lobe ``cos^N alpha`` (``alpha`` the angle between the light and the mirrored view)
+    is a function of the half vector ``h``, ``alpha ~ 2 angle(h, n)``; per lumitexel the
+    spacing is the median over its samples (both directions above the horizon) of twice
+    the angle to the nearest other sample's half vector (one view: the angle between
+    neighbouring lights).  Returned: the median over up to ``max_lumitexels`` lumitexels
+    of ``lum`` (evenly spaced in ``lum``; those with fewer than 2 such samples skipped),
+    or ``nan`` when none has two.
+    """
+    lum = np.asarray(lum, dtype=np.int64)
+    if lum.size > max_lumitexels:
+        lum = lum[np.linspace(0, lum.size - 1, max_lumitexels).astype(np.int64)]
+    out = []
+    for i in lum:
+        a, b = int(lt.offsets[i]), int(lt.offsets[i + 1])
+        if b - a < 2:
+            continue
+        n = lt.normal[i].astype(np.float64)
+        u, v = lt.light[a:b].astype(np.float64), lt.view[a:b].astype(np.float64)
+        keep = (u @ n > 0.0) & (v @ n > 0.0)
+        if keep.sum() < 2:
+            continue
+        h = u[keep] + v[keep]
+        h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-300)
+        cos = h @ h.T
+        np.fill_diagonal(cos, -2.0)
+        out.append(float(np.median(2.0 * np.arccos(np.clip(cos.max(axis=1), -1.0, 1.0)))))
+    return float(np.median(out)) if out else float("nan")
+
+
+def albedo_unit(lt, lum) -> float:
+    """The energy bound's unit: 1, or ``pi`` times the 90th percentile of the samples'
+    BRDF values ``r / u_z`` (``u_z >= 0.1``) where that is larger (uncalibrated
+    photographs, in which a matte surface's ``pi f`` already exceeds 1: the bound is then
+    relative to the data's own white level)."""
+    lum = np.asarray(lum, dtype=np.int64)
+    idx = sample_index(lt, lum)
+    own = np.repeat(lum, lt.offsets[lum + 1] - lt.offsets[lum])
+    uz = np.einsum("ij,ij->i", lt.light[idx].astype(np.float64), lt.normal[own])
+    keep = uz >= 0.1
+    if not keep.any():
+        return 1.0
+    f = lt.reflectance[idx[keep]].astype(np.float64).max(axis=1) / uz[keep]
+    return max(1.0, math.pi * float(np.quantile(f, 0.9)))
+
+
+def lobe_bounds(lt, lum, basis) -> dict:
+    """The plausibility bounds of a cluster's PFA bases (:func:`bound_params`).
+
+    ``n_max``: the larger of the sharpest lobe the lumitexels' angular sampling resolves
+    (full width at half maximum of ``cos^N`` equal to :func:`sampling_spacing`, so a lobe
+    anywhere is seen at >= half its peak by some sample: ``N = ln 0.5 / ln cos(d / 2)``)
+    and :data:`BASIS_N_FACTOR` times the sharpest lobe of the start basis (the cluster
+    BRDFs, fitted to the pooled samples of whole clusters, and the ``1 + variant``
+    variant: PFA may sharpen a lobe that clustering broadened, to ``1 / sqrt 3`` of its
+    width, but not to a spike no lumitexel's sampling resolves); ``albedo_max``: every
+    lobe's directional albedo at most :func:`albedo_unit` (energy conservation).
+    """
+    spacing = sampling_spacing(lt, lum)
+    n_basis = BASIS_N_FACTOR * float(max(float(np.max(b.n)) for b in basis))
+    n_sampling = (
+        math.log(0.5) / math.log(math.cos(0.5 * spacing))
+        if math.isfinite(spacing) and spacing > 0.0
+        else tol.n_max
+    )
+    return {
+        "n_max": float(min(max(n_sampling, n_basis), tol.n_max)),
+        "albedo_max": albedo_unit(lt, lum),
+        "spacing_deg": math.degrees(spacing) if math.isfinite(spacing) else None,
+        "n_sampling": float(n_sampling),
+    }
+
+
+def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on"):
+    """Principal function analysis of one cluster: LM on all basis BRDFs at once
+    (``bounded``: every trial kept within :func:`lobe_bounds`, ``"on"``; ``"energy"``: the
+    albedo bound alone; ``"off"``: the LM's own clamp only)."""
     lum, lum_w = prepare(lt, idx)
     params = clamp_params(stack_params(basis))
     prob = Problem(lt, lum, lum_w, s, CHUNK, blend=np.zeros((lum.size, params.shape[0])))
     prob.fmax = observed_fmax(lt, lum)
     params = clamp_params(params, prob.fmax)
+    bound = None
+    if bounded in ("on", "energy"):
+        lim = lobe_bounds(lt, lum, basis)
+        n_max = lim["n_max"] if bounded == "on" else None
+
+        def bound(p):
+            return bound_params(p, n_max, lim["albedo_max"])
+
+        params = bound(params)
 
     def reproject(p):
+        if bound is not None:
+            # the LM's own clamp (kernels/lm.py) knows the lobe-peak bound only: the trial
+            # it hands over is a fresh array, bounded here in place before it is scored
+            p[...] = bound(p)
         prob.blend = project_weights(lt, p, lum, s)[0]
 
     history = []
     params, _, _, _, iterations, _ = lm_solve(
         prob, params, max_iter, 1e-9, 1e-8, history, reproject, active=active
     )
+    if bound is not None:
+        params = bound(params)  # idempotent on the bounded iterates
     return [Lafortune.from_params(p) for p in params], history, iterations
 
 
@@ -618,7 +721,12 @@ def project_with(
             if idx.size > size:
                 idx = idx[ops.select(idx, size, seed)]
             jobs.append((idx, basis if start_bases is None else start_bases[c]))
-        new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set)
+        if opts.lobe_bounds == "on":
+            new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set)
+        elif isinstance(ops, SetOps):
+            new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set, opts.lobe_bounds)
+        else:
+            raise InputError("project.lobe_bounds: a chunked PFA always bounds the lobes")
         for c, (idx, _) in enumerate(jobs):
             say(f"PFA cluster {c}: {len(bases[c])} basis BRDFs on {idx.size} lumitexels")
         prior = clustering.brdfs if opts.few_sample_prior else None
@@ -627,16 +735,24 @@ def project_with(
         result.cluster_brdfs = list(clustering.brdfs)
         if chain:
             rms["F"] = ops.rms(new_bases, labels, weights)
-    if opts.smoothness != "0":
-        lt = ops.lumitexels
-        smoothing = _smoothing(
-            lt, labels, result.bases, result.weights, opts, say, clustering.brdfs
-        )
-        result.weights = smoothing.pop("weights")
-        if chain:
-            rms["F" if pfa else "P"] = result.rms_error(lt)
+    smoothing = None
+    if opts.smoothness != "0" or opts.cluster_prior != "0":
+        lt = getattr(ops, "lumitexels", None)
+        if lt is None and opts.smoothness == "0" and opts.cluster_prior == "auto":
+            # a chunked run (no set in memory): the default prior is left out, said so
+            smoothing = {"smoothness": 0.0, "cluster_prior": 0.0,
+                         "validation": "not with a chunked run"}  # fmt: skip
+        else:
+            if lt is None:
+                raise InputError("project.smoothness / cluster_prior: only 0 with a chunked run")
+            smoothing = _smoothing(
+                lt, labels, result.bases, result.weights, opts, say, clustering.brdfs
+            )
+            result.weights = smoothing.pop("weights")
+            if chain:
+                rms["F" if pfa else "P"] = result.rms_error(lt)
     result.parameters = opts.asdict()
-    if opts.smoothness != "0":
+    if smoothing is not None:
         result.parameters["smoothing"] = smoothing
     if pfa and chain:
         say(f"F-RMS {rms['F']:.5g}")
@@ -695,10 +811,12 @@ class SetOps:
         """Positions in ``idx`` of ``size`` of its lumitexels (:func:`select_lumitexels`)."""
         return select_lumitexels(self.lumitexels.subset(idx), size, seed)
 
-    def pfa(self, jobs, s, max_iter, active=False) -> list:
+    def pfa(self, jobs, s, max_iter, active=False, bounded="on") -> list:
         """The PFA bases of every ``(indices, start basis)`` of ``jobs`` (indices None:
-        all lumitexels; ``active``: the active-set LM step)."""
-        return [_pfa(self.lumitexels, idx, start, s, max_iter, active)[0] for idx, start in jobs]
+        all lumitexels; ``active``: the active-set LM step; ``bounded``: the lobes kept
+        within :func:`lobe_bounds`, ``on`` / ``energy`` / ``off`` as ``lobe_bounds``)."""
+        return [_pfa(self.lumitexels, idx, start, s, max_iter, active, bounded)[0]
+                for idx, start in jobs]  # fmt: skip
 
 
 def _one_rms(lt, samples=200000, seed=0):
@@ -776,9 +894,41 @@ class _ClusterSystem:
         self.graph = _subgraph(graph, self.idx)
         self.scale = _scale(self.g)
 
-    def solve(self, lam, mu, sweeps, prior=None):
+    def solve(self, lam, mu, sweeps, prior=None, kind="value"):
+        if lam <= 0.0 and mu > 0.0:  # uncoupled: one regularized NNLS per lumitexel
+            return prior_weights(self.g, self.h, self.start, mu * self.scale, prior, kind)
+        if kind != "value":
+            raise InputError(f"cluster prior kind {kind!r} needs smoothness 0")
         return coupled_weights(self.g, self.h, self.start, self.graph, lam * self.scale,
                                mu * self.scale, prior, sweeps=sweeps)  # fmt: skip
+
+
+def prior_weights(g, h, start, mu, prior=None, kind="value"):
+    """Non-negative weights pulled towards the cluster prior ``p`` (uncoupled, §8 extension).
+
+    ``kind = "value"``: minimizes ``E_L(t) + mu |t - p|^2`` (the cluster BRDF's blend with
+    its own scale; :func:`coupled_weights` without neighbours); ``"shape"``: ``E_L(t) +
+    mu |t - (p.t / p.p) p|^2``, the part of ``t`` off the direction of ``p``: the lumitexel
+    keeps its own scale (albedo) and only its blend's shape is pulled to the cluster BRDF's.
+    Each lumitexel is one exact NNLS (:func:`lumitexel.kernels.smooth.regularized_weights`);
+    a singular one keeps its ``start`` weights.  ``mu = 0`` returns ``start``.
+    """
+    g = np.ascontiguousarray(g, dtype=np.float64)
+    h = np.ascontiguousarray(h, dtype=np.float64)
+    k, m = h.shape
+    t0 = np.ascontiguousarray(np.array(start, dtype=np.float64).reshape(k, m))
+    if mu <= 0.0:
+        return t0
+    p = np.eye(m)[0] if prior is None else np.asarray(prior, dtype=np.float64)
+    if kind == "value":
+        reg, rhs = mu * np.eye(m), mu * p
+    elif kind == "shape":
+        reg, rhs = mu * (np.eye(m) - np.outer(p, p) / float(p @ p)), np.zeros(m)
+    else:
+        raise InputError(f"cluster prior kind: 'value' or 'shape', got {kind!r}")
+    out = np.empty_like(t0)
+    regularized_weights(g, h, np.ascontiguousarray(reg), np.ascontiguousarray(rhs), t0, out)
+    return out
 
 
 def cluster_prior_weights(basis, brdf) -> np.ndarray:
@@ -795,40 +945,68 @@ def cluster_prior_weights(basis, brdf) -> np.ndarray:
 
 
 def _smoothing(lt, labels, bases, weights, opts, say, brdfs=None):
-    """Coupled weights of every lumitexel (``opts.smoothness`` a number or ``"auto"``)."""
+    """Coupled weights of every lumitexel (``opts.smoothness`` and ``opts.cluster_prior``
+    numbers or ``"auto"``; ``smoothness`` auto chooses both on the grid, ``cluster_prior``
+    auto alone chooses the prior (strength on :data:`PRIOR_AUTO_GRID`, and with smoothness
+    0 its kind, ``opts.prior_kind`` auto) for the given smoothness)."""
     record = {}
-    lam, mu = None, opts.cluster_prior
     priors = [None if brdfs is None else cluster_prior_weights(b, brdfs[c])
               for c, b in enumerate(bases)]  # fmt: skip
+    kinds = ("value", "shape") if opts.prior_kind == "auto" else (opts.prior_kind,)
     if opts.smoothness == "auto":
-        try:
-            lam, mu, record = _choose_smoothness(lt, labels, bases, opts, priors)
-        except InputError as exc:  # no image ids, or a single image: nothing to hold out
-            lam, mu, record = 0.0, 0.0, {"validation": str(exc)}
-        say(f"smoothness {lam:g}, cluster prior {mu:g} (by validation)")
-    else:
+        cands = [(a, b, "value") for a in SMOOTHNESS_GRID for b in PRIOR_GRID]
+    elif opts.cluster_prior == "auto":
         lam = float(opts.smoothness)
-    graph = neighbour_graph(lt.position, labels, opts.neighbours)
+        kinds = kinds if lam == 0.0 else ("value",)
+        cands = [(lam, 0.0, kinds[0])] + [(lam, b, kd) for kd in kinds
+                                          for b in PRIOR_AUTO_GRID if b > 0.0]  # fmt: skip
+    else:
+        cands = None
+    if cands is not None:
+        try:
+            lam, mu, kind, record = _choose_smoothness(lt, labels, bases, opts, priors, cands)
+        except InputError as exc:  # no image ids, or a single image: nothing to hold out
+            lam, mu, kind = cands[0]
+            record = {"validation": str(exc)}
+        say(f"smoothness {lam:g}, cluster prior {mu:g} ({kind}; by validation)")
+    else:
+        lam, mu = float(opts.smoothness), float(opts.cluster_prior)
+        kind = "value" if opts.prior_kind == "auto" else opts.prior_kind
+    graph = (
+        neighbour_graph(lt.position, labels, opts.neighbours)
+        if lam > 0.0
+        else _NO_GRAPH(lt.n_lumitexels)
+    )
     start, weights = weights, np.zeros_like(weights)
     for c, basis in enumerate(bases):
         if not np.any(labels == c):
             continue
         own = start[labels == c, : len(basis)]
         sysc = _ClusterSystem(lt, labels, graph, c, basis, opts.s, own)
-        weights[sysc.idx, : len(basis)] = sysc.solve(lam, mu, opts.smoothing_sweeps, priors[c])
-    record.update({"smoothness": lam, "cluster_prior": mu, "weights": weights})
+        weights[sysc.idx, : len(basis)] = sysc.solve(lam, mu, opts.smoothing_sweeps, priors[c],
+                                                     kind)  # fmt: skip
+    record.update({"smoothness": lam, "cluster_prior": mu, "prior_kind": kind,
+                   "weights": weights})  # fmt: skip
     return record
 
 
-def _choose_smoothness(lt, labels, bases, opts, priors):
-    """Fit on a split's training views for every (smoothness, prior) of the grid; the pair
-    with the lowest validation RMS (ties: the weaker), and every candidate's error."""
+def _NO_GRAPH(n):  # noqa: N802
+    """The empty neighbour graph of ``n`` lumitexels (no coupling: the prior alone)."""
+    return np.zeros(n + 1, dtype=np.int64), np.zeros(0, dtype=np.int64)
+
+
+def _choose_smoothness(lt, labels, bases, opts, priors, cands):
+    """Fit on a split's training views for every (smoothness, prior, kind) of ``cands``; the
+    candidate with the lowest validation RMS (ties: the first, the weakest), and every
+    candidate's error.  Without coupling (every smoothness 0) each candidate is one NNLS
+    per lumitexel on the training split's normal equations (computed once)."""
     split = split_samples(lt, opts.validation_fraction, opts.seed)
     tr, val = split.train, split.validation
     lab_tr = labels[split.train_lumitexels]
     lab_val = lab_tr[split.validation_in_train]
-    graph = neighbour_graph(tr.position, lab_tr, opts.neighbours)
-    cands = [(a, b) for a in SMOOTHNESS_GRID for b in PRIOR_GRID]
+    coupled = any(a > 0.0 for a, _, _ in cands)
+    graph = (neighbour_graph(tr.position, lab_tr, opts.neighbours) if coupled
+             else _NO_GRAPH(tr.n_lumitexels))  # fmt: skip
     sse = np.zeros(len(cands))
     for c, basis in enumerate(bases):
         if not np.any(lab_tr == c):
@@ -839,17 +1017,17 @@ def _choose_smoothness(lt, labels, bases, opts, priors):
             continue
         gv, hv, cv = normal_equations(val, basis, vidx, opts.s)
         local = np.searchsorted(sysc.idx, split.validation_in_train[vidx])
-        for j, (a, b) in enumerate(cands):
-            t = sysc.solve(a, b, opts.smoothing_sweeps, priors[c])[local]
+        for j, (a, b, kind) in enumerate(cands):
+            t = sysc.solve(a, b, opts.smoothing_sweeps, priors[c], kind)[local]
             e = np.einsum("ki,kij,kj->k", t, gv, t) - 2.0 * np.einsum("ki,ki->k", hv, t) + cv
             sse[j] += float(np.sum(np.maximum(e, 0.0)))
     rms = np.sqrt(sse / (3.0 * val.n_samples))
     best = int(np.argmin(rms))
     record = {
         "candidates": [
-            {"smoothness": a, "cluster_prior": b, "validation_rms": float(r)}
-            for (a, b), r in zip(cands, rms, strict=True)
+            {"smoothness": a, "cluster_prior": b, "prior_kind": kind, "validation_rms": float(r)}
+            for (a, b, kind), r in zip(cands, rms, strict=True)
         ],  # fmt: skip
         "validation": split.summary(),
     }
-    return cands[best][0], cands[best][1], record
+    return (*cands[best], record)

@@ -53,7 +53,9 @@ from ..errors import InputError
 
 __all__ = [
     "Lafortune",
+    "bound_params",
     "evaluate_local",
+    "lobe_albedo_bound",
     "normal_gradient",
     "param_jacobian",
     "predict",
@@ -450,6 +452,74 @@ def directional_albedo(brdf: Lafortune, theta, n_theta: int = 256, n_phi: int = 
     f = evaluate_local(brdf.to_params(), np.broadcast_to(u, v.shape), v)
     w = (1.0 / n_theta) * (2.0 * math.pi / n_phi)
     return (f * v[:, 2:3]).sum(axis=0) * w
+
+
+def lobe_albedo_bound(params) -> np.ndarray:
+    """Upper bound of every lobe's directional albedo, over all incidence directions.
+
+    For a unit light direction ``u`` the lobe is ``max(0, w . v)^N`` with
+    ``w = (Cx u_x, Cx u_y, Cz u_z)``, ``|w| <= max(|Cx|, Cz)``; its directional albedo
+    ``integral max(0, w . v)^N v_z dv`` over the upper hemisphere is at most that of a lobe
+    around the normal, ``|w|^N 2 pi / (N + 2)`` (the cosine ``v_z`` is largest there and no
+    part of the lobe is cut by the horizon).  Hence
+
+        a_lobe <= max(|Cx|, Cz)^N 2 pi / (N + 2),
+
+    with equality for a lobe of the normalized modified Phong model at normal incidence
+    (:meth:`Lafortune.modified_phong` with ``ks = 1`` has bound 1).  The tests check the
+    bound against :func:`directional_albedo` integrated numerically.
+
+    Parameters
+    ----------
+    params : (..., 3, 1 + 3L) float
+
+    Returns
+    -------
+    (..., 3, L) float64
+    """
+    p = np.asarray(params, dtype=np.float64)
+    cx, cz, n = p[..., 1::3], p[..., 2::3], p[..., 3::3]
+    e = n * np.log(np.maximum(np.maximum(np.abs(cx), cz), 1e-300))
+    return np.exp(np.minimum(e, _EXP_MAX)) * 2.0 * math.pi / (n + 2.0)
+
+
+def bound_params(params, n_max=None, albedo_max=None) -> np.ndarray:
+    """Keep lobes physically plausible: ``N <= n_max`` and every lobe's directional albedo
+    (:func:`lobe_albedo_bound`) ``<= albedo_max`` (energy conservation).
+
+    The exponent is clipped first; a lobe above the albedo bound then has ``Cx`` and ``Cz``
+    scaled together (its shape kept, only its magnitude reduced) to the bound, so
+    ``max(|Cx|, Cz) <= (albedo_max (N + 2) / 2 pi)^(1 / N)``: with ``albedo_max = 1`` at most
+    1.07 for any ``N >= 1``, the bound on ``|Cx|`` and ``Cz``.  ``rho_d >= 0`` and
+    ``Cz >= tol.cz_min`` as in the LM's clamp (a lobe so scaled keeps ``Cz >= cz_min``).
+
+    Parameters
+    ----------
+    params : (..., 3, 1 + 3L) float
+        Not modified.
+    n_max : float, optional
+        Largest lobe exponent (None: ``tol.n_max``).
+    albedo_max : float, optional
+        Largest directional albedo of a lobe, in the units of the samples (None: no bound).
+
+    Returns
+    -------
+    (..., 3, 1 + 3L) float64
+        The bounded copy.
+    """
+    p = np.array(params, dtype=np.float64)
+    np.maximum(p[..., 0], 0.0, out=p[..., 0])
+    np.maximum(p[..., 2::3], tol.cz_min, out=p[..., 2::3])
+    top = tol.n_max if n_max is None else min(float(n_max), tol.n_max)
+    np.clip(p[..., 3::3], tol.n_min, max(top, tol.n_min), out=p[..., 3::3])
+    if albedo_max is not None:
+        cx, cz, n = p[..., 1::3], p[..., 2::3], p[..., 3::3]
+        peak = n * np.log(np.maximum(np.maximum(np.abs(cx), cz), 1e-300))
+        excess = peak - np.log(float(albedo_max) * (n + 2.0) / (2.0 * math.pi))
+        scale = np.exp(-np.maximum(excess, 0.0) / n)
+        p[..., 1::3] = cx * scale
+        p[..., 2::3] = np.maximum(cz * scale, tol.cz_min)
+    return p
 
 
 def predict_each(params, light, view, normal) -> np.ndarray:

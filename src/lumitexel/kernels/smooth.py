@@ -17,6 +17,13 @@ the (strictly convex where ``lam deg + mu > 0``) objective, so the sweeps conver
 minimizer.  A lumitexel with
 ``lam deg_L + mu = 0`` keeps its start weights (the unregularized projection with its
 fallbacks).
+
+:func:`regularized_weights` is the uncoupled case with a general quadratic prior: every
+lumitexel independently the exact NNLS of ``(G_L + R) t = h_L + b`` (``R`` an ``m x m``
+positive semi-definite matrix, ``b`` an ``m``-vector shared by all lumitexels); with
+``R = mu I``, ``b = mu p`` it equals one sweep of :func:`smooth_weights` without
+neighbours.  Lumitexels are independent, so it runs in parallel and its result does not
+depend on the thread count.
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ import numpy as np
 
 from .nnls import chol_solve, full_rank, nnls_normal, nnls_work
 
-__all__ = ["greedy_colours", "smooth_weights"]
+__all__ = ["greedy_colours", "regularized_weights", "smooth_weights"]
 
 
 @nb.njit(cache=True)
@@ -103,3 +110,39 @@ def smooth_weights(g, h, t0, nbr_off, nbr_idx, order, colour_off, lam, mu, prior
                 if ok:
                     for q in range(m):
                         t[i, q] = x[q]
+
+
+@nb.njit(cache=True, parallel=True)
+def regularized_weights(g, h, reg, rhs, t0, t):
+    """Per lumitexel the NNLS of ``(g[i] + reg) t = h[i] + rhs`` into ``t[i]`` (``t0[i]``
+    where that system is singular, as the unregularized projection's fallback).
+
+    ``g`` (k, m, m), ``h`` (k, m), ``reg`` (m, m), ``rhs`` (m,), ``t0`` and ``t`` (k, m).
+    """
+    k, m = h.shape
+    for i in nb.prange(k):
+        amat = np.empty((m, m))
+        b = np.empty(m)
+        chol = np.empty((m, m))
+        invd = np.empty(m)
+        ident = np.empty(m, dtype=np.int64)
+        yv = np.empty(m)
+        x = np.empty(m)
+        work = nnls_work(m)
+        for q in range(m):
+            b[q] = h[i, q] + rhs[q]
+            for r in range(m):
+                amat[q, r] = g[i, q, r] + reg[q, r]
+        ok = full_rank(amat, chol, invd, ident)
+        if ok:
+            chol_solve(b, ident, m, chol, invd, yv, x)
+            positive = True
+            for q in range(m):
+                positive = positive and x[q] > 0.0
+            if not positive:
+                bmax = 0.0
+                for q in range(m):
+                    bmax = max(bmax, abs(b[q]))
+                ok = nnls_normal(amat, b, x, 1e-14 * bmax, work)
+        for q in range(m):
+            t[i, q] = x[q] if ok else t0[i, q]

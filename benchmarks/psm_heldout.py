@@ -1,0 +1,130 @@
+"""Real photographs, held-out lights: our model vs Lambertian photometric stereo (issue 15).
+
+For each psmImages object (../shared/data/psmImages: 12 lights, one view, 8-bit images
+treated as linear) two of the twelve lights are held out (whole images,
+``lumitexel.validation.split_samples`` with fraction 2/12, seeded by ``--seed``).  On the
+ten training lights:
+
+- the Lambertian baseline: least-squares photometric stereo per pixel
+  (``lumitexel.baselines.woodham``: normal and per-channel albedo), predicting a held-out
+  sample as ``albedo max(0, l . n)``;
+- ours: the default pipeline (cluster, project with PFA, normal fit;
+  ``lumitexel.heldout.heldout_chain``, which fits on exactly these training lights),
+  started from the Woodham normals of the *training* lights (no held-out light reaches
+  the fit), once per configuration: ``today`` (the options as they were before issue 15's
+  bounds and prior: ``lobe_bounds="off"``, ``cluster_prior=0``) and ``new`` (the current
+  defaults), measured in the same run.
+
+Printed per object: the relative RMS ``sqrt(sum r^2 / sum obs^2)`` over the held-out
+samples of the Lambertian fit and of every stage (C cluster BRDFs, F projection, NF
+normal fit: the default model), and the ratio NF / Lambertian (target <= 0.95 on every
+object, aim 0.9).  ``--select`` also scores the stage a second, inner split of the
+ten training lights would choose (``select_stage``; the pipeline's ``--select-by-heldout``).
+
+Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
+      [--stride 2] [--seed 0] [--configs today new] [--select]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from lumitexel.baselines import woodham
+from lumitexel.heldout import heldout_chain, select_stage
+from lumitexel.normals import replace_normals
+from lumitexel.options import ClusterOptions, ProjectOptions
+from lumitexel.photometric import load_photometric_stereo, photometric_lumitexels
+from lumitexel.validation import split_samples
+
+ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "psmImages"
+MATERIALS = {"cat": 3, "gray": 1, "horse": 2, "rock": 3}
+FRACTION = 2 / 12
+CONFIGS = {
+    "today": {"lobe_bounds": "off", "cluster_prior": "0"},
+    "new": {},
+}
+
+
+def lambertian_heldout(split) -> float:
+    """Relative RMS on the held-out samples of Woodham's PS fitted to the training lights."""
+    normals, albedo, _ = woodham(split.train)
+    val = split.validation
+    owner = val.sample_lumitexel()
+    rows = split.validation_in_train[owner]
+    shade = np.maximum(np.einsum("ij,ij->i", val.light.astype(np.float64), normals[rows]), 0.0)
+    pred = albedo[rows] * shade[:, None]
+    obs = val.reflectance.astype(np.float64)
+    return math.sqrt(float(np.sum((pred - obs) ** 2)) / float(np.sum(obs**2)))
+
+
+def load(obj, stride):
+    ps = load_photometric_stereo(ROOT / f"{obj}.txt")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # pixels dark under every light: reported elsewhere
+        lt = photometric_lumitexels(ps, normals="woodham")
+    return lt.subset(np.arange(0, lt.n_lumitexels, stride))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--objects", nargs="*", default=list(MATERIALS))
+    ap.add_argument("--stride", type=int, default=2, help="use every n-th mask pixel")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the held-out lights")
+    ap.add_argument("--configs", nargs="*", default=list(CONFIGS), choices=list(CONFIGS))
+    ap.add_argument(
+        "--select",
+        action="store_true",
+        help="also score the stage an inner split of the training lights picks",
+    )
+    args = ap.parse_args()
+    if not (ROOT / "lights.txt").is_file():
+        raise SystemExit(f"{ROOT}: psmImages not found (../shared is absent)")
+    rows = []
+    for obj in args.objects:
+        lt = load(obj, args.stride)
+        split = split_samples(lt, FRACTION, args.seed)
+        # the fit's start normals from the training lights only (Woodham on all twelve
+        # would let the held-out lights into the model through its normals)
+        start = lt.normal.astype(np.float64).copy()
+        start[split.train_lumitexels] = woodham(split.train)[0]
+        lt = replace_normals(lt, start)
+        lam = lambertian_heldout(split_samples(lt, FRACTION, args.seed))
+        print(f"\n{obj}: {lt.n_lumitexels} lumitexels, {lt.n_samples} samples; held-out lights "
+              f"{split.heldout_images.tolist()}; Lambertian PS {lam:.2%}")  # fmt: skip
+        for name in args.configs:
+            t0 = time.perf_counter()
+            opts = ProjectOptions(**CONFIGS[name])
+            res = heldout_chain(lt, ClusterOptions(materials=MATERIALS[obj]), opts,
+                                fraction=FRACTION, seed=args.seed)  # fmt: skip
+            st = {s["stage"]: s for s in res["stages"]}
+            held = {k: v["heldout"]["relative_rms"] for k, v in st.items()}
+            line = " | ".join(f"{k} {st[k]['train']['relative_rms']:.2%} / {held[k]:.2%}"
+                              for k in st)  # fmt: skip
+            chosen = None
+            if args.select:
+                inner = heldout_chain(split_samples(lt, FRACTION, args.seed).train,
+                                      ClusterOptions(materials=MATERIALS[obj]), opts,
+                                      fraction=1 / 10, seed=args.seed + 1)  # fmt: skip
+                chosen = select_stage(inner)[0]
+            dt = time.perf_counter() - t0
+            print(f"  {name:<5} fitted / held out: {line}; NF/Lambertian "
+                  f"{held['NF'] / lam:.3f}" + (f"; inner split picks {chosen}: "
+                  f"{held[chosen]:.2%} = {held[chosen] / lam:.3f}x" if chosen else "")
+                  + f" ({dt:.0f} s)")  # fmt: skip
+            rows.append((obj, name, lam, held, chosen))
+    print("\n| object | config | Lambertian PS | C | F | NF | NF / Lambertian | selected |")
+    print("|---|---|---|---|---|---|---|---|")
+    for obj, name, lam, held, chosen in rows:
+        sel = f"{chosen} {held[chosen] / lam:.3f}x" if chosen else "-"
+        print(f"| {obj} | {name} | {lam:.2%} | {held['C']:.2%} | {held['F']:.2%} | "
+              f"{held['NF']:.2%} | {held['NF'] / lam:.3f} | {sel} |")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
