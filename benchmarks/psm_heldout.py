@@ -2,7 +2,7 @@
 
 For each psmImages object (../shared/data/psmImages: 12 lights, one view, 8-bit images
 treated as linear) two of the twelve lights are held out (whole images,
-``lumitexel.validation.split_samples`` with fraction 2/12, seeded by ``--seed``).  On the
+``lumitexel.validation.split_samples`` with fraction 2/12, one split per ``--seeds``).  On the
 ten training lights:
 
 - the Lambertian baseline: least-squares photometric stereo per pixel
@@ -22,12 +22,13 @@ object, aim 0.9).  ``--select`` also scores the stage a second, inner split of t
 ten training lights would choose (``select_stage``; the pipeline's ``--select-by-heldout``).
 
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
-      [--stride 2] [--seed 0] [--configs today new] [--select]
+      [--stride 2] [--seeds 0 1 2] [--configs today new] [--select]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import time
 import warnings
@@ -60,7 +61,14 @@ def lambertian_heldout(split) -> float:
     shade = np.maximum(np.einsum("ij,ij->i", val.light.astype(np.float64), normals[rows]), 0.0)
     pred = albedo[rows] * shade[:, None]
     obs = val.reflectance.astype(np.float64)
-    return math.sqrt(float(np.sum((pred - obs) ** 2)) / float(np.sum(obs**2)))
+    rel = math.sqrt(float(np.sum((pred - obs) ** 2)) / float(np.sum(obs**2)))
+    # per held-out light the median of observed / predicted (lit samples): a light whose
+    # intensity differs from its calibration shows as a ratio away from 1 (both models)
+    lit = pred.mean(axis=1) > 0.05
+    ratio = {int(i): float(np.median(obs[lit & (val.image == i)].mean(axis=1)
+                                     / pred[lit & (val.image == i)].mean(axis=1)))
+             for i in np.unique(val.image)}  # fmt: skip
+    return rel, ratio
 
 
 def load(obj, stride):
@@ -75,7 +83,13 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--objects", nargs="*", default=list(MATERIALS))
     ap.add_argument("--stride", type=int, default=2, help="use every n-th mask pixel")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the held-out lights")
+    ap.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="seeds of the held-out lights (one split each)",
+    )
     ap.add_argument("--configs", nargs="*", default=list(CONFIGS), choices=list(CONFIGS))
     ap.add_argument(
         "--select",
@@ -86,38 +100,43 @@ def main():
     if not (ROOT / "lights.txt").is_file():
         raise SystemExit(f"{ROOT}: psmImages not found (../shared is absent)")
     rows = []
-    for obj in args.objects:
+    for obj, seed in itertools.product(args.objects, args.seeds):
         lt = load(obj, args.stride)
-        split = split_samples(lt, FRACTION, args.seed)
+        split = split_samples(lt, FRACTION, seed)
         # the fit's start normals from the training lights only (Woodham on all twelve
         # would let the held-out lights into the model through its normals)
         start = lt.normal.astype(np.float64).copy()
         start[split.train_lumitexels] = woodham(split.train)[0]
         lt = replace_normals(lt, start)
-        lam = lambertian_heldout(split_samples(lt, FRACTION, args.seed))
-        print(f"\n{obj}: {lt.n_lumitexels} lumitexels, {lt.n_samples} samples; held-out lights "
-              f"{split.heldout_images.tolist()}; Lambertian PS {lam:.2%}")  # fmt: skip
+        lam, ratio = lambertian_heldout(split_samples(lt, FRACTION, seed))
+        print(f"\n{obj} (seed {seed}): {lt.n_lumitexels} lumitexels, {lt.n_samples} samples; "
+              f"held-out lights {split.heldout_images.tolist()}; Lambertian {lam:.2%} (median "
+              "observed / Lambertian per held-out light: "
+              + ", ".join(f"{i}: {r:.3f}" for i, r in ratio.items()) + ")")  # fmt: skip
         for name in args.configs:
             t0 = time.perf_counter()
             opts = ProjectOptions(**CONFIGS[name])
             res = heldout_chain(lt, ClusterOptions(materials=MATERIALS[obj]), opts,
-                                fraction=FRACTION, seed=args.seed)  # fmt: skip
+                                fraction=FRACTION, seed=seed)  # fmt: skip
             st = {s["stage"]: s for s in res["stages"]}
             held = {k: v["heldout"]["relative_rms"] for k, v in st.items()}
             line = " | ".join(f"{k} {st[k]['train']['relative_rms']:.2%} / {held[k]:.2%}"
                               for k in st)  # fmt: skip
             chosen = None
             if args.select:
-                inner = heldout_chain(split_samples(lt, FRACTION, args.seed).train,
+                inner = heldout_chain(split_samples(lt, FRACTION, seed).train,
                                       ClusterOptions(materials=MATERIALS[obj]), opts,
-                                      fraction=1 / 10, seed=args.seed + 1)  # fmt: skip
+                                      fraction=1 / 10, seed=seed + 1)  # fmt: skip
                 chosen = select_stage(inner)[0]
             dt = time.perf_counter() - t0
+            ch = st["NF"].get("choices") or {}
+            prior = (f"; prior {ch['cluster_prior']:g} {ch.get('prior_kind', '')}"
+                     if "cluster_prior" in ch else "")  # fmt: skip
             print(f"  {name:<5} fitted / held out: {line}; NF/Lambertian "
                   f"{held['NF'] / lam:.3f}" + (f"; inner split picks {chosen}: "
                   f"{held[chosen]:.2%} = {held[chosen] / lam:.3f}x" if chosen else "")
-                  + f" ({dt:.0f} s)")  # fmt: skip
-            rows.append((obj, name, lam, held, chosen))
+                  + f"{prior} ({dt:.0f} s)")  # fmt: skip
+            rows.append((f"{obj} s{seed}", name, lam, held, chosen))
     print("\n| object | config | Lambertian PS | C | F | NF | NF / Lambertian | selected |")
     print("|---|---|---|---|---|---|---|---|")
     for obj, name, lam, held, chosen in rows:

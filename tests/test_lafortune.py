@@ -192,11 +192,23 @@ def test_lobe_albedo_bound_holds_and_is_tight_for_normalized_phong():
         # the integral over the hemisphere never exceeds the closed-form bound (midpoint
         # rule error on a lobe of N <= 60 at this resolution: well below 1 %)
         assert np.all(_max_albedo(b) <= bound * 1.01)
-    # equality for the energy-normalized modified Phong lobe at normal incidence
-    for n in (1.0, 5.0, 40.0):
+    # nearly tight for the energy-normalized modified Phong lobe (albedo 1 at normal
+    # incidence, numerically and in closed form), within 1.5 % for N >= 5
+    for n in (5.0, 12.0, 40.0):
         b = Lafortune.modified_phong(np.zeros(3), [n])
-        np.testing.assert_allclose(lobe_albedo_bound(b.to_params())[:, 0], 1.0, rtol=1e-12)
+        bound = lobe_albedo_bound(b.to_params())[:, 0]
+        assert np.all(bound >= 1.0 - 1e-12) and np.all(bound <= 1.015)
         np.testing.assert_allclose(directional_albedo(b, 0.0, 384, 768), 1.0, atol=3e-3)
+    # a lobe tilted to the horizon (Cz << |Cx|): much of it is cut off, and the bound
+    # says so (the naive max(|Cx|, Cz)^N 2 pi / (N + 2) is 10x too high)
+    b = Lafortune(np.zeros(3), [[-1.19] * 3], [[1e-3] * 3], [[18.0] * 3])
+    bound = lobe_albedo_bound(b.to_params())[:, 0]
+    naive = 1.19**18 * 2 * math.pi / 20
+    assert np.all(_max_albedo(b) <= bound) and np.all(bound < 0.2 * naive)
+    # scaling Cx and Cz by c scales the bound by c^N (bound_params relies on it)
+    q = b.to_params()
+    q[:, 1:3] *= 0.9
+    np.testing.assert_allclose(lobe_albedo_bound(q)[:, 0], bound * 0.9**18, rtol=1e-12)
 
 
 def test_bound_params_respects_bounds_numerically():
@@ -211,8 +223,9 @@ def test_bound_params_respects_bounds_numerically():
     assert q.shape == p.shape and np.all(q[..., 0] >= 0)
     assert np.all(q[..., 3::3] <= 80.0) and np.all(q[..., 3::3] >= 1.0)
     assert np.all(lobe_albedo_bound(q) <= 1.0 + 1e-9)
-    # |Cx|, Cz <= (N + 2) / (2 pi))^(1 / N) <= 1.07 for any N >= 1
-    assert np.all(np.abs(q[..., 1::3]) <= 1.07) and np.all(q[..., 2::3] <= 1.07)
+    # Cz <= ((N + 2) / (2 pi))^(1 / N) <= 1.07 for any N >= 1 (normal incidence), and
+    # |Cx| is bounded by the grazing incidences
+    assert np.all(q[..., 2::3] <= 1.07) and np.all(np.abs(q[..., 1::3]) <= 6.5)
     # the lobes' shape (Cx / Cz) is kept; a plausible lobe is left as it is
     np.testing.assert_allclose(q[..., 1::3] / q[..., 2::3], p[..., 1::3] / p[..., 2::3],
                                rtol=1e-12)  # fmt: skip

@@ -225,7 +225,14 @@ def test_prior_auto_is_the_default_and_validated(varying):
         (b, "value") for b in grid] + [(b, "shape") for b in grid]  # fmt: skip
     assert all(x["smoothness"] == 0.0 for x in cands)
     errs = [x["validation_rms"] for x in cands]
-    assert rec["cluster_prior"] == cands[int(np.argmin(errs))]["cluster_prior"]
+    best = cands[int(np.argmin(errs))]
+    assert (rec["cluster_prior"], rec["prior_kind"]) == (best["cluster_prior"], best["prior_kind"])
+    # the chosen values, not "auto", are the SVBRDF's parameters (what a later projection of
+    # it, the normal fit's rounds, reuses); the request is kept beside the candidates
+    assert rec["requested"] == {"cluster_prior": "auto", "prior_kind": "auto"}
+    assert ProjectOptions(cluster_prior=sv.parameters["cluster_prior"]).cluster_prior == (
+        ProjectOptions(cluster_prior=best["cluster_prior"]).cluster_prior)  # fmt: skip
+    assert sv.parameters["prior_kind"] == best["prior_kind"]
     # the chosen prior's weights on all samples: each lumitexel's own regularized NNLS
     # (independently: scipy on G + mu s I, h + mu s p through a Cholesky factor)
     from lumitexel.projection import _scale

@@ -133,7 +133,9 @@ def heldout_chain(
     dict
         ``split`` (held-out image ids, sample counts), ``stages``: a list of
         ``{"stage", "name", "train": {"rms", "relative_rms", "relative_mae"},
-        "heldout": {...}}`` in chain order, and ``seconds``.
+        "heldout": {...}}`` in chain order (``F`` / ``P`` and ``NF`` also ``choices``: the
+        cluster prior the projection chose by validation, every candidate's validation
+        RMS, the lobe bounds; the name says the choice), and ``seconds``.
 
     Raises
     ------
@@ -154,14 +156,15 @@ def heldout_chain(
     )
     stages = []
 
-    def add(stage, fitted_tr, fitted_val, labels, bases, weights):
+    def add(stage, fitted_tr, fitted_val, labels, bases, weights, choices=None):
         """Score a stage's model on its training samples and on the held-out ones."""
         stages.append({
             "stage": stage,
-            "name": STAGE_NAMES[stage],
+            "name": STAGE_NAMES[stage] + (_choice_note(choices) if choices else ""),
             "train": _measures(_blend(fitted_tr, labels, bases, weights), fitted_tr),
             "heldout": _measures(_blend(fitted_val, labels[rows], bases, weights[rows]),
                                  fitted_val),
+            **({"choices": choices} if choices else {}),
         })  # fmt: skip
         say(f"held-out {stage}: relative RMS {stages[-1]['heldout']['relative_rms']:.4g} "
             f"(fitted {stages[-1]['train']['relative_rms']:.4g})")  # fmt: skip
@@ -179,18 +182,44 @@ def heldout_chain(
     add("C", tr, val, clus.labels, *_single(clus.labels, clus.brdfs))
     # the chain's 1-/C-RMS of the training fit are the rows above: not computed again
     sv = project(tr, clus, options=replace(pr_opts, error_chain=False))
-    add("F" if pr_opts.pfa else "P", tr, val, sv.labels, sv.bases, sv.weights)
+    choices = _choices(sv)
+    add("F" if pr_opts.pfa else "P", tr, val, sv.labels, sv.bases, sv.weights, choices)
     if normals:
         # the normals stage's fit, robust outer loop included when the options ask for it
         sv_n, _ = fit_normals_robust(tr, sv, normal_options, clustering=clus.parameters)
         # a held-out sample is seen under the normal its lumitexel was given in the fit
         add("NF", replace_normals(tr, sv_n.normals), replace_normals(val, sv_n.normals[rows]),
-            sv_n.labels, sv_n.bases, sv_n.weights)  # fmt: skip
+            sv_n.labels, sv_n.bases, sv_n.weights, choices)  # fmt: skip
     return {
         "split": {**split.summary(), "fraction": float(fraction), "seed": int(seed)},
         "stages": stages,
         "seconds": round(time.perf_counter() - t0, 3),
     }
+
+
+def _choices(sv) -> dict | None:
+    """The projection's choices by validation (its ``parameters.smoothing``: cluster prior,
+    smoothness, every candidate's validation RMS) and its lobe bounds, for the report."""
+    rec = sv.parameters.get("smoothing")
+    if not rec:
+        return None
+    out = {k: rec[k] for k in ("smoothness", "cluster_prior", "prior_kind") if k in rec}
+    out["lobe_bounds"] = sv.parameters.get("lobe_bounds")
+    if "candidates" in rec:
+        out["candidates"] = rec["candidates"]
+    elif "validation" in rec:
+        out["validation"] = rec["validation"]
+    return out
+
+
+def _choice_note(ch: dict) -> str:
+    """`` (cluster prior 1e+04 value, by validation of 21)``: the choice in a stage's name."""
+    how = f"by validation of {len(ch['candidates'])}" if "candidates" in ch else "no validation"
+    lam = f"smoothness {ch['smoothness']:g}, " if ch.get("smoothness") else ""
+    return (
+        f" ({lam}cluster prior {ch.get('cluster_prior', 0.0):g} "
+        f"{ch.get('prior_kind', 'value')}, {how}; lobe bounds {ch.get('lobe_bounds')})"
+    )
 
 
 #: The stages a model can be built from, most complete first (ties go to the first).

@@ -59,7 +59,7 @@ from .kernels.projection import FEW_SAMPLES, RANK_DEFICIENT, normal_eqs_kernel, 
 from .kernels.samples import CHUNK, Problem, chunks, prepare, sample_index
 from .kernels.smooth import greedy_colours, regularized_weights, smooth_weights
 from .lumitexels import LumitexelSet, hemisphere_pairs
-from .options import ProjectOptions
+from .options import ProjectOptions, smoothness_value
 from .validation import split_samples
 
 __all__ = [
@@ -83,7 +83,7 @@ __all__ = [
 SMOOTHNESS_GRID = (0.0, 0.03, 0.3, 3.0)
 PRIOR_GRID = (0.0, 0.1, 1.0, 10.0)
 #: Cluster-prior strengths tried by ``cluster_prior="auto"`` (a numeric smoothness).
-PRIOR_AUTO_GRID = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0)
+PRIOR_AUTO_GRID = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 1e4)
 
 #: Lumitexels of a cluster whose sampling sets the lobe-exponent bound (:func:`lobe_bounds`).
 BOUND_LUMITEXELS = 2000
@@ -750,10 +750,21 @@ def project_with(
             )
             result.weights = smoothing.pop("weights")
             if chain:
-                rms["F" if pfa else "P"] = result.rms_error(lt)
+                # the chain's F (P) stays the paper's independent projection (Table II);
+                # the fit error of the regularized weights, the model's, is recorded here
+                smoothing["fit_rms"] = result.rms_error(lt)
+                say(f"fit RMS with the prior / coupling {smoothing['fit_rms']:.5g}")
     result.parameters = opts.asdict()
     if smoothing is not None:
         result.parameters["smoothing"] = smoothing
+        if opts.smoothness != "auto" and "candidates" in smoothing:
+            # the chosen prior, not "auto", is what later projections of this SVBRDF reuse
+            # (the normal fit's rounds: validated again there, the split's held-out views
+            # would be judged under normals fitted to them)
+            smoothing["requested"] = {"cluster_prior": opts.cluster_prior,
+                                      "prior_kind": opts.prior_kind}  # fmt: skip
+            result.parameters["cluster_prior"] = smoothness_value(smoothing["cluster_prior"])
+            result.parameters["prior_kind"] = smoothing["prior_kind"]
     if pfa and chain:
         say(f"F-RMS {rms['F']:.5g}")
     return result

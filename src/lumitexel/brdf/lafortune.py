@@ -457,17 +457,25 @@ def directional_albedo(brdf: Lafortune, theta, n_theta: int = 256, n_phi: int = 
 def lobe_albedo_bound(params) -> np.ndarray:
     """Upper bound of every lobe's directional albedo, over all incidence directions.
 
-    For a unit light direction ``u`` the lobe is ``max(0, w . v)^N`` with
-    ``w = (Cx u_x, Cx u_y, Cz u_z)``, ``|w| <= max(|Cx|, Cz)``; its directional albedo
-    ``integral max(0, w . v)^N v_z dv`` over the upper hemisphere is at most that of a lobe
-    around the normal, ``|w|^N 2 pi / (N + 2)`` (the cosine ``v_z`` is largest there and no
-    part of the lobe is cut by the horizon).  Hence
+    For a unit light direction ``u`` at zenith angle ``theta`` the lobe is
+    ``max(0, w . v)^N`` with ``w = (Cx u_x, Cx u_y, Cz u_z)``, ``|w|^2 = Cx^2 sin^2 theta +
+    Cz^2 cos^2 theta``, tilted by ``beta`` from the normal (``cos beta = Cz cos theta /
+    |w|``).  Its albedo is ``|w|^N J(N, beta)``, ``J = integral over the upper hemisphere of
+    max(0, w^ . v)^N v_z dv``.  Splitting ``v_z = cos beta (w^ . v) + sin beta (e . v)``
+    (``e`` the unit vector towards the normal, orthogonal to ``w^``) gives
 
-        a_lobe <= max(|Cx|, Cz)^N 2 pi / (N + 2),
+        J <= 2 pi cos beta / (N + 2) + 2 K(N) sin beta,
+        K(N) = integral_0^(pi/2) cos^N t sin^2 t dt = B((N + 1) / 2, 3 / 2) / 2
 
-    with equality for a lobe of the normalized modified Phong model at normal incidence
-    (:meth:`Lafortune.modified_phong` with ``ks = 1`` has bound 1).  The tests check the
-    bound against :func:`directional_albedo` integrated numerically.
+    (the first term is the whole lobe's cosine-weighted integral, the second bounds what
+    the horizon cuts off), and ``J <= 2 pi / (N + 1)`` (``v_z <= 1``).  The bound returned is
+    the maximum over ``theta`` (a grid of 91 angles) of ``|w|^N`` times the smaller of the
+    two.  At normal incidence it equals the albedo of a lobe around the normal,
+    ``|w|^N 2 pi / (N + 2)``: 1 for the normalized modified Phong lobe
+    (:meth:`Lafortune.modified_phong`, ``ks = 1``), whose bound over all incidences is at
+    most 1.5 % above 1 for ``N >= 5``.  Scaling ``Cx`` and ``Cz`` by ``c`` scales the lobe,
+    and the bound, by ``c^N`` exactly.  The tests check it against
+    :func:`directional_albedo` integrated numerically.
 
     Parameters
     ----------
@@ -477,10 +485,19 @@ def lobe_albedo_bound(params) -> np.ndarray:
     -------
     (..., 3, L) float64
     """
+    from scipy.special import betaln
+
     p = np.asarray(params, dtype=np.float64)
-    cx, cz, n = p[..., 1::3], p[..., 2::3], p[..., 3::3]
-    e = n * np.log(np.maximum(np.maximum(np.abs(cx), cz), 1e-300))
-    return np.exp(np.minimum(e, _EXP_MAX)) * 2.0 * math.pi / (n + 2.0)
+    cx, cz, n = p[..., 1::3, None], p[..., 2::3, None], p[..., 3::3, None]
+    theta = np.linspace(0.0, 0.5 * math.pi, 91)
+    st, ct = np.sin(theta), np.cos(theta)
+    w = np.sqrt(cx**2 * st**2 + cz**2 * ct**2)
+    cosb = np.where(w > 0, np.maximum(cz, 0.0) * ct / np.where(w > 0, w, 1.0), 1.0)
+    sinb = np.sqrt(np.maximum(1.0 - cosb**2, 0.0))
+    k = 0.5 * np.exp(betaln(0.5 * (n + 1.0), 1.5))
+    j = np.minimum(2.0 * math.pi * cosb / (n + 2.0) + 2.0 * k * sinb, 2.0 * math.pi / (n + 1.0))
+    e = np.minimum(n * np.log(np.maximum(w, 1e-300)), _EXP_MAX)
+    return np.max(np.exp(e) * j, axis=-1)
 
 
 def bound_params(params, n_max=None, albedo_max=None) -> np.ndarray:
@@ -488,10 +505,12 @@ def bound_params(params, n_max=None, albedo_max=None) -> np.ndarray:
     (:func:`lobe_albedo_bound`) ``<= albedo_max`` (energy conservation).
 
     The exponent is clipped first; a lobe above the albedo bound then has ``Cx`` and ``Cz``
-    scaled together (its shape kept, only its magnitude reduced) to the bound, so
-    ``max(|Cx|, Cz) <= (albedo_max (N + 2) / 2 pi)^(1 / N)``: with ``albedo_max = 1`` at most
-    1.07 for any ``N >= 1``, the bound on ``|Cx|`` and ``Cz``.  ``rho_d >= 0`` and
-    ``Cz >= tol.cz_min`` as in the LM's clamp (a lobe so scaled keeps ``Cz >= cz_min``).
+    scaled together by ``(albedo_max / bound)^(1 / N)`` (its shape kept, only its magnitude
+    reduced; the bound scales with the ``N``-th power), so it meets the bound exactly.  At
+    normal incidence that gives ``Cz <= (albedo_max (N + 2) / 2 pi)^(1 / N)``, with
+    ``albedo_max = 1`` at most 1.07 for any ``N >= 1``: the bound on ``Cz``; ``|Cx|`` is
+    bounded alike by the grazing incidences (less tightly: a lobe tilted to the horizon
+    loses energy below it).  ``rho_d >= 0`` and ``Cz >= tol.cz_min`` as in the LM's clamp.
 
     Parameters
     ----------
@@ -514,8 +533,7 @@ def bound_params(params, n_max=None, albedo_max=None) -> np.ndarray:
     np.clip(p[..., 3::3], tol.n_min, max(top, tol.n_min), out=p[..., 3::3])
     if albedo_max is not None:
         cx, cz, n = p[..., 1::3], p[..., 2::3], p[..., 3::3]
-        peak = n * np.log(np.maximum(np.maximum(np.abs(cx), cz), 1e-300))
-        excess = peak - np.log(float(albedo_max) * (n + 2.0) / (2.0 * math.pi))
+        excess = np.log(np.maximum(lobe_albedo_bound(p), 1e-300)) - math.log(float(albedo_max))
         scale = np.exp(-np.maximum(excess, 0.0) / n)
         p[..., 1::3] = cx * scale
         p[..., 2::3] = np.maximum(cz * scale, tol.cz_min)
