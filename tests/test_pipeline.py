@@ -85,9 +85,13 @@ def test_end_to_end_reconstruction(finished):
     assert len(ho["split"]["heldout_images"]) == 2
     for st in ho["stages"]:
         assert 0 < st["train"]["relative_rms"] < 1 and 0 < st["heldout"]["relative_rms"] < 1
-    # the training fit's own chain falls stage by stage, like the full fit's
+    # the training fit's own chain falls stage by stage, like the full fit's, except that
+    # the validated cluster prior (docs/projection.md) may pull F's weights to the cluster
+    # BRDF's blend, which fits the training samples at most about as well as C
     fitted = [st["train"]["rms"] for st in ho["stages"]]
-    assert fitted[0] > fitted[1] > fitted[2]
+    f_choice = ho["stages"][2].get("choices", {})
+    assert fitted[0] > fitted[1] and "cluster_prior" in f_choice
+    assert fitted[2] < (1.02 if f_choice["cluster_prior"] > 0 else 1.0) * fitted[1]
     # the model is built from the stage with the lowest held-out error
     held = {st["stage"]: st["heldout"]["relative_rms"] for st in ho["stages"][1:]}
     assert s["model_stage"] == min(held, key=held.get)

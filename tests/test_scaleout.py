@@ -72,7 +72,11 @@ def test_lm_fit_on_workers_is_bit_identical(client):
 
 # ------------------------------------------------------------- the chunked capture
 # the held-out stage is off: these tests are of the chunked path, not of the second fit
-CFG = dict(materials=2, texture_size=48, report_views=1, normal_iterations=1, heldout=False)
+#: cluster_prior 0: the validated cluster prior (the single-process default) needs the set in
+#: memory; a chunked run keeps the paper's projection (docs/projection.md), so the two are
+#: compared with the prior off
+CFG = dict(materials=2, texture_size=48, report_views=1, normal_iterations=1, heldout=False,
+           cluster_prior="0")  # fmt: skip
 #: blocks of 64 lumitexels (the capture has ~700: 11 blocks); a budget so small that every
 #: cluster refit runs as a StoreProblem, chunk by chunk on the workers
 SCALE = dict(block=64, memory_budget=1e-3)
@@ -268,7 +272,12 @@ def test_chunked_stages_take_the_single_process_steps(client, tmp_path):
     ch = Chunked(client, write_store(lt, tmp_path / "s.zarr", block=64), 64)
     clus = cluster(lt, 2, seed=1)
     popts = dict(
-        basis_size=3, pfa_iterations=5, pfa_samples=1200, few_sample_prior=True, pfa_active_set=True
+        basis_size=3,
+        pfa_iterations=5,
+        pfa_samples=1200,
+        few_sample_prior=True,
+        pfa_active_set=True,
+        cluster_prior="0",  # (as CFG)
     )
     nopts = dict(
         iterations=2,
