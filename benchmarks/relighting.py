@@ -90,10 +90,12 @@ def main():
         models[f"NF  {sm}"] = nf
         rec = sv.parameters.get("smoothing", {})
         notes.append(f"  {sm}: project {t1 - t0:.1f} s, fit_normals {t2 - t1:.1f} s"
-                     + (f"; chose {rec['smoothness']:g} / prior {rec['cluster_prior']:g}, "
-                        "validation RMS " + ", ".join(
-                            f"{x['smoothness']:g}/{x['cluster_prior']:g}: "
-                            f"{x['validation_rms']:.4g}" for x in rec["candidates"])
+                     + (f"; chose smoothness {rec['smoothness']:g} / prior "
+                        f"{rec['cluster_prior']:g} {rec.get('prior_kind', 'value')}, "
+                        "validation RMS (smoothness/prior kind) " + ", ".join(
+                            f"{x['smoothness']:g}/{x['cluster_prior']:g} "
+                            f"{x.get('prior_kind', 'value')}: {x['validation_rms']:.4g}"
+                            for x in rec["candidates"])
                         if "candidates" in rec else ""))  # fmt: skip
     rc = Raycaster(scene.mesh)
     truth = [render_view(scene, rc, cam, w2c, light, intensity)[0]
