@@ -197,7 +197,7 @@ def test_a_stopped_run_resumes_and_ends_equal(capture, single, tmp_path):
     work = tmp_path / "work"
     cmd = [sys.executable, "-m", "lumitexel", "reconstruct", str(capture), "-o", str(work),
            "--materials", "2", "--texture-size", "48", "--report-views", "1",
-           "--normal-iterations", "1", "--workers", "2", "-q"]  # fmt: skip
+           "--normal-iterations", "1", "--cluster-prior", "0", "--workers", "2", "-q"]  # fmt: skip
     env = {**os.environ, "LUMITEXEL_KILL_AFTER": "project"}
     proc = subprocess.Popen(cmd, env=env, start_new_session=True)
     try:
