@@ -158,7 +158,9 @@ def heldout_chain(
     dict
         ``split`` (held-out image ids, sample counts), ``stages``: a list of
         ``{"stage", "name", "train": {"rms", "relative_rms", "relative_mae"},
-        "heldout": {...}}`` in chain order, and ``seconds``.
+        "heldout": {...}}`` in chain order (``F`` / ``P`` and ``NF`` also ``choices``: the
+        cluster prior the projection chose by validation, every candidate's validation
+        RMS, the lobe bounds; the name says the choice), and ``seconds``.
 
     Raises
     ------
@@ -241,12 +243,14 @@ def heldout_with(
     )
     stages = []
 
-    def add(stage, labels, bases, weights, fitted_normals=None):
+    def add(stage, labels, bases, weights, fitted_normals=None, choices=None):
         """Score a stage's model on its training samples and on the held-out ones."""
         train, held = ops.measure(labels, bases, weights, fitted_normals)
-        stages.append({"stage": stage, "name": STAGE_NAMES[stage],
+        stages.append({"stage": stage,
+                       "name": STAGE_NAMES[stage] + (_choice_note(choices) if choices else ""),
                        "train": measures_from_sums(train),
-                       "heldout": measures_from_sums(held)})  # fmt: skip
+                       "heldout": measures_from_sums(held),
+                       **({"choices": choices} if choices else {})})  # fmt: skip
         say(f"held-out {stage}: relative RMS {stages[-1]['heldout']['relative_rms']:.4g} "
             f"(fitted {stages[-1]['train']['relative_rms']:.4g})")  # fmt: skip
 
@@ -257,15 +261,41 @@ def heldout_with(
     add("C", clus.labels, *_single(clus.labels, clus.brdfs))
     # the chain's 1-/C-RMS of the training fit are the rows above: not computed again
     sv = ops.project(clus, replace(pr_opts, error_chain=False))
-    add("F" if pr_opts.pfa else "P", sv.labels, sv.bases, sv.weights)
+    choices = _choices(sv)
+    add("F" if pr_opts.pfa else "P", sv.labels, sv.bases, sv.weights, choices=choices)
     if normals:
         sv_n = ops.fit_normals(sv, normal_options, clus.parameters)
-        add("NF", sv_n.labels, sv_n.bases, sv_n.weights, sv_n.normals)
+        add("NF", sv_n.labels, sv_n.bases, sv_n.weights, sv_n.normals, choices=choices)
     return {
         "split": {**summary, "fraction": float(fraction), "seed": int(seed)},
         "stages": stages,
         "seconds": round(time.perf_counter() - t0, 3),
     }
+
+
+def _choices(sv) -> dict | None:
+    """The projection's choices by validation (its ``parameters.smoothing``: cluster prior,
+    smoothness, every candidate's validation RMS) and its lobe bounds, for the report."""
+    rec = sv.parameters.get("smoothing")
+    if not rec:
+        return None
+    out = {k: rec[k] for k in ("smoothness", "cluster_prior", "prior_kind") if k in rec}
+    out["lobe_bounds"] = sv.parameters.get("lobe_bounds")
+    if "candidates" in rec:
+        out["candidates"] = rec["candidates"]
+    elif "validation" in rec:
+        out["validation"] = rec["validation"]
+    return out
+
+
+def _choice_note(ch: dict) -> str:
+    """`` (cluster prior 1e+04 value, by validation of 21)``: the choice in a stage's name."""
+    how = f"by validation of {len(ch['candidates'])}" if "candidates" in ch else "no validation"
+    lam = f"smoothness {ch['smoothness']:g}, " if ch.get("smoothness") else ""
+    return (
+        f" ({lam}cluster prior {ch.get('cluster_prior', 0.0):g} "
+        f"{ch.get('prior_kind', 'value')}, {how}; lobe bounds {ch.get('lobe_bounds')})"
+    )
 
 
 #: The stages a model can be built from, most complete first (ties go to the first).

@@ -53,7 +53,9 @@ from ..errors import InputError
 
 __all__ = [
     "Lafortune",
+    "bound_params",
     "evaluate_local",
+    "lobe_albedo_bound",
     "normal_gradient",
     "param_jacobian",
     "predict",
@@ -450,6 +452,92 @@ def directional_albedo(brdf: Lafortune, theta, n_theta: int = 256, n_phi: int = 
     f = evaluate_local(brdf.to_params(), np.broadcast_to(u, v.shape), v)
     w = (1.0 / n_theta) * (2.0 * math.pi / n_phi)
     return (f * v[:, 2:3]).sum(axis=0) * w
+
+
+def lobe_albedo_bound(params) -> np.ndarray:
+    """Upper bound of every lobe's directional albedo, over all incidence directions.
+
+    For a unit light direction ``u`` at zenith angle ``theta`` the lobe is
+    ``max(0, w . v)^N`` with ``w = (Cx u_x, Cx u_y, Cz u_z)``, ``|w|^2 = Cx^2 sin^2 theta +
+    Cz^2 cos^2 theta``, tilted by ``beta`` from the normal (``cos beta = Cz cos theta /
+    |w|``).  Its albedo is ``|w|^N J(N, beta)``, ``J = integral over the upper hemisphere of
+    max(0, w^ . v)^N v_z dv``.  Splitting ``v_z = cos beta (w^ . v) + sin beta (e . v)``
+    (``e`` the unit vector towards the normal, orthogonal to ``w^``) gives
+
+        J <= 2 pi cos beta / (N + 2) + 2 K(N) sin beta,
+        K(N) = integral_0^(pi/2) cos^N t sin^2 t dt = B((N + 1) / 2, 3 / 2) / 2
+
+    (the first term is the whole lobe's cosine-weighted integral, the second bounds what
+    the horizon cuts off), and ``J <= 2 pi / (N + 1)`` (``v_z <= 1``).  The bound returned is
+    the maximum over ``theta`` (a grid of 91 angles) of ``|w|^N`` times the smaller of the
+    two.  At normal incidence it equals the albedo of a lobe around the normal,
+    ``|w|^N 2 pi / (N + 2)``: 1 for the normalized modified Phong lobe
+    (:meth:`Lafortune.modified_phong`, ``ks = 1``), whose bound over all incidences is at
+    most 1.5 % above 1 for ``N >= 5``.  Scaling ``Cx`` and ``Cz`` by ``c`` scales the lobe,
+    and the bound, by ``c^N`` exactly.  The tests check it against
+    :func:`directional_albedo` integrated numerically.
+
+    Parameters
+    ----------
+    params : (..., 3, 1 + 3L) float
+
+    Returns
+    -------
+    (..., 3, L) float64
+    """
+    from scipy.special import betaln
+
+    p = np.asarray(params, dtype=np.float64)
+    cx, cz, n = p[..., 1::3, None], p[..., 2::3, None], p[..., 3::3, None]
+    theta = np.linspace(0.0, 0.5 * math.pi, 91)
+    st, ct = np.sin(theta), np.cos(theta)
+    w = np.sqrt(cx**2 * st**2 + cz**2 * ct**2)
+    cosb = np.where(w > 0, np.maximum(cz, 0.0) * ct / np.where(w > 0, w, 1.0), 1.0)
+    sinb = np.sqrt(np.maximum(1.0 - cosb**2, 0.0))
+    k = 0.5 * np.exp(betaln(0.5 * (n + 1.0), 1.5))
+    j = np.minimum(2.0 * math.pi * cosb / (n + 2.0) + 2.0 * k * sinb, 2.0 * math.pi / (n + 1.0))
+    e = np.minimum(n * np.log(np.maximum(w, 1e-300)), _EXP_MAX)
+    return np.max(np.exp(e) * j, axis=-1)
+
+
+def bound_params(params, n_max=None, albedo_max=None) -> np.ndarray:
+    """Keep lobes physically plausible: ``N <= n_max`` and every lobe's directional albedo
+    (:func:`lobe_albedo_bound`) ``<= albedo_max`` (energy conservation).
+
+    The exponent is clipped first; a lobe above the albedo bound then has ``Cx`` and ``Cz``
+    scaled together by ``(albedo_max / bound)^(1 / N)`` (its shape kept, only its magnitude
+    reduced; the bound scales with the ``N``-th power), so it meets the bound exactly.  At
+    normal incidence that gives ``Cz <= (albedo_max (N + 2) / 2 pi)^(1 / N)``, with
+    ``albedo_max = 1`` at most 1.07 for any ``N >= 1``: the bound on ``Cz``; ``|Cx|`` is
+    bounded alike by the grazing incidences (less tightly: a lobe tilted to the horizon
+    loses energy below it).  ``rho_d >= 0`` and ``Cz >= tol.cz_min`` as in the LM's clamp.
+
+    Parameters
+    ----------
+    params : (..., 3, 1 + 3L) float
+        Not modified.
+    n_max : float, optional
+        Largest lobe exponent (None: ``tol.n_max``).
+    albedo_max : float, optional
+        Largest directional albedo of a lobe, in the units of the samples (None: no bound).
+
+    Returns
+    -------
+    (..., 3, 1 + 3L) float64
+        The bounded copy.
+    """
+    p = np.array(params, dtype=np.float64)
+    np.maximum(p[..., 0], 0.0, out=p[..., 0])
+    np.maximum(p[..., 2::3], tol.cz_min, out=p[..., 2::3])
+    top = tol.n_max if n_max is None else min(float(n_max), tol.n_max)
+    np.clip(p[..., 3::3], tol.n_min, max(top, tol.n_min), out=p[..., 3::3])
+    if albedo_max is not None:
+        cx, cz, n = p[..., 1::3], p[..., 2::3], p[..., 3::3]
+        excess = np.log(np.maximum(lobe_albedo_bound(p), 1e-300)) - math.log(float(albedo_max))
+        scale = np.exp(-np.maximum(excess, 0.0) / n)
+        p[..., 1::3] = cx * scale
+        p[..., 2::3] = np.maximum(cz * scale, tol.cz_min)
+    return p
 
 
 def predict_each(params, light, view, normal) -> np.ndarray:
