@@ -346,6 +346,21 @@ def test_sampling_spacing_of_a_single_view_is_the_light_spacing():
     # the exponent bound: a lobe of that full width at half maximum
     lim = lobe_bounds(lt, np.array([0]), [Lafortune.modified_phong([0.1] * 3, [5.0])])
     assert math.cos(got / 2) ** lim["n_max"] == pytest.approx(0.5, rel=1e-9)
+    # two samples whose half vectors are 100 degrees apart (spacing 200 > 180 degrees, as
+    # a flash capture with ~1 sample per lumitexel gives): no lobe is resolved, the bound
+    # is the start basis's (BASIS_N_FACTOR x its N), not a math domain error
+    from lumitexel.projection import BASIS_N_FACTOR
+
+    d = [[math.sin(math.radians(50)), 0.0, math.cos(math.radians(50))],
+         [-math.sin(math.radians(50)), 0.0, math.cos(math.radians(50))]]  # fmt: skip
+    far = LumitexelSet(
+        offsets=np.array([0, 2]), position=np.zeros((1, 3)), normal=np.array([[0.0, 0.0, 1.0]]),
+        light=np.array(d, np.float32), view=np.array(d, np.float32),
+        reflectance=np.full((2, 3), 0.1, np.float32),
+    )  # fmt: skip
+    assert math.degrees(sampling_spacing(far, np.array([0]))) == pytest.approx(200.0, rel=1e-4)
+    lim = lobe_bounds(far, np.array([0]), [Lafortune.modified_phong([0.1] * 3, [5.0])])
+    assert lim["n_sampling"] == 0.0 and lim["n_max"] == pytest.approx(BASIS_N_FACTOR * 5.0)
 
 
 def test_pfa_bases_respect_the_lobe_bounds(varying):

@@ -546,11 +546,13 @@ def lobe_bounds(lt, lum, basis) -> dict:
     """
     spacing = sampling_spacing(lt, lum)
     n_basis = BASIS_N_FACTOR * float(max(float(np.max(b.n)) for b in basis))
-    n_sampling = (
-        math.log(0.5) / math.log(math.cos(0.5 * spacing))
-        if math.isfinite(spacing) and spacing > 0.0
-        else tol.n_max
-    )
+    half = math.cos(0.5 * spacing) if math.isfinite(spacing) else 1.0
+    if not (math.isfinite(spacing) and spacing > 0.0) or half >= 1.0:
+        n_sampling = tol.n_max  # nothing measured (or no spacing): no sampling bound
+    elif half <= 0.0:
+        n_sampling = 0.0  # samples >= 180 deg apart resolve no lobe: the start basis's bound
+    else:
+        n_sampling = math.log(0.5) / math.log(half)
     return {
         "n_max": float(min(max(n_sampling, n_basis), tol.n_max)),
         "albedo_max": albedo_unit(lt, lum),
