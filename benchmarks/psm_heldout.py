@@ -12,8 +12,9 @@ ten training lights:
   ``lumitexel.heldout.heldout_chain``, which fits on exactly these training lights),
   started from the Woodham normals of the *training* lights (no held-out light reaches
   the fit), once per configuration: ``today`` (the options as they were before issue 15's
-  bounds and prior: ``lobe_bounds="off"``, ``cluster_prior=0``) and ``new`` (the current
-  defaults), measured in the same run.
+  bounds and prior: ``lobe_bounds="off"``, ``cluster_prior=0``), ``plain`` (the same with
+  the normal fit's robust loss off: the defaults before the robust default) and ``new``
+  (the current defaults), measured in the same run.
 
 Printed per object: the relative RMS ``sqrt(sum r^2 / sum obs^2)`` over the held-out
 samples of the Lambertian fit and of every stage (C cluster BRDFs, F projection, NF
@@ -22,7 +23,7 @@ object, aim 0.9).  ``--select`` also scores the stage a second, inner split of t
 ten training lights would choose (``select_stage``; the pipeline's ``--select-by-heldout``).
 
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
-      [--stride 2] [--seeds 0 1 2] [--configs today new] [--select]
+      [--stride 2] [--seeds 0 1 2] [--configs today plain new] [--select]
 """
 
 from __future__ import annotations
@@ -39,16 +40,20 @@ import numpy as np
 from lumitexel.baselines import woodham
 from lumitexel.heldout import heldout_chain, select_stage
 from lumitexel.normals import replace_normals
-from lumitexel.options import ClusterOptions, ProjectOptions
+from lumitexel.options import ClusterOptions, NormalOptions, ProjectOptions
 from lumitexel.photometric import load_photometric_stereo, photometric_lumitexels
 from lumitexel.validation import split_samples
 
 ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "psmImages"
 MATERIALS = {"cat": 3, "gray": 1, "horse": 2, "rock": 3}
 FRACTION = 2 / 12
+#: (project options, normal-fit options) per configuration: ``today`` the defaults before
+#: issue 15's bounds and prior (its normal fit as now), ``plain`` today's with the normal
+#: fit's robust loss off (the default before session 6), ``new`` the current defaults
 CONFIGS = {
-    "today": {"lobe_bounds": "off", "cluster_prior": "0"},
-    "new": {},
+    "today": ({"lobe_bounds": "off", "cluster_prior": "0"}, {}),
+    "plain": ({"lobe_bounds": "off", "cluster_prior": "0"}, {"robust": "off"}),
+    "new": ({}, {}),
 }
 
 
@@ -115,8 +120,8 @@ def main():
               + ", ".join(f"{i}: {r:.3f}" for i, r in ratio.items()) + ")")  # fmt: skip
         for name in args.configs:
             t0 = time.perf_counter()
-            opts = ProjectOptions(**CONFIGS[name])
-            res = heldout_chain(lt, ClusterOptions(materials=MATERIALS[obj]), opts,
+            opts, nopts = ProjectOptions(**CONFIGS[name][0]), NormalOptions(**CONFIGS[name][1])
+            res = heldout_chain(lt, ClusterOptions(materials=MATERIALS[obj]), opts, nopts,
                                 fraction=FRACTION, seed=seed)  # fmt: skip
             st = {s["stage"]: s for s in res["stages"]}
             held = {k: v["heldout"]["relative_rms"] for k, v in st.items()}
@@ -125,7 +130,7 @@ def main():
             chosen = None
             if args.select:
                 inner = heldout_chain(split_samples(lt, FRACTION, seed).train,
-                                      ClusterOptions(materials=MATERIALS[obj]), opts,
+                                      ClusterOptions(materials=MATERIALS[obj]), opts, nopts,
                                       fraction=1 / 10, seed=seed + 1)  # fmt: skip
                 chosen = select_stage(inner)[0]
             dt = time.perf_counter() - t0

@@ -183,6 +183,18 @@ def test_write_report_summary_matches_an_independent_recomputation(reconstructio
     assert summary["texture_size"] == 64
     capdoc = json.loads((cap / "capture.json").read_text())
     assert summary["views"] == len(capdoc["views"])
+    # the validated cluster prior's fit error, where it pulled the weights: recomputed from
+    # the projection stage's weights (SVBRDF.rms_error, a pass of its own)
+    from lumitexel.projection import SVBRDF
+
+    proj = json.loads((work / "project" / "svbrdf.json").read_text())["parameters"]
+    sm = proj.get("smoothing") or {}
+    if sm.get("cluster_prior"):
+        fit = SVBRDF.load(work / "project").rms_error(lt)
+        assert summary["prior_fit"]["fit_rms"] == pytest.approx(fit, rel=1e-9)
+        assert summary["prior_fit"]["cluster_prior"] == sm["cluster_prior"]
+    else:
+        assert "prior_fit" not in summary
     nf = summary["normal_fit"]
     assert nf["fitted"] + nf["kept"] + nf["few_samples"] == lt.n_lumitexels
 

@@ -230,7 +230,10 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     }
     sections = []
     say("report: error chain")
-    sections.append(_error_chain_section(summary["error_chain"]))
+    prior = _prior_fit(work / "project" / "svbrdf.json")
+    if prior is not None:
+        summary["prior_fit"] = prior
+    sections.append(_error_chain_section(summary["error_chain"], prior))
     if heldout is not None and Path(heldout).is_file():
         ho = read_json(heldout)
         summary["heldout_chain"] = {k: ho[k] for k in ("split", "stages", "skipped") if k in ho}
@@ -351,16 +354,38 @@ def _manifests(work, manifests):
     return manifests
 
 
-def _error_chain_section(chain):
-    """The error chain of Table II as a table and a bar plot."""
+def _prior_fit(path) -> dict | None:
+    """The projection stage's validated cluster prior and the fit RMS of its regularized
+    weights (``parameters.smoothing`` of ``project/svbrdf.json``), when it pulled them."""
+    if not Path(path).is_file():
+        return None
+    sm = (read_json(path).get("parameters") or {}).get("smoothing") or {}
+    if not (sm.get("cluster_prior") or sm.get("smoothness")) or "fit_rms" not in sm:
+        return None
+    return {k: sm[k] for k in ("cluster_prior", "prior_kind", "smoothness", "fit_rms") if k in sm}
+
+
+def _error_chain_section(chain, prior=None):
+    """The error chain of Table II as a table and a bar plot; with a validated cluster
+    prior (``prior``) a note that F is the paper's projection and the model's weights fit
+    at ``prior["fit_rms"]`` (the NF stage is measured with them)."""
     fig = _figure(4.0, 2.4)
     ax = fig.add_subplot()
     ax.bar([f"{k}-RMS" for k in chain], list(chain.values()), color="#4477aa")
     ax.set_ylabel("RMS (reflectance units)")
     ax.set_title("error chain (Table II)", fontsize=10)
+    note = ""
+    if prior is not None:
+        note = (
+            "<p>F-RMS is the paper's independent projection (Table II). The model's weights are "
+            f"pulled towards the cluster BRDFs (cluster prior {prior['cluster_prior']:g} "
+            f"{html.escape(str(prior.get('prior_kind', '')))}, chosen on held-out views: "
+            f"docs/projection.md) and fit the same samples at RMS {prior['fit_rms']:.5f}; "
+            "NF-RMS is measured with those weights.</p>"
+        )
     return ("Error chain", _table(["", *[f"{k}-RMS" for k in chain]],
                                   [["this capture", *[f"{v:.5f}" for v in chain.values()]]])
-            + _img(_uri_fig(fig)))  # fmt: skip
+            + note + _img(_uri_fig(fig)))  # fmt: skip
 
 
 def _heldout_chain_section(ho, chain, model_stage=None):
