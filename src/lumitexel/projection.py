@@ -53,10 +53,10 @@ from .constants import tol
 from .errors import InputError
 from .files import load_npy, read_json, save_npy, write_json
 from .fitting import fit_brdf
-from .kernels.lm import clamp_params, lm_solve, observed_fmax
+from .kernels.lm import clamp_params, lm_solve, observed_fmax, sample_brdf_values
 from .kernels.nnls import nnls
 from .kernels.projection import FEW_SAMPLES, RANK_DEFICIENT, normal_eqs_kernel, project_kernel
-from .kernels.samples import CHUNK, Problem, chunks, prepare, sample_index
+from .kernels.samples import CHUNK, Problem, chunks, prepare
 from .kernels.smooth import greedy_colours, regularized_weights, smooth_weights
 from .lumitexels import LumitexelSet, hemisphere_pairs
 from .options import ProjectOptions, smoothness_value
@@ -521,14 +521,9 @@ def albedo_unit(lt, lum) -> float:
     BRDF values ``r / u_z`` (``u_z >= 0.1``) where that is larger (uncalibrated
     photographs, in which a matte surface's ``pi f`` already exceeds 1: the bound is then
     relative to the data's own white level)."""
-    lum = np.asarray(lum, dtype=np.int64)
-    idx = sample_index(lt, lum)
-    own = np.repeat(lum, lt.offsets[lum + 1] - lt.offsets[lum])
-    uz = np.einsum("ij,ij->i", lt.light[idx].astype(np.float64), lt.normal[own])
-    keep = uz >= 0.1
-    if not keep.any():
+    f = sample_brdf_values(lt, lum)
+    if not f.size:
         return 1.0
-    f = lt.reflectance[idx[keep]].astype(np.float64).max(axis=1) / uz[keep]
     return max(1.0, math.pi * float(np.quantile(f, 0.9)))
 
 

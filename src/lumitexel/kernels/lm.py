@@ -45,17 +45,23 @@ def clamp_params(params, fmax=None):
     return p
 
 
-def observed_fmax(lt, lum) -> float:
-    """``tol.peak_factor`` times the largest BRDF value ``r / u_z`` (``u_z >= 0.1``) of the
-    samples of lumitexels ``lum``: the bound of :func:`clamp_params` for their fits."""
+def sample_brdf_values(lt, lum) -> np.ndarray:
+    """BRDF values ``r / u_z`` (the largest channel) of the samples of lumitexels ``lum``
+    lit at ``u_z >= 0.1``: (k,) float64, empty when none is."""
     lum = np.asarray(lum, dtype=np.int64)
     idx = sample_index(lt, lum)
     own = np.repeat(lum, lt.offsets[lum + 1] - lt.offsets[lum])
     uz = np.einsum("ij,ij->i", lt.light[idx].astype(np.float64), lt.normal[own])
     keep = uz >= 0.1
-    if not keep.any():
+    return lt.reflectance[idx[keep]].astype(np.float64).max(axis=1) / uz[keep]
+
+
+def observed_fmax(lt, lum) -> float:
+    """``tol.peak_factor`` times the largest BRDF value ``r / u_z`` (``u_z >= 0.1``) of the
+    samples of lumitexels ``lum``: the bound of :func:`clamp_params` for their fits."""
+    f = sample_brdf_values(lt, lum)
+    if not f.size:
         return float("inf")
-    f = lt.reflectance[idx[keep]].max(axis=1) / uz[keep]
     return float(tol.peak_factor * max(float(f.max()), 1e-300))
 
 
