@@ -40,7 +40,8 @@ def test_exact_data_is_predicted_on_held_out_images():
     the cluster BRDFs on predicts held-out images as well as the fitted ones."""
     lt, _ = _set(0.0)
     r = heldout_chain(lt, CL, PR, NF)
-    assert [st["stage"] for st in r["stages"]] == ["1", "C", "F", "NF"]
+    # NF0: the plain normal fit, the first step of the robust (default) one
+    assert [st["stage"] for st in r["stages"]] == ["1", "C", "F", "NF", "NF0"]
     held = _by_stage(r, "heldout")
     # float32 samples, LM to its tolerances: 1e-3 relative is far below the 1-BRDF error
     for stage in ("C", "F", "NF"):
@@ -121,6 +122,26 @@ def test_select_stage_takes_the_lowest_held_out_error_ties_to_the_later_stage():
     assert select_stage(doc([("1", 0.5), ("C", 0.1), ("P", 0.3)])) == ("C", {"C": 0.1, "P": 0.3})
     with pytest.raises(ValueError):
         select_stage(doc([("1", 0.5)]))
+    # the plain normal fit where it predicts better; the robust one on a tie
+    assert select_stage(doc([("C", 0.3), ("F", 0.2), ("NF", 0.25), ("NF0", 0.15)]))[0] == "NF0"
+    assert select_stage(doc([("C", 0.3), ("F", 0.2), ("NF", 0.15), ("NF0", 0.15)]))[0] == "NF"
+
+
+def test_the_plain_stage_is_the_robust_fits_first_step():
+    """With the robust loss (the default) the chain also scores its first step, the plain
+    normal fit (NF0): the same measures as the NF stage of a chain with robust off (the
+    same split, the same plain fit), and without the robust loss there is no NF0."""
+    lt, _ = _set(0.05, seed=4, n=600)
+    rob = heldout_chain(lt, CL, PR, NormalOptions(iterations=1, cluster_normals="mesh",
+                                                  robust="cauchy"), seed=2)  # fmt: skip
+    off = heldout_chain(lt, CL, PR, NormalOptions(iterations=1, cluster_normals="mesh",
+                                                  robust="off"), seed=2)  # fmt: skip
+    st_rob = {s["stage"]: s for s in rob["stages"]}
+    st_off = {s["stage"]: s for s in off["stages"]}
+    assert "NF0" not in st_off and "NF0" in st_rob
+    assert st_rob["NF0"]["train"] == st_off["NF"]["train"]
+    assert st_rob["NF0"]["heldout"] == st_off["NF"]["heldout"]
+    assert st_rob["F"] == st_off["F"]  # the stages before the normal fit are the same
 
 
 def test_cluster_svbrdf_predicts_the_cluster_brdfs():

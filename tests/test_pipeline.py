@@ -81,14 +81,16 @@ def test_end_to_end_reconstruction(finished):
     assert s["error_chain"] == summary["error_chain"] and "stages" in s
     # the held-out stage: the same stages refitted without 20 % of the 12 views (2 views)
     ho = s["heldout_chain"]
-    assert [st["stage"] for st in ho["stages"]] == ["1", "C", "F", "NF"]
+    # (NF0: the plain normal fit, the first step of the default robust one)
+    assert [st["stage"] for st in ho["stages"]] == ["1", "C", "F", "NF", "NF0"]
+    assert (work / "normals" / "plain" / "svbrdf.json").is_file()  # a model NF0 can build
     assert len(ho["split"]["heldout_images"]) == 2
     for st in ho["stages"]:
         assert 0 < st["train"]["relative_rms"] < 1 and 0 < st["heldout"]["relative_rms"] < 1
     # the training fit's own chain falls stage by stage, like the full fit's, except that
     # the validated cluster prior (docs/projection.md) may pull F's weights to the cluster
     # BRDF's blend, which fits the training samples at most about as well as C
-    fitted = [st["train"]["rms"] for st in ho["stages"]]
+    fitted = [st["train"]["rms"] for st in ho["stages"][:4]]
     f_choice = ho["stages"][2].get("choices", {})
     assert fitted[0] > fitted[1] and "cluster_prior" in f_choice
     assert fitted[2] < (1.02 if f_choice["cluster_prior"] > 0 else 1.0) * fitted[1]

@@ -73,6 +73,7 @@ STAGE_NAMES = {
     "P": "projection (initial bases)",
     "F": "projection after PFA",
     "NF": "fitted normals",
+    "NF0": "fitted normals, robust loss off",
 }
 
 
@@ -206,8 +207,16 @@ class SplitOps:
         return project(self.train, clustering, options=options)
 
     def fit_normals(self, svbrdf, options, clustering):
-        # the normals stage's fit, robust outer loop included when the options ask for it
-        return fit_normals_robust(self.train, svbrdf, options, clustering=clustering)[0]
+        # the normals stage's fit, robust outer loop included when the options ask for it;
+        # its first step, the plain fit, is kept for the NF0 stage
+        sv, info = fit_normals_robust(self.train, svbrdf, options, clustering=clustering)
+        self.plain = info.get("plain")
+        return sv
+
+    def plain_normals(self):
+        """The plain normal fit of the last :meth:`fit_normals` that ran the robust loss
+        (its step 1), else None."""
+        return getattr(self, "plain", None)
 
     def measure(self, labels, bases, weights, normals=None):
         """``(train sums, held-out sums)`` (:func:`stage_sums`) of a stage's model."""
@@ -266,6 +275,10 @@ def heldout_with(
     if normals:
         sv_n = ops.fit_normals(sv, normal_options, clus.parameters)
         add("NF", sv_n.labels, sv_n.bases, sv_n.weights, sv_n.normals, choices=choices)
+        plain = getattr(ops, "plain_normals", lambda: None)()
+        if plain is not None:  # the robust fit's step 1: scored at the cost of its sums
+            add("NF0", plain.labels, plain.bases, plain.weights, plain.normals,
+                choices=choices)  # fmt: skip
     return {
         "split": {**summary, "fraction": float(fraction), "seed": int(seed)},
         "stages": stages,
@@ -299,14 +312,15 @@ def _choice_note(ch: dict) -> str:
 
 
 #: The stages a model can be built from, most complete first (ties go to the first).
-MODEL_STAGES = ("NF", "F", "P", "C")
+MODEL_STAGES = ("NF", "NF0", "F", "P", "C")
 
 
 def select_stage(result: dict) -> tuple[str, dict]:
     """The stage of a :func:`heldout_chain` result with the lowest held-out relative RMS.
 
-    Candidates are the stages a model can be built from (``C``, ``P``/``F``, ``NF``; not
-    the single average BRDF); on a tie the more complete model (later stage) wins.
+    Candidates are the stages a model can be built from (``C``, ``P``/``F``, ``NF``, and
+    ``NF0``, the plain normal fit where the robust loss ran; not the single average BRDF);
+    on a tie the more complete model (later stage; the robust fit over the plain) wins.
 
     Returns
     -------

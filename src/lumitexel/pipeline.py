@@ -512,6 +512,9 @@ class _Distributed:
 # ---------------------------------------------------------------------------- lock
 #: The lock file of a work directory: the process id of the run holding it.
 LOCK = ".lock"
+#: The normals stage's subdirectory holding the robust fit's first step, the plain fit
+#: (the held-out stage's NF0; the model is built from it where it predicts best).
+PLAIN = "plain"
 
 
 def _pid_alive(pid: int) -> bool:
@@ -626,6 +629,8 @@ def _normals(lt_path, pr_dir, cl_dir, out, opts, say):
     extra = {}
     if info:  # the robust fit: fraction of samples left out, per lumitexel as well
         save_npy(out / "left_out.npy", info["left_out_per_lumitexel"].astype(np.float32))
+        # its first step, the plain fit: a model the held-out stage may choose (NF0)
+        info["plain"].save(out / PLAIN)
         extra = {"robust_left_out": round(info["left_out"], 5)}
     return {**{f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}, **extra}
 
@@ -656,6 +661,9 @@ def _choose_stage(heldout, say):
     doc = read_json(heldout)
     if "stages" not in doc:
         return None
+    if not (Path(heldout).parents[1] / "normals" / PLAIN / "svbrdf.json").is_file():
+        # a normals stage written before it kept its plain fit: NF0 cannot be built
+        doc["stages"] = [s for s in doc["stages"] if s["stage"] != "NF0"]
     stage, errors = select_stage(doc)
     say(f"model from stage {stage} ({STAGE_NAMES[stage]}): held-out relative RMS "
         + ", ".join(f"{k} {v:.2%}" for k, v in errors.items()))  # fmt: skip
@@ -671,7 +679,8 @@ def _fit_svbrdf(work, fit_dir, choice):
     if choice == "C":
         sv = cluster_svbrdf(Clustering.load(work / "cluster"))
     else:
-        sv = SVBRDF.load(work / ("normals" if choice == "NF" else "project"))
+        where = {"NF": work / "normals", "NF0": work / "normals" / PLAIN}
+        sv = SVBRDF.load(where.get(choice, work / "project"))
     # the error chain stays that of every stage run (Table II), whichever the model uses
     sv.rms = dict(last.rms)
     sv.parameters = {**sv.parameters, "model_stage": choice}

@@ -398,7 +398,8 @@ def _heldout_chain_section(ho, chain, model_stage=None):
     def pct(x):
         return "–" if x is None else f"{x:.2%}"
 
-    rows = [[f"{st['stage']}-RMS", st["name"], f"{chain.get(st['stage'], float('nan')):.5f}",
+    rows = [[f"{st['stage']}-RMS", st["name"],
+             f"{chain[st['stage']]:.5f}" if st["stage"] in chain else "–",
              f"{st['train']['rms']:.5f}", f"{st['heldout']['rms']:.5f}",
              pct(st["train"]["relative_rms"]), pct(st["heldout"]["relative_rms"]),
              pct(st["train"]["relative_mae"]), pct(st["heldout"]["relative_mae"])]

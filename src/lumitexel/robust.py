@@ -216,7 +216,8 @@ def fit_normals_robust(
         Empty for ``"off"``; else the fraction of samples left out (``left_out``), the
         mean weight of the kept ones (``mean_weight``), quantiles of the per-lumitexel
         fraction left out, the per-lumitexel fraction (``left_out_per_lumitexel``, (n,)
-        array) and the scale of each round.
+        array), the scale of each round, and ``plain``: the SVBRDF of step 1 (the plain
+        fit, which :mod:`lumitexel.heldout` scores beside the robust one).
     """
     opts = NormalOptions.resolve(options, {}, where="fit_normals_robust")
     robust, rounds = opts.robust, opts.robust_rounds
@@ -234,6 +235,7 @@ def fit_normals_robust(
     proj = {**ProjectOptions.pick(svbrdf.parameters), "basis_size": svbrdf.basis_size,
             "pfa": bool(svbrdf.parameters.get("pfa", True))}  # fmt: skip
     sv = fit_normals(lt, svbrdf, opts, clustering=cp, progress=progress)
+    plain = sv
     shadows = bool(opts.robust_shadows)
     if (robust == "off" and not shadows) or rounds == 0:
         return sv, {}
@@ -284,6 +286,7 @@ def fit_normals_robust(
     }
     sv.parameters["robust"] = dict(info)
     info["left_out_per_lumitexel"] = per
+    info["plain"] = plain  # step 1, the plain fit: the held-out stage scores it too
     return sv, info
 
 
