@@ -108,6 +108,20 @@ def full_rank(g, chol, invd, idx):
     return True
 
 
+@nb.njit(cache=True, inline="always")
+def solve_nonnegative(g, h, x, tol, chol, invd, ident, yv, work):
+    """NNLS of a full-rank system whose Cholesky factor :func:`full_rank` left in
+    ``chol`` / ``invd`` (``ident`` its order): the unconstrained solution where every
+    entry is positive (then it is the NNLS one), else :func:`nnls_normal` with ``tol``.
+    Returns False where that fails (rank deficient)."""
+    m = g.shape[0]
+    chol_solve(h, ident, m, chol, invd, yv, x)
+    for q in range(m):
+        if not x[q] > 0.0:
+            return nnls_normal(g, h, x, tol, work)
+    return True
+
+
 @nb.njit(cache=True)
 def nnls_work(m):
     """Work arrays of :func:`nnls_normal` (allocate once per thread, not per call)."""

@@ -21,7 +21,7 @@ import math
 import numba as nb
 import numpy as np
 
-from .nnls import NEGLIGIBLE, chol_solve, drop_negligible, full_rank, nnls_normal, nnls_work
+from .nnls import NEGLIGIBLE, drop_negligible, full_rank, nnls_work, solve_nonnegative
 from .samples import BATCH, batch_buffers, batch_normal_eqs, gather
 
 #: Lumitexels per block of the projection kernel.
@@ -93,16 +93,9 @@ def project_kernel(offsets, normal, light, view, refl, lum, basis, s, weights, e
                 st = FEW_SAMPLES
             elif tiny or not full_rank(g, chol, invd, ident):
                 st = RANK_DEFICIENT
-            else:
-                # fast path: the unconstrained solution, when positive, is the NNLS one
-                chol_solve(hv, ident, nbas, chol, invd, yv, x)
-                positive = True
-                for q in range(nbas):
-                    positive = positive and x[q] > 0.0
-                if not positive and not nnls_normal(
-                    g, hv, x, 1e-13 * math.sqrt(gmax * max(racc[o], 0.0)), work
-                ):
-                    st = RANK_DEFICIENT
+            elif not solve_nonnegative(g, hv, x, 1e-13 * math.sqrt(gmax * max(racc[o], 0.0)),
+                                       chol, invd, ident, yv, work):  # fmt: skip
+                st = RANK_DEFICIENT
             if st != OK:
                 for q in range(nbas):
                     x[q] = 0.0

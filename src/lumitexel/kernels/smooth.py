@@ -31,7 +31,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .nnls import chol_solve, full_rank, nnls_normal, nnls_work
+from .nnls import full_rank, nnls_work, solve_nonnegative
 
 __all__ = ["greedy_colours", "regularized_weights", "smooth_weights"]
 
@@ -86,7 +86,6 @@ def smooth_weights(g, h, t0, nbr_off, nbr_idx, order, colour_off, lam, mu, prior
                 reg = lam * deg + mu
                 if reg <= 0.0:
                     continue
-                amax = 0.0
                 for q in range(m):
                     acc = h[i, q] + mu * prior[q]
                     for e in range(nbr_off[i], nbr_off[i + 1]):
@@ -95,18 +94,12 @@ def smooth_weights(g, h, t0, nbr_off, nbr_idx, order, colour_off, lam, mu, prior
                     for r in range(m):
                         amat[q, r] = g[i, q, r]
                     amat[q, q] += reg
-                    amax = max(amax, amat[q, q])
-                ok = full_rank(amat, chol, invd, ident)
-                if ok:
-                    chol_solve(rhs, ident, m, chol, invd, yv, x)
-                    positive = True
-                    for q in range(m):
-                        positive = positive and x[q] > 0.0
-                    if not positive:
-                        rmax = 0.0
-                        for q in range(m):
-                            rmax = max(rmax, abs(rhs[q]))
-                        ok = nnls_normal(amat, rhs, x, 1e-14 * rmax, work)
+                rmax = 0.0
+                for q in range(m):
+                    rmax = max(rmax, abs(rhs[q]))
+                ok = full_rank(amat, chol, invd, ident) and solve_nonnegative(
+                    amat, rhs, x, 1e-14 * rmax, chol, invd, ident, yv, work
+                )
                 if ok:
                     for q in range(m):
                         t[i, q] = x[q]
@@ -133,16 +126,11 @@ def regularized_weights(g, h, reg, rhs, t0, t):
             b[q] = h[i, q] + rhs[q]
             for r in range(m):
                 amat[q, r] = g[i, q, r] + reg[q, r]
-        ok = full_rank(amat, chol, invd, ident)
-        if ok:
-            chol_solve(b, ident, m, chol, invd, yv, x)
-            positive = True
-            for q in range(m):
-                positive = positive and x[q] > 0.0
-            if not positive:
-                bmax = 0.0
-                for q in range(m):
-                    bmax = max(bmax, abs(b[q]))
-                ok = nnls_normal(amat, b, x, 1e-14 * bmax, work)
+        bmax = 0.0
+        for q in range(m):
+            bmax = max(bmax, abs(b[q]))
+        ok = full_rank(amat, chol, invd, ident) and solve_nonnegative(
+            amat, b, x, 1e-14 * bmax, chol, invd, ident, yv, work
+        )
         for q in range(m):
             t[i, q] = x[q] if ok else t0[i, q]
