@@ -186,6 +186,7 @@ class SplitOps:
         self.train, self.validation = split.train, split.validation
         self.rows = split.validation_in_train
         self.n_train = split.train.n_lumitexels
+        self.plain = None  # the last robust normal fit's plain first step
 
     def summary(self) -> dict:
         return self.split.summary()
@@ -216,7 +217,7 @@ class SplitOps:
     def plain_normals(self):
         """The plain normal fit of the last :meth:`fit_normals` that ran the robust loss
         (its step 1), else None."""
-        return getattr(self, "plain", None)
+        return self.plain
 
     def measure(self, labels, bases, weights, normals=None):
         """``(train sums, held-out sums)`` (:func:`stage_sums`) of a stage's model."""
@@ -275,7 +276,7 @@ def heldout_with(
     if normals:
         sv_n = ops.fit_normals(sv, normal_options, clus.parameters)
         add("NF", sv_n.labels, sv_n.bases, sv_n.weights, sv_n.normals, choices=choices)
-        plain = getattr(ops, "plain_normals", lambda: None)()
+        plain = ops.plain_normals()
         if plain is not None:  # the robust fit's step 1: scored at the cost of its sums
             add("NF0", plain.labels, plain.bases, plain.weights, plain.normals,
                 choices=choices)  # fmt: skip

@@ -884,6 +884,11 @@ class ChunkedSplit:
     def fit_normals(self, svbrdf, options, clustering) -> SVBRDF:
         return fit_normals_chunked(self.train, svbrdf, options, clustering=clustering)
 
+    def plain_normals(self):
+        """None: a chunked normal fit runs no robust rounds, so it has no plain first step
+        of its own (the chain has no NF0)."""
+        return None
+
     def _sums(self, path, ranges, labels, bases, weights, normals):
         args = [(path, a, b, labels[a:b], bases, weights[a:b],
                  None if normals is None else normals[a:b]) for a, b in ranges]  # fmt: skip
