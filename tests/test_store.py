@@ -49,6 +49,11 @@ def test_round_trip_blocks_and_take_equal_the_in_memory_set(ragged, tmp_path):
     chunk = st.arrays["light"].chunks[0]
     assert abs(chunk - 37 * ragged.n_samples / ragged.n_lumitexels) <= 1
     assert not (tmp_path / "set.zarr.partial").exists()
+    # the model stage's view: the per-lumitexel arrays alone, equal to the set's
+    pts = st.points()
+    assert pts.n_lumitexels == ragged.n_lumitexels
+    for name in ("position", "normal", "texel", "counts"):
+        np.testing.assert_array_equal(getattr(pts, name), getattr(ragged, name))
 
 
 def test_a_store_read_by_zarr_itself_holds_the_npz_arrays(ragged, tmp_path):

@@ -420,7 +420,9 @@ def build_model(
 
     Parameters
     ----------
-    lumitexels : LumitexelSet
+    lumitexels : LumitexelSet or LumitexelPoints
+        Read: ``n_lumitexels``, ``position``, ``normal``, ``texel`` (no sample:
+        :meth:`lumitexel.store.LumitexelStore.points` of a chunked run's store will do).
     svbrdf : SVBRDF
         With ``normals`` when normals were fitted (else the lumitexels' own normals).
     mesh : Mesh

@@ -695,8 +695,11 @@ def _load_set(path):
 
 
 def _model(res_dir, sv, out, cfg, doc):
-    store = res_dir / "lumitexels.zarr"  # a chunked run's set, read whole (not chunked yet)
-    lt = _load_set(store if store.is_dir() else res_dir / "lumitexels.npz")
+    store = res_dir / "lumitexels.zarr"  # a chunked run's set: its per-lumitexel arrays only
+    if store.is_dir():
+        lt = open_store(store).points()
+    else:
+        lt = LumitexelSet.load(res_dir / "lumitexels.npz")
     atlas = res_dir / "lumitexels.atlas.obj"
     if atlas.is_file():
         mesh = read_obj(atlas)

@@ -29,6 +29,7 @@ same, bit for bit (``tests/test_store.py``).
 from __future__ import annotations
 
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,15 @@ from .errors import InputError
 from .files import replace_dir
 from .lumitexels import OPTIONAL, REQUIRED, LumitexelSet
 
-__all__ = ["BLOCK", "LumitexelStore", "SetAppender", "StoreWriter", "open_store", "write_store"]
+__all__ = [
+    "BLOCK",
+    "LumitexelPoints",
+    "LumitexelStore",
+    "SetAppender",
+    "StoreWriter",
+    "open_store",
+    "write_store",
+]
 
 FORMAT = "lumitexel-store"
 VERSION = 1
@@ -178,6 +187,31 @@ class SetAppender:
         return self.path
 
 
+@dataclass(frozen=True)
+class LumitexelPoints:
+    """The per-lumitexel arrays of a set without its samples: what baking a model over
+    the atlas reads (:func:`lumitexel.model.build_model`), so a chunked run's model stage
+    holds no sample in memory.
+
+    Attributes
+    ----------
+    position : (n, 3) float32
+    normal : (n, 3) float32
+    texel : (n, 2) float32 or None
+    counts : (n,) int64
+        Samples per lumitexel.
+    """
+
+    position: np.ndarray
+    normal: np.ndarray
+    texel: np.ndarray | None
+    counts: np.ndarray
+
+    @property
+    def n_lumitexels(self) -> int:
+        return int(self.counts.size)
+
+
 class LumitexelStore:
     """A chunked lumitexel store opened for reading (see the module docstring).
 
@@ -259,6 +293,11 @@ class LumitexelStore:
         if name not in PER_LUMITEXEL:
             raise InputError(f"{name!r} is not a per-lumitexel array ({', '.join(PER_LUMITEXEL)})")
         return np.asarray(self.arrays[name][:]) if name in self.arrays else None
+
+    def points(self) -> LumitexelPoints:
+        """The per-lumitexel arrays (positions, normals, texels), no samples read."""
+        return LumitexelPoints(self.per_lumitexel("position"), self.per_lumitexel("normal"),
+                               self.per_lumitexel("texel"), self.counts)  # fmt: skip
 
     def read(self, a: int, b: int, normals=None) -> LumitexelSet:
         """Lumitexels ``a:b`` as a validated set (only the chunks they lie in are read);
