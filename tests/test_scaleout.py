@@ -160,7 +160,15 @@ def test_chunked_clustering_and_one_brdf_fit_are_bit_identical(client, tmp_path)
     ops = ChunkedOps(ch)
     for samples in (3000, 10**9):  # a subset start (the set has 2 x 3000 < S samples) or not
         assert lt.n_samples > 2 * 3000
-        assert ops.one_rms(samples) == _one_rms(lt, samples)  # the same BRDF: the same sums
+        # the same BRDF bit for bit (projection._one_rms's steps in memory); its RMS is a
+        # sum over blocks instead of over the set: equal to rounding (1e-12 relative)
+        init = None
+        if lt.n_samples > 2 * samples:
+            k = max(1, int(samples * lt.n_lumitexels / lt.n_samples))
+            init = fit_brdf(lt, select_lumitexels(lt, k, 0)).brdf
+        one = fit_brdf(lt, init=init).brdf
+        assert ops.one_brdf(samples, 0).to_json() == one.to_json()
+        assert ops.one_rms(samples) == pytest.approx(_one_rms(lt, samples), rel=1e-12, abs=0)
     idx = np.flatnonzero(np.arange(lt.n_lumitexels) % 3 != 1)
     _same_fit(
         fit_brdf(lt, idx, chunk=256, robust_covariance=True),

@@ -245,12 +245,15 @@ def _bilinear(img, uv):
     x0 = np.clip(np.floor(x).astype(np.int64), 0, w - 2)
     y0 = np.clip(np.floor(y).astype(np.int64), 0, h - 2)
     fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    return (
-        img[y0, x0] * (1 - fx) * (1 - fy)
-        + img[y0, x0 + 1] * fx * (1 - fy)
-        + img[y0 + 1, x0] * (1 - fx) * fy
-        + img[y0 + 1, x0 + 1] * fx * fy
-    )
+    # a non-finite pixel makes its footprint's samples non-finite (inf * 0 = nan): they are
+    # found and dropped (counted, named) by the caller, so the arithmetic may not warn
+    with np.errstate(invalid="ignore", over="ignore"):
+        return (
+            img[y0, x0] * (1 - fx) * (1 - fy)
+            + img[y0, x0 + 1] * fx * (1 - fy)
+            + img[y0 + 1, x0] * (1 - fx) * fy
+            + img[y0 + 1, x0 + 1] * fx * fy
+        )
 
 
 def _pixel_points(views, mesh, best):
