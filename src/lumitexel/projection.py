@@ -67,16 +67,20 @@ __all__ = [
     "SetOps",
     "albedo_unit",
     "brdf_distance",
+    "cluster_scales",
     "coupled_weights",
     "initial_bases",
     "lobe_bounds",
     "neighbour_graph",
     "normal_equations",
+    "prior_refit",
+    "prior_traces",
     "prior_weights",
     "project",
     "project_weights",
     "project_with",
     "sampling_spacing",
+    "validation_sse",
 ]
 
 #: Relative coupling strengths (smoothness, cluster prior) tried by ``smoothness="auto"``.
@@ -210,9 +214,43 @@ def coupled_weights(g, h, start, graph, smoothness, prior=0.0, prior_weights=Non
 
 def _scale(g):
     """The unit of the relative strengths: median over lumitexels of ``trace(G_L) / m``."""
-    d = np.einsum("kii->k", g) / g.shape[1]
+    return _median_scale(_traces(g))
+
+
+def _traces(g):
+    """(k,) ``trace(G_L) / m`` of normal equations ``g`` (k, m, m)."""
+    return np.einsum("kii->k", g) / g.shape[1]
+
+
+def _median_scale(d):
+    """:func:`_scale` from the lumitexels' ``trace(G_L) / m`` (``d``, any order: the median
+    of the same values is the same number)."""
     med = float(np.median(d)) if d.size else 0.0
     return med if med > 0.0 else float(max(d.max(initial=0.0), 1.0))
+
+
+def prior_traces(lt, labels, bases, s: float = 1.0) -> np.ndarray:
+    """(n,) ``trace(G_L) / m`` of every lumitexel's normal equations in its cluster's basis
+    (``labels`` (n,), ``bases`` per cluster; the terms of :func:`_scale`)."""
+    labels = np.asarray(labels)
+    d = np.zeros(lt.n_lumitexels)
+    for c, basis in enumerate(bases):
+        idx = np.flatnonzero(labels == c)
+        if idx.size:
+            d[idx] = _traces(normal_equations(lt, basis, idx, s)[0])
+    return d
+
+
+def cluster_scales(traces, labels, n_clusters: int) -> list:
+    """Per cluster :func:`_scale` from the per-lumitexel ``traces`` (:func:`prior_traces`,
+    gathered over blocks: the median does not depend on their order); None where a
+    cluster has no lumitexel."""
+    labels = np.asarray(labels)
+    out = []
+    for c in range(n_clusters):
+        d = traces[labels == c]
+        out.append(_median_scale(d) if d.size else None)
+    return out
 
 
 # ---------------------------------------------------------------------------- bases
@@ -682,8 +720,10 @@ def project_with(
 
     ``ops`` is a :class:`SetOps` (a set in memory: :func:`project`) or an object with the
     same methods over another home of the lumitexels (:class:`lumitexel.scaleout.ChunkedOps`:
-    a chunked store, the work as Dask tasks), so both run the same sequence of steps.
-    Smoothing (``opts.smoothness`` other than 0) needs ``ops.lumitexels``, a set in memory.
+    a chunked store, the work as Dask tasks), so both run the same sequence of steps, the
+    cluster prior's validation and refit included (:func:`_smoothing`).  Smoothing
+    (``opts.smoothness`` other than 0: a neighbour graph over the whole set) needs a set
+    in memory; ChunkedOps refuses it.
     """
     basis_size, pfa, s, variant = opts.basis_size, opts.pfa, opts.s, opts.variant
     neighbours, pfa_iterations = opts.neighbours, opts.pfa_iterations
@@ -737,23 +777,14 @@ def project_with(
             rms["F"] = ops.rms(new_bases, labels, weights)
     smoothing = None
     if opts.smoothness != "0" or opts.cluster_prior != "0":
-        lt = getattr(ops, "lumitexels", None)
-        if lt is None and opts.smoothness == "0" and opts.cluster_prior == "auto":
-            # a chunked run (no set in memory): the default prior is left out, said so
-            smoothing = {"smoothness": 0.0, "cluster_prior": 0.0,
-                         "validation": "not with a chunked run"}  # fmt: skip
-        else:
-            if lt is None:
-                raise InputError("project.smoothness / cluster_prior: only 0 with a chunked run")
-            smoothing = _smoothing(
-                lt, labels, result.bases, result.weights, opts, say, clustering.brdfs
-            )
-            result.weights = smoothing.pop("weights")
-            if chain:
-                # the chain's F (P) stays the paper's independent projection (Table II);
-                # the fit error of the regularized weights, the model's, is recorded here
-                smoothing["fit_rms"] = result.rms_error(lt)
-                say(f"fit RMS with the prior / coupling {smoothing['fit_rms']:.5g}")
+        smoothing = _smoothing(ops, labels, result.bases, result.weights, opts, say,
+                               clustering.brdfs)  # fmt: skip
+        result.weights = smoothing.pop("weights")
+        if chain:
+            # the chain's F (P) stays the paper's independent projection (Table II);
+            # the fit error of the regularized weights, the model's, is recorded here
+            smoothing["fit_rms"] = ops.rms(result.bases, labels, result.weights)
+            say(f"fit RMS with the prior / coupling {smoothing['fit_rms']:.5g}")
     result.parameters = opts.asdict()
     if smoothing is not None:
         result.parameters["smoothing"] = smoothing
@@ -821,6 +852,22 @@ class SetOps:
     def select(self, idx, size, seed) -> np.ndarray:
         """Positions in ``idx`` of ``size`` of its lumitexels (:func:`select_lumitexels`)."""
         return select_lumitexels(self.lumitexels.subset(idx), size, seed)
+
+    def prior_validation(self, labels, bases, priors, cands, opts):
+        """``(sse (len(cands),), held-out samples, split summary)``: every
+        ``(smoothness, prior, kind)`` candidate fitted on the training samples of
+        :func:`split_samples` (``opts.validation_fraction``, ``opts.seed``) and its squared
+        error summed over the held-out samples (:func:`validation_sse`); ``priors[c]``
+        the cluster BRDF's blend of cluster ``c``'s basis (None: ``e_1``)."""
+        split = split_samples(self.lumitexels, opts.validation_fraction, opts.seed)
+        sse = validation_sse(split.train, split.validation, labels[split.train_lumitexels],
+                             split.validation_in_train, bases, priors, cands, opts)  # fmt: skip
+        return sse, split.validation.n_samples, split.summary()
+
+    def prior_refit(self, labels, bases, start, lam, mu, kind, priors, opts):
+        """(n, m) weights of every lumitexel with the chosen smoothness ``lam``, cluster
+        prior ``mu`` and ``kind`` on all its samples (:func:`prior_refit`)."""
+        return prior_refit(self.lumitexels, labels, bases, start, lam, mu, kind, priors, opts)
 
     def pfa(self, jobs, s, max_iter, active=False, bounded="on") -> list:
         """The PFA bases of every ``(indices, start basis)`` of ``jobs`` (indices None:
@@ -898,15 +945,16 @@ def _subgraph(graph, nodes):
 class _ClusterSystem:
     """One cluster's normal equations, start weights and neighbour graph in a set."""
 
-    def __init__(self, lt, labels, graph, c, basis, s, start=None):
+    def __init__(self, lt, labels, graph, c, basis, s, start=None, scale=None):
         self.idx = np.flatnonzero(labels == c)
         self.g, self.h, _ = normal_equations(lt, basis, self.idx, s)
         self.start = project_weights(lt, basis, self.idx, s)[0] if start is None else start
         self.graph = _subgraph(graph, self.idx)
-        self.scale = _scale(self.g)
+        # scale: the cluster's unit when the lumitexels here are a block of it (chunked)
+        self.scale = _scale(self.g) if scale is None else float(scale)
 
     def solve(self, lam, mu, sweeps, prior=None, kind="value"):
-        if lam <= 0.0 and mu > 0.0:  # uncoupled: one regularized NNLS per lumitexel
+        if lam <= 0.0:  # uncoupled: one regularized NNLS per lumitexel (mu 0: the start)
             return prior_weights(self.g, self.h, self.start, mu * self.scale, prior, kind)
         if kind != "value":
             raise InputError(f"cluster prior kind {kind!r} needs smoothness 0")
@@ -955,11 +1003,17 @@ def cluster_prior_weights(basis, brdf) -> np.ndarray:
     return np.asarray(nnls(cols, target)[0], dtype=np.float64)
 
 
-def _smoothing(lt, labels, bases, weights, opts, say, brdfs=None):
+def _smoothing(ops, labels, bases, weights, opts, say, brdfs=None):
     """Coupled weights of every lumitexel (``opts.smoothness`` and ``opts.cluster_prior``
     numbers or ``"auto"``; ``smoothness`` auto chooses both on the grid, ``cluster_prior``
     auto alone chooses the prior (strength on :data:`PRIOR_AUTO_GRID`, and with smoothness
-    0 its kind, ``opts.prior_kind`` auto) for the given smoothness)."""
+    0 its kind, ``opts.prior_kind`` auto) for the given smoothness).
+
+    The per-lumitexel work is ``ops``' (:meth:`SetOps.prior_validation`: every
+    candidate's validation error on a split; :meth:`SetOps.prior_refit`: the chosen
+    candidate's weights on all samples; the same over a chunked store:
+    :class:`lumitexel.scaleout.ChunkedOps`); the choice is made here
+    (:func:`_choose_prior`)."""
     record = {}
     priors = [None if brdfs is None else cluster_prior_weights(b, brdfs[c])
               for c, b in enumerate(bases)]  # fmt: skip
@@ -975,7 +1029,8 @@ def _smoothing(lt, labels, bases, weights, opts, say, brdfs=None):
         cands = None
     if cands is not None:
         try:
-            lam, mu, kind, record = _choose_smoothness(lt, labels, bases, opts, priors, cands)
+            sse, n_val, summary = ops.prior_validation(labels, bases, priors, cands, opts)
+            lam, mu, kind, record = _choose_prior(cands, sse, n_val, summary)
         except InputError as exc:  # no image ids, or a single image: nothing to hold out
             lam, mu, kind = cands[0]
             record = {"validation": str(exc)}
@@ -983,19 +1038,7 @@ def _smoothing(lt, labels, bases, weights, opts, say, brdfs=None):
     else:
         lam, mu = float(opts.smoothness), float(opts.cluster_prior)
         kind = "value" if opts.prior_kind == "auto" else opts.prior_kind
-    graph = (
-        neighbour_graph(lt.position, labels, opts.neighbours)
-        if lam > 0.0
-        else _NO_GRAPH(lt.n_lumitexels)
-    )
-    start, weights = weights, np.zeros_like(weights)
-    for c, basis in enumerate(bases):
-        if not np.any(labels == c):
-            continue
-        own = start[labels == c, : len(basis)]
-        sysc = _ClusterSystem(lt, labels, graph, c, basis, opts.s, own)
-        weights[sysc.idx, : len(basis)] = sysc.solve(lam, mu, opts.smoothing_sweeps, priors[c],
-                                                     kind)  # fmt: skip
+    weights = ops.prior_refit(labels, bases, weights, lam, mu, kind, priors, opts)
     record.update({"smoothness": lam, "cluster_prior": mu, "prior_kind": kind,
                    "weights": weights})  # fmt: skip
     return record
@@ -1006,39 +1049,70 @@ def _NO_GRAPH(n):  # noqa: N802
     return np.zeros(n + 1, dtype=np.int64), np.zeros(0, dtype=np.int64)
 
 
-def _choose_smoothness(lt, labels, bases, opts, priors, cands):
-    """Fit on a split's training views for every (smoothness, prior, kind) of ``cands``; the
-    candidate with the lowest validation RMS (ties: the first, the weakest), and every
-    candidate's error.  Without coupling (every smoothness 0) each candidate is one NNLS
-    per lumitexel on the training split's normal equations (computed once)."""
-    split = split_samples(lt, opts.validation_fraction, opts.seed)
-    tr, val = split.train, split.validation
-    lab_tr = labels[split.train_lumitexels]
-    lab_val = lab_tr[split.validation_in_train]
-    coupled = any(a > 0.0 for a, _, _ in cands)
-    graph = (neighbour_graph(tr.position, lab_tr, opts.neighbours) if coupled
-             else _NO_GRAPH(tr.n_lumitexels))  # fmt: skip
-    sse = np.zeros(len(cands))
-    for c, basis in enumerate(bases):
-        if not np.any(lab_tr == c):
-            continue
-        sysc = _ClusterSystem(tr, lab_tr, graph, c, basis, opts.s)
-        vidx = np.flatnonzero(lab_val == c)
-        if vidx.size == 0:
-            continue
-        gv, hv, cv = normal_equations(val, basis, vidx, opts.s)
-        local = np.searchsorted(sysc.idx, split.validation_in_train[vidx])
-        for j, (a, b, kind) in enumerate(cands):
-            t = sysc.solve(a, b, opts.smoothing_sweeps, priors[c], kind)[local]
-            e = np.einsum("ki,kij,kj->k", t, gv, t) - 2.0 * np.einsum("ki,ki->k", hv, t) + cv
-            sse[j] += float(np.sum(np.maximum(e, 0.0)))
-    rms = np.sqrt(sse / (3.0 * val.n_samples))
+def _choose_prior(cands, sse, n_validation, summary):
+    """The candidate of ``cands`` with the lowest validation RMS ``sqrt(sse / (3 S_val))``
+    (ties: the first, the weakest) and the record of every candidate's error."""
+    rms = np.sqrt(np.asarray(sse, dtype=np.float64) / (3.0 * n_validation))
     best = int(np.argmin(rms))
     record = {
         "candidates": [
             {"smoothness": a, "cluster_prior": b, "prior_kind": kind, "validation_rms": float(r)}
             for (a, b, kind), r in zip(cands, rms, strict=True)
         ],  # fmt: skip
-        "validation": split.summary(),
+        "validation": summary,
     }
     return (*cands[best], record)
+
+
+def validation_sse(tr, val, lab_tr, vin, bases, priors, cands, opts, scales=None):
+    """(len(cands),) sums over held-out samples and channels of the squared errors of every
+    ``(smoothness, prior, kind)`` candidate fitted on the training samples.
+
+    ``tr``, ``val``: a split's training and held-out sets (:func:`split_samples`, or one
+    block of each); ``lab_tr`` the training lumitexels' labels, ``vin`` the held-out
+    lumitexels' rows in ``tr``.  Per cluster the training normal equations are computed
+    once; without coupling (every smoothness 0) each candidate is one regularized NNLS
+    per lumitexel, its held-out error ``t^T G_v t - 2 h_v^T t + c_v`` from the held-out
+    samples' normal equations.  ``scales``: the clusters' units (:func:`cluster_scales`)
+    when ``tr`` is a block of the training set, else those of ``tr``'s clusters."""
+    coupled = any(a > 0.0 for a, _, _ in cands)
+    graph = (neighbour_graph(tr.position, lab_tr, opts.neighbours) if coupled
+             else _NO_GRAPH(tr.n_lumitexels))  # fmt: skip
+    lab_val = lab_tr[vin]
+    sse = np.zeros(len(cands))
+    for c, basis in enumerate(bases):
+        if not np.any(lab_tr == c):
+            continue
+        sysc = _ClusterSystem(tr, lab_tr, graph, c, basis, opts.s,
+                              scale=None if scales is None else scales[c])  # fmt: skip
+        vidx = np.flatnonzero(lab_val == c)
+        if vidx.size == 0:
+            continue
+        gv, hv, cv = normal_equations(val, basis, vidx, opts.s)
+        local = np.searchsorted(sysc.idx, vin[vidx])
+        for j, (a, b, kind) in enumerate(cands):
+            t = sysc.solve(a, b, opts.smoothing_sweeps, priors[c], kind)[local]
+            e = np.einsum("ki,kij,kj->k", t, gv, t) - 2.0 * np.einsum("ki,ki->k", hv, t) + cv
+            sse[j] += float(np.sum(np.maximum(e, 0.0)))
+    return sse
+
+
+def prior_refit(lt, labels, bases, start, lam, mu, kind, priors, opts, scales=None):
+    """(n, m) weights of every lumitexel with smoothness ``lam`` and cluster prior ``mu`` of
+    ``kind`` (relative strengths) on all its samples, from the projection's ``start``
+    weights (float32 like them; a cluster's ``mu = lam = 0`` keeps them).  ``scales``:
+    the clusters' units (:func:`cluster_scales`) when ``lt`` is a block of the set
+    (``lam`` must then be 0: the coupling's graph spans blocks)."""
+    labels = np.asarray(labels)
+    graph = (neighbour_graph(lt.position, labels, opts.neighbours) if lam > 0.0
+             else _NO_GRAPH(lt.n_lumitexels))  # fmt: skip
+    weights = np.zeros_like(start)
+    for c, basis in enumerate(bases):
+        if not np.any(labels == c):
+            continue
+        own = start[labels == c, : len(basis)]
+        sysc = _ClusterSystem(lt, labels, graph, c, basis, opts.s, own,
+                              None if scales is None else scales[c])  # fmt: skip
+        weights[sysc.idx, : len(basis)] = sysc.solve(lam, mu, opts.smoothing_sweeps, priors[c],
+                                                     kind)  # fmt: skip
+    return weights
