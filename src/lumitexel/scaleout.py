@@ -24,7 +24,11 @@ The stages take the steps of the single-process ones: :func:`cluster_chunked`,
   and the error sums of the error chain (:class:`lumitexel.projection.SetOps` on the
   block); PFA (Eq. 13) once per cluster on its selection, gathered from the store into
   one task (the clusters in parallel); the one-BRDF fit of the 1-RMS as a
-  :class:`StoreProblem` fit;
+  :class:`StoreProblem` fit; the cluster prior (``cluster_prior`` auto or a number):
+  per block the validation split's traces and every candidate's held-out error sums
+  (:func:`lumitexel.projection.validation_sse`), reduced on the client in block order,
+  the clusters' units (medians of the traces) and the choice on the client, then per
+  block the chosen prior's weights (:func:`lumitexel.projection.prior_refit`);
 - *normal fitting* (§9): per block :func:`lumitexel.normals.normal_fit` (and the
   Rushmeier normals of ``cluster_normals``; its ``auto`` test on a subset: one task),
   then the cluster refits as Levenberg–Marquardt with the normal
@@ -45,7 +49,8 @@ the same samples and is bit-identical; so are the cluster BRDFs, the PFA bases a
 cluster refits (the same chunks of ``CHUNK`` lumitexels, reduced in chunk order, or the
 same fit in one task); the RMS figures of the error chain and the held-out measures sum
 per block instead of per cluster or over the whole set and agree to rounding (1e-12
-relative).
+relative), as do the cluster prior's candidates' validation RMS and fit RMS (its choice
+and weights are the same: ``tests/test_scaleout_prior.py``).
 
 Options not supported here (they couple lumitexels across blocks or use a global mean)
 are refused with an :class:`~lumitexel.errors.InputError`: ``smoothness`` other than 0,
@@ -86,7 +91,15 @@ from .kernels.samples import BLOCK, CHUNK, Problem, accumulate, chunk_sums, chun
 from .lumitexels import LumitexelSet
 from .normals import NormalOps, fit_normals_with, subset_f_rms
 from .options import ClusterOptions, NormalOptions, ProjectOptions
-from .projection import SVBRDF, SetOps, project_with
+from .projection import (
+    SVBRDF,
+    SetOps,
+    cluster_scales,
+    prior_refit,
+    prior_traces,
+    project_with,
+    validation_sse,
+)
 from .store import SetAppender, open_store
 
 __all__ = [
@@ -306,6 +319,71 @@ def _t_project(path, a, b, normals, labels, bases, basis_size, s, brdfs):
 def _t_sse(path, a, b, normals, labels, bases, weights):
     """Sum over the block's samples and channels of squared blended-prediction errors."""
     return SetOps(_block(path, a, b, normals)).sse(bases, labels, weights)
+
+
+def _t_images(path, a, b):
+    """The distinct image ids of the samples of lumitexels ``a:b`` (None: the store has
+    none), read alone."""
+    st = _store(path)
+    if "image" not in st.names:
+        return None
+    return np.unique(np.asarray(st.arrays["image"][int(st.offsets[a]) : int(st.offsets[b])]))
+
+
+def _split_block(blk, held):
+    """:func:`lumitexel.validation.split_samples` of one block with the held-out images
+    ``held``: ``(train set, its lumitexels' rows in the block, held-out set, its
+    lumitexels' rows in the train set, (train samples, held-out samples, unpredictable
+    samples))``; the sets are None where the block has no such sample."""
+    val_mask = np.isin(blk.image, held)
+    train_mask = ~val_mask
+    if not train_mask.any():
+        return None, None, None, None, (0, 0, int(val_mask.sum()))
+    tr, tkeep = blk.select_samples(train_mask)
+    has_train = np.zeros(blk.n_lumitexels, dtype=bool)
+    has_train[tkeep] = True
+    predictable = val_mask & has_train[blk.sample_lumitexel()]
+    counts = (int(train_mask.sum()), int(predictable.sum()),
+              int(val_mask.sum() - predictable.sum()))  # fmt: skip
+    if not predictable.any():
+        return tr, tkeep, None, None, counts
+    val, vkeep = blk.select_samples(predictable)
+    position = np.full(blk.n_lumitexels, -1, dtype=np.int64)
+    position[tkeep] = np.arange(tkeep.size)
+    return tr, tkeep, val, position[vkeep], counts
+
+
+def _t_prior_train(path, a, b, normals, labels, bases, s, held):
+    """The split of lumitexels ``a:b``: its training lumitexels' rows in the block, their
+    :func:`~lumitexel.projection.prior_traces`, the split's sample counts, and the traces
+    of the block's lumitexels on all their samples (the refit's, from the same read)."""
+    blk = _block(path, a, b, normals)
+    full = prior_traces(blk, labels, bases, s)
+    tr, tkeep, _, _, counts = _split_block(blk, held)
+    if tr is None:
+        return np.zeros(0, dtype=np.int64), np.zeros(0), counts, full
+    return tkeep, prior_traces(tr, labels[tkeep], bases, s), counts, full
+
+
+def _t_prior_sse(path, a, b, normals, labels, bases, held, priors, cands, scales, opts):
+    """Every candidate's held-out squared errors over the split of lumitexels ``a:b``
+    (:func:`~lumitexel.projection.validation_sse` with the clusters' units ``scales``)."""
+    tr, tkeep, val, vin, _ = _split_block(_block(path, a, b, normals), held)
+    if val is None:
+        return np.zeros(len(cands))
+    return validation_sse(tr, val, labels[tkeep], vin, bases, priors, cands, opts, scales)
+
+
+def _t_prior_traces(path, a, b, normals, labels, bases, s):
+    """:func:`~lumitexel.projection.prior_traces` of lumitexels ``a:b``."""
+    return prior_traces(_block(path, a, b, normals), labels, bases, s)
+
+
+def _t_prior_refit(path, a, b, normals, labels, bases, start, mu, kind, priors, scales, opts):
+    """The prior's weights of lumitexels ``a:b`` (:func:`~lumitexel.projection.prior_refit`
+    without coupling, with the clusters' units ``scales``)."""
+    return prior_refit(_block(path, a, b, normals), labels, bases, start, 0.0, mu, kind,
+                       priors, opts, scales)  # fmt: skip
 
 
 def _t_pfa(path, idx, normals, basis, s, max_iter, active):
@@ -619,6 +697,7 @@ class ChunkedOps:
         self.ch, self._nrm = ch, normals
         self.n_lumitexels, self.n_samples = ch.store.n_lumitexels, ch.store.n_samples
         self._scores = None
+        self._units = None  # ((labels, bases, s), the clusters' units) of prior_validation
 
     @property
     def counts(self):
@@ -704,6 +783,74 @@ class ChunkedOps:
         if self._scores is None:
             self._scores = self.ch.highlight(self._nrm)
         return select_from_scores(self._scores[idx], size, seed)
+
+    # the cluster prior (projection._smoothing): block-local but for the units and sums
+    def _block_args(self, labels, *extra):
+        ch = self.ch
+        return [(ch.path, a, b, ch._norm(self._nrm, a, b), labels[a:b], *extra)
+                for a, b in ch.ranges]  # fmt: skip
+
+    def prior_validation(self, labels, bases, priors, cands, opts):
+        """:meth:`lumitexel.projection.SetOps.prior_validation` over the store: the held-out
+        images drawn from the blocks' image ids as ``split_samples`` draws them, per block
+        its split's training traces (the clusters' units: their median on the client),
+        then per block every candidate's held-out errors (summed on the client in block
+        order)."""
+        if any(a > 0.0 for a, _, _ in cands):
+            raise InputError("project.smoothness: only 0 with --workers/--scheduler (the "
+                             "coupled weights need neighbours across blocks)")  # fmt: skip
+        key = (labels, bases, opts.s)
+        ch, labels = self.ch, np.asarray(labels)
+        images = ch.map(_t_images, [(ch.path, a, b) for a, b in ch.ranges])
+        if any(x is None for x in images):
+            raise InputError("split_samples: the lumitexel set has no per-sample image ids")
+        held = heldout_images(np.unique(np.concatenate(images)), opts.validation_fraction,
+                              opts.seed)  # fmt: skip
+        parts = ch.map(_t_prior_train, self._block_args(labels, bases, opts.s, held))
+        train_samples, val_samples, unpredictable = (sum(p[2][i] for p in parts)
+                                                     for i in range(3))  # fmt: skip
+        if val_samples == 0:
+            raise InputError("split_samples: no held-out sample belongs to a training lumitexel")
+        lab_tr = np.concatenate(
+            [labels[a:b][p[0]] for (a, b), p in zip(ch.ranges, parts, strict=True)]
+        )
+        scales = cluster_scales(np.concatenate([p[1] for p in parts]), lab_tr, len(bases))
+        # the units of the refit on all samples (prior_refit with the same labels and bases)
+        full = cluster_scales(np.concatenate([p[3] for p in parts]), labels, len(bases))
+        self._units = (key, full)
+        sse = np.zeros(len(cands))
+        for part in ch.map(_t_prior_sse, self._block_args(labels, bases, held, priors, cands,
+                                                          scales, opts)):  # fmt: skip
+            sse += part  # in block order
+        summary = {"heldout_images": [int(i) for i in held], "train_samples": train_samples,
+                   "validation_samples": val_samples,
+                   "unpredictable_samples": unpredictable}  # fmt: skip
+        return sse, val_samples, summary
+
+    def prior_refit(self, labels, bases, start, lam, mu, kind, priors, opts):
+        """:meth:`lumitexel.projection.SetOps.prior_refit` over the store (no coupling): the
+        clusters' units from the lumitexels' traces (read by :meth:`prior_validation` for
+        the same labels and bases, else per block; their median on the client), then per
+        block the regularized weights; ``mu = 0`` keeps ``start``."""
+        if lam > 0.0:
+            raise InputError("project.smoothness: only 0 with --workers/--scheduler (the "
+                             "coupled weights need neighbours across blocks)")  # fmt: skip
+        units, self._units = self._units, None
+        start = np.asarray(start)
+        if mu <= 0.0:
+            return start.copy()
+        if units is not None and units[0][0] is labels and units[0][1] is bases \
+                and units[0][2] == opts.s:  # fmt: skip
+            scales = units[1]
+        else:
+            traces = self.ch.map(_t_prior_traces, self._block_args(np.asarray(labels), bases,
+                                                                   opts.s))  # fmt: skip
+            scales = cluster_scales(np.concatenate(traces), np.asarray(labels), len(bases))
+        ch, labels = self.ch, np.asarray(labels)
+        args = [(*x, start[a:b], mu, kind, priors, scales, opts)
+                for x, (a, b) in zip(self._block_args(labels, bases), ch.ranges,
+                                     strict=True)]  # fmt: skip
+        return np.concatenate(ch.map(_t_prior_refit, args))
 
     def pfa(self, jobs, s, max_iter, active=False) -> list:
         nrm = self._nrm
