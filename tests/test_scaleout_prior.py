@@ -116,7 +116,7 @@ def test_a_numeric_shape_prior_and_the_normal_rounds_run_chunked(client, stored)
         "cluster_prior"] > 0.0  # fmt: skip
     assert np.array_equal(ref_n.normals, got_n.normals)
     assert np.array_equal(ref_n.weights, got_n.weights)
-    assert ref_n.parameters["smoothing"] == pytest.approx(got_n.parameters["smoothing"])
+    assert ref_n.parameters["smoothing"] == got_n.parameters["smoothing"]  # no validation
     assert got_n.rms["NF"] == pytest.approx(ref_n.rms["NF"], rel=1e-12, abs=0.0)
     with pytest.raises(InputError, match="project.smoothness: only 0"):
         project_chunked(ch, clus, **POPTS, smoothness="0.3")
