@@ -23,6 +23,14 @@ the remaining samples by ``w``.  Every lumitexel keeps at least ``min_keep`` sam
 (its best-fitting ones), so no pixel loses its estimate.  :func:`fit_photometric` runs
 the outer loop: fit, weights, refit on the kept samples, ``rounds`` times.
 
+The loop is one driver, :func:`fit_normals_robust_with`, run with :class:`RobustOps` (a
+set in memory, :func:`fit_normals_robust`) or with
+:class:`lumitexel.scaleout.ChunkedRobust` (a chunked store on Dask workers): residuals,
+weights and keep masks are per lumitexel and run per block; the scale ``sigma`` is a
+global median, computed over blocks exactly (:func:`mad_scale_of_blocks`: a radix
+selection on the float64 order keys, per-block histograms narrowing the bracket of the
+middle values until few enough are gathered), so both runs leave out the same samples.
+
 Per-light scales (:func:`light_scales`): data without calibrated light intensities
 (psmImages) are fitted, then each light's RGB scale is the least-squares ratio of the
 observed to the predicted samples of that light over all pixels, normalized to mean 1
@@ -31,6 +39,8 @@ estimate.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -48,15 +58,22 @@ __all__ = [
     "FLOOR",
     "LEAVE_OUT",
     "ROBUST",
+    "Kept",
+    "RobustOps",
     "estimate_light_scales",
     "fit_normals_robust",
+    "fit_normals_robust_with",
     "fit_photometric",
+    "keep_samples",
     "light_scales",
     "mad_scale",
+    "mad_scale_of_blocks",
+    "median_of_blocks",
     "predict_samples",
     "relative_residuals",
     "robust_weights",
     "scale_lights",
+    "select_ranks",
 ]
 
 #: Robust loss functions and their tuning constants (95 % efficiency under Gaussian noise).
@@ -170,6 +187,238 @@ def _keep_mask(lt: LumitexelSet, w, min_keep: int) -> np.ndarray:
     return (w >= LEAVE_OUT) | (rank < min_keep)
 
 
+# ------------------------------------------------------ the exact median of blocks
+#: Bits of the order key of a float64 that one pass of :func:`select_ranks` resolves
+#: (a histogram of ``2**RADIX`` bins per block).
+RADIX = 16
+#: A bracket holding at most this many values is gathered and sorted, not refined.
+GATHER = 1 << 16
+
+
+def order_keys(x) -> np.ndarray:
+    """(k,) uint64 keys that sort as the float64 values ``x`` do (the sign bit flipped for
+    positive values, every bit for negative ones; ``-0.0`` sorts just below ``+0.0``)."""
+    b = np.ascontiguousarray(x, dtype=np.float64).view(np.uint64)
+    return np.where(b >> np.uint64(63), ~b, b | np.uint64(1 << 63))
+
+
+def from_keys(k) -> np.ndarray:
+    """The float64 values of :func:`order_keys`' keys ``k``."""
+    k = np.asarray(k, dtype=np.uint64)
+    b = np.where(k >> np.uint64(63), k & np.uint64((1 << 63) - 1), ~k)
+    return np.ascontiguousarray(b).view(np.float64)
+
+
+def rank_pass(values, center, queries) -> list:
+    """One block's part of a pass of :func:`select_ranks`: for every ``(prefix, bits,
+    gather)`` of ``queries``, among the block's values (``|values - center|`` when
+    ``center`` is given) whose keys' top ``bits`` bits are ``prefix``: their keys
+    (``gather``), else the counts of their next :data:`RADIX` key bits as ``(bins,
+    counts)`` of the non-empty bins."""
+    v = np.asarray(values, dtype=np.float64)
+    if center is not None:
+        v = np.abs(v - center)
+    keys = order_keys(v)
+    out = []
+    for prefix, bits, gather in queries:
+        sel = keys if bits == 0 else keys[(keys >> np.uint64(64 - bits)) == np.uint64(prefix)]
+        if gather:
+            out.append(sel)
+            continue
+        digit = (sel >> np.uint64(64 - bits - RADIX)) & np.uint64((1 << RADIX) - 1)
+        hist = np.bincount(digit.astype(np.int64), minlength=1 << RADIX)
+        bins = np.flatnonzero(hist)
+        out.append((bins, hist[bins]))
+    return out
+
+
+def select_ranks(each, n: int, ranks, center=None, gather: int = GATHER) -> list[float]:
+    """The values of 0-based ``ranks`` among ``n`` values held in blocks, exactly
+    (radix selection on :func:`order_keys`): every pass asks each block for a
+    :func:`rank_pass` (``each(center, queries)`` returns them in block order) and
+    narrows the bracket of every rank by :data:`RADIX` key bits, until a bracket holds
+    at most ``gather`` values (they are gathered and sorted) or one key.
+
+    Parameters
+    ----------
+    each : callable
+        ``each(center, queries) -> [rank_pass(block, center, queries) for each block]``
+        (in memory a list comprehension; over a chunked store Dask tasks,
+        :mod:`lumitexel.scaleout`).
+    n : int
+        Values in all blocks.
+    ranks : sequence of int
+        In ``[0, n)``.
+    center : float, optional
+        Select among ``|v - center|`` instead of the values ``v``.
+
+    Returns
+    -------
+    list of float
+        The value of each rank, in the order of ``ranks``.
+    """
+    state = {int(k): (0, 0, int(k), int(n)) for k in ranks}  # prefix, bits, rank in, size
+    if any(not 0 <= k < n for k in state):
+        raise InputError(f"select_ranks: ranks must lie in [0, {n})")
+    found: dict[int, float] = {}
+    while len(found) < len(state):
+        todo = {k: v for k, v in state.items() if k not in found}
+        for k, (p, b, _, _) in todo.items():
+            if b == 64:  # one key left: the value itself
+                found[k] = float(from_keys(np.array([p], dtype=np.uint64))[0])
+        todo = {k: v for k, v in todo.items() if k not in found}
+        if not todo:
+            break
+        queries = sorted({(p, b, size <= gather) for p, b, _, size in todo.values()})
+        parts = each(center, queries)
+        for q, (p, b, gathered) in enumerate(queries):
+            if gathered:
+                keys = np.sort(np.concatenate([part[q] for part in parts]))
+            else:
+                hist = np.zeros(1 << RADIX, dtype=np.int64)
+                for part in parts:
+                    hist[part[q][0]] += part[q][1]
+                cum = np.cumsum(hist)
+            for k, (p2, b2, rank, _) in todo.items():
+                if (p2, b2) != (p, b):
+                    continue
+                if gathered:
+                    found[k] = float(from_keys(keys[rank : rank + 1])[0])
+                else:
+                    j = int(np.searchsorted(cum, rank, side="right"))
+                    below = int(cum[j - 1]) if j else 0
+                    state[k] = ((p << RADIX) | j, b + RADIX, rank - below, int(hist[j]))
+    return [found[int(k)] for k in ranks]
+
+
+def median_of_blocks(each, n: int, center=None, gather: int = GATHER) -> float:
+    """``np.median`` of ``n`` values held in blocks (of ``|v - center|`` with ``center``),
+    bit for bit: the middle value, or the mean of the middle two as NumPy takes it
+    (:func:`select_ranks`)."""
+    ranks = [n // 2] if n % 2 else [n // 2 - 1, n // 2]
+    values = select_ranks(each, n, ranks, center, gather)
+    return float(np.mean(np.array(values, dtype=np.float64)))
+
+
+def mad_scale_of_blocks(each, n: int, gather: int = GATHER) -> float:
+    """:func:`mad_scale` of ``n`` residuals held in blocks, bit for bit (two exact
+    medians, :func:`median_of_blocks`)."""
+    med = median_of_blocks(each, n, None, gather)
+    return float(1.4826 * median_of_blocks(each, n, med, gather))
+
+
+# -------------------------------------------------------------- the robust rounds
+def restart_normals(sub: LumitexelSet, restart: str, normals=None) -> LumitexelSet:
+    """The kept samples ``sub`` of a round under the start normals of its normal fit
+    (:func:`fit_normals_robust`'s ``restart``; ``normals`` (n, 3): the previous fit's)."""
+    if restart == "fitted":
+        return replace_normals(sub, np.asarray(normals).astype(np.float64))
+    if restart == "lambert":
+        est, _, ok = woodham(sub)
+        ok &= est[:, 2] < -0.05
+        return replace_normals(sub, np.where(ok[:, None], est, sub.normal))
+    return sub
+
+
+def keep_samples(lt: LumitexelSet, r, robust: str, sigma: float, min_keep: int,
+                 restart: str, normals=None, shadowed=None):  # fmt: skip
+    """One round's kept samples of ``lt`` (a set or a block of whole lumitexels): the
+    weights of the residuals ``r`` (S,), the keep mask (:data:`LEAVE_OUT`, ``min_keep``
+    per lumitexel), the kept samples under the round's start normals.
+
+    Returns
+    -------
+    sub : LumitexelSet
+        The kept samples (every lumitexel of ``lt``, in order).
+    w_kept : (S_kept,) float64
+        Their robust weights (the normal fit takes ``max(w, LEAVE_OUT)``).
+    kept : (n,) float64
+        Samples kept per lumitexel.
+    """
+    w = robust_weights(r, robust, sigma) if robust != "off" else np.ones(lt.n_samples)
+    if shadowed is not None:
+        w = np.where(shadowed, 0.0, w)
+    keep = _keep_mask(lt, w, min_keep)
+    sub, idx = lt.select_samples(keep)
+    if idx.size != lt.n_lumitexels:  # cannot happen with min_keep >= 1
+        raise InputError("robust fit: a lumitexel lost every sample")
+    sub = restart_normals(sub, restart, normals)
+    kept = np.bincount(lt.sample_lumitexel(), weights=keep, minlength=lt.n_lumitexels)
+    return sub, w[keep], kept
+
+
+@dataclass
+class Kept:
+    """A round's kept samples as :meth:`RobustOps.keep` returns them.
+
+    Attributes
+    ----------
+    ops : object
+        The work on the kept samples (a :class:`RobustOps`, or its chunked counterpart).
+    sample_weights : (S_kept,) float64 or str
+        The normal fit's per-sample weights (an array, or where the chunked fit reads them).
+    kept : (n,) float64
+        Samples kept per lumitexel.
+    left_out, mean_weight, cast_shadow : float
+        Fraction of the samples left out, mean robust weight of the kept ones, fraction
+        in cast shadow.
+    """
+
+    ops: object
+    sample_weights: object
+    kept: np.ndarray
+    left_out: float
+    mean_weight: float
+    cast_shadow: float = 0.0
+
+
+class RobustOps:
+    """The work of :func:`fit_normals_robust_with` on a set in memory; over a chunked
+    store: :class:`lumitexel.scaleout.ChunkedRobust` (per block as Dask tasks)."""
+
+    def __init__(self, lumitexels: LumitexelSet):
+        self.lumitexels = lumitexels
+        self._r = None
+
+    @property
+    def counts(self) -> np.ndarray:
+        return self.lumitexels.counts
+
+    def single_view(self) -> bool:
+        return bool(np.allclose(self.lumitexels.view, [0.0, 0.0, -1.0], atol=1e-6))
+
+    def fit_normals(self, svbrdf, opts, clustering, progress, sample_weights=None) -> SVBRDF:
+        return fit_normals(self.lumitexels, svbrdf, opts, clustering=clustering,
+                           progress=progress, sample_weights=sample_weights)  # fmt: skip
+
+    def cluster(self, params: dict):
+        return cluster(self.lumitexels, **params)
+
+    def project(self, clustering, options: dict) -> SVBRDF:
+        return project(self.lumitexels, clustering, **options)
+
+    def residual_scale(self, svbrdf: SVBRDF) -> float:
+        """The relative residuals against ``svbrdf`` (kept for :meth:`keep`) and their
+        :func:`mad_scale`."""
+        lt = self.lumitexels
+        self._r = relative_residuals(lt, predict_samples(lt, svbrdf))
+        return mad_scale(self._r)
+
+    def keep(self, svbrdf, robust, sigma, min_keep, restart, shadows) -> Kept:
+        """The kept samples of the residuals of the last :meth:`residual_scale`
+        (:func:`keep_samples`; with ``shadows`` the cast shadows of the height field of
+        ``svbrdf``'s normals are left out too)."""
+        lt = self.lumitexels
+        shadowed = None
+        if shadows:  # cast shadows of the height field of the current normals
+            shadowed = cast_shadows(lt, svbrdf.normals.astype(np.float64))[0]
+        sub, w_kept, kept = keep_samples(lt, self._r, robust, sigma, min_keep, restart,
+                                         svbrdf.normals, shadowed)  # fmt: skip
+        return Kept(RobustOps(sub), np.maximum(w_kept, LEAVE_OUT), kept,
+                    float(1.0 - sub.n_samples / lt.n_samples), float(w_kept.mean()),
+                    0.0 if shadowed is None else float(shadowed.mean()))  # fmt: skip
+
+
 def fit_normals_robust(
     lumitexels: LumitexelSet,
     svbrdf: SVBRDF,
@@ -220,8 +469,26 @@ def fit_normals_robust(
         fit, which :mod:`lumitexel.heldout` scores beside the robust one).
     """
     opts = NormalOptions.resolve(options, {}, where="fit_normals_robust")
+    return fit_normals_robust_with(RobustOps(lumitexels), svbrdf, opts, clustering=clustering,
+                                   progress=progress, restart=restart,
+                                   min_keep=min_keep)  # fmt: skip
+
+
+def fit_normals_robust_with(
+    ops,
+    svbrdf: SVBRDF,
+    opts: NormalOptions,
+    *,
+    clustering: dict | None = None,
+    progress=None,
+    restart: str = "fitted",
+    min_keep: int = 6,
+) -> tuple[SVBRDF, dict]:
+    """The steps of :func:`fit_normals_robust` with the work done by ``ops``: a
+    :class:`RobustOps` (a set in memory) or :class:`lumitexel.scaleout.ChunkedRobust`
+    (a chunked store: residuals, the exact MAD scale (:func:`mad_scale_of_blocks`), the
+    kept samples and the stages on them as Dask tasks), so both take the same steps."""
     robust, rounds = opts.robust, opts.robust_rounds
-    single_view = bool(np.allclose(lumitexels.view, [0.0, 0.0, -1.0], atol=1e-6))
     if robust == "auto":  # held-out error, docs/robust-fitting.md: cauchy on both kinds
         robust = AUTO
     if robust not in ("off", *ROBUST):
@@ -229,60 +496,42 @@ def fit_normals_robust(
     if restart not in ("fitted", "input", "lambert"):
         raise InputError(f"restart must be 'fitted', 'input' or 'lambert', got {restart!r}")
     say = progress or (lambda msg: None)
-    lt = lumitexels
     cp = ClusterOptions.pick(clustering or svbrdf.parameters.get("clustering") or {})
     cp.setdefault("materials", len(svbrdf.bases))
     proj = {**ProjectOptions.pick(svbrdf.parameters), "basis_size": svbrdf.basis_size,
             "pfa": bool(svbrdf.parameters.get("pfa", True))}  # fmt: skip
-    sv = fit_normals(lt, svbrdf, opts, clustering=cp, progress=progress)
+    sv = ops.fit_normals(svbrdf, opts, cp, progress)
     plain = sv
     shadows = bool(opts.robust_shadows)
     if (robust == "off" and not shadows) or rounds == 0:
         return sv, {}
-    if shadows and not single_view:
+    if shadows and not ops.single_view():
         raise InputError("robust_shadows needs a single-view photometric-stereo set "
                          "(every view direction (0, 0, -1))")  # fmt: skip
-    shadowed = np.zeros(lt.n_samples, dtype=bool)
     scales = []
-    keep = np.ones(lt.n_samples, dtype=bool)
-    w = np.ones(lt.n_samples)
+    kept = None
     for it in range(int(rounds)):
-        r = relative_residuals(lt, predict_samples(lt, sv))
-        sigma = mad_scale(r)
+        sigma = ops.residual_scale(sv)
         scales.append(sigma)
-        w = robust_weights(r, robust, sigma) if robust != "off" else np.ones(lt.n_samples)
-        if shadows:  # cast shadows of the height field of the current normals
-            shadowed = cast_shadows(lt, sv.normals.astype(np.float64))[0]
-            w = np.where(shadowed, 0.0, w)
-        keep = _keep_mask(lt, w, min_keep)
-        say(f"robust round {it + 1}: scale {sigma:.4g}, {1.0 - keep.mean():.1%} of the "
+        kept = ops.keep(sv, robust, sigma, min_keep, restart, shadows)
+        say(f"robust round {it + 1}: scale {sigma:.4g}, {kept.left_out:.1%} of the "
             "samples left out")  # fmt: skip
-        sub, idx = lt.select_samples(keep)
-        if idx.size != lt.n_lumitexels:  # cannot happen with min_keep >= 1
-            raise InputError("robust fit: a lumitexel lost every sample")
-        if restart == "fitted":
-            sub = replace_normals(sub, sv.normals.astype(np.float64))
-        elif restart == "lambert":
-            est, _, ok = woodham(sub)
-            ok &= est[:, 2] < -0.05
-            sub = replace_normals(sub, np.where(ok[:, None], est, sub.normal))
-        c = cluster(sub, **cp)
-        sv = project(sub, c, **proj)
+        sub = kept.ops
+        c = sub.cluster(cp)
+        sv = sub.project(c, proj)
         sv.parameters["clustering"] = c.parameters
-        sv = fit_normals(sub, sv, opts, clustering=cp, progress=progress,
-                         sample_weights=np.maximum(w[keep], LEAVE_OUT))  # fmt: skip
-    owner = lt.sample_lumitexel()
-    per = 1.0 - np.bincount(owner, weights=keep, minlength=lt.n_lumitexels) / lt.counts
+        sv = sub.fit_normals(sv, opts, cp, progress, kept.sample_weights)
+    per = 1.0 - kept.kept / ops.counts
     info = {
         "robust": robust,
         "rounds": int(rounds),
-        "left_out": float(1.0 - keep.mean()),
-        "mean_weight": float(w[keep].mean()),
+        "left_out": kept.left_out,
+        "mean_weight": kept.mean_weight,
         "left_out_per_lumitexel_quantiles": {
             q: float(np.quantile(per, float(q))) for q in ("0.1", "0.5", "0.9", "0.99")
         },
         "scales": [round(float(x), 5) for x in scales],
-        "cast_shadow": float(shadowed.mean()),
+        "cast_shadow": kept.cast_shadow,
     }
     sv.parameters["robust"] = dict(info)
     info["left_out_per_lumitexel"] = per
