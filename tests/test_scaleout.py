@@ -80,9 +80,10 @@ def test_lm_fit_on_workers_is_bit_identical(client):
 # the held-out stage is off: these tests are of the chunked path, not of the second fit
 #: cluster_prior 0: the validated cluster prior (the single-process default) needs the set in
 #: memory; a chunked run keeps the paper's projection (docs/projection.md), so the two are
-#: compared with the prior off
+#: compared with the prior off; robust off: the chunked robust rounds are
+#: tests/test_scaleout_robust.py's (here they would only triple the normals stages)
 CFG = dict(materials=2, texture_size=48, report_views=1, normal_iterations=1, heldout=False,
-           cluster_prior="0")  # fmt: skip
+           cluster_prior="0", robust="off")  # fmt: skip
 #: blocks of 64 lumitexels (the capture has ~700: 11 blocks); a budget so small that every
 #: cluster refit runs as a StoreProblem, chunk by chunk on the workers
 SCALE = dict(block=64, memory_budget=1e-3)
@@ -185,7 +186,7 @@ def test_chunked_heldout_chain_equals_the_in_memory_one(client, capture, tmp_pat
     st, _ = resample(load_capture(capture), texture_size=CFG["texture_size"],
                      store=tmp_path / "s.zarr")  # fmt: skip
     lt = st.load()
-    cfg = ReconstructConfig(**CFG, robust="off")  # the in-memory chain's auto would be cauchy
+    cfg = ReconstructConfig(**CFG)
     ch = Chunked(client, st.path, 128, memory_budget=1e-3)
     split = ChunkedSplit(ch, 0.2, 0, tmp_path / "split")
     ref = split_samples(lt, 0.2, 0)
@@ -218,8 +219,7 @@ def capture(tmp_path_factory):
 @pytest.fixture(scope="module")
 def single(capture, tmp_path_factory):
     work = tmp_path_factory.mktemp("single") / "work"
-    # robust off: a chunked run's robust "auto" (the default, CFG) is the plain fit
-    reconstruct(capture, work, ReconstructConfig(**CFG, robust="off"))
+    reconstruct(capture, work, ReconstructConfig(**CFG))
     return work
 
 
@@ -257,8 +257,6 @@ def test_reconstruct_on_the_scheduler_equals_the_single_process_run(client, capt
     man = json.loads((work / "normals" / "manifest.json").read_text())
     assert man["summary"]["worker_peak_rss_mib"] > 0
     _same_outputs(single, work)
-    assert "robust auto is off in a --workers/--scheduler run" in \
-           (work / "reconstruct.log").read_text()  # fmt: skip
     ref = json.loads((single / "summary.json").read_text())
     assert summary["lumitexels"] == ref["lumitexels"] and summary["samples"] == ref["samples"]
 
@@ -292,7 +290,7 @@ def test_a_stopped_run_resumes_and_ends_equal(capture, single, tmp_path):
     work = tmp_path / "work"
     cmd = [sys.executable, "-m", "lumitexel", "reconstruct", str(capture), "-o", str(work),
            "--materials", "2", "--texture-size", "48", "--report-views", "1",
-           "--normal-iterations", "1", "--cluster-prior", "0", "--workers", "2",
+           "--normal-iterations", "1", "--cluster-prior", "0", "--robust", "off", "--workers", "2",
            "--memory-budget", "64", "-q"]  # fmt: skip
     env = {**os.environ, "LUMITEXEL_KILL_AFTER": "project"}
     proc = subprocess.Popen(cmd, env=env, start_new_session=True)
@@ -356,9 +354,8 @@ def test_a_photometric_stereo_folder_on_the_workers_equals_the_single_run(client
 
     (tmp_path / "ps").mkdir()
     _sphere_folder(tmp_path / "ps")
-    cfg = dict(materials=1, report_views=1, normal_iterations=1)
-    # robust off in the single run: the chunked run's default auto is the plain fit
-    reconstruct(tmp_path / "ps", tmp_path / "one", ReconstructConfig(**cfg, robust="off"))
+    cfg = dict(materials=1, report_views=1, normal_iterations=1, robust="off")  # (as CFG)
+    reconstruct(tmp_path / "ps", tmp_path / "one", ReconstructConfig(**cfg))
     scale = ScaleOutOptions(scheduler=client.scheduler.address, block=500)
     reconstruct(tmp_path / "ps", tmp_path / "many", ReconstructConfig(**cfg), scale=scale)
     assert (tmp_path / "many" / "resample" / "lumitexels.zarr").is_dir()
@@ -437,8 +434,7 @@ def test_options_the_chunked_normal_fit_cannot_honour_are_refused():
 
     sv = SVBRDF(np.zeros(1, np.int32), [[Lafortune.modified_phong([0.2] * 3, [9.0])]],
                 np.ones((1, 1), np.float32))  # fmt: skip
-    for field, value in (("weighting", "observed"), ("refit_weighting", "relative"),
-                         ("robust", "tukey")):  # fmt: skip
+    for field, value in (("weighting", "observed"), ("refit_weighting", "relative")):
         opts = NormalOptions(**{field: value})
         with pytest.raises(InputError, match=f"normal_fit.{field}: only"):
             fit_normals_chunked(None, sv, opts)

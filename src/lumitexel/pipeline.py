@@ -500,13 +500,19 @@ class _Distributed:
         return {**_heldout(store, out, cfg, say, chain), **self._summary({})}
 
     def normals(self, store, pr_dir, cl_dir, out, opts, say):
-        from .scaleout import fit_normals_chunked
+        """The normals stage chunked (:func:`lumitexel.scaleout.fit_normals_robust_chunked`:
+        the robust rounds' scratch in ``out/robust``, removed afterwards), its outputs
+        those of :func:`_normals`."""
+        from .scaleout import fit_normals_robust_chunked
 
         ch = self.chunked(store, say)
-        sv = fit_normals_chunked(ch, SVBRDF.load(pr_dir), opts,
-                                 clustering=Clustering.load(cl_dir).parameters)  # fmt: skip
+        sv, info = fit_normals_robust_chunked(ch, SVBRDF.load(pr_dir), opts,
+                                              clustering=Clustering.load(cl_dir).parameters,
+                                              directory=out / "robust")  # fmt: skip
         sv.save(out)
-        return self._summary({f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()})
+        extra = _robust_outputs(out, info)
+        return self._summary({**{f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()},
+                              **extra})  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- lock
@@ -626,13 +632,19 @@ def _normals(lt_path, pr_dir, cl_dir, out, opts, say):
         progress=say,
     )
     sv.save(out)
-    extra = {}
-    if info:  # the robust fit: fraction of samples left out, per lumitexel as well
-        save_npy(out / "left_out.npy", info["left_out_per_lumitexel"].astype(np.float32))
-        # its first step, the plain fit: a model the held-out stage may choose (NF0)
-        info["plain"].save(out / PLAIN)
-        extra = {"robust_left_out": round(info["left_out"], 5)}
+    extra = _robust_outputs(out, info)
     return {**{f"{k}-RMS": round(float(v), 6) for k, v in sv.rms.items()}, **extra}
+
+
+def _robust_outputs(out, info) -> dict:
+    """The robust fit's outputs of the normals stage (in memory and chunked alike)."""
+    if not info:
+        return {}
+    # the robust fit: fraction of samples left out, per lumitexel as well
+    save_npy(out / "left_out.npy", info["left_out_per_lumitexel"].astype(np.float32))
+    # its first step, the plain fit: a model the held-out stage may choose (NF0)
+    info["plain"].save(out / PLAIN)
+    return {"robust_left_out": round(info["left_out"], 5)}
 
 
 def _heldout(lt_path, out, cfg, say, chain=None):

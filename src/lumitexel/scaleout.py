@@ -62,6 +62,7 @@ import resource
 import shutil
 import signal
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -87,11 +88,22 @@ from .lumitexels import LumitexelSet
 from .normals import NormalOps, fit_normals_with, subset_f_rms
 from .options import ClusterOptions, NormalOptions, ProjectOptions
 from .projection import SVBRDF, SetOps, project_with
+from .robust import (
+    LEAVE_OUT,
+    Kept,
+    fit_normals_robust_with,
+    keep_samples,
+    mad_scale_of_blocks,
+    predict_samples,
+    rank_pass,
+    relative_residuals,
+)
 from .store import SetAppender, open_store
 
 __all__ = [
     "Chunked",
     "ChunkedOps",
+    "ChunkedRobust",
     "DaskProblem",
     "ChunkedSplit",
     "cluster_chunked",
@@ -99,6 +111,7 @@ __all__ = [
     "StoreProblem",
     "block_size",
     "fit_normals_chunked",
+    "fit_normals_robust_chunked",
     "open_client",
     "project_chunked",
     "task_map",
@@ -258,6 +271,12 @@ class DaskProblem(Problem):
 _STORES: dict = {}
 
 
+def _zarr():
+    import zarr
+
+    return zarr
+
+
 def _store(path):
     """The store at ``path``, opened once per worker process (keyed by its metadata's
     modification time, so a rewritten store is opened again)."""
@@ -316,9 +335,43 @@ def _t_pfa(path, idx, normals, basis, s, max_iter, active):
     return SetOps(lt).pfa([(None, basis)], s, max_iter, active)[0]
 
 
-def _t_normal_fit(path, a, b, labels, bases, weights, starts, opts):
+def _t_normal_fit(path, a, b, labels, bases, weights, starts, opts, sample_weights=None):
+    """:meth:`lumitexel.normals.NormalOps.normal_fit` of lumitexels ``a:b``; per-sample
+    weights ``sample_weights``: the block's (an array), or the path of a per-sample Zarr
+    array beside the store whose rows of the block are read (the robust rounds)."""
     lt = _block(path, a, b, None)  # the stored (mesh) normals are the start
-    return NormalOps(lt).normal_fit(SVBRDF(labels, bases, weights), opts, starts)
+    if isinstance(sample_weights, str):
+        st = _store(path)
+        s0, s1 = int(st.offsets[a]), int(st.offsets[b])
+        sample_weights = np.asarray(_zarr().open_array(sample_weights, mode="r")[s0:s1])
+    return NormalOps(lt).normal_fit(SVBRDF(labels, bases, weights), opts, starts, sample_weights)
+
+
+def _t_residuals(path, a, b, labels, bases, weights, normals, out):
+    """The relative residuals (:func:`lumitexel.robust.relative_residuals`) of lumitexels
+    ``a:b``'s samples against a fit (their labels, weights and fitted normals), written to
+    ``out`` (a ``.npy`` file) for the passes of the exact scale and the keep mask."""
+    lt = _block(path, a, b, None)
+    r = relative_residuals(lt, predict_samples(lt, SVBRDF(labels, bases, weights,
+                                                          normals=normals)))  # fmt: skip
+    tmp = f"{out}.{os.getpid()}.partial.npy"
+    np.save(tmp, r)
+    os.replace(tmp, out)
+    return int(r.size)
+
+
+def _t_rank_pass(file, center, queries):
+    """:func:`lumitexel.robust.rank_pass` of the residuals in ``file``."""
+    _test_kill_worker()
+    return rank_pass(np.load(file), center, queries)
+
+
+def _t_keep(path, a, b, file, robust, sigma, min_keep, restart, normals):
+    """:func:`lumitexel.robust.keep_samples` of lumitexels ``a:b`` with the residuals in
+    ``file``: the kept samples (under the round's start normals), their robust weights
+    and the samples kept per lumitexel."""
+    lt = _block(path, a, b, None)
+    return keep_samples(lt, np.load(file), robust, sigma, min_keep, restart, normals)
 
 
 def _t_photometric(path, a, b, normals, which, check_faces):
@@ -716,14 +769,26 @@ class ChunkedOps:
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
     def normal_fit(self, svbrdf, opts, starts=None, sample_weights=None):
-        if sample_weights is not None:
-            raise InputError("normal_fit: no per-sample weights with --workers/--scheduler")
+        """Per block :func:`lumitexel.normals.normal_fit`; ``sample_weights``: (S,) or
+        the path of a per-sample Zarr array (the robust rounds' weights,
+        :class:`ChunkedRobust`), read per block by the tasks."""
         if self._nrm is not None:
             raise InputError("normal_fit: the chunked fit starts from the stored normals")
-        ch, labels = self.ch, svbrdf.labels
+        ch, labels, off = self.ch, svbrdf.labels, self.ch.store.offsets
+        if sample_weights is not None and not isinstance(sample_weights, (str, Path)):
+            sample_weights = np.asarray(sample_weights, dtype=np.float64)
+            if sample_weights.shape != (self.n_samples,):
+                raise InputError(f"sample_weights must be ({self.n_samples},)")
+
+        def sw(a, b):
+            if sample_weights is None or isinstance(sample_weights, (str, Path)):
+                return None if sample_weights is None else str(sample_weights)
+            return sample_weights[int(off[a]) : int(off[b])]
+
         parts = ch.map(_t_normal_fit, [(ch.path, a, b, labels[a:b], svbrdf.bases,
                                         svbrdf.weights[a:b],
-                                        None if starts is None else starts[a:b], opts)
+                                        None if starts is None else starts[a:b], opts,
+                                        sw(a, b))
                                        for a, b in ch.ranges])  # fmt: skip
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
@@ -817,7 +882,7 @@ class ChunkedSplit:
     held-out images, the same training and held-out sets), written block by block into
     two stores under ``directory`` (the client holds one block at a time); the stages
     run chunked over the training store (:func:`cluster_chunked`,
-    :func:`project_chunked`, :func:`fit_normals_chunked`, the one-BRDF fit of
+    :func:`project_chunked`, :func:`fit_normals_robust_chunked`, the one-BRDF fit of
     :meth:`ChunkedOps.one_brdf`) and the measures are sums over blocks."""
 
     def __init__(self, ch: Chunked, fraction: float, seed: int, directory):
@@ -858,6 +923,8 @@ class ChunkedSplit:
             train_samples += int(train_mask.sum())
         if val.n == 0:
             raise InputError("split_samples: no held-out sample belongs to a training lumitexel")
+        self.directory = directory
+        self.plain = None  # the last robust normal fit's plain first step
         self.train = Chunked(ch.client, train.close(), ch.block, ch.memory_budget, ch.lm_chunk)
         self.validation = open_store(val.close())
         self.rows = np.concatenate(rows)
@@ -882,12 +949,19 @@ class ChunkedSplit:
         return project_chunked(self.train, clustering, options)
 
     def fit_normals(self, svbrdf, options, clustering) -> SVBRDF:
-        return fit_normals_chunked(self.train, svbrdf, options, clustering=clustering)
+        # as SplitOps: the normals stage's fit, robust outer loop included when the options
+        # ask for it (chunked, its scratch under the split's directory); its first step,
+        # the plain fit, is kept for the NF0 stage
+        sv, info = fit_normals_robust_chunked(self.train, svbrdf, options,
+                                              clustering=clustering,
+                                              directory=self.directory / "robust")  # fmt: skip
+        self.plain = info.get("plain")
+        return sv
 
     def plain_normals(self):
-        """None: a chunked normal fit runs no robust rounds, so it has no plain first step
-        of its own (the chain has no NF0)."""
-        return None
+        """The plain normal fit of the last :meth:`fit_normals` that ran the robust loss
+        (its step 1), else None."""
+        return self.plain
 
     def _sums(self, path, ranges, labels, bases, weights, normals):
         args = [(path, a, b, labels[a:b], bases, weights[a:b],
@@ -930,27 +1004,178 @@ def _unit(normals):
     return nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
 
 
+def _refuse_normal_options(opts: NormalOptions):
+    if opts.weighting != "uniform":
+        raise InputError("normal_fit.weighting: only 'uniform' with --workers/--scheduler")
+    if opts.refit_weighting != "uniform":
+        raise InputError("normal_fit.refit_weighting: only 'uniform' with --workers/--scheduler")
+    if opts.robust_shadows:
+        raise InputError("normal_fit.robust_shadows: not with --workers/--scheduler (the "
+                         "height field is integrated over the whole image)")  # fmt: skip
+
+
 def fit_normals_chunked(
     ch: Chunked,
     svbrdf: SVBRDF,
     options: NormalOptions | None = None,
     *,
     clustering: dict | None = None,
+    sample_weights=None,
     **overrides,
 ) -> SVBRDF:
     """:func:`lumitexel.fit_normals` over the store of ``ch``: the rounds of
-    :func:`lumitexel.normals.fit_normals_with` with :class:`ChunkedOps`."""
+    :func:`lumitexel.normals.fit_normals_with` with :class:`ChunkedOps` (as
+    ``fit_normals``, without the robust loop: :func:`fit_normals_robust_chunked`).
+    ``sample_weights``: (S,) per-sample weights of the normal fits, or the path of a
+    per-sample Zarr array the tasks read per block."""
     opts = NormalOptions.resolve(options, overrides, where="fit_normals")
-    if opts.weighting != "uniform":
-        raise InputError("normal_fit.weighting: only 'uniform' with --workers/--scheduler")
-    if opts.refit_weighting != "uniform":
-        raise InputError("normal_fit.refit_weighting: only 'uniform' with --workers/--scheduler")
-    if opts.robust_shadows:
-        raise InputError("normal_fit.robust_shadows: not with --workers/--scheduler")
-    if opts.robust == "auto":  # the robust rounds are not chunked: the plain fit
-        ch.say("fit_normals: robust auto is off in a --workers/--scheduler run (the robust "
-               "rounds are not chunked)")  # fmt: skip
-    elif opts.robust != "off":
-        raise InputError("normal_fit.robust: only 'off' or 'auto' with --workers/--scheduler")
+    _refuse_normal_options(opts)
     return fit_normals_with(ChunkedOps(ch), svbrdf, opts, starts=opts.starts,
-                            clustering=clustering, progress=ch.say)  # fmt: skip
+                            clustering=clustering, progress=ch.say,
+                            sample_weights=sample_weights)  # fmt: skip
+
+
+class ChunkedRobust:
+    """The work of :func:`lumitexel.robust.fit_normals_robust_with` over the store of
+    ``ch`` (the methods of :class:`lumitexel.robust.RobustOps`), in the scratch
+    ``directory`` (reached by the workers, as the store):
+
+    - the relative residuals per block against the current fit (``residuals/<a>.npy``,
+      one task a block);
+    - their MAD scale exactly (:func:`lumitexel.robust.mad_scale_of_blocks`: per-block
+      histograms of the order keys, then the few bracketing values gathered; the passes
+      read the residual files);
+    - the keep mask, the kept samples under the round's start normals and their weights
+      per block (:func:`lumitexel.robust.keep_samples`), written in block order by the
+      client (a bounded number of blocks in flight) into a store ``kept<i>.zarr`` and the
+      per-sample weights beside it (``weights<i>.zarr``, read per block by the normal
+      fit's tasks);
+    - the stages on the kept samples: :func:`cluster_chunked`, :func:`project_chunked`,
+      :func:`fit_normals_chunked` over that store.
+    """
+
+    def __init__(self, ch: Chunked, directory):
+        self.ch, self.dir = ch, Path(directory)
+        self._files = None
+        self._round = 0
+
+    @property
+    def counts(self) -> np.ndarray:
+        return self.ch.store.counts
+
+    def single_view(self) -> bool:
+        return False  # robust_shadows is refused before (fit_normals_robust_chunked)
+
+    def fit_normals(self, svbrdf, opts, clustering, progress, sample_weights=None) -> SVBRDF:
+        return fit_normals_chunked(self.ch, svbrdf, opts, clustering=clustering,
+                                   sample_weights=sample_weights)  # fmt: skip
+
+    def cluster(self, params: dict) -> Clustering:
+        return cluster_chunked(self.ch, **params)
+
+    def project(self, clustering, options: dict) -> SVBRDF:
+        return project_chunked(self.ch, clustering, **options)
+
+    def residual_scale(self, svbrdf: SVBRDF) -> float:
+        ch = self.ch
+        rdir = self.dir / "residuals"
+        rdir.mkdir(parents=True, exist_ok=True)
+        nrm = svbrdf.normals
+        self._files = files = [str(rdir / f"{a}.npy") for a, _ in ch.ranges]
+        ch.map(_t_residuals, [(ch.path, a, b, svbrdf.labels[a:b], svbrdf.bases,
+                               svbrdf.weights[a:b], None if nrm is None else nrm[a:b], f)
+                              for (a, b), f in zip(ch.ranges, files, strict=True)])  # fmt: skip
+
+        def each(center, queries):
+            return ch.map(_t_rank_pass, [(f, center, queries) for f in self._files])
+
+        return mad_scale_of_blocks(each, ch.store.n_samples)
+
+    def _stream(self, fn, args):
+        """``fn(*a)`` for each ``a`` of ``args`` as tasks, the results in order, at most
+        twice the workers' threads in flight (the client takes one result at a time)."""
+        client = self.ch.client
+        ahead = max(2, 2 * sum(client.nthreads().values()))
+        pending = deque()
+        todo = iter(args)
+        for a in todo:
+            pending.append(client.submit(fn, *a, pure=False))
+            if len(pending) >= ahead:
+                break
+        while pending:
+            fut = pending.popleft()
+            result = fut.result()
+            fut.release()
+            nxt = next(todo, None)
+            if nxt is not None:
+                pending.append(client.submit(fn, *nxt, pure=False))
+            yield result
+
+    def keep(self, svbrdf, robust, sigma, min_keep, restart, shadows) -> Kept:
+        if shadows:
+            raise InputError("normal_fit.robust_shadows: not with --workers/--scheduler")
+        ch, st = self.ch, self.ch.store
+        self._round += 1
+        for old in self.dir.glob("kept*.zarr"):  # the previous round's (its fit is done)
+            shutil.rmtree(old, ignore_errors=True)
+        for old in self.dir.glob("weights*.zarr"):
+            shutil.rmtree(old, ignore_errors=True)
+        kpath = self.dir / f"kept{self._round}.zarr"
+        wpath = self.dir / f"weights{self._round}.zarr"
+        n, total = st.n_lumitexels, st.n_samples
+        names = [k for k in st.names if k != "offsets"]
+        out = SetAppender(kpath, names, n, total, st.block)
+        chunk = int(max(1, min(total, round(st.block * total / max(n, 1)))))
+        warr = _zarr().create_array(str(wpath), shape=(total,), chunks=(chunk,),
+                                    dtype=np.float64, overwrite=True)  # fmt: skip
+        nrm = svbrdf.normals
+        args = [(ch.path, a, b, f, robust, sigma, min_keep, restart,
+                 None if nrm is None else nrm[a:b])
+                for (a, b), f in zip(ch.ranges, self._files, strict=True)]  # fmt: skip
+        kept = np.zeros(n)
+        at, w_sum = 0, 0.0
+        for (a, b), (sub, w_kept, k) in zip(ch.ranges, self._stream(_t_keep, args),
+                                            strict=True):  # fmt: skip
+            out.add(sub)
+            warr[at : at + w_kept.size] = np.maximum(w_kept, LEAVE_OUT)
+            at += w_kept.size
+            w_sum += float(w_kept.sum())
+            kept[a:b] = k
+        out.close()
+        warr.resize((at,))
+        sub = Chunked(ch.client, kpath, ch.block, ch.memory_budget, ch.lm_chunk, ch.progress)
+        return Kept(ChunkedRobust(sub, self.dir), str(wpath), kept,
+                    float(1.0 - at / total), w_sum / at)  # fmt: skip
+
+
+def fit_normals_robust_chunked(
+    ch: Chunked,
+    svbrdf: SVBRDF,
+    options: NormalOptions | None = None,
+    *,
+    clustering: dict | None = None,
+    directory=None,
+    progress=None,
+    restart: str = "fitted",
+    min_keep: int = 6,
+    **overrides,
+) -> tuple[SVBRDF, dict]:
+    """:func:`lumitexel.robust.fit_normals_robust` over the store of ``ch``: the steps of
+    :func:`lumitexel.robust.fit_normals_robust_with` with :class:`ChunkedRobust` (the
+    plain fit, then per round the residuals, the exact MAD scale, the kept samples
+    written block by block into a store and the chunked stages on it).  ``directory``:
+    the scratch of the rounds (default ``<store>.robust`` beside the store; the workers
+    must reach it), created empty and removed afterwards.  Returns ``(svbrdf, info)``
+    as ``fit_normals_robust``: the same fit, bit for bit, and the same ``info`` but for
+    ``mean_weight`` (a mean of block sums, 1e-12 relative)."""
+    opts = NormalOptions.resolve(options, overrides, where="fit_normals_robust")
+    _refuse_normal_options(opts)
+    path = Path(ch.path)
+    directory = path.with_name(path.name + ".robust") if directory is None else Path(directory)
+    shutil.rmtree(directory, ignore_errors=True)
+    try:
+        return fit_normals_robust_with(ChunkedRobust(ch, directory), svbrdf, opts,
+                                       clustering=clustering, progress=progress or ch.say,
+                                       restart=restart, min_keep=min_keep)  # fmt: skip
+    finally:
+        shutil.rmtree(directory, ignore_errors=True)
