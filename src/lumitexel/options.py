@@ -503,7 +503,7 @@ class NormalOptions(Options):
         "reweighted fitting with a Tukey or Cauchy weight of the relative residual and left "
         "out / down-weighted; off (plain least squares: 2-3x faster), auto (cauchy, which "
         "lowered held-out error on 3 multi-view studio captures and 4 of 5 DiLiGenT objects, "
-        "docs/robust-fitting.md; off in a --workers/--scheduler run, which cannot run it)",
+        "docs/robust-fitting.md; chunked in a --workers/--scheduler run)",
         choices=("off", "tukey", "cauchy", "auto"),
     )  # fmt: skip
     robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "

@@ -63,6 +63,7 @@ __all__ = [
     "estimate_light_scales",
     "fit_normals_robust",
     "fit_normals_robust_with",
+    "first_queries",
     "fit_photometric",
     "keep_samples",
     "light_scales",
@@ -232,7 +233,14 @@ def rank_pass(values, center, queries) -> list:
     return out
 
 
-def select_ranks(each, n: int, ranks, center=None, gather: int = GATHER) -> list[float]:
+def first_queries(n: int, gather: int = GATHER) -> list:
+    """The queries of the first pass of :func:`select_ranks` over ``n`` values (a block's
+    :func:`rank_pass` of them may be computed with the values, ``first=``)."""
+    return [(0, 0, n <= gather)]
+
+
+def select_ranks(each, n: int, ranks, center=None, gather: int = GATHER,
+                 first=None) -> list[float]:  # fmt: skip
     """The values of 0-based ``ranks`` among ``n`` values held in blocks, exactly
     (radix selection on :func:`order_keys`): every pass asks each block for a
     :func:`rank_pass` (``each(center, queries)`` returns them in block order) and
@@ -251,6 +259,8 @@ def select_ranks(each, n: int, ranks, center=None, gather: int = GATHER) -> list
         In ``[0, n)``.
     center : float, optional
         Select among ``|v - center|`` instead of the values ``v``.
+    first : list, optional
+        The blocks' :func:`rank_pass` of :func:`first_queries` (the first pass, done).
 
     Returns
     -------
@@ -270,7 +280,10 @@ def select_ranks(each, n: int, ranks, center=None, gather: int = GATHER) -> list
         if not todo:
             break
         queries = sorted({(p, b, size <= gather) for p, b, _, size in todo.values()})
-        parts = each(center, queries)
+        if first is not None and queries == first_queries(n, gather):
+            parts, first = first, None
+        else:
+            parts = each(center, queries)
         for q, (p, b, gathered) in enumerate(queries):
             if gathered:
                 keys = np.sort(np.concatenate([part[q] for part in parts]))
@@ -291,19 +304,19 @@ def select_ranks(each, n: int, ranks, center=None, gather: int = GATHER) -> list
     return [found[int(k)] for k in ranks]
 
 
-def median_of_blocks(each, n: int, center=None, gather: int = GATHER) -> float:
+def median_of_blocks(each, n: int, center=None, gather: int = GATHER, first=None) -> float:
     """``np.median`` of ``n`` values held in blocks (of ``|v - center|`` with ``center``),
     bit for bit: the middle value, or the mean of the middle two as NumPy takes it
     (:func:`select_ranks`)."""
     ranks = [n // 2] if n % 2 else [n // 2 - 1, n // 2]
-    values = select_ranks(each, n, ranks, center, gather)
+    values = select_ranks(each, n, ranks, center, gather, first)
     return float(np.mean(np.array(values, dtype=np.float64)))
 
 
-def mad_scale_of_blocks(each, n: int, gather: int = GATHER) -> float:
+def mad_scale_of_blocks(each, n: int, gather: int = GATHER, first=None) -> float:
     """:func:`mad_scale` of ``n`` residuals held in blocks, bit for bit (two exact
-    medians, :func:`median_of_blocks`)."""
-    med = median_of_blocks(each, n, None, gather)
+    medians, :func:`median_of_blocks`; ``first``: the blocks' first pass of the first)."""
+    med = median_of_blocks(each, n, None, gather, first)
     return float(1.4826 * median_of_blocks(each, n, med, gather))
 
 

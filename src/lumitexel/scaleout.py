@@ -31,6 +31,12 @@ The stages take the steps of the single-process ones: :func:`cluster_chunked`,
   equations (``J^T M J``, ``J^T M r``, chi²) accumulated per chunk on the workers and
   reduced on the client (:class:`StoreProblem`; :class:`DaskProblem` for a set in
   memory), or, where a cluster's samples fit the memory budget, one task per cluster;
+- *the robust rounds* (:func:`fit_normals_robust_chunked`, the steps of
+  :func:`lumitexel.robust.fit_normals_robust_with` with :class:`ChunkedRobust`): per
+  block the relative residuals, their exact MAD scale over blocks
+  (:func:`lumitexel.robust.mad_scale_of_blocks`), per block the weights, keep mask and
+  kept samples, written into a store of the kept samples (their normal-fit weights
+  beside it) on which the stages above run;
 - *the held-out chain*: the split of :func:`lumitexel.validation.split_samples` written
   block by block into two stores (:class:`ChunkedSplit`), the stages above on the
   training store, the measures summed per block.
@@ -47,10 +53,14 @@ same fit in one task); the RMS figures of the error chain and the held-out measu
 per block instead of per cluster or over the whole set and agree to rounding (1e-12
 relative).
 
+The robust fit is the single-process one bit for bit (the same residuals per block, the
+same scale, so the same kept samples and fits); its ``mean_weight`` is a mean of block
+sums (1e-12 relative).
+
 Options not supported here (they couple lumitexels across blocks or use a global mean)
 are refused with an :class:`~lumitexel.errors.InputError`: ``smoothness`` other than 0,
-``weighting="observed"``, ``refit_weighting="relative"``, ``robust`` other than off,
-``robust_shadows``.  The clustering's ``weighting="relative"`` runs as one task over the
+``weighting="observed"``, ``refit_weighting="relative"``, ``robust_shadows`` (a height
+field integrated over the whole image).  The clustering's ``weighting="relative"`` runs as one task over the
 whole set (its per-sample floors use set-wide means).
 """
 
@@ -91,6 +101,7 @@ from .projection import SVBRDF, SetOps, project_with
 from .robust import (
     LEAVE_OUT,
     Kept,
+    first_queries,
     fit_normals_robust_with,
     keep_samples,
     mad_scale_of_blocks,
@@ -347,17 +358,18 @@ def _t_normal_fit(path, a, b, labels, bases, weights, starts, opts, sample_weigh
     return NormalOps(lt).normal_fit(SVBRDF(labels, bases, weights), opts, starts, sample_weights)
 
 
-def _t_residuals(path, a, b, labels, bases, weights, normals, out):
+def _t_residuals(path, a, b, labels, bases, weights, normals, out, first):
     """The relative residuals (:func:`lumitexel.robust.relative_residuals`) of lumitexels
     ``a:b``'s samples against a fit (their labels, weights and fitted normals), written to
-    ``out`` (a ``.npy`` file) for the passes of the exact scale and the keep mask."""
+    ``out`` (a ``.npy`` file) for the passes of the exact scale and the keep mask; returns
+    their :func:`~lumitexel.robust.rank_pass` of the queries ``first`` (the first pass)."""
     lt = _block(path, a, b, None)
     r = relative_residuals(lt, predict_samples(lt, SVBRDF(labels, bases, weights,
                                                           normals=normals)))  # fmt: skip
     tmp = f"{out}.{os.getpid()}.partial.npy"
     np.save(tmp, r)
     os.replace(tmp, out)
-    return int(r.size)
+    return rank_pass(r, None, first)
 
 
 def _t_rank_pass(file, center, queries):
@@ -1082,14 +1094,17 @@ class ChunkedRobust:
         rdir.mkdir(parents=True, exist_ok=True)
         nrm = svbrdf.normals
         self._files = files = [str(rdir / f"{a}.npy") for a, _ in ch.ranges]
-        ch.map(_t_residuals, [(ch.path, a, b, svbrdf.labels[a:b], svbrdf.bases,
-                               svbrdf.weights[a:b], None if nrm is None else nrm[a:b], f)
-                              for (a, b), f in zip(ch.ranges, files, strict=True)])  # fmt: skip
+        total = ch.store.n_samples
+        queries = first_queries(total)
+        first = ch.map(_t_residuals, [(ch.path, a, b, svbrdf.labels[a:b], svbrdf.bases,
+                                       svbrdf.weights[a:b], None if nrm is None else nrm[a:b],
+                                       str(rdir / f"{a}.npy"), queries)
+                                      for a, b in ch.ranges])  # fmt: skip
 
         def each(center, queries):
-            return ch.map(_t_rank_pass, [(f, center, queries) for f in self._files])
+            return ch.map(_t_rank_pass, [(f, center, queries) for f in files])
 
-        return mad_scale_of_blocks(each, ch.store.n_samples)
+        return mad_scale_of_blocks(each, total, first=first)
 
     def _stream(self, fn, args):
         """``fn(*a)`` for each ``a`` of ``args`` as tasks, the results in order, at most
