@@ -60,8 +60,8 @@ sums (1e-12 relative).
 Options not supported here (they couple lumitexels across blocks or use a global mean)
 are refused with an :class:`~lumitexel.errors.InputError`: ``smoothness`` other than 0,
 ``weighting="observed"``, ``refit_weighting="relative"``, ``robust_shadows`` (a height
-field integrated over the whole image).  The clustering's ``weighting="relative"`` runs as one task over the
-whole set (its per-sample floors use set-wide means).
+field integrated over the whole image).  The clustering's ``weighting="relative"`` runs
+as one task over the whole set (its per-sample floors use set-wide means).
 """
 
 from __future__ import annotations
