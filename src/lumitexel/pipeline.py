@@ -348,8 +348,10 @@ def reconstruct(
         else:
             doc_cal, up = doc, cap_hash
         p_res = cfg.resample.asdict()
-        # the chunked run keeps the set in a Zarr store: its own key (outputs in another form)
-        k_res = _key("resample", p_res, up, __version__, *(["zarr"] if dist else []))
+        # the chunked run keeps the set in a Zarr store: its own key (outputs in another form;
+        # "2": its project and normals stages run the cluster prior and the robust rounds
+        # now, so a work directory of a chunked run before them redoes its stages)
+        k_res = _key("resample", p_res, up, __version__, *(["zarr", 2] if dist else []))
         if photometric:
             run.run("resample", k_res, p_res, {"capture": up},
                     lambda out: _resample_photometric(doc, out, say, dist))  # fmt: skip
