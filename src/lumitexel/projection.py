@@ -58,6 +58,7 @@ from .kernels.nnls import nnls
 from .kernels.projection import FEW_SAMPLES, RANK_DEFICIENT, normal_eqs_kernel, project_kernel
 from .kernels.samples import CHUNK, Problem, chunks, prepare
 from .kernels.smooth import greedy_colours, regularized_weights, smooth_weights
+from .kernels.varpro import KaufmanProblem
 from .lumitexels import LumitexelSet, hemisphere_pairs
 from .options import ProjectOptions, smoothness_value
 from .validation import split_samples
@@ -556,13 +557,19 @@ def lobe_bounds(lt, lum, basis) -> dict:
     }
 
 
-def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on"):
+def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on", step="fixed"):
     """Principal function analysis of one cluster: LM on all basis BRDFs at once
     (``bounded``: every trial kept within :func:`lobe_bounds`, ``"on"``; ``"energy"``: the
-    albedo bound alone; ``"off"``: the LM's own clamp only)."""
+    albedo bound alone; ``"off"``: the LM's own clamp only; ``step``: the Gauss–Newton
+    matrix of the LM, ``"fixed"`` (the weights held) or ``"kaufman"`` (variable
+    projection, :mod:`lumitexel.kernels.varpro`)).
+
+    Returns the bases (list of Lafortune), the objective after every accepted step and
+    the iterations run."""
     lum, lum_w = prepare(lt, idx)
     params = clamp_params(stack_params(basis))
-    prob = Problem(lt, lum, lum_w, s, CHUNK, blend=np.zeros((lum.size, params.shape[0])))
+    kind = {"fixed": Problem, "kaufman": KaufmanProblem}[step]
+    prob = kind(lt, lum, lum_w, s, CHUNK, blend=np.zeros((lum.size, params.shape[0])))
     prob.fmax = observed_fmax(lt, lum)
     params = clamp_params(params, prob.fmax)
     bound = None
@@ -722,9 +729,11 @@ def project_with(
                 idx = idx[ops.select(idx, size, seed)]
             jobs.append((idx, basis if start_bases is None else start_bases[c]))
         if opts.lobe_bounds == "on":
-            new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set)
+            new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set,
+                                step=opts.pfa_step)  # fmt: skip
         elif isinstance(ops, SetOps):
-            new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set, opts.lobe_bounds)
+            new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set, opts.lobe_bounds,
+                                step=opts.pfa_step)  # fmt: skip
         else:
             raise InputError("project.lobe_bounds: a chunked PFA always bounds the lobes")
         for c, (idx, _) in enumerate(jobs):
@@ -822,11 +831,12 @@ class SetOps:
         """Positions in ``idx`` of ``size`` of its lumitexels (:func:`select_lumitexels`)."""
         return select_lumitexels(self.lumitexels.subset(idx), size, seed)
 
-    def pfa(self, jobs, s, max_iter, active=False, bounded="on") -> list:
+    def pfa(self, jobs, s, max_iter, active=False, bounded="on", step="fixed") -> list:
         """The PFA bases of every ``(indices, start basis)`` of ``jobs`` (indices None:
         all lumitexels; ``active``: the active-set LM step; ``bounded``: the lobes kept
-        within :func:`lobe_bounds`, ``on`` / ``energy`` / ``off`` as ``lobe_bounds``)."""
-        return [_pfa(self.lumitexels, idx, start, s, max_iter, active, bounded)[0]
+        within :func:`lobe_bounds`, ``on`` / ``energy`` / ``off`` as ``lobe_bounds``;
+        ``step``: the LM's Gauss–Newton matrix, ``fixed`` / ``kaufman`` as ``pfa_step``)."""
+        return [_pfa(self.lumitexels, idx, start, s, max_iter, active, bounded, step)[0]
                 for idx, start in jobs]  # fmt: skip
 
 

@@ -308,12 +308,12 @@ def _t_sse(path, a, b, normals, labels, bases, weights):
     return SetOps(_block(path, a, b, normals)).sse(bases, labels, weights)
 
 
-def _t_pfa(path, idx, normals, basis, s, max_iter, active):
+def _t_pfa(path, idx, normals, basis, s, max_iter, active, step="fixed"):
     """PFA of one cluster on its selected lumitexels, gathered from the store
     (:meth:`lumitexel.projection.SetOps.pfa` on the same lumitexels, in the same order)."""
     _test_kill_worker()
     lt = _store(path).take(idx, normals)
-    return SetOps(lt).pfa([(None, basis)], s, max_iter, active)[0]
+    return SetOps(lt).pfa([(None, basis)], s, max_iter, active, step=step)[0]
 
 
 def _t_normal_fit(path, a, b, labels, bases, weights, starts, opts):
@@ -705,10 +705,10 @@ class ChunkedOps:
             self._scores = self.ch.highlight(self._nrm)
         return select_from_scores(self._scores[idx], size, seed)
 
-    def pfa(self, jobs, s, max_iter, active=False) -> list:
+    def pfa(self, jobs, s, max_iter, active=False, step="fixed") -> list:
         nrm = self._nrm
         args = [(self.ch.path, idx, None if nrm is None else nrm[idx], start, s, max_iter,
-                 active) for idx, start in jobs]  # fmt: skip
+                 active, step) for idx, start in jobs]  # fmt: skip
         return self.ch.map(_t_pfa, args)  # one task per cluster, in parallel
 
     def photometric(self, which, check_faces):
