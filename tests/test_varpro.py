@@ -26,6 +26,7 @@ BASIS = [
     Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0]),
     Lafortune.modified_phong([0.1, 0.4, 0.1], [60.0]),
     Lafortune.modified_phong([0.1, 0.1, 0.5], [8.0]),
+    Lafortune.modified_phong([0.3, 0.3, 0.2], [3.0]),
 ]
 EPS = 1e-6  # central differences: truncation ~EPS^2, rounding ~1e-16 / EPS relative
 
@@ -44,15 +45,16 @@ def _root_m(n, s):
     return np.kron(np.eye(n), np.eye(3) - b)
 
 
-def _tiny(noise, seed=3):
-    """12 lumitexels (8–14 samples) whose samples are positive blends of :data:`BASIS`,
-    plus ``noise`` times Gaussian noise."""
+def _tiny(noise, seed=3, size=3):
+    """12 lumitexels (8–14 samples) whose samples are positive blends of the first
+    ``size`` BRDFs of :data:`BASIS` (4: the kernel's unrolled path), plus ``noise`` times
+    Gaussian noise."""
     lt = varying_lumitexels(n_lumitexels=12, seed=seed).lumitexels
     rng = np.random.default_rng(seed)
-    params = stack_params(BASIS)
+    params = stack_params(BASIS[:size])
     refl = np.array(lt.reflectance, dtype=np.float64)
     for i in range(lt.n_lumitexels):
-        t = rng.uniform(0.3, 1.0, len(BASIS))
+        t = rng.uniform(0.3, 1.0, size)
         pred = _columns(lt, i, params) @ t
         pred += noise * np.abs(pred).mean() * rng.normal(size=pred.size)
         refl[lt.offsets[i] : lt.offsets[i + 1]] = pred.reshape(-1, 3)
@@ -69,12 +71,12 @@ def _kernel(lt, params, s):
     return w, h_k, h0
 
 
-@pytest.mark.parametrize("s", [1.0, 0.5])
-def test_kaufman_matrix_is_the_gauss_newton_matrix_of_the_projected_residual(s):
+@pytest.mark.parametrize("s, size", [(1.0, 3), (0.5, 4)])
+def test_kaufman_matrix_is_the_gauss_newton_matrix_of_the_projected_residual(s, size):
     """Zero residual: ``J_FD^T J_FD`` of the weighted variable-projection residual (NNLS
     re-solved at every difference point) is the kernel's ``H_K``, not the fixed-weight
     ``H`` (which differs by ~10-40 % of its largest entry here)."""
-    lt, params = _tiny(0.0)
+    lt, params = _tiny(0.0, size=size)
     w, h_k, h0 = _kernel(lt, params, s)
     assert np.all(w > 0)  # every weight free: the NNLS's free set stays put under EPS
     ptot = params.size
@@ -100,12 +102,12 @@ def test_kaufman_matrix_is_the_gauss_newton_matrix_of_the_projected_residual(s):
     np.testing.assert_allclose(h_k, h_fd, rtol=0, atol=1e-6 * scale)
 
 
-def test_kaufman_matrix_with_residuals_and_zero_weights():
+@pytest.mark.parametrize("s, size", [(0.7, 3), (1.0, 4)])
+def test_kaufman_matrix_with_residuals_and_zero_weights(s, size):
     """Noisy samples (some NNLS weights at 0): the kernel's ``H_K`` equals
     ``sum_L (P_perp J)^T M (P_perp J) / |L|`` in numpy, ``P_perp`` the M-orthogonal
     projector off the free columns, ``J`` the finite difference of ``A(theta) t``."""
-    lt, params = _tiny(0.6, seed=5)
-    s = 0.7
+    lt, params = _tiny(0.6, seed=5, size=size)
     w, h_k, _ = _kernel(lt, params, s)
     assert np.any(w == 0) and np.all(np.any(w > 0, axis=1))
     ptot = params.size

@@ -23,9 +23,11 @@ by them) even for ``s = 1``, where ``H`` does not.
 :func:`~lumitexel.kernels.samples.accumulate` (mode 1) does and, in the same pass over
 the samples, ``B_L`` and ``G_L`` as SIMD sums over each lumitexel's run of samples in a
 batch (``|F| P`` more products per sample), then per lumitexel of a block the
-correction ``(L^-1 B_F)^T (L^-1 B_F)`` (``L`` the Cholesky factor of ``G_F``), all in
-float64, block-wise (:data:`~lumitexel.kernels.samples.BLOCK` lumitexels per
-``prange`` iteration: the sums do not depend on the number of threads).
+correction ``(L^-1 B_F)^T (L^-1 B_F)`` (``L`` the Cholesky factor of ``G_F``; the
+rows ``sqrt(1/|L|) L^-1 B_F`` of a block's lumitexels are stacked and their Gram matrix
+taken once per block, :func:`gram_upper`), all in float64, block-wise
+(:data:`~lumitexel.kernels.samples.BLOCK` lumitexels per ``prange`` iteration: the sums
+do not depend on the number of threads).
 :class:`KaufmanProblem` is a ``Problem`` whose ``evaluate(params, 1)`` returns ``H_K``.
 
 numba's cache keys a kernel on its own file only: a change to the batch functions of
@@ -57,7 +59,7 @@ PIVOT_MIN = 1e-12
 
 @nb.njit(cache=True, fastmath=FASTMATH)
 def batch_kaufman(params, blend, alpha, m, uz, dxy, zz, hm, obs, w, owner, bufs, jac, wjac,
-                  predall, sums, pred, me, hb, gb, bacc, gacc):  # fmt: skip
+                  predall, sums, mf, pred, me, hb, gb, bacc, gacc):  # fmt: skip
     """chi, ``g``, ``H`` of one batch (as ``samples.batch_sums``, mode 1) and the
     per-lumitexel ``B`` (``bacc`` (BLOCK, nb, P), unweighted) and ``G`` (``gacc``
     (BLOCK, nb, nb), upper triangle, unweighted) of the free basis BRDFs."""
@@ -121,46 +123,88 @@ def batch_kaufman(params, blend, alpha, m, uz, dxy, zz, hm, obs, w, owner, bufs,
                 hb[a, b] += acc
     # run-wise per-lumitexel sums: G = A^T M A, B = A^T M J (J's rows of a basis BRDF
     # without weight are zero for that lumitexel: skipped, as are non-free columns)
+    if alpha != 0.0:
+        for q in range(nbas):
+            for c in range(3):
+                for i in range(m):
+                    mf[q, c, i] = predall[q, c, i] - alpha * sums[q, i]
+    mfa = predall if alpha == 0.0 else mf  # M f_q, per channel
     i0 = 0
     while i0 < m:
         o = owner[i0]
         i1 = i0 + 1
         while i1 < m and owner[i1] == o:
             i1 += 1
+        if nbas == 4:  # the default basis size: four sums per pass over the run
+            for q in range(4):
+                if blend[o, q] <= 0.0:
+                    continue
+                g0 = 0.0
+                g1 = 0.0
+                g2 = 0.0
+                g3 = 0.0
+                for i in range(i0, i1):
+                    f0 = predall[q, 0, i]
+                    f1 = predall[q, 1, i]
+                    f2 = predall[q, 2, i]
+                    g0 += f0 * mfa[0, 0, i] + f1 * mfa[0, 1, i] + f2 * mfa[0, 2, i]
+                    g1 += f0 * mfa[1, 0, i] + f1 * mfa[1, 1, i] + f2 * mfa[1, 2, i]
+                    g2 += f0 * mfa[2, 0, i] + f1 * mfa[2, 1, i] + f2 * mfa[2, 2, i]
+                    g3 += f0 * mfa[3, 0, i] + f1 * mfa[3, 1, i] + f2 * mfa[3, 2, i]
+                gacc[o, q, 0] += g0
+                gacc[o, q, 1] += g1
+                gacc[o, q, 2] += g2
+                gacc[o, q, 3] += g3
         for q in range(nbas):
-            if blend[o, q] <= 0.0:
+            if blend[o, q] <= 0.0 or nbas == 4:
                 continue
             for r in range(q, nbas):
                 if blend[o, r] <= 0.0:
                     continue
                 acc = 0.0
-                for i in range(i0, i1):
-                    acc += (
-                        predall[q, 0, i] * predall[r, 0, i]
-                        + predall[q, 1, i] * predall[r, 1, i]
-                        + predall[q, 2, i] * predall[r, 2, i]
-                        - alpha * sums[q, i] * sums[r, i]
-                    )
+                for c in range(3):
+                    for i in range(i0, i1):
+                        acc += predall[q, c, i] * mfa[r, c, i]
                 gacc[o, q, r] += acc
-            for qb in range(nbas):
-                if blend[o, qb] <= 0.0:
+        for qb in range(nbas):
+            if blend[o, qb] <= 0.0:
+                continue
+            for a in range(qb * p, (qb + 1) * p):
+                c = (a % p) // pc
+                a0 = 0.0
+                a1 = 0.0
+                a2 = 0.0
+                a3 = 0.0
+                if nbas == 4:  # (B's rows of non-free columns are never read)
+                    for i in range(i0, i1):
+                        j = jac[a, i]
+                        a0 += mfa[0, c, i] * j
+                        a1 += mfa[1, c, i] * j
+                        a2 += mfa[2, c, i] * j
+                        a3 += mfa[3, c, i] * j
+                    bacc[o, 0, a] += a0
+                    bacc[o, 1, a] += a1
+                    bacc[o, 2, a] += a2
+                    bacc[o, 3, a] += a3
                     continue
-                for a in range(qb * p, (qb + 1) * p):
-                    c = (a % p) // pc
+                for q in range(nbas):
+                    if blend[o, q] <= 0.0:
+                        continue
                     acc = 0.0
                     for i in range(i0, i1):
-                        acc += (predall[q, c, i] - alpha * sums[q, i]) * jac[a, i]
+                        acc += mfa[q, c, i] * jac[a, i]
                     bacc[o, q, a] += acc
         i0 = i1
     return chi
 
 
-@nb.njit(cache=True)
-def lumitexel_correction(bq, gq, free, kf, wl, chol, y, hk):
-    """Add ``wl (L^-1 B_F)^T (L^-1 B_F)`` (upper triangle) to ``hk`` (P, P) for one
-    lumitexel: ``bq`` (nb, P) its ``B``, ``gq`` (nb, nb) its ``G`` (upper triangle),
-    ``free`` its first ``kf`` free columns.  Returns False (nothing added) when ``G_F``'s
-    Cholesky factorization meets a pivot below :data:`PIVOT_MIN` times its diagonal."""
+@nb.njit(cache=True, fastmath=FASTMATH)
+def lumitexel_correction(bq, gq, free, kf, wl, chol, y, zt, nz):
+    """Write the ``kf`` rows ``sqrt(wl) L^-1 B_F`` of one lumitexel into the columns
+    ``nz .. nz + kf - 1`` of ``zt`` (P, BLOCK nb): ``bq`` (nb, P) its ``B``, ``gq``
+    (nb, nb) its ``G`` (upper triangle), ``free`` its first ``kf`` free columns, ``L``
+    the Cholesky factor of ``G_F``.  Returns False (nothing written) when the
+    factorization meets a pivot below :data:`PIVOT_MIN` times ``G_F``'s diagonal."""
     ptot = bq.shape[1]
     gmax = 0.0
     for u in range(kf):
@@ -185,13 +229,22 @@ def lumitexel_correction(bq, gq, free, kf, wl, chol, y, hk):
             for k in range(u):
                 acc -= chol[u, k] * y[k, a]
             y[u, a] = acc / chol[u, u]
-    for a in range(ptot):
-        for b in range(a, ptot):
-            acc = 0.0
-            for u in range(kf):
-                acc += y[u, a] * y[u, b]
-            hk[a, b] += wl * acc
+    sw = np.sqrt(wl)
+    for u in range(kf):
+        for a in range(ptot):
+            zt[a, nz + u] = sw * y[u, a]
     return True
+
+
+@nb.njit(cache=True, fastmath=FASTMATH)
+def gram_upper(zt, nz, out):
+    """``out[a, b] = sum_r zt[a, r] zt[b, r]`` over the first ``nz`` columns, ``b >= a``."""
+    for a in range(zt.shape[0]):
+        for b in range(a, zt.shape[0]):
+            acc = 0.0
+            for r in range(nz):
+                acc += zt[a, r] * zt[b, r]
+            out[a, b] = acc
 
 
 @nb.njit(cache=True, parallel=True)
@@ -211,6 +264,7 @@ def kaufman_accumulate(offsets, normal, light, view, refl, lum, lum_w, params, b
         w = np.empty(BATCH)
         predall = np.empty((nbas, 3, BATCH))
         sums = np.empty((nbas, BATCH))
+        mf = np.empty((nbas, 3, BATCH)) if alpha != 0.0 else np.empty((nbas, 3, 1))
         jac = np.zeros((ptot, BATCH))
         wjac = np.empty((ptot, BATCH))
         me = np.empty((3, BATCH))
@@ -222,6 +276,7 @@ def kaufman_accumulate(offsets, normal, light, view, refl, lum, lum_w, params, b
         chol = np.zeros((nbas, nbas))
         y = np.empty((nbas, ptot))
         free = np.empty(nbas, dtype=np.int64)
+        zt = np.empty((ptot, BLOCK * nbas))
         cb = 0.0
         t = 0
         start = blk * BLOCK
@@ -235,10 +290,11 @@ def kaufman_accumulate(offsets, normal, light, view, refl, lum, lum_w, params, b
                 t = gather(light, view, normal, refl, i, l, t, uz, dxy, zz, hm, obs)
                 if t == BATCH or (i == offsets[l + 1] - 1 and ii == stop - 1):
                     cb += batch_kaufman(params, bl, alpha, t, uz, dxy, zz, hm, obs, w, owner,
-                                        bufs, jac, wjac, predall, sums, pred, me, hb, gb, bacc,
-                                        gacc)  # fmt: skip
+                                        bufs, jac, wjac, predall, sums, mf, pred, me, hb, gb,
+                                        bacc, gacc)  # fmt: skip
                     t = 0
         nskip = 0
+        nz = 0
         for j in range(stop - start):
             kf = 0
             for q in range(nbas):
@@ -247,9 +303,12 @@ def kaufman_accumulate(offsets, normal, light, view, refl, lum, lum_w, params, b
                     kf += 1
             if kf == 0:
                 continue
-            if not lumitexel_correction(bacc[j], gacc[j], free, kf, lum_w[start + j], chol, y,
-                                        hkb):  # fmt: skip
+            if lumitexel_correction(bacc[j], gacc[j], free, kf, lum_w[start + j], chol, y,
+                                    zt, nz):  # fmt: skip
+                nz += kf
+            else:
                 nskip += 1
+        gram_upper(zt, nz, hkb)
         chi[blk] = cb
         skipped[blk] = nskip
         for a in range(ptot):
