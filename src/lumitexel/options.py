@@ -398,8 +398,10 @@ class ProjectOptions(Options):
                                   "clamping the step", cli=False)  # fmt: skip
     pfa_step: str = option(
         "fixed", "Gauss-Newton matrix of the PFA's LM: fixed (the lumitexels' weights held, "
-        "J^T J) or kaufman (variable projection: the weights re-fitted, J^T J - B^T G^-1 B; "
-        "docs/performance.md, round 4)", choices=("fixed", "kaufman"), cli=False)  # fmt: skip
+        "J^T J) or kaufman (variable projection, J^T J - B^T G^-1 B: reaches the fixed "
+        "step's 30-iteration objective in 12-14 iterations on the DiLiGenT cat, but the "
+        "held-out error is worse at 12 or 30 iterations: docs/performance.md, round 4)",
+        choices=("fixed", "kaufman"), cli=False)  # fmt: skip
     pfa_samples: int = option(0, "PFA runs on lumitexels holding at most about this "
                               "many samples per cluster (0: no bound; 200000 on the DiLiGenT "
                               "cat: 286 -> 154 s, normal error 7.01 -> 7.40 deg)", low=0,
