@@ -57,8 +57,8 @@ def traced_pfa(lt, idx, basis, iterations, step):
 
     trace = Trace()
 
-    def lm(prob, params, max_iter, ftol, xtol, history, reproject=None, active=True):
-        return inner_lm(prob, params, max_iter, ftol, xtol, trace, reproject, active=active)
+    def lm(prob, params, max_iter, ftol, xtol, history, reproject=None, **kw):
+        return inner_lm(prob, params, max_iter, ftol, xtol, trace, reproject, **kw)
 
     pj.project_weights, pj.lm_solve = counting, lm
     try:
