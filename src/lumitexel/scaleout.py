@@ -416,12 +416,12 @@ def _t_prior_refit(path, a, b, normals, labels, bases, start, mu, kind, priors, 
                        priors, opts, scales)  # fmt: skip
 
 
-def _t_pfa(path, idx, normals, basis, s, max_iter, active):
+def _t_pfa(path, idx, normals, basis, s, max_iter, active, step="fixed"):
     """PFA of one cluster on its selected lumitexels, gathered from the store
     (:meth:`lumitexel.projection.SetOps.pfa` on the same lumitexels, in the same order)."""
     _test_kill_worker()
     lt = _store(path).take(idx, normals)
-    return SetOps(lt).pfa([(None, basis)], s, max_iter, active)[0]
+    return SetOps(lt).pfa([(None, basis)], s, max_iter, active, step=step)[0]
 
 
 def _t_normal_fit(path, a, b, labels, bases, weights, starts, opts, sample_weights=None):
@@ -917,10 +917,10 @@ class ChunkedOps:
                                      strict=True)]  # fmt: skip
         return np.concatenate(ch.map(_t_prior_refit, args))
 
-    def pfa(self, jobs, s, max_iter, active=False) -> list:
+    def pfa(self, jobs, s, max_iter, active=False, step="fixed") -> list:
         nrm = self._nrm
         args = [(self.ch.path, idx, None if nrm is None else nrm[idx], start, s, max_iter,
-                 active) for idx, start in jobs]  # fmt: skip
+                 active, step) for idx, start in jobs]  # fmt: skip
         return self.ch.map(_t_pfa, args)  # one task per cluster, in parallel
 
     def photometric(self, which, check_faces):
