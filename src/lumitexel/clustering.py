@@ -25,6 +25,7 @@ Deterministic for a given ``seed`` (the only random choice is the subset).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -36,8 +37,9 @@ from .brdf import from_json
 from .brdf.lafortune import Lafortune
 from .errors import InputError
 from .files import load_npy, read_json, save_npy, write_json
-from .fitting import FitResult, fit_brdf, lumitexel_errors
+from .fitting import FitResult, fit_brdf, lumitexel_errors, lumitexel_fmax, sample_maxima
 from .kernels.lm import clamp_params
+from .kernels.samples import prepare
 from .lumitexels import LumitexelSet
 from .options import ClusterOptions
 
@@ -357,6 +359,7 @@ class ClusterOps:
 
     def __init__(self, lumitexels: LumitexelSet):
         self.lumitexels = lumitexels
+        self._maxima = None  # per-lumitexel sample maxima of the lobe-peak bound
 
     @property
     def n_lumitexels(self) -> int:
@@ -380,7 +383,18 @@ class ClusterOps:
         return lumitexel_errors(self.lumitexels, brdfs, idx, s, floor)
 
     def fit(self, idx, init, lobes, **options) -> FitResult:
-        """:func:`~lumitexel.fitting.fit_brdf` of lumitexels ``idx`` from ``init``."""
+        """:func:`~lumitexel.fitting.fit_brdf` of lumitexels ``idx`` from ``init``.
+
+        The lobe-peak bound ``fmax`` of the fit (``observed_fmax`` of its lumitexels) is
+        taken from per-lumitexel maxima computed once for the set
+        (:func:`~lumitexel.fitting.sample_maxima`): the same number, without a pass over
+        the fit's samples in numpy per fit (the clustering fits many subsets of one set).
+        """
+        if "fmax" not in options:
+            idx, _ = prepare(self.lumitexels, idx)  # checked indices (all: None)
+            if self._maxima is None:
+                self._maxima = sample_maxima(self.lumitexels)
+            options["fmax"] = lumitexel_fmax(self._maxima, idx)
         return fit_brdf(self.lumitexels, idx, lobes=lobes, init=init, **options)
 
     def split_phase(self, run, sub, lobes, target, opts):
@@ -461,7 +475,7 @@ def split_phase(run, sub, lobes, target, opts):
     :class:`~lumitexel.fitting.FitResult`."""
     t0 = time.perf_counter()
     min_cluster_size = opts.min_cluster_size
-    first = run.fit(sub, None, lobes)
+    first = run.fit(sub, None, lobes, robust=run.split_robust)
     fits = [first]
     labels = np.zeros(sub.size, dtype=np.int64)
     run.log(sub, labels, fits, "initial fit", t0)
@@ -481,6 +495,7 @@ def split_phase(run, sub, lobes, target, opts):
             break
         j = int(cand[0])
         members = np.flatnonzero(labels == j)
+        fits[j] = run.splittable(sub[members], fits[j])
         best = None
         for which in range(max(1, opts.split_candidates)):
             res = run.split(sub, members, fits[j], which, opts.split_step,
@@ -498,7 +513,7 @@ def split_phase(run, sub, lobes, target, opts):
         unsplittable.clear()
         run.log(sub, labels, fits, f"split cluster {j}", t0)
         labels, fits = run.recluster(sub, labels, fits, opts.max_global_rounds, opts.epsilon,
-                                     min_cluster_size, t0)  # fmt: skip
+                                     min_cluster_size, t0, robust=run.split_robust)  # fmt: skip
     return labels, fits
 
 
@@ -539,12 +554,39 @@ class _Run:
         if self.progress is not None:
             self.progress(msg)
 
-    def fit(self, idx, init, lobes=1, final=False):
+    def fit(self, idx, init, lobes=1, final=False, robust=False, max_iter=None):
+        """A fit of lumitexels ``idx`` from ``init``; ``robust``: with its sandwich
+        covariance (the direction of a split; an extra pass with the per-lumitexel
+        gradients, so a fit gets it only when it is split: :meth:`splittable`)."""
         opts = dict(self.fit_options)
-        if not final:  # intermediate fits are warm-started and need not converge fully
+        if max_iter is not None:
+            opts["max_iter"] = max_iter
+        elif not final:  # intermediate fits are warm-started and need not converge fully
             opts.setdefault("max_iter", self.fit_iterations)
         return self.ops.fit(idx, init, lobes, s=self.s, weighting=self.weighting,
-                            robust_covariance=self.covariance == "robust", **opts)  # fmt: skip
+                            robust_covariance=robust, **opts)  # fmt: skip
+
+    @property
+    def lazy_robust(self) -> bool:
+        """Whether the split phase's fits leave the sandwich covariance to
+        :meth:`splittable`: with the uniform weighting a fit evaluated again at its
+        parameters gives the same sums (the relative weighting's last reweighting round
+        weights by the parameters before it, so those fits compute it as they end)."""
+        return self.covariance == "robust" and self.weighting == "uniform"
+
+    def splittable(self, idx, fit):
+        """``fit`` (of lumitexels ``idx``) with the covariance :func:`split_brdf` uses:
+        the sandwich covariance at its parameters when the fit was made without it."""
+        if self.covariance != "robust" or fit.robust_covariance is not None:
+            return fit
+        at = self.fit(idx, fit.brdf, robust=True, max_iter=0)  # no step: an evaluation
+        return dataclasses.replace(fit, robust_covariance=at.robust_covariance)
+
+    @property
+    def split_robust(self) -> bool:
+        """Whether a fit of the split phase (one that may be split) computes its sandwich
+        covariance as it ends (else :meth:`splittable` does, for the fit that is split)."""
+        return self.covariance == "robust" and not self.lazy_robust
 
     def errors(self, idx, fits):
         return self.brdf_errors(idx, [f.brdf for f in fits])
@@ -585,8 +627,10 @@ class _Run:
         for _ in range(max_iter):
             if min(np.sum(assign == 0), np.sum(assign == 1)) < min_size:
                 return None
-            fit1 = self.fit(idx[assign == 0], f1 if fit1 is None else fit1.brdf)
-            fit2 = self.fit(idx[assign == 1], f2 if fit2 is None else fit2.brdf)
+            fit1 = self.fit(idx[assign == 0], f1 if fit1 is None else fit1.brdf,
+                            robust=self.split_robust)  # fmt: skip
+            fit2 = self.fit(idx[assign == 1], f2 if fit2 is None else fit2.brdf,
+                            robust=self.split_robust)  # fmt: skip
             err = self.brdf_errors(idx, [fit1.brdf, fit2.brdf])
             new = np.argmin(err, axis=1)
             if np.array_equal(new, assign):
@@ -597,8 +641,9 @@ class _Run:
         total = float(err[np.arange(idx.size), assign].sum())
         return total, assign, fit1, fit2
 
-    def recluster(self, idx, labels, fits, rounds, epsilon, min_size, t0):
-        """Global reclustering (Eq. 10) with refits of the clusters that changed."""
+    def recluster(self, idx, labels, fits, rounds, epsilon, min_size, t0, robust=False):
+        """Global reclustering (Eq. 10) with refits of the clusters that changed
+        (``robust``: with their sandwich covariances, :meth:`fit`)."""
         for _ in range(rounds):
             err = self.errors(idx, fits)
             new = np.argmin(err, axis=1)
@@ -621,7 +666,7 @@ class _Run:
             touched = np.unique(np.concatenate([new[moved], labels[moved & (labels >= 0)]]))
             labels = new
             for j in touched:
-                fits[j] = self.fit(idx[labels == j], fits[j].brdf)
+                fits[j] = self.fit(idx[labels == j], fits[j].brdf, robust=robust)
             self.log(idx, labels, fits, "global reclustering", t0, changed)
             if changed < epsilon:
                 break

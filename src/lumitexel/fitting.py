@@ -30,6 +30,7 @@ import numpy as np
 from scipy.optimize import nnls
 
 from .brdf.lafortune import Lafortune
+from .constants import tol
 from .errors import InputError
 from .kernels.lm import clamp_params, lm_solve, observed_fmax
 from .kernels.samples import (
@@ -52,7 +53,9 @@ __all__ = [
     "initial_from_sums",
     "initial_sums",
     "lumitexel_errors",
+    "lumitexel_fmax",
     "rms_error",
+    "sample_maxima",
 ]
 
 #: Exponents of the synthetic lobes tried when building the average start BRDF.
@@ -206,6 +209,7 @@ def fit_brdf(
     robust_covariance: bool = False,
     chunk: int = CHUNK,
     active_set: bool = True,
+    fmax: float | None = None,
 ) -> FitResult:
     """Fit one Lafortune BRDF to all samples of a set of lumitexels (§6.2).
 
@@ -238,6 +242,12 @@ def fit_brdf(
         outwards (:func:`~lumitexel.kernels.lm.lm_solve`; e.g. a lobe exponent at
         ``N = 1``: DiLiGenT cat one-BRDF fit 99 -> 64 iterations, objective 79.2318 ->
         79.2273); False: the step is clamped afterwards (before).
+    fmax : float, optional
+        The lobe-peak bound of every trial point
+        (:func:`~lumitexel.kernels.lm.clamp_params`); default
+        :func:`~lumitexel.kernels.lm.observed_fmax` of the fitted lumitexels (a caller
+        that fits many subsets of one set passes the same number from per-lumitexel
+        maxima: :func:`lumitexel_fmax`).
 
     Returns
     -------
@@ -254,7 +264,7 @@ def fit_brdf(
     lum, lum_w = prepare(lumitexels, indices)
     brdf = init.copy() if init is not None else initial_brdf(lumitexels, lum, lobes, chunk)
     prob = Problem(lumitexels, lum, lum_w, s, chunk)
-    prob.fmax = observed_fmax(lumitexels, lum)
+    prob.fmax = observed_fmax(lumitexels, lum) if fmax is None else float(fmax)
     mean_obs = None
     if weighting == "relative":
         mean_obs = float(
@@ -304,8 +314,9 @@ def fit_problem(
             params, chi, g, h, it, conv = lm_solve(prob, params, max_iter, ftol, xtol, history,
                                                    active=active_set)  # fmt: skip
             total_iter += it
-    mode = 2 if robust_covariance else 1
-    chi, g, h, meat = prob.evaluate(params, mode)
+    meat = None
+    if robust_covariance:  # the same chi, g, h as lm_solve's at params, and the meat
+        chi, g, h, meat = prob.evaluate(params, 2)
     p = h.shape[0]
     dof = max(3 * prob.n_samples - p, 1)
     hinv = np.linalg.pinv(h, rcond=1e-13, hermitian=True)
@@ -323,6 +334,48 @@ def fit_problem(
         robust_covariance=robust,
         history=history,
     )
+
+
+def sample_maxima(lumitexels: LumitexelSet, chunk: int = 1 << 18) -> np.ndarray:
+    """Per lumitexel the largest BRDF value ``r / u_z`` (the largest channel) of its
+    samples lit at ``u_z >= 0.1``, the values of
+    :func:`~lumitexel.kernels.lm.sample_brdf_values` (-inf: none is), computed ``chunk``
+    lumitexels at a time.
+
+    Returns
+    -------
+    (n,) float64
+        :func:`lumitexel_fmax` of these for a set of lumitexels equals
+        :func:`~lumitexel.kernels.lm.observed_fmax` of that set (a maximum: the same
+        number in any order).
+    """
+    lt = lumitexels
+    n = lt.n_lumitexels
+    out = np.full(n, -np.inf)
+    for a, b in chunks(n, chunk):
+        s0, s1 = int(lt.offsets[a]), int(lt.offsets[b])
+        if s1 == s0:
+            continue
+        counts = np.diff(lt.offsets[a : b + 1])
+        own = np.repeat(np.arange(a, b), counts)
+        uz = np.einsum("ij,ij->i", lt.light[s0:s1].astype(np.float64), lt.normal[own])
+        keep = uz >= 0.1
+        vals = np.full(s1 - s0, -np.inf)
+        vals[keep] = lt.reflectance[s0:s1][keep].astype(np.float64).max(axis=1) / uz[keep]
+        has = counts > 0
+        starts = (lt.offsets[a:b] - s0)[has]
+        out[a:b][has] = np.maximum.reduceat(vals, starts)
+    return out
+
+
+def lumitexel_fmax(maxima: np.ndarray, indices) -> float:
+    """The lobe-peak bound :func:`~lumitexel.kernels.lm.observed_fmax` of lumitexels
+    ``indices`` from their :func:`sample_maxima` ``maxima`` (n,): ``tol.peak_factor``
+    times their largest value (inf: no sample lit at ``u_z >= 0.1``)."""
+    m = float(np.max(maxima[indices]))
+    if m == -np.inf:
+        return float("inf")
+    return float(tol.peak_factor * max(m, 1e-300))
 
 
 # ------------------------------------------------------------------------ evaluation
