@@ -129,25 +129,27 @@ class Profile:
         self.order = []
         self.stack = []
 
-    def add(self, name, seconds, iterations=0, touched=0, calls=1):
+    def add(self, name, seconds, iterations=0, touched=0, calls=1, cpu=0.0):
         if name not in self.rows:
-            self.rows[name] = [0.0, 0, 0, 0]
+            self.rows[name] = [0.0, 0, 0, 0, 0.0]
             self.order.append(name)
         r = self.rows[name]
         r[0] += seconds
         r[1] += calls
         r[2] += iterations
         r[3] += touched
+        r[4] += cpu
 
     @contextmanager
     def stage(self, name):
         self.stack.append(name)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
             self.stack.pop()
-            self.add(name, time.perf_counter() - t0, touched=0, calls=1)
+            self.add(name, time.perf_counter() - t0, touched=0, calls=1,
+                     cpu=time.process_time() - c0)  # fmt: skip
 
     def prefix(self):
         return self.stack[-1] if self.stack else "?"
@@ -169,14 +171,15 @@ def wrapped(prof, module, names, label):
 
     def make(n, fn):
         def wrapper(*args, **kwargs):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = fn(*args, **kwargs)
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
             if n == "_pfa":  # (bases, history, iterations)
                 it = res[2] if len(res) > 2 else len(res[1])
             else:
                 it = getattr(res, "iterations", 0)
-            prof.add(f"{prof.prefix()}: {label(n)}", dt, int(it or 0), _touched(args, kwargs))
+            prof.add(f"{prof.prefix()}: {label(n)}", dt, int(it or 0), _touched(args, kwargs),
+                     cpu=dc)  # fmt: skip
             return res
 
         return wrapper
@@ -248,10 +251,10 @@ def run_pipeline(lt, materials, prof):
         state["phase"] = f"normals: round {state['round']}"
         prof.stack.append(state["phase"])
         try:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = orig_fit(*args, **kwargs)
             prof.add(f"{state['phase']}: normal fit", time.perf_counter() - t0, 0,
-                     args[0].n_lumitexels)  # fmt: skip
+                     args[0].n_lumitexels, cpu=time.process_time() - c0)  # fmt: skip
             return res
         finally:
             prof.stack.pop()
@@ -279,18 +282,20 @@ def print_table(title, prof, unit, lt):
     per = lt.n_samples / lt.n_lumitexels
     print(f"\n{title}: {lt.n_lumitexels} lumitexels, {lt.n_samples} samples ({per:.1f} per "
           f"lumitexel); numpy pass {unit * 1e3:.1f} ms")  # fmt: skip
-    print(f"| {'stage':58s} | {'seconds':>8s} | {'numpy passes':>12s} | {'calls':>5s} | "
-          f"{'LM iter':>7s} | {'lumitexels touched':>18s} |")  # fmt: skip
-    print(f"|{'-' * 60}|{'-' * 10}|{'-' * 14}|{'-' * 7}|{'-' * 9}|{'-' * 20}|")
+    print(f"| {'stage':58s} | {'seconds':>8s} | {'CPU s':>8s} | {'numpy passes':>12s} | "
+          f"{'calls':>5s} | {'LM iter':>7s} | {'lumitexels touched':>18s} |")  # fmt: skip
+    print(f"|{'-' * 60}|{'-' * 10}|{'-' * 10}|{'-' * 14}|{'-' * 7}|{'-' * 9}|{'-' * 20}|")
     top = [n for n in prof.order if ":" not in n]
     total = sum(prof.rows[n][0] for n in top)
+    cpu = sum(prof.rows[n][4] for n in top)
     for name in top + ["total"]:
-        rows = [(name, prof.rows[name])] if name != "total" else [("total", [total, 0, 0, 0])]
+        rows = [(name, prof.rows[name])] if name != "total" else [("total", [total, 0, 0, 0, cpu])]
         rows += [(n, prof.rows[n]) for n in prof.order if n.startswith(name + ":")]
-        for n, (sec, calls, it, touched) in rows:
+        for n, (sec, calls, it, touched, c) in rows:
             label = n if n in top or n == "total" else "  " + n.split(": ", 1)[-1]
-            print(f"| {label:58s} | {sec:8.2f} | {sec / unit:12.0f} | {calls or '':>5} | "
-                  f"{it or '':>7} | {touched or '':>18} |")  # fmt: skip
+            cs = f"{c:8.2f}" if c else " " * 8
+            print(f"| {label:58s} | {sec:8.2f} | {cs} | {sec / unit:12.0f} | "
+                  f"{calls or '':>5} | {it or '':>7} | {touched or '':>18} |")  # fmt: skip
 
 
 # ------------------------------------------------------------------ accuracy figures

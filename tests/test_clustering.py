@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -182,3 +184,64 @@ def test_subset_bound_by_samples():
     assert acc >= 0.99
     tiny = cluster(lt, 2, seed=1, subset=1500, subset_samples=10)
     assert tiny.history[0]["lumitexels"] == 2 * 2 * 10
+
+
+def test_peak_bound_from_per_lumitexel_maxima_is_observed_fmax():
+    """``lumitexel_fmax`` of :func:`sample_maxima` (computed once per set, in chunks) is
+    ``observed_fmax`` of the lumitexels (its numpy pass over their samples) for any subset,
+    also one without a sample lit at ``u_z >= 0.1`` (inf)."""
+    from lumitexel.fitting import lumitexel_fmax, sample_maxima
+    from lumitexel.kernels.lm import observed_fmax
+
+    brdfs = [Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0]),
+             Lafortune.modified_phong([0.1, 0.5, 0.1], [50.0])]  # fmt: skip
+    lt = synthetic_lumitexels(brdfs, n_lumitexels=1200, noise=0.02, seed=5).lumitexels
+    m = sample_maxima(lt, chunk=97)  # chunks that cut the set at odd places
+    rng = np.random.default_rng(0)
+    for k in (1, 3, 50, 1200):
+        idx = np.sort(rng.choice(lt.n_lumitexels, k, replace=False))
+        assert lumitexel_fmax(m, idx) == observed_fmax(lt, idx)
+    # lumitexels 0 and 1 lit at grazing angles only (u_z = 0.05): no sample bounds them
+    a, b = lt.offsets[0], lt.offsets[2]
+    n = lt.normal[lt.sample_lumitexel()[a:b]].astype(np.float64)
+    t = np.cross(n, [0.0, 0.0, 1.0] if abs(n[0, 2]) < 0.9 else [1.0, 0.0, 0.0])
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    light = lt.light.copy()
+    light[a:b] = 0.05 * n + np.sqrt(1 - 0.05**2) * t
+    lt = dataclasses.replace(lt, light=light)
+    m = sample_maxima(lt, chunk=97)
+    for idx in ([0], [0, 1], [0, 1, 7], np.arange(1200)):
+        assert lumitexel_fmax(m, idx) == observed_fmax(lt, np.asarray(idx))
+    assert lumitexel_fmax(m, [0, 1]) == np.inf
+
+
+def test_clustering_equals_the_run_with_every_sandwich_covariance_and_peak_pass(monkeypatch):
+    """The fits of the splitting get the sandwich covariance only when they are split, the
+    growth phase none, the lobe-peak bound comes from per-lumitexel maxima and a fit
+    without the sandwich covariance reuses the LM's last sums: labels, BRDFs, errors,
+    covariances and history bit for bit those of the run in which every fit computes the
+    sandwich covariance and its own peak bound (the steps before, by monkeypatching)."""
+    from lumitexel import clustering, fitting
+
+    brdfs = [Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0]),
+             Lafortune.modified_phong([0.1, 0.5, 0.1], [50.0]),
+             Lafortune.modified_phong([0.1, 0.1, 0.5], [100.0])]  # fmt: skip
+    lt = synthetic_lumitexels(brdfs, n_lumitexels=2000, noise=0.03, seed=3,
+                              layout="random").lumitexels  # fmt: skip
+    opts = dict(materials=3, seed=4, subset=500)
+    new = cluster(lt, **opts)
+    assert any(h["step"] == "grown to all lumitexels" for h in new.history)
+
+    def every_fit(self, idx, init, lobes, **options):  # observed_fmax per fit, sandwich always
+        options["robust_covariance"] = True
+        return fitting.fit_brdf(self.lumitexels, idx, lobes=lobes, init=init, **options)
+
+    monkeypatch.setattr(clustering.ClusterOps, "fit", every_fit)
+    old = cluster(lt, **opts)
+    assert np.array_equal(new.labels, old.labels)
+    assert [b.to_json() for b in new.brdfs] == [b.to_json() for b in old.brdfs]
+    assert np.array_equal(new.errors, old.errors)
+    assert new.history == [{**h, "seconds": n["seconds"]} for h, n in
+                           zip(old.history, new.history, strict=True)]  # fmt: skip
+    for a, b in zip(new.covariances, old.covariances, strict=True):
+        assert np.array_equal(a, b)

@@ -336,7 +336,7 @@ def fit_problem(
     )
 
 
-def sample_maxima(lumitexels: LumitexelSet, chunk: int = 1 << 18) -> np.ndarray:
+def sample_maxima(lumitexels: LumitexelSet, chunk: int = CHUNK) -> np.ndarray:
     """Per lumitexel the largest BRDF value ``r / u_z`` (the largest channel) of its
     samples lit at ``u_z >= 0.1``, the values of
     :func:`~lumitexel.kernels.lm.sample_brdf_values` (-inf: none is), computed ``chunk``
