@@ -382,6 +382,19 @@ class ClusterOps:
         (:func:`~lumitexel.fitting.lumitexel_errors`)."""
         return lumitexel_errors(self.lumitexels, brdfs, idx, s, floor)
 
+    def own_errors(self, idx, labels, brdfs, s, floor) -> np.ndarray:
+        """(k,) Eq. 6 error of lumitexel ``idx[i]`` under ``brdfs[labels[i]]`` alone: the
+        entries ``errors(idx, brdfs, s, floor)[i, labels[i]]``, bit for bit, at a
+        ``1/K`` of the cost (optional: :func:`cluster_with` computes all and picks where
+        an ops lacks it)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        out = np.empty(idx.size)
+        for j, b in enumerate(brdfs):
+            sel = np.flatnonzero(labels == j)
+            if sel.size:
+                out[sel] = lumitexel_errors(self.lumitexels, [b], idx[sel], s, floor)[:, 0]
+        return out
+
     def fit(self, idx, init, lobes, **options) -> FitResult:
         """:func:`~lumitexel.fitting.fit_brdf` of lumitexels ``idx`` from ``init``.
 
@@ -447,15 +460,14 @@ def cluster_with(
         fits = [run.fit(everything[all_labels == j], f.brdf, lobes) for j, f in enumerate(fits)]
         run.log(everything, all_labels, fits, "grown to all lumitexels", t0)
         all_labels, fits = run.recluster(everything, all_labels, fits, max_global_rounds,
-                                         epsilon, min_cluster_size, t0)  # fmt: skip
+                                         epsilon, min_cluster_size, t0, last_own=True)  # fmt: skip
     else:
         all_labels = labels
     # final fits, run to convergence
     fits = [
         run.fit(everything[all_labels == j], f.brdf, lobes, final=True) for j, f in enumerate(fits)
     ]
-    err = run.errors(everything, fits)
-    own = err[everything, all_labels]
+    own = run.own_errors(everything, all_labels, fits)
     k = len(fits)
     return Clustering(
         labels=all_labels.astype(np.int32),
@@ -602,9 +614,30 @@ class _Run:
         self._last = (idx, key, err)
         return err
 
-    def log(self, idx, labels, fits, step, t0, changed=None):
-        err = self.errors(idx, fits)
-        total = float(err[np.arange(idx.size), labels].sum())
+    def own_errors(self, idx, labels, fits):
+        """(k,) Eq. 6 error of every lumitexel ``idx[i]`` under its own cluster's BRDF
+        ``fits[labels[i]]``: the entries of :meth:`errors` (the same numbers: a
+        lumitexel's error is summed over its samples in order, whatever else the kernel's
+        block holds), from the kept errors, else from ``ops.own_errors`` where the ops
+        have it (one BRDF per lumitexel instead of all), else from :meth:`errors`."""
+        brdfs = [f.brdf for f in fits]
+        key = b"".join(b.to_params().tobytes() for b in brdfs)
+        if self._last is not None and self._last[0] is idx and self._last[1] == key:
+            return self._last[2][np.arange(idx.size), labels]
+        own = getattr(self.ops, "own_errors", None)
+        if own is not None:
+            return own(idx, labels, brdfs, self.s, self.floor)
+        return self.errors(idx, fits)[np.arange(idx.size), labels]
+
+    def log(self, idx, labels, fits, step, t0, changed=None, own=False):
+        """A history entry (and a progress message) with the total error of ``labels``
+        under ``fits``; ``own``: from :meth:`own_errors` (when no later step needs the
+        errors of every lumitexel under every BRDF, which :meth:`errors` would keep)."""
+        if own:
+            total = float(self.own_errors(idx, labels, fits).sum())
+        else:
+            err = self.errors(idx, fits)
+            total = float(err[np.arange(idx.size), labels].sum())
         entry = {
             "step": step, "clusters": len(fits), "lumitexels": int(idx.size),
             "error": total, "seconds": round(time.perf_counter() - t0, 3),
@@ -641,10 +674,13 @@ class _Run:
         total = float(err[np.arange(idx.size), assign].sum())
         return total, assign, fit1, fit2
 
-    def recluster(self, idx, labels, fits, rounds, epsilon, min_size, t0, robust=False):
+    def recluster(self, idx, labels, fits, rounds, epsilon, min_size, t0, robust=False,
+                  last_own=False):  # fmt: skip
         """Global reclustering (Eq. 10) with refits of the clusters that changed
-        (``robust``: with their sandwich covariances, :meth:`fit`)."""
-        for _ in range(rounds):
+        (``robust``: with their sandwich covariances, :meth:`fit`; ``last_own``: the last
+        round's history entry from :meth:`own_errors`, for a caller that refits all
+        clusters next)."""
+        for r in range(rounds):
             err = self.errors(idx, fits)
             new = np.argmin(err, axis=1)
             # dissolve clusters that became too small, smallest first
@@ -667,7 +703,8 @@ class _Run:
             labels = new
             for j in touched:
                 fits[j] = self.fit(idx[labels == j], fits[j].brdf, robust=robust)
-            self.log(idx, labels, fits, "global reclustering", t0, changed)
-            if changed < epsilon:
+            last = changed < epsilon or r == rounds - 1
+            self.log(idx, labels, fits, "global reclustering", t0, changed, own=last and last_own)
+            if last:
                 break
         return labels, fits
