@@ -30,7 +30,7 @@ the number of samples, 1e5 to ``--sweep-max`` (default 1e7), as a table with a t
 plot of seconds per million samples (flat = linear).
 
 Run:  .venv/bin/python benchmarks/profile_stages.py [--lumitexels 150000 | --bird]
-      [--no-cat] [--no-threads] [--sweep] [--sweep-max 1e7]
+      [--no-cat] [--no-threads] [--cluster-only] [--sweep] [--sweep-max 1e7]
 """
 
 from __future__ import annotations
@@ -155,9 +155,9 @@ class Profile:
         return self.stack[-1] if self.stack else "?"
 
 
-def _touched(args, kwargs):
+def _touched(args, kwargs, pos=1):
     lt = args[0] if args else kwargs.get("lumitexels")
-    idx = args[1] if len(args) > 1 else kwargs.get("indices")
+    idx = args[pos] if len(args) > pos else kwargs.get("indices")
     if isinstance(idx, np.ndarray):
         return int(idx.size)
     return int(getattr(lt, "n_lumitexels", 0))
@@ -178,8 +178,9 @@ def wrapped(prof, module, names, label):
                 it = res[2] if len(res) > 2 else len(res[1])
             else:
                 it = getattr(res, "iterations", 0)
-            prof.add(f"{prof.prefix()}: {label(n)}", dt, int(it or 0), _touched(args, kwargs),
-                     cpu=dc)  # fmt: skip
+            pos = 2 if n == "lumitexel_errors" else 1  # (lumitexels, brdfs, indices, ...)
+            prof.add(f"{prof.prefix()}: {label(n)}", dt, int(it or 0),
+                     _touched(args, kwargs, pos), cpu=dc)  # fmt: skip
             return res
 
         return wrapper
@@ -193,8 +194,9 @@ def wrapped(prof, module, names, label):
             setattr(module, n, fn)
 
 
-def run_pipeline(lt, materials, prof):
-    """``fit --normals``: cluster, project + PFA, fit_normals (auto clustering normals)."""
+def run_pipeline(lt, materials, prof, cluster_only=False):
+    """``fit --normals``: cluster, project + PFA, fit_normals (auto clustering normals);
+    ``cluster_only``: the clustering alone (returns ``(clustering, None, None)``)."""
 
     from lumitexel import baselines, clustering, normals, projection
     from lumitexel.clustering import cluster
@@ -221,6 +223,8 @@ def run_pipeline(lt, materials, prof):
             steps[k][2] += int(h.get("lumitexels", 0))
         for k, (sec, cnt, touched) in steps.items():
             prof.add(f"clustering: '{k}' steps (history)", sec, 0, touched, calls=cnt)
+        if cluster_only:
+            return c, None, None
 
         marks = []
 
@@ -308,7 +312,11 @@ def _angles(a, b):
 
 
 def summary(c, sv, nf, gt=None):
-    """The accuracy figures of one run (arrays and numbers, for ``--save`` / ``--compare``)."""
+    """The accuracy figures of one run (arrays and numbers, for ``--save`` / ``--compare``);
+    the clustering's alone where ``sv`` is None (``--cluster-only``)."""
+    if sv is None:
+        return {"labels_clustering": np.asarray(c.labels), "rms": "{}", "choice": "",
+                "brdfs_clustering": np.stack([b.to_params() for b in c.brdfs])}  # fmt: skip
     out = {
         "labels_clustering": np.asarray(c.labels),
         "labels_final": np.asarray(nf.labels),
@@ -337,9 +345,10 @@ def print_summary(title, now, ref=None):
     print("|---|---|---|")
     for k, v in rms.items():
         print(f"| {k}-RMS | {v:.6g} | {rref[k]:.6g} |" if k in rref else f"| {k}-RMS | {v:.6g} | |")
-    print(f"| clustering-normals choice | {now['choice']} | "
-          f"{ref['choice'] if ref is not None else ''} |")  # fmt: skip
-    if "gt" in now:
+    if now["choice"]:
+        print(f"| clustering-normals choice | {now['choice']} | "
+              f"{ref['choice'] if ref is not None else ''} |")  # fmt: skip
+    if "gt" in now and "normals" in now:
         e = _angles(now["normals"], now["gt"])
         line = (
             f"| normal error vs ground truth, mean / median deg | {e.mean():.3f} / "
@@ -354,6 +363,8 @@ def print_summary(title, now, ref=None):
     from scipy.optimize import linear_sum_assignment
 
     for lab, brd in (("labels_clustering", "brdfs_clustering"), ("labels_final", "brdfs_final")):
+        if lab not in now or lab not in ref:
+            continue
         a, b = np.asarray(now[lab]), np.asarray(ref[lab])
         k = int(max(a.max(), b.max())) + 1
         conf = np.zeros((k, k), dtype=np.int64)
@@ -368,6 +379,8 @@ def print_summary(title, now, ref=None):
             order[cols] = rows  # reference cluster j is this run's cluster order[j]
             d = np.max(np.abs(pa[order] - pb) / np.maximum(np.abs(pb), 1e-3))
             print(f"| {brd.replace('_', ' ')}: largest relative parameter change | {d:.2e} | |")
+    if "normals" not in now or "normals" not in ref:
+        return
     d = _angles(now["normals"], ref["normals"])
     print(f"| normals: angle to the reference's, mean / max deg | {d.mean():.4f} / "
           f"{d.max():.4f} | |")  # fmt: skip
@@ -483,6 +496,8 @@ def main():
     ap.add_argument("--no-cat", action="store_true")
     ap.add_argument("--no-threads", action="store_true")
     ap.add_argument("--cat-step", type=int, default=1, help="every n-th pixel of the cat")
+    ap.add_argument("--cluster-only", action="store_true",
+                    help="profile the clustering alone (e.g. --bird --cluster-only)")  # fmt: skip
     ap.add_argument(
         "--save",
         metavar="PREFIX",
@@ -507,11 +522,11 @@ def main():
         lt, gt = synthetic_set(n, truth=True)
         print(f"synthetic set built in {time.perf_counter() - t0:.1f} s")
         warm = synthetic_set(3000, seed=7)  # JIT compilation outside the profile
-        run_pipeline(warm, args.materials, Profile())
+        run_pipeline(warm, args.materials, Profile(), args.cluster_only)
         prof = Profile()
         unit = numpy_pass(lt)
         load0 = os.getloadavg()[0]
-        c, sv, nf = run_pipeline(lt, args.materials, prof)
+        c, sv, nf = run_pipeline(lt, args.materials, prof, args.cluster_only)
         print_table(f"synthetic ({args.materials} materials)", prof, unit, lt)
         print(f"load average (1 min) {load0:.2f} at the start, {os.getloadavg()[0]:.2f} "
               f"at the end; peak memory (max RSS) {_max_rss_gb():.2f} GB")  # fmt: skip
@@ -523,11 +538,12 @@ def main():
             lt, gt = cat_set(args.cat_step)
             if args.no_synthetic:
                 warm = max(1, 40 // args.cat_step)  # JIT compilation outside the profile
-                run_pipeline(lt.subset(np.arange(0, lt.n_lumitexels, warm)), 3, Profile())
+                run_pipeline(lt.subset(np.arange(0, lt.n_lumitexels, warm)), 3, Profile(),
+                             args.cluster_only)  # fmt: skip
             prof = Profile()
             unit = numpy_pass(lt)
             load0 = os.getloadavg()[0]
-            c, sv, nf = run_pipeline(lt, 3, prof)
+            c, sv, nf = run_pipeline(lt, 3, prof, args.cluster_only)
             step = f", every {args.cat_step}th pixel" if args.cat_step > 1 else ""
             title = f"DiLiGenT cat{step} (3 materials, Woodham normals as mesh normals)"
             print_table(title, prof, unit, lt)
