@@ -245,3 +245,26 @@ def test_clustering_equals_the_run_with_every_sandwich_covariance_and_peak_pass(
                            zip(old.history, new.history, strict=True)]  # fmt: skip
     for a, b in zip(new.covariances, old.covariances, strict=True):
         assert np.array_equal(a, b)
+
+
+def test_sandwich_covariance_of_a_split_fit_is_the_fits_own():
+    """:meth:`_Run.splittable` gives a fit made without the sandwich covariance the one
+    the fit would have computed as it ended, bit for bit, also where the lobe-peak bound
+    binds (a bound of 0.05 x the observed maximum: clamping the parameters again would move
+    them by rounding)."""
+    from lumitexel.clustering import ClusterOps, _Run
+    from lumitexel.kernels.lm import observed_fmax
+
+    brdfs = [Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0])]
+    lt = synthetic_lumitexels(brdfs, n_lumitexels=400, noise=0.03, seed=0).lumitexels
+    idx = np.arange(0, 400, 2)
+    for fmax in (None, 0.05 * observed_fmax(lt, idx)):
+        ref = fit_brdf(lt, idx, max_iter=30, robust_covariance=True, fmax=fmax)
+        run = _Run(ClusterOps(lt), 1.0, "uniform", {} if fmax is None else {"fmax": fmax},
+                   "robust", None)  # fmt: skip
+        plain = run.fit(idx, None)
+        assert plain.robust_covariance is None
+        got = run.splittable(idx, plain)
+        assert got.brdf.to_json() == ref.brdf.to_json()
+        assert np.array_equal(got.robust_covariance, ref.robust_covariance)
+        assert np.array_equal(got.covariance, ref.covariance)

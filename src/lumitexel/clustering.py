@@ -566,11 +566,11 @@ class _Run:
         if self.progress is not None:
             self.progress(msg)
 
-    def fit(self, idx, init, lobes=1, final=False, robust=False, max_iter=None):
+    def fit(self, idx, init, lobes=1, final=False, robust=False, max_iter=None, **extra):
         """A fit of lumitexels ``idx`` from ``init``; ``robust``: with its sandwich
         covariance (the direction of a split; an extra pass with the per-lumitexel
         gradients, so a fit gets it only when it is split: :meth:`splittable`)."""
-        opts = dict(self.fit_options)
+        opts = {**self.fit_options, **extra}
         if max_iter is not None:
             opts["max_iter"] = max_iter
         elif not final:  # intermediate fits are warm-started and need not converge fully
@@ -591,7 +591,9 @@ class _Run:
         the sandwich covariance at its parameters when the fit was made without it."""
         if self.covariance != "robust" or fit.robust_covariance is not None:
             return fit
-        at = self.fit(idx, fit.brdf, robust=True, max_iter=0)  # no step: an evaluation
+        # no step, an evaluation at the fit's parameters: no lobe-peak bound, which would
+        # clamp them again (where it binds, clamping moves them by rounding)
+        at = self.fit(idx, fit.brdf, robust=True, max_iter=0, fmax=np.inf)
         return dataclasses.replace(fit, robust_covariance=at.robust_covariance)
 
     @property
