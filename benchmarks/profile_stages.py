@@ -30,7 +30,7 @@ the number of samples, 1e5 to ``--sweep-max`` (default 1e7), as a table with a t
 plot of seconds per million samples (flat = linear).
 
 Run:  .venv/bin/python benchmarks/profile_stages.py [--lumitexels 150000 | --bird]
-      [--no-cat] [--no-threads] [--sweep] [--sweep-max 1e7]
+      [--no-cat] [--no-threads] [--cluster-only] [--sweep] [--sweep-max 1e7]
 """
 
 from __future__ import annotations
@@ -129,33 +129,35 @@ class Profile:
         self.order = []
         self.stack = []
 
-    def add(self, name, seconds, iterations=0, touched=0, calls=1):
+    def add(self, name, seconds, iterations=0, touched=0, calls=1, cpu=0.0):
         if name not in self.rows:
-            self.rows[name] = [0.0, 0, 0, 0]
+            self.rows[name] = [0.0, 0, 0, 0, 0.0]
             self.order.append(name)
         r = self.rows[name]
         r[0] += seconds
         r[1] += calls
         r[2] += iterations
         r[3] += touched
+        r[4] += cpu
 
     @contextmanager
     def stage(self, name):
         self.stack.append(name)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
             self.stack.pop()
-            self.add(name, time.perf_counter() - t0, touched=0, calls=1)
+            self.add(name, time.perf_counter() - t0, touched=0, calls=1,
+                     cpu=time.process_time() - c0)  # fmt: skip
 
     def prefix(self):
         return self.stack[-1] if self.stack else "?"
 
 
-def _touched(args, kwargs):
+def _touched(args, kwargs, pos=1):
     lt = args[0] if args else kwargs.get("lumitexels")
-    idx = args[1] if len(args) > 1 else kwargs.get("indices")
+    idx = args[pos] if len(args) > pos else kwargs.get("indices")
     if isinstance(idx, np.ndarray):
         return int(idx.size)
     return int(getattr(lt, "n_lumitexels", 0))
@@ -169,14 +171,16 @@ def wrapped(prof, module, names, label):
 
     def make(n, fn):
         def wrapper(*args, **kwargs):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = fn(*args, **kwargs)
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
             if n == "_pfa":  # (bases, history, iterations)
                 it = res[2] if len(res) > 2 else len(res[1])
             else:
                 it = getattr(res, "iterations", 0)
-            prof.add(f"{prof.prefix()}: {label(n)}", dt, int(it or 0), _touched(args, kwargs))
+            pos = 2 if n == "lumitexel_errors" else 1  # (lumitexels, brdfs, indices, ...)
+            prof.add(f"{prof.prefix()}: {label(n)}", dt, int(it or 0),
+                     _touched(args, kwargs, pos), cpu=dc)  # fmt: skip
             return res
 
         return wrapper
@@ -190,8 +194,9 @@ def wrapped(prof, module, names, label):
             setattr(module, n, fn)
 
 
-def run_pipeline(lt, materials, prof):
-    """``fit --normals``: cluster, project + PFA, fit_normals (auto clustering normals)."""
+def run_pipeline(lt, materials, prof, cluster_only=False):
+    """``fit --normals``: cluster, project + PFA, fit_normals (auto clustering normals);
+    ``cluster_only``: the clustering alone (returns ``(clustering, None, None)``)."""
 
     from lumitexel import baselines, clustering, normals, projection
     from lumitexel.clustering import cluster
@@ -218,6 +223,8 @@ def run_pipeline(lt, materials, prof):
             steps[k][2] += int(h.get("lumitexels", 0))
         for k, (sec, cnt, touched) in steps.items():
             prof.add(f"clustering: '{k}' steps (history)", sec, 0, touched, calls=cnt)
+        if cluster_only:
+            return c, None, None
 
         marks = []
 
@@ -248,10 +255,10 @@ def run_pipeline(lt, materials, prof):
         state["phase"] = f"normals: round {state['round']}"
         prof.stack.append(state["phase"])
         try:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = orig_fit(*args, **kwargs)
             prof.add(f"{state['phase']}: normal fit", time.perf_counter() - t0, 0,
-                     args[0].n_lumitexels)  # fmt: skip
+                     args[0].n_lumitexels, cpu=time.process_time() - c0)  # fmt: skip
             return res
         finally:
             prof.stack.pop()
@@ -279,18 +286,20 @@ def print_table(title, prof, unit, lt):
     per = lt.n_samples / lt.n_lumitexels
     print(f"\n{title}: {lt.n_lumitexels} lumitexels, {lt.n_samples} samples ({per:.1f} per "
           f"lumitexel); numpy pass {unit * 1e3:.1f} ms")  # fmt: skip
-    print(f"| {'stage':58s} | {'seconds':>8s} | {'numpy passes':>12s} | {'calls':>5s} | "
-          f"{'LM iter':>7s} | {'lumitexels touched':>18s} |")  # fmt: skip
-    print(f"|{'-' * 60}|{'-' * 10}|{'-' * 14}|{'-' * 7}|{'-' * 9}|{'-' * 20}|")
+    print(f"| {'stage':58s} | {'seconds':>8s} | {'CPU s':>8s} | {'numpy passes':>12s} | "
+          f"{'calls':>5s} | {'LM iter':>7s} | {'lumitexels touched':>18s} |")  # fmt: skip
+    print(f"|{'-' * 60}|{'-' * 10}|{'-' * 10}|{'-' * 14}|{'-' * 7}|{'-' * 9}|{'-' * 20}|")
     top = [n for n in prof.order if ":" not in n]
     total = sum(prof.rows[n][0] for n in top)
+    cpu = sum(prof.rows[n][4] for n in top)
     for name in top + ["total"]:
-        rows = [(name, prof.rows[name])] if name != "total" else [("total", [total, 0, 0, 0])]
+        rows = [(name, prof.rows[name])] if name != "total" else [("total", [total, 0, 0, 0, cpu])]
         rows += [(n, prof.rows[n]) for n in prof.order if n.startswith(name + ":")]
-        for n, (sec, calls, it, touched) in rows:
+        for n, (sec, calls, it, touched, c) in rows:
             label = n if n in top or n == "total" else "  " + n.split(": ", 1)[-1]
-            print(f"| {label:58s} | {sec:8.2f} | {sec / unit:12.0f} | {calls or '':>5} | "
-                  f"{it or '':>7} | {touched or '':>18} |")  # fmt: skip
+            cs = f"{c:8.2f}" if c else " " * 8
+            print(f"| {label:58s} | {sec:8.2f} | {cs} | {sec / unit:12.0f} | "
+                  f"{calls or '':>5} | {it or '':>7} | {touched or '':>18} |")  # fmt: skip
 
 
 # ------------------------------------------------------------------ accuracy figures
@@ -303,7 +312,11 @@ def _angles(a, b):
 
 
 def summary(c, sv, nf, gt=None):
-    """The accuracy figures of one run (arrays and numbers, for ``--save`` / ``--compare``)."""
+    """The accuracy figures of one run (arrays and numbers, for ``--save`` / ``--compare``);
+    the clustering's alone where ``sv`` is None (``--cluster-only``)."""
+    if sv is None:
+        return {"labels_clustering": np.asarray(c.labels), "rms": "{}", "choice": "",
+                "brdfs_clustering": np.stack([b.to_params() for b in c.brdfs])}  # fmt: skip
     out = {
         "labels_clustering": np.asarray(c.labels),
         "labels_final": np.asarray(nf.labels),
@@ -332,9 +345,10 @@ def print_summary(title, now, ref=None):
     print("|---|---|---|")
     for k, v in rms.items():
         print(f"| {k}-RMS | {v:.6g} | {rref[k]:.6g} |" if k in rref else f"| {k}-RMS | {v:.6g} | |")
-    print(f"| clustering-normals choice | {now['choice']} | "
-          f"{ref['choice'] if ref is not None else ''} |")  # fmt: skip
-    if "gt" in now:
+    if now["choice"]:
+        print(f"| clustering-normals choice | {now['choice']} | "
+              f"{ref['choice'] if ref is not None else ''} |")  # fmt: skip
+    if "gt" in now and "normals" in now:
         e = _angles(now["normals"], now["gt"])
         line = (
             f"| normal error vs ground truth, mean / median deg | {e.mean():.3f} / "
@@ -349,6 +363,8 @@ def print_summary(title, now, ref=None):
     from scipy.optimize import linear_sum_assignment
 
     for lab, brd in (("labels_clustering", "brdfs_clustering"), ("labels_final", "brdfs_final")):
+        if lab not in now or lab not in ref:
+            continue
         a, b = np.asarray(now[lab]), np.asarray(ref[lab])
         k = int(max(a.max(), b.max())) + 1
         conf = np.zeros((k, k), dtype=np.int64)
@@ -363,6 +379,8 @@ def print_summary(title, now, ref=None):
             order[cols] = rows  # reference cluster j is this run's cluster order[j]
             d = np.max(np.abs(pa[order] - pb) / np.maximum(np.abs(pb), 1e-3))
             print(f"| {brd.replace('_', ' ')}: largest relative parameter change | {d:.2e} | |")
+    if "normals" not in now or "normals" not in ref:
+        return
     d = _angles(now["normals"], ref["normals"])
     print(f"| normals: angle to the reference's, mean / max deg | {d.mean():.4f} / "
           f"{d.max():.4f} | |")  # fmt: skip
@@ -478,6 +496,8 @@ def main():
     ap.add_argument("--no-cat", action="store_true")
     ap.add_argument("--no-threads", action="store_true")
     ap.add_argument("--cat-step", type=int, default=1, help="every n-th pixel of the cat")
+    ap.add_argument("--cluster-only", action="store_true",
+                    help="profile the clustering alone (e.g. --bird --cluster-only)")  # fmt: skip
     ap.add_argument(
         "--save",
         metavar="PREFIX",
@@ -502,11 +522,11 @@ def main():
         lt, gt = synthetic_set(n, truth=True)
         print(f"synthetic set built in {time.perf_counter() - t0:.1f} s")
         warm = synthetic_set(3000, seed=7)  # JIT compilation outside the profile
-        run_pipeline(warm, args.materials, Profile())
+        run_pipeline(warm, args.materials, Profile(), args.cluster_only)
         prof = Profile()
         unit = numpy_pass(lt)
         load0 = os.getloadavg()[0]
-        c, sv, nf = run_pipeline(lt, args.materials, prof)
+        c, sv, nf = run_pipeline(lt, args.materials, prof, args.cluster_only)
         print_table(f"synthetic ({args.materials} materials)", prof, unit, lt)
         print(f"load average (1 min) {load0:.2f} at the start, {os.getloadavg()[0]:.2f} "
               f"at the end; peak memory (max RSS) {_max_rss_gb():.2f} GB")  # fmt: skip
@@ -518,11 +538,12 @@ def main():
             lt, gt = cat_set(args.cat_step)
             if args.no_synthetic:
                 warm = max(1, 40 // args.cat_step)  # JIT compilation outside the profile
-                run_pipeline(lt.subset(np.arange(0, lt.n_lumitexels, warm)), 3, Profile())
+                run_pipeline(lt.subset(np.arange(0, lt.n_lumitexels, warm)), 3, Profile(),
+                             args.cluster_only)  # fmt: skip
             prof = Profile()
             unit = numpy_pass(lt)
             load0 = os.getloadavg()[0]
-            c, sv, nf = run_pipeline(lt, 3, prof)
+            c, sv, nf = run_pipeline(lt, 3, prof, args.cluster_only)
             step = f", every {args.cat_step}th pixel" if args.cat_step > 1 else ""
             title = f"DiLiGenT cat{step} (3 materials, Woodham normals as mesh normals)"
             print_table(title, prof, unit, lt)
