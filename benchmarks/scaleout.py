@@ -23,6 +23,10 @@ C. Memory budget: that sphere reconstructed in one process and with ``--workers 
    on a scheduler of this process (2 workers, the same memory limit) samples the client
    alone.
 
+Before any part, one single-process ``reconstruct`` of the first small capture (not
+timed) fills numba's on-disk cache (``cache=True``), so that no measured run compiles the
+kernels (in a fresh checkout the first run would: tens of seconds).
+
 The machine is shared (2 cores for 4 engineers): timings are noisy; the figures printed
 are one run each, the baseline always measured in the same run.
 
@@ -47,6 +51,7 @@ import psutil
 
 from lumitexel.batch import run_batch
 from lumitexel.cli import main as cli
+from lumitexel.model import Model
 from lumitexel.options import BatchOptions, ReconstructConfig
 from lumitexel.projection import SVBRDF
 from lumitexel.scaleout import open_client
@@ -176,13 +181,36 @@ def _synth(path, views, size, seed):
     return path
 
 
-def _equal(a: Path, b: Path) -> bool:
-    ok = True
-    for st in ("project", "normals"):
+def _equal(a: Path, b: Path) -> str:
+    """Whether two work directories' outputs are equal bit for bit: the project and normal
+    stages' labels, weights and normals, the robust fit's plain first step and its
+    left-out fractions, the cluster prior's choice (strength, kind), the model stage's
+    choice and textures. ``"yes"``, else the names of the outputs that differ."""
+    bad = []
+    for st in ("project", "normals", "normals/plain"):
+        if not (a / st).is_dir() and not (b / st).is_dir():
+            continue
         sa, sb = SVBRDF.load(a / st), SVBRDF.load(b / st)
-        ok &= np.array_equal(sa.labels, sb.labels) and np.array_equal(sa.weights, sb.weights)
-        ok &= sa.normals is None or np.array_equal(sa.normals, sb.normals)
-    return bool(ok)
+        for name in ("labels", "weights", "normals"):
+            x, y = getattr(sa, name), getattr(sb, name)
+            if not (x is None and y is None or np.array_equal(x, y)):
+                bad.append(f"{st} {name}")
+        for name in ("cluster_prior", "prior_kind"):
+            if sa.parameters.get(name) != sb.parameters.get(name):
+                bad.append(f"{st} {name}")
+    lo_a, lo_b = a / "normals" / "left_out.npy", b / "normals" / "left_out.npy"
+    if lo_a.is_file() != lo_b.is_file() or (
+        lo_a.is_file() and not np.array_equal(np.load(lo_a), np.load(lo_b))
+    ):
+        bad.append("normals left_out")
+    ma, mb = Model.load(a / "model"), Model.load(b / "model")
+    for name in ("weights", "cluster", "normal", "coverage"):
+        if not np.array_equal(getattr(ma, name), getattr(mb, name)):
+            bad.append(f"model {name}")
+    sa, sb = (json.loads((w / "model" / "manifest.json").read_text())["summary"] for w in (a, b))
+    if sa.get("model_stage") != sb.get("model_stage"):
+        bad.append("model_stage")
+    return "yes" if not bad else "NO: " + ", ".join(bad)
 
 
 class ChildSampler:
@@ -352,6 +380,9 @@ def main():
         root = Path(tmp)
         caps = [_synth(root / f"cap{i}", args.views, args.size, i + 1)
                 for i in range(args.captures)]  # fmt: skip
+        t = time.perf_counter()
+        _reconstruct(caps[0], root / "warm-up", _cfg_args(cfg))
+        print(f"warm-up (numba's cache filled, not measured): {time.perf_counter() - t:.1f} s")
         if "A" in args.parts:
             batch_part(root, caps, cfg)
         if "B" in args.parts:
