@@ -5,7 +5,8 @@ from conftest import random_hemisphere
 from lumitexel import InputError, Lafortune, LumitexelSet
 from lumitexel.baselines import rushmeier, woodham
 from lumitexel.clustering import cluster
-from lumitexel.normals import FEW, FITTED, KEPT, fit_normals, normal_fit
+from lumitexel.kernels.nnls import nnls_normal, nnls_work
+from lumitexel.normals import FAILED, FEW, FITTED, KEPT, fit_normals, normal_fit, outcome_counts
 from lumitexel.projection import SVBRDF, project
 from lumitexel.synthetic import varying_lumitexels
 
@@ -345,3 +346,110 @@ def test_auto_choice_on_a_subset_gives_the_full_choice():
     assert suba.parameters["normal_fit_clustering"]["normals"] == "mesh"
     np.testing.assert_array_equal(suba.normals, fulla.normals)
     assert suba.rms["NF"] == fulla.rms["NF"]
+
+
+# A lumitexel of the demo run with the Kaufman PFA step at 30 iterations (issue: a
+# robust round's normal fit returned a zero normal): one sample seen in blue only, and a
+# cluster basis with a basis BRDF of rho_d 2.5 and another of rho_d (0, 0, 0.0017).
+_DEGENERATE = {
+    "normal": [-0.019280437380075455, 0.8721662759780884, -0.48882946372032166],
+    "light": [[0.42852506041526794, 0.48270806670188904, 0.7637795805931091]],
+    "view": [[-0.35191014409065247, 0.9359075427055359, -0.015374806709587574]],
+    "refl": [[0.0, 0.0, 0.00018989019736181945]],
+    "weights": [0.7800374031066895, 0.03156645968556404, 0.24874158203601837,
+                0.018161633983254433],
+    "rho": [0.1550857154639195, 0.41146062369343467, 0.12376383619345066,
+            0.10906240333575631, 0.12864288549561675, 0.030429072362945363, 0.0, 0.0,
+            0.0016877278868992806, 0.9398875312973077, 2.542616778495919,
+            0.7592963508657294],
+    "cx": [-1.0399128621890654, -1.0391823289140114, -1.0399310330981475,
+           -1.0399054818647464, -1.0389468982563836, -0.9623817190843217,
+           -1.0364776122790322, -1.0365666897454553, -1.0376305196873492,
+           -1.0057500361024454, -0.912725227744721, -1.0477889624691799],
+    "cz": [1.0393784406289344, 1.0386016994701024, 1.0395506560397203, 1.0277949033221905,
+           1.031141770643294, 1.0530833499232983, 1.0440247092370978, 1.0438161412023834,
+           1.0431031096853076, 1.0155890714322517, 0.8709395285982493, 1.0087232387343334],
+    "n": [72.73317521172581, 73.79993243821345, 71.65179673696032, 103.6738098700613,
+          99.05739769238917, 45.62290927089878, 35.14531342408754, 36.85174061636082,
+          36.63918759609185, 49.04932981458264, 6.703580037266165, 96.26666706434624],
+}  # fmt: skip
+
+
+def test_degenerate_nnls_keeps_finite_start_normals():
+    """The NNLS of that lumitexel's first evaluation met a passive weight with x = z = 0
+    (0 / 0 in the step-length test): ZeroDivisionError, which inside the kernel's
+    parallel loop silently ended the thread's share, leaving the rest of the output
+    uninitialized (a zero normal: "'normal' is not finite").  Now every lumitexel gets a
+    finite unit normal: this one (1 sample < min_samples) keeps its start normal and
+    weights, and the fitted copies around it are unaffected."""
+    d = _DEGENERATE
+    sl = [slice(3 * k, 3 * k + 3) for k in range(4)]
+    b = [Lafortune(d["rho"][j], d["cx"][j], d["cz"][j], d["n"][j]) for j in sl]
+    # the NNLS system of that evaluation (exactly; a Gram matrix of 3 rows, rank <= 3)
+    gm = np.array([
+        [8.0906630048895259e-05, 2.8541195250725977e-05, 8.0988350007377110e-08,
+         4.9858752643259911e-04],
+        [2.8541195250725977e-05, 1.1387367405336843e-05, 1.9912120040283916e-08,
+         1.7552438768990623e-04],
+        [8.0988350007377110e-08, 1.9912120040283916e-08, 1.1044122501807443e-09,
+         4.9686694041318076e-07],
+        [4.9858752643259911e-04, 1.7552438768990623e-04, 4.9686694041318076e-07,
+         3.0726687758918193e-03],
+    ])  # fmt: skip
+    hv = np.array([2.3138195898851173e-07, 5.6888494976322188e-08, 3.1552818393565753e-09,
+                   1.4195380695983780e-06])  # fmt: skip
+    x = np.empty(4)
+    nnls_normal(gm.copy(), hv.copy(), x, 0.0, nnls_work(4))  # raised ZeroDivisionError
+    grad = hv - gm @ x  # KKT of min x'Gx - 2h'x, x >= 0
+    assert np.all(x >= 0) and np.all(np.isfinite(x))
+    assert np.all(grad <= 1e-12 * np.abs(hv).max())
+    assert np.all(np.abs(grad[x > 0]) <= 1e-12 * np.abs(hv).max())
+    # the lumitexel in a set: itself plus 3 copies with 3 samples each, which do get fitted
+    k = 3
+    light = np.array(d["light"] * (1 + 3 * k))
+    view = np.array(d["view"] * (1 + 3 * k))
+    nrm = np.array([d["normal"]] * 4)
+    refl = np.array(d["refl"] * (1 + 3 * k))
+    refl[1:] = b[3].predict(light[1:], view[1:], np.repeat(nrm[1:], k, axis=0))
+    lt = LumitexelSet(offsets=np.array([0, 1, 1 + k, 1 + 2 * k, 1 + 3 * k]), position=nrm,
+                      normal=nrm, light=light, view=view, reflectance=refl)  # fmt: skip
+    w0 = np.array([d["weights"]] * 4, np.float32)
+    sv = SVBRDF(np.zeros(4, np.int32), [b], w0)
+    normals, weights, status, err = normal_fit(lt, sv, sample_weights=np.full(1 + 3 * k, 0.25))
+    assert np.all(np.isfinite(normals)) and np.all(np.isfinite(weights))
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-12)
+    assert status[0] == FEW and np.all(status[1:] != FEW)
+    np.testing.assert_allclose(normals[0], _unit(nrm[:1].astype(np.float32).astype(float))[0],
+                               atol=1e-15)  # fmt: skip
+    np.testing.assert_array_equal(weights[0], w0[0])
+    assert outcome_counts(status)["failed"] == 0
+
+
+def test_a_fit_that_fails_keeps_its_start_and_is_counted(monkeypatch):
+    """Whatever the kernel leaves behind (here: a non-finite normal for one lumitexel,
+    nothing at all for the rest, as when an exception ends a thread's share of its
+    parallel loop), normal_fit hands out finite unit normals: those lumitexels keep
+    their start normal and weights and are counted as failed.  Bases whose evaluation
+    overflows (N = 1e300) give finite normals too."""
+    import lumitexel.normals as nm
+
+    brdf = Lafortune.modified_phong([0.2, 0.3, 0.1], [20.0])
+    lt, _ = _tilted_set(brdf, n=20, tilt_deg=8.0)
+    mesh = _unit(np.asarray(lt.normal, np.float64))
+    wild = Lafortune([1e300] * 3, [[-1e300] * 3], [[1e300] * 3], [[1e300] * 3])
+    sv = SVBRDF(np.zeros(20, np.int32), [[brdf, wild]], np.full((20, 2), 0.5, np.float32))
+    normals, weights, status, _ = normal_fit(lt, sv)
+    assert np.all(np.isfinite(normals)) and np.all(np.isfinite(weights))
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-9)
+
+    def broken(*args):
+        out_n, out_w, status, e0, e1 = args[-5:]
+        out_n[0], out_w[0], status[0], e0[0], e1[0] = np.nan, 1.0, FITTED, 1.0, 0.5
+
+    monkeypatch.setattr(nm, "vp_kernel", broken)
+    sv = SVBRDF(np.zeros(20, np.int32), [[brdf]], np.full((20, 1), 0.5, np.float32))
+    normals, weights, status, err = normal_fit(lt, sv)
+    assert np.all(status == FAILED) and outcome_counts(status)["failed"] == 20
+    np.testing.assert_array_equal(normals, mesh)
+    np.testing.assert_array_equal(weights, 0.5)
+    assert err[0, 1] == err[0, 0] == 1.0 and np.all(np.isnan(err[1:]))

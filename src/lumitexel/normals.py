@@ -31,7 +31,10 @@ Safeguards (all counted in the result):
 - if the final fit is not significantly better than the start (the lower of the mesh
   normal with projection weights and with NNLS weights; Akaike's criterion for the two
   normal parameters, ``penalty``), the mesh normal and the start weights are kept;
-- lumitexels with fewer than ``min_samples`` samples keep their normal untouched.
+- lumitexels with fewer than ``min_samples`` samples keep their normal untouched;
+- a lumitexel whose fit does not end in a finite unit normal with finite weights keeps
+  its start normal and weights (status ``FAILED``, counted as ``failed``), so the result
+  holds finite unit normals whatever the bases (e.g. a PFA that drove rho_d to 2).
 
 Spatial coupling (``normal_smoothness``, issue 15; off by default): the independent fits
 are followed by block Gauss–Seidel sweeps over a neighbour graph that couple each normal's
@@ -65,7 +68,7 @@ from .clustering import Clustering, cluster
 from .errors import InputError
 from .fitting import fit_brdf
 from .kernels.normal_coupling import coupled_sweep, data_curvature
-from .kernels.normal_fit import FEW, FITTED, KEPT, vp_kernel
+from .kernels.normal_fit import FAILED, FEW, FITTED, KEPT, vp_kernel
 from .kernels.samples import CHUNK, chunks
 from .kernels.smooth import greedy_colours
 from .lumitexels import LumitexelSet
@@ -161,7 +164,8 @@ def normal_fit(
         Unit normals.
     weights : (n, m) float64
     status : (n,) int8
-        0 fitted, 1 kept (fit not better or start invalid), 2 too few samples.
+        0 fitted, 1 kept (fit not better or start invalid), 2 too few samples, 3 failed
+        (no finite unit normal came out: the start normal and weights are kept).
     errors : (n, 2) float64
         Eq. 6 error per sample before (mesh normal, start weights) and after; NaN where
         the mesh normal faces away from one of the lumitexel's lights or views.
@@ -173,8 +177,19 @@ def normal_fit(
     )
     if lam > 0.0 or mu > 0.0:  # the coupled sweeps start from the independent fit
         prob = _CoupledProblem(lumitexels, tables, opts, status)
-        out_n, out_w = prob.solve(out_n, out_w, lam, mu)
+        cn, cw = prob.solve(out_n, out_w, lam, mu)
+        bad = ~_finite_unit(cn, cw)  # keep the independent fit there
+        cn[bad], cw[bad] = out_n[bad], out_w[bad]
+        status[bad & (status == FITTED)] = FAILED
+        out_n, out_w = cn, cw
     return out_n, out_w, status, err
+
+
+def _finite_unit(normals, weights):
+    """(n,) bool: finite unit ``normals`` (n, 3) with finite ``weights`` (n, m)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        norm = np.sqrt(np.sum(normals * normals, axis=1))
+        return (np.abs(norm - 1.0) < 1e-6) & np.all(np.isfinite(weights), axis=1)
 
 
 def _independent_fit(lt, svbrdf, opts, starts, sample_weights):
@@ -189,10 +204,17 @@ def _independent_fit(lt, svbrdf, opts, starts, sample_weights):
     rhos, lobs, sweight = _fit_tables(lt, svbrdf, weighting, sample_weights)
     weights = np.zeros((n, m))
     weights[:] = svbrdf.weights
-    out_n = np.empty((n, 3))
-    out_w = np.empty((n, m))
-    status = np.empty(n, dtype=np.int8)
-    err = np.empty((n, 2))
+    # the start (normalized mesh normal, start weights, FAILED) where the kernel writes
+    # nothing: an exception inside its parallel loop ends that thread's share of the
+    # lumitexels without reaching Python
+    mesh = np.asarray(lt.normal, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mesh = mesh / np.linalg.norm(mesh, axis=1, keepdims=True)
+    start_w = np.maximum(weights, 0.0)
+    out_n = mesh.copy()
+    out_w = start_w.copy()
+    status = np.full(n, FAILED, dtype=np.int8)
+    err = np.full((n, 2), np.nan)
     lum = np.arange(n, dtype=np.int64)
     labels = svbrdf.labels.astype(np.int64)
     if starts is None:
@@ -209,6 +231,10 @@ def _independent_fit(lt, svbrdf, opts, starts, sample_weights):
         )  # fmt: skip
         outs = (out_n[a:b], out_w[a:b], status[a:b], err[a:b, 0], err[a:b, 1])
         vp_kernel(*args, float(xtol), float(penalty), *outs)
+    bad = ~_finite_unit(out_n, out_w) | (status < FITTED) | (status > FAILED)
+    if bad.any():  # never hand out a non-finite normal: the start, counted as failed
+        out_n[bad], out_w[bad], status[bad] = mesh[bad], start_w[bad], FAILED
+        err[bad, 1] = err[bad, 0]
     return out_n, out_w, status, err, (labels, rhos, lobs, sweight)
 
 
@@ -336,6 +362,7 @@ def outcome_counts(status) -> dict:
         "fitted": int(np.sum(status == FITTED)),
         "kept": int(np.sum(status == KEPT)),
         "few_samples": int(np.sum(status == FEW)),
+        "failed": int(np.sum(status == FAILED)),
     }
 
 
@@ -480,8 +507,9 @@ def fit_normals_with(
         # keeps errors the earlier, worse BRDFs caused (narrow lobes, recluster: 2.4 vs 2.0)
         normals, status = ops.normal_fit(current, opts, starts, sample_weights)
         counts = outcome_counts(status)
+        failed = f", {counts['failed']} failed (start kept)" if counts["failed"] else ""
         say(f"normal fit {it + 1}: {counts['fitted']} fitted, {counts['kept']} kept, "
-            f"{counts['few_samples']} with too few samples")  # fmt: skip
+            f"{counts['few_samples']} with too few samples{failed}")  # fmt: skip
         fitted = ops.with_normals(normals)
         if recluster:  # materials clustered again under the fitted normals
             clus = fitted.cluster(cp)

@@ -183,9 +183,14 @@ def nnls_normal(g, h, x, tol, work):
                 i = idx[a]
                 if z[i] <= 0.0:
                     feasible = False
-                    t = x[i] / (x[i] - z[i])
-                    if t < alpha:
-                        alpha = t
+                    # x = z = 0 (an entering variable solved to exactly 0, e.g. in a
+                    # rank-deficient or underflowing system) does not bound the step;
+                    # 0 / 0 here raised ZeroDivisionError, which inside a prange
+                    # silently ended that thread's share of the caller's loop
+                    if x[i] > z[i]:
+                        t = x[i] / (x[i] - z[i])
+                        if t < alpha:
+                            alpha = t
             if feasible:
                 for a in range(npas):
                     x[idx[a]] = z[idx[a]]
