@@ -381,7 +381,9 @@ def test_degenerate_nnls_keeps_finite_start_normals():
     parallel loop silently ended the thread's share, leaving the rest of the output
     uninitialized (a zero normal: "'normal' is not finite").  Now every lumitexel gets a
     finite unit normal: this one (1 sample < min_samples) keeps its start normal and
-    weights, and the fitted copies around it are unaffected."""
+    weights, and the fitted copies around it are unaffected.  (Whether the kernel's own
+    evaluation reproduces that exact system depends on the fastmath build; the NNLS
+    system itself is checked directly, compiled and step for step in Python.)"""
     d = _DEGENERATE
     sl = [slice(3 * k, 3 * k + 3) for k in range(4)]
     b = [Lafortune(d["rho"][j], d["cx"][j], d["cz"][j], d["n"][j]) for j in sl]
@@ -400,6 +402,10 @@ def test_degenerate_nnls_keeps_finite_start_normals():
                    1.4195380695983780e-06])  # fmt: skip
     x = np.empty(4)
     nnls_normal(gm.copy(), hv.copy(), x, 0.0, nnls_work(4))  # raised ZeroDivisionError
+    with np.errstate(divide="raise", invalid="raise"):  # the same steps in Python: 0 / 0
+        x_py = np.empty(4)
+        nnls_normal.py_func(gm.copy(), hv.copy(), x_py, 0.0, nnls_work(4))
+    np.testing.assert_allclose(x_py, x, rtol=1e-9, atol=1e-15)
     grad = hv - gm @ x  # KKT of min x'Gx - 2h'x, x >= 0
     assert np.all(x >= 0) and np.all(np.isfinite(x))
     assert np.all(grad <= 1e-12 * np.abs(hv).max())
