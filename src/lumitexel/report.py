@@ -526,6 +526,7 @@ def _normals_section(n_mesh, n_fit, parameters, summary):
         note = (f"<p>{nf.get('iterations', 1)} round(s) of normal fit; lumitexels fitted "
                 f"{nf.get('fitted', 0)}, kept at the mesh normal {nf.get('kept', 0)}, too few "
                 f"samples {nf.get('few_samples', 0)}"
+                + (f", fit failed (start normal kept) {nf['failed']}" if nf.get("failed") else "")
                 + (f"; materials clustered under the {html.escape(nf['clustering_normals'])} "
                    "normals" if "clustering_normals" in nf else "")
                 + ".</p>")  # fmt: skip
