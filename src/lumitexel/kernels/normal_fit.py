@@ -14,7 +14,8 @@ from .samples import B_MIN, EXP_MAX
 from .vecmath import vexp, vlog
 
 #: Status codes per lumitexel (``FAILED``: the fit gave no finite unit normal, or the
-#: kernel never reached the lumitexel; its start normal and weights are kept).
+#: kernel never reached the lumitexel; its start normal and weights are kept: set by
+#: ``normals._independent_fit``, which checks every row the kernel hands back).
 FITTED, KEPT, FEW, FAILED = 0, 1, 2, 3
 #: Lumitexels per block of the normal-fitting kernel.
 NBLOCK = 64
@@ -369,18 +370,6 @@ def vp_lm(rho, lob, n, w, e_cur, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_ite
 
 
 @nb.njit(cache=True)
-def finite_unit(n, w):
-    """Whether ``n`` (3,) is a finite unit vector and every weight ``w`` (m,) finite."""
-    nn = n[0] * n[0] + n[1] * n[1] + n[2] * n[2]
-    if not abs(nn - 1.0) < 1e-9:  # False for NaN / inf as well
-        return False
-    for q in range(w.shape[0]):
-        if not math.isfinite(w[q]):
-            return False
-    return True
-
-
-@nb.njit(cache=True)
 def load_samples(o, ns, light, view, refl, sweight, gamma, lt, vw, yw, sq):
     """Copy samples ``o .. o + ns`` into ``lt``, ``vw`` (ns, 3), the whitened
     observations ``yw`` (3 ns,) and the roots of their weights ``sq`` (ns,); returns the
@@ -502,9 +491,6 @@ def vp_kernel(
                       ftol, xtol, wk, st, 0.0, n0)  # fmt: skip
             # accept only a significant improvement (Akaike: two more parameters)
             if 0.0 <= e <= e_base * math.exp(-2.0 * penalty * 2.0 / (3.0 * ns)) and e < e_start:
-                if not finite_unit(n, w):  # never hand out a non-finite normal or weight
-                    status[ii] = FAILED
-                    continue
                 status[ii] = FITTED
                 err1[ii] = e / ns
                 for d in range(3):
