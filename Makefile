@@ -16,11 +16,16 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 
+# two or more worker processes (pytest-xdist), one test file per worker so a file's
+# module fixtures (Dask clusters, pipeline runs) are built once: 6.5 instead of 11 min on 2
+# cores.  One file or test alone: `.venv/bin/python -m pytest tests/test_x.py`
+XDIST := -n auto --maxprocesses 4 --dist loadfile
+
 test: lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(XDIST)
 
 test-quick: lint
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest $(XDIST) -m "not slow"
 
 demo: $(STAMP)
 	$(BIN)/lumitexel demo -o lumitexel-demo
