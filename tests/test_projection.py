@@ -320,6 +320,45 @@ def test_pfa_sample_bound_and_warm_start(varying):
         project(lt, c, basis_size=3, start_bases=[b[:2] for b in sv.bases])
 
 
+def test_sampling_spacing_and_adjacency_equal_a_numpy_computation():
+    """The numba spacing kernel against a per-lumitexel numpy evaluation of the same
+    definition (horizon test, nearest half vector by a dense cosine matrix, medians), and
+    the cluster adjacency against a pair count over scipy's neighbour lists.  Tolerance:
+    ``acos`` near 1 turns the dot products' last-bit rounding (BLAS vs a loop) into
+    ~1e-8 relative on degree-sized angles."""
+    from scipy.spatial import cKDTree
+
+    lt = varying_lumitexels(n_lumitexels=300, seed=4).lumitexels
+    lum = np.arange(0, 300, 2)
+
+    def one(i):
+        a, b = int(lt.offsets[i]), int(lt.offsets[i + 1])
+        n = lt.normal[i].astype(np.float64)
+        u, v = lt.light[a:b].astype(np.float64), lt.view[a:b].astype(np.float64)
+        keep = (u @ n > 0.0) & (v @ n > 0.0)
+        if keep.sum() < 2:
+            return np.nan
+        h = u[keep] + v[keep]
+        h /= np.linalg.norm(h, axis=1, keepdims=True)
+        cos = h @ h.T
+        np.fill_diagonal(cos, -2.0)
+        return np.median(2.0 * np.arccos(np.clip(cos.max(axis=1), -1.0, 1.0)))
+
+    each = np.array([one(i) for i in lum])
+    assert np.isfinite(each).sum() > 100
+    expect = np.median(each[np.isfinite(each)])
+    assert sampling_spacing(lt, lum) == pytest.approx(expect, rel=1e-6)
+    labels = np.arange(300) % 3
+    _, nb = cKDTree(lt.position.astype(np.float64)).query(lt.position.astype(np.float64), k=7)
+    ref = np.zeros((3, 3), np.int64)
+    for i in range(300):
+        for j in nb[i, 1:]:
+            ref[labels[i], labels[j]] += 1
+    ref = ref + ref.T
+    np.fill_diagonal(ref, 0)
+    np.testing.assert_array_equal(cluster_adjacency(lt, labels), ref)
+
+
 def test_sampling_spacing_of_a_single_view_is_the_light_spacing():
     """One view along the normal, lights on a ring 8 degrees apart (and the pole): the
     lobe variable's spacing is the angle between neighbouring lights (closed form)."""

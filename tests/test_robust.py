@@ -228,3 +228,50 @@ def test_auto_is_cauchy_on_single_view_data():
     lt = lumitexels(sphere(size=12, k=10))
     _, info = fit_photometric(lt, 1, robust="auto", rounds=1)
     assert info["robust"] == "cauchy"
+
+
+def test_robust_rounds_skip_the_rushmeier_clustering_and_take_the_same_steps():
+    """The robust rounds cluster under the kept set's normals (the fitted ones) without
+    the ``cluster_normals="auto"`` test against Rushmeier normals: where that test keeps
+    the fitted normals (the demo: F-RMS 0.075 vs 0.140), the result is the one of the
+    rounds running the test, bit for bit; ``robust_iterations`` sets each round's
+    normal rounds."""
+    from dataclasses import replace
+
+    from lumitexel.clustering import cluster
+    from lumitexel.options import NormalOptions
+    from lumitexel.projection import project
+    from lumitexel.robust import Kept, RobustOps, fit_normals_robust_with
+
+    class WithTest(RobustOps):  # the rounds as before: the auto test, no explicit starts
+        def fit_normals(self, svbrdf, opts, clustering, progress, sample_weights=None):
+            if self.round:
+                opts = replace(opts, cluster_normals="auto", starts=None)
+            return super().fit_normals(svbrdf, opts, clustering, progress, sample_weights)
+
+        def keep(self, *args):
+            k = super().keep(*args)
+            ops = WithTest(k.ops.lumitexels)
+            ops.round = True
+            return Kept(ops, k.sample_weights, k.kept, k.left_out, k.mean_weight)
+
+    WithTest.round = False
+    lt = lumitexels(sphere(size=12, k=10))
+    c = cluster(lt, 1)
+    sv = project(lt, c)
+    sv.parameters["clustering"] = c.parameters
+    opts = NormalOptions(cluster_normals="auto")
+    msgs = []
+    new, info = fit_normals_robust_with(RobustOps(lt), sv, opts, progress=msgs.append)
+    first = next(i for i, m in enumerate(msgs) if m.startswith("robust round"))
+    assert any("Rushmeier" in m for m in msgs[:first])  # the plain fit runs the test
+    assert not any("Rushmeier" in m for m in msgs[first:])
+    old, info_old = fit_normals_robust_with(WithTest(lt), sv, opts)
+    np.testing.assert_array_equal(new.normals, old.normals)
+    np.testing.assert_array_equal(new.weights, old.weights)
+    assert info["scales"] == info_old["scales"]
+    msgs = []
+    fit_normals_robust_with(RobustOps(lt), sv, replace(opts, robust_iterations=1),
+                            progress=msgs.append)  # fmt: skip
+    fits = [m for m in msgs if m.startswith("normal fit")]
+    assert len(fits) == opts.iterations + opts.robust_rounds * 1

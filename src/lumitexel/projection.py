@@ -55,7 +55,13 @@ from .files import load_npy, read_json, save_npy, write_json
 from .fitting import fit_brdf
 from .kernels.lm import clamp_params, lm_solve, observed_fmax, sample_brdf_values
 from .kernels.nnls import nnls
-from .kernels.projection import FEW_SAMPLES, RANK_DEFICIENT, normal_eqs_kernel, project_kernel
+from .kernels.projection import (
+    FEW_SAMPLES,
+    RANK_DEFICIENT,
+    normal_eqs_kernel,
+    project_kernel,
+    spacing_kernel,
+)
 from .kernels.samples import CHUNK, Problem, chunks, prepare
 from .kernels.smooth import greedy_colours, regularized_weights, smooth_weights
 from .kernels.varpro import KaufmanProblem
@@ -279,13 +285,11 @@ def cluster_adjacency(lumitexels: LumitexelSet, labels, neighbours: int = 6) -> 
     k = int(labels.max()) + 1
     n = lumitexels.n_lumitexels
     kk = min(neighbours + 1, n)
-    tree = cKDTree(lumitexels.position.astype(np.float64))
-    _, nb_idx = tree.query(lumitexels.position.astype(np.float64), k=kk)
+    pos = lumitexels.position.astype(np.float64)
+    _, nb_idx = cKDTree(pos).query(pos, k=kk, workers=-1)  # each query alone: thread-free
     nb_idx = np.asarray(nb_idx).reshape(n, kk)[:, 1:]
-    a = np.repeat(labels, kk - 1)
-    b = labels[nb_idx.ravel()]
-    adj = np.zeros((k, k), dtype=np.int64)
-    np.add.at(adj, (a, b), 1)
+    pair = np.repeat(labels.astype(np.int64), kk - 1) * k + labels[nb_idx.ravel()]
+    adj = np.bincount(pair, minlength=k * k).reshape(k, k).astype(np.int64)
     adj = adj + adj.T
     np.fill_diagonal(adj, 0)
     return adj
@@ -537,22 +541,9 @@ def sampling_spacing(lt, lum, max_lumitexels: int = BOUND_LUMITEXELS) -> float:
     lum = np.asarray(lum, dtype=np.int64)
     if lum.size > max_lumitexels:
         lum = lum[np.linspace(0, lum.size - 1, max_lumitexels).astype(np.int64)]
-    out = []
-    for i in lum:
-        a, b = int(lt.offsets[i]), int(lt.offsets[i + 1])
-        if b - a < 2:
-            continue
-        n = lt.normal[i].astype(np.float64)
-        u, v = lt.light[a:b].astype(np.float64), lt.view[a:b].astype(np.float64)
-        keep = (u @ n > 0.0) & (v @ n > 0.0)
-        if keep.sum() < 2:
-            continue
-        h = u[keep] + v[keep]
-        h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-300)
-        cos = h @ h.T
-        np.fill_diagonal(cos, -2.0)
-        out.append(float(np.median(2.0 * np.arccos(np.clip(cos.max(axis=1), -1.0, 1.0)))))
-    return float(np.median(out)) if out else float("nan")
+    each = spacing_kernel(lt.offsets, lt.normal, lt.light, lt.view, np.ascontiguousarray(lum))
+    each = each[np.isfinite(each)]
+    return float(np.median(each)) if each.size else float("nan")
 
 
 def albedo_unit(lt, lum) -> float:

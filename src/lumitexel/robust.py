@@ -40,7 +40,7 @@ estimate.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -523,6 +523,12 @@ def fit_normals_robust_with(
                          "(every view direction (0, 0, -1))")  # fmt: skip
     scales = []
     kept = None
+    # each round's normal fit: its own rounds and, with restart "fitted", no clustering
+    # under Rushmeier normals (the kept set's normals are the fitted ones, whose F-RMS that
+    # test has every time found lower); the Rushmeier normals stay start candidates
+    ropts = replace(opts, iterations=int(opts.robust_iterations or opts.iterations))
+    if restart == "fitted" and opts.cluster_normals != "mesh":
+        ropts = replace(ropts, cluster_normals="mesh", starts=opts.starts or "rushmeier")
     for it in range(int(rounds)):
         sigma = ops.residual_scale(sv)
         scales.append(sigma)
@@ -533,7 +539,7 @@ def fit_normals_robust_with(
         c = sub.cluster(cp)
         sv = sub.project(c, proj)
         sv.parameters["clustering"] = c.parameters
-        sv = sub.fit_normals(sv, opts, cp, progress, kept.sample_weights)
+        sv = sub.fit_normals(sv, ropts, cp, progress, kept.sample_weights)
     per = 1.0 - kept.kept / ops.counts
     info = {
         "robust": robust,

@@ -137,3 +137,43 @@ def normal_eqs_kernel(offsets, normal, light, view, refl, lum, basis, s, gout, h
                     gout[ii, r, q] = gacc[o, q, r]
                 hout[ii, q] = hacc[o, q]
             rout[ii] = racc[o]
+
+
+@nb.njit(cache=True, parallel=True)
+def spacing_kernel(offsets, normal, light, view, lum):
+    """Per lumitexel ``lum[j]``: the median over its samples with light and view above
+    the horizon of twice the angle from the sample's half vector to the nearest other
+    one's (:func:`lumitexel.projection.sampling_spacing`); NaN with fewer than two such
+    samples.  Returns (m,) float64."""
+    m = lum.size
+    out = np.full(m, np.nan)
+    for j in nb.prange(m):
+        l = lum[j]
+        a, b = offsets[l], offsets[l + 1]
+        if b - a < 2:
+            continue
+        nx, ny, nz = float(normal[l, 0]), float(normal[l, 1]), float(normal[l, 2])
+        h = np.empty((b - a, 3))
+        k = 0
+        for i in range(a, b):
+            ux, uy, uz = float(light[i, 0]), float(light[i, 1]), float(light[i, 2])
+            vx, vy, vz = float(view[i, 0]), float(view[i, 1]), float(view[i, 2])
+            if ux * nx + uy * ny + uz * nz > 0.0 and vx * nx + vy * ny + vz * nz > 0.0:
+                hx, hy, hz = ux + vx, uy + vy, uz + vz
+                r = max(math.sqrt(hx * hx + hy * hy + hz * hz), 1e-300)
+                h[k, 0], h[k, 1], h[k, 2] = hx / r, hy / r, hz / r
+                k += 1
+        if k < 2:
+            continue
+        ang = np.empty(k)
+        for p in range(k):
+            best = -2.0
+            for q in range(k):
+                if q != p:
+                    c = h[p, 0] * h[q, 0] + h[p, 1] * h[q, 1] + h[p, 2] * h[q, 2]
+                    best = max(best, c)
+            ang[p] = 2.0 * math.acos(min(max(best, -1.0), 1.0))
+        ang.sort()
+        mid = k // 2
+        out[j] = ang[mid] if k % 2 else 0.5 * (ang[mid - 1] + ang[mid])
+    return out
