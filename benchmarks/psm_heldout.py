@@ -23,7 +23,7 @@ object, aim 0.9).  ``--select`` also scores the stage a second, inner split of t
 ten training lights would choose (``select_stage``; the pipeline's ``--select-by-heldout``).
 
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
-      [--stride 2] [--seeds 0 1 2] [--configs today plain new] [--select]
+      [--stride 2] [--seeds 0 1 2] [--configs today plain new scales] [--select]
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ from lumitexel.heldout import heldout_chain, select_stage
 from lumitexel.normals import replace_normals
 from lumitexel.options import ClusterOptions, NormalOptions, ProjectOptions
 from lumitexel.photometric import load_photometric_stereo, photometric_lumitexels
+from lumitexel.robust import fit_photometric, light_scales, predict_samples, scale_lights
 from lumitexel.validation import split_samples
 
 ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "psmImages"
@@ -54,6 +55,10 @@ CONFIGS = {
     "today": ({"lobe_bounds": "off", "cluster_prior": "0"}, {}),
     "plain": ({"lobe_bounds": "off", "cluster_prior": "0"}, {"robust": "off"}),
     "new": ({}, {}),
+    # the current defaults on training images rescaled by per-light RGB scales estimated
+    # from a first fit to them (``lumitexel.robust.light_scales``: uncalibrated lamps);
+    # the held-out images are left as they are
+    "scales": ({}, {}),
 }
 
 
@@ -121,7 +126,15 @@ def main():
         for name in args.configs:
             t0 = time.perf_counter()
             opts, nopts = ProjectOptions(**CONFIGS[name][0]), NormalOptions(**CONFIGS[name][1])
-            res = heldout_chain(lt, ClusterOptions(materials=MATERIALS[obj]), opts, nopts,
+            fit_lt = lt
+            if name == "scales":
+                tr = split_samples(lt, FRACTION, seed).train
+                sv, _ = fit_photometric(tr, MATERIALS[obj])
+                sc = light_scales(tr, predict_samples(tr, sv))
+                fit_lt = scale_lights(lt, sc)
+                each = ", ".join(f"{i}: {x:.3f}" for i, x in enumerate(sc.mean(axis=1)))
+                print(f"  light scales (mean RGB per image): {each}")
+            res = heldout_chain(fit_lt, ClusterOptions(materials=MATERIALS[obj]), opts, nopts,
                                 fraction=FRACTION, seed=seed)  # fmt: skip
             st = {s["stage"]: s for s in res["stages"]}
             held = {k: v["heldout"]["relative_rms"] for k, v in st.items()}
