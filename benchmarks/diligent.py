@@ -96,9 +96,8 @@ def run_object(folder, args):
     e_ls = angular(n_ls, gt_flat[pixel_of(flat, shape)])
     # (b) ours, every light in the fit
     t = time.perf_counter()
-    sv, info = fit_photometric(
-        lt, args.materials, robust=args.robust, normal_options=args.no, shadows=args.shadows
-    )
+    sv, info = fit_photometric(lt, args.materials, robust=args.robust, normal_options=args.no,
+                               shadows=args.shadows, cluster_options=args.co)  # fmt: skip
     t_fit = time.perf_counter() - t
     e_ours = angular(sv.normals.astype(np.float64), gt_flat[pixel_of(lt, shape)])
     res = {"name": ps.name, "pixels": lt.n_lumitexels, "ls": e_ls, "ours": e_ours,
@@ -107,7 +106,8 @@ def run_object(folder, args):
         held = np.isin(lt.image, HELDOUT)
         train, tr_idx = lt.select_samples(~held)
         sv_tr, _ = fit_photometric(train, args.materials, robust=args.robust,
-                                   normal_options=args.no, shadows=args.shadows)  # fmt: skip
+                                   normal_options=args.no, shadows=args.shadows,
+                                   cluster_options=args.co)  # fmt: skip
         has = np.zeros(lt.n_lumitexels, bool)
         has[tr_idx] = True
         val_mask = held & has[lt.sample_lumitexel()]
@@ -139,6 +139,8 @@ def main():
     ap.add_argument("--folders", nargs="*", default=[], type=Path,
                     help="further DiLiGenT-layout folders")  # fmt: skip
     ap.add_argument("--materials", type=int, default=3)
+    ap.add_argument("--weighting", default=None, help="the clustering's sample weighting "
+                    "(uniform, relative, auto; default: the library's)")  # fmt: skip
     ap.add_argument(
         "--robust",
         default="auto",
@@ -159,6 +161,7 @@ def main():
     ap.add_argument("--no-heldout", action="store_true")
     args = ap.parse_args()
     args.no = NormalOptions()
+    args.co = {"weighting": args.weighting} if args.weighting else None
     folders = []
     for obj in args.objects:
         f = ROOT / f"{obj}PNG"
@@ -178,7 +181,9 @@ def main():
                      f"{r['held_ls']:.4f}, ratio {r['held_ours'] / r['held_ls']:.3f}")  # fmt: skip
         line += f"; fit {r['t_fit']:.0f} s, total {r['t_total']:.0f} s"
         if r["info"]:
-            info = {k: v for k, v in r["info"].items() if k != "left_out_per_lumitexel"}
+            info = {
+                k: v for k, v in r["info"].items() if k not in ("left_out_per_lumitexel", "plain")
+            }
             line += f"; robust {info}"
         print(line, flush=True)
     names = [r["name"].replace("PNG", "") for r in results]

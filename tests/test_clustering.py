@@ -268,3 +268,57 @@ def test_sandwich_covariance_of_a_split_fit_is_the_fits_own():
         assert got.brdf.to_json() == ref.brdf.to_json()
         assert np.array_equal(got.robust_covariance, ref.robust_covariance)
         assert np.array_equal(got.covariance, ref.covariance)
+
+
+# ------------------------------------------------------- weighting "auto" (noise model)
+def test_weighting_test_is_the_gaussian_likelihood_of_each_noise_model():
+    """The test's log-likelihoods per value against scipy's normal log-density summed
+    over the residuals with each model's maximum-likelihood scale; multiplicative noise
+    picks "relative", additive noise "uniform"."""
+    from scipy.stats import norm
+
+    from lumitexel.clustering import weighting_test
+
+    rng = np.random.default_rng(3)
+    p = rng.uniform(0.05, 2.0, 4000)
+    for kind, r in (("relative", 0.05 * p * rng.normal(size=p.size)),
+                    ("uniform", 0.05 * rng.normal(size=p.size))):  # fmt: skip
+        m = float(p.size)
+        sums = [m, float(np.sum(r**2)), float(np.sum((r / p) ** 2)), float(np.sum(np.log(p)))]
+        got = weighting_test(sums)
+        a = np.sqrt(np.mean(r**2))
+        b = np.sqrt(np.mean((r / p) ** 2))
+        uni = norm.logpdf(r, scale=a).mean()
+        rel = norm.logpdf(r, scale=b * p).mean()
+        assert got["log_likelihood"]["uniform"] == pytest.approx(uni, rel=1e-12)
+        assert got["log_likelihood"]["relative"] == pytest.approx(rel, rel=1e-12)
+        assert got["choice"] == kind and got["delta"] == pytest.approx(rel - uni, abs=1e-12)
+
+
+def test_weighting_auto_picks_relative_on_multiplicative_noise_and_equals_it():
+    """The §11 set (multiplicative noise): ``auto`` clusters uniform, its test prefers the
+    relative model, and the result is the relative clustering's bit for bit; the same
+    set with additive noise keeps the uniform clustering."""
+    from lumitexel.clustering import noise_model_sums, weighting_test
+    from lumitexel.synthetic import paper_five_materials
+
+    lt = paper_five_materials(seed=1, n_lumitexels=1200).lumitexels
+    auto = cluster(lt, 5, weighting="auto")
+    rel = cluster(lt, 5, weighting="relative")
+    assert auto.parameters["weighting"] == "relative"
+    assert auto.parameters["weighting_test"]["delta"] > 1.0
+    np.testing.assert_array_equal(auto.labels, rel.labels)
+    for a, b in zip(auto.brdfs, rel.brdfs, strict=True):
+        np.testing.assert_array_equal(a.to_params(), b.to_params())
+    # additive noise of the same size: uniform is the likelier model
+    clean = paper_five_materials(seed=1, n_lumitexels=1200, noise=0.0).lumitexels
+    rng = np.random.default_rng(0)
+    sd = 0.03 * float(np.mean(clean.reflectance))
+    noisy = dataclasses.replace(clean, reflectance=(clean.reflectance + rng.normal(
+        0.0, sd, clean.reflectance.shape)).astype(np.float32))  # fmt: skip
+    auto = cluster(noisy, 5, weighting="auto")
+    uni = cluster(noisy, 5)
+    assert auto.parameters["weighting"] == "uniform"
+    np.testing.assert_array_equal(auto.labels, uni.labels)
+    test = weighting_test(noise_model_sums(noisy, uni.labels, uni.brdfs, 0.05))
+    assert test == auto.parameters["weighting_test"] and test["delta"] < 0

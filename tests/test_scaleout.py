@@ -158,6 +158,14 @@ def test_chunked_clustering_and_one_brdf_fit_are_bit_identical(client, tmp_path)
            [(h["step"], h["error"]) for h in got.history]  # fmt: skip
     for a, b in zip(ref.covariances, got.covariances, strict=True):
         assert np.array_equal(a, b)
+    # weighting "auto": the test's sums per block (to rounding), the same choice (this
+    # set's multiplicative noise: relative, clustered in one task) and the same labels
+    auto, auto_ch = cluster(lt, weighting="auto", **opts), cluster_chunked(ch, weighting="auto",
+                                                                           **opts)  # fmt: skip
+    t, t_ch = auto.parameters["weighting_test"], auto_ch.parameters["weighting_test"]
+    assert t["choice"] == t_ch["choice"] == auto_ch.parameters["weighting"] == "relative"
+    assert t_ch["delta"] == pytest.approx(t["delta"], rel=1e-12)
+    assert np.array_equal(auto.labels, auto_ch.labels)
     ops = ChunkedOps(ch)
     for samples in (3000, 10**9):  # a subset start (the set has 2 x 3000 < S samples) or not
         assert lt.n_samples > 2 * 3000

@@ -26,6 +26,7 @@ Deterministic for a given ``seed`` (the only random choice is the subset).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -34,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from .brdf import from_json
-from .brdf.lafortune import Lafortune
+from .brdf.lafortune import Lafortune, predict
 from .errors import InputError
 from .files import load_npy, read_json, save_npy, write_json
 from .fitting import FitResult, fit_brdf, lumitexel_errors, lumitexel_fmax, sample_maxima
@@ -395,6 +396,14 @@ class ClusterOps:
                 out[sel] = lumitexel_errors(self.lumitexels, [b], idx[sel], s, floor)[:, 0]
         return out
 
+    def cluster_relative(self, opts, fit_options, progress) -> Clustering:
+        """:func:`cluster_with` with ``opts`` (the relative weighting) on this set."""
+        return cluster_with(self, opts, fit_options, progress)
+
+    def noise_sums(self, labels, brdfs, relative_floor: float) -> np.ndarray:
+        """The sums of :func:`noise_model_sums` over the set."""
+        return noise_model_sums(self.lumitexels, labels, brdfs, relative_floor)
+
     def fit(self, idx, init, lobes, **options) -> FitResult:
         """:func:`~lumitexel.fitting.fit_brdf` of lumitexels ``idx`` from ``init``.
 
@@ -415,6 +424,92 @@ class ClusterOps:
         return split_phase(run, sub, lobes, target, opts)
 
 
+def noise_model_sums(lumitexels: LumitexelSet, labels, brdfs, relative_floor: float,
+                     mean_obs: float | None = None) -> np.ndarray:  # fmt: skip
+    """The sums of the noise-model test (:func:`weighting_test`) over ``lumitexels``.
+
+    Per sample the residual ``r = y - f u_z`` of its cluster's BRDF (3 channels) and the
+    predicted intensity ``p = max(mean_c f u_z, floor)``, ``floor = relative_floor x``
+    the set's mean observed value (``mean_obs``; default: this set's) as the relative
+    weighting's (:func:`lumitexel.fitting.fit_brdf`).
+
+    Returns
+    -------
+    sums : (4,) float64
+        Values counted (3 per sample), ``sum r^2``, ``sum (r / p)^2``, ``sum log p``
+        (over values): sums over blocks of lumitexels add up.
+    """
+    lt = lumitexels
+    labels = np.asarray(labels)
+    owner = lt.sample_lumitexel()
+    lab = labels[owner]
+    obs = lt.reflectance.astype(np.float64)
+    if mean_obs is None:
+        mean_obs = float(obs.mean()) if obs.size else 0.0
+    floor = max(relative_floor * mean_obs, 1e-12)
+    r = obs.copy()
+    for j, b in enumerate(brdfs):
+        sel = np.flatnonzero(lab == j)
+        if sel.size:
+            r[sel] -= predict(b.to_params(), lt.light[sel], lt.view[sel],
+                              lt.normal[owner[sel]].astype(np.float64))  # fmt: skip
+    p = np.maximum((obs - r).mean(axis=1), floor)
+    q2 = float(np.sum((r / p[:, None]) ** 2))
+    return np.array([3.0 * lt.n_samples, float(np.sum(r**2)), q2, 3.0 * float(np.sum(np.log(p)))])
+
+
+def weighting_test(sums) -> dict:
+    """Which noise model the residuals of a clustering follow: a likelihood test.
+
+    Two Gaussian noise models of the residuals, each with one scale parameter fitted by
+    maximum likelihood: *uniform* (the paper's Eq. 6), ``r ~ N(0, a^2)``, and *relative*
+    (the heteroscedastic weighting), ``r ~ N(0, b^2 p^2)`` with ``p`` the predicted
+    intensity (:func:`noise_model_sums`).  Their maximized log-likelihoods per value are
+    ``-(log 2 pi a^2 + 1) / 2`` and ``-(log 2 pi b^2 + 1) / 2 - <log p>``; with one
+    parameter each, the higher one is also the lower AIC.  Photon noise and lobe misfit
+    that grow with the signal favour *relative*; shadows, interreflection and 8-bit
+    quantization (large residuals where the model predicts little) favour *uniform*.
+
+    Parameters
+    ----------
+    sums : (4,) float
+        :func:`noise_model_sums` (summed over blocks).
+
+    Returns
+    -------
+    dict
+        ``choice`` ("uniform" or "relative"), ``log_likelihood`` per value of each
+        model and their difference ``delta`` (relative minus uniform).
+    """
+    m, r2, q2, logp = (float(x) for x in sums)
+    if m <= 0 or not (r2 > 0 and q2 > 0):
+        return {"choice": "uniform", "delta": 0.0, "log_likelihood": {}}
+    base = -0.5 * (math.log(2.0 * math.pi) + 1.0)
+    uni = base - 0.5 * math.log(r2 / m)
+    rel = base - 0.5 * math.log(q2 / m) - logp / m
+    return {"choice": "relative" if rel > uni else "uniform", "delta": rel - uni,
+            "log_likelihood": {"uniform": uni, "relative": rel}}  # fmt: skip
+
+
+def _cluster_auto(ops, opts, fit_options, progress):
+    """``weighting="auto"``: cluster with the uniform weighting, test the residuals'
+    noise model (:func:`weighting_test`) and cluster again with the relative weighting
+    where that model is the likelier one."""
+    say = progress or (lambda msg: None)
+    rel_floor = float((fit_options or {}).get("relative_floor", 0.05))
+    c = cluster_with(ops, dataclasses.replace(opts, weighting="uniform"), fit_options, progress)
+    test = weighting_test(ops.noise_sums(c.labels, c.brdfs, rel_floor))
+    ll = test["log_likelihood"]
+    say(f"weighting auto: log-likelihood per value uniform {ll.get('uniform', math.nan):.4f}, "
+        f"relative {ll.get('relative', math.nan):.4f}: {test['choice']}")  # fmt: skip
+    if test["choice"] == "relative":
+        rel = dataclasses.replace(opts, weighting="relative")
+        c = ops.cluster_relative(rel, fit_options, progress)
+    c.parameters["weighting"] = test["choice"]
+    c.parameters["weighting_test"] = test
+    return c
+
+
 def cluster_with(
     ops,
     opts: ClusterOptions,
@@ -429,6 +524,8 @@ def cluster_with(
     in one task, the assignments of the growth phase per block of lumitexels and the
     refits over all lumitexels as chunked LM), so both run the same sequence of steps.
     """
+    if opts.weighting == "auto":
+        return _cluster_auto(ops, opts, fit_options, progress)
     n = ops.n_lumitexels
     materials, lobes, seed, s = opts.materials, opts.lobes, opts.seed, opts.s
     weighting, subset = opts.weighting, opts.subset

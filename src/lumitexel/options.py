@@ -347,10 +347,12 @@ class ClusterOptions(Options):
     s: float = option(1.0, "intensity weight of Eq. 6 (s < 1 stresses colour)", low=0.0,
                       high=1.0, low_open=True)  # fmt: skip
     weighting: str = option(
-        "uniform", "sample weighting of the fits: uniform (the paper's Eq. 6) or relative "
+        "uniform", "sample weighting of the fits: uniform (the paper's Eq. 6), relative "
         "(residual / predicted intensity: separates materials better on clean studio data, "
-        "docs/fitting.md, but is 5x slower and worse on 8-bit photographs with shadows)",
-        choices=("uniform", "relative"),
+        "docs/fitting.md, but is 5x slower and worse on 8-bit photographs with shadows) or "
+        "auto (cluster uniform, then relative where a likelihood test of the residuals "
+        "prefers that noise model)",
+        choices=("uniform", "relative", "auto"),
     )  # fmt: skip
     extra_clusters: int = option(0, "splits beyond --materials (§7.4, to absorb noise)", low=0)
     subset: int = option(4000, "lumitexels used while splitting (§7.1)", low=1)

@@ -565,11 +565,13 @@ def fit_photometric(
     normal_options: NormalOptions | None = None,
     rounds: int = 2,
     shadows: bool = False,
+    cluster_options: dict | None = None,
     **kwargs,
 ) -> tuple[SVBRDF, dict]:
     """The ``lumitexel fit --materials M --normals`` chain (cluster, project, normal fit)
     with the robust loop of :func:`fit_normals_robust` (``robust``, ``rounds``; keyword
-    arguments go to it).
+    arguments go to it; ``cluster_options``: keyword arguments of
+    :func:`lumitexel.cluster`).
 
     Returns
     -------
@@ -580,7 +582,7 @@ def fit_photometric(
     opts = NormalOptions.resolve(normal_options, {"robust": robust, "robust_rounds": rounds,
                                  "robust_shadows": shadows},
                                  where="fit_photometric")  # fmt: skip
-    c = cluster(lumitexels, materials)
+    c = cluster(lumitexels, materials, **(cluster_options or {}))
     sv = project(lumitexels, c)
     sv.parameters["clustering"] = c.parameters
     return fit_normals_robust(lumitexels, sv, opts, clustering=c.parameters, **kwargs)

@@ -91,6 +91,7 @@ from .clustering import (
     cluster,
     cluster_with,
     highlight_scores,
+    noise_model_sums,
     select_from_scores,
     split_set,
 )
@@ -334,6 +335,18 @@ def _block(path, a, b, normals):
 def _t_cluster_whole(path, normals, opts):
     st = _store(path)
     return cluster(_block(path, 0, st.n_lumitexels, normals), options=opts)
+
+
+def _t_obs_sum(path, a, b, normals):
+    """``(values, sum)`` of the block's observed sample values (all channels)."""
+    refl = _block(path, a, b, normals).reflectance
+    return np.array([float(refl.size), float(np.sum(refl, dtype=np.float64))])
+
+
+def _t_noise_sums(path, a, b, normals, labels, brdfs, relative_floor, mean_obs):
+    """The block's :func:`lumitexel.clustering.noise_model_sums` (the set-wide mean)."""
+    return noise_model_sums(_block(path, a, b, normals), labels, brdfs, relative_floor,
+                            mean_obs)  # fmt: skip
 
 
 def _t_highlight(path, a, b, normals):
@@ -798,6 +811,21 @@ class ChunkedOps:
     def mean_reflectance(self) -> float:
         raise InputError("cluster.weighting: only 'uniform' with --workers/--scheduler")
 
+    def noise_sums(self, labels, brdfs, relative_floor: float) -> np.ndarray:
+        """The weighting test's sums (:func:`lumitexel.clustering.noise_model_sums`), per
+        block, with the set-wide mean observed value (summed per block first)."""
+        values, total = sum(self.ch.per_block(_t_obs_sum, self._nrm))
+        mean = total / values if values else 0.0
+        labels = np.asarray(labels)
+        return sum(self.ch.per_block(_t_noise_sums, self._nrm, labels,
+                                     extra=(brdfs, relative_floor, mean)))  # fmt: skip
+
+    def cluster_relative(self, opts, fit_options, progress) -> Clustering:
+        """The clustering with the relative weighting (``weighting="auto"`` chose it): in
+        one task over the whole set, as :func:`cluster_chunked` runs it."""
+        self.ch.say("cluster: weighting relative is not chunked: one task over the whole set")
+        return self.ch.map(_t_cluster_whole, [(self.ch.path, self._nrm, opts)])[0]
+
     def subset(self, size: int, seed: int) -> np.ndarray:
         """:func:`~lumitexel.clustering.select_lumitexels` from highlight scores computed
         per block."""
@@ -1009,7 +1037,7 @@ def cluster_chunked(
     all lumitexels as chunked LM); ``normals`` (n, 3), when given, replace the stored
     ones."""
     opts = ClusterOptions.resolve(options, overrides, where="cluster")
-    if opts.weighting != "uniform":
+    if opts.weighting == "relative":
         # the relative weighting's per-sample floors use set-wide means: not chunked, so
         # the whole clustering runs in one task on one worker (as before it was chunked)
         ch.say("cluster: weighting relative is not chunked: one task over the whole set")
