@@ -17,8 +17,8 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check src tests benchmarks
 
 # two or more worker processes (pytest-xdist), one test file per worker so a file's
-# module fixtures (Dask clusters, pipeline runs) are built once: 6.5 instead of 11 min on 2
-# cores.  One file or test alone: `.venv/bin/python -m pytest tests/test_x.py`
+# module fixtures (Dask clusters, pipeline runs) are built once: 6.5 instead of ~10.5 min
+# on 2 cores.  One file or test alone: `.venv/bin/python -m pytest tests/test_x.py`
 XDIST := -n auto --maxprocesses 4 --dist loadfile
 
 test: lint

@@ -131,6 +131,8 @@ def main():
                 tr = split_samples(lt, FRACTION, seed).train
                 sv, _ = fit_photometric(tr, MATERIALS[obj])
                 sc = light_scales(tr, predict_samples(tr, sv))
+                k = int(lt.image.max()) + 1  # held-out images past the training ids: 1
+                sc = np.vstack([sc, np.ones((k - sc.shape[0], 3))])
                 fit_lt = scale_lights(lt, sc)
                 each = ", ".join(f"{i}: {x:.3f}" for i, x in enumerate(sc.mean(axis=1)))
                 print(f"  light scales (mean RGB per image): {each}")

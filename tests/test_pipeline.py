@@ -101,7 +101,7 @@ def test_end_to_end_reconstruction(finished):
     assert json.dumps(s["model_stage"]) in json.dumps(man)
     assert f"built from stage {s['model_stage']}" in page
     nf = s["normal_fit"]  # the normal stage's outcome, also stated in the report
-    assert nf["iterations"] == 3 and nf["clustering_normals"] in ("mesh", "rushmeier")
+    assert nf["iterations"] == 3 and nf["clustering_normals"] in ("mesh", "rushmeier", "fitted")
     assert nf["fitted"] + nf["kept"] + nf["few_samples"] == summary["lumitexels"]
     assert f"lumitexels fitted {nf['fitted']}," in page
     assert "reconstruct" in (work / "reconstruct.log").read_text()

@@ -309,8 +309,10 @@ def cluster(
         Seed of the subset selection (the only random choice).
     s : float
         Intensity weight of Eq. 6 (``s <= 1`` stresses colour).
-    weighting : {"uniform", "relative"}
-        Sample weighting of the fits (see :func:`lumitexel.fitting.fit_brdf`).
+    weighting : {"uniform", "relative", "auto"}
+        Sample weighting of the fits (see :func:`lumitexel.fitting.fit_brdf`); ``"auto"``:
+        cluster uniform, and again relative where :func:`weighting_test` of the
+        residuals prefers that noise model (``parameters["weighting"]`` is the choice).
     extra_clusters : int
         Additional splits beyond ``materials`` (§7.4, to absorb noise).
     subset : int
@@ -424,14 +426,19 @@ class ClusterOps:
         return split_phase(run, sub, lobes, target, opts)
 
 
+#: Log-likelihood per value by which the relative noise model must beat the uniform one
+#: (:func:`weighting_test`); well below the smallest difference measured (0.05 per value).
+WEIGHTING_MARGIN = 1e-6
+
+
 def noise_model_sums(lumitexels: LumitexelSet, labels, brdfs, relative_floor: float,
                      mean_obs: float | None = None) -> np.ndarray:  # fmt: skip
     """The sums of the noise-model test (:func:`weighting_test`) over ``lumitexels``.
 
     Per sample the residual ``r = y - f u_z`` of its cluster's BRDF (3 channels) and the
     predicted intensity ``p = max(mean_c f u_z, floor)``, ``floor = relative_floor x``
-    the set's mean observed value (``mean_obs``; default: this set's) as the relative
-    weighting's (:func:`lumitexel.fitting.fit_brdf`).
+    the set's mean observed value (``mean_obs``; default: this set's), the floor of the
+    relative weighting's assignment errors in :func:`cluster_with`.
 
     Returns
     -------
@@ -482,12 +489,14 @@ def weighting_test(sums) -> dict:
         model and their difference ``delta`` (relative minus uniform).
     """
     m, r2, q2, logp = (float(x) for x in sums)
-    if m <= 0 or not (r2 > 0 and q2 > 0):
+    if not (m > 0 and r2 > 0 and q2 > 0 and all(map(math.isfinite, (m, r2, q2, logp)))):
         return {"choice": "uniform", "delta": 0.0, "log_likelihood": {}}
     base = -0.5 * (math.log(2.0 * math.pi) + 1.0)
     uni = base - 0.5 * math.log(r2 / m)
     rel = base - 0.5 * math.log(q2 / m) - logp / m
-    return {"choice": "relative" if rel > uni else "uniform", "delta": rel - uni,
+    # a tie (every prediction at the floor: the models coincide) keeps the uniform one
+    better = rel - uni > WEIGHTING_MARGIN
+    return {"choice": "relative" if better else "uniform", "delta": rel - uni,
             "log_likelihood": {"uniform": uni, "relative": rel}}  # fmt: skip
 
 

@@ -479,8 +479,8 @@ def fit_normals_with(
     params = dict(svbrdf.parameters)
     current = svbrdf
     counts = {}
-    if isinstance(starts, str):
-        est, ok = ops.photometric(starts, False)
+    if isinstance(starts, str):  # only where it faces every light and view (as below)
+        est, ok = ops.photometric(starts, True)
         starts = np.where(ok[:, None], est, 0.0)
     cp = ClusterOptions.pick(clustering or svbrdf.parameters.get("clustering") or {})
     cp.setdefault("materials", len(svbrdf.cluster_brdfs))

@@ -516,7 +516,7 @@ class NormalOptions(Options):
     )  # fmt: skip
     robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "
                                 "project, normal fit again)", low=0, high=10)  # fmt: skip
-    robust_iterations: int = option(3, "rounds of normal fit, cluster refit and projection "
+    robust_iterations: int = option(0, "rounds of normal fit, cluster refit and projection "
                                     "in each robust round (0: normal_iterations)", low=0,
                                     high=20)  # fmt: skip
     auto_samples: int = option(200000, "cluster_normals auto decides on a random subset of "

@@ -523,11 +523,12 @@ def fit_normals_robust_with(
                          "(every view direction (0, 0, -1))")  # fmt: skip
     scales = []
     kept = None
-    # each round's normal fit: its own rounds and, with restart "fitted", no clustering
-    # under Rushmeier normals (the kept set's normals are the fitted ones, whose F-RMS that
-    # test has every time found lower); the Rushmeier normals stay start candidates
+    # each round's normal fit: its own rounds (0: normal_iterations) and, with restart
+    # "fitted" and cluster_normals "auto", no clustering under Rushmeier normals (the kept
+    # set's normals are the fitted ones, which that test has kept every time measured);
+    # the Rushmeier normals stay start candidates (face-checked, as the auto path's)
     ropts = replace(opts, iterations=int(opts.robust_iterations or opts.iterations))
-    if restart == "fitted" and opts.cluster_normals != "mesh":
+    if restart == "fitted" and opts.cluster_normals == "auto":
         ropts = replace(ropts, cluster_normals="mesh", starts=opts.starts or "rushmeier")
     for it in range(int(rounds)):
         sigma = ops.residual_scale(sv)
@@ -553,6 +554,13 @@ def fit_normals_robust_with(
         "cast_shadow": kept.cast_shadow,
     }
     sv.parameters["robust"] = dict(info)
+    # the user's normal-fit options (not the rounds' own), the outcome counts of the last
+    # round; the clustering normals: the first fit's choice, then the fitted normals
+    sv.parameters["normal_fit"] = {**sv.parameters.get("normal_fit", {}), **opts.asdict()}
+    first = plain.parameters.get("normal_fit_clustering")
+    if first is not None and "normal_fit_clustering" not in sv.parameters:
+        sv.parameters["normal_fit_clustering"] = {"normals": "fitted",
+                                                  "first_fit": first["normals"]}  # fmt: skip
     info["left_out_per_lumitexel"] = per
     info["plain"] = plain  # step 1, the plain fit: the held-out stage scores it too
     return sv, info
