@@ -177,6 +177,9 @@ def test_write_report_summary_matches_an_independent_recomputation(reconstructio
     assert list(summary["error_chain"]) == ["1", "C", "P", "F", "NF"]
     labels = np.load(work / "normals" / "labels.npy")
     assert summary["clusters"] == np.bincount(labels, minlength=2).tolist()
+    # the clustering's sample weighting, as the cluster stage wrote it
+    clus = json.loads((work / "cluster" / "clusters.json").read_text())
+    assert summary["cluster_weighting"]["weighting"] == clus["parameters"]["weighting"]
     lt = LumitexelSet.load(work / "resample" / "lumitexels.npz")
     assert summary["lumitexels"] == lt.n_lumitexels == labels.size
     assert summary["samples"] == lt.n_samples

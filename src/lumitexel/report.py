@@ -255,7 +255,12 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     cam0 = cap.cameras[v0.camera]
     res0 = rend.render(cam0, v0.world_to_camera, v0.light.position, v0.light.intensity,
                        aovs=("cluster", "normal"))  # fmt: skip
-    sections.append(_clusters_section(v0, res0["cluster"], summary["clusters"], sv.bases))
+    cw = sv.parameters.get("clustering") or {}
+    summary["cluster_weighting"] = {"weighting": cw.get("weighting", "uniform"),
+                                    **({"test": cw["weighting_test"]}
+                                       if "weighting_test" in cw else {})}  # fmt: skip
+    sections.append(_clusters_section(v0, res0["cluster"], summary["clusters"], sv.bases,
+                                      summary["cluster_weighting"]))  # fmt: skip
     say("report: re-renderings")
     pick = np.unique(np.linspace(0, len(cap.views) - 1, max(1, views)).round().astype(int))
     chosen = [int(i) for i in pick[: max(views, 0)]]
@@ -440,9 +445,10 @@ def _capture_section(cap, photos, expo):
     return (f"Capture ({len(cap.views)} views)", f'<div class="row">{thumbs}</div>')
 
 
-def _clusters_section(view, cluster, counts, bases):
-    """A view in cluster colours (Fig. 8) and per cluster its basis BRDFs as a parameter
-    table and polar plots."""
+def _clusters_section(view, cluster, counts, bases, weighting=None):
+    """A view in cluster colours (Fig. 8), the clustering's sample weighting (with the
+    likelihood test of ``weighting="auto"``) and per cluster its basis BRDFs as a
+    parameter table and polar plots."""
     cimg = cluster_image(cluster)
     legend = "".join(
         f'<span class="sw" style="background:rgb{tuple(int(x) for x in _COLOURS[c % 10])}">'
@@ -451,6 +457,15 @@ def _clusters_section(view, cluster, counts, bases):
     )
     parts = [_img(_uri_png(_thumb(cimg, 320)), f"view {view.id} in cluster colours"),
              f"<p>{legend}</p>"]  # fmt: skip
+    if weighting:
+        line = f"sample weighting of the clustering: {html.escape(weighting['weighting'])}"
+        ll = (weighting.get("test") or {}).get("log_likelihood") or {}
+        if ll:
+            line += (
+                " (weighting auto: log-likelihood per value of the uniform clustering's "
+                f"residuals {ll['uniform']:.4f} uniform, {ll['relative']:.4f} relative)"
+            )
+        parts.append(f"<p>{line}</p>")
     for c, basis in enumerate(bases):
         rows = []
         for k, b in enumerate(basis):
