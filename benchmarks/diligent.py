@@ -97,7 +97,8 @@ def run_object(folder, args):
     # (b) ours, every light in the fit
     t = time.perf_counter()
     sv, info = fit_photometric(lt, args.materials, robust=args.robust, normal_options=args.no,
-                               shadows=args.shadows, cluster_options=args.co)  # fmt: skip
+                               shadows=args.shadows, cluster_options=args.co,
+                               project_options=args.po)  # fmt: skip
     t_fit = time.perf_counter() - t
     e_ours = angular(sv.normals.astype(np.float64), gt_flat[pixel_of(lt, shape)])
     res = {"name": ps.name, "pixels": lt.n_lumitexels, "ls": e_ls, "ours": e_ours,
@@ -107,7 +108,7 @@ def run_object(folder, args):
         train, tr_idx = lt.select_samples(~held)
         sv_tr, _ = fit_photometric(train, args.materials, robust=args.robust,
                                    normal_options=args.no, shadows=args.shadows,
-                                   cluster_options=args.co)  # fmt: skip
+                                   cluster_options=args.co, project_options=args.po)  # fmt: skip
         has = np.zeros(lt.n_lumitexels, bool)
         has[tr_idx] = True
         val_mask = held & has[lt.sample_lumitexel()]
@@ -139,6 +140,8 @@ def main():
     ap.add_argument("--folders", nargs="*", default=[], type=Path,
                     help="further DiLiGenT-layout folders")  # fmt: skip
     ap.add_argument("--materials", type=int, default=3)
+    ap.add_argument("--validation-pfa", action="store_true", help="the cluster prior's "
+                    "validation refits the PFA bases on its training split")  # fmt: skip
     ap.add_argument("--weighting", default=None, help="the clustering's sample weighting "
                     "(uniform, relative, auto; default: the library's)")  # fmt: skip
     ap.add_argument(
@@ -162,6 +165,7 @@ def main():
     args = ap.parse_args()
     args.no = NormalOptions()
     args.co = {"weighting": args.weighting} if args.weighting else None
+    args.po = {"validation_pfa": True} if args.validation_pfa else None
     folders = []
     for obj in args.objects:
         f = ROOT / f"{obj}PNG"

@@ -23,7 +23,7 @@ object, aim 0.9).  ``--select`` also scores the stage a second, inner split of t
 ten training lights would choose (``select_stage``; the pipeline's ``--select-by-heldout``).
 
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
-      [--stride 2] [--seeds 0 1 2] [--configs today plain new scales] [--select]
+      [--stride 2] [--seeds 0 1 2] [--configs today plain new scales vpfa] [--select]
 """
 
 from __future__ import annotations
@@ -59,6 +59,8 @@ CONFIGS = {
     # from a first fit to them (``lumitexel.robust.light_scales``: uncalibrated lamps);
     # the held-out images are left as they are
     "scales": ({}, {}),
+    # the cluster prior's validation with PFA bases fitted on its training split only
+    "vpfa": ({"validation_pfa": True}, {}),
 }
 
 

@@ -15,7 +15,7 @@ coupled to their neighbours with the strength chosen by held-out views), with th
 ``project`` and the prior / smoothness the validation chose.
 
 Run:  .venv/bin/python benchmarks/relighting.py [--views 16] [--heldout 4] [--drift 0.25]
-      [--configs today new auto]
+      [--configs today new auto vpfa]
 """
 
 from __future__ import annotations
@@ -40,6 +40,8 @@ CONFIGS = {
     "today": {"smoothness": "0", "cluster_prior": "0", "lobe_bounds": "off"},
     "new": {},
     "auto": {"smoothness": "auto"},
+    # the prior's validation with PFA bases fitted on its training split only
+    "vpfa": {"validation_pfa": True},
 }
 
 

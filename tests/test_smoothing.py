@@ -301,3 +301,48 @@ def test_smoothness_option_values():
     for bad in ("-1", "x", float("nan"), True):
         with pytest.raises(InputError, match="smoothness"):
             ProjectOptions(smoothness=bad)
+
+
+def test_validation_pfa_bases_never_see_the_held_out_samples(varying):
+    """``validation_pfa``: the prior's validation bases are a PFA on the split's training
+    samples only.  Scaling the held-out images' samples leaves them bit for bit as they
+    were (the bases of the projection, fitted to all samples, change), and the candidates'
+    validation errors are the ones of those bases (the zero candidate recomputed in
+    numpy from the training-only bases)."""
+    import dataclasses
+
+    from lumitexel.projection import SetOps, initial_bases
+
+    vs, c = varying
+    lt = vs.lumitexels
+    split = split_samples(lt, 0.2, 0)
+    held = np.isin(lt.image, split.heldout_images)
+    refl = lt.reflectance.copy()
+    refl[held] *= 1.7
+    other = dataclasses.replace(lt, reflectance=refl)
+    opts = ProjectOptions(basis_size=3, pfa_iterations=5)
+    start = initial_bases(lt, c, 3, opts.variant, opts.neighbours)
+    jobs = [(np.flatnonzero(c.labels == k), start[k]) for k in range(len(start))]
+    a = SetOps(lt).validation_bases(jobs, opts)
+    b = SetOps(other).validation_bases(jobs, opts)
+    for ba, bb in zip(a, b, strict=True):
+        for x, y in zip(ba, bb, strict=True):
+            np.testing.assert_array_equal(x.to_params(), y.to_params())
+    full_a = SetOps(lt).pfa(jobs, opts.s, opts.pfa_iterations)
+    full_b = SetOps(other).pfa(jobs, opts.s, opts.pfa_iterations)
+    assert any(not np.array_equal(x.to_params(), y.to_params())
+               for ba, bb in zip(full_a, full_b, strict=True) for x, y in zip(ba, bb, strict=True))  # fmt: skip
+    sv = project(lt, c, basis_size=3, pfa_iterations=5, cluster_prior="auto",
+                 validation_pfa=True)  # fmt: skip
+    errs = [x["validation_rms"] for x in sv.parameters["smoothing"]["candidates"]]
+    lab = c.labels[split.train_lumitexels]
+    sse = 0.0
+    for k, basis in enumerate(a):
+        ti = np.flatnonzero(lab == k)
+        w = project_weights(split.train, basis, ti)[0]
+        vi = np.flatnonzero(lab[split.validation_in_train] == k)
+        g, h, cc = normal_equations(split.validation, basis, vi)
+        t = w[np.searchsorted(ti, split.validation_in_train[vi])]
+        sse += np.sum(np.einsum("ki,kij,kj->k", t, g, t) - 2 * np.einsum("ki,ki->k", h, t) + cc)
+    np.testing.assert_allclose(errs[0], np.sqrt(sse / (3 * split.validation.n_samples)),
+                               rtol=1e-9)  # fmt: skip

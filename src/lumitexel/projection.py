@@ -778,7 +778,7 @@ def project_with(
     smoothing = None
     if opts.smoothness != "0" or opts.cluster_prior != "0":
         smoothing = _smoothing(ops, labels, result.bases, result.weights, opts, say,
-                               clustering.brdfs)  # fmt: skip
+                               clustering.brdfs, jobs if pfa else None)  # fmt: skip
         result.weights = smoothing.pop("weights")
         if chain:
             # the chain's F (P) stays the paper's independent projection (Table II);
@@ -863,6 +863,22 @@ class SetOps:
         sse = validation_sse(split.train, split.validation, labels[split.train_lumitexels],
                              split.validation_in_train, bases, priors, cands, opts)  # fmt: skip
         return sse, split.validation.n_samples, split.summary()
+
+    def validation_bases(self, jobs, opts) -> list:
+        """The PFA bases of ``jobs`` (``(indices, start basis)`` per cluster, as the
+        projection ran them) fitted again on the training samples of the prior's
+        validation split (:meth:`prior_validation`'s): lumitexels without training
+        samples are left out of their job."""
+        split = split_samples(self.lumitexels, opts.validation_fraction, opts.seed)
+        pos = np.full(self.lumitexels.n_lumitexels, -1, dtype=np.int64)
+        pos[split.train_lumitexels] = np.arange(split.train_lumitexels.size)
+        train_jobs = []
+        for idx, start in jobs:
+            rows = pos[np.arange(self.lumitexels.n_lumitexels) if idx is None else idx]
+            train_jobs.append((rows[rows >= 0], start))
+        return SetOps(split.train).pfa(train_jobs, opts.s, opts.pfa_iterations,
+                                       opts.pfa_active_set, opts.lobe_bounds,
+                                       step=opts.pfa_step)  # fmt: skip
 
     def prior_refit(self, labels, bases, start, lam, mu, kind, priors, opts):
         """(n, m) weights of every lumitexel with the chosen smoothness ``lam``, cluster
@@ -1004,7 +1020,7 @@ def cluster_prior_weights(basis, brdf) -> np.ndarray:
     return np.asarray(nnls(cols, target)[0], dtype=np.float64)
 
 
-def _smoothing(ops, labels, bases, weights, opts, say, brdfs=None):
+def _smoothing(ops, labels, bases, weights, opts, say, brdfs=None, jobs=None):
     """Coupled weights of every lumitexel (``opts.smoothness`` and ``opts.cluster_prior``
     numbers or ``"auto"``; ``smoothness`` auto chooses both on the grid, ``cluster_prior``
     auto alone chooses the prior (strength on :data:`PRIOR_AUTO_GRID`, and with smoothness
@@ -1029,8 +1045,16 @@ def _smoothing(ops, labels, bases, weights, opts, say, brdfs=None):
     else:
         cands = None
     if cands is not None:
+        vbases, vpriors = bases, priors
+        if opts.validation_pfa and jobs is not None and not hasattr(ops, "validation_bases"):
+            raise InputError("project.validation_pfa: not with --workers/--scheduler")
         try:
-            sse, n_val, summary = ops.prior_validation(labels, bases, priors, cands, opts)
+            if opts.validation_pfa and jobs is not None:
+                # bases that have not seen the validation samples: PFA on the training split
+                vbases = ops.validation_bases(jobs, opts)
+                vpriors = [None if brdfs is None else cluster_prior_weights(b, brdfs[c])
+                           for c, b in enumerate(vbases)]  # fmt: skip
+            sse, n_val, summary = ops.prior_validation(labels, vbases, vpriors, cands, opts)
             lam, mu, kind, record = _choose_prior(cands, sse, n_val, summary)
         except InputError as exc:  # no image ids, or a single image: nothing to hold out
             lam, mu, kind = cands[0]

@@ -574,12 +574,13 @@ def fit_photometric(
     rounds: int = 2,
     shadows: bool = False,
     cluster_options: dict | None = None,
+    project_options: dict | None = None,
     **kwargs,
 ) -> tuple[SVBRDF, dict]:
     """The ``lumitexel fit --materials M --normals`` chain (cluster, project, normal fit)
     with the robust loop of :func:`fit_normals_robust` (``robust``, ``rounds``; keyword
-    arguments go to it; ``cluster_options``: keyword arguments of
-    :func:`lumitexel.cluster`).
+    arguments go to it; ``cluster_options``, ``project_options``: keyword arguments of
+    :func:`lumitexel.cluster` and :func:`lumitexel.project`).
 
     Returns
     -------
@@ -591,7 +592,7 @@ def fit_photometric(
                                  "robust_shadows": shadows},
                                  where="fit_photometric")  # fmt: skip
     c = cluster(lumitexels, materials, **(cluster_options or {}))
-    sv = project(lumitexels, c)
+    sv = project(lumitexels, c, **(project_options or {}))
     sv.parameters["clustering"] = c.parameters
     return fit_normals_robust(lumitexels, sv, opts, clustering=c.parameters, **kwargs)
 
