@@ -330,8 +330,9 @@ def test_validation_pfa_bases_never_see_the_held_out_samples(varying):
             np.testing.assert_array_equal(x.to_params(), y.to_params())
     full_a = SetOps(lt).pfa(jobs, opts.s, opts.pfa_iterations)
     full_b = SetOps(other).pfa(jobs, opts.s, opts.pfa_iterations)
-    assert any(not np.array_equal(x.to_params(), y.to_params())
-               for ba, bb in zip(full_a, full_b, strict=True) for x, y in zip(ba, bb, strict=True))  # fmt: skip
+    pairs = [(x, y) for ba, bb in zip(full_a, full_b, strict=True)
+             for x, y in zip(ba, bb, strict=True)]  # fmt: skip
+    assert any(not np.array_equal(x.to_params(), y.to_params()) for x, y in pairs)
     sv = project(lt, c, basis_size=3, pfa_iterations=5, cluster_prior="auto",
                  validation_pfa=True)  # fmt: skip
     errs = [x["validation_rms"] for x in sv.parameters["smoothing"]["candidates"]]
