@@ -440,8 +440,7 @@ class ProjectOptions(Options):
     validation_pfa: bool = option(
         False, "the cluster prior's validation fits the PFA bases again on the split's "
         "training samples (the bases fitted to all samples have seen the held-out ones, "
-        "which favours a weak prior); costs one PFA more per projection that validates",
-        cli=False)  # fmt: skip
+        "which favours a weak prior); one PFA more per projection that validates")  # fmt: skip
     few_sample_prior: bool = option(
         False, "after PFA, a lumitexel with fewer samples than basis BRDFs gets the scaled "
         "basis blend closest to its cluster BRDF instead of the first basis BRDF alone (which "
