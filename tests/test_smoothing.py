@@ -280,17 +280,22 @@ def test_auto_records_candidates_and_picks_the_lowest(varying):
     assert rec["validation"]["heldout_images"] and sv.parameters["smoothness"] == "auto"
     # the held-out figure of the zero candidate is today's projection fitted on the split
     split = split_samples(lt, 0.2, 0)
-    lab = c.labels[split.train_lumitexels]
+    np.testing.assert_allclose(errs[0], _zero_candidate_rms(split, c.labels, sv.bases), rtol=1e-9)
+
+
+def _zero_candidate_rms(split, labels, bases):
+    """Validation RMS of the prior-free candidate in numpy: each training lumitexel's
+    NNLS weights in its cluster's basis, the held-out samples' Eq. 6 error under them."""
+    lab = labels[split.train_lumitexels]
     sse = 0.0
-    for k, basis in enumerate(sv.bases):
+    for k, basis in enumerate(bases):
         ti = np.flatnonzero(lab == k)
         w = project_weights(split.train, basis, ti)[0]
         vi = np.flatnonzero(lab[split.validation_in_train] == k)
         g, h, cc = normal_equations(split.validation, basis, vi)
         t = w[np.searchsorted(ti, split.validation_in_train[vi])]
         sse += np.sum(np.einsum("ki,kij,kj->k", t, g, t) - 2 * np.einsum("ki,ki->k", h, t) + cc)
-    np.testing.assert_allclose(errs[0], np.sqrt(sse / (3 * split.validation.n_samples)),
-                               rtol=1e-9)  # fmt: skip
+    return np.sqrt(sse / (3 * split.validation.n_samples))
 
 
 def test_smoothness_option_values():
@@ -336,14 +341,4 @@ def test_validation_pfa_bases_never_see_the_held_out_samples(varying):
     sv = project(lt, c, basis_size=3, pfa_iterations=5, cluster_prior="auto",
                  validation_pfa=True)  # fmt: skip
     errs = [x["validation_rms"] for x in sv.parameters["smoothing"]["candidates"]]
-    lab = c.labels[split.train_lumitexels]
-    sse = 0.0
-    for k, basis in enumerate(a):
-        ti = np.flatnonzero(lab == k)
-        w = project_weights(split.train, basis, ti)[0]
-        vi = np.flatnonzero(lab[split.validation_in_train] == k)
-        g, h, cc = normal_equations(split.validation, basis, vi)
-        t = w[np.searchsorted(ti, split.validation_in_train[vi])]
-        sse += np.sum(np.einsum("ki,kij,kj->k", t, g, t) - 2 * np.einsum("ki,ki->k", h, t) + cc)
-    np.testing.assert_allclose(errs[0], np.sqrt(sse / (3 * split.validation.n_samples)),
-                               rtol=1e-9)  # fmt: skip
+    np.testing.assert_allclose(errs[0], _zero_candidate_rms(split, c.labels, a), rtol=1e-9)
