@@ -10,6 +10,7 @@ textures bit for bit; RMS sums in another order, 1e-12 relative); a worker kille
 task (Dask reruns it); a whole run killed after a stage and resumed, its workers under
 the memory limit of --memory-budget."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -166,6 +167,18 @@ def test_chunked_clustering_and_one_brdf_fit_are_bit_identical(client, tmp_path)
     assert t["choice"] == t_ch["choice"] == auto_ch.parameters["weighting"] == "relative"
     assert t_ch["delta"] == pytest.approx(t["delta"], rel=1e-12)
     assert np.array_equal(auto.labels, auto_ch.labels)
+    # additive noise: the test keeps the uniform clustering, chunked (every step per block)
+    rng = np.random.default_rng(1)
+    sd = 0.03 * float(lt.reflectance.mean())
+    noisy = lt.reflectance + rng.normal(0.0, sd, lt.reflectance.shape)
+    add = dataclasses.replace(lt, reflectance=noisy.astype(np.float32))
+    ch2 = Chunked(client, write_store(add, tmp_path / "a.zarr", block=100), 100,
+                  memory_budget=1e-3)  # fmt: skip
+    auto, auto_ch = cluster(add, weighting="auto", **opts), cluster_chunked(ch2, weighting="auto",
+                                                                            **opts)  # fmt: skip
+    assert auto.parameters["weighting"] == auto_ch.parameters["weighting"] == "uniform"
+    assert np.array_equal(auto.labels, auto_ch.labels)
+    assert [b.to_json() for b in auto.brdfs] == [b.to_json() for b in auto_ch.brdfs]
     ops = ChunkedOps(ch)
     for samples in (3000, 10**9):  # a subset start (the set has 2 x 3000 < S samples) or not
         assert lt.n_samples > 2 * 3000
