@@ -194,13 +194,18 @@ def wrapped(prof, module, names, label):
             setattr(module, n, fn)
 
 
-def run_pipeline(lt, materials, prof, cluster_only=False):
-    """``fit --normals``: cluster, project + PFA, fit_normals (auto clustering normals);
-    ``cluster_only``: the clustering alone (returns ``(clustering, None, None)``)."""
+def run_pipeline(lt, materials, prof, cluster_only=False, robust=True):
+    """``fit --normals``: cluster, project + PFA, fit_normals (auto clustering normals)
+    and, with ``robust`` (the default of ``fit --normals``), the robust rounds
+    (``fit_normals_robust``: each a clustering, a projection and the normal rounds on the
+    kept samples); ``cluster_only``: the clustering alone (returns ``(clustering, None,
+    None)``)."""
 
     from lumitexel import baselines, clustering, normals, projection
+    from lumitexel import robust as robust_mod
     from lumitexel.clustering import cluster
     from lumitexel.normals import fit_normals
+    from lumitexel.options import NormalOptions
     from lumitexel.projection import project
 
     labels = {"fit_brdf": "LM fits (fit_brdf)", "lumitexel_errors": "Eq. 6 errors (assign)"}
@@ -265,20 +270,36 @@ def run_pipeline(lt, materials, prof, cluster_only=False):
 
     names = ["cluster", "project", "fit_brdf"]
     lab = {"rushmeier": "Rushmeier normals", "cluster": "clustering", "project": "projection",
-           "fit_brdf": "cluster refits (fit_brdf)"}  # fmt: skip
+           "fit_brdf": "cluster refits (fit_brdf)",
+           "keep_samples": "residuals, weights, kept set"}  # fmt: skip
     prof.prefix = lambda: prof.stack[-1] if prof.stack and prof.stack[-1] != "normals" else phase()
     normals.normal_fit = counted_normal_fit
+    orig_keep = robust_mod.keep_samples
+    kept = {"rounds": 0}
+
+    def round_keep(*args, **kwargs):  # a robust round starts: its own phase
+        kept["rounds"] += 1
+        state["phase"] = f"normals: robust round {kept['rounds']} (cluster, project)"
+        return orig_keep(*args, **kwargs)
+
+    robust_mod.keep_samples = round_keep
     try:
         with (
             wrapped(prof, normals, names, lab.get),
+            wrapped(prof, robust_mod, ["cluster", "project", "keep_samples"], lab.get),
             wrapped(prof, baselines, ["rushmeier"], lab.get),
             wrapped(prof, clustering, ["fit_brdf", "lumitexel_errors"], labels.get),
             wrapped(prof, projection, ["_pfa"], pfa_labels.get),
             prof.stage("normals"),
         ):
-            nf = fit_normals(lt, sv, cluster_normals="auto")
+            if robust:
+                nf, _ = robust_mod.fit_normals_robust(lt, sv, NormalOptions(cluster_normals="auto"),
+                                                      clustering=c.parameters)  # fmt: skip
+            else:
+                nf = fit_normals(lt, sv, cluster_normals="auto")
     finally:
         normals.normal_fit = orig_fit
+        robust_mod.keep_samples = orig_keep
     return c, sv, nf
 
 
@@ -496,6 +517,8 @@ def main():
     ap.add_argument("--no-cat", action="store_true")
     ap.add_argument("--no-threads", action="store_true")
     ap.add_argument("--cat-step", type=int, default=1, help="every n-th pixel of the cat")
+    ap.add_argument("--no-robust", action="store_true",
+                    help="the plain normal fit only (fit --normals --robust off)")  # fmt: skip
     ap.add_argument("--cluster-only", action="store_true",
                     help="profile the clustering alone (e.g. --bird --cluster-only)")  # fmt: skip
     ap.add_argument(
@@ -522,11 +545,11 @@ def main():
         lt, gt = synthetic_set(n, truth=True)
         print(f"synthetic set built in {time.perf_counter() - t0:.1f} s")
         warm = synthetic_set(3000, seed=7)  # JIT compilation outside the profile
-        run_pipeline(warm, args.materials, Profile(), args.cluster_only)
+        run_pipeline(warm, args.materials, Profile(), args.cluster_only, not args.no_robust)
         prof = Profile()
         unit = numpy_pass(lt)
         load0 = os.getloadavg()[0]
-        c, sv, nf = run_pipeline(lt, args.materials, prof, args.cluster_only)
+        c, sv, nf = run_pipeline(lt, args.materials, prof, args.cluster_only, not args.no_robust)
         print_table(f"synthetic ({args.materials} materials)", prof, unit, lt)
         print(f"load average (1 min) {load0:.2f} at the start, {os.getloadavg()[0]:.2f} "
               f"at the end; peak memory (max RSS) {_max_rss_gb():.2f} GB")  # fmt: skip
@@ -543,7 +566,7 @@ def main():
             prof = Profile()
             unit = numpy_pass(lt)
             load0 = os.getloadavg()[0]
-            c, sv, nf = run_pipeline(lt, 3, prof, args.cluster_only)
+            c, sv, nf = run_pipeline(lt, 3, prof, args.cluster_only, not args.no_robust)
             step = f", every {args.cat_step}th pixel" if args.cat_step > 1 else ""
             title = f"DiLiGenT cat{step} (3 materials, Woodham normals as mesh normals)"
             print_table(title, prof, unit, lt)
