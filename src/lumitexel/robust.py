@@ -531,6 +531,7 @@ def fit_normals_robust_with(
     if restart == "fitted" and opts.cluster_normals == "auto":
         ropts = replace(ropts, cluster_normals="mesh", starts=opts.starts or "rushmeier")
     for it in range(int(rounds)):
+        kept = sub = None  # the previous round's kept set: freed before the next is built
         sigma = ops.residual_scale(sv)
         scales.append(sigma)
         kept = ops.keep(sv, robust, sigma, min_keep, restart, shadows)
