@@ -811,6 +811,16 @@ class SetOps:
 
     def __init__(self, lumitexels: LumitexelSet):
         self.lumitexels = lumitexels
+        self._split = None  # ((fraction, seed), Split) of the prior's validation
+
+    def validation_split(self, opts):
+        """The prior's validation split (:func:`split_samples` with
+        ``opts.validation_fraction``, ``opts.seed``): :meth:`validation_bases` draws it,
+        :meth:`prior_validation` uses the same one and lets it go."""
+        key = (opts.validation_fraction, opts.seed)
+        if self._split is None or self._split[0] != key:
+            self._split = (key, split_samples(self.lumitexels, *key))
+        return self._split[1]
 
     @property
     def counts(self) -> np.ndarray:
@@ -859,7 +869,8 @@ class SetOps:
         :func:`split_samples` (``opts.validation_fraction``, ``opts.seed``) and its squared
         error summed over the held-out samples (:func:`validation_sse`); ``priors[c]``
         the cluster BRDF's blend of cluster ``c``'s basis (None: ``e_1``)."""
-        split = split_samples(self.lumitexels, opts.validation_fraction, opts.seed)
+        split = self.validation_split(opts)
+        self._split = None  # its last use: not kept through the refit on all samples
         sse = validation_sse(split.train, split.validation, labels[split.train_lumitexels],
                              split.validation_in_train, bases, priors, cands, opts)  # fmt: skip
         return sse, split.validation.n_samples, split.summary()
@@ -869,7 +880,7 @@ class SetOps:
         projection ran them) fitted again on the training samples of the prior's
         validation split (:meth:`prior_validation`'s): lumitexels without training
         samples are left out of their job."""
-        split = split_samples(self.lumitexels, opts.validation_fraction, opts.seed)
+        split = self.validation_split(opts)
         pos = np.full(self.lumitexels.n_lumitexels, -1, dtype=np.int64)
         pos[split.train_lumitexels] = np.arange(split.train_lumitexels.size)
         train_jobs = []

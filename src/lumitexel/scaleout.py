@@ -821,8 +821,9 @@ class ChunkedOps:
                                      extra=(brdfs, relative_floor, mean)))  # fmt: skip
 
     def cluster_relative(self, opts, fit_options, progress) -> Clustering:
-        """The clustering with the relative weighting (``weighting="auto"`` chose it): in
-        one task over the whole set, as :func:`cluster_chunked` runs it."""
+        """The clustering with the relative weighting (an explicit one, or
+        ``weighting="auto"``'s choice): its per-sample floors use set-wide means, so it is
+        not chunked but runs in one task over the whole set."""
         self.ch.say("cluster: weighting relative is not chunked: one task over the whole set")
         return self.ch.map(_t_cluster_whole, [(self.ch.path, self._nrm, opts)])[0]
 
@@ -1037,13 +1038,9 @@ def cluster_chunked(
     all lumitexels as chunked LM); ``normals`` (n, 3), when given, replace the stored
     ones."""
     opts = ClusterOptions.resolve(options, overrides, where="cluster")
-    if opts.weighting == "relative":
-        # the relative weighting's per-sample floors use set-wide means: not chunked, so
-        # the whole clustering runs in one task on one worker (as before it was chunked)
-        ch.say("cluster: weighting relative is not chunked: one task over the whole set")
-        n = None if normals is None else np.asarray(normals, dtype=np.float64)
-        return ch.map(_t_cluster_whole, [(ch.path, n, opts)])[0]
     ops = ChunkedOps(ch, None if normals is None else np.asarray(normals, dtype=np.float64))
+    if opts.weighting == "relative":  # set-wide floors: one task (ChunkedOps.cluster_relative)
+        return ops.cluster_relative(opts, None, ch.say)
     return cluster_with(ops, opts, None, ch.say)
 
 
