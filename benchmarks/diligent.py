@@ -135,7 +135,7 @@ def run_object(folder, args):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--stride", type=int, default=1, help="keep pixels with row, col % K == 0")
+    ap.add_argument("--stride", type=int, default=1, help="keep pixels with row, col %% K == 0")
     ap.add_argument("--objects", nargs="*", default=list(OBJECTS))
     ap.add_argument("--folders", nargs="*", default=[], type=Path,
                     help="further DiLiGenT-layout folders")  # fmt: skip

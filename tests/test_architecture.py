@@ -187,3 +187,27 @@ def test_light_modules_do_not_load_numba(module):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.split()  # fmt: skip
     assert out == ["False", "False"]
+
+
+def test_every_benchmark_help_text_formats():
+    """argparse formats each help text with ``%``: a bare ``%`` (e.g. ``row % K``) makes
+    ``--help`` raise ValueError.  Every ``help=`` string constant of every benchmark
+    script must survive the same formatting."""
+    fields = {"default": 0, "prog": "x", "dest": "x", "type": None, "choices": None,
+              "metavar": None, "required": False, "nargs": None, "const": None,
+              "option_strings": []}  # fmt: skip
+    checked = 0
+    for path in sorted((SRC.parents[1] / "benchmarks").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if not (
+                isinstance(node, ast.Call) and getattr(node.func, "attr", "") == "add_argument"
+            ):
+                continue
+            for kw in node.keywords:
+                if kw.arg == "help" and isinstance(kw.value, ast.Constant):
+                    try:
+                        kw.value.value % fields
+                    except (ValueError, KeyError, TypeError) as exc:
+                        pytest.fail(f"{path.name}:{kw.value.lineno}: help text {exc}")
+                    checked += 1
+    assert checked > 30  # 43 when written
