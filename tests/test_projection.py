@@ -357,6 +357,21 @@ def test_sampling_spacing_and_adjacency_equal_a_numpy_computation():
     ref = ref + ref.T
     np.fill_diagonal(ref, 0)
     np.testing.assert_array_equal(cluster_adjacency(lt, labels), ref)
+    # a repeated call is served from the cache (a copy: mutating it changes nothing);
+    # other labels are computed afresh
+    first = cluster_adjacency(lt, labels)
+    first[0, 1] += 100
+    np.testing.assert_array_equal(cluster_adjacency(lt, labels), ref)
+    other = labels.copy()
+    other[:10] = (other[:10] + 1) % 3
+    ref2 = np.zeros((3, 3), np.int64)
+    for i in range(300):
+        for j in nb[i, 1:]:
+            ref2[other[i], other[j]] += 1
+    ref2 = ref2 + ref2.T
+    np.fill_diagonal(ref2, 0)
+    assert not np.array_equal(ref2, ref)
+    np.testing.assert_array_equal(cluster_adjacency(lt, other), ref2)
 
 
 def test_sampling_spacing_of_a_single_view_is_the_light_spacing():

@@ -37,6 +37,7 @@ projection into the initial bases, ``F`` after PFA and re-projection.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import math
 from collections.abc import Callable
@@ -275,13 +276,43 @@ def brdf_distance(brdfs) -> np.ndarray:
     return np.sqrt(np.mean(diff**2, axis=2))
 
 
+#: The last few :func:`cluster_adjacency` results, keyed by a digest of the positions,
+#: labels and neighbour count: the normal fit's rounds project with the same labels
+#: again and again, and the k-d tree query is the costly part ((K, K) each: no memory).
+_ADJACENCY_CACHE: dict = {}
+_ADJACENCY_CACHE_SIZE = 4
+
+
+def _adjacency_key(pos, labels, neighbours) -> str:
+    h = hashlib.blake2b(digest_size=20)
+    for a in (pos, labels):
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(memoryview(a).cast("B"))
+    h.update(str(int(neighbours)).encode())
+    return h.hexdigest()
+
+
 def cluster_adjacency(lumitexels: LumitexelSet, labels, neighbours: int = 6) -> np.ndarray:
     """(K, K) counts of neighbouring lumitexel pairs with labels (i, j), i != j.
 
     Neighbours are the ``neighbours`` nearest lumitexels in 3-D position (scipy's
-    cKDTree); the matrix is symmetric with a zero diagonal.
+    cKDTree); the matrix is symmetric with a zero diagonal.  A call with the positions,
+    labels and ``neighbours`` of one of the last few returns a copy of its result.
     """
     labels = np.asarray(labels)
+    key = _adjacency_key(lumitexels.position, labels, neighbours)
+    hit = _ADJACENCY_CACHE.get(key)
+    if hit is not None:
+        return hit.copy()
+    adj = _cluster_adjacency(lumitexels, labels, neighbours)
+    while len(_ADJACENCY_CACHE) >= _ADJACENCY_CACHE_SIZE:
+        _ADJACENCY_CACHE.pop(next(iter(_ADJACENCY_CACHE)))
+    _ADJACENCY_CACHE[key] = adj.copy()
+    return adj
+
+
+def _cluster_adjacency(lumitexels: LumitexelSet, labels, neighbours: int) -> np.ndarray:
     k = int(labels.max()) + 1
     n = lumitexels.n_lumitexels
     kk = min(neighbours + 1, n)
