@@ -275,3 +275,53 @@ def test_robust_rounds_skip_the_rushmeier_clustering_and_take_the_same_steps():
                             progress=msgs.append)  # fmt: skip
     fits = [m for m in msgs if m.startswith("normal fit")]
     assert len(fits) == opts.iterations + opts.robust_rounds * 1
+
+
+def test_round_projections_run_pfa_on_fewer_lumitexels_and_the_outputs_on_all(monkeypatch):
+    """``round_pfa_lumitexels`` caps the PFA of the projections that only feed the next
+    normal fit (every normal round's but the last, a robust round's first); the fit's
+    outputs (each fit's last projection) run PFA as the input's projection did.  A cap
+    at or above every cluster's size changes nothing, bit for bit."""
+    from dataclasses import replace
+
+    import lumitexel.normals as normals_mod
+    import lumitexel.robust as robust_mod
+    from lumitexel.clustering import cluster
+    from lumitexel.normals import round_projection
+    from lumitexel.options import NormalOptions
+    from lumitexel.projection import project
+    from lumitexel.robust import fit_normals_robust
+
+    opts = NormalOptions(robust="cauchy", robust_rounds=1, round_pfa_lumitexels=40)
+    assert round_projection({"pfa_lumitexels": 1000}, opts) == {"pfa_lumitexels": 40}
+    assert round_projection({"pfa_lumitexels": 30}, opts) == {"pfa_lumitexels": 30}
+    assert round_projection({}, opts) == {"pfa_lumitexels": 40}
+    off = replace(opts, round_pfa_lumitexels=0)
+    assert round_projection({"pfa_lumitexels": 1000}, off) == {"pfa_lumitexels": 1000}
+
+    lt = lumitexels(sphere(size=12, k=10))
+    c = cluster(lt, 1)
+    sv = project(lt, c)
+    assert lt.n_lumitexels > 60
+    caps = []
+
+    def spy(lumitexels, clustering, **kw):
+        caps.append(kw.get("pfa_lumitexels"))
+        return project(lumitexels, clustering, **kw)
+
+    monkeypatch.setattr(normals_mod, "project", spy)
+    monkeypatch.setattr(robust_mod, "project", spy)
+    o = replace(opts, cluster_normals="mesh")
+    capped, _ = fit_normals_robust(lt, sv, o, clustering=c.parameters)
+    full = sv.parameters["pfa_lumitexels"]
+    # plain fit: rounds 1, 2 capped, 3 full; robust round: its first projection and
+    # rounds 1, 2 capped, 3 full
+    assert caps == [40, 40, full, 40, 40, 40, full]
+    caps.clear()
+    wide, _ = fit_normals_robust(lt, sv, replace(o, round_pfa_lumitexels=10**6),
+                                 clustering=c.parameters)  # fmt: skip
+    ref, _ = fit_normals_robust(lt, sv, replace(o, round_pfa_lumitexels=0),
+                                clustering=c.parameters)  # fmt: skip
+    np.testing.assert_array_equal(wide.normals, ref.normals)
+    np.testing.assert_array_equal(wide.weights, ref.weights)
+    assert not np.array_equal(capped.weights, ref.weights)

@@ -91,6 +91,7 @@ __all__ = [
     "fit_normals_with",
     "normal_fit",
     "outcome_counts",
+    "round_projection",
     "subset_f_rms",
 ]
 
@@ -418,6 +419,11 @@ def fit_normals(
         instead of starting again from the initial bases: a lower fit error, but the
         bases over-fit the input views (demo held-out relighting error 22.8 -> 43.1 %,
         docs/performance.md).
+    round_pfa_lumitexels : int
+        PFA lumitexels per cluster (at most the projection's ``pfa_lumitexels``) of the
+        projections whose result only feeds the next normal fit (every round's but the
+        last; :func:`round_projection`); the last round's projection, the fit's output,
+        runs PFA as the input's projection did.  0: all as the input's.
     auto_samples : int
         ``cluster_normals="auto"`` runs its F-RMS test on a random subset of about this
         many samples first and on all lumitexels only when the subset picks the
@@ -450,6 +456,18 @@ def fit_normals(
     return fit_normals_with(NormalOps(lumitexels), svbrdf, opts, starts=starts,
                             clustering=clustering, progress=progress,
                             sample_weights=sample_weights)  # fmt: skip
+
+
+def round_projection(proj: dict, opts: NormalOptions) -> dict:
+    """The options ``proj`` of :func:`lumitexel.project` for a projection inside the
+    normal rounds whose result only feeds the next normal fit: PFA on at most
+    ``opts.round_pfa_lumitexels`` lumitexels per cluster (and at most ``proj``'s
+    ``pfa_lumitexels``; 0: ``proj`` as it is)."""
+    cap = int(opts.round_pfa_lumitexels)
+    if cap <= 0:
+        return proj
+    full = int(proj.get("pfa_lumitexels", ProjectOptions().pfa_lumitexels))
+    return {**proj, "pfa_lumitexels": min(full, cap)}
 
 
 def fit_normals_with(
@@ -528,8 +546,9 @@ def fit_normals_with(
         if warm:  # PFA goes on from the previous round's bases (the same labels)
             kw = {**proj, "pfa_iterations": opts.warm_pfa_iterations}
             current = fitted.project(clus, kw, start_bases=current.bases)
-        else:
-            current = fitted.project(clus, proj)
+        else:  # only the last round's projection is the fit's output
+            last = it == iterations - 1
+            current = fitted.project(clus, proj if last else round_projection(proj, opts))
     rms = dict(svbrdf.rms)
     rms["NF"] = fitted.rms(current.bases, current.labels, current.weights)
     say(f"NF-RMS {rms['NF']:.5g}")

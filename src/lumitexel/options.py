@@ -528,6 +528,13 @@ class NormalOptions(Options):
                                "on both clusterings; the full run follows only when it picks "
                                "the Rushmeier normals; 0: on all)", low=0,
                                cli=False)  # fmt: skip
+    round_pfa_lumitexels: int = option(
+        5000, "PFA lumitexels per cluster (at most pfa_lumitexels) in the projections whose "
+        "result only feeds the next normal fit: every normal round's but the last, and each "
+        "robust round's first (0: pfa_lumitexels; the demo over 3 seeds: normals stage about "
+        "1/3 faster, held-out error within the noise of 19000, docs/performance.md)", low=0,
+        cli=False,
+    )  # fmt: skip
     pfa_warm_start: bool = option(False, "the rounds' PFA starts from the previous round's "
                                   "bases (same labels) instead of the initial bases (lower "
                                   "fit error, but the demo's held-out error 22.8 -> 43.1 %)",

@@ -50,7 +50,7 @@ from .clustering import cluster
 from .depth import cast_shadows
 from .errors import InputError
 from .lumitexels import LumitexelSet
-from .normals import fit_normals, replace_normals
+from .normals import fit_normals, replace_normals, round_projection
 from .options import ClusterOptions, NormalOptions, ProjectOptions
 from .projection import SVBRDF, project
 
@@ -539,8 +539,12 @@ def fit_normals_robust_with(
             "samples left out")  # fmt: skip
         sub = kept.ops
         c = sub.cluster(cp)
-        sv = sub.project(c, proj)
+        sv = sub.project(c, round_projection(proj, opts))  # feeds the round's first fit
         sv.parameters["clustering"] = c.parameters
+        # the round's own projections read their options here: the input's, not the cap
+        sv.parameters["pfa_lumitexels"] = proj.get(
+            "pfa_lumitexels", sv.parameters.get("pfa_lumitexels")
+        )
         sv = sub.fit_normals(sv, ropts, cp, progress, kept.sample_weights)
     per = 1.0 - kept.kept / ops.counts
     info = {
