@@ -72,26 +72,6 @@ def test_recovered_response_matches_the_true_curve_up_to_scale():
     assert np.abs(err).mean() < 0.01 and np.abs(err).max() < 0.03
 
 
-def test_response_of_several_views_does_not_depend_on_the_threads(monkeypatch):
-    """The views' curves are solved in threads; the pixels are drawn in view order, so
-    one thread gives the same curve bit for bit."""
-    import lumitexel.calibrate.hdr as hdr
-
-    rng = np.random.default_rng(2)
-    s = Sensor()
-    times = [0.8 * r for r in s.ratios]
-    stacks = []
-    for _ in range(3):
-        radiance = _radiance(rng)
-        stacks.append([s.expose(radiance, t, 0.0, rng) for t in times])
-    g = recover_response(stacks, [times] * 3)
-    monkeypatch.setattr(hdr.os, "cpu_count", lambda: 1)
-    np.testing.assert_array_equal(recover_response(stacks, [times] * 3), g)
-    z = np.arange(40, 250)
-    ratio = g[z] / s.inverse(z)[:, None]
-    assert np.abs(ratio / np.median(ratio, axis=0) - 1).max() < 0.03
-
-
 def test_all_saturated_brackets_name_the_view():
     img = np.full((4, 4, 3), 255, np.uint8)
     g = np.linspace(0, 1, 256)[:, None].repeat(3, axis=1)

@@ -32,8 +32,6 @@ through multiple exposures. ICIP 1999.
 from __future__ import annotations
 
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -93,27 +91,20 @@ def recover_response(stacks, times, method: str = "debevec", samples: int = 400,
 
     if method not in ("debevec", "robertson"):
         raise InputError(f"response method must be 'debevec' or 'robertson', got {method!r}")
+    curves = []
     rng = np.random.default_rng(seed)
-    jobs = []  # the pixels are drawn in view order, so the curves do not depend on threads
     for imgs, ts in zip(stacks, times, strict=True):
         if any(im.dtype != np.uint8 for im in imgs):
             raise InputError("response recovery needs 8-bit brackets")
         strip = _sample_strip(imgs, samples, rng)
         bgr = [np.ascontiguousarray(im[:, :, ::-1]) for im in strip]
-        jobs.append((bgr, np.asarray(ts, dtype=np.float32)))
-
-    def solve(job):
-        bgr, t = job
+        t = np.asarray(ts, dtype=np.float32)
         if method == "debevec":
-            cal = cv2.createCalibrateDebevec(samples=bgr[0].shape[1], lambda_=smoothness,
+            cal = cv2.createCalibrateDebevec(samples=strip[0].shape[1], lambda_=smoothness,
                                              random=False)  # fmt: skip
         else:
             cal = cv2.createCalibrateRobertson()
-        return cal.process(bgr, t).reshape(256, 3)[:, ::-1].astype(np.float64)
-
-    # OpenCV's solve (an SVD per view) is single-threaded and releases the GIL
-    with ThreadPoolExecutor(max(1, min(len(jobs), os.cpu_count() or 1))) as pool:
-        curves = list(pool.map(solve, jobs))
+        curves.append(cal.process(bgr, t).reshape(256, 3)[:, ::-1].astype(np.float64))
     if not all(np.all(np.isfinite(c)) and np.all(c > 0) for c in curves):
         raise InputError(f"response recovery ({method}) failed on these brackets; try 'debevec'")
     # one curve per session: geometric mean of the per-view curves (each up to scale)
