@@ -161,9 +161,13 @@ def main():
         action="store_true",
         help="robust rounds leave out cast shadows of the integrated depth",
     )
+    ap.add_argument("--round-pfa", type=int, default=None,
+                    help="NormalOptions.round_pfa_lumitexels (0: the rounds' PFA on as many "
+                    "lumitexels as the final projection's; default: the library's)")  # fmt: skip
     ap.add_argument("--no-heldout", action="store_true")
     args = ap.parse_args()
-    args.no = NormalOptions()
+    args.no = NormalOptions(**({} if args.round_pfa is None
+                               else {"round_pfa_lumitexels": args.round_pfa}))  # fmt: skip
     args.co = {"weighting": args.weighting} if args.weighting else None
     args.po = {"validation_pfa": True} if args.validation_pfa else None
     folders = []
