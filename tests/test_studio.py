@@ -236,3 +236,25 @@ def test_every_material_shows_a_highlight(tmp_path):
     # one view from above: the lower half's material is never seen in its highlight
     with pytest.warns(UserWarning, match=r"materials \[1\] show no highlight"):
         studio_capture(tmp_path / "b", sphere_scene(), n_views=1)
+
+
+def test_supersampled_rays_are_kept_per_camera_and_equal_a_fresh_grid():
+    """The studio keeps the last ray grids (every checkerboard and sphere image of a
+    capture shares one camera): a kept grid equals a freshly computed one, cannot be
+    written to, and another camera or grid size gets its own."""
+    from lumitexel.capture import Camera
+    from lumitexel.studio import _grid_rays, _supersampled_rays
+
+    a = Camera("opencv", 40, 30, 45.0, 45.0, 19.5, 14.5, k1=-0.1)
+    b = Camera("opencv", 40, 30, 50.0, 50.0, 19.5, 14.5, k1=-0.1)
+    ra = _supersampled_rays(a)
+    assert ra.shape == (9, 1200, 3) and not ra.flags.writeable
+    np.testing.assert_array_equal(ra, _grid_rays(a, 3))
+    assert _supersampled_rays(a) is ra
+    rb = _supersampled_rays(b)
+    np.testing.assert_array_equal(rb, _grid_rays(b, 3))
+    assert not np.array_equal(ra, rb)
+    r1 = _supersampled_rays(a, 1)
+    np.testing.assert_array_equal(r1, _grid_rays(a, 1))
+    assert r1.shape == (1, 1200, 3)
+    np.testing.assert_allclose(np.linalg.norm(ra, axis=2), 1.0, rtol=1e-12)

@@ -572,8 +572,27 @@ class Sensor:
 
 
 def _supersampled_rays(camera, n=3):
-    """Camera-frame unit rays of an ``n x n`` grid inside every pixel: (n*n, H*W, 3)."""
+    """Camera-frame unit rays of an ``n x n`` grid inside every pixel: (n*n, H*W, 3),
+    read-only (the last two grids are kept: every checkerboard and every view's mirror
+    spheres of a capture share one camera)."""
+    key = (int(camera.height), int(camera.width), int(n),
+           np.asarray(camera.matrix, np.float64).tobytes(),
+           np.asarray(camera.distortion, np.float64).tobytes())  # fmt: skip
+    rays = _RAYS.get(key)
+    if rays is None:
+        rays = _grid_rays(camera, n)
+        rays.flags.writeable = False
+        while len(_RAYS) >= 2:
+            _RAYS.pop(next(iter(_RAYS)))
+        _RAYS[key] = rays
+    return rays
 
+
+#: :func:`_supersampled_rays`'s last grids, by camera and ``n``.
+_RAYS: dict = {}
+
+
+def _grid_rays(camera, n):
     h, w = camera.height, camera.width
     ys, xs = np.mgrid[0:h, 0:w]
     out = []
