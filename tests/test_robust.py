@@ -292,7 +292,7 @@ def test_round_projections_run_pfa_on_fewer_lumitexels_and_the_outputs_on_all(mo
     from lumitexel.projection import project
     from lumitexel.robust import fit_normals_robust
 
-    opts = NormalOptions(robust="cauchy", robust_rounds=1, round_pfa_lumitexels=40)
+    opts = NormalOptions(robust="cauchy", robust_rounds=2, round_pfa_lumitexels=40)
     assert round_projection({"pfa_lumitexels": 1000}, opts) == {"pfa_lumitexels": 40}
     assert round_projection({"pfa_lumitexels": 30}, opts) == {"pfa_lumitexels": 30}
     assert round_projection({}, opts) == {"pfa_lumitexels": 40}
@@ -303,20 +303,27 @@ def test_round_projections_run_pfa_on_fewer_lumitexels_and_the_outputs_on_all(mo
     c = cluster(lt, 1)
     sv = project(lt, c)
     assert lt.n_lumitexels > 60
-    caps = []
+    caps, chains = [], []
 
     def spy(lumitexels, clustering, **kw):
         caps.append(kw.get("pfa_lumitexels"))
         return project(lumitexels, clustering, **kw)
 
+    def robust_spy(lumitexels, clustering, **kw):
+        chains.append(kw.get("error_chain", True))
+        return spy(lumitexels, clustering, **kw)
+
     monkeypatch.setattr(normals_mod, "project", spy)
-    monkeypatch.setattr(robust_mod, "project", spy)
+    monkeypatch.setattr(robust_mod, "project", robust_spy)
     o = replace(opts, cluster_normals="mesh")
     capped, _ = fit_normals_robust(lt, sv, o, clustering=c.parameters)
     full = sv.parameters["pfa_lumitexels"]
-    # plain fit: rounds 1, 2 capped, 3 full; robust round: its first projection and
+    # plain fit: rounds 1, 2 capped, 3 full; each robust round: its first projection and
     # rounds 1, 2 capped, 3 full
-    assert caps == [40, 40, full, 40, 40, 40, full]
+    assert caps == [40, 40, full] + [40, 40, 40, full] * 2
+    # a robust round's first projection computes the error chain only in the last round
+    # (the result's chain is that round's)
+    assert chains == [False, True]
     caps.clear()
     wide, _ = fit_normals_robust(lt, sv, replace(o, round_pfa_lumitexels=10**6),
                                  clustering=c.parameters)  # fmt: skip

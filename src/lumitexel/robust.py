@@ -539,7 +539,11 @@ def fit_normals_robust_with(
             "samples left out")  # fmt: skip
         sub = kept.ops
         c = sub.cluster(cp)
-        sv = sub.project(c, round_projection(proj, opts))  # feeds the round's first fit
+        # feeds the round's first fit; only the last round's error chain is the result's
+        popts = round_projection(proj, opts)
+        if it < int(rounds) - 1:
+            popts = {**popts, "error_chain": False}
+        sv = sub.project(c, popts)
         sv.parameters["clustering"] = c.parameters
         # the round's own projections read their options here: the input's, not the cap
         sv.parameters["pfa_lumitexels"] = proj.get(
