@@ -40,6 +40,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -281,6 +282,7 @@ def brdf_distance(brdfs) -> np.ndarray:
 #: again and again, and the k-d tree query is the costly part ((K, K) each: no memory).
 _ADJACENCY_CACHE: dict = {}
 _ADJACENCY_CACHE_SIZE = 4
+_ADJACENCY_LOCK = threading.Lock()
 
 
 def _adjacency_key(pos, labels, neighbours) -> str:
@@ -302,13 +304,15 @@ def cluster_adjacency(lumitexels: LumitexelSet, labels, neighbours: int = 6) -> 
     """
     labels = np.asarray(labels)
     key = _adjacency_key(lumitexels.position, labels, neighbours)
-    hit = _ADJACENCY_CACHE.get(key)
+    with _ADJACENCY_LOCK:
+        hit = _ADJACENCY_CACHE.get(key)
     if hit is not None:
         return hit.copy()
     adj = _cluster_adjacency(lumitexels, labels, neighbours)
-    while len(_ADJACENCY_CACHE) >= _ADJACENCY_CACHE_SIZE:
-        _ADJACENCY_CACHE.pop(next(iter(_ADJACENCY_CACHE)))
-    _ADJACENCY_CACHE[key] = adj.copy()
+    with _ADJACENCY_LOCK:
+        while len(_ADJACENCY_CACHE) >= _ADJACENCY_CACHE_SIZE:
+            _ADJACENCY_CACHE.pop(next(iter(_ADJACENCY_CACHE)))
+        _ADJACENCY_CACHE[key] = adj.copy()
     return adj
 
 

@@ -18,6 +18,7 @@ images (§4.1), silhouettes, checkerboards and a gray card.  Ground truth goes t
 from __future__ import annotations
 
 import math
+import threading
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -578,18 +579,21 @@ def _supersampled_rays(camera, n=3):
     key = (int(camera.height), int(camera.width), int(n),
            np.asarray(camera.matrix, np.float64).tobytes(),
            np.asarray(camera.distortion, np.float64).tobytes())  # fmt: skip
-    rays = _RAYS.get(key)
+    with _RAYS_LOCK:
+        rays = _RAYS.get(key)
     if rays is None:
         rays = _grid_rays(camera, n)
         rays.flags.writeable = False
-        while len(_RAYS) >= 2:
-            _RAYS.pop(next(iter(_RAYS)))
-        _RAYS[key] = rays
+        with _RAYS_LOCK:
+            while len(_RAYS) >= 2:
+                _RAYS.pop(next(iter(_RAYS)))
+            _RAYS[key] = rays
     return rays
 
 
 #: :func:`_supersampled_rays`'s last grids, by camera and ``n``.
 _RAYS: dict = {}
+_RAYS_LOCK = threading.Lock()
 
 
 def _grid_rays(camera, n):
