@@ -350,12 +350,17 @@ def test_sampling_spacing_and_adjacency_equal_a_numpy_computation():
     assert sampling_spacing(lt, lum) == pytest.approx(expect, rel=1e-6)
     labels = np.arange(300) % 3
     _, nb = cKDTree(lt.position.astype(np.float64)).query(lt.position.astype(np.float64), k=7)
-    ref = np.zeros((3, 3), np.int64)
-    for i in range(300):
-        for j in nb[i, 1:]:
-            ref[labels[i], labels[j]] += 1
-    ref = ref + ref.T
-    np.fill_diagonal(ref, 0)
+
+    def counts(lab):  # the pairs of each lumitexel and its 6 nearest, by a plain loop
+        ref = np.zeros((3, 3), np.int64)
+        for i in range(300):
+            for j in nb[i, 1:]:
+                ref[lab[i], lab[j]] += 1
+        ref = ref + ref.T
+        np.fill_diagonal(ref, 0)
+        return ref
+
+    ref = counts(labels)
     np.testing.assert_array_equal(cluster_adjacency(lt, labels), ref)
     # a repeated call is served from the cache (a copy: mutating it changes nothing);
     # other labels are computed afresh
@@ -364,12 +369,7 @@ def test_sampling_spacing_and_adjacency_equal_a_numpy_computation():
     np.testing.assert_array_equal(cluster_adjacency(lt, labels), ref)
     other = labels.copy()
     other[:10] = (other[:10] + 1) % 3
-    ref2 = np.zeros((3, 3), np.int64)
-    for i in range(300):
-        for j in nb[i, 1:]:
-            ref2[other[i], other[j]] += 1
-    ref2 = ref2 + ref2.T
-    np.fill_diagonal(ref2, 0)
+    ref2 = counts(other)
     assert not np.array_equal(ref2, ref)
     np.testing.assert_array_equal(cluster_adjacency(lt, other), ref2)
 
