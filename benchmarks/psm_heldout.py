@@ -23,7 +23,7 @@ object, aim 0.9).  ``--select`` also scores the stage a second, inner split of t
 ten training lights would choose (``select_stage``; the pipeline's ``--select-by-heldout``).
 
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
-      [--stride 2] [--seeds 0 1 2] [--configs today plain new scales vpfa] [--select]
+      [--stride 2] [--seeds 0 1 2] [--configs today plain new scales vpfa round0] [--select]
 """
 
 from __future__ import annotations
@@ -61,6 +61,9 @@ CONFIGS = {
     "scales": ({}, {}),
     # the cluster prior's validation with PFA bases fitted on its training split only
     "vpfa": ({"validation_pfa": True}, {}),
+    # the current defaults with every normal round's PFA on as many lumitexels as the
+    # final projection's (before round_pfa_lumitexels, docs/performance.md round 6)
+    "round0": ({}, {"round_pfa_lumitexels": 0}),
 }
 
 
