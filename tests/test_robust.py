@@ -332,3 +332,37 @@ def test_round_projections_run_pfa_on_fewer_lumitexels_and_the_outputs_on_all(mo
     np.testing.assert_array_equal(wide.normals, ref.normals)
     np.testing.assert_array_equal(wide.weights, ref.weights)
     assert not np.array_equal(capped.weights, ref.weights)
+
+
+def test_the_rushmeier_projection_of_the_normal_fit_runs_pfa_on_fewer_lumitexels(monkeypatch):
+    """The clustering and projection under Rushmeier normals (``cluster_normals`` auto's
+    subset test and full run, or ``rushmeier``) only feed the first normal fit: their PFA
+    takes ``round_pfa_lumitexels`` as the rounds' does (there is always a round after
+    it); the last round's projection, the output, runs PFA on as many as the input's."""
+    from dataclasses import replace
+
+    import lumitexel.normals as normals_mod
+    from lumitexel.clustering import cluster
+    from lumitexel.normals import fit_normals
+    from lumitexel.options import NormalOptions
+    from lumitexel.projection import project
+
+    lt = lumitexels(sphere(size=12, k=10))
+    c = cluster(lt, 1)
+    sv = project(lt, c)
+    full = sv.parameters["pfa_lumitexels"]
+    caps = []
+
+    def spy(lumitexels, clustering, **kw):
+        caps.append(kw.get("pfa_lumitexels"))
+        return project(lumitexels, clustering, **kw)
+
+    monkeypatch.setattr(normals_mod, "project", spy)
+    opts = NormalOptions(round_pfa_lumitexels=40, iterations=2, cluster_normals="rushmeier")
+    fit_normals(lt, sv, opts, clustering=c.parameters)
+    assert caps == [40, 40, full]  # Rushmeier projection, round 1 capped, round 2 full
+    caps.clear()
+    # auto: the subset test (any subset: auto_samples below the set's samples) as well
+    auto = replace(opts, cluster_normals="auto", auto_samples=lt.n_samples // 2)
+    fit_normals(lt, sv, auto, clustering=c.parameters)
+    assert len(caps) in (3, 4) and caps[-1] == full and all(k == 40 for k in caps[:-1])

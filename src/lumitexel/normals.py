@@ -512,9 +512,11 @@ def fit_normals_with(
         est, ok = ops.photometric("rushmeier", True)
         if starts is None:  # the Rushmeier normals are start candidates as well
             starts = np.where(ok[:, None], est, 0.0)
+        # the Rushmeier projection only feeds the first normal fit (iterations >= 1): its
+        # PFA on fewer lumitexels, as the rounds' (round_projection)
         current, chosen, f_rush, decided = _recluster_rushmeier(
-            ops, svbrdf, np.where(ok[:, None], est, ops.normals()), cluster_normals, cp, proj,
-            say, opts.auto_samples,
+            ops, svbrdf, np.where(ok[:, None], est, ops.normals()), cluster_normals, cp,
+            round_projection(proj, opts), say, opts.auto_samples,
         )  # fmt: skip
         params["normal_fit_clustering"] = {"normals": chosen, "F_rushmeier": f_rush, **decided}
     opts, params["normal_coupling"] = _coupling(ops, current, opts, starts, sample_weights, say)

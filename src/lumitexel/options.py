@@ -530,8 +530,9 @@ class NormalOptions(Options):
                                cli=False)  # fmt: skip
     round_pfa_lumitexels: int = option(
         5000, "PFA lumitexels per cluster (at most pfa_lumitexels) in the projections whose "
-        "result only feeds the next normal fit: every normal round's but the last, and each "
-        "robust round's first (0: pfa_lumitexels; the demo over 3 seeds: normals stage about "
+        "result only feeds the next normal fit: every normal round's but the last, the "
+        "cluster_normals test's under Rushmeier normals, and each robust round's first "
+        "(0: pfa_lumitexels; the demo over 3 seeds: normals stage about "
         "1/3 faster, held-out error within the noise of 19000, docs/performance.md)", low=0,
         cli=False,
     )  # fmt: skip
