@@ -10,7 +10,12 @@ import pytest
 from conftest import SHARED
 
 from lumitexel.calibrate import calibrate_capture, gray_card_intensity
-from lumitexel.calibrate.hdr import merge_brackets, recover_response
+from lumitexel.calibrate.hdr import (
+    debevec_log_response,
+    debevec_weights,
+    merge_brackets,
+    recover_response,
+)
 from lumitexel.calibrate.intrinsics import calibrate_intrinsics
 from lumitexel.calibrate.spheres import (
     chrome_sphere_directions,
@@ -70,6 +75,53 @@ def test_recovered_response_matches_the_true_curve_up_to_scale():
     ratio = g[z] / s.inverse(z)[:, None]
     err = ratio / np.median(ratio, axis=0) - 1
     assert np.abs(err).mean() < 0.01 and np.abs(err).max() < 0.03
+
+
+def _debevec_codes(rng, n=300, exposures=5):
+    t = (4.0 ** np.arange(exposures) / 64).astype(np.float32)
+    radiance = np.exp(rng.uniform(np.log(0.02), np.log(30.0), n))
+    x = radiance[:, None] * t[None, :]
+    codes = np.rint(255 * (x / (1 + x)) ** 0.8 + rng.normal(0, 1.5, x.shape))
+    return np.clip(codes, 0, 255).astype(np.uint8), t
+
+
+def test_debevec_response_solves_the_papers_least_squares_system():
+    """Against numpy's dense least squares on the explicit (n P + 255) x (256 + n) system
+    of Debevec & Malik's Eq. 3 (data rows, g(128) = 0, weighted second differences), and
+    against OpenCV's CalibrateDebevec, which solves the same system by a float32 SVD."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    codes, t = _debevec_codes(rng)
+    n, p = codes.shape
+    lam = 100.0
+    g = debevec_log_response(codes, np.log(t.astype(np.float64)), lam)
+    w = debevec_weights()
+    a = np.zeros((n * p + 255, 256 + n))
+    b = np.zeros(a.shape[0])
+    rows = np.arange(n * p)
+    a[rows, codes.ravel()] = w[codes.ravel()]
+    a[rows, 256 + np.repeat(np.arange(n), p)] = -w[codes.ravel()]
+    b[rows] = w[codes.ravel()] * np.tile(np.log(t.astype(np.float64)), n)
+    a[n * p, 128] = 1.0
+    for k in range(1, 255):
+        a[n * p + k, k - 1 : k + 2] = lam * w[k] * np.array([1.0, -2.0, 1.0])
+    ref = np.linalg.lstsq(a, b, rcond=None)[0][:256]
+    np.testing.assert_allclose(g, ref, rtol=0, atol=1e-5)
+    strip = [np.ascontiguousarray(np.repeat(codes[:, j][None, :, None], 3, axis=2))
+             for j in range(p)]  # fmt: skip
+    cv = cv2.createCalibrateDebevec(samples=n, lambda_=lam, random=False).process(strip, t)
+    # up to a constant: the only weakly held direction of the system (g + c, ln E + c
+    # change the g(128) = 0 row alone), where the float32 SVD is 0.06 off; recover_response
+    # normalizes the scale away (measured 2.5e-4 after the offset)
+    diff = np.log(cv.reshape(256, 3)) - ref[:, None]
+    assert np.abs(diff - np.median(diff, axis=0)).max() < 1e-3
+
+
+def test_debevec_response_refuses_mismatched_times():
+    codes = np.zeros((4, 3), np.uint8)
+    with pytest.raises(InputError, match="log_times"):
+        debevec_log_response(codes, np.zeros(2))
 
 
 def test_all_saturated_brackets_name_the_view():

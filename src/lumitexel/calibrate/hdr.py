@@ -4,9 +4,9 @@ The sensor model (also the virtual studio's, ``docs/studio.md``): a pixel record
 ``z = f(clip(E t + D + noise))`` with ``E`` the radiance in image units, ``t`` the
 exposure time, ``D`` the dark signal (bias and fixed pattern, the same in every
 bracket), and ``f`` the camera response.  With the inverse response ``g = f^-1``
-(recovered once per session from all brackets with OpenCV's Debevec & Malik 1997 or
-Robertson et al. 1999 calibration for 8-bit images; linear for 16-bit or
-declared-linear input) and a dark frame ``z_D`` (lens capped), each bracket gives
+(recovered once per session from all brackets by Debevec & Malik 1997's least squares,
+:func:`debevec_log_response`, or OpenCV's Robertson et al. 1999 calibration for 8-bit
+images; linear for 16-bit or declared-linear input) and a dark frame ``z_D`` (lens capped), each bracket gives
 ``x_k = g(z_k) - g(z_D) ~ E t_k``; the merge is the weighted least-squares estimate
 
 .. math::  E = \\sum_k w(z_k) x_k / \\sum_k w(z_k) t_k
@@ -39,7 +39,18 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["entropy_dark_scale", "merge_brackets", "read_bracket_image", "recover_response"]
+__all__ = [
+    "debevec_log_response",
+    "debevec_weights",
+    "entropy_dark_scale",
+    "merge_brackets",
+    "read_bracket_image",
+    "recover_response",
+]
+
+#: Weight of the codes 0 and 255 in Debevec & Malik's system (OpenCV's value): they
+#: bound the curve's ends through the smoothness rows, not the data.
+DEBEVEC_END_WEIGHT = 1e-6
 
 
 def read_bracket_image(path) -> np.ndarray:
@@ -75,6 +86,70 @@ def _sample_strip(imgs, samples, rng):
     return [np.ascontiguousarray(im.reshape(-1, 3)[pick][None]) for im in imgs]
 
 
+def debevec_weights() -> np.ndarray:
+    """(256,) the hat weight of Debevec & Malik's Eq. 3, ``w(z) = min(z, 255 - z)``, with
+    :data:`DEBEVEC_END_WEIGHT` at ``z = 0`` and ``z = 255`` (as OpenCV's)."""
+    z = np.arange(256, dtype=np.float64)
+    w = np.minimum(z, 255.0 - z)
+    w[[0, 255]] = DEBEVEC_END_WEIGHT
+    return w
+
+
+def debevec_log_response(codes, log_times, smoothness: float = 100.0) -> np.ndarray:
+    """The log inverse response ``g(z) = ln E + ln t`` of one channel (Debevec & Malik 1997).
+
+    Minimizes their Eq. 3,
+    ``sum_ij [w(Z_ij) (g(Z_ij) - ln E_i - ln t_j)]^2 + lambda^2 sum_z [w(z) g''(z)]^2``
+    with ``g(128) = 0``, over ``g`` and the pixels' log radiances ``ln E_i`` (the
+    system OpenCV's ``CalibrateDebevec`` solves by a dense float32 SVD, ``(n P + 255) x
+    (256 + n)``).  Here the normal equations are formed in float64 and ``ln E`` is
+    eliminated (each ``ln E_i`` is the weighted mean of ``g(Z_ij) - ln t_j``): a 256 x
+    256 symmetric system, whatever the number of pixels.
+
+    Parameters
+    ----------
+    codes : (n, P) uint8
+        Code of pixel ``i`` in exposure ``j``.
+    log_times : (P,) float
+        ``ln t_j``.
+    smoothness : float
+        ``lambda``.
+
+    Returns
+    -------
+    (256,) float64
+        ``g``, with ``g(128) = 0``.
+    """
+    z = np.asarray(codes)
+    lt = np.asarray(log_times, dtype=np.float64)
+    if z.ndim != 2 or lt.shape != (z.shape[1],):
+        raise InputError(f"codes {z.shape} and log_times {lt.shape}: expected (n, P) and (P,)")
+    zi = z.astype(np.int64)
+    n = zi.shape[0]
+    w = debevec_weights()
+    a = w[zi] ** 2  # (n, P) weights of the data rows' squares
+    d = a.sum(axis=1)  # (n,) the ln E_i block of the normal equations (diagonal)
+    at = a * lt[None, :]
+    # data rows: G += sum a e_z e_z^T, C[z, i] -= a, rhs_g += a ln t, rhs_E[i] -= sum a ln t
+    gmat = np.diag(np.bincount(zi.ravel(), weights=a.ravel(), minlength=256))
+    cmat = np.zeros((256, n))
+    np.add.at(cmat, (zi, np.repeat(np.arange(n)[:, None], zi.shape[1], axis=1)), -a)
+    rhs_g = np.bincount(zi.ravel(), weights=at.ravel(), minlength=256)
+    rhs_e = -at.sum(axis=1)
+    gmat[128, 128] += 1.0  # g(128) = 0
+    # smoothness rows lambda w(k) (g(k-1) - 2 g(k) + g(k+1)), k = 1 .. 254
+    k = np.arange(1, 255)
+    row = np.array([1.0, -2.0, 1.0])
+    lw2 = (smoothness * w[k]) ** 2
+    for p in range(3):
+        for q in range(3):
+            gmat[k - 1 + p, k - 1 + q] += lw2 * row[p] * row[q]
+    inv_d = np.where(d > 0.0, 1.0 / np.where(d > 0.0, d, 1.0), 0.0)
+    schur = gmat - (cmat * inv_d[None, :]) @ cmat.T
+    rhs = rhs_g - cmat @ (rhs_e * inv_d)
+    return np.linalg.solve(schur, rhs)
+
+
 def recover_response(stacks, times, method: str = "debevec", samples: int = 400,
                      smoothness: float = 100.0, seed: int = 0) -> np.ndarray:  # fmt: skip
     """Inverse camera response ``g`` (256, 3) of 8-bit brackets, normalized to ``g(255) = 1``.
@@ -86,7 +161,7 @@ def recover_response(stacks, times, method: str = "debevec", samples: int = 400,
     times : list of list of float
         Exposure times (seconds) per image.
     method : str
-        ``"debevec"`` or ``"robertson"`` (OpenCV).
+        ``"debevec"`` (:func:`debevec_log_response`) or ``"robertson"`` (OpenCV).
     """
 
     if method not in ("debevec", "robertson"):
@@ -97,14 +172,17 @@ def recover_response(stacks, times, method: str = "debevec", samples: int = 400,
         if any(im.dtype != np.uint8 for im in imgs):
             raise InputError("response recovery needs 8-bit brackets")
         strip = _sample_strip(imgs, samples, rng)
-        bgr = [np.ascontiguousarray(im[:, :, ::-1]) for im in strip]
         t = np.asarray(ts, dtype=np.float32)
         if method == "debevec":
-            cal = cv2.createCalibrateDebevec(samples=strip[0].shape[1], lambda_=smoothness,
-                                             random=False)  # fmt: skip
+            codes = np.stack([im[0] for im in strip], axis=1)  # (n, P, 3)
+            log_t = np.log(t.astype(np.float64))
+            curves.append(np.exp(np.stack(
+                [debevec_log_response(codes[:, :, c], log_t, smoothness) for c in range(3)],
+                axis=1)))  # fmt: skip
         else:
+            bgr = [np.ascontiguousarray(im[:, :, ::-1]) for im in strip]
             cal = cv2.createCalibrateRobertson()
-        curves.append(cal.process(bgr, t).reshape(256, 3)[:, ::-1].astype(np.float64))
+            curves.append(cal.process(bgr, t).reshape(256, 3)[:, ::-1].astype(np.float64))
     if not all(np.all(np.isfinite(c)) and np.all(c > 0) for c in curves):
         raise InputError(f"response recovery ({method}) failed on these brackets; try 'debevec'")
     # one curve per session: geometric mean of the per-view curves (each up to scale)
