@@ -6,8 +6,9 @@ exposure time, ``D`` the dark signal (bias and fixed pattern, the same in every
 bracket), and ``f`` the camera response.  With the inverse response ``g = f^-1``
 (recovered once per session from all brackets by Debevec & Malik 1997's least squares,
 :func:`debevec_log_response`, or OpenCV's Robertson et al. 1999 calibration for 8-bit
-images; linear for 16-bit or declared-linear input) and a dark frame ``z_D`` (lens capped), each bracket gives
-``x_k = g(z_k) - g(z_D) ~ E t_k``; the merge is the weighted least-squares estimate
+images; linear for 16-bit or declared-linear input) and a dark frame ``z_D`` (lens
+capped), each bracket gives ``x_k = g(z_k) - g(z_D) ~ E t_k``; the merge is the
+weighted least-squares estimate
 
 .. math::  E = \\sum_k w(z_k) x_k / \\sum_k w(z_k) t_k
 
