@@ -8,6 +8,10 @@ the studio's 8-bit gamma-2.2 sensor with noise and dark signal, mirror-sphere im
 - HDR: radiance error over well-exposed pixels (brighter than 5 % of the view's
   maximum), after the gray-card scale, for our merge (dark frame subtracted) and for
   OpenCV's ``MergeDebevec`` on the same brackets and response (baseline);
+- camera response: the recovered inverse response against the sensor's (shape over codes
+  40-250, up to scale) and the seconds of its solve, ours (``recover_response``,
+  Debevec & Malik's least squares in float64) beside OpenCV's ``CalibrateDebevec`` on
+  the same pixels (``method="opencv-debevec"``, the solver before 2026-12-23);
 - light positions from the spheres: error in cm, mean / median / max over the views;
 - light intensity from the gray card: error in %;
 - silhouette registration (bunny scan, ``--registrations`` views, initial pose 5° /
@@ -78,6 +82,8 @@ def main():
                 for v, tv in zip(cal.views, truth["views"], strict=True)]  # fmt: skip
         print(f"  light position from spheres: mean {np.mean(errs):.2f} cm, median "
               f"{np.median(errs):.2f} cm, max {np.max(errs):.2f} cm (light ~3 m away)")  # fmt: skip
+        response_rows(cap_dir, raw_views=json.loads((cap_dir / "capture.json").read_text())
+                      ["views"])  # fmt: skip
         import cv2
 
         g = np.asarray(json.loads((Path(tmp) / "cal" / "calibration.json").read_text())
@@ -103,6 +109,27 @@ def main():
               f"{np.mean(base):.2%}")  # fmt: skip
     registration(args.registrations, args.registration_size)
     chrome()
+
+
+def response_rows(cap_dir, raw_views):
+    """The response of the first 8 views' brackets (as ``calibrate`` takes them), ours and
+    OpenCV's, against the studio sensor's inverse response."""
+    from lumitexel.calibrate.hdr import recover_response
+    from lumitexel.studio import Sensor
+
+    stacks = [[read_bracket_image(cap_dir / e["file"]) for e in rv["exposures"]]
+              for rv in raw_views[:8]]  # fmt: skip
+    times = [[e["time"] for e in rv["exposures"]] for rv in raw_views[:8]]
+    z = np.arange(40, 251)
+    true = Sensor().inverse(z)[:, None]
+    for method, name in (("debevec", "ours"), ("opencv-debevec", "OpenCV CalibrateDebevec")):
+        t0 = time.perf_counter()
+        g = recover_response(stacks, times, method=method)
+        dt = time.perf_counter() - t0
+        ratio = g[z] / true
+        err = np.abs(ratio / np.median(ratio, axis=0) - 1)
+        print(f"  camera response ({name}, {len(stacks)} views): shape error mean "
+              f"{err.mean():.3%}, max {err.max():.3%} over codes 40-250; {dt:.2f} s")  # fmt: skip
 
 
 def registration(n, size=(320, 240)):

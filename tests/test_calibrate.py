@@ -64,13 +64,14 @@ def test_merge_with_the_true_response_and_dark_frame():
     assert np.median((nodark / radiance)[low]) > np.median((got / radiance)[low]) + 0.005
 
 
-def test_recovered_response_matches_the_true_curve_up_to_scale():
+@pytest.mark.parametrize("method", ["debevec", "opencv-debevec"])
+def test_recovered_response_matches_the_true_curve_up_to_scale(method):
     rng = np.random.default_rng(1)
     s = Sensor()
     radiance = _radiance(rng)
     times = [0.8 * r for r in s.ratios]
     imgs = [s.expose(radiance, t, 0.0, rng) for t in times]
-    g = recover_response([imgs], [times])
+    g = recover_response([imgs], [times], method=method)
     z = np.arange(40, 250)
     ratio = g[z] / s.inverse(z)[:, None]
     err = ratio / np.median(ratio, axis=0) - 1

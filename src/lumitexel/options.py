@@ -708,8 +708,11 @@ class CalibrateOptions(Options):
 
     _where = "calibrate"
 
-    response: str = option("debevec", "camera response recovery for 8-bit brackets",
-                           choices=("debevec", "robertson"))  # fmt: skip
+    response: str = option("debevec", "camera response recovery for 8-bit brackets: "
+                           "Debevec & Malik's least squares (ours, float64), OpenCV's "
+                           "Robertson, or OpenCV's Debevec (the same system by a float32 "
+                           "SVD, ~20x slower)",
+                           choices=("debevec", "robertson", "opencv-debevec"))  # fmt: skip
     dark_scaling: str = option("none", "scale dark frames by minimum entropy (Goesele et al. "
                                "2001)", choices=("none", "entropy"))  # fmt: skip
 

@@ -49,6 +49,8 @@ __all__ = [
     "recover_response",
 ]
 
+#: What :func:`recover_response` can run.
+RESPONSE_METHODS = ("debevec", "robertson", "opencv-debevec")
 #: Weight of the codes 0 and 255 in Debevec & Malik's system (OpenCV's value): they
 #: bound the curve's ends through the smoothness rows, not the data.
 DEBEVEC_END_WEIGHT = 1e-6
@@ -162,11 +164,14 @@ def recover_response(stacks, times, method: str = "debevec", samples: int = 400,
     times : list of list of float
         Exposure times (seconds) per image.
     method : str
-        ``"debevec"`` (:func:`debevec_log_response`) or ``"robertson"`` (OpenCV).
+        ``"debevec"`` (:func:`debevec_log_response`), ``"robertson"`` (OpenCV) or
+        ``"opencv-debevec"`` (OpenCV's ``CalibrateDebevec``, the same system solved by a
+        float32 dense SVD: about 20x slower, the baseline of ``benchmarks/calibration.py``).
     """
 
-    if method not in ("debevec", "robertson"):
-        raise InputError(f"response method must be 'debevec' or 'robertson', got {method!r}")
+    if method not in RESPONSE_METHODS:
+        raise InputError(f"response method must be one of {', '.join(RESPONSE_METHODS)}, "
+                         f"got {method!r}")  # fmt: skip
     curves = []
     rng = np.random.default_rng(seed)
     for imgs, ts in zip(stacks, times, strict=True):
@@ -182,7 +187,11 @@ def recover_response(stacks, times, method: str = "debevec", samples: int = 400,
                 axis=1)))  # fmt: skip
         else:
             bgr = [np.ascontiguousarray(im[:, :, ::-1]) for im in strip]
-            cal = cv2.createCalibrateRobertson()
+            if method == "robertson":
+                cal = cv2.createCalibrateRobertson()
+            else:
+                cal = cv2.createCalibrateDebevec(samples=strip[0].shape[1], lambda_=smoothness,
+                                                 random=False)  # fmt: skip
             curves.append(cal.process(bgr, t).reshape(256, 3)[:, ::-1].astype(np.float64))
     if not all(np.all(np.isfinite(c)) and np.all(c > 0) for c in curves):
         raise InputError(f"response recovery ({method}) failed on these brackets; try 'debevec'")
