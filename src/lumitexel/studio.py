@@ -627,12 +627,15 @@ def mirror_point(centre, radius, light, eye=(0.0, 0.0, 0.0), iterations: int = 1
     c, lp, o = (np.asarray(x, dtype=np.float64) for x in (centre, light, eye))
 
     def unit(x):
-        return x / np.linalg.norm(x)
+        return x / math.sqrt(x @ x)  # np.linalg.norm's number for a 3-vector, at less cost
 
     n = unit(unit(o - c) + unit(lp - c))
     for _ in range(iterations):
         q = c + radius * n
-        n = unit(unit(o - q) + unit(lp - q))
+        nxt = unit(unit(o - q) + unit(lp - q))
+        if np.array_equal(nxt, n):
+            break  # a fixed point: every further iteration returns it again
+        n = nxt
     return c + radius * n
 
 
