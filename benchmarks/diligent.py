@@ -23,7 +23,7 @@ cast shadows of the integrated depth and the dark-sample handling (docs/robust-f
 
 Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
       [--folders PATH ...] [--robust off|cauchy|tukey] [--shadows] [--min-code K]
-      [--no-heldout]
+      [--subset-samples N] [--no-heldout]
 """
 
 from __future__ import annotations
@@ -164,11 +164,17 @@ def main():
     ap.add_argument("--round-pfa", type=int, default=None,
                     help="NormalOptions.round_pfa_lumitexels (0: the rounds' PFA on as many "
                     "lumitexels as the final projection's; default: the library's)")  # fmt: skip
+    ap.add_argument("--subset-samples", type=int, default=None,
+                    help="ClusterOptions.subset_samples: the splitting subset holds at most "
+                    "about this many samples (0: no bound; default: the library's)")  # fmt: skip
     ap.add_argument("--no-heldout", action="store_true")
     args = ap.parse_args()
     args.no = NormalOptions(**({} if args.round_pfa is None
                                else {"round_pfa_lumitexels": args.round_pfa}))  # fmt: skip
-    args.co = {"weighting": args.weighting} if args.weighting else None
+    args.co = {"weighting": args.weighting} if args.weighting else {}
+    if args.subset_samples is not None:
+        args.co["subset_samples"] = args.subset_samples
+    args.co = args.co or None
     args.po = {"validation_pfa": True} if args.validation_pfa else None
     folders = []
     for obj in args.objects:
