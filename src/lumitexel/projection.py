@@ -581,18 +581,19 @@ def sampling_spacing(lt, lum, max_lumitexels: int = BOUND_LUMITEXELS) -> float:
     return float(np.median(each)) if each.size else float("nan")
 
 
-def albedo_unit(lt, lum) -> float:
+def albedo_unit(lt, lum, values=None) -> float:
     """The energy bound's unit: 1, or ``pi`` times the 90th percentile of the samples'
     BRDF values ``r / u_z`` (``u_z >= 0.1``) where that is larger (uncalibrated
     photographs, in which a matte surface's ``pi f`` already exceeds 1: the bound is then
-    relative to the data's own white level)."""
-    f = sample_brdf_values(lt, lum)
+    relative to the data's own white level; ``values``: those values, when already
+    computed by :func:`lumitexel.kernels.lm.sample_brdf_values`)."""
+    f = sample_brdf_values(lt, lum) if values is None else values
     if not f.size:
         return 1.0
     return max(1.0, math.pi * float(np.quantile(f, 0.9)))
 
 
-def lobe_bounds(lt, lum, basis) -> dict:
+def lobe_bounds(lt, lum, basis, values=None) -> dict:
     """The plausibility bounds of a cluster's PFA bases (:func:`bound_params`).
 
     ``n_max``: the larger of the sharpest lobe the lumitexels' angular sampling resolves
@@ -603,6 +604,8 @@ def lobe_bounds(lt, lum, basis) -> dict:
     variant: PFA may sharpen a lobe that clustering broadened, to ``1 / sqrt 3`` of its
     width, but not to a spike no lumitexel's sampling resolves); ``albedo_max``: every
     lobe's directional albedo at most :func:`albedo_unit` (energy conservation).
+    ``values``: the lumitexels' :func:`lumitexel.kernels.lm.sample_brdf_values`, when
+    already computed.
     """
     spacing = sampling_spacing(lt, lum)
     n_basis = BASIS_N_FACTOR * float(max(float(np.max(b.n)) for b in basis))
@@ -615,7 +618,7 @@ def lobe_bounds(lt, lum, basis) -> dict:
         n_sampling = math.log(0.5) / math.log(half)
     return {
         "n_max": float(min(max(n_sampling, n_basis), tol.n_max)),
-        "albedo_max": albedo_unit(lt, lum),
+        "albedo_max": albedo_unit(lt, lum, values),
         "spacing_deg": math.degrees(spacing) if math.isfinite(spacing) else None,
         "n_sampling": float(n_sampling),
     }
@@ -634,11 +637,12 @@ def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on", step="fixed"):
     params = clamp_params(stack_params(basis))
     kind = {"fixed": Problem, "kaufman": KaufmanProblem}[step]
     prob = kind(lt, lum, lum_w, s, CHUNK, blend=np.zeros((lum.size, params.shape[0])))
-    prob.fmax = observed_fmax(lt, lum)
+    values = sample_brdf_values(lt, lum)  # one pass for the peak and the energy bound
+    prob.fmax = observed_fmax(lt, lum, values)
     params = clamp_params(params, prob.fmax)
     bound = None
     if bounded in ("on", "energy"):
-        lim = lobe_bounds(lt, lum, basis)
+        lim = lobe_bounds(lt, lum, basis, values)
         n_max = lim["n_max"] if bounded == "on" else None
 
         def bound(p):

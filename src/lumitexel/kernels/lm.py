@@ -56,10 +56,11 @@ def sample_brdf_values(lt, lum) -> np.ndarray:
     return lt.reflectance[idx[keep]].astype(np.float64).max(axis=1) / uz[keep]
 
 
-def observed_fmax(lt, lum) -> float:
+def observed_fmax(lt, lum, values=None) -> float:
     """``tol.peak_factor`` times the largest BRDF value ``r / u_z`` (``u_z >= 0.1``) of the
-    samples of lumitexels ``lum``: the bound of :func:`clamp_params` for their fits."""
-    f = sample_brdf_values(lt, lum)
+    samples of lumitexels ``lum``: the bound of :func:`clamp_params` for their fits
+    (``values``: their :func:`sample_brdf_values`, when already computed)."""
+    f = sample_brdf_values(lt, lum) if values is None else values
     if not f.size:
         return float("inf")
     return float(tol.peak_factor * max(float(f.max()), 1e-300))
