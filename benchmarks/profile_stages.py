@@ -29,8 +29,13 @@ subprocesses; and (``--sweep``) the cost of those kernels and of the numpy pass 
 the number of samples, 1e5 to ``--sweep-max`` (default 1e7), as a table with a text
 plot of seconds per million samples (flat = linear).
 
+``--cli`` runs the user's command instead of the profile: the synthetic set is saved to
+a temporary ``.npz`` and ``lumitexel fit LT.npz --normals --materials M`` runs in a fresh
+process; printed are its seconds and its own peak memory (the child's max RSS), which
+the profile's figure (this process: it also built the set and ran the numpy pass) is not.
+
 Run:  .venv/bin/python benchmarks/profile_stages.py [--lumitexels 150000 | --bird]
-      [--no-cat] [--no-threads] [--cluster-only] [--sweep] [--sweep-max 1e7]
+      [--no-cat] [--no-threads] [--cluster-only] [--sweep] [--sweep-max 1e7] [--cli]
 """
 
 from __future__ import annotations
@@ -497,6 +502,31 @@ def _max_rss_gb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # kB on Linux
 
 
+def cli_run(lt, materials):
+    """``lumitexel fit LT.npz --normals --materials M`` in a fresh process on ``lt``: its
+    wall seconds, CPU seconds and peak memory (the child's max RSS)."""
+    import resource
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = lt.save(Path(tmp) / "lt.npz")
+        size = path.stat().st_size / 2**30
+        del lt
+        cmd = [sys.executable, "-m", "lumitexel", "fit", str(path), "-o", str(Path(tmp) / "fit"),
+               "--normals", "--materials", str(materials), "--quiet"]  # fmt: skip
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True)
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+        print(f"`lumitexel fit --normals --materials {materials}` on the saved set "
+              f"({size:.2f} GB .npz) in a fresh process: {wall:.1f} s wall, {cpu:.1f} s CPU, "
+              f"peak memory (its max RSS) {after.ru_maxrss / 2**20:.2f} GB")  # fmt: skip
+
+
 def _accuracy(args, name, c, sv, nf, gt, title=None):
     """Print the run's accuracy (beside ``--compare PREFIX-name.npz``); ``--save`` it."""
     now = summary(c, sv, nf, gt)
@@ -532,6 +562,9 @@ def main():
         help="print each run's accuracy beside PREFIX-{synthetic,cat}.npz "
         "(an earlier --save, e.g. of the previous commit)",
     )
+    ap.add_argument("--cli", action="store_true",
+                    help="run `lumitexel fit --normals` on the synthetic set in a fresh "
+                    "process instead of the profile: its seconds and peak memory")  # fmt: skip
     ap.add_argument("--sweep", action="store_true", help="cost vs samples, 1e5 .. --sweep-max")
     ap.add_argument("--sweep-max", type=float, default=1e7)
     ap.add_argument("--_kernels", type=int, default=0, help=argparse.SUPPRESS)
@@ -544,6 +577,9 @@ def main():
         t0 = time.perf_counter()
         lt, gt = synthetic_set(n, truth=True)
         print(f"synthetic set built in {time.perf_counter() - t0:.1f} s")
+        if args.cli:
+            cli_run(lt, args.materials)
+            return
         warm = synthetic_set(3000, seed=7)  # JIT compilation outside the profile
         run_pipeline(warm, args.materials, Profile(), args.cluster_only, not args.no_robust)
         prof = Profile()
