@@ -14,6 +14,7 @@ from lumitexel.errors import InputError
 from lumitexel.photometric import PhotometricStereo, photometric_lumitexels
 from lumitexel.robust import (
     ROBUST,
+    block_residuals,
     estimate_light_scales,
     fit_photometric,
     light_scales,
@@ -111,6 +112,11 @@ def test_predict_samples_matches_per_row_evaluation():
     # a well-fitted clean sphere: small relative residuals
     r = relative_residuals(lt, pred)
     assert np.median(np.abs(r)) < 0.03
+    # over blocks of lumitexels (7: blocks that end inside the set), the same numbers
+    for block in (7, 1 << 17):
+        np.testing.assert_array_equal(block_residuals(lt, sv, block), r)
+    # the MAD scale (its second median in place) against scipy's
+    assert mad_scale(r) == pytest.approx(median_abs_deviation(r, scale="normal"), rel=1e-3)
 
 
 def test_light_scales_exact_for_a_known_model():

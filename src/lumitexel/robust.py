@@ -60,6 +60,7 @@ __all__ = [
     "ROBUST",
     "Kept",
     "RobustOps",
+    "block_residuals",
     "estimate_light_scales",
     "fit_normals_robust",
     "fit_normals_robust_with",
@@ -88,6 +89,10 @@ AUTO = "cauchy"
 FLOOR = 0.1
 #: Samples with a robust weight below this are left out of every fit.
 LEAVE_OUT = 0.25
+
+
+#: Lumitexels per block of :func:`block_residuals`.
+RESIDUAL_BLOCK = 1 << 17
 
 
 def predict_samples(
@@ -151,11 +156,31 @@ def relative_residuals(lumitexels: LumitexelSet, pred, floor: float = FLOOR) -> 
     return (y - p) / den
 
 
+def block_residuals(lumitexels: LumitexelSet, svbrdf: SVBRDF, block: int = RESIDUAL_BLOCK):
+    """``relative_residuals(lumitexels, predict_samples(lumitexels, svbrdf))`` (S,) float64,
+    computed over blocks of ``block`` lumitexels: the same numbers (every sample's
+    prediction and every lumitexel's mean are its own), without the (S, 3) predictions and
+    the per-sample temporaries of the whole set at once (on 12 M samples about 1 GB at the
+    peak of the robust rounds)."""
+    lt = lumitexels
+    n = lt.n_lumitexels
+    r = np.empty(lt.n_samples)
+    for a in range(0, n, block):
+        b = min(n, a + block)
+        rows = np.arange(a, b)
+        sub = lt.subset(rows)
+        r[lt.offsets[a] : lt.offsets[b]] = relative_residuals(
+            sub, predict_samples(sub, svbrdf, lumitexels_in_svbrdf=rows)
+        )
+    return r
+
+
 def mad_scale(r) -> float:
     """Robust scale ``1.4826 median |r - median r|`` (consistent for Gaussian noise)."""
     r = np.asarray(r, dtype=np.float64)
     med = np.median(r)
-    return float(1.4826 * np.median(np.abs(r - med)))
+    dev = np.abs(r - med)
+    return float(1.4826 * np.median(dev, overwrite_input=True))
 
 
 def robust_weights(r, kind: str = "tukey", scale: float | None = None) -> np.ndarray:
@@ -413,8 +438,7 @@ class RobustOps:
     def residual_scale(self, svbrdf: SVBRDF) -> float:
         """The relative residuals against ``svbrdf`` (kept for :meth:`keep`) and their
         :func:`mad_scale`."""
-        lt = self.lumitexels
-        self._r = relative_residuals(lt, predict_samples(lt, svbrdf))
+        self._r = block_residuals(self.lumitexels, svbrdf)
         return mad_scale(self._r)
 
     def keep(self, svbrdf, robust, sigma, min_keep, restart, shadows) -> Kept:
