@@ -215,6 +215,21 @@ def test_peak_bound_from_per_lumitexel_maxima_is_observed_fmax():
     assert lumitexel_fmax(m, [0, 1]) == np.inf
 
 
+def test_observed_fmax_over_blocks_is_the_one_pass_maximum(monkeypatch):
+    """``observed_fmax`` walks the lumitexels in blocks (memory flat in the samples): the
+    same number as the one pass over all their values, with blocks that have no sample
+    lit at ``u_z >= 0.1`` and with none at all (inf)."""
+    import lumitexel.kernels.lm as lm
+
+    brdfs = [Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0])]
+    lt = synthetic_lumitexels(brdfs, n_lumitexels=300, noise=0.02, seed=6).lumitexels
+    idx = np.arange(lt.n_lumitexels)
+    want = lm.observed_fmax(lt, idx, lm.sample_brdf_values(lt, idx))
+    monkeypatch.setattr(lm, "FMAX_BLOCK", 7)
+    assert lm.observed_fmax(lt, idx) == want
+    assert lm.observed_fmax(lt, idx[:0]) == np.inf
+
+
 def test_clustering_equals_the_run_with_every_sandwich_covariance_and_peak_pass(monkeypatch):
     """The fits of the splitting get the sandwich covariance only when they are split, the
     growth phase none, the lobe-peak bound comes from per-lumitexel maxima and a fit
