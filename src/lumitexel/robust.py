@@ -204,13 +204,22 @@ def robust_weights(r, kind: str = "tukey", scale: float | None = None) -> np.nda
     return 1.0 / (1.0 + u * u)
 
 
-def _keep_mask(lt: LumitexelSet, w, min_keep: int) -> np.ndarray:
-    """``w >= LEAVE_OUT``, plus each lumitexel's ``min_keep`` highest-weight samples."""
-    owner = lt.sample_lumitexel()
-    order = np.lexsort((-w, owner))
-    rank = np.empty(lt.n_samples, dtype=np.int64)
-    rank[order] = np.arange(lt.n_samples) - lt.offsets[owner[order]]
-    return (w >= LEAVE_OUT) | (rank < min_keep)
+def _keep_mask(lt: LumitexelSet, w, min_keep: int, block: int = RESIDUAL_BLOCK) -> np.ndarray:
+    """``w >= LEAVE_OUT``, plus each lumitexel's ``min_keep`` highest-weight samples (the
+    ranks within each lumitexel, over blocks of ``block`` lumitexels: a stable sort, so the
+    same ranks as over the whole set, with its temporaries a block's size)."""
+    n = lt.n_lumitexels
+    keep = np.asarray(w) >= LEAVE_OUT
+    for a in range(0, n, block):
+        b = min(n, a + block)
+        s0, s1 = int(lt.offsets[a]), int(lt.offsets[b])
+        counts = np.diff(lt.offsets[a : b + 1])
+        owner = np.repeat(np.arange(b - a), counts)
+        order = np.lexsort((-np.asarray(w[s0:s1]), owner))
+        rank = np.empty(s1 - s0, dtype=np.int64)
+        rank[order] = np.arange(s1 - s0) - (lt.offsets[a:b] - s0)[owner[order]]
+        keep[s0:s1] |= rank < min_keep
+    return keep
 
 
 # ------------------------------------------------------ the exact median of blocks
