@@ -125,9 +125,16 @@ def test_nan_reflectance_named(small_set):
         LumitexelSet(**a)
 
 
-def test_non_unit_direction_named(small_set):
+@pytest.mark.parametrize("block", [1 << 20, 16])
+def test_non_unit_direction_named(small_set, block, monkeypatch):
+    """The unit test runs in blocks of rows (16: the bad row in a later block, the first
+    of two bad rows reported)."""
+    import lumitexel.lumitexels as lumitexels_mod
+
+    monkeypatch.setattr(lumitexels_mod, "VALIDATE_BLOCK", block)
     a = _arrays(small_set)
     a["light"][42] *= 1.01
+    a["light"][77] *= 1.01
     with pytest.raises(InputError, match=r"'light'\[42\] is not a unit vector"):
         LumitexelSet(**a)
     a = _arrays(small_set)

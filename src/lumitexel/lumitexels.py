@@ -25,6 +25,8 @@ from .files import atomic_write
 
 __all__ = ["LumitexelSet", "hemisphere_pairs", "tangent_frame", "to_local"]
 
+#: Rows per block of :meth:`LumitexelSet.validate`'s unit-length test.
+VALIDATE_BLOCK = 1 << 20
 #: Arrays of the ``.npz`` interchange file: name -> (trailing shape, kind).
 REQUIRED = {
     "offsets": ((), "i"),
@@ -250,14 +252,17 @@ class LumitexelSet:
                 raise InputError(f"{where}'{name}' is not finite at index {_fmt_index(idx)}")
         for name in ("normal", "light", "view"):
             a = getattr(self, name)
-            length = np.sqrt(np.einsum("ij,ij->i", a.astype(np.float64), a.astype(np.float64)))
-            bad = np.abs(length - 1.0) > tol.unit
-            if np.any(bad):
-                i = int(np.flatnonzero(bad)[0])
-                raise InputError(
-                    f"{where}'{name}'[{i}] is not a unit vector (length {length[i]:.6g}, "
-                    f"tolerance {tol.unit:g})"
-                )
+            # in blocks of rows: float64 copies of a 12 M-sample array would be 0.7 GB
+            for r0 in range(0, a.shape[0], VALIDATE_BLOCK):
+                seg = a[r0 : r0 + VALIDATE_BLOCK].astype(np.float64)
+                length = np.sqrt(np.einsum("ij,ij->i", seg, seg))
+                bad = np.abs(length - 1.0) > tol.unit
+                if np.any(bad):
+                    j = int(np.flatnonzero(bad)[0])
+                    raise InputError(
+                        f"{where}'{name}'[{r0 + j}] is not a unit vector (length "
+                        f"{length[j]:.6g}, tolerance {tol.unit:g})"
+                    )
         if self.image is not None and np.any(self.image < 0):
             i = int(np.flatnonzero(self.image < 0)[0])
             raise InputError(f"{where}'image'[{i}] is negative ({int(self.image[i])})")
