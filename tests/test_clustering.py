@@ -80,7 +80,7 @@ def test_extra_clusters():
     assert c.n_clusters == 3
 
 
-def test_selection_prefers_highlights():
+def test_selection_prefers_highlights(monkeypatch):
     brdfs = [Lafortune.modified_phong([0.3, 0.2, 0.1], [30.0])]
     syn = synthetic_lumitexels(brdfs, n_lumitexels=2000, highlight_samples=0, seed=6)
     lt = syn.lumitexels
@@ -92,6 +92,12 @@ def test_selection_prefers_highlights():
     mirror = 2 * (lt.view[a:b] @ n)[:, None] * n - lt.view[a:b]
     ref = np.max(np.clip(np.einsum("ij,ij->i", lt.light[a:b], mirror), 0, 1) ** 20)
     np.testing.assert_allclose(scores[i], ref, rtol=1e-5)
+    # over blocks of lumitexels (7: ends inside the set), the whole set's numbers
+    import lumitexel.clustering as clustering_mod
+
+    whole = highlight_scores(lt)  # one block
+    monkeypatch.setattr(clustering_mod, "SCORE_BLOCK", 7)
+    np.testing.assert_array_equal(highlight_scores(lt), whole)
     sel = select_lumitexels(lt, 300, seed=1)
     assert sel.size == 300 and np.unique(sel).size == 300 and np.all(np.diff(sel) > 0)
     assert scores[sel].mean() > 1.3 * scores.mean()

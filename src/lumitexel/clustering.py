@@ -164,6 +164,10 @@ class Clustering:
 
 
 # ------------------------------------------------------------------------- selection
+#: Lumitexels per block of :func:`highlight_scores`.
+SCORE_BLOCK = 1 << 17
+
+
 def highlight_scores(lumitexels: LumitexelSet, exponent: float = 20.0) -> np.ndarray:
     """Per lumitexel, the largest value of a broad Phong lobe ``cos^p`` over its samples.
 
@@ -175,14 +179,22 @@ def highlight_scores(lumitexels: LumitexelSet, exponent: float = 20.0) -> np.nda
     scores : (n,) float64 in [0, 1]
     """
     lt = lumitexels
-    nrm = np.repeat(lt.normal.astype(np.float64), lt.counts, axis=0)
-    light = lt.light.astype(np.float64)
-    view = lt.view.astype(np.float64)
-    uz = np.einsum("ij,ij->i", light, nrm)
-    vz = np.einsum("ij,ij->i", view, nrm)
-    uv = np.einsum("ij,ij->i", light, view)
-    cr = np.clip(2.0 * uz * vz - uv, 0.0, 1.0)
-    return np.maximum.reduceat(cr**exponent, lt.offsets[:-1])
+    n = lt.n_lumitexels
+    out = np.empty(n)
+    # in blocks of lumitexels (each score is its own lumitexel's): the float64 copies of a
+    # 12 M-sample set's directions would be 1.3 GB
+    for a in range(0, n, SCORE_BLOCK):
+        b = min(n, a + SCORE_BLOCK)
+        s0, s1 = int(lt.offsets[a]), int(lt.offsets[b])
+        nrm = np.repeat(lt.normal[a:b].astype(np.float64), lt.counts[a:b], axis=0)
+        light = lt.light[s0:s1].astype(np.float64)
+        view = lt.view[s0:s1].astype(np.float64)
+        uz = np.einsum("ij,ij->i", light, nrm)
+        vz = np.einsum("ij,ij->i", view, nrm)
+        uv = np.einsum("ij,ij->i", light, view)
+        cr = np.clip(2.0 * uz * vz - uv, 0.0, 1.0)
+        out[a:b] = np.maximum.reduceat(cr**exponent, lt.offsets[a:b] - s0)
+    return out
 
 
 def select_lumitexels(
