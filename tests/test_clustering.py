@@ -80,7 +80,7 @@ def test_extra_clusters():
     assert c.n_clusters == 3
 
 
-def test_selection_prefers_highlights(monkeypatch):
+def test_selection_prefers_highlights():
     brdfs = [Lafortune.modified_phong([0.3, 0.2, 0.1], [30.0])]
     syn = synthetic_lumitexels(brdfs, n_lumitexels=2000, highlight_samples=0, seed=6)
     lt = syn.lumitexels
@@ -92,12 +92,8 @@ def test_selection_prefers_highlights(monkeypatch):
     mirror = 2 * (lt.view[a:b] @ n)[:, None] * n - lt.view[a:b]
     ref = np.max(np.clip(np.einsum("ij,ij->i", lt.light[a:b], mirror), 0, 1) ** 20)
     np.testing.assert_allclose(scores[i], ref, rtol=1e-5)
-    # over blocks of lumitexels (7: ends inside the set), the whole set's numbers
-    import lumitexel.clustering as clustering_mod
-
-    whole = highlight_scores(lt)  # one block
-    monkeypatch.setattr(clustering_mod, "SCORE_BLOCK", 7)
-    np.testing.assert_array_equal(highlight_scores(lt), whole)
+    # in chunks of 7 lumitexels (ending inside the set), the whole set's numbers
+    np.testing.assert_array_equal(highlight_scores(lt, chunk=7), scores)
     sel = select_lumitexels(lt, 300, seed=1)
     assert sel.size == 300 and np.unique(sel).size == 300 and np.all(np.diff(sel) > 0)
     assert scores[sel].mean() > 1.3 * scores.mean()
@@ -221,18 +217,16 @@ def test_peak_bound_from_per_lumitexel_maxima_is_observed_fmax():
     assert lumitexel_fmax(m, [0, 1]) == np.inf
 
 
-def test_observed_fmax_over_blocks_is_the_one_pass_maximum(monkeypatch):
-    """``observed_fmax`` walks the lumitexels in blocks (memory flat in the samples): the
-    same number as the one pass over all their values, with blocks that have no sample
-    lit at ``u_z >= 0.1`` and with none at all (inf)."""
+def test_observed_fmax_over_blocks_is_the_one_pass_maximum():
+    """``observed_fmax`` walks the lumitexels in chunks (memory flat in the samples): the
+    same number as the one pass over all their values; no lumitexel at all: inf."""
     import lumitexel.kernels.lm as lm
 
     brdfs = [Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0])]
     lt = synthetic_lumitexels(brdfs, n_lumitexels=300, noise=0.02, seed=6).lumitexels
     idx = np.arange(lt.n_lumitexels)
     want = lm.observed_fmax(lt, idx, lm.sample_brdf_values(lt, idx))
-    monkeypatch.setattr(lm, "FMAX_BLOCK", 7)
-    assert lm.observed_fmax(lt, idx) == want
+    assert lm.observed_fmax(lt, idx, chunk=7) == want
     assert lm.observed_fmax(lt, idx[:0]) == np.inf
 
 

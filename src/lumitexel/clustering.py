@@ -40,7 +40,7 @@ from .errors import InputError
 from .files import load_npy, read_json, save_npy, write_json
 from .fitting import FitResult, fit_brdf, lumitexel_errors, lumitexel_fmax, sample_maxima
 from .kernels.lm import clamp_params
-from .kernels.samples import prepare
+from .kernels.samples import CHUNK, chunks, prepare
 from .lumitexels import LumitexelSet
 from .options import ClusterOptions
 
@@ -164,11 +164,8 @@ class Clustering:
 
 
 # ------------------------------------------------------------------------- selection
-#: Lumitexels per block of :func:`highlight_scores`.
-SCORE_BLOCK = 1 << 17
-
-
-def highlight_scores(lumitexels: LumitexelSet, exponent: float = 20.0) -> np.ndarray:
+def highlight_scores(lumitexels: LumitexelSet, exponent: float = 20.0,
+                     chunk: int = CHUNK) -> np.ndarray:  # fmt: skip
     """Per lumitexel, the largest value of a broad Phong lobe ``cos^p`` over its samples.
 
     ``cos`` is taken between the light and the view mirrored at the normal, i.e. the
@@ -179,12 +176,10 @@ def highlight_scores(lumitexels: LumitexelSet, exponent: float = 20.0) -> np.nda
     scores : (n,) float64 in [0, 1]
     """
     lt = lumitexels
-    n = lt.n_lumitexels
-    out = np.empty(n)
-    # in blocks of lumitexels (each score is its own lumitexel's): the float64 copies of a
-    # 12 M-sample set's directions would be 1.3 GB
-    for a in range(0, n, SCORE_BLOCK):
-        b = min(n, a + SCORE_BLOCK)
+    out = np.empty(lt.n_lumitexels)
+    # ``chunk`` lumitexels at a time (each score is its own lumitexel's): the float64
+    # copies of a 12 M-sample set's directions would be 1.3 GB
+    for a, b in chunks(lt.n_lumitexels, chunk):
         s0, s1 = int(lt.offsets[a]), int(lt.offsets[b])
         nrm = np.repeat(lt.normal[a:b].astype(np.float64), lt.counts[a:b], axis=0)
         light = lt.light[s0:s1].astype(np.float64)

@@ -49,6 +49,7 @@ from .brdf.lafortune import predict, stack_params
 from .clustering import cluster
 from .depth import cast_shadows
 from .errors import InputError
+from .kernels.samples import CHUNK, chunks
 from .lumitexels import LumitexelSet
 from .normals import fit_normals, replace_normals, round_projection
 from .options import ClusterOptions, NormalOptions, ProjectOptions
@@ -89,10 +90,6 @@ AUTO = "cauchy"
 FLOOR = 0.1
 #: Samples with a robust weight below this are left out of every fit.
 LEAVE_OUT = 0.25
-
-
-#: Lumitexels per block of :func:`block_residuals`.
-RESIDUAL_BLOCK = 1 << 17
 
 
 def predict_samples(
@@ -156,17 +153,15 @@ def relative_residuals(lumitexels: LumitexelSet, pred, floor: float = FLOOR) -> 
     return (y - p) / den
 
 
-def block_residuals(lumitexels: LumitexelSet, svbrdf: SVBRDF, block: int = RESIDUAL_BLOCK):
+def block_residuals(lumitexels: LumitexelSet, svbrdf: SVBRDF, chunk: int = CHUNK):
     """``relative_residuals(lumitexels, predict_samples(lumitexels, svbrdf))`` (S,) float64,
-    computed over blocks of ``block`` lumitexels: the same numbers (every sample's
+    computed ``chunk`` lumitexels at a time: the same numbers (every sample's
     prediction and every lumitexel's mean are its own), without the (S, 3) predictions and
     the per-sample temporaries of the whole set at once (on 12 M samples about 1 GB at the
     peak of the robust rounds)."""
     lt = lumitexels
-    n = lt.n_lumitexels
     r = np.empty(lt.n_samples)
-    for a in range(0, n, block):
-        b = min(n, a + block)
+    for a, b in chunks(lt.n_lumitexels, chunk):
         rows = np.arange(a, b)
         sub = lt.subset(rows)
         r[lt.offsets[a] : lt.offsets[b]] = relative_residuals(
@@ -204,14 +199,12 @@ def robust_weights(r, kind: str = "tukey", scale: float | None = None) -> np.nda
     return 1.0 / (1.0 + u * u)
 
 
-def _keep_mask(lt: LumitexelSet, w, min_keep: int, block: int = RESIDUAL_BLOCK) -> np.ndarray:
+def _keep_mask(lt: LumitexelSet, w, min_keep: int, chunk: int = CHUNK) -> np.ndarray:
     """``w >= LEAVE_OUT``, plus each lumitexel's ``min_keep`` highest-weight samples (the
-    ranks within each lumitexel, over blocks of ``block`` lumitexels: a stable sort, so the
-    same ranks as over the whole set, with its temporaries a block's size)."""
-    n = lt.n_lumitexels
+    ranks within each lumitexel, ``chunk`` lumitexels at a time: a stable sort, so the
+    same ranks as over the whole set, with its temporaries a chunk's size)."""
     keep = np.asarray(w) >= LEAVE_OUT
-    for a in range(0, n, block):
-        b = min(n, a + block)
+    for a, b in chunks(lt.n_lumitexels, chunk):
         s0, s1 = int(lt.offsets[a]), int(lt.offsets[b])
         counts = np.diff(lt.offsets[a : b + 1])
         owner = np.repeat(np.arange(b - a), counts)

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from ..constants import tol
-from .samples import sample_index
+from .samples import CHUNK, chunks, sample_index
 
 
 def clamp_params(params, fmax=None):
@@ -45,10 +45,6 @@ def clamp_params(params, fmax=None):
     return p
 
 
-#: Lumitexels per block of :func:`observed_fmax`'s pass.
-FMAX_BLOCK = 1 << 17
-
-
 def sample_brdf_values(lt, lum) -> np.ndarray:
     """BRDF values ``r / u_z`` (the largest channel) of the samples of lumitexels ``lum``
     lit at ``u_z >= 0.1``: (k,) float64, empty when none is."""
@@ -60,21 +56,16 @@ def sample_brdf_values(lt, lum) -> np.ndarray:
     return lt.reflectance[idx[keep]].astype(np.float64).max(axis=1) / uz[keep]
 
 
-def observed_fmax(lt, lum, values=None) -> float:
+def observed_fmax(lt, lum, values=None, chunk: int = CHUNK) -> float:
     """``tol.peak_factor`` times the largest BRDF value ``r / u_z`` (``u_z >= 0.1``) of the
     samples of lumitexels ``lum``: the bound of :func:`clamp_params` for their fits
-    (``values``: their :func:`sample_brdf_values`, when already computed)."""
-    if values is None:  # the maximum over blocks of lumitexels: the same number, and
-        # memory flat in the samples (all of a 12 M-sample set at once: ~1 GB of temporaries)
+    (``values``: their :func:`sample_brdf_values`, when already computed; else the
+    maxima of ``chunk`` lumitexels at a time: the same maximum, with memory flat in the
+    samples instead of ~1 GB of temporaries for a 12 M-sample set)."""
+    if values is None:
         lum = np.asarray(lum, dtype=np.int64)
-        f_max = None
-        for a in range(0, lum.size, FMAX_BLOCK):
-            f = sample_brdf_values(lt, lum[a : a + FMAX_BLOCK])
-            if f.size:
-                f_max = float(f.max()) if f_max is None else max(f_max, float(f.max()))
-        if f_max is None:
-            return float("inf")
-        return float(tol.peak_factor * max(f_max, 1e-300))
+        parts = (sample_brdf_values(lt, lum[a:b]) for a, b in chunks(lum.size, chunk))
+        values = np.array([f.max() for f in parts if f.size])
     if not values.size:
         return float("inf")
     return float(tol.peak_factor * max(float(values.max()), 1e-300))
