@@ -82,14 +82,13 @@ def main():
                 for v, tv in zip(cal.views, truth["views"], strict=True)]  # fmt: skip
         print(f"  light position from spheres: mean {np.mean(errs):.2f} cm, median "
               f"{np.median(errs):.2f} cm, max {np.max(errs):.2f} cm (light ~3 m away)")  # fmt: skip
-        response_rows(cap_dir, raw_views=json.loads((cap_dir / "capture.json").read_text())
-                      ["views"])  # fmt: skip
+        raw = json.loads((cap_dir / "capture.json").read_text())
+        response_rows(cap_dir, raw["views"])
         import cv2
 
         g = np.asarray(json.loads((Path(tmp) / "cal" / "calibration.json").read_text())
                        ["response"]["g"])  # fmt: skip
         ours, base = [], []
-        raw = json.loads((cap_dir / "capture.json").read_text())
         for v, rv in zip(cal.views, raw["views"], strict=True):
             ref = read_exr(cap_dir / "images" / f"{v.id}.exr")
             ok = ref.max(axis=2) > 0.05 * ref.max()
