@@ -17,13 +17,18 @@ of ours' lumitexel set; the Lambertian prediction is ``albedo_c max(0, l . n)``)
 and the ratio ours / Lambertian.  Printed as the README's markdown table: our row and
 the Woodham row measured here, the published rows beside them.
 
+``--quantization auto round`` runs every object once per way of reading the 8-bit
+codes (:func:`lumitexel.imageio.dequantize`; ``auto``, the loader's default, reads the
+shared 8-bit copies as truncated, ``round`` as ``c / 255`` as before 2026-12-23) and
+prints the rows of each, so the two are compared in one run.
+
 ``--stride K`` keeps the pixels with ``row % K == 0`` and ``column % K == 0`` (K^2 fewer)
 for quick runs; ``--robust``, ``--shadows`` and ``--min-code`` select the robust fit, the
 cast shadows of the integrated depth and the dark-sample handling (docs/robust-fitting.md).
 
 Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
       [--folders PATH ...] [--robust off|cauchy|tukey] [--shadows] [--min-code K]
-      [--subset-samples N] [--no-heldout]
+      [--subset-samples N] [--quantization auto round floor] [--no-heldout]
 """
 
 from __future__ import annotations
@@ -80,9 +85,9 @@ def rel_rms(pred, obs):
     return float(np.sqrt(np.sum((pred - obs) ** 2) / np.sum(obs.astype(np.float64) ** 2)))
 
 
-def run_object(folder, args):
+def run_object(folder, args, quantization="auto"):
     t0 = time.perf_counter()
-    ps = subsample(load_photometric_stereo(folder), args.stride)
+    ps = subsample(load_photometric_stereo(folder, quantization=quantization), args.stride)
     if ps.normals is None:
         raise SystemExit(f"{folder}: no Normal_gt.mat / normal.txt")
     with warnings.catch_warnings():
@@ -102,7 +107,7 @@ def run_object(folder, args):
     t_fit = time.perf_counter() - t
     e_ours = angular(sv.normals.astype(np.float64), gt_flat[pixel_of(lt, shape)])
     res = {"name": ps.name, "pixels": lt.n_lumitexels, "ls": e_ls, "ours": e_ours,
-           "t_fit": t_fit, "info": info}  # fmt: skip
+           "t_fit": t_fit, "info": info, "quantization": ps.quantization}  # fmt: skip
     if not args.no_heldout:
         held = np.isin(lt.image, HELDOUT)
         train, tr_idx = lt.select_samples(~held)
@@ -167,6 +172,9 @@ def main():
     ap.add_argument("--subset-samples", type=int, default=None,
                     help="ClusterOptions.subset_samples: the splitting subset holds at most "
                     "about this many samples (0: no bound; default: the library's)")  # fmt: skip
+    ap.add_argument("--quantization", nargs="+", default=["auto"],
+                    choices=("auto", "round", "floor"), help="how the 8-bit codes are read, "
+                    "one run per value (default auto: the loader's)")  # fmt: skip
     ap.add_argument("--no-heldout", action="store_true")
     args = ap.parse_args()
     args.no = NormalOptions(**({} if args.round_pfa is None
@@ -183,24 +191,14 @@ def main():
             raise SystemExit(f"{f}: not found (../shared is absent?)")
         folders.append(f)
     folders += list(args.folders)
-    results = []
+    results = {q: [] for q in args.quantization}
     for f in folders:
-        r = run_object(f, args)
-        results.append(r)
-        line = (f"{r['name']}: {r['pixels']} pixels; Lambertian mean {r['ls'].mean():.2f} "
-                f"median {np.median(r['ls']):.2f}; ours mean {r['ours'].mean():.2f} median "
-                f"{np.median(r['ours']):.2f} deg")  # fmt: skip
-        if "held_ours" in r:
-            line += (f"; held-out rel. RMS ours {r['held_ours']:.4f}, Lambertian "
-                     f"{r['held_ls']:.4f}, ratio {r['held_ours'] / r['held_ls']:.3f}")  # fmt: skip
-        line += f"; fit {r['t_fit']:.0f} s, total {r['t_total']:.0f} s"
-        if r["info"]:
-            info = {
-                k: v for k, v in r["info"].items() if k not in ("left_out_per_lumitexel", "plain")
-            }
-            line += f"; robust {info}"
-        print(line, flush=True)
-    names = [r["name"].replace("PNG", "") for r in results]
+        for q in args.quantization:
+            r = run_object(f, args, q)
+            results[q].append(r)
+            print(object_line(r, q), flush=True)
+    first = results[args.quantization[0]]
+    names = [r["name"].replace("PNG", "") for r in first]
     print()
     print(f"stride {args.stride}, robust {args.robust}, shadows {args.shadows}, "
           f"min_code {args.min_code}, "
@@ -215,15 +213,34 @@ def main():
         mean = f"{np.mean(known):.2f}" if len(known) == len(vals) else ""
         print(f"| {label} | " + " | ".join(cells) + f" | {mean} |")
 
-    row("least squares (measured here)", [r["ls"].mean() for r in results])
-    row("**ours**", [r["ours"].mean() for r in results])
-    row("ours, median", [float(np.median(r["ours"])) for r in results])
+    for q, res in results.items():
+        tag = f", codes {q}" if len(results) > 1 else ""
+        row(f"least squares (measured here{tag})", [r["ls"].mean() for r in res])
+        row(f"**ours**{tag}", [r["ours"].mean() for r in res])
+        row(f"ours, median{tag}", [float(np.median(r["ours"])) for r in res])
     for label, vals in PUBLISHED.items():
         pub = dict(zip(OBJECTS, vals, strict=True))
         row(f"{label} (published, 16-bit)", [pub.get(n) for n in names])
-    if all("held_ours" in r for r in results):
-        row("held-out rel. RMS, ours / Lambertian", [r["held_ours"] / r["held_ls"]
-                                                     for r in results])  # fmt: skip
+    for q, res in results.items():
+        if all("held_ours" in r for r in res):
+            tag = f", codes {q}" if len(results) > 1 else ""
+            row(f"held-out rel. RMS, ours / Lambertian{tag}",
+                [r["held_ours"] / r["held_ls"] for r in res])  # fmt: skip
+
+
+def object_line(r, q):
+    """One object's figures, as printed when it is done."""
+    line = (f"{r['name']} (codes {q}: {r['quantization']}): {r['pixels']} pixels; Lambertian "
+            f"mean {r['ls'].mean():.2f} median {np.median(r['ls']):.2f}; ours mean "
+            f"{r['ours'].mean():.2f} median {np.median(r['ours']):.2f} deg")  # fmt: skip
+    if "held_ours" in r:
+        line += (f"; held-out rel. RMS ours {r['held_ours']:.4f}, Lambertian "
+                 f"{r['held_ls']:.4f}, ratio {r['held_ours'] / r['held_ls']:.3f}")  # fmt: skip
+    line += f"; fit {r['t_fit']:.0f} s, total {r['t_total']:.0f} s"
+    if r["info"]:
+        info = {k: v for k, v in r["info"].items() if k not in ("left_out_per_lumitexel", "plain")}
+        line += f"; robust {info}"
+    return line
 
 
 if __name__ == "__main__":

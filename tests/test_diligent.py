@@ -21,8 +21,8 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def load(stride=3):
-    ps = load_photometric_stereo(BALL)
+def load(stride=3, quantization="auto"):
+    ps = load_photometric_stereo(BALL, quantization=quantization)
     rows, cols = np.indices(ps.mask.shape)
     ps.mask &= (rows % stride == 0) & (cols % stride == 0)
     return ps
@@ -40,17 +40,33 @@ def errors(lt, ps, normals):
 
 
 def test_samples_are_pixels_divided_by_the_light_intensity():
-    ps = load()
-    lt = lumitexels(ps)
+    # the 8-bit copies are the 16-bit originals shifted right by 8 bits: by default a
+    # code c is read as its interval's mean (c + 1/2) / 256, with "round" as c / 255
     rows = np.loadtxt(BALL / "light_intensities.txt")  # RGB per light
-    pick = np.random.default_rng(0).choice(lt.n_samples, 50, replace=False)
-    owner = lt.sample_lumitexel()
-    for i in pick:
-        j = int(lt.image[i])
-        col, row = lt.texel[owner[i]].astype(int)
-        with Image.open(BALL / f"{j + 1:03d}.png") as im:  # read independently (Pillow)
-            px = np.asarray(im.convert("RGB"), dtype=np.float64)[row, col] / 255.0
-        np.testing.assert_allclose(lt.reflectance[i], px / rows[j], rtol=1e-6)
+    for quantization, value in (("auto", lambda c: np.where(c > 0, (c + 0.5) / 256, 0.0)),
+                                ("round", lambda c: c / 255.0)):  # fmt: skip
+        ps = load(quantization=quantization)
+        lt = lumitexels(ps)
+        pick = np.random.default_rng(0).choice(lt.n_samples, 50, replace=False)
+        owner = lt.sample_lumitexel()
+        for i in pick:
+            j = int(lt.image[i])
+            col, row = lt.texel[owner[i]].astype(int)
+            with Image.open(BALL / f"{j + 1:03d}.png") as im:  # read independently (Pillow)
+                px = value(np.asarray(im.convert("RGB"), dtype=np.float64)[row, col])
+            np.testing.assert_allclose(lt.reflectance[i], px / rows[j], rtol=1e-6)
+
+
+def test_truncated_codes_lower_the_lambertian_error():
+    # reading the shifted copies' codes as c / 255 biases the dark (grazing) samples low
+    # and tilts least-squares normals towards the bright lights; against Normal_gt
+    err = {}
+    for q in ("auto", "round"):
+        ps = load(quantization=q)
+        lt = lumitexels(ps)
+        err[q] = errors(lt, ps, woodham(lt)[0]).mean()
+    # measured on every 3rd pixel: 2.88 against 3.48 degrees (every 2nd: 2.93 / 3.53)
+    assert err["auto"] < err["round"] - 0.4, err
 
 
 def test_woodham_on_the_ball_and_the_intensities_matter():

@@ -8,6 +8,7 @@ from PIL import Image
 
 from lumitexel import InputError
 from lumitexel.imageio import (
+    dequantize,
     read_exr,
     read_exr_channels,
     read_linear_image,
@@ -117,6 +118,29 @@ def test_read_rgb_of_8_and_16_bit_and_tga(tmp_path):
     np.testing.assert_allclose(img[0, :, 0], [0.0, 1.0, 0.2], atol=1e-7)
     with pytest.raises(InputError, match="image not found"):
         read_rgb(tmp_path / "none.png")
+
+
+def test_dequantize_truncated_codes_is_the_mean_of_each_codes_interval():
+    # the 16-bit values 0 .. 65535, truncated to 8 bits by a shift (DiLiGenT's copies):
+    # each 8-bit code holds 256 of them, and their mean is (c + 1/2) / 256 of full scale
+    v16 = np.arange(65536)
+    code = (v16 >> 8).astype(np.float64)
+    img = np.tile((code / 255.0)[:, None], (1, 3)).astype(np.float32)
+    out = dequantize(img, 8, "floor")
+    assert out.dtype == np.float32
+    mean = np.array([np.mean(v16[(v16 >> 8) == c]) / 65535.0 for c in range(256)])
+    # (c + 1/2) / 256 is the continuous interval's mean: the 16-bit codes' mean differs
+    # by under one 16-bit code (1 / 65535 = 1.5e-5), where the two scales' tops differ
+    np.testing.assert_allclose(out[::256, 0][1:], mean[1:], rtol=0, atol=1e-5)
+    assert np.all(out[:256] == 0.0)  # code 0: below one code, left as black
+    # rounding (a camera's converter): c / 255 is already the mean; returned as read
+    np.testing.assert_array_equal(dequantize(img, 8, "round"), img)
+    f32 = np.array([[[0.3, 0.2, 0.1]]], np.float32)
+    np.testing.assert_array_equal(dequantize(f32, 32, "floor"), f32)  # a float image
+    v = np.array([[[0, 1, 65535]]]) / 65535.0
+    np.testing.assert_allclose(dequantize(v, 16, "floor")[0, 0], [0, 1.5 / 65536, 65535.5 / 65536])
+    with pytest.raises(InputError, match="quantization must be one of round, floor"):
+        dequantize(img, 8, "ceil")
 
 
 def test_write_png_is_rgb_for_pillow(tmp_path):

@@ -20,8 +20,9 @@ PSM = SHARED / "data" / "psmImages"
 needs_psm = pytest.mark.skipif(not (PSM / "lights.txt").is_file(), reason="../shared absent")
 
 
-def _sphere_folder(tmp_path, k=8, size=64, seed=0):
-    """A DiLiGenT-layout folder: a Lambertian sphere under k lights, 16-bit PNGs."""
+def _sphere_folder(tmp_path, k=8, size=64, seed=0, bits=16):
+    """A DiLiGenT-layout folder: a Lambertian sphere under k lights, 16-bit PNGs (``bits``
+    8: the 16-bit images shifted right by 8 bits, as DiLiGenT's 8-bit copies)."""
     rng = np.random.default_rng(seed)
     # lights in the data set's frame: x right, y up, z towards the viewer
     lights = rng.normal(size=(k, 3))
@@ -38,7 +39,9 @@ def _sphere_folder(tmp_path, k=8, size=64, seed=0):
     for i in range(k):
         shade = np.clip(normal @ lights[i], 0, None)[..., None] * albedo * intens[i]
         img = np.where(inside[..., None], shade, 0.0)
-        cv2.imwrite(str(tmp_path / f"{i + 1:03d}.png"), (img[..., ::-1] * 65535).astype(np.uint16))
+        v16 = (img[..., ::-1] * 65535).astype(np.uint16)
+        cv2.imwrite(str(tmp_path / f"{i + 1:03d}.png"),
+                    v16 if bits == 16 else (v16 >> 8).astype(np.uint8))  # fmt: skip
     cv2.imwrite(str(tmp_path / "mask.png"), (inside * 255).astype(np.uint8))
     np.savetxt(tmp_path / "light_directions.txt", lights)
     np.savetxt(tmp_path / "light_intensities.txt", intens)
@@ -65,6 +68,35 @@ def test_diligent_folder_roundtrip(tmp_path):
     _, alb, _ = woodham(lt)
     np.testing.assert_allclose(np.median(alb[ok], axis=0), albedo, rtol=2e-3)
     np.testing.assert_allclose(ps.normals[rows, cols], true, atol=1e-6)
+
+
+def test_truncated_8bit_diligent_copies_are_read_without_bias(tmp_path):
+    # DiLiGenT's 8-bit copies (16-bit originals shifted right by 8 bits): read as
+    # c / 255, every value is low by half a code on average, most in relative terms on
+    # the dark (grazing) samples, which tilts Lambertian normals towards the bright lights
+    lights, intens, normal, inside, albedo = _sphere_folder(tmp_path, k=12, bits=8, seed=3)
+    assert load_photometric_stereo(tmp_path).quantization == "floor"  # auto
+    truth = np.zeros((12, 64, 64, 3))
+    for i in range(12):
+        shade = np.clip(normal @ lights[i], 0, None)[..., None] * albedo * intens[i]
+        truth[i] = np.floor(np.where(inside[..., None], shade, 0.0) * 65535) / 65535
+    true_n = normal * [1, -1, -1]
+    bias, err = {}, {}
+    for q in ("floor", "round"):
+        ps = load_photometric_stereo(tmp_path, quantization=q)
+        dark = (ps.images > 0) & (truth < 20 / 255)  # codes 1-19: the grazing samples
+        bias[q] = np.mean(ps.images[dark] - truth[dark]) * 255  # in 8-bit codes
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            lt = photometric_lumitexels(ps, normals="woodham", min_samples=6)
+        cols, rows = lt.texel[:, 0].astype(int), lt.texel[:, 1].astype(int)
+        cos = np.clip(np.sum(lt.normal * true_n[rows, cols], axis=1), -1, 1)
+        err[q] = np.degrees(np.arccos(cos)).mean()
+    # the mean of each code's interval is unbiased up to the sampling noise (a code's
+    # spread 0.29 over ~1e4 dark values: 0.003 codes); c / 255 is low by 1/2 - c / 256
+    # codes, 0.43-0.50 here (measured: 0.007 and -0.447)
+    assert abs(bias["floor"]) < 0.02 and -0.5 < bias["round"] < -0.42, bias
+    assert err["floor"] < 0.7 * err["round"], err  # measured 0.108 against 0.229 deg
 
 
 def test_loader_errors(tmp_path):

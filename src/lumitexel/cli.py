@@ -261,7 +261,7 @@ def _cmd_resample(args) -> int:
     from .options import PhotometricOptions
 
     po = _options(args, PhotometricOptions)
-    ps = load_photometric_stereo(args.capture)
+    ps = load_photometric_stereo(args.capture, quantization=po.quantization)
     lt = photometric_lumitexels(
         ps, normals=po.normals, min_samples=po.min_samples, min_code=po.min_code
     )

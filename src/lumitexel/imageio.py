@@ -10,7 +10,9 @@
   or the curve of ``lumitexel calibrate``); an 8-bit file without one is refused.
 - :func:`read_rgb`: any RGB photograph (TGA via Pillow, else OpenCV) scaled to [0, 1]
   with its bit depth, for data sets whose 8-bit images are taken as linear
-  (photometric stereo).
+  (photometric stereo); :func:`dequantize`: its integer codes as the mean of the
+  values each code stands for, for images rounded (a camera's) or truncated from a
+  deeper original (e.g. 16-bit values shifted right by 8 bits).
 - :func:`write_png`: an 8- or 16-bit PNG, atomically; :func:`srgb_encode`: the sRGB
   transfer function for 8-bit display images of linear values.
 
@@ -434,6 +436,46 @@ def read_rgb(path) -> tuple[np.ndarray, int]:
     if arr.dtype == np.uint8:
         return arr.astype(np.float32) / 255.0, 8
     return arr.astype(np.float32), 32
+
+
+#: How an integer image's codes were made from the values (:func:`dequantize`).
+QUANTIZATIONS = ("round", "floor")
+
+
+def dequantize(img, bit_depth: int, quantization: str = "round") -> np.ndarray:
+    """The values an integer image's codes stand for, from :func:`read_rgb`'s output.
+
+    Parameters
+    ----------
+    img : (H, W, 3) float
+        ``read_rgb``'s values: codes ``c`` over ``2^b - 1``.
+    bit_depth : int
+        ``b``: 8 or 16 (32, a float image, is returned unchanged).
+    quantization : {"round", "floor"}
+        ``"round"``: each code is the value rounded to the nearest code (a camera's
+        converter), so ``c / (2^b - 1)`` is its mean and ``img`` is returned unchanged.
+        ``"floor"``: the code is the value truncated, ``c = floor(2^b v)`` (an image cut
+        from a deeper one by a shift, as the 8-bit DiLiGenT copies: every pixel the 16-bit
+        original shifted right by 8 bits); the code then stands for
+        ``[c, c + 1) / 2^b``, whose mean ``(c + 1/2) / 2^b`` is returned.  Reading such an
+        image as ``c / (2^b - 1)`` biases every value low by half a code: 5 % at code 10,
+        so dark samples (grazing light) pull photometric-stereo normals towards the
+        brighter lights.  Code 0 stays 0 (below one code: mostly shadow, left out as
+        black by the photometric loaders).
+
+    Returns
+    -------
+    (H, W, 3) float32
+    """
+    if quantization not in QUANTIZATIONS:
+        raise InputError(
+            f"quantization must be one of {', '.join(QUANTIZATIONS)}, got {quantization!r}"
+        )
+    if quantization == "round" or int(bit_depth) not in (8, 16):
+        return np.asarray(img, dtype=np.float32)
+    top = 2.0 ** int(bit_depth)
+    code = np.rint(np.asarray(img, dtype=np.float64) * (top - 1.0))
+    return np.where(code > 0.0, (code + 0.5) / top, 0.0).astype(np.float32)
 
 
 def write_png(path, img) -> Path:

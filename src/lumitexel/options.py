@@ -700,6 +700,12 @@ class PhotometricOptions(Options):
     min_code: float = option(0.0, "photometric stereo: drop samples darker than this many "
                              "codes of the images' bit depth (coarse 8-bit dark samples, "
                              "mostly shadow; 0 keeps all)", low=0.0)  # fmt: skip
+    quantization: str = option("auto", "photometric stereo: how the integer codes were made "
+                               "(round: a camera's rounding, c / (2^b - 1); floor: truncated "
+                               "from a deeper original, (c + 1/2) / 2^b; auto: floor for "
+                               "8-bit images in a DiLiGenT folder, whose originals are "
+                               "16-bit, round otherwise)",
+                               choices=("auto", "round", "floor"))  # fmt: skip
 
 
 @dataclass

@@ -15,7 +15,10 @@ pipeline and the report:
 - **DiLiGenT**: ``001.png ...`` (or the names in ``filenames.txt``),
   ``light_directions.txt`` (one direction per line), ``light_intensities.txt``
   (RGB per line), ``mask.png``; optional ground-truth normals ``Normal_gt.mat`` or
-  ``normal.txt``.  16-bit PNGs scaled to [0, 1].
+  ``normal.txt``.  16-bit PNGs scaled to [0, 1].  8-bit copies in this layout (the
+  cropped DiLiGenT copies of learning papers: every pixel the 16-bit original shifted
+  right by 8 bits) are truncated, not rounded, and are read as such by default
+  (``quantization``, :func:`lumitexel.imageio.dequantize`).
 
 Conventions.  Both layouts give light directions in a camera frame with x right, y up
 and z towards the viewer; lumitexel works in the OpenCV camera frame (x right, y down,
@@ -41,7 +44,7 @@ from .capture import FORMAT, VERSION, Capture, load_capture
 from .errors import InputError
 from .files import write_json
 from .geometry import Mesh, write_obj
-from .imageio import read_rgb, write_exr, write_png
+from .imageio import QUANTIZATIONS, dequantize, read_rgb, write_exr, write_png
 from .lumitexels import LumitexelSet
 
 __all__ = [
@@ -78,6 +81,8 @@ class PhotometricStereo:
         Ground-truth normals (OpenCV frame) when the data set has them.
     name : str
     bit_depth : int
+    quantization : {"round", "floor"}
+        How the integer codes were read (:func:`lumitexel.imageio.dequantize`).
     """
 
     images: np.ndarray
@@ -87,6 +92,7 @@ class PhotometricStereo:
     normals: np.ndarray | None = None
     name: str = ""
     bit_depth: int = 8
+    quantization: str = "round"
 
 
 def _read_mask(path: Path, shape) -> np.ndarray:
@@ -196,13 +202,19 @@ def _load_diligent(folder: Path) -> PhotometricStereo:
     )
 
 
-def load_photometric_stereo(path) -> PhotometricStereo:
+def load_photometric_stereo(path, quantization: str = "auto") -> PhotometricStereo:
     """Load a psmImages object (its ``OBJ.txt``) or a DiLiGenT-layout folder.
 
     Parameters
     ----------
     path : str or Path
         ``psmImages/OBJ.txt``, the folder ``psmImages/OBJ``, or a DiLiGenT folder.
+    quantization : {"auto", "round", "floor"}
+        How the images' integer codes map to values
+        (:func:`lumitexel.imageio.dequantize`).  ``"auto"``: ``"floor"`` for 8-bit images
+        in a DiLiGenT-layout folder (DiLiGenT's photographs are 16-bit; its 8-bit copies
+        are the originals shifted right by 8 bits, i.e. truncated), ``"round"`` for
+        everything else (psmImages, 16-bit and float images).
 
     Returns
     -------
@@ -213,19 +225,30 @@ def load_photometric_stereo(path) -> PhotometricStereo:
     InputError
         Naming the file and line of any problem.
     """
+    if quantization not in ("auto", *QUANTIZATIONS):
+        raise InputError(f"quantization must be 'auto' or one of {', '.join(QUANTIZATIONS)}, "
+                         f"got {quantization!r}")  # fmt: skip
     path = Path(path)
+    ps = diligent = None
     if path.is_file() and path.suffix == ".txt":
-        return _load_psm(path)
-    if path.is_dir():
+        ps = _load_psm(path)
+    elif path.is_dir():
         if (path / "light_directions.txt").is_file():
-            return _load_diligent(path)
-        txt = path.with_suffix(".txt")
-        if (path.parent / "lights.txt").is_file() and txt.is_file():
-            return _load_psm(txt)  # psmImages/OBJ folder given instead of OBJ.txt
-    raise InputError(
-        f"{path}: not a photometric-stereo data set (expected a psmImages OBJ.txt or a "
-        "folder with light_directions.txt)"
-    )
+            ps, diligent = _load_diligent(path), True
+        elif (path.parent / "lights.txt").is_file() and path.with_suffix(".txt").is_file():
+            ps = _load_psm(path.with_suffix(".txt"))  # psmImages/OBJ given instead of OBJ.txt
+    if ps is None:
+        raise InputError(
+            f"{path}: not a photometric-stereo data set (expected a psmImages OBJ.txt or a "
+            "folder with light_directions.txt)"
+        )
+    if quantization == "auto":
+        quantization = "floor" if diligent and ps.bit_depth == 8 else "round"
+    if quantization != "round":
+        for i in range(ps.images.shape[0]):  # one image at a time: memory stays flat
+            ps.images[i] = dequantize(ps.images[i], ps.bit_depth, quantization)
+    ps.quantization = quantization
+    return ps
 
 
 def photometric_lumitexels(

@@ -351,7 +351,10 @@ def reconstruct(
         # the chunked run keeps the set in a Zarr store: its own key (outputs in another form;
         # "2": its project and normals stages run the cluster prior and the robust rounds
         # now, so a work directory of a chunked run before them redoes its stages)
-        k_res = _key("resample", p_res, up, __version__, *(["zarr", 2] if dist else []))
+        # a photometric set's 8-bit DiLiGenT copies are read as truncated codes since
+        # 2026-12-23 (photometric.load_photometric_stereo's "auto"): a new key for them
+        k_res = _key("resample", p_res, up, __version__, *(["zarr", 2] if dist else []),
+                     *(["quantization-auto"] if photometric else []))  # fmt: skip
         if photometric:
             run.run("resample", k_res, p_res, {"capture": up},
                     lambda out: _resample_photometric(doc, out, say, dist))  # fmt: skip
@@ -593,6 +596,9 @@ def _resample_photometric(src, out, say, dist=None):
     and the report (:func:`lumitexel.photometric.photometric_capture`)."""
 
     ps = load_photometric_stereo(src)
+    if ps.quantization != "round":
+        say(f"{ps.name}: {ps.bit_depth}-bit codes read as truncated from a deeper original "
+            "((c + 1/2) / 2^b; quantization auto)")  # fmt: skip
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         lt = photometric_lumitexels(ps, normals="woodham")
@@ -601,7 +607,8 @@ def _resample_photometric(src, out, say, dist=None):
     size = int(max(ps.mask.shape))
     hist = np.bincount(lt.counts).tolist()
     summary = {"lumitexels": lt.n_lumitexels, "samples": lt.n_samples, "dropped": {},
-               "samples_per_lumitexel_histogram": hist, "texture_size": size}  # fmt: skip
+               "samples_per_lumitexel_histogram": hist, "texture_size": size,
+               "quantization": ps.quantization}  # fmt: skip
     if dist is not None:  # the chunked run: the set as a store
         lt = write_store(lt, out / "lumitexels.zarr")
         lt = open_store(lt)
