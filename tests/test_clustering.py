@@ -337,3 +337,35 @@ def test_weighting_auto_picks_relative_on_multiplicative_noise_and_equals_it():
     np.testing.assert_array_equal(auto.labels, uni.labels)
     test = weighting_test(noise_model_sums(noisy, uni.labels, uni.brdfs, 0.05))
     assert test == auto.parameters["weighting_test"] and test["delta"] < 0
+
+
+def test_warm_start_recovers_materials_from_perturbed_labels_and_brdfs():
+    """A warm start (an earlier fit's labels and BRDFs, no splitting) refits, reclusters
+    globally (Eq. 10) and fits to convergence: from 15 % wrong labels and BRDFs off by
+    30 % it reaches the materials and the fit of a clustering from scratch."""
+    exps = [10.0, 40.0, 160.0]
+    brdfs = [Lafortune.modified_phong([0.2, 0.2, 0.2], [n]) for n in exps]
+    syn = synthetic_lumitexels(brdfs, n_lumitexels=1500, noise=0.02, seed=2)
+    rng = np.random.default_rng(0)
+    labels = syn.labels.copy()
+    wrong = rng.random(labels.size) < 0.15
+    labels[wrong] = (labels[wrong] + rng.integers(1, 3, wrong.sum())) % 3
+    off = [Lafortune.modified_phong([0.26, 0.14, 0.2], [1.3 * n]) for n in exps]
+    warm = cluster(syn.lumitexels, 3, start=(labels, off))
+    acc, owner = _match(warm.labels, syn.labels, 3)
+    assert acc >= 0.99 and list(owner) == [0, 1, 2]  # the start's cluster order is kept
+    for j, b in enumerate(warm.brdfs):
+        np.testing.assert_allclose(b.n.mean(), exps[j], rtol=0.03)
+    assert warm.history[0]["step"] == "warm start"
+    assert not any("split" in h["step"] for h in warm.history)
+    fresh = cluster(syn.lumitexels, 3, seed=0)
+    assert warm.errors.sum() <= fresh.errors.sum() * 1.001  # the same optimum, or lower
+
+
+def test_warm_start_checks():
+    brdfs = [Lafortune.modified_phong([0.2, 0.2, 0.2], [n]) for n in (10.0, 40.0)]
+    syn = synthetic_lumitexels(brdfs, n_lumitexels=200, noise=0.02, seed=2)
+    with pytest.raises(InputError, match="warm start needs 200 labels"):
+        cluster(syn.lumitexels, 2, start=(syn.labels[:10], brdfs))
+    with pytest.raises(InputError, match="not 'auto'"):
+        cluster(syn.lumitexels, 2, weighting="auto", start=(syn.labels, brdfs))

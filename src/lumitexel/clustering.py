@@ -297,6 +297,7 @@ def cluster(
     options: ClusterOptions | None = None,
     fit_options: dict | None = None,
     progress: Callable[[str], None] | None = None,
+    start=None,
     **overrides,
 ) -> Clustering:
     """Cluster lumitexels into materials by split–recluster–fit (§7).
@@ -345,6 +346,13 @@ def cluster(
         Extra keyword arguments of :func:`~lumitexel.fitting.fit_brdf`.
     progress : callable, optional
         Called with a one-line message after each step.
+    start : (labels, brdfs), optional
+        A warm start: every lumitexel's cluster ``labels`` (n,) and the clusters' BRDFs
+        (a list of Lafortune), e.g. the clustering of an earlier fit of the same
+        lumitexels.  No subset is split: the clusters are refitted from ``brdfs`` on
+        their lumitexels, then reclustered globally (Eq. 10) and fitted to convergence
+        as after the growth phase.  ``weighting="auto"`` is not tested again: pass the
+        earlier clustering's choice.
 
     Returns
     -------
@@ -355,7 +363,7 @@ def cluster(
     if materials is not None:
         overrides["materials"] = materials
     opts = ClusterOptions.resolve(options, overrides, where="cluster")
-    return cluster_with(ClusterOps(lumitexels), opts, fit_options, progress)
+    return cluster_with(ClusterOps(lumitexels), opts, fit_options, progress, start=start)
 
 
 class ClusterOps:
@@ -531,6 +539,7 @@ def cluster_with(
     opts: ClusterOptions,
     fit_options: dict | None = None,
     progress: Callable[[str], None] | None = None,
+    start=None,
 ) -> Clustering:
     """The steps of :func:`cluster` with the per-lumitexel work done by ``ops``.
 
@@ -539,7 +548,15 @@ def cluster_with(
     (:class:`lumitexel.scaleout.ChunkedOps`: a chunked store, the splitting on the subset
     in one task, the assignments of the growth phase per block of lumitexels and the
     refits over all lumitexels as chunked LM), so both run the same sequence of steps.
+    ``start``: the warm start of :func:`cluster`.
     """
+    if start is not None:
+        if opts.weighting == "auto":
+            raise InputError("cluster: a warm start takes the earlier clustering's weighting "
+                             "(uniform or relative), not 'auto'")  # fmt: skip
+        if len(start[1]) == 0 or np.asarray(start[0]).shape != (ops.n_lumitexels,):
+            raise InputError(f"cluster: a warm start needs {ops.n_lumitexels} labels and "
+                             "at least one BRDF")  # fmt: skip
     if opts.weighting == "auto":
         return _cluster_auto(ops, opts, fit_options, progress)
     n = ops.n_lumitexels
@@ -564,11 +581,20 @@ def cluster_with(
     if opts.subset_samples > 0 and ops.n_samples > opts.subset_samples:
         per = ops.n_samples / n
         subset = min(subset, max(2 * target * min_cluster_size, int(opts.subset_samples / per)))
-    sub = ops.subset(subset, seed)
-    labels, fits = ops.split_phase(run, sub, lobes, target, opts)
-    # growth: all lumitexels, refit, global reclustering on the full set
     everything = np.arange(n, dtype=np.int64)
-    if sub.size < everything.size:
+    if start is not None:  # warm start: (labels, BRDFs) of every lumitexel, no splitting
+        labels = np.asarray(start[0], dtype=np.int64)
+        fits = [run.fit(everything[labels == j], b, lobes) for j, b in enumerate(start[1])]
+        sub = everything[:0]
+    else:
+        sub = ops.subset(subset, seed)
+        labels, fits = ops.split_phase(run, sub, lobes, target, opts)
+    # growth: all lumitexels, refit, global reclustering on the full set
+    if start is not None:
+        run.log(everything, labels, fits, "warm start", t0)
+        all_labels, fits = run.recluster(everything, labels, fits, max_global_rounds,
+                                         epsilon, min_cluster_size, t0, last_own=True)  # fmt: skip
+    elif sub.size < everything.size:
         all_labels = np.argmin(run.errors(everything, fits), axis=1)
         fits = [run.fit(everything[all_labels == j], f.brdf, lobes) for j, f in enumerate(fits)]
         run.log(everything, all_labels, fits, "grown to all lumitexels", t0)

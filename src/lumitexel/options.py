@@ -520,6 +520,11 @@ class NormalOptions(Options):
     )  # fmt: skip
     robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "
                                 "project, normal fit again)", low=0, high=10)  # fmt: skip
+    robust_clustering: str = option("fresh", "clustering of each robust round's kept "
+                                    "samples: warm (from the previous fit's labels and "
+                                    "cluster BRDFs: refit and global reclustering, no "
+                                    "splitting) or fresh (split-recluster-fit from scratch)",
+                                    choices=("warm", "fresh"))  # fmt: skip
     robust_iterations: int = option(0, "rounds of normal fit, cluster refit and projection "
                                     "in each robust round (0: normal_iterations)", low=0,
                                     high=20)  # fmt: skip

@@ -431,8 +431,8 @@ class RobustOps:
         return fit_normals(self.lumitexels, svbrdf, opts, clustering=clustering,
                            progress=progress, sample_weights=sample_weights)  # fmt: skip
 
-    def cluster(self, params: dict):
-        return cluster(self.lumitexels, **params)
+    def cluster(self, params: dict, start=None):
+        return cluster(self.lumitexels, start=start, **params)
 
     def project(self, clustering, options: dict) -> SVBRDF:
         return project(self.lumitexels, clustering, **options)
@@ -549,6 +549,10 @@ def fit_normals_robust_with(
                          "(every view direction (0, 0, -1))")  # fmt: skip
     scales = []
     kept = None
+    weighting = cp.get("weighting", "uniform")
+    if weighting == "auto":  # the first clustering's choice
+        weighting = sv.parameters.get("clustering", {}).get("weighting", "uniform")
+        weighting = "uniform" if weighting == "auto" else weighting
     # each round's normal fit: its own rounds (0: normal_iterations) and, with restart
     # "fitted" and cluster_normals "auto", no clustering under Rushmeier normals (the kept
     # set's normals are the fitted ones, which that test has kept every time measured);
@@ -564,7 +568,12 @@ def fit_normals_robust_with(
         say(f"robust round {it + 1}: scale {sigma:.4g}, {kept.left_out:.1%} of the "
             "samples left out")  # fmt: skip
         sub = kept.ops
-        c = sub.cluster(cp)
+        # "warm": from the previous fit's labels and cluster BRDFs (refitted under its
+        # normals), no splitting; the weighting is the first clustering's choice
+        start = None
+        if opts.robust_clustering == "warm" and sv.cluster_brdfs:
+            start = (sv.labels, sv.cluster_brdfs)
+        c = sub.cluster({**cp, "weighting": weighting} if start else cp, start)
         # feeds the round's first fit; only the last round's error chain is the result's
         popts = round_projection(proj, opts)
         if it < int(rounds) - 1:

@@ -332,9 +332,9 @@ def _block(path, a, b, normals):
     return _store(path).read(a, b, normals)
 
 
-def _t_cluster_whole(path, normals, opts):
+def _t_cluster_whole(path, normals, opts, start=None):
     st = _store(path)
-    return cluster(_block(path, 0, st.n_lumitexels, normals), options=opts)
+    return cluster(_block(path, 0, st.n_lumitexels, normals), options=opts, start=start)
 
 
 def _t_obs_sum(path, a, b, normals):
@@ -820,12 +820,13 @@ class ChunkedOps:
         return sum(self.ch.per_block(_t_noise_sums, self._nrm, labels,
                                      extra=(brdfs, relative_floor, mean)))  # fmt: skip
 
-    def cluster_relative(self, opts, fit_options, progress) -> Clustering:
+    def cluster_relative(self, opts, fit_options, progress, start=None) -> Clustering:
         """The clustering with the relative weighting (an explicit one, or
         ``weighting="auto"``'s choice): its per-sample floors use set-wide means, so it is
-        not chunked but runs in one task over the whole set."""
+        not chunked but runs in one task over the whole set (``start``: a warm start,
+        :func:`lumitexel.cluster`)."""
         self.ch.say("cluster: weighting relative is not chunked: one task over the whole set")
-        return self.ch.map(_t_cluster_whole, [(self.ch.path, self._nrm, opts)])[0]
+        return self.ch.map(_t_cluster_whole, [(self.ch.path, self._nrm, opts, start)])[0]
 
     def subset(self, size: int, seed: int) -> np.ndarray:
         """:func:`~lumitexel.clustering.select_lumitexels` from highlight scores computed
@@ -1030,18 +1031,19 @@ def cluster_chunked(
     ch: Chunked,
     options: ClusterOptions | None = None,
     normals=None,
+    start=None,
     **overrides,
 ) -> Clustering:
     """:func:`lumitexel.cluster` over the store of ``ch``: the steps of
     :func:`lumitexel.clustering.cluster_with` with :class:`ChunkedOps` (the splitting on
     its subset in one task, the growth phase's assignments per block, its refits over
     all lumitexels as chunked LM); ``normals`` (n, 3), when given, replace the stored
-    ones."""
+    ones; ``start``: a warm start (:func:`lumitexel.cluster`)."""
     opts = ClusterOptions.resolve(options, overrides, where="cluster")
     ops = ChunkedOps(ch, None if normals is None else np.asarray(normals, dtype=np.float64))
     if opts.weighting == "relative":  # set-wide floors: one task (ChunkedOps.cluster_relative)
-        return ops.cluster_relative(opts, None, ch.say)
-    return cluster_with(ops, opts, None, ch.say)
+        return ops.cluster_relative(opts, None, ch.say, start)
+    return cluster_with(ops, opts, None, ch.say, start=start)
 
 
 def heldout_images(images, fraction: float, seed: int) -> np.ndarray:
@@ -1254,8 +1256,8 @@ class ChunkedRobust:
         return fit_normals_chunked(self.ch, svbrdf, opts, clustering=clustering,
                                    sample_weights=sample_weights)  # fmt: skip
 
-    def cluster(self, params: dict) -> Clustering:
-        return cluster_chunked(self.ch, **params)
+    def cluster(self, params: dict, start=None) -> Clustering:
+        return cluster_chunked(self.ch, start=start, **params)
 
     def project(self, clustering, options: dict) -> SVBRDF:
         return project_chunked(self.ch, clustering, **options)
