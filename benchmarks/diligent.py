@@ -28,7 +28,8 @@ cast shadows of the integrated depth and the dark-sample handling (docs/robust-f
 
 Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
       [--folders PATH ...] [--robust off|cauchy|tukey] [--shadows] [--min-code K]
-      [--subset-samples N] [--quantization auto round floor] [--no-heldout]
+      [--subset-samples N] [--quantization auto round floor]
+      [--robust-clustering warm|fresh] [--no-heldout]
 """
 
 from __future__ import annotations
@@ -175,10 +176,14 @@ def main():
     ap.add_argument("--quantization", nargs="+", default=["auto"],
                     choices=("auto", "round", "floor"), help="how the 8-bit codes are read, "
                     "one run per value (default auto: the loader's)")  # fmt: skip
+    ap.add_argument("--robust-clustering", choices=("warm", "fresh"), default=None,
+                    help="NormalOptions.robust_clustering (default: the library's)")  # fmt: skip
     ap.add_argument("--no-heldout", action="store_true")
     args = ap.parse_args()
-    args.no = NormalOptions(**({} if args.round_pfa is None
-                               else {"round_pfa_lumitexels": args.round_pfa}))  # fmt: skip
+    no = {} if args.round_pfa is None else {"round_pfa_lumitexels": args.round_pfa}
+    if args.robust_clustering:
+        no["robust_clustering"] = args.robust_clustering
+    args.no = NormalOptions(**no)
     args.co = {"weighting": args.weighting} if args.weighting else {}
     if args.subset_samples is not None:
         args.co["subset_samples"] = args.subset_samples

@@ -23,7 +23,8 @@ object, aim 0.9).  ``--select`` also scores the stage a second, inner split of t
 ten training lights would choose (``select_stage``; the pipeline's ``--select-by-heldout``).
 
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
-      [--stride 2] [--seeds 0 1 2] [--configs today plain new scales vpfa round0] [--select]
+      [--stride 2] [--seeds 0 1 2] [--select]
+      [--configs today plain new scales vpfa round0 warm fresh]
 """
 
 from __future__ import annotations
@@ -64,6 +65,9 @@ CONFIGS = {
     # the current defaults with every normal round's PFA on as many lumitexels as the
     # final projection's (before round_pfa_lumitexels, docs/performance.md round 6)
     "round0": ({}, {"round_pfa_lumitexels": 0}),
+    # the robust rounds' clustering warm-started from the previous fit's clusters
+    "warm": ({}, {"robust_clustering": "warm"}),
+    "fresh": ({}, {"robust_clustering": "fresh"}),
 }
 
 

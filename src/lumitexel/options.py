@@ -520,11 +520,14 @@ class NormalOptions(Options):
     )  # fmt: skip
     robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "
                                 "project, normal fit again)", low=0, high=10)  # fmt: skip
-    robust_clustering: str = option("fresh", "clustering of each robust round's kept "
+    robust_clustering: str = option("auto", "clustering of each robust round's kept "
                                     "samples: warm (from the previous fit's labels and "
                                     "cluster BRDFs: refit and global reclustering, no "
-                                    "splitting) or fresh (split-recluster-fit from scratch)",
-                                    choices=("warm", "fresh"))  # fmt: skip
+                                    "splitting), fresh (split-recluster-fit from scratch) or "
+                                    "auto (warm on single-view photometric-stereo sets, "
+                                    "fresh on multi-view captures: the held-out error of "
+                                    "each, docs/robust-fitting.md)",
+                                    choices=("auto", "warm", "fresh"))  # fmt: skip
     robust_iterations: int = option(0, "rounds of normal fit, cluster refit and projection "
                                     "in each robust round (0: normal_iterations)", low=0,
                                     high=20)  # fmt: skip

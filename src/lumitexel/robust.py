@@ -549,6 +549,9 @@ def fit_normals_robust_with(
                          "(every view direction (0, 0, -1))")  # fmt: skip
     scales = []
     kept = None
+    warm = opts.robust_clustering == "warm"
+    if opts.robust_clustering == "auto":  # held-out error, docs/robust-fitting.md
+        warm = ops.single_view()
     weighting = cp.get("weighting", "uniform")
     if weighting == "auto":  # the first clustering's choice
         weighting = sv.parameters.get("clustering", {}).get("weighting", "uniform")
@@ -571,7 +574,7 @@ def fit_normals_robust_with(
         # "warm": from the previous fit's labels and cluster BRDFs (refitted under its
         # normals), no splitting; the weighting is the first clustering's choice
         start = None
-        if opts.robust_clustering == "warm" and sv.cluster_brdfs:
+        if warm and sv.cluster_brdfs:
             start = (sv.labels, sv.cluster_brdfs)
         c = sub.cluster({**cp, "weighting": weighting} if start else cp, start)
         # feeds the round's first fit; only the last round's error chain is the result's

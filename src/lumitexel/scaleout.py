@@ -337,6 +337,12 @@ def _t_cluster_whole(path, normals, opts, start=None):
     return cluster(_block(path, 0, st.n_lumitexels, normals), options=opts, start=start)
 
 
+def _t_single_view(path, a, b, normals):
+    """Whether every sample of the block is viewed along ``(0, 0, -1)`` (photometric
+    stereo: :meth:`lumitexel.robust.RobustOps.single_view`)."""
+    return bool(np.allclose(_block(path, a, b, normals).view, [0.0, 0.0, -1.0], atol=1e-6))
+
+
 def _t_obs_sum(path, a, b, normals):
     """``(values, sum)`` of the block's observed sample values (all channels)."""
     refl = _block(path, a, b, normals).reflectance
@@ -1250,7 +1256,9 @@ class ChunkedRobust:
         return self.ch.store.counts
 
     def single_view(self) -> bool:
-        return False  # robust_shadows is refused before (fit_normals_robust_chunked)
+        """Every sample viewed along ``(0, 0, -1)`` (the choice of ``robust_clustering``
+        ``"auto"``; ``robust_shadows`` is refused before, fit_normals_robust_chunked)."""
+        return all(self.ch.per_block(_t_single_view, None))
 
     def fit_normals(self, svbrdf, opts, clustering, progress, sample_weights=None) -> SVBRDF:
         return fit_normals_chunked(self.ch, svbrdf, opts, clustering=clustering,
