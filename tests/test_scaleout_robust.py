@@ -80,8 +80,9 @@ def _same_svbrdf(a, b):
         assert b.rms[k] == pytest.approx(a.rms[k], rel=1e-12, abs=0.0), k
 
 
+@pytest.mark.parametrize("clustering", ["auto", "warm"])
 def test_the_chunked_heldout_chain_runs_the_robust_fit_of_the_single_process(
-    client, tmp_path, monkeypatch
+    client, tmp_path, monkeypatch, clustering
 ):
     from lumitexel import heldout, scaleout
     from lumitexel.heldout import heldout_chain
@@ -93,7 +94,7 @@ def test_the_chunked_heldout_chain_runs_the_robust_fit_of_the_single_process(
     args = (ClusterOptions(materials=2, seed=1),
             ProjectOptions(basis_size=2, pfa_iterations=2, cluster_prior="0"),
             NormalOptions(iterations=1, cluster_normals="mesh", robust="auto",
-                          robust_rounds=2))  # fmt: skip
+                          robust_rounds=2, robust_clustering=clustering))  # fmt: skip
     fits = {}
 
     def recording(name, fit):
@@ -126,3 +127,19 @@ def test_the_chunked_heldout_chain_runs_the_robust_fit_of_the_single_process(
         for side in ("train", "heldout"):
             for k, v in a[side].items():
                 assert b[side][k] == pytest.approx(v, rel=1e-12, abs=0.0), (a["stage"], side, k)
+
+
+def test_single_view_of_a_store_is_the_sets(client, tmp_path):
+    """``robust_clustering="auto"`` warm-starts on single-view sets: the chunked test (per
+    block) answers as the in-memory one, for a multi-view set and a photometric one."""
+    from lumitexel.robust import RobustOps
+    from lumitexel.scaleout import Chunked, ChunkedRobust
+    from lumitexel.store import write_store
+
+    multi = _set()
+    flat = LumitexelSet(**{**multi.arrays(), "view": np.tile(
+        np.array([0.0, 0.0, -1.0], np.float32), (multi.n_samples, 1))})  # fmt: skip
+    for name, lt, want in (("multi", multi, False), ("flat", flat, True)):
+        ch = Chunked(client, write_store(lt, tmp_path / f"{name}.zarr", block=150), 150)
+        assert RobustOps(lt).single_view() is want
+        assert ChunkedRobust(ch, tmp_path / name).single_view() is want

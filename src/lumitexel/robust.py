@@ -77,6 +77,7 @@ __all__ = [
     "robust_weights",
     "scale_lights",
     "select_ranks",
+    "single_view",
 ]
 
 #: Robust loss functions and their tuning constants (95 % efficiency under Gaussian noise).
@@ -168,6 +169,12 @@ def block_residuals(lumitexels: LumitexelSet, svbrdf: SVBRDF, chunk: int = CHUNK
             sub, predict_samples(sub, svbrdf, lumitexels_in_svbrdf=rows)
         )
     return r
+
+
+def single_view(lumitexels: LumitexelSet) -> bool:
+    """Every sample viewed along ``(0, 0, -1)``: a single-view photometric-stereo set
+    (:mod:`lumitexel.photometric`'s orthographic camera)."""
+    return bool(np.allclose(lumitexels.view, [0.0, 0.0, -1.0], atol=1e-6))
 
 
 def mad_scale(r) -> float:
@@ -425,7 +432,7 @@ class RobustOps:
         return self.lumitexels.counts
 
     def single_view(self) -> bool:
-        return bool(np.allclose(self.lumitexels.view, [0.0, 0.0, -1.0], atol=1e-6))
+        return single_view(self.lumitexels)
 
     def fit_normals(self, svbrdf, opts, clustering, progress, sample_weights=None) -> SVBRDF:
         return fit_normals(self.lumitexels, svbrdf, opts, clustering=clustering,

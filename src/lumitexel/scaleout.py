@@ -122,6 +122,7 @@ from .robust import (
     predict_samples,
     rank_pass,
     relative_residuals,
+    single_view,
 )
 from .store import SetAppender, open_store
 
@@ -338,9 +339,8 @@ def _t_cluster_whole(path, normals, opts, start=None):
 
 
 def _t_single_view(path, a, b, normals):
-    """Whether every sample of the block is viewed along ``(0, 0, -1)`` (photometric
-    stereo: :meth:`lumitexel.robust.RobustOps.single_view`)."""
-    return bool(np.allclose(_block(path, a, b, normals).view, [0.0, 0.0, -1.0], atol=1e-6))
+    """:func:`lumitexel.robust.single_view` of the block."""
+    return single_view(_block(path, a, b, normals))
 
 
 def _t_obs_sum(path, a, b, normals):
