@@ -17,10 +17,13 @@ of ours' lumitexel set; the Lambertian prediction is ``albedo_c max(0, l . n)``)
 and the ratio ours / Lambertian.  Printed as the README's markdown table: our row and
 the Woodham row measured here, the published rows beside them.
 
-``--quantization auto round`` runs every object once per way of reading the 8-bit
-codes (:func:`lumitexel.imageio.dequantize`; ``auto``, the loader's default, reads the
-shared 8-bit copies as truncated, ``round`` as ``c / 255`` as before 2026-12-23) and
-prints the rows of each, so the two are compared in one run.
+``--quantization auto round`` and ``--robust-clustering auto fresh`` run every object once
+per pair of values and print the rows of each, so today's defaults and the earlier ones
+are compared in one run: the way of reading the 8-bit codes
+(:func:`lumitexel.imageio.dequantize`; ``auto``, the loader's default, reads the shared
+8-bit copies as truncated, ``round`` as ``c / 255`` as before 2026-12-23) and the robust
+rounds' clustering (``NormalOptions.robust_clustering``; ``auto`` warm-starts on these
+single-view sets, ``fresh`` clusters from scratch as before).
 
 ``--stride K`` keeps the pixels with ``row % K == 0`` and ``column % K == 0`` (K^2 fewer)
 for quick runs; ``--robust``, ``--shadows`` and ``--min-code`` select the robust fit, the
@@ -29,7 +32,7 @@ cast shadows of the integrated depth and the dark-sample handling (docs/robust-f
 Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
       [--folders PATH ...] [--robust off|cauchy|tukey] [--shadows] [--min-code K]
       [--subset-samples N] [--quantization auto round floor]
-      [--robust-clustering warm|fresh] [--no-heldout]
+      [--robust-clustering auto warm fresh] [--no-heldout]
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from __future__ import annotations
 import argparse
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -86,7 +90,7 @@ def rel_rms(pred, obs):
     return float(np.sqrt(np.sum((pred - obs) ** 2) / np.sum(obs.astype(np.float64) ** 2)))
 
 
-def run_object(folder, args, quantization="auto"):
+def run_object(folder, args, quantization="auto", normal_options=None):
     t0 = time.perf_counter()
     ps = subsample(load_photometric_stereo(folder, quantization=quantization), args.stride)
     if ps.normals is None:
@@ -102,7 +106,8 @@ def run_object(folder, args, quantization="auto"):
     e_ls = angular(n_ls, gt_flat[pixel_of(flat, shape)])
     # (b) ours, every light in the fit
     t = time.perf_counter()
-    sv, info = fit_photometric(lt, args.materials, robust=args.robust, normal_options=args.no,
+    no = args.no if normal_options is None else normal_options
+    sv, info = fit_photometric(lt, args.materials, robust=args.robust, normal_options=no,
                                shadows=args.shadows, cluster_options=args.co,
                                project_options=args.po)  # fmt: skip
     t_fit = time.perf_counter() - t
@@ -113,7 +118,7 @@ def run_object(folder, args, quantization="auto"):
         held = np.isin(lt.image, HELDOUT)
         train, tr_idx = lt.select_samples(~held)
         sv_tr, _ = fit_photometric(train, args.materials, robust=args.robust,
-                                   normal_options=args.no, shadows=args.shadows,
+                                   normal_options=no, shadows=args.shadows,
                                    cluster_options=args.co, project_options=args.po)  # fmt: skip
         has = np.zeros(lt.n_lumitexels, bool)
         has[tr_idx] = True
@@ -176,14 +181,14 @@ def main():
     ap.add_argument("--quantization", nargs="+", default=["auto"],
                     choices=("auto", "round", "floor"), help="how the 8-bit codes are read, "
                     "one run per value (default auto: the loader's)")  # fmt: skip
-    ap.add_argument("--robust-clustering", choices=("warm", "fresh"), default=None,
-                    help="NormalOptions.robust_clustering (default: the library's)")  # fmt: skip
+    ap.add_argument("--robust-clustering", nargs="+", default=["auto"],
+                    choices=("auto", "warm", "fresh"), help="NormalOptions.robust_clustering, "
+                    "one run per value (default auto: the library's)")  # fmt: skip
     ap.add_argument("--no-heldout", action="store_true")
     args = ap.parse_args()
-    no = {} if args.round_pfa is None else {"round_pfa_lumitexels": args.round_pfa}
-    if args.robust_clustering:
-        no["robust_clustering"] = args.robust_clustering
-    args.no = NormalOptions(**no)
+    args.no = NormalOptions(**({} if args.round_pfa is None
+                               else {"round_pfa_lumitexels": args.round_pfa}))  # fmt: skip
+    runs = [(q, c) for q in args.quantization for c in args.robust_clustering]
     args.co = {"weighting": args.weighting} if args.weighting else {}
     if args.subset_samples is not None:
         args.co["subset_samples"] = args.subset_samples
@@ -196,13 +201,13 @@ def main():
             raise SystemExit(f"{f}: not found (../shared is absent?)")
         folders.append(f)
     folders += list(args.folders)
-    results = {q: [] for q in args.quantization}
+    results = {run: [] for run in runs}
     for f in folders:
-        for q in args.quantization:
-            r = run_object(f, args, q)
-            results[q].append(r)
-            print(object_line(r, q), flush=True)
-    first = results[args.quantization[0]]
+        for q, c in runs:
+            r = run_object(f, args, q, replace(args.no, robust_clustering=c))
+            results[q, c].append(r)
+            print(object_line(r, f"codes {q}: {r['quantization']}, clustering {c}"), flush=True)
+    first = results[runs[0]]
     names = [r["name"].replace("PNG", "") for r in first]
     print()
     print(f"stride {args.stride}, robust {args.robust}, shadows {args.shadows}, "
@@ -218,24 +223,25 @@ def main():
         mean = f"{np.mean(known):.2f}" if len(known) == len(vals) else ""
         print(f"| {label} | " + " | ".join(cells) + f" | {mean} |")
 
-    for q, res in results.items():
-        tag = f", codes {q}" if len(results) > 1 else ""
-        row(f"least squares (measured here{tag})", [r["ls"].mean() for r in res])
-        row(f"**ours**{tag}", [r["ours"].mean() for r in res])
-        row(f"ours, median{tag}", [float(np.median(r["ours"])) for r in res])
+    def tag(run):
+        return f", codes {run[0]}, clustering {run[1]}" if len(results) > 1 else ""
+
+    for run, res in results.items():
+        row(f"least squares (measured here{tag(run)})", [r["ls"].mean() for r in res])
+        row(f"**ours**{tag(run)}", [r["ours"].mean() for r in res])
+        row(f"ours, median{tag(run)}", [float(np.median(r["ours"])) for r in res])
     for label, vals in PUBLISHED.items():
         pub = dict(zip(OBJECTS, vals, strict=True))
         row(f"{label} (published, 16-bit)", [pub.get(n) for n in names])
-    for q, res in results.items():
+    for run, res in results.items():
         if all("held_ours" in r for r in res):
-            tag = f", codes {q}" if len(results) > 1 else ""
-            row(f"held-out rel. RMS, ours / Lambertian{tag}",
+            row(f"held-out rel. RMS, ours / Lambertian{tag(run)}",
                 [r["held_ours"] / r["held_ls"] for r in res])  # fmt: skip
 
 
-def object_line(r, q):
-    """One object's figures, as printed when it is done."""
-    line = (f"{r['name']} (codes {q}: {r['quantization']}): {r['pixels']} pixels; Lambertian "
+def object_line(r, run):
+    """One object's figures, as printed when it is done (``run``: which settings)."""
+    line = (f"{r['name']} ({run}): {r['pixels']} pixels; Lambertian "
             f"mean {r['ls'].mean():.2f} median {np.median(r['ls']):.2f}; ours mean "
             f"{r['ours'].mean():.2f} median {np.median(r['ours']):.2f} deg")  # fmt: skip
     if "held_ours" in r:
