@@ -241,6 +241,46 @@ def test_reconstruct_a_photometric_stereo_folder(tmp_path):
     assert max(s["input_view_rms"].values()) < 0.002, s["input_view_rms"]
 
 
+def test_reconstruct_reads_a_photometric_folder_by_its_options(tmp_path):
+    """``quantization``, ``min_code`` and ``min_samples`` of ``reconstruct`` reach the
+    reading of a photometric set: its lumitexels equal those the library builds with the
+    same options, a changed option redoes the resample stage, and the options of the
+    other kind of input are named as unused."""
+    from test_photometric import _sphere_folder
+
+    from lumitexel.lumitexels import LumitexelSet
+    from lumitexel.photometric import load_photometric_stereo, photometric_lumitexels
+    from lumitexel.pipeline import _unused_options
+
+    (tmp_path / "ps").mkdir()
+    _sphere_folder(tmp_path / "ps", bits=8)  # 8-bit codes shifted from 16-bit ones
+    quick = dict(materials=1, normals=False, heldout=False, report_views=1, texture_size=64)
+    ps_round = load_photometric_stereo(tmp_path / "ps", quantization="round")
+    ps_floor = load_photometric_stereo(tmp_path / "ps")  # auto: floor for this layout
+    assert ps_floor.quantization == "floor"
+    for opts, ps, kw in (
+        (dict(quantization="round", min_code=3.0, min_samples=5), ps_round,
+         dict(min_code=3.0, min_samples=5)),
+        ({}, ps_floor, {}),
+    ):  # fmt: skip
+        lines: list = []
+        reconstruct(tmp_path / "ps", tmp_path / "w", ReconstructConfig(**quick, **opts),
+                    progress=lambda ev, out=lines: out.append(str(ev)))  # fmt: skip
+        assert any("resample" in ln and "done" in ln for ln in lines), lines  # (re)ran
+        got = LumitexelSet.load(tmp_path / "w" / "resample" / "lumitexels.npz")
+        want = photometric_lumitexels(ps, normals="woodham", **kw)
+        np.testing.assert_array_equal(got.offsets, want.offsets)
+        np.testing.assert_array_equal(got.reflectance, want.reflectance.astype(np.float32))
+        info = json.loads((tmp_path / "w" / "summary.json").read_text())
+        assert info["lumitexels"] == want.n_lumitexels and info["samples"] == want.n_samples
+    # the options change the set: dark samples dropped, and the codes read another way
+    assert got.n_samples > photometric_lumitexels(ps_round, min_code=3.0).n_samples
+    assert _unused_options(ReconstructConfig(quantization="floor", min_code=2), False) == [
+        "min_code", "quantization"]  # fmt: skip
+    assert _unused_options(ReconstructConfig(sampling="pixels"), True) == ["sampling"]
+    assert _unused_options(ReconstructConfig(quantization="floor"), True) == []
+
+
 # --------------------------------------------------------------- the work-dir lock
 def _dummy_capture(tmp_path) -> Path:
     doc = tmp_path / "cap" / "capture.json"

@@ -435,6 +435,7 @@ def _reconstruct_classes() -> tuple:
         ClusterOptions,
         HeldoutOptions,
         NormalOptions,
+        PhotometricReadOptions,
         ProjectOptions,
         ReconstructConfig,
         ReportOptions,
@@ -442,7 +443,7 @@ def _reconstruct_classes() -> tuple:
     )
 
     return (ClusterOptions, ProjectOptions, ReconstructConfig, NormalOptions, ResampleOptions,
-            HeldoutOptions, ReportOptions)  # fmt: skip
+            PhotometricReadOptions, HeldoutOptions, ReportOptions)  # fmt: skip
 
 
 def _reconstruct_config(args):

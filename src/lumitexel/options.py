@@ -40,6 +40,7 @@ __all__ = [
     "DemoOptions",
     "ModelOptions",
     "PhotometricOptions",
+    "PhotometricReadOptions",
     "RenderOptions",
     "SynthOptions",
     "SyntheticOptions",
@@ -694,16 +695,12 @@ class BaselineOptions(Options):
 
 
 @dataclass
-class PhotometricOptions(Options):
-    """``lumitexel resample`` of a photometric-stereo data set."""
+class PhotometricReadOptions(Options):
+    """How a photometric-stereo data set becomes lumitexels (``lumitexel resample`` and
+    ``lumitexel reconstruct`` of a psmImages index or a DiLiGenT-layout folder)."""
 
-    _where = "resample"
+    _where = "photometric"
 
-    normals: str = option(
-        "woodham",
-        "photometric stereo: initial normals (baseline or facing the camera)",
-        choices=("woodham", "rushmeier", "flat"),
-    )
     min_samples: int = option(3, "photometric stereo: drop pixels with fewer samples", low=1)
     min_code: float = option(0.0, "photometric stereo: drop samples darker than this many "
                              "codes of the images' bit depth (coarse 8-bit dark samples, "
@@ -714,6 +711,19 @@ class PhotometricOptions(Options):
                                "8-bit images in a DiLiGenT folder, whose originals are "
                                "16-bit, round otherwise)",
                                choices=("auto", "round", "floor"))  # fmt: skip
+
+
+@dataclass
+class PhotometricOptions(PhotometricReadOptions):
+    """``lumitexel resample`` of a photometric-stereo data set."""
+
+    _where = "resample"
+
+    normals: str = option(
+        "woodham",
+        "photometric stereo: initial normals (baseline or facing the camera)",
+        choices=("woodham", "rushmeier", "flat"),
+    )
 
 
 @dataclass
@@ -800,6 +810,7 @@ CONFIG_VERSION = 1
 #: The stages' option classes, by attribute of :class:`ReconstructConfig`.
 STAGE_OPTIONS = {
     "resample": ResampleOptions,
+    "photometric": PhotometricReadOptions,
     "cluster": ClusterOptions,
     "project": ProjectOptions,
     "normal_fit": NormalOptions,
@@ -818,7 +829,10 @@ class ReconstructConfig(Options):
     reconstruct``): ``materials``, ``lobes``, ``basis``, ``s``, ``subset``, ``weighting``,
     ``pfa``, ``normals``, ``normal_iterations``, ``max_normal_angle``,
     ``cluster_normals``, ``recluster``, ``sampling``, ``texture_size``, ``seed``,
-    ``report_views``, ``embed_viewer``.  A name shared by stages (``s``, ``seed``) sets
+    ``report_views``, ``embed_viewer``; for a photometric-stereo data set
+    ``quantization``, ``min_code`` and ``min_samples`` (:class:`PhotometricReadOptions`,
+    which a multi-view capture does not use, as a photometric set does not use
+    ``resample``'s).  A name shared by stages (``s``, ``seed``) sets
     each of them; the names read as attributes too (``config.basis`` is
     ``config.project.basis_size``).
     Stage objects may be given whole (``ReconstructConfig(cluster=ClusterOptions(...))``)
@@ -826,6 +840,7 @@ class ReconstructConfig(Options):
     """
 
     resample: ResampleOptions = field(default_factory=ResampleOptions)
+    photometric: PhotometricReadOptions = field(default_factory=PhotometricReadOptions)
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
     project: ProjectOptions = field(default_factory=ProjectOptions)
     normal_fit: NormalOptions = field(default_factory=NormalOptions)

@@ -69,7 +69,13 @@ from .geometry import atlas_uvs, load_mesh, read_obj
 from .heldout import STAGE_NAMES, cluster_svbrdf, heldout_chain, select_stage
 from .lumitexels import LumitexelSet
 from .model import build_model
-from .options import STAGES, ReconstructConfig, ScaleOutOptions, load_config
+from .options import (
+    STAGES,
+    PhotometricReadOptions,
+    ReconstructConfig,
+    ScaleOutOptions,
+    load_config,
+)
 from .photometric import (
     load_photometric_stereo,
     photometric_capture,
@@ -347,17 +353,22 @@ def reconstruct(
             doc_cal, up = work / "calibrate" / "capture.json", k_cal
         else:
             doc_cal, up = doc, cap_hash
-        p_res = cfg.resample.asdict()
+        # a photometric set is read by its own options (quantization, min_code,
+        # min_samples), a multi-view capture resampled by the resample stage's
+        unused = _unused_options(cfg, photometric)
+        if unused:
+            say(f"options for {'multi-view captures' if photometric else 'photometric-stereo data'}"
+                f" not used here: {', '.join(unused)}")  # fmt: skip
+        p_res = (cfg.photometric if photometric else cfg.resample).asdict()
         # the chunked run keeps the set in a Zarr store: its own key (outputs in another form;
         # "2": its project and normals stages run the cluster prior and the robust rounds
         # now, so a work directory of a chunked run before them redoes its stages)
-        # a photometric set's 8-bit DiLiGenT copies are read as truncated codes since
-        # 2026-12-23 (photometric.load_photometric_stereo's "auto"): a new key for them
         k_res = _key("resample", p_res, up, __version__, *(["zarr", 2] if dist else []),
-                     *(["quantization-auto"] if photometric else []))  # fmt: skip
+                     *(["photometric"] if photometric else []))  # fmt: skip
         if photometric:
             run.run("resample", k_res, p_res, {"capture": up},
-                    lambda out: _resample_photometric(doc, out, say, dist))  # fmt: skip
+                    lambda out: _resample_photometric(doc, out, say, dist,
+                                                      cfg.photometric))  # fmt: skip
             doc_cal = work / "resample" / "capture" / "capture.json"
         elif dist:
             run.run("resample", k_res, p_res, {"capture": up},
@@ -590,25 +601,39 @@ def _resample(doc, out, opts, say):
             "texture_size": summary.texture_size}  # fmt: skip
 
 
-def _resample_photometric(src, out, say, dist=None):
+def _unused_options(cfg: ReconstructConfig, photometric: bool) -> list:
+    """Public names of the options ``cfg`` sets away from their defaults that the input's
+    kind does not use (``resample``'s for a photometric set, ``photometric``'s for a
+    multi-view capture)."""
+    stage = cfg.resample if photometric else cfg.photometric
+    default = type(stage)()
+    return [key for key, f in type(stage).public_fields().items()
+            if getattr(stage, f.name) != getattr(default, f.name)]  # fmt: skip
+
+
+def _resample_photometric(src, out, say, dist=None, opts=None):
     """Photometric-stereo data: lumitexels per mask pixel (Woodham start normals), the
     image plane as mesh and atlas, and the data set as a native capture for the model
-    and the report (:func:`lumitexel.photometric.photometric_capture`)."""
+    and the report (:func:`lumitexel.photometric.photometric_capture`).  ``opts``: a
+    :class:`~lumitexel.options.PhotometricReadOptions` (default: its defaults)."""
 
-    ps = load_photometric_stereo(src)
+    opts = opts or PhotometricReadOptions()
+    ps = load_photometric_stereo(src, quantization=opts.quantization)
     if ps.quantization != "round":
         say(f"{ps.name}: {ps.bit_depth}-bit codes read as truncated from a deeper original "
-            "((c + 1/2) / 2^b; quantization auto)")  # fmt: skip
+            f"((c + 1/2) / 2^b; quantization {opts.quantization})")  # fmt: skip
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        lt = photometric_lumitexels(ps, normals="woodham")
+        lt = photometric_lumitexels(ps, normals="woodham", min_samples=opts.min_samples,
+                                    min_code=opts.min_code)  # fmt: skip
     for wmsg in caught:
         say(str(wmsg.message))
     size = int(max(ps.mask.shape))
     hist = np.bincount(lt.counts).tolist()
     summary = {"lumitexels": lt.n_lumitexels, "samples": lt.n_samples, "dropped": {},
                "samples_per_lumitexel_histogram": hist, "texture_size": size,
-               "quantization": ps.quantization}  # fmt: skip
+               "quantization": ps.quantization, "min_code": float(opts.min_code),
+               "min_samples": int(opts.min_samples)}  # fmt: skip
     if dist is not None:  # the chunked run: the set as a store
         lt = write_store(lt, out / "lumitexels.zarr")
         lt = open_store(lt)
