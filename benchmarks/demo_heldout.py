@@ -10,6 +10,10 @@ same atlas of the scan mesh:
 - ``truth, scan normals``: the true materials under the scan's normals;
 - ``model``: the reconstruction; ``model, scan normals``: its normal map replaced by the
   mesh normals; ``model, true normals``: by the true normals;
+- ``model, true normals at K samples``: the true normals on the texels with K samples
+  alone (groups 0, 1-2, 3-4, 5-6, >= 7; and the texels with >= 7 samples by their
+  map's error against the truth), the model's elsewhere: whose normal errors the
+  held-out error comes from;
 - ``cluster BRDF``: every texel its cluster's BRDF alone (weights of the basis blend
   closest to the cluster BRDF), the model's normals.
 
@@ -142,6 +146,22 @@ def main():
         "cluster BRDF, model normals": with_(model, weights=cw),
         "cluster BRDF, true normals": with_(model, weights=cw, normal=tnorm),
     }
+    for lo, hi in ((0, 0), (1, 2), (3, 4), (5, 6), (7, None)):
+        # the true normals on the texels with lo..hi samples alone: whose normals matter
+        grp = (counts >= lo) & (counts <= (hi if hi is not None else counts.max()))
+        name = f">= {lo}" if hi is None else (f"{lo}" if hi == lo else f"{lo}-{hi}")
+        variants[f"model, true normals at {name} samples"] = with_(
+            model, normal=np.where(grp[..., None], tnorm, model.normal)
+        )
+    # the best-seen texels (>= 7 samples) split by their map's error against the truth
+    mn = model.normal.astype(np.float64)
+    mn /= np.maximum(np.linalg.norm(mn, axis=2, keepdims=True), 1e-12)
+    ang = np.degrees(np.arccos(np.clip(np.sum(mn * tnorm, axis=2), -1.0, 1.0)))
+    for lo, hi in ((0, 1), (1, 2), (2, 4), (4, 180)):
+        grp = (counts >= 7) & (ang >= lo) & (ang < hi)
+        variants[f"model, true normals at >= 7 samples, {lo}-{hi} deg off"] = with_(
+            model, normal=np.where(grp[..., None], tnorm, model.normal)
+        )
     for k in (3, 4, 5):  # the cluster BRDF where a texel has fewer than k samples
         few = (counts < k)[..., None]
         variants[f"model, cluster BRDF below {k} samples"] = with_(

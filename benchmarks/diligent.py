@@ -32,7 +32,12 @@ cast shadows of the integrated depth and the dark-sample handling (docs/robust-f
 Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
       [--folders PATH ...] [--robust off|cauchy|tukey] [--shadows] [--min-code K]
       [--subset-samples N] [--quantization auto round floor]
-      [--robust-clustering auto warm fresh] [--no-heldout]
+      [--robust-clustering auto warm fresh] [--no-heldout] [--budget]
+
+``--budget`` splits each object's held-out error: by the observed brightness (below the
+median ... the brightest 1 %: our share of the squared error, Lambertian's, and our sum
+over Lambertian's there) and by the samples the training fit's integrated height field
+shadows (their fraction, our share of the error, our relative RMS were they black).
 """
 
 from __future__ import annotations
@@ -46,6 +51,8 @@ from pathlib import Path
 import numpy as np
 
 from lumitexel.baselines import woodham
+from lumitexel.depth import height_field_mesh, integrate_normals, texel_grid
+from lumitexel.geometry import Raycaster
 from lumitexel.options import NormalOptions
 from lumitexel.photometric import load_photometric_stereo, photometric_lumitexels
 from lumitexel.robust import fit_photometric, predict_samples
@@ -88,6 +95,48 @@ def lambert_predict(lt, normal, albedo):
 
 def rel_rms(pred, obs):
     return float(np.sqrt(np.sum((pred - obs) ** 2) / np.sum(obs.astype(np.float64) ** 2)))
+
+
+def held_shadows(train, normals, val, val_pixel, shape):
+    """(S_val,) bool: held-out samples whose light the height field of the training fit's
+    ``normals`` (per lumitexel of ``train``, integrated over its pixels:
+    :func:`lumitexel.depth.integrate_normals`) blocks; ``val_pixel`` the flat pixel index
+    of every held-out sample (rays as :func:`lumitexel.depth.cast_shadows` casts them)."""
+    ix, iy, g, (c0, r0) = texel_grid(train)
+    mask = np.zeros((int(iy.max()) + 1, int(ix.max()) + 1), bool)
+    mask[iy, ix] = True
+    grid = np.zeros(mask.shape + (3,))
+    grid[..., 2] = -1.0
+    grid[iy, ix] = np.asarray(normals, dtype=np.float64)
+    depth = integrate_normals(mask, grid, spacing=g)
+    rc = Raycaster(height_field_mesh(depth, spacing=g, origin=(c0, r0)))
+    cols, rows = val_pixel % shape[1], val_pixel // shape[1]
+    z = depth[(rows - r0) // g, (cols - c0) // g]
+    pts = np.stack([cols, rows, z], axis=1).astype(np.float64)
+    d = val.light.astype(np.float64)
+    return rc.occluded(pts + 1.5 * g * d, d, np.full(d.shape[0], np.inf))
+
+
+def error_budget(pred, lam, obs, shadowed):
+    """Where the held-out squared error is: per band of the observed brightness (below
+    the median, median to 90th, 90th to 99th percentile, the brightest 1 %) our share of
+    it, Lambertian's share and the ratio of our sum to Lambertian's there; and the
+    samples in the cast shadow of the training fit's height field: their fraction, our
+    share of the error, and our relative RMS were they predicted black."""
+    e = np.sum((pred - obs) ** 2, axis=1)
+    el = np.sum((lam - obs) ** 2, axis=1)
+    y = obs.mean(axis=1)
+    q = np.quantile(y, [0.5, 0.9, 0.99])
+    bands = {}
+    for name, lo, hi in (("< p50", -np.inf, q[0]), ("p50-p90", q[0], q[1]),
+                         ("p90-p99", q[1], q[2]), ("> p99", q[2], np.inf)):  # fmt: skip
+        m = (y >= lo) & (y < hi)
+        bands[name] = (float(e[m].sum() / e.sum()), float(el[m].sum() / el.sum()),
+                       float(e[m].sum() / max(el[m].sum(), 1e-300)))  # fmt: skip
+    black = np.where(shadowed[:, None], 0.0, pred)
+    return {"bands": bands, "shadowed": float(shadowed.mean()),
+            "shadowed_share": float(e[shadowed].sum() / e.sum()),
+            "ours_shadows_black": rel_rms(black, obs)}  # fmt: skip
 
 
 def run_object(folder, args, quantization="auto", normal_options=None):
@@ -140,6 +189,11 @@ def run_object(folder, args, quantization="auto", normal_options=None):
         res["held_ours"] = rel_rms(pred[owner_ok], obs[owner_ok])
         res["held_ls"] = rel_rms(lam[owner_ok], obs[owner_ok])
         res["held_samples"] = int(owner_ok.sum())
+        if args.budget:
+            vpix = pixel_of(val, shape)[val.sample_lumitexel()]
+            shadowed = held_shadows(train, sv_tr.normals, val, vpix, shape)
+            res["budget"] = error_budget(pred[owner_ok], lam[owner_ok], obs[owner_ok],
+                                         shadowed[owner_ok])  # fmt: skip
     res["t_total"] = time.perf_counter() - t0
     return res
 
@@ -185,6 +239,9 @@ def main():
                     choices=("auto", "warm", "fresh"), help="NormalOptions.robust_clustering, "
                     "one run per value (default auto: the library's)")  # fmt: skip
     ap.add_argument("--no-heldout", action="store_true")
+    ap.add_argument("--budget", action="store_true", help="split the held-out error by "
+                    "brightness and by the cast shadows of the training fit's height "
+                    "field")  # fmt: skip
     args = ap.parse_args()
     args.no = NormalOptions(**({} if args.round_pfa is None
                                else {"round_pfa_lumitexels": args.round_pfa}))  # fmt: skip
@@ -247,6 +304,14 @@ def object_line(r, run):
     if "held_ours" in r:
         line += (f"; held-out rel. RMS ours {r['held_ours']:.4f}, Lambertian "
                  f"{r['held_ls']:.4f}, ratio {r['held_ours'] / r['held_ls']:.3f}")  # fmt: skip
+    if "budget" in r:
+        b = r["budget"]
+        bands = ", ".join(f"{k} {v[0]:.2f}/{v[1]:.2f}/{v[2]:.2f}"
+                          for k, v in b["bands"].items())  # fmt: skip
+        line += ("; held-out error by brightness (ours share / Lambertian share / ours over "
+                 f"Lambertian) {bands}; in cast shadow {b['shadowed']:.2%} of the samples, "
+                 f"{b['shadowed_share']:.2%} of our error, ours with them black "
+                 f"{b['ours_shadows_black']:.4f}")  # fmt: skip
     line += f"; fit {r['t_fit']:.0f} s, total {r['t_total']:.0f} s"
     if r["info"]:
         info = {k: v for k, v in r["info"].items() if k not in ("left_out_per_lumitexel", "plain")}
