@@ -62,6 +62,35 @@ def to_tangent(world, frames):
     return loc / np.linalg.norm(loc, axis=1, keepdims=True)
 
 
+def angle(a, b):
+    """(k,) degrees between unit vectors ``a``, ``b`` (k, 3)."""
+    return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0)))
+
+
+def model_world(model, tx, frames, sel):
+    """World-space unit normals of the model's normal map at texels ``tx`` (k, 2), the
+    frames (``texel_world``'s, all texels) restricted by ``sel``."""
+    tn = model.normal[tx[:, 1], tx[:, 0]].astype(np.float64)
+    w = sum(tn[:, i : i + 1] * frames[i][sel] for i in range(3))
+    return w / np.linalg.norm(w, axis=1, keepdims=True)
+
+
+def blurred_truth(points, sigma, samples=32, seed=0):
+    """The true normals averaged over a Gaussian of ``sigma`` on each point's tangent
+    plane (``samples`` seeded draws; what a pixel of that footprint averages)."""
+    u = points / np.linalg.norm(points, axis=1, keepdims=True)
+    helper = np.where(np.abs(u[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    e1 = np.cross(u, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(u, e1)
+    rng = np.random.default_rng(seed)
+    acc = np.zeros_like(points)
+    for _ in range(samples):
+        off = rng.normal(size=(points.shape[0], 2)) * sigma
+        acc += bump_normals(points + off[:, :1] * e1 + off[:, 1:] * e2)
+    return acc / np.linalg.norm(acc, axis=1, keepdims=True)
+
+
 def pixel_texels(model, cam, w2c):
     rc = Raycaster(model.mesh)
     h, w = cam.height, cam.width
@@ -157,6 +186,17 @@ def main():
     mn = model.normal.astype(np.float64)
     mn /= np.maximum(np.linalg.norm(mn, axis=2, keepdims=True), 1e-12)
     ang = np.degrees(np.arccos(np.clip(np.sum(mn * tnorm, axis=2), -1.0, 1.0)))
+    best = counts[tx[:, 1], tx[:, 0]] >= 7
+    v0 = held.views[0]
+    foot = float(np.linalg.norm(np.asarray(v0.world_to_camera)[:3, 3])) / held.cameras[v0.camera].fx
+    blurred = blurred_truth(pos[best], foot)
+    a_t = ang[tx[best, 1], tx[best, 0]]
+    a_b = angle(model_world(model, tx[best], frames, best), blurred)
+    print(f"texels with >= 7 samples: {best.sum()}; map against the true normals "
+          f"{a_t.mean():.3f} deg mean / {np.median(a_t):.3f} median; against the truth "
+          f"averaged over a pixel's footprint ({foot:.4f}, Gaussian sigma): {a_b.mean():.3f} / "
+          f"{np.median(a_b):.3f} (the averaging moves the truth by "
+          f"{angle(bump_normals(pos[best]), blurred).mean():.3f} deg)\n")  # fmt: skip
     for lo, hi in ((0, 1), (1, 2), (2, 4), (4, 180)):
         grp = (counts >= 7) & (ang >= lo) & (ang < hi)
         variants[f"model, true normals at >= 7 samples, {lo}-{hi} deg off"] = with_(
