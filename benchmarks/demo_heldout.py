@@ -67,14 +67,6 @@ def angle(a, b):
     return np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0)))
 
 
-def model_world(model, tx, frames, sel):
-    """World-space unit normals of the model's normal map at texels ``tx`` (k, 2), the
-    frames (``texel_world``'s, all texels) restricted by ``sel``."""
-    tn = model.normal[tx[:, 1], tx[:, 0]].astype(np.float64)
-    w = sum(tn[:, i : i + 1] * frames[i][sel] for i in range(3))
-    return w / np.linalg.norm(w, axis=1, keepdims=True)
-
-
 def blurred_truth(points, sigma, samples=32, seed=0):
     """The true normals averaged over a Gaussian of ``sigma`` on each point's tangent
     plane (``samples`` seeded draws; what a pixel of that footprint averages)."""
@@ -191,7 +183,7 @@ def main():
     foot = float(np.linalg.norm(np.asarray(v0.world_to_camera)[:3, 3])) / held.cameras[v0.camera].fx
     blurred = blurred_truth(pos[best], foot)
     a_t = ang[tx[best, 1], tx[best, 0]]
-    a_b = angle(model_world(model, tx[best], frames, best), blurred)
+    a_b = angle(model.world_normals()[1][best], blurred)
     print(f"texels with >= 7 samples: {best.sum()}; map against the true normals "
           f"{a_t.mean():.3f} deg mean / {np.median(a_t):.3f} median; against the truth "
           f"averaged over a pixel's footprint ({foot:.4f}, Gaussian sigma): {a_b.mean():.3f} / "

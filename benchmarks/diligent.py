@@ -51,8 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from lumitexel.baselines import woodham
-from lumitexel.depth import height_field_mesh, integrate_normals, texel_grid
-from lumitexel.geometry import Raycaster
+from lumitexel.depth import cast_shadows
 from lumitexel.options import NormalOptions
 from lumitexel.photometric import load_photometric_stereo, photometric_lumitexels
 from lumitexel.robust import fit_photometric, predict_samples
@@ -95,26 +94,6 @@ def lambert_predict(lt, normal, albedo):
 
 def rel_rms(pred, obs):
     return float(np.sqrt(np.sum((pred - obs) ** 2) / np.sum(obs.astype(np.float64) ** 2)))
-
-
-def held_shadows(train, normals, val, val_pixel, shape):
-    """(S_val,) bool: held-out samples whose light the height field of the training fit's
-    ``normals`` (per lumitexel of ``train``, integrated over its pixels:
-    :func:`lumitexel.depth.integrate_normals`) blocks; ``val_pixel`` the flat pixel index
-    of every held-out sample (rays as :func:`lumitexel.depth.cast_shadows` casts them)."""
-    ix, iy, g, (c0, r0) = texel_grid(train)
-    mask = np.zeros((int(iy.max()) + 1, int(ix.max()) + 1), bool)
-    mask[iy, ix] = True
-    grid = np.zeros(mask.shape + (3,))
-    grid[..., 2] = -1.0
-    grid[iy, ix] = np.asarray(normals, dtype=np.float64)
-    depth = integrate_normals(mask, grid, spacing=g)
-    rc = Raycaster(height_field_mesh(depth, spacing=g, origin=(c0, r0)))
-    cols, rows = val_pixel % shape[1], val_pixel // shape[1]
-    z = depth[(rows - r0) // g, (cols - c0) // g]
-    pts = np.stack([cols, rows, z], axis=1).astype(np.float64)
-    d = val.light.astype(np.float64)
-    return rc.occluded(pts + 1.5 * g * d, d, np.full(d.shape[0], np.inf))
 
 
 def error_budget(pred, lam, obs, shadowed):
@@ -190,8 +169,10 @@ def run_object(folder, args, quantization="auto", normal_options=None):
         res["held_ls"] = rel_rms(lam[owner_ok], obs[owner_ok])
         res["held_samples"] = int(owner_ok.sum())
         if args.budget:
-            vpix = pixel_of(val, shape)[val.sample_lumitexel()]
-            shadowed = held_shadows(train, sv_tr.normals, val, vpix, shape)
+            # cast shadows of the height field of the training fit's normals, over the
+            # pixels it fitted; their held-out samples are val's, in the same order
+            seen = lt.subset(tr_idx)
+            shadowed = cast_shadows(seen, sv_tr.normals)[0][np.isin(seen.image, HELDOUT)]
             res["budget"] = error_budget(pred[owner_ok], lam[owner_ok], obs[owner_ok],
                                          shadowed[owner_ok])  # fmt: skip
     res["t_total"] = time.perf_counter() - t0
