@@ -369,3 +369,9 @@ def test_warm_start_checks():
         cluster(syn.lumitexels, 2, start=(syn.labels[:10], brdfs))
     with pytest.raises(InputError, match="not 'auto'"):
         cluster(syn.lumitexels, 2, weighting="auto", start=(syn.labels, brdfs))
+    # a label without a BRDF, or a BRDF without lumitexels, is named (before: "no
+    # lumitexels to fit" from the first refit)
+    with pytest.raises(InputError, match=r"labels must be 0 \.\. 1"):
+        cluster(syn.lumitexels, 2, start=(np.where(syn.labels == 1, 5, syn.labels), brdfs))
+    with pytest.raises(InputError, match="each with a lumitexel"):
+        cluster(syn.lumitexels, 2, start=(np.zeros(200, int), brdfs))

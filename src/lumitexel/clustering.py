@@ -554,9 +554,14 @@ def cluster_with(
         if opts.weighting == "auto":
             raise InputError("cluster: a warm start takes the earlier clustering's weighting "
                              "(uniform or relative), not 'auto'")  # fmt: skip
-        if len(start[1]) == 0 or np.asarray(start[0]).shape != (ops.n_lumitexels,):
+        lab = np.asarray(start[0])
+        k = len(start[1])
+        if k == 0 or lab.shape != (ops.n_lumitexels,):
             raise InputError(f"cluster: a warm start needs {ops.n_lumitexels} labels and "
                              "at least one BRDF")  # fmt: skip
+        if not np.array_equal(np.unique(lab), np.arange(k)):
+            raise InputError(f"cluster: a warm start's labels must be 0 .. {k - 1}, each "
+                             "with a lumitexel (one per BRDF)")  # fmt: skip
     if opts.weighting == "auto":
         return _cluster_auto(ops, opts, fit_options, progress)
     n = ops.n_lumitexels
@@ -578,30 +583,31 @@ def cluster_with(
     run = _Run(ops, s, weighting, fit_options, opts.covariance, progress, opts.fit_iterations,
                floor)  # fmt: skip
     t0 = time.perf_counter()
-    if opts.subset_samples > 0 and ops.n_samples > opts.subset_samples:
-        per = ops.n_samples / n
-        subset = min(subset, max(2 * target * min_cluster_size, int(opts.subset_samples / per)))
     everything = np.arange(n, dtype=np.int64)
     if start is not None:  # warm start: (labels, BRDFs) of every lumitexel, no splitting
         labels = np.asarray(start[0], dtype=np.int64)
         fits = [run.fit(everything[labels == j], b, lobes) for j, b in enumerate(start[1])]
-        sub = everything[:0]
-    else:
-        sub = ops.subset(subset, seed)
-        labels, fits = ops.split_phase(run, sub, lobes, target, opts)
-    # growth: all lumitexels, refit, global reclustering on the full set
-    if start is not None:
         run.log(everything, labels, fits, "warm start", t0)
         all_labels, fits = run.recluster(everything, labels, fits, max_global_rounds,
                                          epsilon, min_cluster_size, t0, last_own=True)  # fmt: skip
-    elif sub.size < everything.size:
-        all_labels = np.argmin(run.errors(everything, fits), axis=1)
-        fits = [run.fit(everything[all_labels == j], f.brdf, lobes) for j, f in enumerate(fits)]
-        run.log(everything, all_labels, fits, "grown to all lumitexels", t0)
-        all_labels, fits = run.recluster(everything, all_labels, fits, max_global_rounds,
-                                         epsilon, min_cluster_size, t0, last_own=True)  # fmt: skip
     else:
-        all_labels = labels
+        if opts.subset_samples > 0 and ops.n_samples > opts.subset_samples:
+            per = ops.n_samples / n
+            subset = min(subset, max(2 * target * min_cluster_size,
+                                     int(opts.subset_samples / per)))  # fmt: skip
+        sub = ops.subset(subset, seed)
+        labels, fits = ops.split_phase(run, sub, lobes, target, opts)
+        # growth: all lumitexels, refit, global reclustering on the full set
+        if sub.size < everything.size:
+            all_labels = np.argmin(run.errors(everything, fits), axis=1)
+            fits = [run.fit(everything[all_labels == j], f.brdf, lobes)
+                    for j, f in enumerate(fits)]  # fmt: skip
+            run.log(everything, all_labels, fits, "grown to all lumitexels", t0)
+            all_labels, fits = run.recluster(everything, all_labels, fits, max_global_rounds,
+                                             epsilon, min_cluster_size, t0,
+                                             last_own=True)  # fmt: skip
+        else:
+            all_labels = labels
     # final fits, run to convergence
     fits = [
         run.fit(everything[all_labels == j], f.brdf, lobes, final=True) for j, f in enumerate(fits)
