@@ -438,12 +438,13 @@ def _reconstruct_classes() -> tuple:
         PhotometricReadOptions,
         ProjectOptions,
         ReconstructConfig,
+        RefineOptions,
         ReportOptions,
         ResampleOptions,
     )
 
-    return (ClusterOptions, ProjectOptions, ReconstructConfig, NormalOptions, ResampleOptions,
-            PhotometricReadOptions, HeldoutOptions, ReportOptions)  # fmt: skip
+    return (ClusterOptions, ProjectOptions, ReconstructConfig, NormalOptions, RefineOptions,
+            ResampleOptions, PhotometricReadOptions, HeldoutOptions, ReportOptions)  # fmt: skip
 
 
 def _reconstruct_config(args):

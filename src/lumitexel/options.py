@@ -47,6 +47,7 @@ __all__ = [
     "VERSION",
     "ClusterOptions",
     "HeldoutOptions",
+    "RefineOptions",
     "NormalOptions",
     "Options",
     "ProjectOptions",
@@ -73,7 +74,17 @@ AOVS = ("normal", "cluster", "weights")
 #: Version of :meth:`Options.to_json`.
 VERSION = 1
 #: The stages of :func:`lumitexel.pipeline.reconstruct`, in order.
-STAGES = ("calibrate", "resample", "cluster", "project", "normals", "heldout", "model", "report")
+STAGES = (
+    "calibrate",
+    "refine",
+    "resample",
+    "cluster",
+    "project",
+    "normals",
+    "heldout",
+    "model",
+    "report",
+)
 
 
 def option(
@@ -599,6 +610,28 @@ class ReportOptions(Options):
 
 
 @dataclass
+class RefineOptions(Options):
+    """Geometry refinement of a multi-view capture's mesh (:mod:`lumitexel.refine`,
+    docs/refine.md): a first fit's normal map integrated into a subdivided, displaced
+    mesh, on which the capture is resampled and fitted again."""
+
+    _where = "refine"
+
+    rounds: int = option(0, "rounds of geometry refinement: each fits normals on the current "
+                         "mesh and displaces a subdivided copy of it to them (0: the scan "
+                         "mesh as given)", low=0, high=4, name="refine_rounds")  # fmt: skip
+    subdivisions: int = option(-1, "midpoint subdivisions of the mesh before it is displaced "
+                               "(-1: until its edges are at most two texels long)", low=-1,
+                               high=6, name="refine_subdivisions")  # fmt: skip
+    wavelength: float = option(1.0, "relief longer than this (times the mesh's bounding-box "
+                               "diagonal) stays with the scan, shorter relief follows the "
+                               "normals", low=0.0, low_open=True, high=100.0,
+                               name="refine_wavelength")  # fmt: skip
+    min_samples: int = option(3, "lumitexels with fewer samples give the displacement no "
+                              "target normal", low=1, name="refine_min_samples")  # fmt: skip
+
+
+@dataclass
 class HeldoutOptions(Options):
     """The held-out error per stage (:func:`lumitexel.heldout.heldout_chain`)."""
 
@@ -814,6 +847,7 @@ STAGE_OPTIONS = {
     "cluster": ClusterOptions,
     "project": ProjectOptions,
     "normal_fit": NormalOptions,
+    "refine": RefineOptions,
     "heldout_chain": HeldoutOptions,
     "report": ReportOptions,
 }
@@ -844,6 +878,7 @@ class ReconstructConfig(Options):
     cluster: ClusterOptions = field(default_factory=ClusterOptions)
     project: ProjectOptions = field(default_factory=ProjectOptions)
     normal_fit: NormalOptions = field(default_factory=NormalOptions)
+    refine: RefineOptions = field(default_factory=RefineOptions)
     heldout_chain: HeldoutOptions = field(default_factory=HeldoutOptions)
     report: ReportOptions = field(default_factory=ReportOptions)
     normals: bool = option(True, "fit a normal map (§9)")

@@ -65,7 +65,7 @@ from .capture import load_capture
 from .clustering import Clustering, cluster
 from .errors import InputError
 from .files import atomic_write, read_json, replace_dir, save_npy, write_json
-from .geometry import atlas_uvs, load_mesh, read_obj
+from .geometry import atlas_uvs, load_mesh, read_obj, write_obj
 from .heldout import STAGE_NAMES, cluster_svbrdf, heldout_chain, select_stage
 from .lumitexels import LumitexelSet
 from .model import build_model
@@ -83,6 +83,7 @@ from .photometric import (
     photometric_mesh,
 )
 from .projection import SVBRDF, project
+from .refine import refine_mesh, subdivision_levels, texel_spacing
 from .report import write_report
 from .resample import resample, write_resampled
 from .robust import fit_normals_robust
@@ -264,8 +265,10 @@ def _needs_calibration(doc: Path, photometric: bool) -> list[str]:
     return [] if photometric else load_capture(doc, allow_uncalibrated=True).needs_calibration
 
 
-def _plan(config: ReconstructConfig, calibrate: bool) -> list[str]:
+def _plan(config: ReconstructConfig, calibrate: bool, photometric: bool = False) -> list[str]:
     skip = {"calibrate"} if not calibrate else set()
+    if photometric or config.refine.rounds == 0:
+        skip.add("refine")
     if not config.normals:
         skip.add("normals")
     if not config.heldout_chain.enabled:
@@ -278,7 +281,9 @@ def plan(capture, config: ReconstructConfig | None = None) -> list[str]:
     and ``config``, in order: ``calibrate`` only for a capture with raw fields,
     ``normals`` only with ``config.normals``."""
     doc, photometric = _capture_doc(capture)
-    return _plan(config or ReconstructConfig(), bool(_needs_calibration(doc, photometric)))
+    return _plan(
+        config or ReconstructConfig(), bool(_needs_calibration(doc, photometric)), photometric
+    )
 
 
 def reconstruct(
@@ -342,7 +347,7 @@ def reconstruct(
             emit(Event(note))
         write_json(work / "config.json", cfg.to_json())
         needs = _needs_calibration(doc, photometric)
-        run = _Runner(work, force, emit, _plan(cfg, bool(needs)))
+        run = _Runner(work, force, emit, _plan(cfg, bool(needs), photometric))
         say = run.say
         say(f"lumitexel {__version__}: reconstruct {doc} -> {work}")
         cap_hash = _photometric_hash(doc) if photometric else _capture_hash(doc)
@@ -363,7 +368,21 @@ def reconstruct(
         # the chunked run keeps the set in a Zarr store: its own key (outputs in another form;
         # "2": its project and normals stages run the cluster prior and the robust rounds
         # now, so a work directory of a chunked run before them redoes its stages)
-        k_res = _key("resample", p_res, up, __version__, *(["zarr", 2] if dist else []),
+        # the refine stage (multi-view, one process): the mesh everything after it samples
+        refined, up_res = None, up
+        if cfg.refine.rounds > 0 and not photometric:
+            if dist:
+                say("refine: not available in a chunked run (--workers / --scheduler); "
+                    "the capture's mesh is used")  # fmt: skip
+            else:
+                p_ref = {"refine": cfg.refine.asdict(), "resample": p_res,
+                         "cluster": cfg.cluster.asdict(), "project": cfg.project.asdict(),
+                         "normals": cfg.normal_fit.asdict()}  # fmt: skip
+                k_ref = _key("refine", p_ref, up, __version__)
+                run.run("refine", k_ref, p_ref, {"capture": up},
+                        lambda out: _refine(doc_cal, out, cfg, say))  # fmt: skip
+                refined, up_res = work / "refine" / "mesh.obj", k_ref
+        k_res = _key("resample", p_res, up_res, __version__, *(["zarr", 2] if dist else []),
                      *(["photometric"] if photometric else []))  # fmt: skip
         if photometric:
             run.run("resample", k_res, p_res, {"capture": up},
@@ -374,8 +393,8 @@ def reconstruct(
             run.run("resample", k_res, p_res, {"capture": up},
                     lambda out: dist.resample(doc_cal, out, cfg.resample, say))  # fmt: skip
         else:
-            run.run("resample", k_res, p_res, {"capture": up},
-                    lambda out: _resample(doc_cal, out, cfg.resample, say))  # fmt: skip
+            run.run("resample", k_res, p_res, {"capture": up_res},
+                    lambda out: _resample(doc_cal, out, cfg.resample, say, refined))  # fmt: skip
         lt_path = work / "resample" / ("lumitexels.zarr" if dist else "lumitexels.npz")
         p_cl = cfg.cluster.asdict()
         k_cl = _key("cluster", p_cl, k_res)
@@ -593,12 +612,64 @@ def _unlock(path: Path) -> None:
 
 
 # ------------------------------------------------------------------ stage functions
-def _resample(doc, out, opts, say):
+def _resample(doc, out, opts, say, mesh=None):
     cap = load_capture(doc)
+    if mesh is not None:  # the refine stage's mesh in place of the capture's
+        cap.mesh = Path(mesh)
     lt, summary = resample(cap, options=opts, progress=say)
     write_resampled(out / "lumitexels.npz", lt, summary)
     return {"lumitexels": lt.n_lumitexels, "samples": lt.n_samples,
             "texture_size": summary.texture_size}  # fmt: skip
+
+
+def _refine(doc, out, cfg, say):
+    """The refine stage: ``cfg.refine.rounds`` rounds, each resampling the capture on the
+    current mesh, clustering, projecting and fitting normals with the run's options
+    (outputs in ``round<k>/``), then displacing a subdivided copy of the sampled atlas
+    mesh to the fitted normals (:func:`lumitexel.refine.refine_mesh`); the last round's
+    mesh is ``mesh.obj`` (with the atlas, so the texel grid stays the same)."""
+    opts = cfg.refine
+    mesh_path, rounds = None, []
+    for r in range(opts.rounds):
+        rd = out / f"round{r}"
+        for sub in ("resample", "cluster", "project", "normals"):
+            (rd / sub).mkdir(parents=True)
+        say(f"refine round {r + 1} of {opts.rounds}: resample"
+            + (f" on {mesh_path.name}" if mesh_path else " on the capture's mesh"))  # fmt: skip
+        cap = load_capture(doc)
+        if mesh_path is not None:
+            cap.mesh = mesh_path
+        lt, summary = resample(cap, options=cfg.resample, progress=say)
+        if summary.atlas is None:
+            raise InputError("refine: needs texel sampling (--sampling texels), not pixels")
+        lt_path = write_resampled(rd / "resample" / "lumitexels.npz", lt, summary)
+        _cluster(lt_path, rd / "cluster", cfg.cluster, say)
+        _project(lt_path, rd / "cluster", rd / "project", cfg.project, say)
+        _normals(lt_path, rd / "project", rd / "cluster", rd / "normals", cfg.normal_fit, say)
+        sv = SVBRDF.load(rd / "normals")
+        atlas, size = summary.atlas, int(summary.texture_size)
+        grid = np.zeros((size, size, 3))
+        ok = np.diff(lt.offsets) >= opts.min_samples
+        tx = np.rint(lt.texel[ok]).astype(np.int64)
+        grid[tx[:, 1], tx[:, 0]] = sv.normals[ok]
+        levels = opts.subdivisions
+        if levels < 0:
+            levels = subdivision_levels(atlas, texel_spacing(atlas, size))
+        elif r > 0:
+            levels = 0  # the first round's mesh is subdivided already
+        mesh, info = refine_mesh(atlas, grid, size, levels=levels, wavelength=opts.wavelength)
+        del lt, sv, grid
+        mesh_path = out / f"mesh{r}.obj"
+        write_obj(mesh_path, mesh, comments=(f"lumitexel refine round {r + 1}",))
+        say(f"refine round {r + 1}: {levels} subdivision(s), {info['vertices']} vertices, "
+            f"{info['targets']:.0%} with a fitted normal; heights RMS {info['height_rms']:.3g}, "
+            f"max {info['height_max']:.3g}; edge residual {info['residual_before']:.3g} -> "
+            f"{info['residual_after']:.3g}")  # fmt: skip
+        rounds.append(info)
+    shutil.copyfile(mesh_path, out / "mesh.obj")
+    write_json(out / "rounds.json", {"rounds": rounds})
+    return {"rounds": len(rounds), "vertices": rounds[-1]["vertices"],
+            "faces": rounds[-1]["faces"], "height_rms": rounds[-1]["height_rms"]}  # fmt: skip
 
 
 def _unused_options(cfg: ReconstructConfig, photometric: bool) -> list:

@@ -1,0 +1,239 @@
+"""Geometry refinement: the fitted normal map integrated into a finer, displaced mesh.
+
+A scanned mesh lacks the fine relief the normal map recovers (§9), and it lacks it in
+the geometry as well as in the shading: a texel of the scan mesh is seen by every view
+at the surface point *its* ray hits, which lies off the scan by the relief's height, so
+each view samples a slightly different point of the real surface (parallax), and a
+re-rendering puts highlights and silhouettes where the scan is, not where the surface
+is.  This module turns the fitted normals back into geometry: the mesh is subdivided
+(:func:`subdivide`, keeping its texture atlas, so the texel grid stays the same) and
+every vertex is moved along its normal by the height that makes the displaced edges
+orthogonal to the fitted normals (:func:`displacement_heights`), a sparse linear least
+squares problem.  Resampling on the refined mesh then takes each texel's samples where
+the views really see it, and the normal fit on those samples is free of most of the
+parallax.  :func:`lumitexel.reconstruct` does this with ``refine_rounds`` (docs/refine.md).
+
+The heights solve, for the unique edges ``(i, j)`` of the subdivided mesh with vertex
+positions ``p``, displacement directions ``n`` (the mesh's vertex normals) and a target
+normal ``t_ij`` per edge (the normalized sum of its end vertices' fitted normals)::
+
+    min_h  sum_ij ((p_j + h_j n_j - p_i - h_i n_i) . t_ij)^2  +  alpha sum_i h_i^2
+
+The first term is zero when every displaced edge lies in the tangent plane of its
+target normal.  It fixes the heights up to their slowest modes; ``alpha`` keeps those
+at the scan: a height pattern of wavelength ``lambda`` costs about
+``3 (2 pi L / lambda)^2`` per vertex in the first term (``L`` the mean edge length, three
+edges per vertex), so ``alpha = 3 (2 pi L / lambda_c)^2`` leaves relief shorter than
+``lambda_c`` to the normals and longer to the scanner (``wavelength``, relative to the
+mesh's bounding-box diagonal).  Vertices whose texels have no fitted normal take their
+own normal as target: the surface keeps its orientation there.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import spsolve
+
+from .errors import InputError
+from .geometry import Mesh, _vertex_normals
+
+__all__ = ["weld", "subdivide", "subdivision_levels", "texel_spacing", "vertex_targets",
+           "displacement_heights", "refine_mesh"]  # fmt: skip
+
+#: Most faces a refined mesh may have.
+MAX_FACES = 4_000_000
+
+
+def _edges(faces):
+    """Unique undirected edges (e, 2) and, per face, the index of its edges 01, 12, 20."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    e = np.sort(e, axis=1)
+    ue, inv = np.unique(e, axis=0, return_inverse=True)
+    return ue, inv.ravel().reshape(3, -1).T
+
+
+def weld(mesh: Mesh) -> Mesh:
+    """The mesh with vertices at equal positions merged (a mesh read with its UV seams
+    split, as trimesh reads an OBJ), normals the normalized mean, UVs kept per corner."""
+    uniq, inv = np.unique(mesh.vertices, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    if len(uniq) == len(mesh.vertices):
+        return mesh
+    n = np.zeros_like(uniq)
+    np.add.at(n, inv, mesh.vertex_normals)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    n = n / np.where(norm > 0, norm, 1.0)
+    out = Mesh(uniq, inv[mesh.faces], n, mesh.face_uvs)
+    out.path = mesh.path
+    return out
+
+
+def subdivide(mesh: Mesh, levels: int = 1) -> Mesh:
+    """Midpoint subdivision: every triangle into four, ``levels`` times.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        With or without ``face_uvs``.
+    levels : int
+        Subdivisions (0 returns a copy).
+
+    Returns
+    -------
+    Mesh
+        New vertices at the edge midpoints (shared by the two faces of an edge), vertex
+        normals the normalized mean of the edge's end normals, per-corner UVs the
+        midpoints of the face's corner UVs: the surface, its shading and its texture
+        atlas are those of the input (a texel maps to the same surface point).
+    """
+    v, f, n = mesh.vertices, mesh.faces, mesh.vertex_normals
+    uv = mesh.face_uvs
+    for _ in range(int(levels)):
+        ue, fe = _edges(f)
+        mid = len(v) + fe
+        nm = n[ue[:, 0]] + n[ue[:, 1]]
+        norm = np.linalg.norm(nm, axis=1, keepdims=True)
+        nm = np.where(norm > 0, nm / np.where(norm > 0, norm, 1.0), n[ue[:, 0]])
+        v = np.concatenate([v, 0.5 * (v[ue[:, 0]] + v[ue[:, 1]])])
+        n = np.concatenate([n, nm])
+        a, b, c = f[:, 0], f[:, 1], f[:, 2]
+        m01, m12, m20 = mid[:, 0], mid[:, 1], mid[:, 2]
+        f = np.concatenate([np.stack([a, m01, m20], 1), np.stack([m01, b, m12], 1),
+                            np.stack([m20, m12, c], 1), np.stack([m01, m12, m20], 1)])  # fmt: skip
+        if uv is not None:
+            u0, u1, u2 = uv[:, 0], uv[:, 1], uv[:, 2]
+            u01, u12, u20 = 0.5 * (u0 + u1), 0.5 * (u1 + u2), 0.5 * (u2 + u0)
+            quads = ([u0, u01, u20], [u01, u1, u12], [u20, u12, u2], [u01, u12, u20])
+            uv = np.concatenate([np.stack(q, 1) for q in quads])
+    out = Mesh(v, f, n, uv)
+    out.path = mesh.path
+    return out
+
+
+def texel_spacing(mesh: Mesh, size: int) -> float:
+    """Side of a texel on the surface: ``sqrt(surface area / (atlas area size^2))`` (the
+    mean over the atlas; ``mesh.face_uvs`` required)."""
+    if mesh.face_uvs is None:
+        raise InputError("refine: the mesh has no texture atlas (face_uvs)")
+    tri = mesh.vertices[mesh.faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    uv = mesh.face_uvs
+    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    return float(math.sqrt(area.sum() / max(uv_area.sum() * size * size, 1e-300)))
+
+
+def subdivision_levels(mesh: Mesh, spacing: float, max_faces: int = MAX_FACES) -> int:
+    """Subdivisions that bring the mean edge to at most twice ``spacing`` (the texel
+    footprint on the surface), without exceeding ``max_faces``."""
+    e, _ = _edges(mesh.faces)
+    mean = float(np.mean(np.linalg.norm(mesh.vertices[e[:, 1]] - mesh.vertices[e[:, 0]], axis=1)))
+    if not (spacing > 0 and math.isfinite(spacing)) or mean <= 2.0 * spacing:
+        return 0
+    levels = int(math.ceil(math.log2(mean / (2.0 * spacing))))
+    while levels > 0 and len(mesh.faces) * 4**levels > max_faces:
+        levels -= 1
+    return levels
+
+
+def vertex_targets(mesh: Mesh, texel_normal, size: int):
+    """Per-vertex target normals from a texel grid of fitted normals.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        With ``face_uvs`` (the atlas the grid belongs to).
+    texel_normal : (size, size, 3) float
+        World normal per texel (row, column); rows of zeros: no fitted normal.
+    size : int
+
+    Returns
+    -------
+    target : (n, 3) float64
+        The mean of the normals at the vertex's corners (each corner's texel), unit;
+        a vertex without any: its own normal.
+    has : (n,) bool
+        Whether the vertex has a fitted target.
+    """
+    if mesh.face_uvs is None:
+        raise InputError("refine: the mesh has no texture atlas (face_uvs)")
+    tx = np.clip(np.floor(mesh.face_uvs * size).astype(np.int64), 0, size - 1)
+    g = np.asarray(texel_normal, dtype=np.float64)[tx[..., 1], tx[..., 0]]  # (m, 3, 3)
+    acc = np.zeros_like(mesh.vertices)
+    for k in range(3):
+        np.add.at(acc, mesh.faces[:, k], g[:, k])
+    norm = np.linalg.norm(acc, axis=1)
+    has = norm > 1e-9
+    target = np.where(has[:, None], acc / np.where(has, norm, 1.0)[:, None], mesh.vertex_normals)
+    return target, has
+
+
+def displacement_heights(mesh: Mesh, target, wavelength: float = 1.0):
+    """Heights ``h`` (n,) along the vertex normals that make the displaced edges
+    orthogonal to ``target`` (module docstring), with the relief longer than
+    ``wavelength`` times the bounding-box diagonal kept at the mesh.
+
+    Returns ``h`` and the RMS edge residual before and after (length units)."""
+    if not (wavelength > 0 and math.isfinite(wavelength)):
+        raise InputError(f"refine: wavelength must be > 0, got {wavelength}")
+    v, n = mesh.vertices, mesh.vertex_normals
+    e, _ = _edges(mesh.faces)
+    i, j = e[:, 0], e[:, 1]
+    t = target[i] + target[j]
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+    rhs = -np.einsum("ij,ij->i", v[j] - v[i], t)
+    ne = len(e)
+    rows = np.concatenate([np.arange(ne), np.arange(ne)])
+    cols = np.concatenate([j, i])
+    vals = np.concatenate([np.einsum("ij,ij->i", n[j], t), -np.einsum("ij,ij->i", n[i], t)])
+    a = sp.csr_matrix((vals, (rows, cols)), shape=(ne, len(v)))
+    length = float(np.mean(np.linalg.norm(v[j] - v[i], axis=1)))
+    lam_c = wavelength * mesh.scale
+    alpha = 3.0 * (2.0 * math.pi * length / lam_c) ** 2
+    m = (a.T @ a + alpha * sp.identity(len(v), format="csr")).tocsc()
+    h = np.asarray(spsolve(m, a.T @ rhs), dtype=np.float64)
+    if not np.all(np.isfinite(h)):
+        raise InputError("refine: the height solve did not give finite heights")
+    before = float(np.sqrt(np.mean(rhs**2)))
+    after = float(np.sqrt(np.mean((a @ h - rhs) ** 2)))
+    return h, before, after
+
+
+def refine_mesh(mesh: Mesh, texel_normal, size: int, *, levels: int = 0,
+                wavelength: float = 1.0) -> tuple[Mesh, dict]:  # fmt: skip
+    """The mesh subdivided ``levels`` times and displaced to the fitted normals.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        With the texture atlas the normals are on (``face_uvs``).
+    texel_normal : (size, size, 3) float
+        World normal per texel; zero rows where none was fitted.
+    size : int
+    levels : int
+    wavelength : float
+        Relief longer than this (times the bounding-box diagonal) stays with the mesh.
+
+    Returns
+    -------
+    Mesh
+        Displaced vertices (those at one position merged first: :func:`weld`), their
+        area-weighted vertex normals, the same atlas.
+    dict
+        ``levels``, ``vertices``, ``faces``, ``targets`` (share of vertices with a fitted
+        normal), ``height_rms`` / ``height_max`` (length units) and the RMS edge residual
+        ``residual_before`` / ``residual_after``.
+    """
+    fine = subdivide(weld(mesh), levels)
+    target, has = vertex_targets(fine, texel_normal, size)
+    h, before, after = displacement_heights(fine, target, wavelength)
+    v = fine.vertices + h[:, None] * fine.vertex_normals
+    out = Mesh(v, fine.faces, _vertex_normals(v, fine.faces), fine.face_uvs)
+    info = {"levels": int(levels), "vertices": len(v), "faces": len(fine.faces),
+            "targets": float(has.mean()), "height_rms": float(np.sqrt(np.mean(h**2))),
+            "height_max": float(np.abs(h).max()), "residual_before": before,
+            "residual_after": after}  # fmt: skip
+    return out, info
