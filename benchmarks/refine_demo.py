@@ -1,0 +1,64 @@
+"""Geometry refinement on the demo (issue 15): ``lumitexel demo`` without and with
+``refine_rounds``, measured in the same run on the same captures.
+
+For each seed the demo's capture is made once (the raw lab capture, calibrated by the
+pipeline) and reconstructed with the demo's configuration, first as today (the scan mesh
+as given, ``refine_rounds 0``) and then with each ``--rounds`` value.  Printed per run:
+the relative RMS / mean absolute error of the re-rendered true held-out views (the
+report's figures, views the fit never saw), the normal map's mean / median error against
+the true bumps, the model mesh's faces, and the seconds of the reconstruction's stages (calibrate to
+model, from their manifests).
+``benchmarks/demo_heldout.py DIR/seedN`` then splits a run's held-out error further.
+
+Run:  .venv/bin/python benchmarks/refine_demo.py [--seeds 0 1 2] [--rounds 1 2]
+      [--out /tmp/refine-demo]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--rounds", type=int, nargs="+", default=[1])
+    ap.add_argument("--out", type=Path, default=Path("/tmp/refine-demo"))
+    ap.add_argument("--quick", action="store_true", help="the demo's quick capture")
+    args = ap.parse_args()
+    from lumitexel.demo import run_demo
+    from lumitexel.model import Model
+
+    runs = [0] + [r for r in args.rounds if r > 0]
+    rows = {r: [] for r in runs}
+    print(f"load average at the start {os.getloadavg()[0]:.2f}")
+    print("| seed | refine_rounds | held-out rel. RMS | rel. MAE | normal map mean / median | "
+          "faces | seconds |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
+    for seed in args.seeds:
+        out = args.out / f"seed{seed}"
+        run_demo(out, quick=args.quick, seed=seed, overrides={"refine_rounds": 0})  # capture
+        for r in runs:
+            summary, _ = run_demo(out, quick=args.quick, seed=seed,
+                                  overrides={"refine_rounds": r})  # fmt: skip
+            # the stages' own seconds (the manifests'; r = 0 was run above and is reused)
+            wall = sum(float(st.get("seconds", 0.0)) for st in summary["stages"].values())
+            ne = summary["normal_error_deg"]
+            faces = len(Model.load(out / "work" / "model").mesh.faces)
+            fig = (summary["heldout_rms_mean"], summary["heldout_mae_mean"],
+                   ne["fitted_mean"], ne["fitted_median"])  # fmt: skip
+            rows[r].append(fig)
+            print(f"| {seed} | {r} | {fig[0]:.2%} | {fig[1]:.2%} | {fig[2]:.3f} / {fig[3]:.3f}° "
+                  f"| {faces} | {wall:.1f} |", flush=True)  # fmt: skip
+    for r in runs:
+        m = np.mean(rows[r], axis=0)
+        print(f"| mean | {r} | {m[0]:.2%} | {m[1]:.2%} | {m[2]:.3f} / {m[3]:.3f}° | | |")
+    print(f"load average at the end {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
