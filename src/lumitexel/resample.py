@@ -542,14 +542,15 @@ def _projected_areas(views, mesh):
     nf = len(mesh.faces)
     area = np.zeros((len(views), nf))
     fn = mesh.face_normals()
-    tri = mesh.vertices[mesh.faces]
+    centre = mesh.vertices[mesh.faces].mean(axis=1)
     for j, vd in enumerate(views):
-        uv, z = project_points(vd.cam, vd.w2c, tri.reshape(-1, 3))
-        uv = uv.reshape(nf, 3, 2)
+        # each vertex projected once (a point's projection does not depend on its face)
+        uv_v, z_v = project_points(vd.cam, vd.w2c, mesh.vertices)
+        uv, z = uv_v[mesh.faces], z_v[mesh.faces]
         e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
         a = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-        facing = np.einsum("ij,ij->i", vd.view.camera_centre - tri.mean(axis=1), fn) > 0
-        area[j] = np.where(facing & (z.reshape(nf, 3) > 0).all(axis=1), a, 0.0)
+        facing = np.einsum("ij,ij->i", vd.view.camera_centre - centre, fn) > 0
+        area[j] = np.where(facing & (z > 0).all(axis=1), a, 0.0)
     return area
 
 
