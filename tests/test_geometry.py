@@ -276,6 +276,25 @@ def test_obj_round_trip_and_trimesh_reads_it(tmp_path):
     np.testing.assert_array_equal(plain.faces, tm.faces)
 
 
+def test_read_obj_fast_path_equals_the_line_parser(tmp_path):
+    """write_obj's layout is parsed by numpy (``_read_obj_fast``); every array equals the
+    line-by-line parser's, and a file in any other layout goes to the line parser."""
+    from lumitexel.geometry import _read_obj_fast, _read_obj_lines
+
+    tm = trimesh.creation.icosphere(subdivisions=2)
+    for uv in (triangle_atlas(len(tm.faces)), None):
+        path = write_obj(tmp_path / "m.obj", Mesh(tm.vertices, tm.faces, None, uv), ["c"])
+        text = path.read_text()
+        fast, slow = _read_obj_fast(text), _read_obj_lines(path, text)
+        assert fast is not None
+        for a, b in zip(fast, slow, strict=True):
+            b = np.asarray(b, dtype=np.asarray(a).dtype) if len(b) else np.empty(0)
+            np.testing.assert_array_equal(np.asarray(a).reshape(b.shape), b)
+    # other layouts: an object name, a quad among triangles, 3-component UVs, a bad number
+    for extra in ("o name\n", "f 1/1/1 2/2/2 3/3/3 4/4/4\n", "vt 0 0 0\n", "v 0 0 x\n"):
+        assert _read_obj_fast(text + extra) is None
+
+
 def test_read_obj_errors_name_the_file_and_line(tmp_path):
     with pytest.raises(InputError, match=r"none\.obj: not found"):
         read_obj(tmp_path / "none.obj")

@@ -188,7 +188,11 @@ def write_obj(path, mesh: Mesh, comments=()) -> Path:
     lines += [f"vn {x:.7g} {y:.7g} {z:.7g}" for x, y, z in mesh.vertex_normals]
     f = mesh.faces + 1
     if mesh.face_uvs is not None:
-        uv, inv = np.unique(mesh.face_uvs.reshape(-1, 2), axis=0, return_inverse=True)
+        # unique UV pairs, as np.unique(axis=0) orders them (complex sort is lexicographic
+        # in (real, imag)), at a seventh of its time
+        flat = mesh.face_uvs.reshape(-1, 2)
+        cu, inv = np.unique(flat[:, 0] + 1j * flat[:, 1], return_inverse=True)
+        uv = np.stack([cu.real, cu.imag], axis=1)
         lines += [f"vt {a:.9g} {b:.9g}" for a, b in uv]
         t = inv.reshape(-1, 3) + 1
         lines += [
@@ -214,6 +218,90 @@ def read_obj(path) -> Mesh:
         raise InputError(f"{path}: not found") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: cannot read ({exc})") from None
+    fast = _read_obj_fast(text)
+    if fast is not None:
+        v, vn, vt, fv, ft, fn = fast
+    else:
+        v, vn, vt, fv, ft, fn = _read_obj_lines(path, text)
+    if not len(v) or not len(fv):
+        raise InputError(f"{path}: no vertices or triangles")
+    verts, faces = np.asarray(v, dtype=np.float64), np.asarray(fv, dtype=np.int64)
+    normals = None
+    fn = np.asarray(fn, dtype=np.int64)
+    if len(vn) and (fn == faces).all():
+        normals = np.asarray(vn, dtype=np.float64)
+        if normals.shape != verts.shape:
+            raise InputError(f"{path}: {len(vn)} normals for {len(v)} vertices")
+    ft = np.asarray(ft, dtype=np.int64)
+    face_uvs = None
+    if len(vt):
+        if (ft < 0).any() or ft.max() >= len(vt):
+            raise InputError(f"{path}: faces with missing or out-of-range UV indices")
+        face_uvs = np.asarray(vt, dtype=np.float64)[ft]
+    try:
+        mesh = Mesh(verts, faces, normals, face_uvs)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+    mesh.path = path
+    return mesh.check(path)
+
+
+def _read_obj_fast(text: str):
+    """The arrays of an OBJ in :func:`write_obj`'s own layout (``v x y z``, ``vn``, ``vt u
+    v``, ``f a/b/c a/b/c a/b/c`` or ``f a//c ...``, comments), parsed by numpy; None for
+    anything else (then :func:`_read_obj_lines` parses it line by line, with errors
+    naming the line)."""
+    groups = {"v": [], "vn": [], "vt": [], "f": []}
+    for line in text.splitlines():
+        head, _, rest = line.partition(" ")
+        if head in groups:
+            groups[head].append(rest)
+        elif head and not head.startswith("#"):
+            return None
+    try:
+        with warnings.catch_warnings():
+            # numpy warns (does not raise) where a number does not parse: a slow-path file
+            warnings.simplefilter("error")
+            return _parse_obj_groups(groups)
+    except (ValueError, DeprecationWarning):
+        return None
+
+
+def _parse_obj_groups(groups):
+    """The arrays of :func:`_read_obj_fast`'s line groups (None: not its layout)."""
+    arrays = {}
+    for key, width in (("v", 3), ("vn", 3), ("vt", 2)):
+        rows = groups[key]
+        if any(r.count(" ") != width - 1 for r in rows):
+            return None
+        a = np.fromstring(" ".join(rows), dtype=np.float64, sep=" ") if rows else np.empty(0)
+        if a.size != width * len(rows):
+            return None
+        arrays[key] = a.reshape(-1, width)
+    rows = groups["f"]
+    if not rows:
+        return None
+    sample = rows[0].split()
+    if len(sample) != 3 or any(r.count(" ") != 2 for r in rows):
+        return None
+    per = sample[0].count("/")
+    uv = per == 2 and "//" not in sample[0]
+    if per != 2:
+        return None
+    joined = " ".join(rows).replace("//", " ").replace("/", " ")
+    f = np.fromstring(joined, dtype=np.int64, sep=" ")
+    width = 9 if uv else 6
+    if f.size != width * len(rows):
+        return None
+    f = f.reshape(-1, 3, width // 3) - 1
+    fv = f[:, :, 0]
+    ft = f[:, :, 1] if uv else np.full_like(fv, -1)
+    fn = f[:, :, -1]
+    return arrays["v"], arrays["vn"], arrays["vt"], fv, ft, fn
+
+
+def _read_obj_lines(path, text: str):
+    """:func:`read_obj`'s parse of any triangle OBJ, line by line."""
     v, vn, vt, fv, ft, fn = [], [], [], [], [], []
     for no, line in enumerate(text.splitlines(), 1):
         parts = line.split()
@@ -235,27 +323,7 @@ def read_obj(path) -> Mesh:
                 fn.append([int(c) - 1 if c else -1 for _, _, c in idx])
         except (ValueError, IndexError) as exc:
             raise InputError(f"{path}:{no}: cannot parse {line.strip()!r} ({exc})") from None
-    if not v or not fv:
-        raise InputError(f"{path}: no vertices or triangles")
-    verts, faces = np.asarray(v), np.asarray(fv, dtype=np.int64)
-    normals = None
-    fn = np.asarray(fn, dtype=np.int64)
-    if vn and (fn == faces).all():
-        normals = np.asarray(vn)
-        if normals.shape != verts.shape:
-            raise InputError(f"{path}: {len(vn)} normals for {len(v)} vertices")
-    ft = np.asarray(ft, dtype=np.int64)
-    face_uvs = None
-    if vt:
-        if (ft < 0).any() or ft.max() >= len(vt):
-            raise InputError(f"{path}: faces with missing or out-of-range UV indices")
-        face_uvs = np.asarray(vt)[ft]
-    try:
-        mesh = Mesh(verts, faces, normals, face_uvs)
-    except InputError as exc:
-        raise InputError(f"{path}: {exc}") from None
-    mesh.path = path
-    return mesh.check(path)
+    return v, vn, vt, fv, ft, fn
 
 
 _XATLAS_SCRIPT = """
