@@ -629,6 +629,10 @@ class RefineOptions(Options):
                                name="refine_wavelength")  # fmt: skip
     min_samples: int = option(3, "lumitexels with fewer samples give the displacement no "
                               "target normal", low=1, name="refine_min_samples")  # fmt: skip
+    first_fit: str = option("plain", "the fit of each refinement round: the run's own "
+                            "options (full), or without the robust rounds (plain); the fit "
+                            "on the refined mesh always takes the run's options",
+                            choices=("full", "plain"), name="refine_fit")  # fmt: skip
 
 
 @dataclass

@@ -55,6 +55,7 @@ import signal
 import time
 import warnings
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -645,7 +646,8 @@ def _refine(doc, out, cfg, say):
         lt_path = write_resampled(rd / "resample" / "lumitexels.npz", lt, summary)
         _cluster(lt_path, rd / "cluster", cfg.cluster, say)
         _project(lt_path, rd / "cluster", rd / "project", cfg.project, say)
-        _normals(lt_path, rd / "project", rd / "cluster", rd / "normals", cfg.normal_fit, say)
+        nf = cfg.normal_fit if opts.first_fit == "full" else replace(cfg.normal_fit, robust="off")
+        _normals(lt_path, rd / "project", rd / "cluster", rd / "normals", nf, say)
         sv = SVBRDF.load(rd / "normals")
         atlas, size = summary.atlas, int(summary.texture_size)
         grid = np.zeros((size, size, 3))
