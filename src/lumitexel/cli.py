@@ -602,7 +602,8 @@ def _cmd_demo(args) -> int:
     t0 = time.perf_counter()
     with _progress(args.quiet, verbose=False, bar=True) as say:
         summary, extra = run_demo(args.output, quick=o.quick, seed=o.seed, flash=o.flash,
-                                  heldout=o.heldout, progress=say)  # fmt: skip
+                                  heldout=o.heldout, progress=say,
+                                  overrides={"refine_rounds": o.refine_rounds})  # fmt: skip
     if not args.quiet:
         work = Path(args.output) / ("work-flash" if o.flash else "work")
         _print_headline(summary, work, time.perf_counter() - t0, extra)

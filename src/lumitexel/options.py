@@ -792,6 +792,10 @@ class DemoOptions(Options):
     heldout: bool = option(False, "also measure every stage on views a second fit leaves out "
                            "(doubles the fit time; the demo's true held-out views are "
                            "compared in any case)")  # fmt: skip
+    refine_rounds: int = option(0, "rounds of geometry refinement (reconstruct's "
+                                "--refine-rounds: the normal map integrated into the mesh "
+                                "before the final fit; about halves the held-out error and "
+                                "doubles the time)", low=0, high=4)  # fmt: skip
 
 
 @dataclass
