@@ -27,7 +27,7 @@ LAYERS = [
     ["kernels", "kernels.vecmath", "kernels.samples", "kernels.nnls", "kernels.lm",
      "kernels.projection", "kernels.normal_fit", "kernels.smooth", "kernels.normal_coupling",
      "kernels.varpro"],
-    ["capture", "importers", "baselines", "synthetic", "validation", "depth"],
+    ["capture", "importers", "baselines", "synthetic", "validation", "depth", "refine"],
     ["fitting", "clustering", "projection", "normals", "resample", "photometric"],
     ["model", "render", "export", "report", "studio", "viewer", "robust", "heldout",
      "calibrate",

@@ -279,6 +279,9 @@ def test_reconstruct_reads_a_photometric_folder_by_its_options(tmp_path):
         "min_code", "quantization"]  # fmt: skip
     assert _unused_options(ReconstructConfig(sampling="pixels"), True) == ["sampling"]
     assert _unused_options(ReconstructConfig(quantization="floor"), True) == []
+    # a photometric set has no mesh to refine
+    assert _unused_options(ReconstructConfig(refine_rounds=1), True) == ["refine_rounds"]
+    assert _unused_options(ReconstructConfig(refine_rounds=1), False) == []
 
 
 # --------------------------------------------------------------- the work-dir lock

@@ -8,6 +8,8 @@ stage      what (paper)                            output
 =========  ======================================  =====================================
 calibrate  raw fields -> calibrated capture (§4)   ``calibrate/capture.json`` (only when
                                                    the capture has raw fields)
+refine     fitted normals -> a displaced,          ``refine/mesh.obj`` (only with
+           subdivided mesh (docs/refine.md)        ``refine_rounds`` > 0)
 resample   images -> lumitexels (§5)               ``resample/lumitexels.npz``, atlas,
                                                    ``summary.json``
 cluster    split-recluster-fit (§7)                ``cluster/clusters.json``, labels
@@ -279,8 +281,9 @@ def _plan(config: ReconstructConfig, calibrate: bool, photometric: bool = False)
 
 def plan(capture, config: ReconstructConfig | None = None) -> list[str]:
     """The stages :func:`reconstruct` runs (skipped as up to date or not) for ``capture``
-    and ``config``, in order: ``calibrate`` only for a capture with raw fields,
-    ``normals`` only with ``config.normals``."""
+    and ``config``, in order: ``calibrate`` only for a capture with raw fields, ``refine``
+    only with ``refine_rounds > 0`` on a multi-view capture, ``normals`` only with
+    ``config.normals``."""
     doc, photometric = _capture_doc(capture)
     return _plan(
         config or ReconstructConfig(), bool(_needs_calibration(doc, photometric)), photometric
@@ -677,11 +680,14 @@ def _refine(doc, out, cfg, say):
 def _unused_options(cfg: ReconstructConfig, photometric: bool) -> list:
     """Public names of the options ``cfg`` sets away from their defaults that the input's
     kind does not use (``resample``'s for a photometric set, ``photometric``'s for a
-    multi-view capture)."""
-    stage = cfg.resample if photometric else cfg.photometric
-    default = type(stage)()
-    return [key for key, f in type(stage).public_fields().items()
-            if getattr(stage, f.name) != getattr(default, f.name)]  # fmt: skip
+    multi-view capture; ``refine``'s for a photometric set: it has no mesh to refine)."""
+    stages = [cfg.resample, cfg.refine] if photometric else [cfg.photometric]
+    out = []
+    for stage in stages:
+        default = type(stage)()
+        out += [key for key, f in type(stage).public_fields().items()
+                if getattr(stage, f.name) != getattr(default, f.name)]  # fmt: skip
+    return out
 
 
 def _resample_photometric(src, out, say, dist=None, opts=None):

@@ -38,7 +38,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import cg, spsolve
 
 from .errors import InputError
-from .geometry import Mesh, _vertex_normals
+from .geometry import Mesh
 
 __all__ = ["weld", "subdivide", "subdivision_levels", "texel_spacing", "vertex_targets",
            "displacement_heights", "refine_mesh"]  # fmt: skip
@@ -240,7 +240,7 @@ def refine_mesh(mesh: Mesh, texel_normal, size: int, *, levels: int = 0,
     target, has = vertex_targets(fine, texel_normal, size)
     h, before, after = displacement_heights(fine, target, wavelength)
     v = fine.vertices + h[:, None] * fine.vertex_normals
-    out = Mesh(v, fine.faces, _vertex_normals(v, fine.faces), fine.face_uvs)
+    out = Mesh(v, fine.faces, None, fine.face_uvs)  # area-weighted normals of the new shape
     info = {"levels": int(levels), "vertices": len(v), "faces": len(fine.faces),
             "targets": float(has.mean()), "height_rms": float(np.sqrt(np.mean(h**2))),
             "height_max": float(np.abs(h).max()), "residual_before": before,
