@@ -250,3 +250,18 @@ def test_load_reports_a_truncated_texture(tmp_path):
     f.write_bytes(f.read_bytes()[:200])
     with pytest.raises(InputError, match=r"normal\.exr: cannot read EXR"):
         Model.load(out)
+
+
+def test_corner_groups_equal_numpys_unique_rows():
+    """The lexsort grouping of corners numbers them as np.unique(axis=0) does, -0.0 and
+    0.0 in one group."""
+    from lumitexel.model import _corner_groups
+
+    rng = np.random.default_rng(3)
+    vertex = rng.integers(0, 50, 4000)
+    uv = np.round(rng.integers(0, 8, (4000, 2)) / 8.0, 9)
+    uv[:40, 0] = -0.0
+    uv[40:80, 0] = 0.0
+    key = np.concatenate([vertex[:, None].astype(np.float64), uv], axis=1)
+    want = np.unique(key, axis=0, return_inverse=True)[1].ravel()
+    np.testing.assert_array_equal(_corner_groups(vertex, uv), want)
