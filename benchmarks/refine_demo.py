@@ -14,7 +14,7 @@ model, from their manifests).
 the demo's configuration): held-out figures and seconds.
 
 Run:  .venv/bin/python benchmarks/refine_demo.py [--seeds 0 1 2] [--rounds 1 2]
-      [--out /tmp/refine-demo] [--bust [--no-demo]]
+      [--out /tmp/refine-demo] [--bust [--no-demo]] [--subdivisions K]
 """
 
 from __future__ import annotations
@@ -36,6 +36,8 @@ def main():
                     help="also the studio bust (concave neck and under-chin; calibrated "
                          "capture, the demo's configuration), one capture per seed")  # fmt: skip
     ap.add_argument("--no-demo", action="store_true", help="the bust alone (with --bust)")
+    ap.add_argument("--subdivisions", type=int, default=-1,
+                    help="refine_subdivisions of the refined runs (-1: auto)")  # fmt: skip
     args = ap.parse_args()
     from lumitexel.demo import run_demo
     from lumitexel.model import Model
@@ -51,8 +53,8 @@ def main():
         out = args.out / f"seed{seed}"
         run_demo(out, quick=args.quick, seed=seed, overrides={"refine_rounds": 0})  # capture
         for r in runs:
-            summary, _ = run_demo(out, quick=args.quick, seed=seed,
-                                  overrides={"refine_rounds": r})  # fmt: skip
+            over = {"refine_rounds": r, "refine_subdivisions": args.subdivisions}
+            summary, _ = run_demo(out, quick=args.quick, seed=seed, overrides=over)
             # the stages' own seconds (the manifests'; r = 0 was run above and is reused)
             wall = sum(float(st.get("seconds", 0.0)) for st in summary["stages"].values())
             ne = summary["normal_error_deg"]
@@ -89,7 +91,8 @@ def bust(args, runs):
             write_truth(cap, scene)
         for r in runs:
             cfg = ReconstructConfig(materials=3, texture_size=512, weighting="relative",
-                                    seed=seed, heldout=False, refine_rounds=r)  # fmt: skip
+                                    seed=seed, heldout=False, refine_rounds=r,
+                                    refine_subdivisions=args.subdivisions)  # fmt: skip
             s = reconstruct(cap, args.out / f"bust{seed}" / "work", cfg)
             secs = sum(float(st.get("seconds", 0.0)) for st in s["stages"].values())
             print(f"| {seed} | {r} | {s['heldout_rms_mean']:.2%} | {s['heldout_mae_mean']:.2%} "

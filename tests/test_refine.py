@@ -101,9 +101,10 @@ def test_vertex_targets_from_texels():
 def test_levels_and_spacing():
     m = grid_mesh(11)  # edges 0.1 (and diagonals 0.14)
     assert texel_spacing(m, 100) == pytest.approx(0.01)
-    assert subdivision_levels(m, 0.01) == 3  # mean edge ~0.114 -> 0.014 <= 0.02
+    assert subdivision_levels(m, 0.01) == 2  # mean edge ~0.114 -> 0.028 <= 4 texels
+    assert subdivision_levels(m, 0.005) == 3  # -> 0.014 <= 0.02
     assert subdivision_levels(m, 0.2) == 0
-    assert subdivision_levels(m, 0.01, max_faces=len(m.faces) * 4) == 1
+    assert subdivision_levels(m, 0.005, max_faces=len(m.faces) * 4) == 1
 
 
 def test_refine_mesh_moves_a_sphere_towards_its_bumps():
@@ -150,7 +151,8 @@ def test_reconstruct_refines_the_scan_towards_the_true_surface(tmp_path):
     assert main(["synth", "bumpy", "-o", str(cap), "--views", "12", "--resolution", "160",
                  "120", "--materials", "1", "--heldout", "0", "-q"]) == 0  # fmt: skip
     cfg = ReconstructConfig(materials=1, texture_size=128, report_views=0, heldout=False,
-                            refine_rounds=1, robust="off", normal_iterations=1)  # fmt: skip
+                            refine_rounds=1, refine_subdivisions=1, robust="off",
+                            normal_iterations=1)  # fmt: skip
     assert plan(cap, cfg)[:2] == ["refine", "resample"]
     assert "refine" not in plan(cap, ReconstructConfig())
     lines = []

@@ -621,7 +621,7 @@ class RefineOptions(Options):
                          "mesh and displaces a subdivided copy of it to them (0: the scan "
                          "mesh as given)", low=0, high=4, name="refine_rounds")  # fmt: skip
     subdivisions: int = option(-1, "midpoint subdivisions of the mesh before it is displaced "
-                               "(-1: until its edges are at most two texels long)", low=-1,
+                               "(-1: until its edges are at most four texels long)", low=-1,
                                high=6, name="refine_subdivisions")  # fmt: skip
     wavelength: float = option(1.0, "relief longer than this (times the mesh's bounding-box "
                                "diagonal) stays with the scan, shorter relief follows the "

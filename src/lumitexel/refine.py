@@ -45,6 +45,11 @@ __all__ = ["weld", "subdivide", "subdivision_levels", "texel_spacing", "vertex_t
 
 #: Most faces a refined mesh may have.
 MAX_FACES = 4_000_000
+#: Automatic subdivision stops once the mean edge is at most this many texels long.  The
+#: relief shorter than a few texels has little height, so it costs little parallax, and
+#: the normal map keeps it.  The demo, 3 seeds: 4 texels (2 subdivisions, 81 920 faces)
+#: gave 7.83 % held-out in 1.49x the time; 2 texels (3 subdivisions) 7.93 % in 1.80x.
+EDGE_TEXELS = 4.0
 #: Relative residual and iteration cap of the height solve's conjugate gradients.
 CG_RTOL = 1e-10
 CG_MAXITER = 20_000
@@ -130,13 +135,13 @@ def texel_spacing(mesh: Mesh, size: int) -> float:
 
 
 def subdivision_levels(mesh: Mesh, spacing: float, max_faces: int = MAX_FACES) -> int:
-    """Subdivisions that bring the mean edge to at most twice ``spacing`` (the texel
-    footprint on the surface), without exceeding ``max_faces``."""
+    """Subdivisions that bring the mean edge to at most :data:`EDGE_TEXELS` times
+    ``spacing`` (the texel footprint on the surface), without exceeding ``max_faces``."""
     e, _ = _edges(mesh.faces)
     mean = float(np.mean(np.linalg.norm(mesh.vertices[e[:, 1]] - mesh.vertices[e[:, 0]], axis=1)))
-    if not (spacing > 0 and math.isfinite(spacing)) or mean <= 2.0 * spacing:
+    if not (spacing > 0 and math.isfinite(spacing)) or mean <= EDGE_TEXELS * spacing:
         return 0
-    levels = int(math.ceil(math.log2(mean / (2.0 * spacing))))
+    levels = int(math.ceil(math.log2(mean / (EDGE_TEXELS * spacing))))
     while levels > 0 and len(mesh.faces) * 4**levels > max_faces:
         levels -= 1
     return levels
