@@ -155,6 +155,8 @@ def test_reconstruct_refines_the_scan_towards_the_true_surface(tmp_path):
                             normal_iterations=1)  # fmt: skip
     assert plan(cap, cfg)[:2] == ["refine", "resample"]
     assert "refine" not in plan(cap, ReconstructConfig())
+    with pytest.raises(InputError, match="refine_rounds 1: needs texel sampling"):
+        reconstruct(cap, tmp_path / "px", ReconstructConfig(refine_rounds=1, sampling="pixels"))
     lines = []
     reconstruct(cap, tmp_path / "w", cfg, progress=lines.append)
     assert any(m.startswith("refine: done") for m in lines)

@@ -33,6 +33,7 @@ __all__ = [
     "Mesh",
     "Raycaster",
     "atlas_uvs",
+    "uv_areas",
     "camera_rays",
     "load_mesh",
     "read_obj",
@@ -112,6 +113,11 @@ class Mesh:
         if not area.sum() > 1e-12 * scale**2:
             raise InputError(f"{name}: degenerate mesh: the triangles have zero area")
         return self
+
+    def face_areas(self) -> np.ndarray:
+        """(m,) area of every triangle."""
+        v = self.vertices[self.faces]
+        return 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
 
     def face_normals(self) -> np.ndarray:
         v = self.vertices[self.faces]
@@ -397,6 +403,14 @@ def triangle_atlas(n_faces: int, gutter: float = 0.1) -> np.ndarray:
     upper = np.array([[1 - g, 2 * g], [1 - g, 1 - g], [2 * g, 1 - g]])
     tri = np.where((f % 2 == 0)[:, None, None], lower[None], upper[None])
     return (tri + np.stack([cx, cy], axis=1)[:, None, :]) / k
+
+
+def uv_areas(face_uv) -> np.ndarray:
+    """(m,) area of every triangle of per-face UVs ``face_uv`` (m, 3, 2), in atlas units."""
+    return 0.5 * np.abs(
+        (face_uv[:, 1, 0] - face_uv[:, 0, 0]) * (face_uv[:, 2, 1] - face_uv[:, 0, 1])
+        - (face_uv[:, 1, 1] - face_uv[:, 0, 1]) * (face_uv[:, 2, 0] - face_uv[:, 0, 0])
+    )
 
 
 def atlas_uvs(mesh: Mesh) -> np.ndarray:

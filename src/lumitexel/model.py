@@ -472,7 +472,7 @@ def build_model(
             )
         owner[sl] = np.arange(lt_tx.shape[0])
     else:
-        foot = math.sqrt(_surface_area(mesh) / face.size)
+        foot = math.sqrt(float(mesh.face_areas().sum()) / face.size)
         dist, near = cKDTree(lumitexels.position.astype(np.float64)).query(pos)
         owner = np.where(dist <= 1.5 * foot, near, -1)
     covered = owner >= 0
@@ -513,11 +513,6 @@ def build_model(
     return Model(mesh, bases, np.ascontiguousarray(wtex), ctex, np.ascontiguousarray(ntex),
                  covtex, dict(svbrdf.rms if rms is None else rms),
                  {"software": f"lumitexel {__version__}", **(provenance or {})})  # fmt: skip
-
-
-def _surface_area(mesh: Mesh) -> float:
-    p = mesh.vertices[mesh.faces]
-    return float(0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
 
 
 def face_model(mesh: Mesh, materials, face_labels, texture_size: int, provenance=None) -> Model:

@@ -616,12 +616,19 @@ def _unlock(path: Path) -> None:
 
 
 # ------------------------------------------------------------------ stage functions
-def _resample(doc, out, opts, say, mesh=None):
+def _resample_set(doc, out, opts, say, mesh=None):
+    """The capture resampled (on ``mesh`` in place of its own, when given) and written to
+    ``out/lumitexels.npz``: the set and its :class:`ResampleSummary`."""
     cap = load_capture(doc)
     if mesh is not None:  # the refine stage's mesh in place of the capture's
         cap.mesh = Path(mesh)
     lt, summary = resample(cap, options=opts, progress=say)
     write_resampled(out / "lumitexels.npz", lt, summary)
+    return lt, summary
+
+
+def _resample(doc, out, opts, say, mesh=None):
+    lt, summary = _resample_set(doc, out, opts, say, mesh)
     return {"lumitexels": lt.n_lumitexels, "samples": lt.n_samples,
             "texture_size": summary.texture_size}  # fmt: skip
 
@@ -633,6 +640,9 @@ def _refine(doc, out, cfg, say):
     mesh to the fitted normals (:func:`lumitexel.refine.refine_mesh`); the last round's
     mesh is ``mesh.obj`` (with the atlas, so the texel grid stays the same)."""
     opts = cfg.refine
+    if cfg.resample.sampling != "texels":  # the displacement needs the texel atlas
+        raise InputError(f"refine_rounds {opts.rounds}: needs texel sampling (sampling "
+                         f"texels), not {cfg.resample.sampling}")  # fmt: skip
     mesh_path, rounds = None, []
     for r in range(opts.rounds):
         rd = out / f"round{r}"
@@ -640,13 +650,8 @@ def _refine(doc, out, cfg, say):
             (rd / sub).mkdir(parents=True)
         say(f"refine round {r + 1} of {opts.rounds}: resample"
             + (f" on {mesh_path.name}" if mesh_path else " on the capture's mesh"))  # fmt: skip
-        cap = load_capture(doc)
-        if mesh_path is not None:
-            cap.mesh = mesh_path
-        lt, summary = resample(cap, options=cfg.resample, progress=say)
-        if summary.atlas is None:
-            raise InputError("refine: needs texel sampling (--sampling texels), not pixels")
-        lt_path = write_resampled(rd / "resample" / "lumitexels.npz", lt, summary)
+        lt, summary = _resample_set(doc, rd / "resample", cfg.resample, say, mesh_path)
+        lt_path = rd / "resample" / "lumitexels.npz"
         _cluster(lt_path, rd / "cluster", cfg.cluster, say)
         _project(lt_path, rd / "cluster", rd / "project", cfg.project, say)
         nf = cfg.normal_fit if opts.first_fit == "full" else replace(cfg.normal_fit, robust="off")

@@ -38,7 +38,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import cg, spsolve
 
 from .errors import InputError
-from .geometry import Mesh
+from .geometry import Mesh, uv_areas
 
 __all__ = ["weld", "subdivide", "subdivision_levels", "texel_spacing", "vertex_targets",
            "displacement_heights", "refine_mesh"]  # fmt: skip
@@ -126,12 +126,8 @@ def texel_spacing(mesh: Mesh, size: int) -> float:
     mean over the atlas; ``mesh.face_uvs`` required)."""
     if mesh.face_uvs is None:
         raise InputError("refine: the mesh has no texture atlas (face_uvs)")
-    tri = mesh.vertices[mesh.faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    uv = mesh.face_uvs
-    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
-    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    return float(math.sqrt(area.sum() / max(uv_area.sum() * size * size, 1e-300)))
+    area, uv_area = mesh.face_areas().sum(), uv_areas(mesh.face_uvs).sum()
+    return float(math.sqrt(area / max(uv_area * size * size, 1e-300)))
 
 
 def subdivision_levels(mesh: Mesh, spacing: float, max_faces: int = MAX_FACES) -> int:

@@ -66,6 +66,7 @@ from .geometry import (
     load_mesh,
     project_points,
     rasterize_atlas,
+    uv_areas,
     write_obj,
 )
 from .imageio import RAW_EXTENSIONS
@@ -558,10 +559,7 @@ def _texel_points(mesh, area, texture_size, say):
     """Per-texel lumitexels (§5.1: the texel footprint matches the finest pixel footprint
     over all views): positions, normals, texels and the texture size."""
     face_uv = atlas_uvs(mesh)
-    uv_area = 0.5 * np.abs(
-        (face_uv[:, 1, 0] - face_uv[:, 0, 0]) * (face_uv[:, 2, 1] - face_uv[:, 0, 1])
-        - (face_uv[:, 1, 1] - face_uv[:, 0, 1]) * (face_uv[:, 2, 0] - face_uv[:, 0, 0])
-    )
+    uv_area = uv_areas(face_uv)
     ratio = area.max(axis=0).sum() / max(uv_area.sum(), 1e-12)
     if not np.isfinite(ratio):
         raise InputError(f"{mesh.path or 'mesh'}: non-finite projected or atlas areas")
