@@ -15,6 +15,7 @@ the demo's configuration): held-out figures and seconds.
 
 Run:  .venv/bin/python benchmarks/refine_demo.py [--seeds 0 1 2] [--rounds 1 2]
       [--out /tmp/refine-demo] [--bust [--no-demo]] [--subdivisions K]
+      [--set KEY=VALUE ...]   (configuration keys of the refined runs, e.g. robust=off)
 """
 
 from __future__ import annotations
@@ -38,7 +39,11 @@ def main():
     ap.add_argument("--no-demo", action="store_true", help="the bust alone (with --bust)")
     ap.add_argument("--subdivisions", type=int, default=-1,
                     help="refine_subdivisions of the refined runs (-1: auto)")  # fmt: skip
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a configuration key (public name, e.g. robust=off) for the refined "
+                         "runs only; repeatable")  # fmt: skip
     args = ap.parse_args()
+    args.extra = dict(_parse_set(s) for s in args.set)
     from lumitexel.demo import run_demo
     from lumitexel.model import Model
 
@@ -54,6 +59,8 @@ def main():
         run_demo(out, quick=args.quick, seed=seed, overrides={"refine_rounds": 0})  # capture
         for r in runs:
             over = {"refine_rounds": r, "refine_subdivisions": args.subdivisions}
+            if r > 0:
+                over.update(args.extra)
             summary, _ = run_demo(out, quick=args.quick, seed=seed, overrides=over)
             # the stages' own seconds (the manifests'; r = 0 was run above and is reused)
             wall = sum(float(st.get("seconds", 0.0)) for st in summary["stages"].values())
@@ -70,6 +77,20 @@ def main():
     if args.bust:
         bust(args, runs)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
+
+
+def _parse_set(text):
+    """``KEY=VALUE`` -> (key, value), the value as JSON where it parses (numbers, true /
+    false) and as the string otherwise."""
+    import json
+
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise SystemExit(f"--set {text!r}: expected KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except ValueError:
+        return key, value
 
 
 def bust(args, runs):
@@ -92,7 +113,8 @@ def bust(args, runs):
         for r in runs:
             cfg = ReconstructConfig(materials=3, texture_size=512, weighting="relative",
                                     seed=seed, heldout=False, refine_rounds=r,
-                                    refine_subdivisions=args.subdivisions)  # fmt: skip
+                                    refine_subdivisions=args.subdivisions,
+                                    **(args.extra if r > 0 else {}))  # fmt: skip
             s = reconstruct(cap, args.out / f"bust{seed}" / "work", cfg)
             secs = sum(float(st.get("seconds", 0.0)) for st in s["stages"].values())
             print(f"| {seed} | {r} | {s['heldout_rms_mean']:.2%} | {s['heldout_mae_mean']:.2%} "

@@ -276,6 +276,26 @@ def test_obj_round_trip_and_trimesh_reads_it(tmp_path):
     np.testing.assert_array_equal(plain.faces, tm.faces)
 
 
+def test_write_obj_text_equals_a_row_by_row_formatting(tmp_path):
+    """write_obj formats each block with one %-operation; the text equals the plain
+    per-row formatting (f-strings, 1-based indices, UV pairs numbered as np.unique)."""
+    tm = trimesh.creation.icosphere(subdivisions=2)
+    uv = triangle_atlas(len(tm.faces))
+    mesh = Mesh(tm.vertices * [1.0, -2.5e-3, 3e4], tm.faces, None, uv)
+    text = write_obj(tmp_path / "m.obj", mesh, comments=["c"]).read_text()
+    ref = ["# c"] + [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
+    ref += [f"vn {x:.7g} {y:.7g} {z:.7g}" for x, y, z in mesh.vertex_normals]
+    pairs, inv = np.unique(uv.reshape(-1, 2), axis=0, return_inverse=True)
+    ref += [f"vt {a:.9g} {b:.9g}" for a, b in pairs]
+    t = inv.reshape(-1, 3) + 1
+    ref += [" ".join(["f"] + [f"{v + 1}/{ti}/{v + 1}" for v, ti in zip(fv, ft, strict=True)])
+            for fv, ft in zip(mesh.faces, t, strict=True)]  # fmt: skip
+    assert text == "\n".join(ref) + "\n"
+    plain = write_obj(tmp_path / "p.obj", Mesh(tm.vertices, tm.faces)).read_text()
+    faces = [line for line in plain.splitlines() if line.startswith("f ")]
+    assert faces == [" ".join(["f"] + [f"{v + 1}//{v + 1}" for v in fv]) for fv in tm.faces]
+
+
 def test_read_obj_fast_path_equals_the_line_parser(tmp_path):
     """write_obj's layout is parsed by numpy (``_read_obj_fast``); every array equals the
     line-by-line parser's, and a file in any other layout goes to the line parser."""

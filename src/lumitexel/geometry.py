@@ -189,26 +189,32 @@ def write_obj(path, mesh: Mesh, comments=()) -> Path:
     """Write a mesh with per-corner UVs (``mesh.face_uvs``) and vertex normals as Wavefront
     OBJ (``f v/vt/vn``, 1-based), atomically.  UV pairs are shared where equal."""
 
-    lines = [f"# {c}" for c in comments]
-    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
-    lines += [f"vn {x:.7g} {y:.7g} {z:.7g}" for x, y, z in mesh.vertex_normals]
+    # each block formatted by one %-operation over a flat tuple (the same text as a
+    # per-row f-string, about 2-3x faster on the refined meshes' 10^5 vertices)
+    parts = [f"# {c}\n" for c in comments]
+    parts += [_rows("v %.9g %.9g %.9g\n", mesh.vertices),
+              _rows("vn %.7g %.7g %.7g\n", mesh.vertex_normals)]  # fmt: skip
     f = mesh.faces + 1
     if mesh.face_uvs is not None:
         # unique UV pairs, as np.unique(axis=0) orders them (complex sort is lexicographic
         # in (real, imag)), at a seventh of its time
         flat = mesh.face_uvs.reshape(-1, 2)
         cu, inv = np.unique(flat[:, 0] + 1j * flat[:, 1], return_inverse=True)
-        uv = np.stack([cu.real, cu.imag], axis=1)
-        lines += [f"vt {a:.9g} {b:.9g}" for a, b in uv]
+        parts.append(_rows("vt %.9g %.9g\n", np.stack([cu.real, cu.imag], axis=1)))
         t = inv.reshape(-1, 3) + 1
-        lines += [
-            f"f {a}/{ta}/{a} {b}/{tb}/{b} {c}/{tc}/{c}"
-            for (a, b, c), (ta, tb, tc) in zip(f.tolist(), t.tolist(), strict=True)
-        ]
+        # corners a/ta/a: vertex, UV, vertex (the normal is indexed like the vertex)
+        parts.append(_rows("f %d/%d/%d %d/%d/%d %d/%d/%d\n",
+                           np.stack([f, t, f], axis=2).reshape(-1, 9)))  # fmt: skip
     else:
-        lines += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in f.tolist()]
-    text = ("\n".join(lines) + "\n").encode()
+        parts.append(_rows("f %d//%d %d//%d %d//%d\n", np.repeat(f, 2, axis=1)))
+    text = "".join(parts).encode()
     return atomic_write(path, lambda fh: fh.write(text))
+
+
+def _rows(fmt: str, a) -> str:
+    """``fmt`` (one row, ending in a newline) applied to every row of the 2-D array ``a``."""
+    a = np.asarray(a)
+    return (fmt * len(a)) % tuple(a.ravel().tolist()) if len(a) else ""
 
 
 def read_obj(path) -> Mesh:
