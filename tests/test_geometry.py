@@ -68,6 +68,26 @@ def test_project_points_is_the_opencv_model(cam):
     np.testing.assert_allclose(uv, cv_uv.reshape(-1, 2), rtol=0, atol=1e-8)
 
 
+def test_project_points_without_distortion_is_opencv_bit_for_bit():
+    """Without distortion project_points runs in numpy (about 15x faster on 10^5 points);
+    it gives cv2.projectPoints' pixel coordinates exactly, so no sample moves."""
+    cv_calls = []
+    real = cv2.projectPoints
+    for seed in range(8):
+        w2c = _pose(seed)
+        pts = np.random.default_rng(seed).uniform(-1, 1, (5000, 3))
+        pts[0] = -w2c[:3, :3].T @ w2c[:3, 3]  # the camera centre: z = 0
+        rvec, _ = cv2.Rodrigues(w2c[:3, :3])
+        want, _ = real(pts[:, None], rvec, w2c[:3, 3], CAM.matrix, CAM.distortion)
+        try:
+            cv2.projectPoints = lambda *a, **k: cv_calls.append(1) or real(*a, **k)
+            uv, _ = project_points(CAM, w2c, pts)
+        finally:
+            cv2.projectPoints = real
+        np.testing.assert_array_equal(uv, want.reshape(-1, 2))
+    assert not cv_calls  # the numpy path ran
+
+
 def test_pixel_centres_are_at_integer_coordinates():
     w2c = np.eye(4)
     # the principal point is a pixel coordinate: the optical axis lands exactly on (cx, cy)
@@ -302,7 +322,7 @@ def test_read_obj_fast_path_equals_the_line_parser(tmp_path):
     from lumitexel.geometry import _read_obj_fast, _read_obj_lines
 
     tm = trimesh.creation.icosphere(subdivisions=2)
-    for uv in (triangle_atlas(len(tm.faces)), None):
+    for uv in (None, triangle_atlas(len(tm.faces))):  # the UV file's text is used below
         path = write_obj(tmp_path / "m.obj", Mesh(tm.vertices, tm.faces, None, uv), ["c"])
         text = path.read_text()
         fast, slow = _read_obj_fast(text), _read_obj_lines(path, text)
@@ -310,9 +330,22 @@ def test_read_obj_fast_path_equals_the_line_parser(tmp_path):
         for a, b in zip(fast, slow, strict=True):
             b = np.asarray(b, dtype=np.asarray(a).dtype) if len(b) else np.empty(0)
             np.testing.assert_array_equal(np.asarray(a).reshape(b.shape), b)
-    # other layouts: an object name, a quad among triangles, 3-component UVs, a bad number
-    for extra in ("o name\n", "f 1/1/1 2/2/2 3/3/3 4/4/4\n", "vt 0 0 0\n", "v 0 0 x\n"):
+    # other layouts: an object name, a quad among triangles, 3-component UVs, a bad number,
+    # a vertex after the faces, a face without UVs among faces with them, a trailing space
+    for extra in ("o name\n", "f 1/1/1 2/2/2 3/3/3 4/4/4\n", "vt 0 0 0\n", "v 0 0 x\n",
+                  "v 0 0 0\n", "f 1//1 2//2 3//3\n", "f 1/1/1 2/2/2 3/3/3 \n"):  # fmt: skip
         assert _read_obj_fast(text + extra) is None
+    # CR line ends, a tab, a comment inside the vertex block (its numbers are no vertex)
+    assert _read_obj_fast(text.replace("\n", "\r\n")) is None
+    assert _read_obj_fast(text.replace("v ", "v\t", 1)) is None
+    first_v = text.index("\nv ") + 1
+    assert _read_obj_fast(text[:first_v] + "v 1 2 3\n# 4 5 6\n" + text[first_v:]) is None
+    # the layout without its last newline, and a non-ASCII comment: parsed, equal arrays
+    for variant in (text.rstrip("\n"), "# réf ü\n" + text):
+        fast, slow = _read_obj_fast(variant), _read_obj_lines(path, variant)
+        assert fast is not None
+        for a, b in zip(fast, slow, strict=True):
+            np.testing.assert_array_equal(np.asarray(a).reshape(np.shape(b)), b)
 
 
 def test_read_obj_errors_name_the_file_and_line(tmp_path):

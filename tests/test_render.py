@@ -123,6 +123,35 @@ def test_aov_normals_are_the_model_normals():
     assert np.all(np.isnan(res["normal"].reshape(-1, 3)[~hit]))
 
 
+def test_with_normal_map_renders_as_a_renderer_of_that_model():
+    """with_normal_map shares the ray-casting scene and tangent frames; its renders equal
+    those of a new renderer of the model with the other normal map, and the original
+    renderer is unchanged."""
+    scene = _scene([GLOSSY])
+    model = face_model(scene.mesh, scene.materials, scene.face_labels, 128)
+    tilt = np.array([0.25, -0.1, 1.0], np.float32)
+    model.normal[:] = tilt / np.linalg.norm(tilt)
+    flat = np.tile(np.array([0, 0, 1], np.float32), model.normal.shape[:2] + (1,))
+    rend = ModelRenderer(model)
+    cam, views = _views()
+    w2c, light = views[0]
+    before = rend.render(cam, w2c, light, (10.0, 10.0, 10.0), aovs=("normal",))
+    other = rend.with_normal_map(flat)
+    assert other.raycaster is rend.raycaster
+    got = other.render(cam, w2c, light, (10.0, 10.0, 10.0), aovs=("normal",))
+    from lumitexel.model import Model
+
+    m = model
+    fresh = ModelRenderer(Model(m.mesh, m.bases, m.weights, m.cluster, flat, m.coverage))
+    want = fresh.render(cam, w2c, light, (10.0, 10.0, 10.0), aovs=("normal",))
+    for key in ("radiance", "normal"):
+        np.testing.assert_array_equal(got[key], want[key])
+    assert not np.allclose(got["normal"][np.isfinite(got["normal"])],
+                           before["normal"][np.isfinite(before["normal"])])  # fmt: skip
+    again = rend.render(cam, w2c, light, (10.0, 10.0, 10.0), aovs=("normal",))
+    np.testing.assert_array_equal(again["normal"], before["normal"])
+
+
 def test_mip_pyramid_averages_blocks():
     rng = np.random.default_rng(3)
     tex = rng.random((9, 9, 2)).astype(np.float32)

@@ -157,11 +157,22 @@ def _vertex_normals(vertices, faces):
 
 
 def load_mesh(path) -> Mesh:
-    """Load a PLY/OBJ triangle mesh with trimesh (vertex normals computed if absent)."""
+    """Load a PLY/OBJ triangle mesh with trimesh (vertex normals computed if absent; an
+    OBJ in :func:`write_obj`'s layout by :func:`read_obj`'s numpy parser)."""
 
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: mesh not found")
+    if path.suffix.lower() == ".obj":
+        # write_obj's own layout (the refine stage's meshes) parsed by numpy: the same
+        # triangles, corner UVs and normals as trimesh's reader (which splits the vertices
+        # at UV seams), at a third of its time; any other OBJ goes to trimesh
+        try:
+            fast = _read_obj_fast(path.read_text())
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: cannot read mesh ({exc})") from None
+        if fast is not None:
+            return _obj_mesh(path, fast).compact()
     try:
         tm = trimesh.load(path, process=False)
         if isinstance(tm, trimesh.Scene):
@@ -231,10 +242,12 @@ def read_obj(path) -> Mesh:
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: cannot read ({exc})") from None
     fast = _read_obj_fast(text)
-    if fast is not None:
-        v, vn, vt, fv, ft, fn = fast
-    else:
-        v, vn, vt, fv, ft, fn = _read_obj_lines(path, text)
+    return _obj_mesh(path, fast if fast is not None else _read_obj_lines(path, text))
+
+
+def _obj_mesh(path, arrays) -> Mesh:
+    """The :class:`Mesh` of an OBJ's parsed arrays (``v, vn, vt, fv, ft, fn``)."""
+    v, vn, vt, fv, ft, fn = arrays
     if not len(v) or not len(fv):
         raise InputError(f"{path}: no vertices or triangles")
     verts, faces = np.asarray(v, dtype=np.float64), np.asarray(fv, dtype=np.int64)
@@ -258,58 +271,77 @@ def read_obj(path) -> Mesh:
     return mesh.check(path)
 
 
+#: _read_obj_fast's line heads: kind, numbers per line (faces: corners).
+_OBJ_KINDS = {b"v ": (1, 3), b"vn ": (2, 3), b"vt ": (3, 2), b"f ": (4, 3)}
+
+
 def _read_obj_fast(text: str):
     """The arrays of an OBJ in :func:`write_obj`'s own layout (``v x y z``, ``vn``, ``vt u
-    v``, ``f a/b/c a/b/c a/b/c`` or ``f a//c ...``, comments), parsed by numpy; None for
-    anything else (then :func:`_read_obj_lines` parses it line by line, with errors
-    naming the line)."""
-    groups = {"v": [], "vn": [], "vt": [], "f": []}
-    for line in text.splitlines():
-        head, _, rest = line.partition(" ")
-        if head in groups:
-            groups[head].append(rest)
-        elif head and not head.startswith("#"):
-            return None
+    v``, ``f a/b/c a/b/c a/b/c`` or ``f a//c ...``, each kind in one block of lines,
+    comments, ``\\n`` line ends), parsed by numpy; None for anything else (then
+    :func:`_read_obj_lines` parses it line by line, with errors naming the line)."""
+    b = np.frombuffer(text.encode(), dtype=np.uint8)
+    if not b.size or (b == 13).any() or (b == 9).any():  # CR or tab: the line parser
+        return None
+    starts = np.concatenate([[0], np.flatnonzero(b == 10) + 1])
+    ends = np.concatenate([starts[1:] - 1, [b.size]])
+    pad = np.concatenate([b, np.zeros(3, np.uint8)])  # the heads of the last lines
+    c0, c1, c2 = pad[starts], pad[starts + 1], pad[starts + 2]
+    kind = np.zeros(len(starts), np.uint8)
+    for key, (k, _) in _OBJ_KINDS.items():
+        kind[(c0 == key[0]) & (c1 == key[1]) & ((c2 == key[2]) if len(key) == 3 else True)] = k
+    if ((kind == 0) & (ends > starts) & (c0 != ord("#"))).any():
+        return None
+    out = {}
     try:
         with warnings.catch_warnings():
             # numpy warns (does not raise) where a number does not parse: a slow-path file
             warnings.simplefilter("error")
-            return _parse_obj_groups(groups)
+            for key, (k, width) in _OBJ_KINDS.items():
+                out[k] = _obj_block(b, starts, ends, kind == k, key.decode(), width, k == 4)
+                if out[k] is False:
+                    return None
     except (ValueError, DeprecationWarning):
         return None
-
-
-def _parse_obj_groups(groups):
-    """The arrays of :func:`_read_obj_fast`'s line groups (None: not its layout)."""
-    arrays = {}
-    for key, width in (("v", 3), ("vn", 3), ("vt", 2)):
-        rows = groups[key]
-        if any(r.count(" ") != width - 1 for r in rows):
-            return None
-        a = np.fromstring(" ".join(rows), dtype=np.float64, sep=" ") if rows else np.empty(0)
-        if a.size != width * len(rows):
-            return None
-        arrays[key] = a.reshape(-1, width)
-    rows = groups["f"]
-    if not rows:
+    if out[4] is None:
         return None
-    sample = rows[0].split()
-    if len(sample) != 3 or any(r.count(" ") != 2 for r in rows):
-        return None
-    per = sample[0].count("/")
-    uv = per == 2 and "//" not in sample[0]
-    if per != 2:
-        return None
-    joined = " ".join(rows).replace("//", " ").replace("/", " ")
-    f = np.fromstring(joined, dtype=np.int64, sep=" ")
-    width = 9 if uv else 6
-    if f.size != width * len(rows):
-        return None
-    f = f.reshape(-1, 3, width // 3) - 1
+    f, uv = out[4]
     fv = f[:, :, 0]
     ft = f[:, :, 1] if uv else np.full_like(fv, -1)
-    fn = f[:, :, -1]
-    return arrays["v"], arrays["vn"], arrays["vt"], fv, ft, fn
+    return out[1], out[2], out[3], fv, ft, f[:, :, -1]
+
+
+def _obj_block(b, starts, ends, rows, head, width, faces):
+    """The numbers of the lines ``rows`` (one contiguous block of lines starting with
+    ``head``): a (lines, width) float array, for ``faces`` ((lines, 3, 2 or 3) int array
+    0-based, has-UVs); None where there are no such lines, False where the block is not
+    in :func:`write_obj`'s layout."""
+    idx = np.flatnonzero(rows)
+    if not idx.size:
+        return None if faces else np.empty((0, width))
+    lo, hi = idx[0], idx[-1]
+    if hi - lo + 1 != idx.size:  # other lines inside the block
+        return False
+    blk = b[starts[lo] : ends[hi]]
+    at = starts[lo : hi + 1] - starts[lo]
+    # every line: the head's space and one before each further number (faces: corner)
+    if (np.add.reduceat(blk == 32, at, dtype=np.int32) != width).any():
+        return False
+    text = blk.tobytes().decode().replace(head, " " * len(head))
+    if not faces:
+        a = np.fromstring(text, dtype=np.float64, sep=" ")
+        return a.reshape(-1, width) if a.size == width * idx.size else False
+    slashes = np.add.reduceat(blk == 47, at, dtype=np.int32)
+    if (slashes != 6).any():
+        return False
+    uv = "//" not in text  # f a/b/c, or f a//c on every line (6 slashes each)
+    if not uv and text.count("//") != 3 * idx.size:
+        return False
+    per = 3 if uv else 2
+    a = np.fromstring(text.replace("/", " "), dtype=np.int64, sep=" ")
+    if a.size != 3 * per * idx.size:
+        return False
+    return a.reshape(-1, 3, per) - 1, uv
 
 
 def _read_obj_lines(path, text: str):
@@ -556,6 +588,23 @@ def project_points(camera, world_to_camera, points):
     r, t = world_to_camera[:3, :3], world_to_camera[:3, 3]
     z = pts @ r[2] + t[2]
     rvec, _ = cv2.Rodrigues(r)
+    dist = camera.distortion
+    if dist is None or not np.any(dist):
+        return _project_pinhole(camera.matrix, cv2.Rodrigues(rvec)[0], t, pts), z
     uv, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), rvec, t.astype(np.float64),
-                              camera.matrix, camera.distortion)  # fmt: skip
+                              camera.matrix, dist)  # fmt: skip
     return uv.reshape(-1, 2), z
+
+
+def _project_pinhole(k, r, t, pts):
+    """``cv2.projectPoints`` without distortion, in numpy, bit for bit: the rotation
+    ``r`` is OpenCV's own (through its Rodrigues vector), each coordinate is summed in
+    OpenCV's order and divided as it divides (``x * (1 / z)``, 1 where ``z`` is 0); about
+    15x faster on 10^5 points (the refined meshes' vertices, the texel points)."""
+    x, y, w = pts[:, 0], pts[:, 1], pts[:, 2]
+    cx = r[0, 0] * x + r[0, 1] * y + r[0, 2] * w + t[0]
+    cy = r[1, 0] * x + r[1, 1] * y + r[1, 2] * w + t[1]
+    cz = r[2, 0] * x + r[2, 1] * y + r[2, 2] * w + t[2]
+    nz = cz != 0
+    inv = np.where(nz, 1.0 / np.where(nz, cz, 1.0), 1.0)
+    return np.stack([cx * inv * k[0, 0] + k[0, 2], cy * inv * k[1, 1] + k[1, 2]], axis=1)

@@ -14,6 +14,7 @@ same view; pixels that miss the object are 0.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numba as nb
@@ -25,7 +26,7 @@ from .capture import Camera
 from .errors import InputError
 from .geometry import Mesh, Raycaster, camera_rays, project_points
 from .lumitexels import LumitexelSet
-from .model import COVERED, corner_tangents, texel_frames
+from .model import COVERED, Model, corner_tangents, texel_frames
 from .options import AOVS, MAX_IMAGE_SIDE, MAX_PIXELS
 from .projection import SVBRDF
 
@@ -299,6 +300,7 @@ class ModelRenderer:
 
     def __init__(self, model, mipmap: bool = True):
         self.model = model
+        self._mipmap = mipmap
         mesh = model.mesh
         self.raycaster = Raycaster(mesh)
         self.tangents = corner_tangents(mesh)
@@ -315,6 +317,17 @@ class ModelRenderer:
         self.texels_per_metre = np.sqrt(uva / np.maximum(world, 1e-300))
         self._covered = COVERED
         self._points = None
+
+    def with_normal_map(self, normal) -> ModelRenderer:
+        """A renderer of the same model with the tangent-space normal map ``normal``
+        (size, size, 3) in place of its own (e.g. the mesh normals, (0, 0, 1)
+        everywhere), sharing this one's ray-casting scene and tangent frames."""
+        m = self.model
+        other = copy.copy(self)
+        other.model = Model(m.mesh, m.bases, m.weights, m.cluster, normal, m.coverage)
+        other.nflat, _, _ = mip_pyramid(normal, None if self._mipmap else 1)
+        other._points = None
+        return other
 
     # ------------------------------------------------------------------ textures
     def _shade_hits(self, face, bary, dirs, t, lvec, camera, n_ss):

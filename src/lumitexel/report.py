@@ -273,8 +273,10 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
         say("report: held-out views")
         sections.append(_heldout_section(rend, expo, load_capture(truth), summary))
     say("report: normals")
-    n_mesh = ModelRenderer(flat_normals(model)).render(cam0, v0.world_to_camera, v0.light.position,
-                                        v0.light.intensity, aovs=("normal",))["normal"]  # fmt: skip
+    # the mesh normals: the same renderer (its ray-casting scene) with a flat normal map
+    n_mesh = rend.with_normal_map(flat_normals(model).normal).render(
+        cam0, v0.world_to_camera, v0.light.position, v0.light.intensity, aovs=("normal",)
+    )["normal"]
     params = sv.parameters
     if "normal_fit" not in params and (work / "normals" / "svbrdf.json").is_file():
         # the model was built from an earlier stage: report the normal fit that was run
