@@ -511,3 +511,18 @@ def test_xatlas_gets_a_normalized_mesh_and_non_finite_uvs_fall_back(monkeypatch)
     bad = geo.Mesh(v, f, face_uvs=np.full((len(f), 3, 2), np.nan))
     with pytest.raises(InputError, match="non-finite texture coordinates"):
         geo.atlas_uvs(bad)
+
+
+def test_scatter_add_is_np_add_at_bit_for_bit():
+    """scatter_add (np.bincount per column) adds in the same order as np.add.at."""
+    from lumitexel.geometry import scatter_add
+
+    rng = np.random.default_rng(3)
+    index = rng.integers(0, 50, 4000)
+    values = rng.normal(size=(4000, 3)) * 10.0 ** rng.integers(-8, 8, (4000, 1))
+    want = np.zeros((60, 3))
+    np.add.at(want, index, values)
+    np.testing.assert_array_equal(scatter_add(index, values, 60), want)
+    want1 = np.zeros(60)
+    np.add.at(want1, index, values[:, 0])
+    np.testing.assert_array_equal(scatter_add(index, values[:, 0], 60), want1)

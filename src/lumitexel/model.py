@@ -43,7 +43,7 @@ from .brdf.lafortune import Lafortune
 from .constants import tol
 from .errors import InputError
 from .files import read_json, write_json
-from .geometry import Mesh, rasterize_atlas, read_obj, write_obj
+from .geometry import Mesh, rasterize_atlas, read_obj, scatter_add, write_obj
 from .imageio import read_exr_channels, write_exr_channels
 from .lumitexels import tangent_frame
 from .projection import parse_bases
@@ -105,10 +105,8 @@ def corner_tangents(mesh: Mesh):
     # corners sharing a vertex and a UV share a tangent
     group = _corner_groups(mesh.faces.reshape(-1), np.round(t.reshape(-1, 2), 9))
     ng = int(group.max()) + 1
-    su = np.zeros((ng, 3))
-    sv = np.zeros((ng, 3))
-    np.add.at(su, group, np.repeat(tu, 3, axis=0))
-    np.add.at(sv, group, np.repeat(tv, 3, axis=0))
+    su = scatter_add(group, np.repeat(tu, 3, axis=0), ng)
+    sv = scatter_add(group, np.repeat(tv, 3, axis=0), ng)
     n = mesh.vertex_normals[mesh.faces].reshape(-1, 3)
     tan = su[group]
     tan = unit(tan - n * np.einsum("ij,ij->i", tan, n)[:, None])

@@ -38,7 +38,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import cg, spsolve
 
 from .errors import InputError
-from .geometry import Mesh, uv_areas
+from .geometry import Mesh, scatter_add, uv_areas
 
 __all__ = ["weld", "subdivide", "subdivision_levels", "texel_spacing", "vertex_targets",
            "displacement_heights", "refine_mesh"]  # fmt: skip
@@ -70,8 +70,7 @@ def weld(mesh: Mesh) -> Mesh:
     inv = inv.ravel()
     if len(uniq) == len(mesh.vertices):
         return mesh
-    n = np.zeros_like(uniq)
-    np.add.at(n, inv, mesh.vertex_normals)
+    n = scatter_add(inv, mesh.vertex_normals, len(uniq))
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     n = n / np.where(norm > 0, norm, 1.0)
     out = Mesh(uniq, inv[mesh.faces], n, mesh.face_uvs)
@@ -166,9 +165,8 @@ def vertex_targets(mesh: Mesh, texel_normal, size: int):
         raise InputError("refine: the mesh has no texture atlas (face_uvs)")
     tx = np.clip(np.floor(mesh.face_uvs * size).astype(np.int64), 0, size - 1)
     g = np.asarray(texel_normal, dtype=np.float64)[tx[..., 1], tx[..., 0]]  # (m, 3, 3)
-    acc = np.zeros_like(mesh.vertices)
-    for k in range(3):
-        np.add.at(acc, mesh.faces[:, k], g[:, k])
+    # corner 0 of every face first, as the loop over corners added them
+    acc = scatter_add(mesh.faces.T.ravel(), g.transpose(1, 0, 2).reshape(-1, 3), len(mesh.vertices))
     norm = np.linalg.norm(acc, axis=1)
     has = norm > 1e-9
     target = np.where(has[:, None], acc / np.where(has, norm, 1.0)[:, None], mesh.vertex_normals)
