@@ -68,20 +68,24 @@ def test_project_points_is_the_opencv_model(cam):
     np.testing.assert_allclose(uv, cv_uv.reshape(-1, 2), rtol=0, atol=1e-8)
 
 
-def test_project_points_without_distortion_is_opencv_bit_for_bit():
-    """Without distortion project_points runs in numpy (about 15x faster on 10^5 points);
+@pytest.mark.parametrize("cam", [CAM, CAM_DIST], ids=["pinhole", "distorted"])
+def test_project_points_is_opencv_bit_for_bit(cam):
+    """project_points runs the OpenCV model in numpy (about 10x faster on 10^5 points);
     it gives cv2.projectPoints' pixel coordinates exactly, so no sample moves."""
     cv_calls = []
     real = cv2.projectPoints
+    rng = np.random.default_rng(7)
     for seed in range(8):
         w2c = _pose(seed)
         pts = np.random.default_rng(seed).uniform(-1, 1, (5000, 3))
         pts[0] = -w2c[:3, :3].T @ w2c[:3, 3]  # the camera centre: z = 0
         rvec, _ = cv2.Rodrigues(w2c[:3, :3])
-        want, _ = real(pts[:, None], rvec, w2c[:3, 3], CAM.matrix, CAM.distortion)
+        dist = cam.distortion * rng.uniform(0.5, 2.0, 5)  # other coefficients each time
+        c = Camera(cam.model, cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, *dist)
+        want, _ = real(pts[:, None], rvec, w2c[:3, 3], c.matrix, c.distortion)
         try:
             cv2.projectPoints = lambda *a, **k: cv_calls.append(1) or real(*a, **k)
-            uv, _ = project_points(CAM, w2c, pts)
+            uv, _ = project_points(c, w2c, pts)
         finally:
             cv2.projectPoints = real
         np.testing.assert_array_equal(uv, want.reshape(-1, 2))

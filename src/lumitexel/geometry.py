@@ -612,23 +612,34 @@ def project_points(camera, world_to_camera, points):
     r, t = world_to_camera[:3, :3], world_to_camera[:3, 3]
     z = pts @ r[2] + t[2]
     rvec, _ = cv2.Rodrigues(r)
-    dist = camera.distortion
-    if dist is None or not np.any(dist):
-        return _project_pinhole(camera.matrix, cv2.Rodrigues(rvec)[0], t, pts), z
+    dist = np.zeros(5) if camera.distortion is None else np.ravel(camera.distortion)
+    if dist.size == 5:
+        return _project_opencv(camera.matrix, cv2.Rodrigues(rvec)[0], t, dist, pts), z
     uv, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), rvec, t.astype(np.float64),
                               camera.matrix, dist)  # fmt: skip
     return uv.reshape(-1, 2), z
 
 
-def _project_pinhole(k, r, t, pts):
-    """``cv2.projectPoints`` without distortion, in numpy, bit for bit: the rotation
-    ``r`` is OpenCV's own (through its Rodrigues vector), each coordinate is summed in
-    OpenCV's order and divided as it divides (``x * (1 / z)``, 1 where ``z`` is 0); about
-    15x faster on 10^5 points (the refined meshes' vertices, the texel points)."""
+def _project_opencv(k, r, t, dist, pts):
+    """``cv2.projectPoints`` with ``k1, k2, p1, p2, k3`` distortion, in numpy, bit for
+    bit: the rotation ``r`` is OpenCV's own (through its Rodrigues vector), and every
+    term is computed in the order of OpenCV's ``cvProjectPoints2Internal`` (its further
+    coefficients and its tilt are zero and the identity here, which leave the values
+    unchanged); about 10x faster on 10^5 points (the refined meshes' vertices, the
+    texel points)."""
+    k1, k2, p1, p2, k3 = (float(c) for c in dist)
     x, y, w = pts[:, 0], pts[:, 1], pts[:, 2]
     cx = r[0, 0] * x + r[0, 1] * y + r[0, 2] * w + t[0]
     cy = r[1, 0] * x + r[1, 1] * y + r[1, 2] * w + t[1]
     cz = r[2, 0] * x + r[2, 1] * y + r[2, 2] * w + t[2]
     nz = cz != 0
     inv = np.where(nz, 1.0 / np.where(nz, cz, 1.0), 1.0)
-    return np.stack([cx * inv * k[0, 0] + k[0, 2], cy * inv * k[1, 1] + k[1, 2]], axis=1)
+    x, y = cx * inv, cy * inv
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    r6 = r4 * r2
+    a1, a2, a3 = 2 * x * y, r2 + 2 * x * x, r2 + 2 * y * y
+    cdist = 1 + k1 * r2 + k2 * r4 + k3 * r6
+    xd = x * cdist + p1 * a1 + p2 * a2
+    yd = y * cdist + p1 * a3 + p2 * a1
+    return np.stack([xd * k[0, 0] + k[0, 2], yd * k[1, 1] + k[1, 2]], axis=1)
