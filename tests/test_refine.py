@@ -7,6 +7,7 @@ from lumitexel.errors import InputError
 from lumitexel.geometry import Mesh
 from lumitexel.refine import (
     displacement_heights,
+    edge_targets,
     refine_mesh,
     subdivide,
     subdivision_levels,
@@ -98,6 +99,37 @@ def test_vertex_targets_from_texels():
         vertex_targets(Mesh(m.vertices, m.faces), grid, size)
 
 
+def test_edge_targets_read_every_texel_an_edge_crosses():
+    """An edge's target is the mean of the normal map at points along it (every half
+    texel or closer), computed here independently per edge; an edge over no fitted
+    texel takes its ends' targets."""
+    m = grid_mesh(5)  # edges of 0.25 (diagonals 0.35): 4-6 texels of a 16-texel map
+    size = 16
+    rng = np.random.default_rng(1)
+    grid = rng.normal(0.0, 0.2, (size, size, 3)) + [0.0, 0.0, 1.0]
+    grid /= np.linalg.norm(grid, axis=2, keepdims=True)
+    grid[12:] = 0.0  # the rows of v >= 0.75: no fitted normal
+    target, _ = vertex_targets(m, grid, size)
+    e, t = edge_targets(m, grid, size, target)
+    assert len(e) == 3 * 16 + 8  # 4 x 4 cells: 2 x 20 grid edges and 16 diagonals
+    np.testing.assert_allclose(np.linalg.norm(t, axis=1), 1.0)
+    uv = m.vertices[:, :2]  # the grid's atlas: u = x, v = y
+    span = np.linalg.norm(uv[e[:, 1]] - uv[e[:, 0]], axis=1) * size
+    steps = int(np.ceil(2 * span.mean()))
+    for (a, b), got in zip(e, t, strict=True):
+        pts = uv[a] + np.linspace(0.0, 1.0, steps + 1)[:, None] * (uv[b] - uv[a])
+        tx = np.clip(np.floor(pts * size).astype(int), 0, size - 1)
+        acc = grid[tx[:, 1], tx[:, 0]].sum(axis=0)
+        if np.linalg.norm(acc) < 1e-9:
+            acc = target[a] + target[b]
+        np.testing.assert_allclose(got, acc / np.linalg.norm(acc), atol=1e-12)
+    # the edges on the top row (v = 1) cross only unfitted texels: their ends' targets,
+    # the vertices' own normals there
+    top = (uv[e[:, 0], 1] > 0.99) & (uv[e[:, 1], 1] > 0.99)
+    assert top.sum() == 4
+    np.testing.assert_allclose(t[top], np.tile([0.0, 0.0, 1.0], (4, 1)), atol=1e-12)
+
+
 def test_levels_and_spacing():
     m = grid_mesh(11)  # edges 0.1 (and diagonals 0.14)
     assert texel_spacing(m, 100) == pytest.approx(0.01)
@@ -154,9 +186,9 @@ def test_reconstruct_refines_the_scan_towards_the_true_surface(tmp_path):
                             refine_rounds=1, refine_subdivisions=1, robust="off",
                             normal_iterations=1)  # fmt: skip
     assert plan(cap, cfg)[:2] == ["refine", "resample"]
-    assert "refine" not in plan(cap, ReconstructConfig())
-    with pytest.raises(InputError, match="refine_rounds 1: needs texel sampling"):
-        reconstruct(cap, tmp_path / "px", ReconstructConfig(refine_rounds=1, sampling="pixels"))
+    assert "refine" not in plan(cap, ReconstructConfig())  # off by default
+    # pixel sampling has no atlas to displace: the scan is used, and the run says so
+    assert "refine" not in plan(cap, ReconstructConfig(sampling="pixels"))
     lines = []
     reconstruct(cap, tmp_path / "w", cfg, progress=lines.append)
     assert any(m.startswith("refine: done") for m in lines)

@@ -619,7 +619,11 @@ class RefineOptions(Options):
 
     rounds: int = option(0, "rounds of geometry refinement: each fits normals on the current "
                          "mesh and displaces a subdivided copy of it to them (0: the scan "
-                         "mesh as given)", low=0, high=4, name="refine_rounds")  # fmt: skip
+                         "mesh as given; 1 halved the demo's held-out error and lowered the "
+                         "studio bust's at about 1.35x the time, but raises it where the "
+                         "scan is right and the samples few, docs/refine.md; texel "
+                         "sampling in one process only)", low=0, high=4,
+                         name="refine_rounds")  # fmt: skip
     subdivisions: int = option(-1, "midpoint subdivisions of the mesh before it is displaced "
                                "(-1: until its edges are at most four texels long)", low=-1,
                                high=6, name="refine_subdivisions")  # fmt: skip
@@ -794,8 +798,9 @@ class DemoOptions(Options):
                            "compared in any case)")  # fmt: skip
     refine_rounds: int = option(0, "rounds of geometry refinement (reconstruct's "
                                 "--refine-rounds: the normal map integrated into the mesh "
-                                "before the final fit; about halves the held-out error and "
-                                "doubles the time)", low=0, high=4)  # fmt: skip
+                                "before the final fit; 1 about halves the held-out error at "
+                                "about 1.35x the time; 0: the scan as given)", low=0,
+                                high=4)  # fmt: skip
 
 
 @dataclass

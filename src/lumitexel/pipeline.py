@@ -270,7 +270,7 @@ def _needs_calibration(doc: Path, photometric: bool) -> list[str]:
 
 def _plan(config: ReconstructConfig, calibrate: bool, photometric: bool = False) -> list[str]:
     skip = {"calibrate"} if not calibrate else set()
-    if photometric or config.refine.rounds == 0:
+    if photometric or config.refine.rounds == 0 or config.resample.sampling != "texels":
         skip.add("refine")
     if not config.normals:
         skip.add("normals")
@@ -378,6 +378,9 @@ def reconstruct(
             if dist:
                 say("refine: not available in a chunked run (--workers / --scheduler); "
                     "the capture's mesh is used")  # fmt: skip
+            elif cfg.resample.sampling != "texels":  # the displacement needs the atlas
+                say(f"refine: needs texel sampling (sampling {cfg.resample.sampling}); the "
+                    "capture's mesh is used")  # fmt: skip
             else:
                 p_ref = {"refine": cfg.refine.asdict(), "resample": p_res,
                          "cluster": cfg.cluster.asdict(), "project": cfg.project.asdict(),
@@ -640,9 +643,6 @@ def _refine(doc, out, cfg, say):
     mesh to the fitted normals (:func:`lumitexel.refine.refine_mesh`); the last round's
     mesh is ``mesh.obj`` (with the atlas, so the texel grid stays the same)."""
     opts = cfg.refine
-    if cfg.resample.sampling != "texels":  # the displacement needs the texel atlas
-        raise InputError(f"refine_rounds {opts.rounds}: needs texel sampling (sampling "
-                         f"texels), not {cfg.resample.sampling}")  # fmt: skip
     mesh_path, rounds = None, []
     for r in range(opts.rounds):
         rd = out / f"round{r}"

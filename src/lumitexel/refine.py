@@ -15,7 +15,8 @@ parallax.  :func:`lumitexel.reconstruct` does this with ``refine_rounds`` (docs/
 
 The heights solve, for the unique edges ``(i, j)`` of the subdivided mesh with vertex
 positions ``p``, displacement directions ``n`` (the mesh's vertex normals) and a target
-normal ``t_ij`` per edge (the normalized sum of its end vertices' fitted normals)::
+normal ``t_ij`` per edge (the mean of the fitted normals along the edge in the atlas,
+:func:`edge_targets`)::
 
     min_h  sum_ij ((p_j + h_j n_j - p_i - h_i n_i) . t_ij)^2  +  alpha sum_i h_i^2
 
@@ -41,15 +42,19 @@ from .errors import InputError
 from .geometry import Mesh, scatter_add, uv_areas
 
 __all__ = ["weld", "subdivide", "subdivision_levels", "texel_spacing", "vertex_targets",
-           "displacement_heights", "refine_mesh"]  # fmt: skip
+           "edge_targets", "displacement_heights", "refine_mesh"]  # fmt: skip
 
 #: Most faces a refined mesh may have.
 MAX_FACES = 4_000_000
 #: Automatic subdivision stops once the mean edge is at most this many texels long.  The
 #: relief shorter than a few texels has little height, so it costs little parallax, and
-#: the normal map keeps it.  The demo, 3 seeds: 4 texels (2 subdivisions, 81 920 faces)
-#: gave 7.83 % held-out in 1.49x the time; 2 texels (3 subdivisions) 7.93 % in 1.80x.
+#: the normal map keeps it; the edges' targets read every texel along them
+#: (:func:`edge_targets`).  With those, 4 texels (the demo and the studio bust: 2
+#: subdivisions) gave the held-out error of 2 texels (3 subdivisions, 4x the faces) at
+#: 2/3 of the extra time (docs/refine.md).
 EDGE_TEXELS = 4.0
+#: Most points per edge :func:`edge_targets` reads the normal map at, ends included - 1.
+MAX_EDGE_STEPS = 16
 #: Relative residual and iteration cap of the height solve's conjugate gradients.
 CG_RTOL = 1e-10
 CG_MAXITER = 20_000
@@ -177,10 +182,63 @@ def vertex_targets(mesh: Mesh, texel_normal, size: int):
     return target, has
 
 
-def displacement_heights(mesh: Mesh, target, wavelength: float = 1.0):
+def edge_targets(mesh: Mesh, texel_normal, size: int, target):
+    """Per-edge target normals: the mean of the fitted normals at points along each edge
+    of the atlas (its ends and between, every half texel or closer), so that every
+    texel an edge crosses counts, not only those at its ends.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        With ``face_uvs``.
+    texel_normal : (size, size, 3) float
+        World normal per texel; zero rows where none was fitted.
+    size : int
+    target : (n, 3) float
+        :func:`vertex_targets` of the mesh: an edge crossing no fitted texel takes the
+        sum of its ends' targets.
+
+    Returns
+    -------
+    edges : (e, 2) int
+        The unique edges (:func:`displacement_heights`' order).
+    t : (e, 3) float64
+        Unit target normal per edge.
+    """
+    if mesh.face_uvs is None:
+        raise InputError("refine: the mesh has no texture atlas (face_uvs)")
+    e, fe = _edges(mesh.faces)
+    m = len(mesh.faces)
+    # each edge's atlas segment, from one face that has it (the last one written)
+    face = np.empty(len(e), dtype=np.int64)
+    corner = np.empty(len(e), dtype=np.int64)
+    for k in range(3):
+        face[fe[:, k]] = np.arange(m)
+        corner[fe[:, k]] = k
+    uv0 = mesh.face_uvs[face, corner]
+    uv1 = mesh.face_uvs[face, (corner + 1) % 3]
+    span = np.linalg.norm(uv1 - uv0, axis=1) * size  # texels
+    steps = int(min(max(math.ceil(2.0 * float(np.mean(span))), 1), MAX_EDGE_STEPS))
+    grid = np.asarray(texel_normal, dtype=np.float64)
+    acc = np.zeros((len(e), 3))
+    for q in range(steps + 1):
+        uv = uv0 + (q / steps) * (uv1 - uv0)
+        tx = np.clip(np.floor(uv * size).astype(np.int64), 0, size - 1)
+        acc += grid[tx[:, 1], tx[:, 0]]
+    norm = np.linalg.norm(acc, axis=1)
+    ends = target[e[:, 0]] + target[e[:, 1]]
+    t = np.where((norm > 1e-9)[:, None], acc, ends)
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+    return e, t
+
+
+def displacement_heights(mesh: Mesh, target, wavelength: float = 1.0, edge_target=None):
     """Heights ``h`` (n,) along the vertex normals that make the displaced edges
     orthogonal to ``target`` (module docstring), with the relief longer than
     ``wavelength`` times the bounding-box diagonal kept at the mesh.
+
+    ``edge_target``: (e, 3) unit normals per unique edge (:func:`edge_targets`) in place
+    of the normalized sum of the ends' ``target``.
 
     Returns ``h`` and the RMS edge residual before and after (length units)."""
     if not (wavelength > 0 and math.isfinite(wavelength)):
@@ -188,8 +246,11 @@ def displacement_heights(mesh: Mesh, target, wavelength: float = 1.0):
     v, n = mesh.vertices, mesh.vertex_normals
     e, _ = _edges(mesh.faces)
     i, j = e[:, 0], e[:, 1]
-    t = target[i] + target[j]
-    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+    if edge_target is None:
+        t = target[i] + target[j]
+        t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
+    else:
+        t = np.asarray(edge_target, dtype=np.float64)
     rhs = -np.einsum("ij,ij->i", v[j] - v[i], t)
     ne = len(e)
     rows = np.concatenate([np.arange(ne), np.arange(ne)])
@@ -241,7 +302,8 @@ def refine_mesh(mesh: Mesh, texel_normal, size: int, *, levels: int = 0,
     """
     fine = subdivide(weld(mesh), levels)
     target, has = vertex_targets(fine, texel_normal, size)
-    h, before, after = displacement_heights(fine, target, wavelength)
+    _, edge_target = edge_targets(fine, texel_normal, size, target)
+    h, before, after = displacement_heights(fine, target, wavelength, edge_target)
     v = fine.vertices + h[:, None] * fine.vertex_normals
     out = Mesh(v, fine.faces, None, fine.face_uvs)  # area-weighted normals of the new shape
     info = {"levels": int(levels), "vertices": len(v), "faces": len(fine.faces),
