@@ -62,6 +62,13 @@ def test_end_to_end_reconstruction(finished):
     assert chain["1"] > chain["C"] >= chain["P"] >= chain["F"]
     # 12 views 128x96 with 2 % noise (~2.3 samples per texel): measured 3-6 % held out
     assert summary["heldout_rms_mean"] < 0.12
+    # the scan is the true sphere: the refine stage's fitted normals deviate from it by
+    # noise (coherence measured 0.07), so it is not displaced and the scan is used
+    # (displaced: 10.5 -> 16.0 % held out, docs/refine.md)
+    rounds = json.loads((work / "refine" / "rounds.json").read_text())
+    assert not rounds["refined"] and not rounds["rounds"][0]["displaced"]
+    assert rounds["rounds"][0]["coherence"] < 0.3
+    assert not (work / "refine" / "mesh.obj").exists()
     for name in ("model.json", "mesh.obj", "textures/weights.exr", "textures/cluster.exr",
                  "textures/normal.exr", "textures/coverage.exr", "manifest.json"):  # fmt: skip
         assert (work / "model" / name).is_file(), name

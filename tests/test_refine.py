@@ -6,6 +6,7 @@ import pytest
 from lumitexel.errors import InputError
 from lumitexel.geometry import Mesh
 from lumitexel.refine import (
+    coherence,
     displacement_heights,
     edge_targets,
     refine_mesh,
@@ -130,6 +131,34 @@ def test_edge_targets_read_every_texel_an_edge_crosses():
     np.testing.assert_allclose(t[top], np.tile([0.0, 0.0, 1.0], (4, 1)), atol=1e-12)
 
 
+def test_coherence_of_smooth_relief_and_of_noise():
+    """A wave d = (sin k x, 0, 0) over the texels: horizontal neighbours differ by
+    2 cos(k (x + 1/2)) sin(k/2), vertical ones not at all, so rho = cos^2(k / 2) (as many
+    pairs each way); independent noise gives 0 within its sampling error; texels without
+    a deviation (NaN) are left out."""
+    size = 200
+    x = np.arange(size)[None, :].repeat(size, axis=0).astype(float)
+    for k in (2 * np.pi / 40, 2 * np.pi / 8):
+        d = np.zeros((size, size, 3))
+        d[..., 0] = np.sin(k * x)
+        rho, pairs = coherence(d)
+        assert pairs == 2 * size * (size - 1)
+        assert rho == pytest.approx(np.cos(k / 2) ** 2, abs=0.01)
+    noise = np.random.default_rng(0).normal(size=(size, size, 3))
+    rho, pairs = coherence(noise)
+    # |a - b|^2 of unit 3-D Gaussians: mean 6, sd sqrt(24); rho's sd ~ sqrt(24) / (6 sqrt(P))
+    assert abs(rho) < 5 * np.sqrt(24) / (6 * np.sqrt(pairs))
+    holes = d.copy()
+    holes[::3] = np.nan  # every third row missing: the vertical pairs across them go
+    rho_h, pairs_h = coherence(holes)
+    n_h, n_v = (size - 1) * 133, 66 * size  # 133 rows left, 66 pairs of adjacent rows
+    assert pairs_h == n_h + n_v
+    # E|d|^2 = 1/2 still; the horizontal pairs' mean 2 sin^2(k/2), now with fewer zeros
+    want = 1.0 - n_h / (n_h + n_v) * 2.0 * np.sin(k / 2) ** 2
+    assert rho_h == pytest.approx(want, abs=0.01)
+    assert np.isnan(coherence(np.zeros((4, 4, 3)))[0])  # no deviation at all
+
+
 def test_levels_and_spacing():
     m = grid_mesh(11)  # edges 0.1 (and diagonals 0.14)
     assert texel_spacing(m, 100) == pytest.approx(0.01)
@@ -174,6 +203,7 @@ def test_reconstruct_refines_the_scan_towards_the_true_surface(tmp_path):
     mesh (the same atlas, subdivided), and that mesh is nearer the true bumps than the
     scan."""
     from lumitexel.cli import main
+    from lumitexel.files import read_json
     from lumitexel.geometry import read_obj
     from lumitexel.model import Model
     from lumitexel.pipeline import ReconstructConfig, plan, reconstruct
@@ -186,13 +216,17 @@ def test_reconstruct_refines_the_scan_towards_the_true_surface(tmp_path):
                             refine_rounds=1, refine_subdivisions=1, robust="off",
                             normal_iterations=1)  # fmt: skip
     assert plan(cap, cfg)[:2] == ["refine", "resample"]
-    assert "refine" not in plan(cap, ReconstructConfig())  # off by default
+    assert plan(cap, ReconstructConfig())[:2] == ["refine", "resample"]  # the default
+    assert "refine" not in plan(cap, ReconstructConfig(refine_rounds=0))
     # pixel sampling has no atlas to displace: the scan is used, and the run says so
     assert "refine" not in plan(cap, ReconstructConfig(sampling="pixels"))
     lines = []
     reconstruct(cap, tmp_path / "w", cfg, progress=lines.append)
     assert any(m.startswith("refine: done") for m in lines)
     work = tmp_path / "w"
+    # the bumps make the fitted normals' deviation coherent (measured 0.78)
+    (info,) = read_json(work / "refine" / "rounds.json")["rounds"]
+    assert info["displaced"] and info["coherence"] > 0.6 and info["pairs"] > 1000
     refined = read_obj(work / "refine" / "mesh.obj")
     scan = read_obj(work / "refine" / "round0" / "resample" / "lumitexels.atlas.obj")
     levels = int(round(np.log(len(refined.faces) / len(scan.faces)) / np.log(4)))

@@ -617,11 +617,11 @@ class RefineOptions(Options):
 
     _where = "refine"
 
-    rounds: int = option(0, "rounds of geometry refinement: each fits normals on the current "
-                         "mesh and displaces a subdivided copy of it to them (0: the scan "
-                         "mesh as given; 1 halved the demo's held-out error and lowered the "
-                         "studio bust's at about 1.35x the time, but raises it where the "
-                         "scan is right and the samples few, docs/refine.md; texel "
+    rounds: int = option(1, "rounds of geometry refinement: each fits normals on the current "
+                         "mesh and displaces a subdivided copy of it to them where their "
+                         "deviation from it is coherent relief, not noise (0: the scan mesh "
+                         "as given; 1 halved the demo's held-out error and lowered the "
+                         "studio bust's at about 1.35x the time, docs/refine.md; texel "
                          "sampling in one process only)", low=0, high=4,
                          name="refine_rounds")  # fmt: skip
     subdivisions: int = option(-1, "midpoint subdivisions of the mesh before it is displaced "
@@ -796,7 +796,7 @@ class DemoOptions(Options):
     heldout: bool = option(False, "also measure every stage on views a second fit leaves out "
                            "(doubles the fit time; the demo's true held-out views are "
                            "compared in any case)")  # fmt: skip
-    refine_rounds: int = option(0, "rounds of geometry refinement (reconstruct's "
+    refine_rounds: int = option(1, "rounds of geometry refinement (reconstruct's "
                                 "--refine-rounds: the normal map integrated into the mesh "
                                 "before the final fit; 1 about halves the held-out error at "
                                 "about 1.35x the time; 0: the scan as given)", low=0,

@@ -86,7 +86,14 @@ from .photometric import (
     photometric_mesh,
 )
 from .projection import SVBRDF, project
-from .refine import refine_mesh, subdivision_levels, texel_spacing
+from .refine import (
+    MIN_COHERENCE,
+    MIN_COHERENCE_PAIRS,
+    coherence,
+    refine_mesh,
+    subdivision_levels,  # fmt: skip
+    texel_spacing,
+)
 from .report import write_report
 from .resample import resample, write_resampled
 from .robust import fit_normals_robust
@@ -388,7 +395,9 @@ def reconstruct(
                 k_ref = _key("refine", p_ref, up, __version__)
                 run.run("refine", k_ref, p_ref, {"capture": up},
                         lambda out: _refine(doc_cal, out, cfg, say))  # fmt: skip
-                refined, up_res = work / "refine" / "mesh.obj", k_ref
+                # no mesh.obj: the first round found no coherent relief, the scan is used
+                mesh = work / "refine" / "mesh.obj"
+                refined, up_res = (mesh if mesh.is_file() else None), k_ref
         k_res = _key("resample", p_res, up_res, __version__, *(["zarr", 2] if dist else []),
                      *(["photometric"] if photometric else []))  # fmt: skip
         if photometric:
@@ -641,7 +650,10 @@ def _refine(doc, out, cfg, say):
     current mesh, clustering, projecting and fitting normals with the run's options
     (outputs in ``round<k>/``), then displacing a subdivided copy of the sampled atlas
     mesh to the fitted normals (:func:`lumitexel.refine.refine_mesh`); the last round's
-    mesh is ``mesh.obj`` (with the atlas, so the texel grid stays the same)."""
+    mesh is ``mesh.obj`` (with the atlas, so the texel grid stays the same).  A round
+    whose fitted normals deviate from the mesh incoherently (:func:`lumitexel.refine.
+    coherence` below ``MIN_COHERENCE``: noise, not relief) displaces nothing and ends the
+    stage; after the first round that leaves no ``mesh.obj`` and the scan is used."""
     opts = cfg.refine
     mesh_path, rounds = None, []
     for r in range(opts.rounds):
@@ -662,6 +674,18 @@ def _refine(doc, out, cfg, say):
         ok = np.diff(lt.offsets) >= opts.min_samples
         tx = np.rint(lt.texel[ok]).astype(np.int64)
         grid[tx[:, 1], tx[:, 0]] = sv.normals[ok]
+        # relief is coherent over neighbouring texels, the fit's noise is not
+        dev = np.full((size, size, 3), np.nan)
+        dev[tx[:, 1], tx[:, 0]] = sv.normals[ok] - lt.normal[ok]
+        rho, pairs = coherence(dev)
+        if not (rho >= MIN_COHERENCE and pairs >= MIN_COHERENCE_PAIRS):
+            say(f"refine round {r + 1}: the fitted normals' deviation from the "
+                f"{'scan' if mesh_path is None else 'mesh'} is not coherent (rho {rho:.3g} "
+                f"over {pairs} texel pairs, below {MIN_COHERENCE}): not displaced, the "
+                f"{'scan' if mesh_path is None else 'mesh'} is kept")  # fmt: skip
+            rounds.append({"coherence": None if rho != rho else rho, "pairs": pairs,
+                           "displaced": False})  # fmt: skip
+            break
         levels = opts.subdivisions
         if levels < 0:
             levels = subdivision_levels(atlas, texel_spacing(atlas, size))
@@ -675,11 +699,15 @@ def _refine(doc, out, cfg, say):
             f"{info['targets']:.0%} with a fitted normal; heights RMS {info['height_rms']:.3g}, "
             f"max {info['height_max']:.3g}; edge residual {info['residual_before']:.3g} -> "
             f"{info['residual_after']:.3g}")  # fmt: skip
-        rounds.append(info)
-    shutil.copyfile(mesh_path, out / "mesh.obj")
-    write_json(out / "rounds.json", {"rounds": rounds})
-    return {"rounds": len(rounds), "vertices": rounds[-1]["vertices"],
-            "faces": rounds[-1]["faces"], "height_rms": rounds[-1]["height_rms"]}  # fmt: skip
+        rounds.append({**info, "coherence": rho, "pairs": pairs, "displaced": True})
+    if mesh_path is not None:  # else the scan stays: no mesh.obj
+        shutil.copyfile(mesh_path, out / "mesh.obj")
+    write_json(out / "rounds.json", {"rounds": rounds, "refined": mesh_path is not None})
+    shown = [i for i in rounds if i["displaced"]]
+    rho = rounds[-1]["coherence"]
+    return {"rounds": len(shown), "coherence": None if rho is None else round(rho, 4),
+            **({k: shown[-1][k] for k in ("vertices", "faces", "height_rms")}
+               if shown else {})}  # fmt: skip
 
 
 def _unused_options(cfg: ReconstructConfig, photometric: bool) -> list:

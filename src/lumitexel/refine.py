@@ -42,7 +42,7 @@ from .errors import InputError
 from .geometry import Mesh, scatter_add, uv_areas
 
 __all__ = ["weld", "subdivide", "subdivision_levels", "texel_spacing", "vertex_targets",
-           "edge_targets", "displacement_heights", "refine_mesh"]  # fmt: skip
+           "edge_targets", "coherence", "displacement_heights", "refine_mesh"]  # fmt: skip
 
 #: Most faces a refined mesh may have.
 MAX_FACES = 4_000_000
@@ -53,6 +53,14 @@ MAX_FACES = 4_000_000
 #: subdivisions) gave the held-out error of 2 texels (3 subdivisions, 4x the faces) at
 #: 2/3 of the extra time (docs/refine.md).
 EDGE_TEXELS = 4.0
+#: A round displaces the mesh only where the fitted normals' deviation from it is at least
+#: this coherent between neighbouring texels (:func:`coherence`): below, more than half
+#: its variance is texel-to-texel noise, which the heights would integrate (an exact
+#: scan with 2.3 samples per texel: 0.07, its held-out error 10.5 -> 16.0 % when
+#: displaced; the demo 0.94, the bust 0.93, the pipeline test's bumpy sphere 0.78).
+MIN_COHERENCE = 0.5
+#: Fewest adjacent texel pairs :func:`coherence` decides on (fewer: not displaced).
+MIN_COHERENCE_PAIRS = 100
 #: Most points per edge :func:`edge_targets` reads the normal map at, ends included - 1.
 MAX_EDGE_STEPS = 16
 #: Relative residual and iteration cap of the height solve's conjugate gradients.
@@ -230,6 +238,44 @@ def edge_targets(mesh: Mesh, texel_normal, size: int, target):
     t = np.where((norm > 1e-9)[:, None], acc, ends)
     t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
     return e, t
+
+
+def coherence(deviation) -> tuple[float, int]:
+    """How much of a texel field of normal deviations is coherent between neighbours.
+
+    ``rho = 1 - E|d_a - d_b|^2 / (2 E|d|^2)`` over the pairs ``(a, b)`` of horizontally
+    and vertically adjacent texels that both have a deviation ``d`` (the fitted normal
+    minus the mesh normal), ``E|d|^2`` over all texels that have one: the lag-1
+    autocorrelation of the field.  Relief the scan lacks is smooth over a few texels
+    (``rho`` near 1: the demo 0.94, the studio bust 0.93); independent noise per texel
+    gives ``rho`` near 0 (an exact scan with 2.3 samples per texel: 0.07).
+
+    Parameters
+    ----------
+    deviation : (size, size, 3) float
+        NaN where a texel has no fitted normal.
+
+    Returns
+    -------
+    rho : float
+        NaN where there are no adjacent pairs or no deviation at all.
+    pairs : int
+        The adjacent pairs it was measured on.
+    """
+    d = np.asarray(deviation, dtype=np.float64)
+    have = np.isfinite(d).all(axis=2)
+    sq, n_pairs = 0.0, 0
+    for a, b, ha, hb in ((d[:, :-1], d[:, 1:], have[:, :-1], have[:, 1:]),
+                         (d[:-1], d[1:], have[:-1], have[1:])):  # fmt: skip
+        both = ha & hb
+        diff = a[both] - b[both]
+        sq += float(np.einsum("ij,ij->", diff, diff))
+        n_pairs += int(both.sum())
+    dd = d[have]
+    energy = float(np.einsum("ij,ij->", dd, dd)) / max(len(dd), 1)
+    if n_pairs == 0 or energy <= 0.0:
+        return float("nan"), n_pairs
+    return 1.0 - (sq / n_pairs) / (2.0 * energy), n_pairs
 
 
 def displacement_heights(mesh: Mesh, target, wavelength: float = 1.0, edge_target=None):
