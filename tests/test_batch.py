@@ -15,7 +15,10 @@ from lumitexel.options import STAGES, BatchOptions, ReconstructConfig
 from lumitexel.pipeline import reconstruct
 
 # the held-out stage is off: these tests are of the batch, not of the second fit
-CFG = dict(materials=2, texture_size=32, report_views=1, normal_iterations=1, heldout=False)
+#: refine_rounds 0: these tests are of the batch machinery (refinement: test_refine.py,
+#: test_pipeline.py), and its first fit would double each capture's time
+CFG = dict(materials=2, texture_size=32, report_views=1, normal_iterations=1, heldout=False,
+           refine_rounds=0)  # fmt: skip
 
 
 def _synth(path: Path, seed: int) -> Path:

@@ -120,7 +120,7 @@ def test_rerun_skips_every_stage(finished, capture):
     before = {p: p.stat().st_mtime_ns for p in work.rglob("manifest.json")}
     lines = []
     reconstruct(capture, work, ReconstructConfig(**CFG), progress=lines.append)
-    assert sum("up to date, skipped" in m for m in lines) == 7
+    assert sum("up to date, skipped" in m for m in lines) == 8  # refine ... report
     assert before == {p: p.stat().st_mtime_ns for p in work.rglob("manifest.json")}
 
 
@@ -133,8 +133,10 @@ def test_changed_option_redoes_only_downstream_stages(finished, capture, tmp_pat
     reconstruct(capture, work, ReconstructConfig(**{**CFG, "basis": 2}), progress=lines.append)
     skipped = {m.split(":")[0] for m in lines if "up to date" in m}
     done = {m.split(":")[0] for m in lines if ": done" in m}
+    # the refine stage's first fit takes the projection options: it runs again, finds no
+    # coherent relief on the sphere again, and the scan's resampling is reused
     assert skipped == {"resample", "cluster"}
-    assert done == {"project", "normals", "heldout", "model", "report"}
+    assert done == {"refine", "project", "normals", "heldout", "model", "report"}
     lines.clear()
     reconstruct(capture, work, ReconstructConfig(**{**CFG, "basis": 2}), force="model",
                 progress=lines.append)  # fmt: skip
@@ -287,8 +289,8 @@ def test_reconstruct_reads_a_photometric_folder_by_its_options(tmp_path):
     assert _unused_options(ReconstructConfig(sampling="pixels"), True) == ["sampling"]
     assert _unused_options(ReconstructConfig(quantization="floor"), True) == []
     # a photometric set has no mesh to refine
-    assert _unused_options(ReconstructConfig(refine_rounds=1), True) == ["refine_rounds"]
-    assert _unused_options(ReconstructConfig(refine_rounds=1), False) == []
+    assert _unused_options(ReconstructConfig(refine_rounds=2), True) == ["refine_rounds"]
+    assert _unused_options(ReconstructConfig(refine_rounds=2), False) == []
 
 
 # --------------------------------------------------------------- the work-dir lock

@@ -395,9 +395,11 @@ def reconstruct(
                 k_ref = _key("refine", p_ref, up, __version__)
                 run.run("refine", k_ref, p_ref, {"capture": up},
                         lambda out: _refine(doc_cal, out, cfg, say))  # fmt: skip
-                # no mesh.obj: the first round found no coherent relief, the scan is used
+                # no mesh.obj: the first round found no coherent relief, and the scan is
+                # resampled as without the stage (the same key: its outputs are reused)
                 mesh = work / "refine" / "mesh.obj"
-                refined, up_res = (mesh if mesh.is_file() else None), k_ref
+                if mesh.is_file():
+                    refined, up_res = mesh, k_ref
         k_res = _key("resample", p_res, up_res, __version__, *(["zarr", 2] if dist else []),
                      *(["photometric"] if photometric else []))  # fmt: skip
         if photometric:
