@@ -281,9 +281,8 @@ def test_flash_capture_reconstructs_end_to_end(flash_capture, tmp_path):
     doc = _transforms(cap, tmp_path / "transforms.json")
     import_capture("nerfstudio", doc, tmp_path / "cap" / "capture.json", mesh=cap.mesh,
                    flash_offset=off, intensity=float(cap.views[0].light.intensity[0]))  # fmt: skip
-    cfg = ReconstructConfig(
-        materials=1, texture_size=32, report_views=1, normal_iterations=1, heldout=False
-    )
+    cfg = ReconstructConfig(materials=1, texture_size=32, report_views=1, normal_iterations=1,
+                            heldout=False, refine_rounds=0)  # the import, not the fit  # fmt: skip
     summary = reconstruct(tmp_path / "cap", tmp_path / "work", cfg)
     assert (tmp_path / "work" / "model").is_dir()
     text = json.dumps(summary)

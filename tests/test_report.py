@@ -119,7 +119,9 @@ def reconstruction(tmp_path_factory):
     assert main(["synth", "sphere", "-o", str(cap), "--views", "12", "--resolution", "128", "96",
                  "--materials", "2", "--heldout", "2", "-q"]) == 0  # fmt: skip
     work = tmp / "w"
-    reconstruct(cap, work, ReconstructConfig(materials=2, texture_size=64, report_views=2))
+    # refine_rounds 0: the report's tests (the default's refine stage: test_pipeline.py)
+    reconstruct(cap, work, ReconstructConfig(materials=2, texture_size=64, report_views=2,
+                                             refine_rounds=0))  # fmt: skip
     return cap, work
 
 
