@@ -69,6 +69,11 @@ def test_end_to_end_reconstruction(finished):
     assert not rounds["refined"] and not rounds["rounds"][0]["displaced"]
     assert rounds["rounds"][0]["coherence"] < 0.3
     assert not (work / "refine" / "mesh.obj").exists()
+    # the report says so
+    report = json.loads((work / "report" / "summary.json").read_text())
+    assert report["refine"] == rounds
+    page = (work / "report" / "report.html").read_text()
+    assert "Geometry refinement" in page and "The model's mesh: the scan" in page
     for name in ("model.json", "mesh.obj", "textures/weights.exr", "textures/cluster.exr",
                  "textures/normal.exr", "textures/coverage.exr", "manifest.json"):  # fmt: skip
         assert (work / "model" / name).is_file(), name

@@ -43,6 +43,7 @@ from .files import atomic_write, read_json, write_json
 from .imageio import srgb_encode
 from .model import Model
 from .projection import SVBRDF
+from .refine import MIN_COHERENCE
 from .render import ModelRenderer
 
 __all__ = ["write_report"]
@@ -284,6 +285,11 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     sections.append(_normals_section(n_mesh, res0["normal"], params, summary))
     hist = res_summary.get("samples_per_lumitexel_histogram", [])
     sections.append(_samples_section(hist, summary["dropped"]))
+    rounds_doc = work / "refine" / "rounds.json"
+    if rounds_doc.is_file():  # the refine stage ran (docs/refine.md)
+        refine = read_json(rounds_doc)
+        summary["refine"] = refine
+        sections.append(_refine_section(refine, len(model.mesh.faces)))
     if "robust" in params:  # the robust fit's left-out fractions (lumitexel.robust)
         summary["robust"] = params["robust"]
     summary["stages"] = {k: {"seconds": m.get("seconds"), "peak_rss_mib": m.get("peak_rss_mib")}
@@ -574,6 +580,29 @@ def _samples_section(hist, dropped):
     ax2.set_xlabel("samples discarded")
     return ("Samples (§5)", "<div class='row'>" + _img(_uri_fig(fig))
             + _img(_uri_fig(fig2)) + "</div>")  # fmt: skip
+
+
+def _refine_section(refine: dict, model_faces: int):
+    """The refine stage's rounds (``refine/rounds.json``): coherence of the fitted
+    normals' deviation, whether the mesh was displaced, its size and heights."""
+    rows = []
+    for k, r in enumerate(refine.get("rounds", [])):
+        rho = r.get("coherence")
+        shown = r.get("displaced", True)
+        mesh = ["", "", "", ""]
+        if shown:
+            mesh = [r["levels"], r["faces"], f"{r['height_rms']:.3g} / {r['height_max']:.3g}",
+                    f"{r['residual_before']:.3g} -> {r['residual_after']:.3g}"]  # fmt: skip
+        rows.append([k + 1, "" if rho is None else f"{rho:.3f}", r.get("pairs", ""),
+                     "yes" if shown else "no", *mesh])  # fmt: skip
+    kept = refine.get("refined", True)
+    text = (f"<p>The model's mesh: {'the refined one' if kept else 'the scan'} "
+            f"({model_faces} faces). A round displaces the mesh only where the fitted "
+            "normals' deviation from it is coherent between neighbouring texels (relief, "
+            f"not noise: coherence at least {MIN_COHERENCE}).</p>")  # fmt: skip
+    return ("Geometry refinement", text + _table(
+        ["round", "coherence", "texel pairs", "displaced", "subdivisions", "faces",
+         "heights RMS / max", "edge residual"], rows))  # fmt: skip
 
 
 def _stages_section(stages):
