@@ -91,7 +91,7 @@ from .refine import (
     MIN_COHERENCE_PAIRS,
     coherence,
     refine_mesh,
-    subdivision_levels,  # fmt: skip
+    subdivision_levels,
     texel_spacing,
 )
 from .report import write_report

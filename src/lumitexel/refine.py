@@ -283,20 +283,22 @@ def displacement_heights(mesh: Mesh, target, wavelength: float = 1.0, edge_targe
     orthogonal to ``target`` (module docstring), with the relief longer than
     ``wavelength`` times the bounding-box diagonal kept at the mesh.
 
-    ``edge_target``: (e, 3) unit normals per unique edge (:func:`edge_targets`) in place
-    of the normalized sum of the ends' ``target``.
+    ``edge_target``: :func:`edge_targets`' ``(edges, t)``, unit normals per unique edge
+    in place of the normalized sum of the ends' ``target`` (its edges are used as they
+    are: the same :func:`_edges` of ``mesh``).
 
     Returns ``h`` and the RMS edge residual before and after (length units)."""
     if not (wavelength > 0 and math.isfinite(wavelength)):
         raise InputError(f"refine: wavelength must be > 0, got {wavelength}")
     v, n = mesh.vertices, mesh.vertex_normals
-    e, _ = _edges(mesh.faces)
-    i, j = e[:, 0], e[:, 1]
     if edge_target is None:
-        t = target[i] + target[j]
+        e, _ = _edges(mesh.faces)
+        t = target[e[:, 0]] + target[e[:, 1]]
         t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-300)
     else:
-        t = np.asarray(edge_target, dtype=np.float64)
+        e, t = edge_target
+        t = np.asarray(t, dtype=np.float64)
+    i, j = e[:, 0], e[:, 1]
     rhs = -np.einsum("ij,ij->i", v[j] - v[i], t)
     ne = len(e)
     rows = np.concatenate([np.arange(ne), np.arange(ne)])
@@ -348,8 +350,9 @@ def refine_mesh(mesh: Mesh, texel_normal, size: int, *, levels: int = 0,
     """
     fine = subdivide(weld(mesh), levels)
     target, has = vertex_targets(fine, texel_normal, size)
-    _, edge_target = edge_targets(fine, texel_normal, size, target)
-    h, before, after = displacement_heights(fine, target, wavelength, edge_target)
+    h, before, after = displacement_heights(
+        fine, target, wavelength, edge_targets(fine, texel_normal, size, target)
+    )
     v = fine.vertices + h[:, None] * fine.vertex_normals
     out = Mesh(v, fine.faces, None, fine.face_uvs)  # area-weighted normals of the new shape
     info = {"levels": int(levels), "vertices": len(v), "faces": len(fine.faces),
