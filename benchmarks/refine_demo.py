@@ -2,8 +2,9 @@
 ``refine_rounds``, measured in the same run on the same captures.
 
 For each seed the demo's capture is made once (the raw lab capture, calibrated by the
-pipeline) and reconstructed with the demo's configuration, first as today (the scan mesh
-as given, ``refine_rounds 0``) and then with each ``--rounds`` value.  Printed per run:
+pipeline) and reconstructed with the demo's configuration, first without refinement (the
+scan mesh as given, ``refine_rounds 0``) and then with each ``--rounds`` value (1: the
+default since 2026-12-24).  Printed per run:
 the relative RMS / mean absolute error of the re-rendered true held-out views (the
 report's figures, views the fit never saw), the normal map's mean / median error against
 the true bumps, the model mesh's faces, and the seconds of the reconstruction's stages (calibrate to
