@@ -459,3 +459,114 @@ def test_a_fit_that_fails_keeps_its_start_and_is_counted(monkeypatch):
     np.testing.assert_array_equal(normals, mesh)
     np.testing.assert_array_equal(weights, 0.5)
     assert err[0, 1] == err[0, 0] == 1.0 and np.all(np.isnan(err[1:]))
+
+
+def test_held_eval_error_gradient_and_gauss_newton_matrix():
+    """The held-weight evaluation (few-sample normals), checked independently: the error
+    against a numpy residual of the design, the gradient against central finite
+    differences of the error, the Gauss-Newton matrix against J^T J of a finite-difference
+    Jacobian of the design times the held weights."""
+    from lumitexel.kernels.normal_fit import frame3, held_eval
+
+    basis, rho, lob, n0, light, view, obs, wk = _vp_setup(ns=3)
+    ns = len(light)
+    held = np.array([0.7, 0.4, 0.0])
+    y = np.ascontiguousarray(obs.ravel())
+    sq = np.ones(ns)
+    fr = np.array(frame3(*n0))
+    t1, t2 = fr[:3], fr[3:]
+
+    def design_at(a, b):
+        n = _unit((n0 + a * t1 + b * t2)[None])[0]
+        return np.stack([b_.predict(light, view, n).ravel() for b_ in basis], axis=1)
+
+    def err_at(a, b):
+        n = _unit((n0 + a * t1 + b * t2)[None])[0]
+        f = np.array(frame3(*n))
+        return held_eval(rho, lob, n, f[:3], f[3:], light, view, y, sq, ns, 0.0, np.empty(3),
+                         np.empty((2, 2)), np.empty(2), wk, held)  # fmt: skip
+
+    w, hh, gg = np.empty(3), np.empty((2, 2)), np.empty(2)
+    e = held_eval(rho, lob, n0, t1, t2, light, view, y, sq, ns, 0.0, w, hh, gg, wk, held)
+    np.testing.assert_array_equal(w, held)
+    np.testing.assert_allclose(e, np.sum((design_at(0, 0) @ held - y) ** 2), rtol=1e-10)
+    h = 1e-6
+    fd = [(err_at(h, 0) - err_at(-h, 0)) / (2 * h), (err_at(0, h) - err_at(0, -h)) / (2 * h)]
+    np.testing.assert_allclose(2 * gg, fd, rtol=1e-5, atol=1e-9 * abs(e))
+    jac = np.stack(
+        [(design_at(h, 0) - design_at(-h, 0)) @ held / (2 * h),
+         (design_at(0, h) - design_at(0, -h)) @ held / (2 * h)], axis=1,
+    )  # fmt: skip
+    np.testing.assert_allclose(hh, jac.T @ jac, rtol=1e-5, atol=1e-8 * np.abs(jac.T @ jac).max())
+
+
+def test_held_normals_are_the_map_estimate():
+    """``held_normals`` against scipy's minimum of the same objective: the Eq. 6 error with
+    the weights held plus ``kappa |n - n_0|^2``, over the tangent-plane parameters of the
+    normal; a very strong pull leaves the mesh normal, a weak one moves it towards the
+    true normal along the shading gradient."""
+    from scipy.optimize import minimize
+
+    from lumitexel.kernels.normal_fit import frame3
+    from lumitexel.normals import held_normals
+
+    brdf = Lafortune.modified_phong([0.2, 0.3, 0.1], [20.0])
+    lt, true = _tilted_set(brdf, n=30, k=2, tilt_deg=6.0, seed=5)
+    sv = SVBRDF(np.zeros(30, np.int32), [[brdf]], np.ones((30, 1), np.float32))
+    lum = np.arange(30)
+    unit = np.full(30, 0.05)
+    nrm, status = held_normals(lt, sv, lum, 1.0, unit, xtol=1e-12, ftol=1e-15, max_iter=200)
+    assert np.mean(status == FITTED) > 0.9
+    for i in np.flatnonzero(status == FITTED)[:10]:
+        n0 = lt.normal[i].astype(np.float64)
+        fr = np.array(frame3(*n0))
+        sl = slice(lt.offsets[i], lt.offsets[i + 1])
+
+        def objective(p, n0=n0, fr=fr, sl=sl):
+            n = _unit((n0 + p[0] * fr[:3] + p[1] * fr[3:])[None])
+            r = brdf.predict(lt.light[sl], lt.view[sl], np.repeat(n, 2, 0)) - lt.reflectance[sl]
+            return np.sum(r**2) + 0.05 * np.sum((n[0] - n0) ** 2)
+
+        best = minimize(objective, [0.0, 0.0], method="Nelder-Mead",
+                        options={"xatol": 1e-10, "fatol": 1e-16, "maxiter": 4000})  # fmt: skip
+        ref = _unit((n0 + best.x[0] * fr[:3] + best.x[1] * fr[3:])[None])
+        assert objective(np.zeros(2)) > best.fun
+        assert _angle(nrm[i : i + 1], ref)[0] < 1e-3  # degrees
+    stiff, _ = held_normals(lt, sv, lum, 1e9, unit)  # the step ~ gradient / kappa
+    assert _angle(stiff, lt.normal).max() < 1e-3
+    assert _angle(nrm, true).mean() < _angle(lt.normal, true).mean()
+    with pytest.raises(InputError, match="strength"):
+        held_normals(lt, sv, lum, 0.0, unit)
+
+
+def test_few_sample_normals_chosen_by_validation():
+    """Lumitexels thinned to 2-3 samples (fewer than the 4 basis BRDFs): ``auto`` picks a
+    pull by held-out images, and their normals come out closer to the true (bumped)
+    normals than the rounds' (mesh normal below 3 samples, the free fit at 3); ``off``
+    is the result before this option, bit for bit."""
+    mats = [((0.30, 0.08, 0.05), 4.0), ((0.06, 0.20, 0.08), 6.0)]
+    vs = varying_lumitexels(n_lumitexels=3000, materials=2, base_materials=mats, drift=0.1,
+                            transition=0, dust=0, bumps=(3, 8), seed=7)  # fmt: skip
+    lt = vs.lumitexels
+    within = np.arange(lt.n_samples) - lt.offsets[lt.sample_lumitexel()]
+    lt = LumitexelSet(**{**lt.__dict__, "image": within.astype(np.int32)})
+    rng = np.random.default_rng(0)
+    thin = rng.random(lt.n_lumitexels) < 0.4
+    keep = np.where(thin[lt.sample_lumitexel()], within < rng.integers(2, 4, lt.n_lumitexels)[
+        lt.sample_lumitexel()], True)  # fmt: skip
+    lt, kept = lt.select_samples(keep)
+    true = vs.true_normals[kept]
+    few = lt.counts < 4
+    assert few.mean() > 0.3
+    sv = project(lt, cluster(lt, 2), basis_size=4)
+    kw = dict(iterations=1, cluster_normals="mesh")
+    auto = fit_normals(lt, sv, few_sample_normals="auto", **kw)
+    off = fit_normals(lt, sv, few_sample_normals="off", **kw)
+    rec = auto.parameters["few_sample_normals"]
+    assert rec["strength"] != "off" and rec["moved"] > 0.5 * few.sum()
+    scores = {c["strength"]: c["validation_relative_rms"] for c in rec["candidates"]}
+    assert scores[rec["strength"]] < scores["off"]
+    err_auto = _angle(auto.normals[few], true[few]).mean()
+    assert err_auto < 0.8 * _angle(off.normals[few], true[few]).mean()
+    np.testing.assert_array_equal(auto.normals[~few], off.normals[~few])
+    assert off.parameters["few_sample_normals"] == {"strength": "off"}

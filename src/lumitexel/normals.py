@@ -68,7 +68,7 @@ from .clustering import Clustering, cluster
 from .errors import InputError
 from .fitting import fit_brdf
 from .kernels.normal_coupling import coupled_sweep, data_curvature
-from .kernels.normal_fit import FAILED, FEW, FITTED, KEPT, vp_kernel
+from .kernels.normal_fit import FAILED, FEW, FITTED, KEPT, held_kernel, vp_kernel
 from .kernels.samples import CHUNK, chunks
 from .kernels.smooth import greedy_colours
 from .lumitexels import LumitexelSet
@@ -89,6 +89,9 @@ __all__ = [
     "coupling_strength",
     "fit_normals",
     "fit_normals_with",
+    "held_normals",
+    "held_unit",
+    "choose_held_strength",
     "normal_fit",
     "outcome_counts",
     "round_projection",
@@ -105,6 +108,10 @@ AUTO_MARGIN = 0.25
 #: Relative strengths of the coupling to the neighbours tried by
 #: ``normal_smoothness="auto"`` (:func:`choose_coupling`; the prior stays as given).
 SMOOTHNESS_GRID = (0.0, 0.03, 0.3, 3.0)
+#: Strengths of the pull towards the mesh normal tried by ``few_sample_normals="auto"``
+#: (:func:`choose_held_strength`; relative to the cluster's median data stiffness, as
+#: ``normal_smoothness``), besides ``"off"`` (the normals as the rounds left them).
+HELD_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
 
 
 def normal_fit(
@@ -277,17 +284,8 @@ class _CoupledProblem:
         """(n,) the unit of the strengths per lumitexel: the median over its cluster (the
         lumitexels whose data term counts) of half the trace of the data
         term's Gauss–Newton matrix at ``normals``."""
-        lt = self.lt
-        curv = np.empty(lt.n_lumitexels)
-        data_curvature(lt.offsets, normals, lt.light, lt.view, lt.reflectance, self.sweight,
-                       self.labels, self.rhos, self.lobs, float(self.opts.s), curv)  # fmt: skip
-        unit = np.zeros(lt.n_lumitexels)
-        for c in np.unique(self.labels):
-            sel = self.labels == c
-            ok = curv[sel & self.free]
-            ok = ok[np.isfinite(ok)]
-            unit[sel] = float(np.median(ok)) if ok.size else 0.0
-        return unit
+        tables = (self.labels, self.rhos, self.lobs, self.sweight)
+        return stiffness_unit(self.lt, tables, normals, self.free, self.opts.s)
 
     def solve(self, normals, weights, lam, mu, sweeps=None):
         """``normal_sweeps`` colour-ordered Gauss–Seidel sweeps from ``normals`` (n, 3),
@@ -314,6 +312,175 @@ class _CoupledProblem:
                     solved, sweep * ncol + c + 1,
                 )  # fmt: skip
         return nrm, w
+
+
+def stiffness_unit(lt, tables, normals, free, s) -> np.ndarray:
+    """(n,) per lumitexel the median over its cluster's lumitexels ``free`` (n,) bool of
+    half the trace of the data term's Gauss–Newton matrix over the two normal parameters
+    at ``normals`` (n, 3): the unit of the relative strengths of the coupling and of the
+    held-weight fit's pull (0 for a cluster with none)."""
+    labels, rhos, lobs, sweight = tables
+    curv = np.empty(lt.n_lumitexels)
+    normals = np.ascontiguousarray(normals, dtype=np.float64)
+    data_curvature(lt.offsets, normals, lt.light, lt.view, lt.reflectance, sweight, labels,
+                   rhos, lobs, float(s), curv)  # fmt: skip
+    unit = np.zeros(lt.n_lumitexels)
+    for c in np.unique(labels):
+        sel = labels == c
+        ok = curv[sel & free]
+        ok = ok[np.isfinite(ok)]
+        unit[sel] = float(np.median(ok)) if ok.size else 0.0
+    return unit
+
+
+def held_lumitexels(lt: LumitexelSet, basis_size: int) -> np.ndarray:
+    """(k,) int64 the lumitexels the held-weight fit is for: at least one sample and
+    fewer than ``basis_size`` (their weights are not determined by their samples)."""
+    counts = lt.counts
+    return np.flatnonzero((counts >= 1) & (counts < basis_size)).astype(np.int64)
+
+
+def held_unit(lumitexels, svbrdf, normals, options=None, sample_weights=None) -> np.ndarray:
+    """(n,) the unit of :func:`held_normals`' pull per lumitexel: :func:`stiffness_unit`
+    at ``normals`` (n, 3) over the lumitexels of each cluster with at least as many samples
+    as basis BRDFs (``s``, ``weighting`` of ``options``)."""
+    opts = NormalOptions.resolve(options, {}, where="held_unit")
+    lt = lumitexels
+    tables = (svbrdf.labels.astype(np.int64),
+              *_fit_tables(lt, svbrdf, opts.weighting, sample_weights))  # fmt: skip
+    return stiffness_unit(lt, tables, normals, lt.counts >= svbrdf.basis_size, opts.s)
+
+
+def held_normals(lumitexels, svbrdf, lum, strength, unit, options=None, *,
+                 sample_weights=None, **overrides):  # fmt: skip
+    """Normals of lumitexels with too few samples to determine their weights (§9 with a
+    prior; ``few_sample_normals``).
+
+    A lumitexel with fewer samples than basis BRDFs leaves the free fit of
+    :func:`normal_fit` under-determined (its weights and normal fit a few samples
+    exactly, and noise moves the normal): on the demo the free fit of its 3-sample
+    lumitexels was 3.0 degrees off the true normals on average, the mesh normal 2.5.
+    Here the weights stay those of ``svbrdf`` (the projection's, for such a lumitexel its
+    cluster prior's) and LM fits the normal alone, to the maximum a posteriori estimate
+    under the pull ``kappa |n - n_0|^2`` towards the mesh normal ``n_0``:
+    ``kappa = strength`` times ``unit``, the median data stiffness of the lumitexel's
+    cluster (:func:`held_unit`).  A sample or two pin the normal down along their
+    shading gradient; the pull holds the rest.
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+        Its normals are the starts and the prior's centre.
+    svbrdf : SVBRDF
+        Bases and the held weights.
+    lum : (k,) int
+        Lumitexels to fit (e.g. :func:`held_lumitexels`).
+    strength : float
+        Relative strength of the pull (> 0).
+    unit : (k,) float
+        The strength's unit per lumitexel of ``lum`` (:func:`held_unit`).
+    options : NormalOptions, optional
+        ``s``, ``weighting``, ``max_angle``, ``max_iter``, ``ftol``, ``xtol`` as for
+        :func:`normal_fit` (keyword arguments of the same names override them).
+    sample_weights : (S,) float, optional
+
+    Returns
+    -------
+    normals : (k, 3) float64
+        Unit normals of ``lum`` (the mesh normal where the fit did not lower the
+        objective or the normal faces away from a sample).
+    status : (k,) int8
+        ``FITTED`` (moved) or ``KEPT`` (the mesh normal: it faces away from a sample, or
+        the maximum a posteriori estimate is within ``xtol`` of it).
+    """
+    opts = NormalOptions.resolve(options, overrides, where="held_normals")
+    lt, lum = lumitexels, np.ascontiguousarray(lum, dtype=np.int64)
+    if not strength > 0.0:
+        raise InputError(f"few_sample_normals: a strength > 0, got {strength!r}")
+    labels = svbrdf.labels.astype(np.int64)
+    rhos, lobs, sweight = _fit_tables(lt, svbrdf, opts.weighting, sample_weights)
+    kp = np.ascontiguousarray(strength * np.asarray(unit, dtype=np.float64))
+    if kp.shape != lum.shape:
+        raise InputError(f"unit has shape {kp.shape}, expected {lum.shape}")
+    out_n = np.empty((lum.size, 3))
+    status = np.full(lum.size, KEPT, dtype=np.int8)
+    weights = np.ascontiguousarray(svbrdf.weights[lum], dtype=np.float64)
+    cos_max = math.cos(math.radians(opts.max_angle))
+    held_kernel(lt.offsets, lt.normal, lt.light, lt.view, lt.reflectance, sweight, lum,
+                labels[lum], rhos, lobs, weights, kp, float(opts.s), cos_max,
+                int(opts.max_iter), float(opts.ftol), float(opts.xtol), out_n,
+                status)  # fmt: skip
+    mesh = np.asarray(lt.normal[lum], dtype=np.float64)
+    mesh = mesh / np.linalg.norm(mesh, axis=1, keepdims=True)
+    bad = ~_finite_unit(out_n, weights)
+    out_n[bad], status[bad] = mesh[bad], KEPT
+    return out_n, status
+
+
+def choose_held_strength(lumitexels, svbrdf, normals, options=None, sample_weights=None):
+    """The strength of :func:`held_normals`' pull chosen by held-out views.
+
+    Everything is fitted to the training samples of
+    :func:`lumitexel.validation.split_samples` (``normal_validation_fraction``,
+    ``normal_seed``) and scored on the held-out samples of the lumitexels with fewer
+    training samples than basis BRDFs (:func:`held_lumitexels`).  Candidates: ``"off"``,
+    the rounds' treatment of such a lumitexel (the mesh normal below ``min_samples``,
+    else the free fit of :func:`normal_fit`), and :func:`held_normals` with every
+    strength of :data:`HELD_GRID`.  Their weights, held by the fit and predicting the
+    held-out samples, are the basis blend closest to the cluster BRDF scaled to the
+    lumitexel's training samples, as the projection's cluster prior gives a lumitexel
+    with too few samples (and as :func:`choose_coupling` predicts).  ``normals`` (n, 3),
+    the rounds' result, give the stiffness unit.  Returns ``(strength or "off",
+    record)``: the lowest relative RMS (ties: ``"off"``, then the stronger pull), and
+    every candidate's error with the split in ``record``.
+    """
+    opts = NormalOptions.resolve(options, {}, where="choose_held_strength")
+    lt = lumitexels
+    split = split_samples(lt, opts.normal_validation_fraction, opts.normal_seed)
+    tr, idx, vin = split.train, split.train_lumitexels, split.validation_in_train
+    m = svbrdf.basis_size
+    lum = np.intersect1d(held_lumitexels(tr, m), vin)  # training rows with held-out samples
+    record = {"validation": split.summary(), "validation_lumitexels": int(lum.size)}
+    if lum.size == 0:
+        return "off", {**record, "candidates": []}
+    sub = tr.subset(lum)
+    labels = svbrdf.labels[idx[lum]]
+    sw = None
+    if sample_weights is not None:  # the training samples of ``sub``'s lumitexels
+        owner = tr.sample_lumitexel()
+        sw = np.asarray(sample_weights)[split.train_mask][np.isin(owner, lum)]
+    brdfs = svbrdf.cluster_brdfs
+    priors = [np.eye(len(b))[0] if brdfs is None else cluster_prior_weights(b, brdfs[c])
+              for c, b in enumerate(svbrdf.bases)]  # fmt: skip
+    held_w = _scaled_prior_weights(sub, labels, svbrdf, priors, opts.s)
+    sv_sub = SVBRDF(labels, svbrdf.bases, held_w)
+    vsel = np.isin(vin, lum)
+    val, _ = split.validation.select_samples(np.repeat(vsel, split.validation.counts))
+    pos = np.searchsorted(lum, vin[vsel])  # row in ``sub`` of each validation lumitexel
+    obs = float(np.sum(val.reflectance.astype(np.float64) ** 2))
+    # the unit from the whole training set, at the rounds' normals
+    sw_tr = None if sample_weights is None else np.asarray(sample_weights)[split.train_mask]
+    sv_tr = SVBRDF(svbrdf.labels[idx], svbrdf.bases, svbrdf.weights[idx])
+    unit = held_unit(tr, sv_tr, np.asarray(normals, dtype=np.float64)[idx], opts, sw_tr)[lum]
+    rows = np.arange(lum.size, dtype=np.int64)
+
+    def score(nrm):
+        w = _scaled_prior_weights(replace_normals(sub, nrm), labels, svbrdf, priors, opts.s)
+        v = replace_normals(val, nrm[pos])
+        sse = SetOps(v).sse(svbrdf.bases, labels[pos], w[pos])
+        return math.sqrt(sse / obs) if obs > 0 else 0.0
+
+    off, _, _, _, _ = _independent_fit(sub, sv_sub, opts, None, sw)
+    cands = [("off", score(off))]
+    for k in HELD_GRID:
+        nrm, _ = held_normals(sub, sv_sub, rows, k, unit, opts, sample_weights=sw)
+        cands.append((k, score(nrm)))
+    # ties: "off" first, then the stronger pull (fewer changes for the same error)
+    order = [0] + list(range(len(cands) - 1, 0, -1))
+    best = min(order, key=lambda i: cands[i][1])
+    record["candidates"] = [{"strength": k, "validation_relative_rms": float(r)}
+                            for k, r in cands]  # fmt: skip
+    return cands[best][0], record
 
 
 def _fit_tables(lt, svbrdf, weighting, sample_weights):
@@ -551,6 +718,9 @@ def fit_normals_with(
         else:  # only the last round's projection is the fit's output
             last = it == iterations - 1
             current = fitted.project(clus, proj if last else round_projection(proj, opts))
+    fitted, params["few_sample_normals"] = _few_sample_step(
+        ops, fitted, current, opts, sample_weights, say
+    )
     rms = dict(svbrdf.rms)
     rms["NF"] = fitted.rms(current.bases, current.labels, current.weights)
     say(f"NF-RMS {rms['NF']:.5g}")
@@ -644,6 +814,50 @@ def _coupling(ops, svbrdf, opts, starts, sample_weights, say):
     say(f"normal smoothness {lam:g}, mesh-normal prior {mu:g} (by validation)")
     chosen = NormalOptions.resolve(opts, {"normal_smoothness": lam, "normal_prior": mu})
     return chosen, {"smoothness": lam, "prior": mu, **record}
+
+
+def _few_sample_step(ops, fitted, svbrdf, opts, sample_weights, say):
+    """``(ops, record)``: ``fitted`` (``ops``' lumitexels under the rounds' normals) with
+    the normals of its lumitexels with fewer samples
+    than basis BRDFs from :func:`held_normals` (``few_sample_normals``: a strength,
+    ``"auto"`` by :func:`choose_held_strength`, or ``"off"``: as they are)."""
+    mode = opts.few_sample_normals
+    if mode == "off":
+        return fitted, {"strength": "off"}
+    counts = np.asarray(ops.counts)
+    if not np.any((counts >= 1) & (counts < svbrdf.basis_size)):  # as held_lumitexels
+        return fitted, {"strength": "off", "lumitexels": 0}
+    lt = getattr(fitted, "lumitexels", None)
+    base = getattr(ops, "lumitexels", None)  # under the mesh normals: the prior's centre
+    if not isinstance(lt, LumitexelSet) or not isinstance(base, LumitexelSet):
+        say("few-sample normals need the lumitexels in memory: left as fitted in the "
+            "chunked run")  # fmt: skip
+        return fitted, {"strength": "off", "note": "chunked"}
+    lum = held_lumitexels(lt, svbrdf.basis_size)
+    record = {}
+    if mode == "auto":
+        try:
+            strength, record = choose_held_strength(base, svbrdf, lt.normal, opts,
+                                                    sample_weights)  # fmt: skip
+        except InputError as exc:  # no image ids or a single image: nothing to hold out
+            strength, record = "off", {"validation": str(exc)}
+    else:
+        strength = float(mode)
+    if strength == "off":
+        say(f"few-sample normals: {lum.size} lumitexels with fewer samples than basis "
+            "BRDFs left as fitted (by validation)")  # fmt: skip
+        return fitted, {"strength": "off", **record}
+    unit = held_unit(lt, svbrdf, lt.normal, opts, sample_weights)[lum]
+    nrm, status = held_normals(base, svbrdf, lum, strength, unit, opts,
+                               sample_weights=sample_weights)  # fmt: skip
+    out = np.array(lt.normal)  # the other rows exactly as the rounds left them
+    out[lum] = nrm
+    n_fit = int(np.sum(status == FITTED))  # the others: within xtol of the mesh normal
+    say(f"few-sample normals: {n_fit} of {lum.size} lumitexels with fewer samples than basis "
+        f"BRDFs moved (weights held, pull {strength:g}"
+        + (", by validation)" if mode == "auto" else ")"))  # fmt: skip
+    return NormalOps(replace(lt, normal=out)), {"strength": strength, "moved": n_fit,
+                                      "lumitexels": int(lum.size), **record}  # fmt: skip
 
 
 def choose_coupling(lumitexels, svbrdf, options=None, starts=None, sample_weights=None):

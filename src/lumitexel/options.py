@@ -582,15 +582,30 @@ class NormalOptions(Options):
                                     "normal is coupled to", low=1, cli=False)  # fmt: skip
     normal_sweeps: int = option(8, "block Gauss-Seidel sweeps of the coupled normal fit",
                                 low=1, cli=False)  # fmt: skip
+    few_sample_normals: str = option(
+        "auto", "normals of the lumitexels with fewer samples than basis BRDFs (their "
+        "weights are not determined): fitted with the weights held and a pull towards the "
+        "mesh normal of this strength (relative as normal_smoothness), auto (the strength "
+        "chosen by held-out views, or off), or off (as the rounds leave them: the mesh "
+        "normal below min_samples, else the free fit; before 2026-12-24)",
+    )  # fmt: skip
     normal_validation_fraction: float = option(
         0.2, "share of the views (lights of a single-view set) held out to choose "
-        "normal_smoothness auto", low=0.0, high=1.0, low_open=True, high_open=True, cli=False,
+        "normal_smoothness and few_sample_normals auto", low=0.0, high=1.0, low_open=True,
+        high_open=True, cli=False,
     )  # fmt: skip
     normal_seed: int = option(0, "seed of the validation split of normal_smoothness auto",
                               low=0, cli=False)  # fmt: skip
 
     @classmethod
     def check(cls, name: str, value, label: str):
+        if name == "few_sample_normals":
+            if isinstance(value, str) and value.strip().lower() == "off":
+                return "off"
+            value = smoothness_value(value, label)
+            if value == "0":
+                raise InputError(f"{label}: 'auto', 'off' or a number > 0, got 0")
+            return value
         if name != "normal_smoothness":
             return super().check(name, value, label)
         return smoothness_value(value, label)
@@ -634,7 +649,9 @@ class RefineOptions(Options):
     min_samples: int = option(3, "lumitexels with fewer samples give the displacement no "
                               "target normal", low=1, name="refine_min_samples")  # fmt: skip
     first_fit: str = option("plain", "the fit of each refinement round: the run's own "
-                            "options (full), or without the robust rounds (plain); the fit "
+                            "options (full), or without the robust rounds and the "
+                            "few-sample normals (plain; with them the studio bust's "
+                            "held-out error rose 9.8 -> 10.5 %, docs/normals.md); the fit "
                             "on the refined mesh always takes the run's options",
                             choices=("full", "plain"), name="refine_fit")  # fmt: skip
 

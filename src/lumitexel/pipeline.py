@@ -668,7 +668,9 @@ def _refine(doc, out, cfg, say):
         lt_path = rd / "resample" / "lumitexels.npz"
         _cluster(lt_path, rd / "cluster", cfg.cluster, say)
         _project(lt_path, rd / "cluster", rd / "project", cfg.project, say)
-        nf = cfg.normal_fit if opts.first_fit == "full" else replace(cfg.normal_fit, robust="off")
+        nf = cfg.normal_fit
+        if opts.first_fit == "plain":  # the refined mesh's detail from the plain fit
+            nf = replace(nf, robust="off", few_sample_normals="off")
         _normals(lt_path, rd / "project", rd / "cluster", rd / "normals", nf, say)
         sv = SVBRDF.load(rd / "normals")
         atlas, size = summary.atlas, int(summary.texture_size)

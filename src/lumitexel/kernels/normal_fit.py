@@ -111,32 +111,23 @@ def design(rho, lob, nl, ns, nbas, nt, uzs, vzs, lt, vw, t1, t2, mk, vob, bb, sq
 
 
 @nb.njit(cache=True, fastmath=FASTMATH)
-def vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
-    """Variable-projection evaluation at one normal (weights eliminated by NNLS).
-
-    ``rho`` (3 m,) holds the basis BRDFs' diffuse terms per (BRDF, channel), ``lob``
-    (3, 3 m l) their lobes' ``Cx``, ``Cz``, ``N`` per (BRDF, channel, lobe).  Builds
-    the whitened design ``A`` (rows: basis BRDFs, columns: sample x channel,
-    ``A[k] = f_k u_z``) and its derivatives along ``t1``, ``t2``; solves the
-    non-negative weights ``w`` by NNLS; returns the Eq. 6 error ``|A^T w - y|^2`` and
-    the Gauss–Newton matrix ``hh`` (2, 2) and gradient ``gg`` (2,) of the reduced
-    problem in Kaufman's form: ``J = (I - P_A) dA w`` with ``P_A`` the projector on the
-    passive weights' rows.  Returns -1 when the normal faces away from a sample's light
-    or view.
-    """
-    A, Da, Db, gm, hv, nwork, yb = wk.A, wk.Da, wk.Db, wk.gm, wk.hv, wk.nnls, wk.yb
+def sample_design(rho, lob, nrm, t1, t2, lt, vw, sq, ns, gamma, wk):
+    """The whitened design ``wk.A`` of the ``ns`` samples at normal ``nrm`` and its
+    derivatives ``wk.Da``, ``wk.Db`` along ``t1``, ``t2`` (:func:`design`); False (nothing
+    written) when the normal faces away from a sample's light or view."""
+    A, Da, Db = wk.A, wk.Da, wk.Db
     nkc = rho.shape[0]
     nbas = nkc // 3
     nt = lob.shape[1]
     nl = nt // nkc
     geo, vec = wk.geo, wk.vec
-    uzs, vzs, dxys, res, ja, jb = geo[UZ], geo[VZ], geo[DXY], geo[RES], geo[JA], geo[JB]
+    uzs, vzs, dxys = geo[UZ], geo[VZ], geo[DXY]
     bb, lb, xx, vob, s1, s2, mk = vec[BB], vec[LB], vec[XX], vec[VOB], vec[S1], vec[S2], vec[MK]
     for i in range(ns):
         uz = lt[i, 0] * nrm[0] + lt[i, 1] * nrm[1] + lt[i, 2] * nrm[2]
         vz = vw[i, 0] * nrm[0] + vw[i, 1] * nrm[1] + vw[i, 2] * nrm[2]
         if uz <= 0.0 or vz <= 0.0:
-            return -1.0
+            return False
         uzs[i] = uz
         vzs[i] = vz
         dxys[i] = lt[i, 0] * vw[i, 0] + lt[i, 1] * vw[i, 1] + lt[i, 2] * vw[i, 2] - uz * vz
@@ -163,6 +154,29 @@ def vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
     else:
         design(rho, lob, nl, ns, nbas, nt, uzs, vzs, lt, vw, t1, t2, mk, vob, bb, sq, gamma,
                A, Da, Db)  # fmt: skip
+    return True
+
+
+@nb.njit(cache=True, fastmath=FASTMATH)
+def vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
+    """Variable-projection evaluation at one normal (weights eliminated by NNLS).
+
+    ``rho`` (3 m,) holds the basis BRDFs' diffuse terms per (BRDF, channel), ``lob``
+    (3, 3 m l) their lobes' ``Cx``, ``Cz``, ``N`` per (BRDF, channel, lobe).  Builds
+    the whitened design ``A`` (rows: basis BRDFs, columns: sample x channel,
+    ``A[k] = f_k u_z``) and its derivatives along ``t1``, ``t2``; solves the
+    non-negative weights ``w`` by NNLS; returns the Eq. 6 error ``|A^T w - y|^2`` and
+    the Gauss–Newton matrix ``hh`` (2, 2) and gradient ``gg`` (2,) of the reduced
+    problem in Kaufman's form: ``J = (I - P_A) dA w`` with ``P_A`` the projector on the
+    passive weights' rows.  Returns -1 when the normal faces away from a sample's light
+    or view.
+    """
+    A, gm, hv, nwork, yb = wk.A, wk.gm, wk.hv, wk.nnls, wk.yb
+    nbas = rho.shape[0] // 3
+    res, ja, jb = wk.geo[RES], wk.geo[JA], wk.geo[JB]
+    if not sample_design(rho, lob, nrm, t1, t2, lt, vw, sq, ns, gamma, wk):
+        return -1.0
+    Da, Db = wk.Da, wk.Db
     nr = 3 * ns
     # NNLS for the weights: G = A A^T, h = A y
     yy = 0.0
@@ -245,6 +259,53 @@ def vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
     return err
 
 
+@nb.njit(cache=True, fastmath=FASTMATH)
+def held_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk, held):
+    """Evaluation at one normal with the weights held at ``held`` (m,) (copied to ``w``):
+    the Eq. 6 error ``|A^T w - y|^2``, the Gauss–Newton matrix ``hh`` (2, 2) and gradient
+    ``gg`` (2,) of ``J = dA w`` (no weight to eliminate); -1 when the normal faces away
+    from a sample's light or view.  The fit of a lumitexel with fewer samples than basis
+    BRDFs, whose weights its samples do not determine (:func:`held_kernel`)."""
+    if not sample_design(rho, lob, nrm, t1, t2, lt, vw, sq, ns, gamma, wk):
+        return -1.0
+    A, Da, Db = wk.A, wk.Da, wk.Db
+    res, ja, jb = wk.geo[RES], wk.geo[JA], wk.geo[JB]
+    nr = 3 * ns
+    for r in range(nr):
+        res[r] = -yw[r]
+        ja[r] = 0.0
+        jb[r] = 0.0
+    for k in range(held.shape[0]):
+        wk_ = held[k]
+        w[k] = wk_
+        if wk_ == 0.0:
+            continue
+        for r in range(nr):
+            res[r] += A[k, r] * wk_
+            ja[r] += Da[k, r] * wk_
+            jb[r] += Db[k, r] * wk_
+    err = 0.0
+    j00 = 0.0
+    j01 = 0.0
+    j11 = 0.0
+    g0 = 0.0
+    g1 = 0.0
+    for r in range(nr):
+        err += res[r] * res[r]
+        j00 += ja[r] * ja[r]
+        j01 += ja[r] * jb[r]
+        j11 += jb[r] * jb[r]
+        g0 += ja[r] * res[r]
+        g1 += jb[r] * res[r]
+    hh[0, 0] = j00
+    hh[0, 1] = j01
+    hh[1, 0] = j01
+    hh[1, 1] = j11
+    gg[0] = g0
+    gg[1] = g1
+    return err
+
+
 @nb.njit(cache=True)
 def accept_trial(n, w, n_trial, st):
     """Take a trial as the current state: ``n = n_trial`` (3,), ``w = st.wt`` (m,), and
@@ -286,7 +347,7 @@ def add_prior(kp, pt, nrm, t1, t2, hh, gg):
 
 @nb.njit(cache=True)
 def vp_lm(rho, lob, n, w, e_cur, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_iter, ftol, xtol,
-          wk, st, kp, pt):  # fmt: skip
+          wk, st, kp, pt, held=False):  # fmt: skip
     """LM over the normal's two tangent-plane parameters (weights by NNLS); in place.
 
     On entry ``n``, ``w``, ``e_cur`` and ``st``'s ``hh``, ``gg``, ``t1``, ``t2`` hold the
@@ -294,6 +355,7 @@ def vp_lm(rho, lob, n, w, e_cur, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_ite
     the error.  With ``kp > 0`` the objective has the pull ``kp |n - pt|^2`` of
     :func:`add_prior` added (the coupled fit, :mod:`lumitexel.kernels.normal_coupling`;
     ``e_cur``, ``hh``, ``gg`` must then include it); ``kp = 0`` is the independent fit.
+    With ``held`` the weights stay ``w`` (:func:`held_eval`) instead of NNLS's.
     """
     hh, gg, h2, g2, t1, t2 = st.hh, st.gg, st.h2, st.g2, st.t1, st.t2
     u1, u2, nt, wt = st.u1, st.u2, st.nt, st.wt
@@ -341,7 +403,11 @@ def vp_lm(rho, lob, n, w, e_cur, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_ite
         e_t = -1.0
         if nt[0] * n0[0] + nt[1] * n0[1] + nt[2] * n0[2] >= cos_max:  # max deviation
             u1[0], u1[1], u1[2], u2[0], u2[1], u2[2] = frame3(nt[0], nt[1], nt[2])
-            e_t = vp_eval(rho, lob, nt, u1, u2, lt, vw, yw, sq, ns, gamma, wt, h2, g2, wk)
+            if held:
+                e_t = held_eval(rho, lob, nt, u1, u2, lt, vw, yw, sq, ns, gamma, wt, h2, g2,
+                                wk, w)  # fmt: skip
+            else:
+                e_t = vp_eval(rho, lob, nt, u1, u2, lt, vw, yw, sq, ns, gamma, wt, h2, g2, wk)
             if kp > 0.0 and e_t >= 0.0:
                 e_t += add_prior(kp, pt, nt, u1, u2, h2, g2)
         # gain ratio: actual over predicted decrease, -2 d.g - d^T H d (Gauss-Newton model)
@@ -499,3 +565,65 @@ def vp_kernel(
                     out_w[ii, q] = w[q]
             else:
                 status[ii] = KEPT
+
+
+@nb.njit(cache=True, parallel=True)
+def held_kernel(offsets, normal, light, view, refl, sweight, lum, basis_idx, rhos, lobs,
+                weights, kp, s, cos_max, max_iter, ftol, xtol, out_n, status):  # fmt: skip
+    """Per lumitexel ``lum[ii]``: LM over the normal with the weights held at
+    ``weights[ii]`` and the pull ``kp[ii] |n - n_0|^2`` towards the mesh normal ``n_0``
+    (a MAP estimate: a lumitexel with fewer samples than basis BRDFs has too few to
+    determine its weights, and one or two samples pin the normal down along their
+    shading gradient only).  ``status``: ``FITTED``, or ``KEPT`` (mesh normal: it faces
+    away from a sample, or no step lowered the objective: the first step under ``xtol``
+    ends the LM, so a pull that keeps the estimate within ``xtol`` of ``n_0`` keeps it)."""
+    alpha = (1.0 - s) / 3.0
+    gamma = (1.0 - math.sqrt(1.0 - 3.0 * alpha)) / 3.0
+    nbas = rhos.shape[1] // 3
+    k = lum.shape[0]
+    maxs = 1
+    for ii in range(k):
+        maxs = max(maxs, offsets[lum[ii] + 1] - offsets[lum[ii]])
+    nblocks = (k + NBLOCK - 1) // NBLOCK
+    for blk in nb.prange(nblocks):
+        lt = np.empty((maxs, 3))
+        vw = np.empty((maxs, 3))
+        yw = np.empty(3 * maxs)
+        sq = np.empty(maxs)
+        wk = eval_work(nbas, maxs, max(maxs * lobs.shape[2], 1))
+        st = step_state(nbas)
+        n0 = np.empty(3)
+        n = np.empty(3)
+        w = np.empty(nbas)
+        for ii in range(blk * NBLOCK, min((blk + 1) * NBLOCK, k)):
+            l = lum[ii]
+            o = offsets[l]
+            ns = offsets[l + 1] - o
+            for d in range(3):
+                n0[d] = np.float64(normal[l, d])
+            nn = math.sqrt(n0[0] ** 2 + n0[1] ** 2 + n0[2] ** 2)
+            for d in range(3):
+                n0[d] /= nn
+                n[d] = n0[d]
+                out_n[ii, d] = n0[d]
+            status[ii] = KEPT
+            if ns == 0:
+                continue
+            for q in range(nbas):
+                w[q] = max(weights[ii, q], 0.0)
+            load_samples(o, ns, light, view, refl, sweight, gamma, lt, vw, yw, sq)
+            rho = rhos[basis_idx[ii]]
+            lob = lobs[basis_idx[ii]]
+            st.t1[0], st.t1[1], st.t1[2], st.t2[0], st.t2[1], st.t2[2] = frame3(n0[0], n0[1], n0[2])
+            e0 = held_eval(rho, lob, n0, st.t1, st.t2, lt, vw, yw, sq, ns, gamma, st.wt, st.hh,
+                           st.gg, wk, w)  # fmt: skip
+            if e0 < 0.0:
+                continue
+            if kp[ii] > 0.0:  # zero at the start, but its curvature enters the first step
+                add_prior(kp[ii], n0, n0, st.t1, st.t2, st.hh, st.gg)
+            e = vp_lm(rho, lob, n, w, e0, n0, lt, vw, yw, sq, ns, gamma, cos_max, max_iter,
+                      ftol, xtol, wk, st, kp[ii], n0, True)  # fmt: skip
+            if e < e0:
+                status[ii] = FITTED
+                for d in range(3):
+                    out_n[ii, d] = n[d]
