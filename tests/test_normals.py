@@ -539,14 +539,13 @@ def test_held_normals_are_the_map_estimate():
         held_normals(lt, sv, lum, 0.0, unit)
 
 
-def test_few_sample_normals_chosen_by_validation():
-    """Lumitexels thinned to 2-3 samples (fewer than the 4 basis BRDFs): ``auto`` picks a
-    pull by held-out images, and their normals come out closer to the true (bumped)
-    normals than the rounds' (mesh normal below 3 samples, the free fit at 3); ``off``
-    is the result before this option, bit for bit."""
+def _thinned_set(n=3000, seed=7):
+    """A bumpy two-material set (image ids: the sample's index in its lumitexel, up to 14
+    "views"), 40 % of its lumitexels thinned to 2-3 samples; its true normals and a
+    projection with 4 basis BRDFs."""
     mats = [((0.30, 0.08, 0.05), 4.0), ((0.06, 0.20, 0.08), 6.0)]
-    vs = varying_lumitexels(n_lumitexels=3000, materials=2, base_materials=mats, drift=0.1,
-                            transition=0, dust=0, bumps=(3, 8), seed=7)  # fmt: skip
+    vs = varying_lumitexels(n_lumitexels=n, materials=2, base_materials=mats, drift=0.1,
+                            transition=0, dust=0, bumps=(3, 8), seed=seed)  # fmt: skip
     lt = vs.lumitexels
     within = np.arange(lt.n_samples) - lt.offsets[lt.sample_lumitexel()]
     lt = LumitexelSet(**{**lt.__dict__, "image": within.astype(np.int32)})
@@ -555,10 +554,17 @@ def test_few_sample_normals_chosen_by_validation():
     keep = np.where(thin[lt.sample_lumitexel()], within < rng.integers(2, 4, lt.n_lumitexels)[
         lt.sample_lumitexel()], True)  # fmt: skip
     lt, kept = lt.select_samples(keep)
-    true = vs.true_normals[kept]
+    return lt, vs.true_normals[kept], project(lt, cluster(lt, 2), basis_size=4)
+
+
+def test_few_sample_normals_chosen_by_validation():
+    """Lumitexels thinned to 2-3 samples (fewer than the 4 basis BRDFs): ``auto`` picks a
+    pull by held-out images, and their normals come out closer to the true (bumped)
+    normals than the rounds' (mesh normal below 3 samples, the free fit at 3); ``off``
+    is the result before this option, bit for bit."""
+    lt, true, sv = _thinned_set()
     few = lt.counts < 4
     assert few.mean() > 0.3
-    sv = project(lt, cluster(lt, 2), basis_size=4)
     kw = dict(iterations=1, cluster_normals="mesh")
     auto = fit_normals(lt, sv, few_sample_normals="auto", **kw)
     off = fit_normals(lt, sv, few_sample_normals="off", **kw)
@@ -570,3 +576,37 @@ def test_few_sample_normals_chosen_by_validation():
     assert err_auto < 0.8 * _angle(off.normals[few], true[few]).mean()
     np.testing.assert_array_equal(auto.normals[~few], off.normals[~few])
     assert off.parameters["few_sample_normals"] == {"strength": "off"}
+
+
+def test_robust_rounds_take_the_plain_fits_few_sample_choice():
+    """``few_sample_normals auto`` is chosen once, on the plain fit, and held by the robust
+    rounds: their result records the plain fit's candidates and strength."""
+    from lumitexel.options import NormalOptions
+    from lumitexel.robust import fit_normals_robust
+
+    lt, _, sv = _thinned_set(n=1500)
+    opts = NormalOptions(iterations=1, cluster_normals="mesh", robust="cauchy", robust_rounds=1)
+    out, info = fit_normals_robust(lt, sv, opts)
+    first = info["plain"].parameters["few_sample_normals"]
+    rec = out.parameters["few_sample_normals"]
+    assert first["strength"] != "off" and "candidates" in first
+    assert rec["chosen_on"] == "plain fit" and rec["strength"] == first["strength"]
+    assert rec["candidates"] == first["candidates"] and rec["moved"] > 0
+
+
+def test_normals_only_skips_the_last_projection_with_the_same_normals(monkeypatch):
+    """``normals_only`` (the refinement round's fit): the normals of the full fit bit for
+    bit, one projection fewer, and no NF."""
+    import lumitexel.normals as normals_mod
+
+    lt, _, sv = _thinned_set(n=800)
+    calls = []
+    real = normals_mod.project
+    monkeypatch.setattr(normals_mod, "project", lambda *a, **k: calls.append(1) or real(*a, **k))
+    kw = dict(iterations=2, cluster_normals="mesh", few_sample_normals="off")
+    full = fit_normals(lt, sv, **kw)
+    n_full = len(calls)
+    only = fit_normals(lt, sv, normals_only=True, **kw)
+    assert len(calls) - n_full == n_full - 1
+    np.testing.assert_array_equal(only.normals, full.normals)
+    assert "NF" in full.rms and "NF" not in only.rms

@@ -543,6 +543,7 @@ def fit_normals(
     clustering: dict | None = None,
     progress: Callable[[str], None] | None = None,
     sample_weights=None,
+    normals_only: bool = False,
     **overrides,
 ) -> SVBRDF:
     """Fit a normal per lumitexel, refit the clusters and project again (§9).
@@ -600,6 +601,11 @@ def fit_normals(
         recorded in ``svbrdf.parameters["clustering"]``, else the number of clusters).
     sample_weights : (S,) float, optional
         Per-sample weights of the normal fits (:func:`normal_fit`; the robust fit).
+    normals_only : bool
+        The caller needs the fitted normals alone (the geometry refinement's round): the
+        last round's cluster refit and projection, the few-sample step and NF are
+        skipped, so the result's bases and weights are those the last normal fit started
+        from and ``rms`` has no ``"NF"``.  The normals are the same bit for bit.
     normal_smoothness, normal_prior, normal_neighbours, normal_sweeps
         The spatially coupled fit of every round (:func:`normal_fit`); a
         ``normal_smoothness`` of ``"auto"`` is chosen once, before the first round, by
@@ -622,7 +628,8 @@ def fit_normals(
         starts = opts.starts
     return fit_normals_with(NormalOps(lumitexels), svbrdf, opts, starts=starts,
                             clustering=clustering, progress=progress,
-                            sample_weights=sample_weights)  # fmt: skip
+                            sample_weights=sample_weights,
+                            normals_only=normals_only)  # fmt: skip
 
 
 def round_projection(proj: dict, opts: NormalOptions) -> dict:
@@ -646,6 +653,7 @@ def fit_normals_with(
     clustering: dict | None = None,
     progress: Callable[[str], None] | None = None,
     sample_weights=None,
+    normals_only: bool = False,
 ) -> SVBRDF:
     """The rounds of :func:`fit_normals` with the per-lumitexel work done by ``ops``.
 
@@ -698,6 +706,8 @@ def fit_normals_with(
         say(f"normal fit {it + 1}: {counts['fitted']} fitted, {counts['kept']} kept, "
             f"{counts['few_samples']} with too few samples{failed}")  # fmt: skip
         fitted = ops.with_normals(normals)
+        if normals_only and it == iterations - 1:
+            break  # the normals are the result: no refit and projection after them
         if recluster:  # materials clustered again under the fitted normals
             clus = fitted.cluster(cp)
         else:  # refit the cluster BRDFs with the new normals (§9)
@@ -718,12 +728,13 @@ def fit_normals_with(
         else:  # only the last round's projection is the fit's output
             last = it == iterations - 1
             current = fitted.project(clus, proj if last else round_projection(proj, opts))
-    fitted, params["few_sample_normals"] = _few_sample_step(
-        ops, fitted, current, opts, sample_weights, say
-    )
     rms = dict(svbrdf.rms)
-    rms["NF"] = fitted.rms(current.bases, current.labels, current.weights)
-    say(f"NF-RMS {rms['NF']:.5g}")
+    if not normals_only:
+        fitted, params["few_sample_normals"] = _few_sample_step(
+            ops, fitted, current, opts, sample_weights, say
+        )
+        rms["NF"] = fitted.rms(current.bases, current.labels, current.weights)
+        say(f"NF-RMS {rms['NF']:.5g}")
     params["normal_fit"] = {**opts.asdict(), **counts}
     if "smoothing" in current.parameters:  # the final projection's choice
         params["smoothing"] = current.parameters["smoothing"]

@@ -72,8 +72,10 @@ from .geometry import atlas_uvs, load_mesh, read_obj, write_obj
 from .heldout import STAGE_NAMES, cluster_svbrdf, heldout_chain, select_stage
 from .lumitexels import LumitexelSet
 from .model import build_model
+from .normals import fit_normals
 from .options import (
     STAGES,
+    ClusterOptions,
     PhotometricReadOptions,
     ReconstructConfig,
     ScaleOutOptions,
@@ -668,11 +670,20 @@ def _refine(doc, out, cfg, say):
         lt_path = rd / "resample" / "lumitexels.npz"
         _cluster(lt_path, rd / "cluster", cfg.cluster, say)
         _project(lt_path, rd / "cluster", rd / "project", cfg.project, say)
-        nf = cfg.normal_fit
-        if opts.first_fit == "plain":  # the refined mesh's detail from the plain fit
-            nf = replace(nf, robust="off", few_sample_normals="off")
-        _normals(lt_path, rd / "project", rd / "cluster", rd / "normals", nf, say)
-        sv = SVBRDF.load(rd / "normals")
+        if opts.first_fit == "full":
+            _normals(lt_path, rd / "project", rd / "cluster", rd / "normals", cfg.normal_fit,
+                     say)  # fmt: skip
+            sv = SVBRDF.load(rd / "normals")
+        else:  # the plain fit (no robust rounds, no few-sample step): its normals alone
+            nf = replace(cfg.normal_fit, robust="off", few_sample_normals="off")
+            # the clustering parameters as the robust wrapper passes them (bit-identical)
+            pr = SVBRDF.load(rd / "project")
+            cp = ClusterOptions.pick(Clustering.load(rd / "cluster").parameters
+                                     or pr.parameters.get("clustering") or {})  # fmt: skip
+            cp.setdefault("materials", len(pr.bases))
+            sv = fit_normals(LumitexelSet.load(lt_path), pr, nf, clustering=cp, progress=say,
+                             normals_only=True)  # fmt: skip
+            sv.save(rd / "normals")
         atlas, size = summary.atlas, int(summary.texture_size)
         grid = np.zeros((size, size, 3))
         ok = np.diff(lt.offsets) >= opts.min_samples

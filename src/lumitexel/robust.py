@@ -568,6 +568,13 @@ def fit_normals_robust_with(
     # set's normals are the fitted ones, which that test has kept every time measured);
     # the Rushmeier normals stay start candidates (face-checked, as the auto path's)
     ropts = replace(opts, iterations=int(opts.robust_iterations or opts.iterations))
+    few = plain.parameters.get("few_sample_normals", {})
+    if opts.few_sample_normals == "auto" and "candidates" in few:
+        # the plain fit's choice of the few-sample normals' pull holds for the rounds: the
+        # same lumitexels and split (each round choosing again went 0.1 -> 3 -> 0.3 on the
+        # demo and "off" -> 10 -> 10 on the bust, docs/normals.md)
+        chosen = few["strength"]
+        ropts = replace(ropts, few_sample_normals="off" if chosen == "off" else repr(chosen))
     if restart == "fitted" and opts.cluster_normals == "auto":
         ropts = replace(ropts, cluster_normals="mesh", starts=opts.starts or "rushmeier")
     for it in range(int(rounds)):
@@ -615,6 +622,10 @@ def fit_normals_robust_with(
     if first is not None and "normal_fit_clustering" not in sv.parameters:
         sv.parameters["normal_fit_clustering"] = {"normals": "fitted",
                                                   "first_fit": first["normals"]}  # fmt: skip
+    if ropts.few_sample_normals != opts.few_sample_normals:  # chosen on the plain fit
+        sv.parameters["few_sample_normals"] = {
+            **few, **sv.parameters.get("few_sample_normals", {}), "chosen_on": "plain fit"
+        }  # fmt: skip
     info["left_out_per_lumitexel"] = per
     info["plain"] = plain  # step 1, the plain fit: the held-out stage scores it too
     return sv, info
