@@ -610,3 +610,13 @@ def test_normals_only_skips_the_last_projection_with_the_same_normals(monkeypatc
     assert len(calls) - n_full == n_full - 1
     np.testing.assert_array_equal(only.normals, full.normals)
     assert "NF" in full.rms and "NF" not in only.rms
+
+
+@pytest.mark.parametrize("bad", ["bogus", 0, "-1", float("nan")])
+def test_few_sample_normals_option_names_its_values(bad):
+    from lumitexel.options import NormalOptions
+
+    with pytest.raises(InputError, match="few_sample_normals: 'auto', 'off' or a number > 0"):
+        NormalOptions(few_sample_normals=bad)
+    assert NormalOptions(few_sample_normals=" OFF ").few_sample_normals == "off"
+    assert NormalOptions(few_sample_normals=0.3).few_sample_normals == "0.3"

@@ -602,10 +602,13 @@ class NormalOptions(Options):
         if name == "few_sample_normals":
             if isinstance(value, str) and value.strip().lower() == "off":
                 return "off"
-            value = smoothness_value(value, label)
-            if value == "0":
-                raise InputError(f"{label}: 'auto', 'off' or a number > 0, got 0")
-            return value
+            try:
+                text = smoothness_value(value, label)
+            except InputError:
+                text = "0"
+            if text == "0":
+                raise InputError(f"{label}: 'auto', 'off' or a number > 0, got {value!r}")
+            return text
         if name != "normal_smoothness":
             return super().check(name, value, label)
         return smoothness_value(value, label)
