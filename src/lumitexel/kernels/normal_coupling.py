@@ -26,16 +26,7 @@ import math
 import numba as nb
 import numpy as np
 
-from .normal_fit import (
-    NBLOCK,
-    add_prior,
-    eval_work,
-    frame3,
-    load_samples,
-    step_state,
-    vp_eval,
-    vp_lm,
-)
+from .normal_fit import NBLOCK, add_prior, fit_buffers, frame3, load_samples, vp_eval, vp_lm
 
 __all__ = ["coupled_sweep", "data_curvature"]
 
@@ -76,12 +67,7 @@ def coupled_sweep(
         maxs = max(maxs, offsets[i + 1] - offsets[i])
     nblocks = (k + NBLOCK - 1) // NBLOCK
     for blk in nb.prange(nblocks):
-        lt = np.empty((maxs, 3))
-        vw = np.empty((maxs, 3))
-        yw = np.empty(3 * maxs)
-        sq = np.empty(maxs)
-        wk = eval_work(nbas, maxs, max(maxs * lobs.shape[2], 1))
-        st = step_state(nbas)
+        lt, vw, yw, sq, wk, st = fit_buffers(maxs, nbas, lobs.shape[2])
         n = np.empty(3)
         n0 = np.empty(3)
         pt = np.empty(3)
@@ -156,12 +142,7 @@ def data_curvature(offsets, normals, light, view, refl, sweight, basis_idx, rhos
         maxs = max(maxs, offsets[i + 1] - offsets[i])
     nblocks = (n_lt + NBLOCK - 1) // NBLOCK
     for blk in nb.prange(nblocks):
-        lt = np.empty((maxs, 3))
-        vw = np.empty((maxs, 3))
-        yw = np.empty(3 * maxs)
-        sq = np.empty(maxs)
-        wk = eval_work(nbas, maxs, max(maxs * lobs.shape[2], 1))
-        st = step_state(nbas)
+        lt, vw, yw, sq, wk, st = fit_buffers(maxs, nbas, lobs.shape[2])
         n = np.empty(3)
         w = np.empty(nbas)
         for i in range(blk * NBLOCK, min((blk + 1) * NBLOCK, n_lt)):

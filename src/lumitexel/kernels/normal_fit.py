@@ -65,6 +65,17 @@ def step_state(nbas):
     )  # fmt: skip
 
 
+@nb.njit(cache=True)
+def fit_buffers(maxs, nbas, nlob):
+    """Per-block work arrays of the normal-fitting kernels for up to ``maxs`` samples of
+    ``nbas`` basis BRDFs with ``nlob`` lobe terms each: ``(lt, vw, yw, sq, wk, st)``, the
+    samples' light and view directions (maxs, 3), whitened observations (3 maxs,) and
+    weight roots (maxs,) of :func:`load_samples`, an :class:`EvalWork` and a
+    :class:`StepState`."""
+    return (np.empty((maxs, 3)), np.empty((maxs, 3)), np.empty(3 * maxs), np.empty(maxs),
+            eval_work(nbas, maxs, max(maxs * nlob, 1)), step_state(nbas))  # fmt: skip
+
+
 @nb.njit(cache=True, inline="always")
 def frame3(n0, n1, n2):
     sign = 1.0 if n2 >= 0.0 else -1.0
@@ -158,6 +169,39 @@ def sample_design(rho, lob, nrm, t1, t2, lt, vw, sq, ns, gamma, wk):
 
 
 @nb.njit(cache=True, fastmath=FASTMATH)
+def residual_sums(A, Da, Db, yw, w, nbas, nr, res, ja, jb):
+    """The residual ``res = A^T w - y`` and its tangent derivatives ``ja = Da^T w``,
+    ``jb = Db^T w`` (nr,), and their sums ``(|res|^2, ja.ja, ja.jb, jb.jb, ja.res,
+    jb.res)``: the error, the Gauss–Newton matrix and the gradient at weights ``w``."""
+    for r in range(nr):
+        res[r] = -yw[r]
+        ja[r] = 0.0
+        jb[r] = 0.0
+    for k in range(nbas):
+        wk_ = w[k]
+        if wk_ == 0.0:
+            continue
+        for r in range(nr):
+            res[r] += A[k, r] * wk_
+            ja[r] += Da[k, r] * wk_
+            jb[r] += Db[k, r] * wk_
+    err = 0.0
+    j00 = 0.0
+    j01 = 0.0
+    j11 = 0.0
+    g0 = 0.0
+    g1 = 0.0
+    for r in range(nr):
+        err += res[r] * res[r]
+        j00 += ja[r] * ja[r]
+        j01 += ja[r] * jb[r]
+        j11 += jb[r] * jb[r]
+        g0 += ja[r] * res[r]
+        g1 += jb[r] * res[r]
+    return err, j00, j01, j11, g0, g1
+
+
+@nb.njit(cache=True, fastmath=FASTMATH)
 def vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
     """Variable-projection evaluation at one normal (weights eliminated by NNLS).
 
@@ -195,31 +239,7 @@ def vp_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk):
             gm[q, p] = acc
     drop_negligible(gm, hv, NEGLIGIBLE * yy)  # basis BRDFs predicting nothing here
     nnls_normal(gm, hv, w, 0.0, nwork)
-    for r in range(nr):
-        res[r] = -yw[r]
-        ja[r] = 0.0
-        jb[r] = 0.0
-    for k in range(nbas):
-        wk_ = w[k]
-        if wk_ == 0.0:
-            continue
-        for r in range(nr):
-            res[r] += A[k, r] * wk_
-            ja[r] += Da[k, r] * wk_
-            jb[r] += Db[k, r] * wk_
-    err = 0.0
-    j00 = 0.0
-    j01 = 0.0
-    j11 = 0.0
-    g0 = 0.0
-    g1 = 0.0
-    for r in range(nr):
-        err += res[r] * res[r]
-        j00 += ja[r] * ja[r]
-        j01 += ja[r] * jb[r]
-        j11 += jb[r] * jb[r]
-        g0 += ja[r] * res[r]
-        g1 += jb[r] * res[r]
+    err, j00, j01, j11, g0, g1 = residual_sums(A, Da, Db, yw, w, nbas, nr, res, ja, jb)
     # Kaufman: subtract the part of J in the span of the passive rows of A,
     # J^T P J = |L^-1 B|^2 with B = A_P J and L the Cholesky factor of G_PP (NNLS's own
     # factor routine and pivot test; its work arrays are free again here)
@@ -271,32 +291,9 @@ def held_eval(rho, lob, nrm, t1, t2, lt, vw, yw, sq, ns, gamma, w, hh, gg, wk, h
     A, Da, Db = wk.A, wk.Da, wk.Db
     res, ja, jb = wk.geo[RES], wk.geo[JA], wk.geo[JB]
     nr = 3 * ns
-    for r in range(nr):
-        res[r] = -yw[r]
-        ja[r] = 0.0
-        jb[r] = 0.0
     for k in range(held.shape[0]):
-        wk_ = held[k]
-        w[k] = wk_
-        if wk_ == 0.0:
-            continue
-        for r in range(nr):
-            res[r] += A[k, r] * wk_
-            ja[r] += Da[k, r] * wk_
-            jb[r] += Db[k, r] * wk_
-    err = 0.0
-    j00 = 0.0
-    j01 = 0.0
-    j11 = 0.0
-    g0 = 0.0
-    g1 = 0.0
-    for r in range(nr):
-        err += res[r] * res[r]
-        j00 += ja[r] * ja[r]
-        j01 += ja[r] * jb[r]
-        j11 += jb[r] * jb[r]
-        g0 += ja[r] * res[r]
-        g1 += jb[r] * res[r]
+        w[k] = held[k]
+    err, j00, j01, j11, g0, g1 = residual_sums(A, Da, Db, yw, w, w.shape[0], nr, res, ja, jb)
     hh[0, 0] = j00
     hh[0, 1] = j01
     hh[1, 0] = j01
@@ -477,13 +474,7 @@ def vp_kernel(
         maxs = max(maxs, offsets[lum[ii] + 1] - offsets[lum[ii]])
     nblocks = (k + NBLOCK - 1) // NBLOCK
     for blk in nb.prange(nblocks):
-        lt = np.empty((maxs, 3))
-        vw = np.empty((maxs, 3))
-        yw = np.empty(3 * maxs)
-        sq = np.empty(maxs)
-        nvec = max(maxs * lobs.shape[2], 1)
-        wk = eval_work(nbas, maxs, nvec)
-        st = step_state(nbas)
+        lt, vw, yw, sq, wk, st = fit_buffers(maxs, nbas, lobs.shape[2])
         hh, gg, t1, t2 = st.hh, st.gg, st.t1, st.t2
         u1, u2, h2, g2, wt = st.u1, st.u2, st.h2, st.g2, st.wt
         n0 = np.empty(3)
@@ -586,12 +577,7 @@ def held_kernel(offsets, normal, light, view, refl, sweight, lum, basis_idx, rho
         maxs = max(maxs, offsets[lum[ii] + 1] - offsets[lum[ii]])
     nblocks = (k + NBLOCK - 1) // NBLOCK
     for blk in nb.prange(nblocks):
-        lt = np.empty((maxs, 3))
-        vw = np.empty((maxs, 3))
-        yw = np.empty(3 * maxs)
-        sq = np.empty(maxs)
-        wk = eval_work(nbas, maxs, max(maxs * lobs.shape[2], 1))
-        st = step_state(nbas)
+        lt, vw, yw, sq, wk, st = fit_buffers(maxs, nbas, lobs.shape[2])
         n0 = np.empty(3)
         n = np.empty(3)
         w = np.empty(nbas)
