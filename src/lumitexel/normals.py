@@ -835,11 +835,11 @@ def _few_sample_step(ops, fitted, svbrdf, opts, sample_weights, say):
     mode = opts.few_sample_normals
     if mode == "off":
         return fitted, {"strength": "off"}
-    counts = np.asarray(ops.counts)
-    if not np.any((counts >= 1) & (counts < svbrdf.basis_size)):  # as held_lumitexels
-        return fitted, {"strength": "off", "lumitexels": 0}
     lt = getattr(fitted, "lumitexels", None)
     base = getattr(ops, "lumitexels", None)  # under the mesh normals: the prior's centre
+    counts = base.counts if isinstance(base, LumitexelSet) else np.asarray(ops.counts)
+    if not np.any((counts >= 1) & (counts < svbrdf.basis_size)):  # as held_lumitexels
+        return fitted, {"strength": "off", "lumitexels": 0}
     if not isinstance(lt, LumitexelSet) or not isinstance(base, LumitexelSet):
         say("few-sample normals need the lumitexels in memory: left as fitted in the "
             "chunked run")  # fmt: skip

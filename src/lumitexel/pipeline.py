@@ -669,9 +669,7 @@ def _refine(doc, out, cfg, say):
         lt, summary = _resample_set(doc, rd / "resample", cfg.resample, say, mesh_path)
         lt_path = rd / "resample" / "lumitexels.npz"
         _cluster(lt_path, rd / "cluster", cfg.cluster, say)
-        # the round's own error chain (1-, C-, P-RMS) is nobody's output: skipped
-        _project(lt_path, rd / "cluster", rd / "project", replace(cfg.project, error_chain=False),
-                 say)  # fmt: skip
+        _project(lt_path, rd / "cluster", rd / "project", cfg.project, say)
         if opts.first_fit == "full":
             _normals(lt_path, rd / "project", rd / "cluster", rd / "normals", cfg.normal_fit,
                      say)  # fmt: skip
