@@ -21,10 +21,14 @@ lint: $(STAMP)
 # on 2 cores.  One file or test alone: `.venv/bin/python -m pytest tests/test_x.py`
 XDIST := -n auto --maxprocesses 4 --dist loadfile
 
+# tests/warm_numba.py first compiles the pipeline's kernels in one process (its docstring:
+# concurrent first compiles in the workers gave kernel variants that differ in the last bits)
 test: lint
+	$(BIN)/python tests/warm_numba.py
 	$(BIN)/python -m pytest $(XDIST)
 
 test-quick: lint
+	$(BIN)/python tests/warm_numba.py
 	$(BIN)/python -m pytest $(XDIST) -m "not slow"
 
 demo: $(STAMP)
