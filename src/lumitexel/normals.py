@@ -601,6 +601,11 @@ def fit_normals(
         recorded in ``svbrdf.parameters["clustering"]``, else the number of clusters).
     sample_weights : (S,) float, optional
         Per-sample weights of the normal fits (:func:`normal_fit`; the robust fit).
+    few_sample_normals : str
+        After the rounds, the normals of the lumitexels with fewer samples than basis
+        BRDFs fitted with their weights held and a pull towards the mesh normal
+        (:func:`held_normals`): a strength, ``"auto"`` (:func:`choose_held_strength`, on
+        held-out views) or ``"off"``; the choice goes to ``parameters["few_sample_normals"]``.
     normals_only : bool
         The caller needs the fitted normals alone (the geometry refinement's round): the
         last round's cluster refit and projection, the few-sample step and NF are
