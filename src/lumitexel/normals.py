@@ -333,10 +333,11 @@ def stiffness_unit(lt, tables, normals, free, s) -> np.ndarray:
     return unit
 
 
-def held_lumitexels(lt: LumitexelSet, basis_size: int) -> np.ndarray:
-    """(k,) int64 the lumitexels the held-weight fit is for: at least one sample and
-    fewer than ``basis_size`` (their weights are not determined by their samples)."""
-    counts = lt.counts
+def held_lumitexels(counts, basis_size: int) -> np.ndarray:
+    """(k,) int64 the lumitexels the held-weight fit is for, of those with ``counts`` (n,)
+    samples: at least one sample and fewer than ``basis_size`` (their weights are not
+    determined by their samples)."""
+    counts = np.asarray(counts)
     return np.flatnonzero((counts >= 1) & (counts < basis_size)).astype(np.int64)
 
 
@@ -439,7 +440,7 @@ def choose_held_strength(lumitexels, svbrdf, normals, options=None, sample_weigh
     split = split_samples(lt, opts.normal_validation_fraction, opts.normal_seed)
     tr, idx, vin = split.train, split.train_lumitexels, split.validation_in_train
     m = svbrdf.basis_size
-    lum = np.intersect1d(held_lumitexels(tr, m), vin)  # training rows with held-out samples
+    lum = np.intersect1d(held_lumitexels(tr.counts, m), vin)  # training rows with held-out samples
     record = {"validation": split.summary(), "validation_lumitexels": int(lum.size)}
     if lum.size == 0:
         return "off", {**record, "candidates": []}
@@ -842,14 +843,14 @@ def _few_sample_step(ops, fitted, svbrdf, opts, sample_weights, say):
         return fitted, {"strength": "off"}
     lt = getattr(fitted, "lumitexels", None)
     base = getattr(ops, "lumitexels", None)  # under the mesh normals: the prior's centre
-    counts = base.counts if isinstance(base, LumitexelSet) else np.asarray(ops.counts)
-    if not np.any((counts >= 1) & (counts < svbrdf.basis_size)):  # as held_lumitexels
+    counts = base.counts if isinstance(base, LumitexelSet) else ops.counts
+    lum = held_lumitexels(counts, svbrdf.basis_size)
+    if lum.size == 0:
         return fitted, {"strength": "off", "lumitexels": 0}
     if not isinstance(lt, LumitexelSet) or not isinstance(base, LumitexelSet):
         say("few-sample normals need the lumitexels in memory: left as fitted in the "
             "chunked run")  # fmt: skip
         return fitted, {"strength": "off", "note": "chunked"}
-    lum = held_lumitexels(lt, svbrdf.basis_size)
     record = {}
     if mode == "auto":
         try:
