@@ -75,7 +75,6 @@ from .model import build_model
 from .normals import fit_normals
 from .options import (
     STAGES,
-    ClusterOptions,
     PhotometricReadOptions,
     ReconstructConfig,
     ScaleOutOptions,
@@ -676,12 +675,8 @@ def _refine(doc, out, cfg, say):
             sv = SVBRDF.load(rd / "normals")
         else:  # the plain fit (no robust rounds, no few-sample step): its normals alone
             nf = replace(cfg.normal_fit, robust="off", few_sample_normals="off")
-            # the clustering parameters as the robust wrapper passes them (bit-identical)
-            pr = SVBRDF.load(rd / "project")
-            cp = ClusterOptions.pick(Clustering.load(rd / "cluster").parameters
-                                     or pr.parameters.get("clustering") or {})  # fmt: skip
-            cp.setdefault("materials", len(pr.bases))
-            sv = fit_normals(LumitexelSet.load(lt_path), pr, nf, clustering=cp, progress=say,
+            sv = fit_normals(lt, SVBRDF.load(rd / "project"), nf, progress=say,
+                             clustering=Clustering.load(rd / "cluster").parameters,
                              normals_only=True)  # fmt: skip
             sv.save(rd / "normals")
         atlas, size = summary.atlas, int(summary.texture_size)
