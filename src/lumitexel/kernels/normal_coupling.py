@@ -26,7 +26,17 @@ import math
 import numba as nb
 import numpy as np
 
-from .normal_fit import NBLOCK, add_prior, fit_buffers, frame3, load_samples, vp_eval, vp_lm
+from .normal_fit import (
+    NBLOCK,
+    add_prior,
+    fit_buffers,
+    frame3,
+    load_samples,
+    most_samples,
+    vp_eval,
+    vp_lm,
+    whitening,
+)
 
 __all__ = ["coupled_sweep", "data_curvature"]
 
@@ -57,14 +67,10 @@ def coupled_sweep(
     return the same normal to within the LM's tolerance), so the later sweeps cost only
     where the normals still change.
     """
-    alpha = (1.0 - s) / 3.0
-    gamma = (1.0 - math.sqrt(1.0 - 3.0 * alpha)) / 3.0
+    gamma = whitening(s)
     nbas = rhos.shape[1] // 3
     k = b - a
-    maxs = 1
-    for jj in range(a, b):
-        i = order[jj]
-        maxs = max(maxs, offsets[i + 1] - offsets[i])
+    maxs = most_samples(offsets, order[a:b], 1)
     nblocks = (k + NBLOCK - 1) // NBLOCK
     for blk in nb.prange(nblocks):
         lt, vw, yw, sq, wk, st = fit_buffers(maxs, nbas, lobs.shape[2])
@@ -133,8 +139,7 @@ def data_curvature(offsets, normals, light, view, refl, sweight, basis_idx, rhos
     """``out[i]``: half the trace of lumitexel ``i``'s Gauss–Newton matrix of the Eq. 6
     error over its two normal parameters at ``normals[i]`` (NaN where that normal faces
     away from a sample or there is none): the stiffness the coupling is measured in."""
-    alpha = (1.0 - s) / 3.0
-    gamma = (1.0 - math.sqrt(1.0 - 3.0 * alpha)) / 3.0
+    gamma = whitening(s)
     nbas = rhos.shape[1] // 3
     n_lt = offsets.size - 1
     maxs = 1

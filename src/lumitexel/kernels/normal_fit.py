@@ -66,6 +66,24 @@ def step_state(nbas):
 
 
 @nb.njit(cache=True)
+def whitening(s):
+    """``gamma`` of the whitening ``W = I - gamma 1 1^T`` (``W^T W = M``, the Eq. 6 metric
+    with intensity weight ``s``) that :func:`load_samples` applies per sample."""
+    alpha = (1.0 - s) / 3.0
+    return (1.0 - math.sqrt(1.0 - 3.0 * alpha)) / 3.0
+
+
+@nb.njit(cache=True)
+def most_samples(offsets, lum, least):
+    """The largest sample count of the lumitexels ``lum`` (at least ``least``): the size
+    of the kernels' per-block buffers (:func:`fit_buffers`)."""
+    maxs = least
+    for ii in range(lum.shape[0]):
+        maxs = max(maxs, offsets[lum[ii] + 1] - offsets[lum[ii]])
+    return maxs
+
+
+@nb.njit(cache=True)
 def fit_buffers(maxs, nbas, nlob):
     """Per-block work arrays of the normal-fitting kernels for up to ``maxs`` samples of
     ``nbas`` basis BRDFs with ``nlob`` lobe terms each: ``(lt, vw, yw, sq, wk, st)``, the
@@ -465,13 +483,10 @@ def vp_kernel(
     ``starts[ii]`` when it is non-zero; LM runs from the one with the lowest error
     (each with its NNLS weights).
     """
-    alpha = (1.0 - s) / 3.0
-    gamma = (1.0 - math.sqrt(1.0 - 3.0 * alpha)) / 3.0
+    gamma = whitening(s)
     nbas = rhos.shape[1] // 3
     k = lum.shape[0]
-    maxs = 0
-    for ii in range(k):
-        maxs = max(maxs, offsets[lum[ii] + 1] - offsets[lum[ii]])
+    maxs = most_samples(offsets, lum, 0)
     nblocks = (k + NBLOCK - 1) // NBLOCK
     for blk in nb.prange(nblocks):
         lt, vw, yw, sq, wk, st = fit_buffers(maxs, nbas, lobs.shape[2])
@@ -568,13 +583,10 @@ def held_kernel(offsets, normal, light, view, refl, sweight, lum, basis_idx, rho
     shading gradient only).  ``status``: ``FITTED``, or ``KEPT`` (mesh normal: it faces
     away from a sample, or no step lowered the objective: the first step under ``xtol``
     ends the LM, so a pull that keeps the estimate within ``xtol`` of ``n_0`` keeps it)."""
-    alpha = (1.0 - s) / 3.0
-    gamma = (1.0 - math.sqrt(1.0 - 3.0 * alpha)) / 3.0
+    gamma = whitening(s)
     nbas = rhos.shape[1] // 3
     k = lum.shape[0]
-    maxs = 1
-    for ii in range(k):
-        maxs = max(maxs, offsets[lum[ii] + 1] - offsets[lum[ii]])
+    maxs = most_samples(offsets, lum, 1)
     nblocks = (k + NBLOCK - 1) // NBLOCK
     for blk in nb.prange(nblocks):
         lt, vw, yw, sq, wk, st = fit_buffers(maxs, nbas, lobs.shape[2])
