@@ -16,8 +16,11 @@ normals of every ``--smoothness`` value (``normal_smoothness``; ``auto``: chosen
 samples, which needs image ids: the synthetic samples have none, so with ``auto`` every
 sample gets a random one of 10, seeded, and the split holds out 2 of them).
 
+and (f) the default ``lumitexel fit --normals`` (``robust.fit_normals_robust``: the fit
+above, then the robust rounds; ``--no-robust`` leaves it out).
+
 Run:  .venv/bin/python benchmarks/normals_synthetic.py [--lumitexels 6000] [--seed 0]
-      [--smoothness 0.03 auto] [--modes mesh rushmeier auto] [--rounds 1 3]
+      [--smoothness 0.03 auto] [--modes mesh rushmeier auto] [--rounds 1 3] [--no-robust]
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from lumitexel.baselines import rushmeier, woodham
 from lumitexel.clustering import cluster
 from lumitexel.normals import fit_normals
 from lumitexel.projection import project
+from lumitexel.robust import fit_normals_robust
 from lumitexel.synthetic import varying_lumitexels
 
 REGIMES = {
@@ -62,6 +66,8 @@ def main():
     ap.add_argument("--modes", nargs="+", default=["mesh", "rushmeier", "auto"],
                     choices=["mesh", "rushmeier", "auto"])  # fmt: skip
     ap.add_argument("--rounds", nargs="+", type=int, default=[1, 3])
+    ap.add_argument("--no-robust", action="store_true",
+                    help="leave out the row of the default fit (robust rounds)")  # fmt: skip
     args = ap.parse_args()
     warm = varying_lumitexels(n_lumitexels=300, materials=2, bumps=(5, 20), seed=99)
     warm_sv = project(warm.lumitexels, cluster(warm.lumitexels, 2), 4)
@@ -98,6 +104,12 @@ def main():
                 lam = out.parameters["normal_coupling"]["smoothness"]
                 label += f", coupled {smooth}" + (f" ({lam:g})" if smooth == "auto" else "")
             rows.append((f"{label} ({dt:.1f} s)", angles(out.normals, true)))
+            chains[label] = out.rms
+        if not args.no_robust:  # what `fit --normals` runs: the robust rounds after the fit
+            t = time.perf_counter()
+            out, info = fit_normals_robust(lt, sv, clustering=cl.parameters)
+            label = f"ours, fit --normals default (robust {info.get('robust', 'off')})"
+            rows.append((f"{label} ({time.perf_counter() - t:.1f} s)", angles(out.normals, true)))
             chains[label] = out.rms
         print(f"  {'normals':<50} {'mean deg':>9} {'median':>8} {'p90':>8}")
         for label, a in rows:
