@@ -14,7 +14,9 @@ held-out-light relighting: 12 lights held out (every 8th, starting with the 4th:
 indices 3, 11, 19, ..., 91), both models fitted on the other lights, and the relative
 RMS ``sqrt(sum |pred - obs|^2 / sum |obs|^2)`` over the held-out samples (the samples
 of ours' lumitexel set; the Lambertian prediction is ``albedo_c max(0, l . n)``), ours
-and the ratio ours / Lambertian.  Printed as the README's markdown table: our row and
+and the ratio ours / Lambertian, and beside it the relative mean absolute error
+``sum |pred - obs| / sum |obs|`` and its ratio (the RMS of a glossy object turns on a
+few hundred highlight samples).  Printed as the README's markdown table: our row and
 the Woodham row measured here, the published rows beside them.
 
 ``--quantization auto round`` and ``--robust-clustering auto fresh`` run every object once
@@ -96,6 +98,13 @@ def rel_rms(pred, obs):
     return float(np.sqrt(np.sum((pred - obs) ** 2) / np.sum(obs.astype(np.float64) ** 2)))
 
 
+def rel_mae(pred, obs):
+    """``sum |pred - obs| / sum |obs|``: the held-out error that a few highlight samples
+    do not decide (on the ball at full resolution 100 of 180 000 held-out samples hold
+    82 % of our squared error)."""
+    return float(np.sum(np.abs(pred - obs)) / np.sum(np.abs(obs.astype(np.float64))))
+
+
 def error_budget(pred, lam, obs, shadowed):
     """Where the held-out squared error is: per band of the observed brightness (below
     the median, median to 90th, 90th to 99th percentile, the brightest 1 %) our share of
@@ -167,6 +176,8 @@ def run_object(folder, args, quantization="auto", normal_options=None):
                               np.where(ok[:, None], a_l[np.maximum(li, 0)], 0.0))  # fmt: skip
         res["held_ours"] = rel_rms(pred[owner_ok], obs[owner_ok])
         res["held_ls"] = rel_rms(lam[owner_ok], obs[owner_ok])
+        res["held_ours_mae"] = rel_mae(pred[owner_ok], obs[owner_ok])
+        res["held_ls_mae"] = rel_mae(lam[owner_ok], obs[owner_ok])
         res["held_samples"] = int(owner_ok.sum())
         if args.budget:
             # cast shadows of the height field of the training fit's normals, over the
@@ -275,6 +286,8 @@ def main():
         if all("held_ours" in r for r in res):
             row(f"held-out rel. RMS, ours / Lambertian{tag(run)}",
                 [r["held_ours"] / r["held_ls"] for r in res])  # fmt: skip
+            row(f"held-out rel. MAE, ours / Lambertian{tag(run)}",
+                [r["held_ours_mae"] / r["held_ls_mae"] for r in res])  # fmt: skip
 
 
 def object_line(r, run):
@@ -284,7 +297,9 @@ def object_line(r, run):
             f"{r['ours'].mean():.2f} median {np.median(r['ours']):.2f} deg")  # fmt: skip
     if "held_ours" in r:
         line += (f"; held-out rel. RMS ours {r['held_ours']:.4f}, Lambertian "
-                 f"{r['held_ls']:.4f}, ratio {r['held_ours'] / r['held_ls']:.3f}")  # fmt: skip
+                 f"{r['held_ls']:.4f}, ratio {r['held_ours'] / r['held_ls']:.3f}; rel. MAE ours "
+                 f"{r['held_ours_mae']:.4f}, Lambertian {r['held_ls_mae']:.4f}, ratio "
+                 f"{r['held_ours_mae'] / r['held_ls_mae']:.3f}")  # fmt: skip
     if "budget" in r:
         b = r["budget"]
         bands = ", ".join(f"{k} {v[0]:.2f}/{v[1]:.2f}/{v[2]:.2f}"
