@@ -24,7 +24,7 @@ ten training lights would choose (``select_stage``; the pipeline's ``--select-by
 
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
       [--stride 2] [--seeds 0 1 2] [--select]
-      [--configs today plain new scales vpfa round0 warm fresh]
+      [--configs today plain new scales vpfa round0 warm fresh xcal]
 """
 
 from __future__ import annotations
@@ -68,6 +68,12 @@ CONFIGS = {
     # the robust rounds' clustering warm-started from the previous fit's clusters
     "warm": ({}, {"robust_clustering": "warm"}),
     "fresh": ({}, {"robust_clustering": "fresh"}),
+    # the current defaults on images whose lights are calibrated on the *other* objects
+    # (``cross_light_scales``: per light the median, over the other objects, of observed /
+    # Lambertian prediction from their other eleven lights), training and held-out images
+    # alike, the Lambertian baseline on the same rescaled images: the lamps as a
+    # calibration target would give them, no image of this object under a held-out light
+    "xcal": ({}, {}),
 }
 
 
@@ -88,6 +94,41 @@ def lambertian_heldout(split) -> float:
                                      / pred[lit & (val.image == i)].mean(axis=1)))
              for i in np.unique(val.image)}  # fmt: skip
     return rel, ratio
+
+
+def loo_light_ratios(lt) -> np.ndarray:
+    """(12, 3): per light and channel the median of observed / predicted over the lit
+    samples, the prediction least-squares Lambertian photometric stereo fitted to the
+    other eleven lights (a light whose intensity differs from ``lights.txt``'s shows as a
+    ratio away from 1)."""
+    img, owner = lt.image.astype(np.int64), lt.sample_lumitexel()
+    k = int(img.max()) + 1
+    out = np.ones((k, 3))
+    for j in range(k):
+        tr, keep = lt.select_samples(img != j)
+        normals, albedo, _ = woodham(tr)
+        pos = np.full(lt.n_lumitexels, -1)
+        pos[keep] = np.arange(keep.size)
+        m = (img == j) & (pos[owner] >= 0)
+        rows = pos[owner[m]]
+        shade = np.maximum(np.einsum("ij,ij->i", lt.light[m].astype(np.float64),
+                                     normals[rows]), 0.0)  # fmt: skip
+        pred = albedo[rows] * shade[:, None]
+        obs = lt.reflectance[m].astype(np.float64)
+        lit = pred.mean(axis=1) > 0.05
+        out[j] = np.median(obs[lit] / np.maximum(pred[lit], 1e-12), axis=0)
+    return out
+
+
+def cross_light_scales(obj, objects, stride, cache) -> np.ndarray:
+    """(12, 3) RGB scale per light of ``obj`` from the *other* objects: the median over
+    them of :func:`loo_light_ratios` (the twelve lights are the same lamps for every
+    object of psmImages)."""
+    for o in objects:
+        if o not in cache:
+            cache[o] = loo_light_ratios(load(o, stride))
+    others = [cache[o] for o in objects if o != obj]
+    return np.median(np.stack(others), axis=0)
 
 
 def load(obj, stride):
@@ -119,6 +160,7 @@ def main():
     if not (ROOT / "lights.txt").is_file():
         raise SystemExit(f"{ROOT}: psmImages not found (../shared is absent)")
     rows = []
+    ratio_cache = {}
     for obj, seed in itertools.product(args.objects, args.seeds):
         lt = load(obj, args.stride)
         split = split_samples(lt, FRACTION, seed)
@@ -135,7 +177,21 @@ def main():
         for name in args.configs:
             t0 = time.perf_counter()
             opts, nopts = ProjectOptions(**CONFIGS[name][0]), NormalOptions(**CONFIGS[name][1])
-            fit_lt = lt
+            fit_lt, base = lt, lam
+            if name == "xcal":
+                sc = cross_light_scales(obj, list(MATERIALS), args.stride, ratio_cache)
+                fit_lt = scale_lights(lt, sc)
+                # the baseline on the same calibrated images (and start normals from them)
+                sp = split_samples(fit_lt, FRACTION, seed)
+                start = fit_lt.normal.astype(np.float64).copy()
+                start[sp.train_lumitexels] = woodham(sp.train)[0]
+                fit_lt = replace_normals(fit_lt, start)
+                base, xr = lambertian_heldout(split_samples(fit_lt, FRACTION, seed))
+                print("  lights calibrated on the other objects (mean RGB scale per light: "
+                      + ", ".join(f"{i}: {x:.3f}" for i, x in enumerate(sc.mean(axis=1)))
+                      + f"); Lambertian {base:.2%} (median observed / Lambertian per "
+                      "held-out light: " + ", ".join(f"{i}: {r:.3f}" for i, r in xr.items())
+                      + ")")  # fmt: skip
             if name == "scales":
                 tr = split_samples(lt, FRACTION, seed).train
                 sv, _ = fit_photometric(tr, MATERIALS[obj])
@@ -162,10 +218,10 @@ def main():
             prior = (f"; prior {ch['cluster_prior']:g} {ch.get('prior_kind', '')}"
                      if "cluster_prior" in ch else "")  # fmt: skip
             print(f"  {name:<5} fitted / held out: {line}; NF/Lambertian "
-                  f"{held['NF'] / lam:.3f}" + (f"; inner split picks {chosen}: "
-                  f"{held[chosen]:.2%} = {held[chosen] / lam:.3f}x" if chosen else "")
+                  f"{held['NF'] / base:.3f}" + (f"; inner split picks {chosen}: "
+                  f"{held[chosen]:.2%} = {held[chosen] / base:.3f}x" if chosen else "")
                   + f"{prior} ({dt:.0f} s)")  # fmt: skip
-            rows.append((f"{obj} s{seed}", name, lam, held, chosen))
+            rows.append((f"{obj} s{seed}", name, base, held, chosen))
     print("\n| object | config | Lambertian PS | C | F | NF | NF / Lambertian | selected |")
     print("|---|---|---|---|---|---|---|---|")
     for obj, name, lam, held, chosen in rows:
