@@ -16,6 +16,7 @@ from lumitexel.model import (
     build_model,
     corner_tangents,
     face_model,
+    filter_normals,
     texel_frames,
 )
 from lumitexel.projection import SVBRDF
@@ -265,3 +266,75 @@ def test_corner_groups_equal_numpys_unique_rows():
     key = np.concatenate([vertex[:, None].astype(np.float64), uv], axis=1)
     want = np.unique(key, axis=0, return_inverse=True)[1].ravel()
     np.testing.assert_array_equal(_corner_groups(vertex, uv), want)
+
+
+# ------------------------------------------------------------------ normal filter
+def _filter_brute(points, m, n, sigma):
+    """filter_normals by its definition, one point at a time (an independent loop)."""
+    out = np.empty_like(n)
+    for a in range(len(points)):
+        acc, wsum = np.zeros(3), 0.0
+        for b in range(len(points)):
+            d2 = float(np.sum((points[a] - points[b]) ** 2))
+            if a != b and (d2 >= (3 * sigma) ** 2 or m[a] @ m[b] < 0.5):
+                continue
+            w = 1.0 if a == b else np.exp(-0.5 * d2 / sigma**2)
+            acc += w * (n[b] - (n[b] @ m[b]) * m[b])
+            wsum += w
+        p = acc / wsum
+        p -= (p @ m[a]) * m[a]
+        v = np.sqrt(max(1 - p @ p, 0.0)) * m[a] + p
+        out[a] = v / np.linalg.norm(v)
+    return out
+
+
+def _unit(a):
+    return a / np.linalg.norm(a, axis=1, keepdims=True)
+
+
+def test_filter_normals_matches_its_definition():
+    """Random points on a bent sheet with random perturbations: the vectorized filter
+    equals the point-by-point sum of its definition to rounding."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0, 6, (300, 2))
+    pts = np.c_[xy, 0.3 * np.sin(xy[:, 0])]
+    m = _unit(np.c_[-0.3 * np.cos(xy[:, 0]), np.zeros(300), np.ones(300)])
+    n = _unit(m + 0.1 * rng.normal(size=(300, 3)))
+    got = filter_normals(pts, m, n, 0.7)
+    np.testing.assert_allclose(got, _filter_brute(pts, m, n, 0.7), atol=1e-12)
+    np.testing.assert_array_equal(filter_normals(pts, m, n, 0.0), n)
+
+
+def test_filter_normals_keeps_a_crease_and_lowers_noise():
+    """A 90-degree crease whose fitted normals are its mesh normals stays exact (the
+    filter averages perturbations, not normals); noise of 2 degrees on a plane falls
+    to about 1 / sqrt(sum of weights) of itself (2-D Gaussian of sigma = 1 spacing:
+    about 4 pi of weight, so below half)."""
+    g = np.arange(20.0)
+    u, v = [a.ravel() for a in np.meshgrid(g, g)]
+    floor = np.c_[u, v, np.zeros_like(u)]
+    wall = np.c_[u, np.zeros_like(u), v + 1.0]
+    pts = np.r_[floor, wall]
+    m = np.r_[np.tile([0.0, 0.0, 1.0], (400, 1)), np.tile([0.0, -1.0, 0.0], (400, 1))]
+    np.testing.assert_allclose(filter_normals(pts, m, m, 1.5), m, atol=1e-15)
+    rng = np.random.default_rng(0)
+    noisy = _unit(floor * 0 + [0.0, 0.0, 1.0] + np.c_[np.radians(2.0) * rng.normal(size=(400, 2)),
+                                                        np.zeros(400)])  # fmt: skip
+    before = np.degrees(np.arccos(np.clip(noisy[:, 2], -1, 1))).mean()
+    after = filter_normals(floor, m[:400], noisy, 1.0)
+    inner = (u > 2) & (u < 17) & (v > 2) & (v < 17)  # away from the grid's edge
+    assert np.degrees(np.arccos(np.clip(after[inner, 2], -1, 1))).mean() < 0.5 * before
+
+
+def test_bake_with_a_normal_filter_changes_only_the_normal_map(baked):
+    """The filter (here 1 texel) moves the covered texels' normals and nothing else; 0
+    is the unfiltered bake, bit for bit."""
+    lt, sv, model, _ = baked
+    size = model.normal.shape[0]
+    filt = build_model(lt, sv, model.mesh, size, normal_filter=1.0)
+    np.testing.assert_array_equal(filt.weights, model.weights)
+    np.testing.assert_array_equal(filt.coverage, model.coverage)
+    cov = model.coverage == COVERED
+    assert np.abs(filt.normal[cov] - model.normal[cov]).max() > 1e-2
+    off = build_model(lt, sv, model.mesh, size, normal_filter=0.0)
+    np.testing.assert_array_equal(off.normal, model.normal)

@@ -620,3 +620,34 @@ def test_few_sample_normals_option_names_its_values(bad):
         NormalOptions(few_sample_normals=bad)
     assert NormalOptions(few_sample_normals=" OFF ").few_sample_normals == "off"
     assert NormalOptions(few_sample_normals=0.3).few_sample_normals == "0.3"
+
+
+def test_normal_filter_chosen_by_validation_brings_the_normals_closer_to_the_truth():
+    """A bumpy set of broad lobes whose relief varies slowly across lumitexels, 10 random
+    "views": ``choose_normal_filter`` picks a filter by the held-out views (a lower
+    validation error than none), and the fitted normals filtered by it are closer to the
+    true normals than the fit's own (measured: 2.46 -> 1.54 degrees mean);
+    ``normal_filter_setting`` passes a number through and records how it was set."""
+    from lumitexel.model import filter_normals, lumitexel_spacing
+    from lumitexel.normals import choose_normal_filter, normal_filter_setting
+
+    mats = [((0.30, 0.08, 0.05), 5.0), ((0.06, 0.20, 0.08), 10.0)]
+    vs = varying_lumitexels(n_lumitexels=3000, materials=2, base_materials=mats, drift=0.0,
+                            transition=0, dust=0, bumps=(3, 8), seed=4)  # fmt: skip
+    lt = vs.lumitexels
+    views = np.random.default_rng(0).integers(0, 10, lt.n_samples).astype(np.int32)
+    lt = LumitexelSet(**{**lt.__dict__, "image": views})
+    sv = fit_normals(lt, project(lt, cluster(lt, 2), basis_size=4), iterations=1,
+                     cluster_normals="mesh")  # fmt: skip
+    sigma, rec = choose_normal_filter(lt, sv)
+    scores = {c["sigma"]: c["validation_relative_rms"] for c in rec["candidates"]}
+    assert sigma > 0 and scores[sigma] < scores[0.0]
+    m = lt.normal / np.linalg.norm(lt.normal, axis=1, keepdims=True)
+    filt = filter_normals(lt.position, m, sv.normals, sigma * lumitexel_spacing(lt.position))
+    assert _angle(filt, vs.true_normals).mean() < 0.8 * _angle(sv.normals, vs.true_normals).mean()
+    assert normal_filter_setting("0.5", sv, lambda: lt) == (0.5, {"sigma": 0.5,
+                                                                  "chosen_by": "option"})
+    auto, how = normal_filter_setting("auto", sv, lambda: lt)
+    assert auto == sigma and how["chosen_by"] == "validation"
+    one = LumitexelSet(**{**lt.__dict__, "image": np.zeros(lt.n_samples, np.int32)})
+    assert normal_filter_setting("auto", sv, lambda: one)[0] == 0.0  # no split: no filter

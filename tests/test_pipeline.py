@@ -112,6 +112,13 @@ def test_end_to_end_reconstruction(finished):
     man = json.loads((work / "model" / "manifest.json").read_text())
     assert json.dumps(s["model_stage"]) in json.dumps(man)
     assert f"built from stage {s['model_stage']}" in page
+    # the normal filter: auto, chosen by held-out views; the choice and every candidate's
+    # error in the model's provenance
+    how = json.loads((work / "model" / "model.json").read_text())["provenance"]["normal_filter"]
+    assert man["parameters"] == {"normal_filter": "auto"}
+    assert man["summary"]["normal_filter"] == how["sigma"]
+    if how["chosen_by"] == "validation":
+        assert [c["sigma"] for c in how["candidates"]] == [0.0, 0.5, 1.0, 1.5]
     nf = s["normal_fit"]  # the normal stage's outcome, also stated in the report
     assert nf["iterations"] == 3 and nf["clustering_normals"] in ("mesh", "rushmeier", "fitted")
     assert nf["fitted"] + nf["kept"] + nf["few_samples"] == summary["lumitexels"]
@@ -144,6 +151,10 @@ def test_changed_option_redoes_only_downstream_stages(finished, capture, tmp_pat
     assert done == {"refine", "project", "normals", "heldout", "model", "report"}
     lines.clear()
     reconstruct(capture, work, ReconstructConfig(**{**CFG, "basis": 2}), force="model",
+                progress=lines.append)  # fmt: skip
+    assert {m.split(":")[0] for m in lines if ": done" in m} == {"model", "report"}
+    lines.clear()  # the model stage's own option: only the model and the report again
+    reconstruct(capture, work, ReconstructConfig(**{**CFG, "basis": 2, "normal_filter": 0}),
                 progress=lines.append)  # fmt: skip
     assert {m.split(":")[0] for m in lines if ": done" in m} == {"model", "report"}
 

@@ -275,13 +275,17 @@ def _cmd_resample(args) -> int:
 
 
 def _cmd_model(args) -> int:
+    import numpy as np
+
     from .geometry import atlas_uvs, load_mesh, read_obj
     from .lumitexels import LumitexelSet
     from .model import build_model
+    from .normals import FILTER_LUMITEXELS, normal_filter_setting
     from .options import ModelOptions
     from .projection import SVBRDF
 
-    size = _options(args, ModelOptions).texture_size
+    opts = _options(args, ModelOptions)
+    size = opts.texture_size
     lt = LumitexelSet.load(args.lumitexels)
     svbrdf = SVBRDF.load(args.fit)
     if args.mesh is not None:
@@ -308,7 +312,13 @@ def _cmd_model(args) -> int:
             size = ModelOptions.check("texture_size", size, f"{summ}: texture_size")
     prov = {"lumitexels": str(args.lumitexels.resolve()), "fit": str(args.fit.resolve()),
             "parameters": svbrdf.parameters}  # fmt: skip
-    model = build_model(lt, svbrdf, mesh, size, provenance=prov)
+    n_val = min(lt.n_lumitexels, FILTER_LUMITEXELS)
+    sigma, how = normal_filter_setting(
+        opts.normal_filter, svbrdf,
+        lambda: lt if n_val == lt.n_lumitexels else lt.subset(np.arange(n_val)),
+    )  # fmt: skip
+    prov["normal_filter"] = how
+    model = build_model(lt, svbrdf, mesh, size, provenance=prov, normal_filter=sigma)
     out = model.save(args.output)
     if not args.quiet:
         cov = model.to_json()["coverage"]

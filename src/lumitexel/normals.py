@@ -112,6 +112,11 @@ SMOOTHNESS_GRID = (0.0, 0.03, 0.3, 3.0)
 #: (:func:`choose_held_strength`; relative to the cluster's median data stiffness, as
 #: ``normal_smoothness``), besides ``"off"`` (the normals as the rounds left them).
 HELD_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
+#: Standard deviations (lumitexel spacings) :func:`choose_normal_filter` tries besides 0.
+FILTER_GRID = (0.5, 1.0, 1.5)
+#: ``normal_filter auto`` validates on at most this many lumitexels, the first ones of the
+#: set (what a chunked run reads from the start of its store).
+FILTER_LUMITEXELS = 200_000
 
 
 def normal_fit(
@@ -482,6 +487,78 @@ def choose_held_strength(lumitexels, svbrdf, normals, options=None, sample_weigh
     record["candidates"] = [{"strength": k, "validation_relative_rms": float(r)}
                             for k, r in cands]  # fmt: skip
     return cands[best][0], record
+
+
+def choose_normal_filter(lumitexels, svbrdf, options=None, grid=FILTER_GRID):
+    """The model's normal filter (:func:`lumitexel.model.filter_normals`) chosen by
+    held-out views.
+
+    The fitted SVBRDF's weights and bases are held; the normals are fitted again
+    (:func:`normal_fit`, one independent pass from the set's mesh normals) to the training
+    samples of :func:`lumitexel.validation.split_samples` (``normal_validation_fraction``,
+    ``normal_seed``: whole views or lights held out), filtered with every standard
+    deviation of ``grid`` (in lumitexel spacings, :func:`lumitexel.model.lumitexel_spacing`)
+    and without a filter, and each candidate predicts the held-out samples under its
+    filtered normals with the training fit's weights: what the model does, which renders
+    its filtered normal map with the fit's weights.  (Weights fitted again at the
+    filtered normals, or the cluster-prior blend of :func:`choose_held_strength`, chose
+    1-1.5 on the DiLiGenT cat, where a filter of 1 pixel makes the model's held-out
+    relighting and its normals worse; these weights choose no filter there and 1.5 on the
+    demo, whose true held-out views it improves: docs/normals.md.)
+
+    Returns
+    -------
+    sigma : float
+        The candidate with the lowest held-out relative RMS (0: no filter; ties: the
+        weaker filter).
+    record : dict
+        The split and every candidate's ``validation_relative_rms``.
+    """
+    from .model import filter_with, lumitexel_spacing, neighbour_pairs, unit_rows
+
+    opts = NormalOptions.resolve(options, {}, where="choose_normal_filter")
+    lt = lumitexels
+    split = split_samples(lt, opts.normal_validation_fraction, opts.normal_seed)
+    tr, idx, vin = split.train, split.train_lumitexels, split.validation_in_train
+    labels = svbrdf.labels[idx]
+    sv_tr = SVBRDF(labels, svbrdf.bases, svbrdf.weights[idx])
+    nrm, w, _, _ = normal_fit(tr, sv_tr, opts)
+    val = split.validation
+    obs = float(np.sum(val.reflectance.astype(np.float64) ** 2))
+    pos, mesh_n = tr.position, unit_rows(tr.normal)
+    spacing = lumitexel_spacing(pos)
+    record = {"validation": split.summary(), "spacing": spacing, "candidates": []}
+    pairs = neighbour_pairs(pos, mesh_n, 3.0 * max(grid, default=0.0) * spacing)
+    best, best_rms = 0.0, math.inf
+    for sigma in (0.0, *grid):
+        n = filter_with(pairs, mesh_n, nrm, sigma * spacing)
+        sse = SetOps(replace_normals(val, n[vin])).sse(svbrdf.bases, labels[vin], w[vin])
+        rms = math.sqrt(sse / obs) if obs > 0 else 0.0
+        record["candidates"].append({"sigma": float(sigma), "validation_relative_rms": rms})
+        if rms < best_rms:  # strictly lower: ties keep the weaker filter
+            best, best_rms = float(sigma), rms
+    return best, record
+
+
+def normal_filter_setting(value, svbrdf, validation_set) -> tuple[float, dict]:
+    """The model's normal filter for the option ``value`` (a number, or ``"auto"``:
+    :func:`choose_normal_filter` on ``validation_set()``, a callable giving the first
+    :data:`FILTER_LUMITEXELS` lumitexels of the fit's set with their samples).
+
+    Returns ``(sigma, record)``: the standard deviation in lumitexel spacings and how it
+    was set (``chosen_by``; with ``auto`` the candidates' validation errors)."""
+    if value != "auto":
+        return float(value), {"sigma": float(value), "chosen_by": "option"}
+    if svbrdf.normals is None:
+        return 0.0, {"sigma": 0.0, "chosen_by": "no fitted normals"}
+    lt = validation_set()
+    k = lt.n_lumitexels
+    sub = SVBRDF(svbrdf.labels[:k], svbrdf.bases, svbrdf.weights[:k])
+    try:
+        sigma, record = choose_normal_filter(lt, sub)
+    except InputError as exc:  # no split of whole views / lights (a single image)
+        return 0.0, {"sigma": 0.0, "chosen_by": f"no validation split ({exc})"}
+    return sigma, {"sigma": sigma, "chosen_by": "validation", "lumitexels": k, **record}
 
 
 def _fit_tables(lt, svbrdf, weighting, sample_weights):

@@ -38,6 +38,7 @@ __all__ = [
     "BatchOptions",
     "CalibrateOptions",
     "DemoOptions",
+    "BakeOptions",
     "ModelOptions",
     "PhotometricOptions",
     "PhotometricReadOptions",
@@ -734,8 +735,37 @@ class RenderOptions(Options):
         return [a for a in (self.aov.split(",") if self.aov else []) if a]
 
 
+#: Largest standard deviation (lumitexel spacings) of the model's normal filter.
+MAX_NORMAL_FILTER = 8.0
+
+
 @dataclass
-class ModelOptions(Options):
+class BakeOptions(Options):
+    """The model stage of ``lumitexel reconstruct``: baking the fit into textures (§10)."""
+
+    _where = "model"
+
+    normal_filter: str = option(
+        "auto", "Gaussian filter of the normal map's detail over the surface "
+        "(lumitexel.model.filter_normals): its standard deviation in lumitexel spacings "
+        "(texels, or pixels of single-view data; 0: each texel its own fitted normal, "
+        "before 2026-12-24), or auto (chosen by held-out views among 0, 0.5, 1 and 1.5: "
+        "each texel's normal is fitted from its own few samples, and their scatter shows "
+        "as speckle in re-rendered highlights; docs/normals.md)",
+    )  # fmt: skip
+
+    @classmethod
+    def check(cls, name: str, value, label: str):
+        if name != "normal_filter":
+            return super().check(name, value, label)
+        value = smoothness_value(value, label)
+        if value != "auto" and float(value) > MAX_NORMAL_FILTER:
+            raise InputError(f"{label}: at most {MAX_NORMAL_FILTER:g}, got {value}")
+        return value
+
+
+@dataclass
+class ModelOptions(BakeOptions):
     """``lumitexel model``: baking a fit into textures (§10)."""
 
     _where = "model"
@@ -882,6 +912,7 @@ STAGE_OPTIONS = {
     "normal_fit": NormalOptions,
     "refine": RefineOptions,
     "heldout_chain": HeldoutOptions,
+    "model": BakeOptions,
     "report": ReportOptions,
 }
 
@@ -913,6 +944,7 @@ class ReconstructConfig(Options):
     normal_fit: NormalOptions = field(default_factory=NormalOptions)
     refine: RefineOptions = field(default_factory=RefineOptions)
     heldout_chain: HeldoutOptions = field(default_factory=HeldoutOptions)
+    model: BakeOptions = field(default_factory=BakeOptions)
     report: ReportOptions = field(default_factory=ReportOptions)
     normals: bool = option(True, "fit a normal map (§9)")
 

@@ -72,7 +72,7 @@ from .geometry import atlas_uvs, load_mesh, read_obj, write_obj
 from .heldout import STAGE_NAMES, cluster_svbrdf, heldout_chain, select_stage
 from .lumitexels import LumitexelSet
 from .model import build_model
-from .normals import fit_normals
+from .normals import FILTER_LUMITEXELS, fit_normals, normal_filter_setting
 from .options import (
     STAGES,
     PhotometricReadOptions,
@@ -449,8 +449,9 @@ def reconstruct(
             choice = _choose_stage(heldout, say)
             if choice is not None:
                 k_fit = _key("choice", choice, k_cl, k_pr, k_fit, k_ho)
-        k_mo = _key("model", k_fit, k_res)
-        run.run("model", k_mo, {}, {"fit": k_fit, "resample": k_res},
+        p_mo = cfg.model.asdict()
+        k_mo = _key("model", p_mo, k_fit, k_res)
+        run.run("model", k_mo, p_mo, {"fit": k_fit, "resample": k_res},
                 lambda out: _model(work / "resample", _fit_svbrdf(work, fit_dir, choice), out,
                                    cfg, doc_cal))  # fmt: skip
         p_rep = cfg.report.asdict()
@@ -876,10 +877,17 @@ def _model(res_dir, sv, out, cfg, doc):
         mesh = load_mesh(load_capture(doc).mesh)
         mesh.face_uvs = atlas_uvs(mesh)
         size = cfg.resample.texture_size
-    model = build_model(lt, sv, mesh, size, provenance={"capture": str(doc)})
+    n_val = min(lt.n_lumitexels, FILTER_LUMITEXELS)
+    sigma, how = normal_filter_setting(
+        cfg.model.normal_filter, sv,
+        lambda: open_store(store).read(0, n_val) if store.is_dir()
+        else lt if n_val == lt.n_lumitexels else lt.subset(np.arange(n_val)),
+    )  # fmt: skip
+    model = build_model(lt, sv, mesh, size, normal_filter=sigma,
+                        provenance={"capture": str(doc), "normal_filter": how})  # fmt: skip
     model.save(out)
     stage = sv.parameters.get("model_stage")
-    return {"texture_size": size, **model.to_json()["coverage"],
+    return {"texture_size": size, **model.to_json()["coverage"], "normal_filter": sigma,
             **({"model_stage": stage} if stage else {})}  # fmt: skip
 
 
