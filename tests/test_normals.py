@@ -645,8 +645,10 @@ def test_normal_filter_chosen_by_validation_brings_the_normals_closer_to_the_tru
     m = lt.normal / np.linalg.norm(lt.normal, axis=1, keepdims=True)
     filt = filter_normals(lt.position, m, sv.normals, sigma * lumitexel_spacing(lt.position))
     assert _angle(filt, vs.true_normals).mean() < 0.8 * _angle(sv.normals, vs.true_normals).mean()
-    assert normal_filter_setting("0.5", sv, lambda: lt) == (0.5, {"sigma": 0.5,
-                                                                  "chosen_by": "option"})
+    assert normal_filter_setting("0.5", sv, lambda: lt) == (
+        0.5,
+        {"sigma": 0.5, "chosen_by": "option"},
+    )
     auto, how = normal_filter_setting("auto", sv, lambda: lt)
     assert auto == sigma and how["chosen_by"] == "validation"
     one = LumitexelSet(**{**lt.__dict__, "image": np.zeros(lt.n_samples, np.int32)})

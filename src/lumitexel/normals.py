@@ -517,11 +517,8 @@ def choose_normal_filter(lumitexels, svbrdf, options=None, grid=FILTER_GRID):
     from .model import filter_with, lumitexel_spacing, neighbour_pairs, unit_rows
 
     opts = NormalOptions.resolve(options, {}, where="choose_normal_filter")
-    lt = lumitexels
-    split = split_samples(lt, opts.normal_validation_fraction, opts.normal_seed)
-    tr, idx, vin = split.train, split.train_lumitexels, split.validation_in_train
-    labels = svbrdf.labels[idx]
-    sv_tr = SVBRDF(labels, svbrdf.bases, svbrdf.weights[idx])
+    split, sv_tr = _validation_split(lumitexels, svbrdf, opts)
+    tr, vin, labels = split.train, split.validation_in_train, sv_tr.labels
     nrm, w, _, _ = normal_fit(tr, sv_tr, opts)
     val = split.validation
     obs = float(np.sum(val.reflectance.astype(np.float64) ** 2))
@@ -538,6 +535,14 @@ def choose_normal_filter(lumitexels, svbrdf, options=None, grid=FILTER_GRID):
         if rms < best_rms:  # strictly lower: ties keep the weaker filter
             best, best_rms = float(sigma), rms
     return best, record
+
+
+def _validation_split(lumitexels, svbrdf, opts):
+    """The views (lights) split of the validated choices (``normal_validation_fraction``,
+    ``normal_seed``) and the SVBRDF's rows of its training lumitexels."""
+    split = split_samples(lumitexels, opts.normal_validation_fraction, opts.normal_seed)
+    idx = split.train_lumitexels
+    return split, SVBRDF(svbrdf.labels[idx], svbrdf.bases, svbrdf.weights[idx])
 
 
 def normal_filter_setting(value, svbrdf, validation_set) -> tuple[float, dict]:
@@ -970,10 +975,9 @@ def choose_coupling(lumitexels, svbrdf, options=None, starts=None, sample_weight
     """
     opts = NormalOptions.resolve(options, {}, where="choose_coupling")
     lt = lumitexels
-    split = split_samples(lt, opts.normal_validation_fraction, opts.normal_seed)
+    split, sv_tr = _validation_split(lt, svbrdf, opts)
     tr, idx, vin = split.train, split.train_lumitexels, split.validation_in_train
-    labels = svbrdf.labels[idx]
-    sv_tr = SVBRDF(labels, svbrdf.bases, svbrdf.weights[idx])
+    labels = sv_tr.labels
     sw = None if sample_weights is None else np.asarray(sample_weights)[split.train_mask]
     st = None if starts is None else np.asarray(starts, dtype=np.float64)[idx]
     n0, w0, status, _, tables = _independent_fit(tr, sv_tr, opts, st, sw)
