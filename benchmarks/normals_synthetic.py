@@ -17,10 +17,14 @@ samples, which needs image ids: the synthetic samples have none, so with ``auto`
 sample gets a random one of 10, seeded, and the split holds out 2 of them).
 
 and (f) the default ``lumitexel fit --normals`` (``robust.fit_normals_robust``: the fit
-above, then the robust rounds; ``--no-robust`` leaves it out).
+above, then the robust rounds; ``--no-robust`` leaves it out), and (g) with ``--oracle``
+the same default fit given the clustering and projection that the *true* normals give
+(the normals then fitted from the given ones as always): how far the fitted bases, not
+the normal fit, hold the result off (docs/normals.md, "Narrow lobes").
 
 Run:  .venv/bin/python benchmarks/normals_synthetic.py [--lumitexels 6000] [--seed 0]
       [--smoothness 0.03 auto] [--modes mesh rushmeier auto] [--rounds 1 3] [--no-robust]
+      [--oracle]
 """
 
 from __future__ import annotations
@@ -32,7 +36,8 @@ import numpy as np
 
 from lumitexel.baselines import rushmeier, woodham
 from lumitexel.clustering import cluster
-from lumitexel.normals import fit_normals
+from lumitexel.normals import fit_normals, replace_normals
+from lumitexel.options import NormalOptions
 from lumitexel.projection import project
 from lumitexel.robust import fit_normals_robust
 from lumitexel.synthetic import varying_lumitexels
@@ -68,6 +73,8 @@ def main():
     ap.add_argument("--rounds", nargs="+", type=int, default=[1, 3])
     ap.add_argument("--no-robust", action="store_true",
                     help="leave out the row of the default fit (robust rounds)")  # fmt: skip
+    ap.add_argument("--oracle", action="store_true",
+                    help="also the default fit from the bases of the true normals")  # fmt: skip
     args = ap.parse_args()
     warm = varying_lumitexels(n_lumitexels=300, materials=2, bumps=(5, 20), seed=99)
     warm_sv = project(warm.lumitexels, cluster(warm.lumitexels, 2), 4)
@@ -109,6 +116,16 @@ def main():
             t = time.perf_counter()
             out, info = fit_normals_robust(lt, sv, clustering=cl.parameters)
             label = f"ours, fit --normals default (robust {info.get('robust', 'off')})"
+            rows.append((f"{label} ({time.perf_counter() - t:.1f} s)", angles(out.normals, true)))
+            chains[label] = out.rms
+        if args.oracle:  # clustering and projection under the true normals, fit from given
+            t = time.perf_counter()
+            ltt = replace_normals(lt, true)
+            clt = cluster(ltt, 3, seed=args.seed)
+            out, _ = fit_normals_robust(lt, project(ltt, clt, basis_size=4),
+                                        NormalOptions(cluster_normals="mesh"),
+                                        clustering=clt.parameters)  # fmt: skip
+            label = "ours, default fit, bases of the true normals"
             rows.append((f"{label} ({time.perf_counter() - t:.1f} s)", angles(out.normals, true)))
             chains[label] = out.rms
         print(f"  {'normals':<50} {'mean deg':>9} {'median':>8} {'p90':>8}")

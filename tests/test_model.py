@@ -8,7 +8,7 @@ import trimesh
 
 from lumitexel import Lafortune
 from lumitexel.errors import InputError
-from lumitexel.geometry import Mesh, read_obj, triangle_atlas, write_obj
+from lumitexel.geometry import Mesh, filter_normals, read_obj, triangle_atlas, write_obj
 from lumitexel.model import (
     COVERED,
     FILLED,
@@ -16,7 +16,6 @@ from lumitexel.model import (
     build_model,
     corner_tangents,
     face_model,
-    filter_normals,
     texel_frames,
 )
 from lumitexel.projection import SVBRDF
@@ -338,3 +337,15 @@ def test_bake_with_a_normal_filter_changes_only_the_normal_map(baked):
     assert np.abs(filt.normal[cov] - model.normal[cov]).max() > 1e-2
     off = build_model(lt, sv, model.mesh, size, normal_filter=0.0)
     np.testing.assert_array_equal(off.normal, model.normal)
+
+
+@pytest.mark.parametrize("bad", ["bogus", -1, "nan", 9])
+def test_normal_filter_option_names_its_values(bad):
+    from lumitexel.options import BakeOptions, ModelOptions, ReconstructConfig
+
+    with pytest.raises(InputError, match="normal_filter"):
+        BakeOptions(normal_filter=bad)
+    assert BakeOptions().normal_filter == "auto"
+    assert ModelOptions(normal_filter=" AUTO ").normal_filter == "auto"
+    assert ReconstructConfig(normal_filter=1.5).model.normal_filter == "1.5"
+    assert BakeOptions(normal_filter=0).normal_filter == "0"

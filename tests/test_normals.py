@@ -628,7 +628,7 @@ def test_normal_filter_chosen_by_validation_brings_the_normals_closer_to_the_tru
     validation error than none), and the fitted normals filtered by it are closer to the
     true normals than the fit's own (measured: 2.46 -> 1.54 degrees mean);
     ``normal_filter_setting`` passes a number through and records how it was set."""
-    from lumitexel.model import filter_normals, lumitexel_spacing
+    from lumitexel.geometry import filter_normals, lumitexel_spacing
     from lumitexel.normals import choose_normal_filter, normal_filter_setting
 
     mats = [((0.30, 0.08, 0.05), 5.0), ((0.06, 0.20, 0.08), 10.0)]

@@ -42,6 +42,8 @@ __all__ = [
     "rasterize_atlas",
     "triangle_atlas",
     "scatter_add",
+    "filter_normals",
+    "lumitexel_spacing",
 ]
 
 #: Ray offset relative to the mesh size (bounding-box diagonal).
@@ -643,3 +645,102 @@ def _project_opencv(k, r, t, dist, pts):
     xd = x * cdist + p1 * a1 + p2 * a2
     yd = y * cdist + p1 * a3 + p2 * a1
     return np.stack([xd * k[0, 0] + k[0, 2], yd * k[1, 1] + k[1, 2]], axis=1)
+
+
+# ------------------------------------------------------------ normal filter
+def unit_rows(a) -> np.ndarray:
+    """``a`` (k, 3) as float64 rows of unit length."""
+    a = np.asarray(a, dtype=np.float64)
+    return a / np.linalg.norm(a, axis=1, keepdims=True)
+
+
+def lumitexel_spacing(points) -> float:
+    """Median distance from each point (k, 3) to its nearest other one: the spacing of a
+    set's lumitexels (one texel, or one pixel of single-view data); 1 for fewer than two
+    points."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.shape[0] < 2:
+        return 1.0
+    d, _ = cKDTree(pts).query(pts, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def filter_normals(points, frame_normal, normals, sigma: float) -> np.ndarray:
+    """Gaussian filter of a normal map's detail over the surface (the model's
+    ``normal_filter``).
+
+    Each normal's perturbation from its mesh normal, the tangent vector
+    ``p = n - (n . m) m``, is replaced by the Gaussian-weighted mean (standard deviation
+    ``sigma``, cut at ``3 sigma``) of the perturbations of the points around it whose
+    mesh normals lie within 60 degrees of its own, projected into its tangent plane; the
+    normal is then ``sqrt(1 - |p|^2) m + p``.  Perturbations rather than the normals
+    themselves are averaged, so a crease of the mesh stays sharp.
+
+    The fitted normals of neighbouring texels scatter by the noise of each texel's few
+    samples (§9 fits each lumitexel alone), and a re-rendering shows that scatter as
+    speckle in the highlights.  Filtering at the scale of a texel keeps the relief the
+    texels resolve together and removes most of the scatter (docs/normals.md, "The model's
+    normal filter").
+
+    Parameters
+    ----------
+    points : (k, 3) float
+        Surface points (lumitexel positions).
+    frame_normal : (k, 3) float
+        Their unit mesh normals.
+    normals : (k, 3) float
+        Their unit fitted normals.
+    sigma : float
+        Standard deviation of the filter, in the units of ``points``; 0 returns
+        ``normals`` unchanged.
+
+    Returns
+    -------
+    (k, 3) float64
+        Unit normals.
+    """
+    n = np.asarray(normals, dtype=np.float64)
+    if not sigma > 0.0 or n.shape[0] < 2:
+        return n
+    m = np.asarray(frame_normal, dtype=np.float64)
+    return filter_with(neighbour_pairs(points, m, 3.0 * float(sigma)), m, n, sigma)
+
+
+def neighbour_pairs(points, frame_normal, radius: float):
+    """The pairs of :func:`filter_normals`: ``(i, j, d2)``, every pair ``i < j`` of points
+    (k, 3) closer than ``radius`` whose unit ``frame_normal`` rows lie within 60 degrees
+    of each other, and their squared distances (in a fixed order)."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, dtype=np.float64)
+    pairs = cKDTree(pts).query_pairs(float(radius), output_type="ndarray")
+    i, j = pairs[:, 0], pairs[:, 1]
+    keep = np.einsum("ij,ij->i", frame_normal[i], frame_normal[j]) >= 0.5
+    i, j = i[keep], j[keep]
+    d = pts[i] - pts[j]
+    return i, j, np.einsum("ij,ij->i", d, d)
+
+
+def filter_with(pairs, frame_normal, normals, sigma: float) -> np.ndarray:
+    """:func:`filter_normals` over precomputed :func:`neighbour_pairs` (those farther
+    than ``3 sigma`` are left out, so one set of pairs serves every smaller ``sigma``)."""
+    n = np.asarray(normals, dtype=np.float64)
+    if not sigma > 0.0:
+        return n
+    m = frame_normal
+    i, j, d2 = pairs
+    near = d2 < (3.0 * float(sigma)) ** 2
+    i, j = i[near], j[near]
+    w = np.exp(-0.5 * d2[near] / float(sigma) ** 2)
+    p = n - np.einsum("ij,ij->i", n, m)[:, None] * m
+    k = n.shape[0]
+    # each point itself with weight 1, each pair both ways, summed in a fixed order
+    idx = np.concatenate([np.arange(k), i, j])
+    ww = np.concatenate([np.ones(k), w, w])
+    acc = scatter_add(idx, ww[:, None] * np.concatenate([p, p[j], p[i]]), k)
+    acc /= scatter_add(idx, ww, k)[:, None]
+    acc -= np.einsum("ij,ij->i", acc, m)[:, None] * m
+    out = np.sqrt(np.maximum(1.0 - np.einsum("ij,ij->i", acc, acc), 0.0))[:, None] * m + acc
+    return out / np.linalg.norm(out, axis=1, keepdims=True)

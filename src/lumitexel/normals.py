@@ -67,6 +67,7 @@ from .brdf.lafortune import stack_params
 from .clustering import Clustering, cluster
 from .errors import InputError
 from .fitting import fit_brdf
+from .geometry import filter_with, lumitexel_spacing, neighbour_pairs, unit_rows
 from .kernels.normal_coupling import coupled_sweep, data_curvature
 from .kernels.normal_fit import FAILED, FEW, FITTED, KEPT, held_kernel, vp_kernel
 from .kernels.samples import CHUNK, chunks
@@ -490,14 +491,14 @@ def choose_held_strength(lumitexels, svbrdf, normals, options=None, sample_weigh
 
 
 def choose_normal_filter(lumitexels, svbrdf, options=None, grid=FILTER_GRID):
-    """The model's normal filter (:func:`lumitexel.model.filter_normals`) chosen by
+    """The model's normal filter (:func:`lumitexel.geometry.filter_normals`) chosen by
     held-out views.
 
     The fitted SVBRDF's weights and bases are held; the normals are fitted again
     (:func:`normal_fit`, one independent pass from the set's mesh normals) to the training
     samples of :func:`lumitexel.validation.split_samples` (``normal_validation_fraction``,
     ``normal_seed``: whole views or lights held out), filtered with every standard
-    deviation of ``grid`` (in lumitexel spacings, :func:`lumitexel.model.lumitexel_spacing`)
+    deviation of ``grid`` (in lumitexel spacings, :func:`lumitexel.geometry.lumitexel_spacing`)
     and without a filter, and each candidate predicts the held-out samples under its
     filtered normals with the training fit's weights: what the model does, which renders
     its filtered normal map with the fit's weights.  (Weights fitted again at the
@@ -514,7 +515,6 @@ def choose_normal_filter(lumitexels, svbrdf, options=None, grid=FILTER_GRID):
     record : dict
         The split and every candidate's ``validation_relative_rms``.
     """
-    from .model import filter_with, lumitexel_spacing, neighbour_pairs, unit_rows
 
     opts = NormalOptions.resolve(options, {}, where="choose_normal_filter")
     split, sv_tr = _validation_split(lumitexels, svbrdf, opts)

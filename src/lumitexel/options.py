@@ -747,7 +747,7 @@ class BakeOptions(Options):
 
     normal_filter: str = option(
         "auto", "Gaussian filter of the normal map's detail over the surface "
-        "(lumitexel.model.filter_normals): its standard deviation in lumitexel spacings "
+        "(lumitexel.geometry.filter_normals): its standard deviation in lumitexel spacings "
         "(texels, or pixels of single-view data; 0: each texel its own fitted normal, "
         "before 2026-12-24), or auto (chosen by held-out views among 0, 0.5, 1 and 1.5: "
         "each texel's normal is fitted from its own few samples, and their scatter shows "
