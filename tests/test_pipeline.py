@@ -119,6 +119,7 @@ def test_end_to_end_reconstruction(finished):
     assert man["summary"]["normal_filter"] == how["sigma"]
     if how["chosen_by"] == "validation":
         assert [c["sigma"] for c in how["candidates"]] == [0.0, 0.5, 1.0, 1.5]
+    assert "The model's normal map:" in page and s["normal_filter"] == how
     nf = s["normal_fit"]  # the normal stage's outcome, also stated in the report
     assert nf["iterations"] == 3 and nf["clustering_normals"] in ("mesh", "rushmeier", "fitted")
     assert nf["fitted"] + nf["kept"] + nf["few_samples"] == summary["lumitexels"]

@@ -282,7 +282,8 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     if "normal_fit" not in params and (work / "normals" / "svbrdf.json").is_file():
         # the model was built from an earlier stage: report the normal fit that was run
         params = {**SVBRDF.load(work / "normals").parameters, "normals_unused": True}
-    sections.append(_normals_section(n_mesh, res0["normal"], params, summary))
+    filt = model.provenance.get("normal_filter")
+    sections.append(_normals_section(n_mesh, res0["normal"], params, summary, filt))
     hist = res_summary.get("samples_per_lumitexel_histogram", [])
     sections.append(_samples_section(hist, summary["dropped"]))
     rounds_doc = work / "refine" / "rounds.json"
@@ -526,9 +527,10 @@ def _heldout_section(rend, expo, held, summary):
     return ("Held-out views (not in the capture)", "".join(rows_html))
 
 
-def _normals_section(n_mesh, n_fit, parameters, summary):
+def _normals_section(n_mesh, n_fit, parameters, summary, normal_filter=None):
     """Mesh normals, fitted normal map and the angle between them (Fig. 10); the angle's
-    statistics and the normal fit's counts go into ``summary``."""
+    statistics and the normal fit's counts go into ``summary`` (and the model's normal
+    filter, its ``provenance.normal_filter``, into ``summary["normal_filter"]``)."""
     ang = np.degrees(np.arccos(np.clip(np.sum(n_mesh * n_fit, axis=2), -1, 1)))
     okn = ~np.isnan(ang)
 
@@ -553,6 +555,20 @@ def _normals_section(n_mesh, n_fit, parameters, summary):
                 + (f"; materials clustered under the {html.escape(nf['clustering_normals'])} "
                    "normals" if "clustering_normals" in nf else "")
                 + ".</p>")  # fmt: skip
+        if normal_filter:
+            summary["normal_filter"] = normal_filter
+            sigma = float(normal_filter.get("sigma", 0.0))
+            how = normal_filter.get("chosen_by", "")
+            cands = normal_filter.get("candidates") or []
+            note += ("<p>The model's normal map: "
+                     + (f"filtered over the surface with a Gaussian of {sigma:g} lumitexel "
+                        "spacings" if sigma > 0 else "each texel's own fitted normal (no "
+                        "filter)")
+                     + (" (chosen by held-out views; validation relative RMS "
+                        + ", ".join(f"{c['sigma']:g}: {c['validation_relative_rms']:.4f}"
+                                    for c in cands) + ")" if how == "validation" and cands
+                        else f" ({html.escape(how)})" if how else "")
+                     + ".</p>")  # fmt: skip
         if parameters.get("normals_unused"):
             nf["used_by_model"] = False
             note += ("<p>The model does not use the fitted normal map: the fit without it "
