@@ -302,13 +302,15 @@ def test_filter_normals_matches_its_definition():
     got = filter_normals(pts, m, n, 0.7)
     np.testing.assert_allclose(got, _filter_brute(pts, m, n, 0.7), atol=1e-12)
     np.testing.assert_array_equal(filter_normals(pts, m, n, 0.0), n)
+    # blocks of points: the same to rounding
+    np.testing.assert_allclose(filter_normals(pts, m, n, 0.7, block=7), got, atol=1e-14)
 
 
 def test_filter_normals_keeps_a_crease_and_lowers_noise():
     """A 90-degree crease whose fitted normals are its mesh normals stays exact (the
     filter averages perturbations, not normals); noise of 2 degrees on a plane falls
-    to about 1 / sqrt(sum of weights) of itself (2-D Gaussian of sigma = 1 spacing:
-    about 4 pi of weight, so below half)."""
+    by ``sqrt(sum w^2) / sum w`` (a 2-D Gaussian of sigma = 1 spacing: about 0.28;
+    measured 0.24-0.33 over five seeds, so below half)."""
     g = np.arange(20.0)
     u, v = [a.ravel() for a in np.meshgrid(g, g)]
     floor = np.c_[u, v, np.zeros_like(u)]
@@ -339,7 +341,7 @@ def test_bake_with_a_normal_filter_changes_only_the_normal_map(baked):
     np.testing.assert_array_equal(off.normal, model.normal)
 
 
-@pytest.mark.parametrize("bad", ["bogus", -1, "nan", 9])
+@pytest.mark.parametrize("bad", ["bogus", -1, "nan", 4])
 def test_normal_filter_option_names_its_values(bad):
     from lumitexel.options import BakeOptions, ModelOptions, ReconstructConfig
 

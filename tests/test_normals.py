@@ -635,11 +635,20 @@ def test_normal_filter_chosen_by_validation_brings_the_normals_closer_to_the_tru
     vs = varying_lumitexels(n_lumitexels=3000, materials=2, base_materials=mats, drift=0.0,
                             transition=0, dust=0, bumps=(3, 8), seed=4)  # fmt: skip
     lt = vs.lumitexels
-    views = np.random.default_rng(0).integers(0, 10, lt.n_samples).astype(np.int32)
+    rng = np.random.default_rng(0)
+    views = rng.integers(0, 10, lt.n_samples).astype(np.int32)
+    # a tenth of the lumitexels seen only in the views the split holds out: the training
+    # set is then a strict subset, and its rows must not be mixed up with the set's
+    from lumitexel.validation import split_samples
+
+    held = split_samples(LumitexelSet(**{**lt.__dict__, "image": views}), 0.2, 0).heldout_images
+    only = np.repeat(rng.random(lt.n_lumitexels) < 0.1, lt.counts)
+    views[only] = rng.choice(held, only.sum())
     lt = LumitexelSet(**{**lt.__dict__, "image": views})
     sv = fit_normals(lt, project(lt, cluster(lt, 2), basis_size=4), iterations=1,
                      cluster_normals="mesh")  # fmt: skip
     sigma, rec = choose_normal_filter(lt, sv)
+    assert rec["train_lumitexels"] < 0.95 * lt.n_lumitexels
     scores = {c["sigma"]: c["validation_relative_rms"] for c in rec["candidates"]}
     assert sigma > 0 and scores[sigma] < scores[0.0]
     m = lt.normal / np.linalg.norm(lt.normal, axis=1, keepdims=True)
@@ -652,4 +661,9 @@ def test_normal_filter_chosen_by_validation_brings_the_normals_closer_to_the_tru
     auto, how = normal_filter_setting("auto", sv, lambda: lt)
     assert auto == sigma and how["chosen_by"] == "validation"
     one = LumitexelSet(**{**lt.__dict__, "image": np.zeros(lt.n_samples, np.int32)})
-    assert normal_filter_setting("auto", sv, lambda: one)[0] == 0.0  # no split: no filter
+    assert normal_filter_setting("auto", sv, lambda: one) == (0.0, {
+        "sigma": 0.0, "chosen_by": "not validated",
+        "reason": "split_samples: 1 image(s), at least 2 needed"})  # fmt: skip
+    # a model of a stage before the normal fit: nothing to filter, whatever the option
+    plain = SVBRDF(sv.labels, sv.bases, sv.weights)
+    assert normal_filter_setting("1.5", plain, lambda: lt)[1]["chosen_by"] == "no fitted normals"

@@ -9,6 +9,7 @@ from lumitexel.cli import _fit_options, _given, _options, _reconstruct_classes, 
 from lumitexel.errors import InputError
 from lumitexel.options import (
     STAGE_OPTIONS,
+    BakeOptions,
     ClusterOptions,
     NormalOptions,
     Options,
@@ -19,7 +20,7 @@ from lumitexel.options import (
     public_name,
 )
 
-ALL = (ResampleOptions, ClusterOptions, ProjectOptions, NormalOptions, ReportOptions)
+ALL = (ResampleOptions, ClusterOptions, ProjectOptions, NormalOptions, BakeOptions, ReportOptions)
 
 
 def test_validation_errors_name_the_field():

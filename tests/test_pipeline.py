@@ -117,8 +117,11 @@ def test_end_to_end_reconstruction(finished):
     how = json.loads((work / "model" / "model.json").read_text())["provenance"]["normal_filter"]
     assert man["parameters"] == {"normal_filter": "auto"}
     assert man["summary"]["normal_filter"] == how["sigma"]
-    if how["chosen_by"] == "validation":
+    if s["model_stage"] in ("NF", "NF0"):  # a model with fitted normals: validated
+        assert how["chosen_by"] == "validation"
         assert [c["sigma"] for c in how["candidates"]] == [0.0, 0.5, 1.0, 1.5]
+    else:  # built from a stage before the normal fit: nothing to filter
+        assert how == {"sigma": 0.0, "chosen_by": "no fitted normals"}
     assert "The model's normal map:" in page and s["normal_filter"] == how
     nf = s["normal_fit"]  # the normal stage's outcome, also stated in the report
     assert nf["iterations"] == 3 and nf["clustering_normals"] in ("mesh", "rushmeier", "fitted")

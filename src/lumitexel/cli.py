@@ -281,7 +281,7 @@ def _cmd_model(args) -> int:
     from .lumitexels import LumitexelSet
     from .model import build_model
     from .normals import FILTER_LUMITEXELS, normal_filter_setting
-    from .options import ModelOptions
+    from .options import ModelOptions, NormalOptions
     from .projection import SVBRDF
 
     opts = _options(args, ModelOptions)
@@ -313,9 +313,14 @@ def _cmd_model(args) -> int:
     prov = {"lumitexels": str(args.lumitexels.resolve()), "fit": str(args.fit.resolve()),
             "parameters": svbrdf.parameters}  # fmt: skip
     n_val = min(lt.n_lumitexels, FILTER_LUMITEXELS)
+    try:  # the fit's own normal-fit options, as it recorded them
+        fit_opts = NormalOptions(**NormalOptions.pick(svbrdf.parameters.get("normal_fit") or {}))
+    except InputError:  # recorded by another version: the defaults
+        fit_opts = NormalOptions()
     sigma, how = normal_filter_setting(
         opts.normal_filter, svbrdf,
         lambda: lt if n_val == lt.n_lumitexels else lt.subset(np.arange(n_val)),
+        fit_opts,
     )  # fmt: skip
     prov["normal_filter"] = how
     model = build_model(lt, svbrdf, mesh, size, provenance=prov, normal_filter=sigma)
@@ -442,6 +447,7 @@ def _cmd_export(args) -> int:
 def _reconstruct_classes() -> tuple:
     """The option classes of ``lumitexel reconstruct``, in the order of its flags."""
     from .options import (
+        BakeOptions,
         ClusterOptions,
         HeldoutOptions,
         NormalOptions,
@@ -454,7 +460,8 @@ def _reconstruct_classes() -> tuple:
     )
 
     return (ClusterOptions, ProjectOptions, ReconstructConfig, NormalOptions, RefineOptions,
-            ResampleOptions, PhotometricReadOptions, HeldoutOptions, ReportOptions)  # fmt: skip
+            ResampleOptions, PhotometricReadOptions, HeldoutOptions, BakeOptions,
+            ReportOptions)  # fmt: skip
 
 
 def _reconstruct_config(args):

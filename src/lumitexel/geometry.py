@@ -667,7 +667,11 @@ def lumitexel_spacing(points) -> float:
     return float(np.median(d[:, 1]))
 
 
-def filter_normals(points, frame_normal, normals, sigma: float) -> np.ndarray:
+#: Points per block of :func:`filter_normals` (its memory: the block's neighbour pairs).
+FILTER_BLOCK = 1 << 13
+
+
+def filter_normals(points, frame_normal, normals, sigma: float, block: int = FILTER_BLOCK):
     """Gaussian filter of a normal map's detail over the surface (the model's
     ``normal_filter``).
 
@@ -695,52 +699,39 @@ def filter_normals(points, frame_normal, normals, sigma: float) -> np.ndarray:
     sigma : float
         Standard deviation of the filter, in the units of ``points``; 0 returns
         ``normals`` unchanged.
+    block : int
+        Points whose neighbours are gathered at a time (memory in proportion to them
+        times their neighbours within ``3 sigma``; the result depends on it only through
+        the order of rounding).
 
     Returns
     -------
     (k, 3) float64
         Unit normals.
     """
+    from scipy.spatial import cKDTree
+
     n = np.asarray(normals, dtype=np.float64)
     if not sigma > 0.0 or n.shape[0] < 2:
         return n
-    m = np.asarray(frame_normal, dtype=np.float64)
-    return filter_with(neighbour_pairs(points, m, 3.0 * float(sigma)), m, n, sigma)
-
-
-def neighbour_pairs(points, frame_normal, radius: float):
-    """The pairs of :func:`filter_normals`: ``(i, j, d2)``, every pair ``i < j`` of points
-    (k, 3) closer than ``radius`` whose unit ``frame_normal`` rows lie within 60 degrees
-    of each other, and their squared distances (in a fixed order)."""
-    from scipy.spatial import cKDTree
-
     pts = np.asarray(points, dtype=np.float64)
-    pairs = cKDTree(pts).query_pairs(float(radius), output_type="ndarray")
-    i, j = pairs[:, 0], pairs[:, 1]
-    keep = np.einsum("ij,ij->i", frame_normal[i], frame_normal[j]) >= 0.5
-    i, j = i[keep], j[keep]
-    d = pts[i] - pts[j]
-    return i, j, np.einsum("ij,ij->i", d, d)
-
-
-def filter_with(pairs, frame_normal, normals, sigma: float) -> np.ndarray:
-    """:func:`filter_normals` over precomputed :func:`neighbour_pairs` (those farther
-    than ``3 sigma`` are left out, so one set of pairs serves every smaller ``sigma``)."""
-    n = np.asarray(normals, dtype=np.float64)
-    if not sigma > 0.0:
-        return n
-    m = frame_normal
-    i, j, d2 = pairs
-    near = d2 < (3.0 * float(sigma)) ** 2
-    i, j = i[near], j[near]
-    w = np.exp(-0.5 * d2[near] / float(sigma) ** 2)
+    m = np.asarray(frame_normal, dtype=np.float64)
     p = n - np.einsum("ij,ij->i", n, m)[:, None] * m
+    tree = cKDTree(pts)
+    out = np.empty_like(n)
     k = n.shape[0]
-    # each point itself with weight 1, each pair both ways, summed in a fixed order
-    idx = np.concatenate([np.arange(k), i, j])
-    ww = np.concatenate([np.ones(k), w, w])
-    acc = scatter_add(idx, ww[:, None] * np.concatenate([p, p[j], p[i]]), k)
-    acc /= scatter_add(idx, ww, k)[:, None]
-    acc -= np.einsum("ij,ij->i", acc, m)[:, None] * m
-    out = np.sqrt(np.maximum(1.0 - np.einsum("ij,ij->i", acc, acc), 0.0))[:, None] * m + acc
+    # blocks of points against the whole set: memory in the block's pairs, not all pairs
+    for a in range(0, k, int(block)):
+        b = min(a + int(block), k)
+        pr = cKDTree(pts[a:b]).sparse_distance_matrix(tree, 3.0 * float(sigma),
+                                                      output_type="ndarray")  # fmt: skip
+        i, j = pr["i"], pr["j"]  # i into the block, j into the set; i itself included
+        keep = np.einsum("ij,ij->i", m[a + i], m[j]) >= 0.5
+        i, j, d = i[keep], j[keep], pr["v"][keep]
+        w = np.exp(-0.5 * (d / float(sigma)) ** 2)
+        acc = scatter_add(i, w[:, None] * p[j], b - a) / scatter_add(i, w, b - a)[:, None]
+        mb = m[a:b]
+        acc -= np.einsum("ij,ij->i", acc, mb)[:, None] * mb
+        z = np.sqrt(np.maximum(1.0 - np.einsum("ij,ij->i", acc, acc), 0.0))
+        out[a:b] = z[:, None] * mb + acc
     return out / np.linalg.norm(out, axis=1, keepdims=True)

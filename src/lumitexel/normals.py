@@ -67,7 +67,7 @@ from .brdf.lafortune import stack_params
 from .clustering import Clustering, cluster
 from .errors import InputError
 from .fitting import fit_brdf
-from .geometry import filter_with, lumitexel_spacing, neighbour_pairs, unit_rows
+from .geometry import filter_normals, lumitexel_spacing, unit_rows
 from .kernels.normal_coupling import coupled_sweep, data_curvature
 from .kernels.normal_fit import FAILED, FEW, FITTED, KEPT, held_kernel, vp_kernel
 from .kernels.samples import CHUNK, chunks
@@ -115,6 +115,9 @@ SMOOTHNESS_GRID = (0.0, 0.03, 0.3, 3.0)
 HELD_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
 #: Standard deviations (lumitexel spacings) :func:`choose_normal_filter` tries besides 0.
 FILTER_GRID = (0.5, 1.0, 1.5)
+#: Relative drop of the validation error below which :func:`choose_normal_filter` keeps the
+#: weaker filter (0.1 %; the demo's choice gains 13 %, a rounding-level tie 3e-6).
+FILTER_MIN_GAIN = 1e-3
 #: ``normal_filter auto`` validates on at most this many lumitexels, the first ones of the
 #: set (what a chunked run reads from the start of its store).
 FILTER_LUMITEXELS = 200_000
@@ -500,9 +503,12 @@ def choose_normal_filter(lumitexels, svbrdf, options=None, grid=FILTER_GRID):
     ``normal_seed``: whole views or lights held out), filtered with every standard
     deviation of ``grid`` (in lumitexel spacings, :func:`lumitexel.geometry.lumitexel_spacing`)
     and without a filter, and each candidate predicts the held-out samples under its
-    filtered normals with the training fit's weights: what the model does, which renders
-    its filtered normal map with the fit's weights.  (Weights fitted again at the
-    filtered normals, or the cluster-prior blend of :func:`choose_held_strength`, chose
+    filtered normals with the training fit's weights (its NNLS weights at the re-fitted
+    normals, held across the candidates): what the model does, which renders its
+    filtered normal map with the fit's weights.  ``options``: the run's normal-fit
+    options (the split, ``s``, ``max_angle`` and the rest of :func:`normal_fit`'s).
+    (Weights fitted again at the filtered normals, or the cluster-prior blend of
+    :func:`choose_held_strength`, chose
     1-1.5 on the DiLiGenT cat, where a filter of 1 pixel makes the model's held-out
     relighting and its normals worse; these weights choose no filter there and 1.5 on the
     demo, whose true held-out views it improves: docs/normals.md.)
@@ -510,8 +516,8 @@ def choose_normal_filter(lumitexels, svbrdf, options=None, grid=FILTER_GRID):
     Returns
     -------
     sigma : float
-        The candidate with the lowest held-out relative RMS (0: no filter; ties: the
-        weaker filter).
+        The candidate with the lowest held-out relative RMS (0: no filter); a stronger
+        filter must lower it by :data:`FILTER_MIN_GAIN` at least.
     record : dict
         The split and every candidate's ``validation_relative_rms``.
     """
@@ -524,15 +530,16 @@ def choose_normal_filter(lumitexels, svbrdf, options=None, grid=FILTER_GRID):
     obs = float(np.sum(val.reflectance.astype(np.float64) ** 2))
     pos, mesh_n = tr.position, unit_rows(tr.normal)
     spacing = lumitexel_spacing(pos)
-    record = {"validation": split.summary(), "spacing": spacing, "candidates": []}
-    pairs = neighbour_pairs(pos, mesh_n, 3.0 * max(grid, default=0.0) * spacing)
+    record = {"validation": split.summary(), "train_lumitexels": int(tr.n_lumitexels),
+              "spacing": spacing, "candidates": []}  # fmt: skip
     best, best_rms = 0.0, math.inf
     for sigma in (0.0, *grid):
-        n = filter_with(pairs, mesh_n, nrm, sigma * spacing)
+        n = filter_normals(pos, mesh_n, nrm, sigma * spacing)
         sse = SetOps(replace_normals(val, n[vin])).sse(svbrdf.bases, labels[vin], w[vin])
         rms = math.sqrt(sse / obs) if obs > 0 else 0.0
         record["candidates"].append({"sigma": float(sigma), "validation_relative_rms": rms})
-        if rms < best_rms:  # strictly lower: ties keep the weaker filter
+        # a stronger filter only for a real gain: rounding-level differences keep the weaker
+        if rms < best_rms * (1.0 - FILTER_MIN_GAIN):
             best, best_rms = float(sigma), rms
     return best, record
 
@@ -545,24 +552,27 @@ def _validation_split(lumitexels, svbrdf, opts):
     return split, SVBRDF(svbrdf.labels[idx], svbrdf.bases, svbrdf.weights[idx])
 
 
-def normal_filter_setting(value, svbrdf, validation_set) -> tuple[float, dict]:
+def normal_filter_setting(value, svbrdf, validation_set, options=None) -> tuple[float, dict]:
     """The model's normal filter for the option ``value`` (a number, or ``"auto"``:
     :func:`choose_normal_filter` on ``validation_set()``, a callable giving the first
-    :data:`FILTER_LUMITEXELS` lumitexels of the fit's set with their samples).
+    :data:`FILTER_LUMITEXELS` lumitexels of the fit's set with their samples, with the
+    run's normal-fit ``options``).
 
     Returns ``(sigma, record)``: the standard deviation in lumitexel spacings and how it
-    was set (``chosen_by``; with ``auto`` the candidates' validation errors)."""
-    if value != "auto":
-        return float(value), {"sigma": float(value), "chosen_by": "option"}
+    was set (``chosen_by``: ``option``, ``validation`` with the candidates' errors, ``no
+    fitted normals`` (a model of a stage before the normal fit: nothing to filter) or
+    ``not validated`` (no split of whole views or lights, e.g. a single image))."""
     if svbrdf.normals is None:
         return 0.0, {"sigma": 0.0, "chosen_by": "no fitted normals"}
+    if value != "auto":
+        return float(value), {"sigma": float(value), "chosen_by": "option"}
     lt = validation_set()
     k = lt.n_lumitexels
     sub = SVBRDF(svbrdf.labels[:k], svbrdf.bases, svbrdf.weights[:k])
     try:
-        sigma, record = choose_normal_filter(lt, sub)
-    except InputError as exc:  # no split of whole views / lights (a single image)
-        return 0.0, {"sigma": 0.0, "chosen_by": f"no validation split ({exc})"}
+        sigma, record = choose_normal_filter(lt, sub, options)
+    except InputError as exc:
+        return 0.0, {"sigma": 0.0, "chosen_by": "not validated", "reason": str(exc)}
     return sigma, {"sigma": sigma, "chosen_by": "validation", "lumitexels": k, **record}
 
 

@@ -736,7 +736,7 @@ class RenderOptions(Options):
 
 
 #: Largest standard deviation (lumitexel spacings) of the model's normal filter.
-MAX_NORMAL_FILTER = 8.0
+MAX_NORMAL_FILTER = 3.0
 
 
 @dataclass

@@ -882,6 +882,7 @@ def _model(res_dir, sv, out, cfg, doc):
         cfg.model.normal_filter, sv,
         lambda: open_store(store).read(0, n_val) if store.is_dir()
         else lt if n_val == lt.n_lumitexels else lt.subset(np.arange(n_val)),
+        cfg.normal_fit,
     )  # fmt: skip
     model = build_model(lt, sv, mesh, size, normal_filter=sigma,
                         provenance={"capture": str(doc), "normal_filter": how})  # fmt: skip
