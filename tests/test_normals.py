@@ -654,16 +654,16 @@ def test_normal_filter_chosen_by_validation_brings_the_normals_closer_to_the_tru
     m = lt.normal / np.linalg.norm(lt.normal, axis=1, keepdims=True)
     filt = filter_normals(lt.position, m, sv.normals, sigma * lumitexel_spacing(lt.position))
     assert _angle(filt, vs.true_normals).mean() < 0.8 * _angle(sv.normals, vs.true_normals).mean()
-    assert normal_filter_setting("0.5", sv, lambda: lt) == (
+    assert normal_filter_setting("0.5", sv, lt.subset) == (
         0.5,
         {"sigma": 0.5, "chosen_by": "option"},
     )
-    auto, how = normal_filter_setting("auto", sv, lambda: lt)
+    auto, how = normal_filter_setting("auto", sv, lambda k: lt.subset(np.arange(k)))
     assert auto == sigma and how["chosen_by"] == "validation"
     one = LumitexelSet(**{**lt.__dict__, "image": np.zeros(lt.n_samples, np.int32)})
-    assert normal_filter_setting("auto", sv, lambda: one) == (0.0, {
+    assert normal_filter_setting("auto", sv, lambda k: one.subset(np.arange(k))) == (0.0, {
         "sigma": 0.0, "chosen_by": "not validated",
         "reason": "split_samples: 1 image(s), at least 2 needed"})  # fmt: skip
     # a model of a stage before the normal fit: nothing to filter, whatever the option
     plain = SVBRDF(sv.labels, sv.bases, sv.weights)
-    assert normal_filter_setting("1.5", plain, lambda: lt)[1]["chosen_by"] == "no fitted normals"
+    assert normal_filter_setting("1.5", plain, lt.subset)[1]["chosen_by"] == "no fitted normals"

@@ -280,7 +280,7 @@ def _cmd_model(args) -> int:
     from .geometry import atlas_uvs, load_mesh, read_obj
     from .lumitexels import LumitexelSet
     from .model import build_model
-    from .normals import FILTER_LUMITEXELS, normal_filter_setting
+    from .normals import normal_filter_setting
     from .options import ModelOptions, NormalOptions
     from .projection import SVBRDF
 
@@ -312,14 +312,13 @@ def _cmd_model(args) -> int:
             size = ModelOptions.check("texture_size", size, f"{summ}: texture_size")
     prov = {"lumitexels": str(args.lumitexels.resolve()), "fit": str(args.fit.resolve()),
             "parameters": svbrdf.parameters}  # fmt: skip
-    n_val = min(lt.n_lumitexels, FILTER_LUMITEXELS)
     try:  # the fit's own normal-fit options, as it recorded them
         fit_opts = NormalOptions(**NormalOptions.pick(svbrdf.parameters.get("normal_fit") or {}))
     except InputError:  # recorded by another version: the defaults
         fit_opts = NormalOptions()
     sigma, how = normal_filter_setting(
         opts.normal_filter, svbrdf,
-        lambda: lt if n_val == lt.n_lumitexels else lt.subset(np.arange(n_val)),
+        lambda k: lt.subset(np.arange(k)),
         fit_opts,
     )  # fmt: skip
     prov["normal_filter"] = how

@@ -44,6 +44,7 @@ __all__ = [
     "scatter_add",
     "filter_normals",
     "lumitexel_spacing",
+    "unit_rows",
 ]
 
 #: Ray offset relative to the mesh size (bounding-box diagonal).

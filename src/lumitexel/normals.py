@@ -116,7 +116,7 @@ HELD_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
 #: Standard deviations (lumitexel spacings) :func:`choose_normal_filter` tries besides 0.
 FILTER_GRID = (0.5, 1.0, 1.5)
 #: Relative drop of the validation error below which :func:`choose_normal_filter` keeps the
-#: weaker filter (0.1 %; the demo's choice gains 13 %, a rounding-level tie 3e-6).
+#: weaker filter (0.1 %; the demo's choice gains 13 %, a rounding-level tie 2.6e-6).
 FILTER_MIN_GAIN = 1e-3
 #: ``normal_filter auto`` validates on at most this many lumitexels, the first ones of the
 #: set (what a chunked run reads from the start of its store).
@@ -552,11 +552,11 @@ def _validation_split(lumitexels, svbrdf, opts):
     return split, SVBRDF(svbrdf.labels[idx], svbrdf.bases, svbrdf.weights[idx])
 
 
-def normal_filter_setting(value, svbrdf, validation_set, options=None) -> tuple[float, dict]:
+def normal_filter_setting(value, svbrdf, first, options=None) -> tuple[float, dict]:
     """The model's normal filter for the option ``value`` (a number, or ``"auto"``:
-    :func:`choose_normal_filter` on ``validation_set()``, a callable giving the first
-    :data:`FILTER_LUMITEXELS` lumitexels of the fit's set with their samples, with the
-    run's normal-fit ``options``).
+    :func:`choose_normal_filter` on ``first(k)``, a callable giving the first ``k``
+    lumitexels of the fit's set with their samples, ``k`` at most
+    :data:`FILTER_LUMITEXELS`, with the run's normal-fit ``options``).
 
     Returns ``(sigma, record)``: the standard deviation in lumitexel spacings and how it
     was set (``chosen_by``: ``option``, ``validation`` with the candidates' errors, ``no
@@ -566,8 +566,8 @@ def normal_filter_setting(value, svbrdf, validation_set, options=None) -> tuple[
         return 0.0, {"sigma": 0.0, "chosen_by": "no fitted normals"}
     if value != "auto":
         return float(value), {"sigma": float(value), "chosen_by": "option"}
-    lt = validation_set()
-    k = lt.n_lumitexels
+    k = min(int(svbrdf.labels.size), FILTER_LUMITEXELS)
+    lt = first(k)
     sub = SVBRDF(svbrdf.labels[:k], svbrdf.bases, svbrdf.weights[:k])
     try:
         sigma, record = choose_normal_filter(lt, sub, options)
@@ -1088,8 +1088,7 @@ def _recluster_rushmeier(ops, svbrdf, rush, mode, cp, proj, say, auto_samples=0)
 
 def replace_normals(lumitexels: LumitexelSet, normals) -> LumitexelSet:
     """A copy of the set with other normals (validated; the sample arrays are shared)."""
-    nrm = np.asarray(normals, dtype=np.float64)
-    nrm = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+    nrm = unit_rows(normals)
     return LumitexelSet(
         offsets=lumitexels.offsets,
         position=lumitexels.position,

@@ -72,7 +72,7 @@ from .geometry import atlas_uvs, load_mesh, read_obj, write_obj
 from .heldout import STAGE_NAMES, cluster_svbrdf, heldout_chain, select_stage
 from .lumitexels import LumitexelSet
 from .model import build_model
-from .normals import FILTER_LUMITEXELS, fit_normals, normal_filter_setting
+from .normals import fit_normals, normal_filter_setting
 from .options import (
     STAGES,
     PhotometricReadOptions,
@@ -877,11 +877,9 @@ def _model(res_dir, sv, out, cfg, doc):
         mesh = load_mesh(load_capture(doc).mesh)
         mesh.face_uvs = atlas_uvs(mesh)
         size = cfg.resample.texture_size
-    n_val = min(lt.n_lumitexels, FILTER_LUMITEXELS)
     sigma, how = normal_filter_setting(
         cfg.model.normal_filter, sv,
-        lambda: open_store(store).read(0, n_val) if store.is_dir()
-        else lt if n_val == lt.n_lumitexels else lt.subset(np.arange(n_val)),
+        lambda k: open_store(store).read(0, k) if store.is_dir() else lt.subset(np.arange(k)),
         cfg.normal_fit,
     )  # fmt: skip
     model = build_model(lt, sv, mesh, size, normal_filter=sigma,

@@ -97,6 +97,7 @@ from .clustering import (
 )
 from .errors import InputError
 from .fitting import INIT_EXPONENTS, FitResult, fit_problem, initial_from_sums
+from .geometry import unit_rows
 from .heldout import heldout_with, stage_sums
 from .kernels.lm import clamp_params, lm_solve, observed_fmax
 from .kernels.samples import BLOCK, CHUNK, Problem, accumulate, chunk_sums, chunks, init_gram
@@ -790,7 +791,7 @@ class ChunkedOps:
     def normals(self) -> np.ndarray:
         if self._nrm is None:
             return self.ch.store.per_lumitexel("normal")
-        return _unit(self._nrm)
+        return unit_rows(self._nrm)
 
     def positions(self) -> LumitexelSet:
         return self.ch.positions()
@@ -1189,11 +1190,6 @@ def heldout_chunked(ch: Chunked, cluster_options=None, project_options=None,
                             t0=t0)  # fmt: skip
     finally:
         shutil.rmtree(directory, ignore_errors=True)
-
-
-def _unit(normals):
-    nrm = np.asarray(normals, dtype=np.float64)
-    return nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
 
 
 def _refuse_normal_options(opts: NormalOptions):
