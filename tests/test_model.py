@@ -2,6 +2,7 @@
 
 import json
 
+import numba
 import numpy as np
 import pytest
 import trimesh
@@ -302,8 +303,17 @@ def test_filter_normals_matches_its_definition():
     got = filter_normals(pts, m, n, 0.7)
     np.testing.assert_allclose(got, _filter_brute(pts, m, n, 0.7), atol=1e-12)
     np.testing.assert_array_equal(filter_normals(pts, m, n, 0.0), n)
-    # blocks of points: the same to rounding
-    np.testing.assert_allclose(filter_normals(pts, m, n, 0.7, block=7), got, atol=1e-14)
+    # each point's sum runs in a fixed order: one thread gives the same bits
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        np.testing.assert_array_equal(filter_normals(pts, m, n, 0.7), got)
+    finally:
+        numba.set_num_threads(threads)
+    # a grid of many cells (sigma small against the sheet) and of one cell (large)
+    for sigma in (0.05, 0.2, 5.0):
+        np.testing.assert_allclose(filter_normals(pts, m, n, sigma),
+                                   _filter_brute(pts, m, n, sigma), atol=1e-12)  # fmt: skip
 
 
 def test_filter_normals_keeps_a_crease_and_lowers_noise():

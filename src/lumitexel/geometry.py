@@ -668,11 +668,67 @@ def lumitexel_spacing(points) -> float:
     return float(np.median(d[:, 1]))
 
 
-#: Points per block of :func:`filter_normals` (its memory: the block's neighbour pairs).
-FILTER_BLOCK = 1 << 13
+#: Cells of :func:`filter_normals`'s grid along an axis, at most (so a cell's integer key,
+#: the product of three such counts, stays far inside int64).
+FILTER_MAX_CELLS = 1 << 20
 
 
-def filter_normals(points, frame_normal, normals, sigma: float, block: int = FILTER_BLOCK):
+@nb.njit(cache=True, parallel=True)
+def _filter_kernel(pts, m, p, cell, dims, keys, sigma, out):
+    """:func:`filter_normals`'s sums over points sorted by their grid cell (``cell`` (k, 3),
+    ``keys`` (k,) its integer key, ascending): for every point, its neighbours within
+    ``3 sigma`` in the 27 cells around its own.  Each point's sum runs in a fixed order
+    (the cells, then the points), so the result does not depend on the thread count;
+    the sorted order keeps the neighbours' rows close in memory (4x faster than the same
+    loop over the unsorted points)."""
+    k = pts.shape[0]
+    r2 = 9.0 * sigma * sigma
+    inv = -0.5 / (sigma * sigma)
+    for i in nb.prange(k):
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        ws = 0.0
+        for x in range(max(cell[i, 0] - 1, 0), min(cell[i, 0] + 2, dims[0])):
+            for y in range(max(cell[i, 1] - 1, 0), min(cell[i, 1] + 2, dims[1])):
+                # the three cells along z are one run of the sorted keys
+                base = (x * dims[1] + y) * dims[2]
+                z0 = max(cell[i, 2] - 1, 0)
+                z1 = min(cell[i, 2] + 1, dims[2] - 1)
+                lo = np.searchsorted(keys, base + z0)
+                hi = np.searchsorted(keys, base + z1 + 1)
+                for j in range(lo, hi):
+                    dx = pts[j, 0] - pts[i, 0]
+                    dy = pts[j, 1] - pts[i, 1]
+                    dz = pts[j, 2] - pts[i, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 >= r2 and j != i:
+                        continue
+                    if m[i, 0] * m[j, 0] + m[i, 1] * m[j, 1] + m[i, 2] * m[j, 2] < 0.5:
+                        continue
+                    w = math.exp(inv * d2)
+                    ax += w * p[j, 0]
+                    ay += w * p[j, 1]
+                    az += w * p[j, 2]
+                    ws += w
+        ax /= ws
+        ay /= ws
+        az /= ws
+        dm = ax * m[i, 0] + ay * m[i, 1] + az * m[i, 2]
+        ax -= dm * m[i, 0]
+        ay -= dm * m[i, 1]
+        az -= dm * m[i, 2]
+        z = math.sqrt(max(1.0 - (ax * ax + ay * ay + az * az), 0.0))
+        vx = z * m[i, 0] + ax
+        vy = z * m[i, 1] + ay
+        vz = z * m[i, 2] + az
+        nv = math.sqrt(vx * vx + vy * vy + vz * vz)
+        out[i, 0] = vx / nv
+        out[i, 1] = vy / nv
+        out[i, 2] = vz / nv
+
+
+def filter_normals(points, frame_normal, normals, sigma: float):
     """Gaussian filter of a normal map's detail over the surface (the model's
     ``normal_filter``).
 
@@ -700,39 +756,29 @@ def filter_normals(points, frame_normal, normals, sigma: float, block: int = FIL
     sigma : float
         Standard deviation of the filter, in the units of ``points``; 0 returns
         ``normals`` unchanged.
-    block : int
-        Points whose neighbours are gathered at a time (memory in proportion to them
-        times their neighbours within ``3 sigma``; the result depends on it only through
-        the order of rounding).
 
     Returns
     -------
     (k, 3) float64
         Unit normals.
     """
-    from scipy.spatial import cKDTree
-
     n = np.asarray(normals, dtype=np.float64)
     if not sigma > 0.0 or n.shape[0] < 2:
         return n
-    pts = np.asarray(points, dtype=np.float64)
-    m = np.asarray(frame_normal, dtype=np.float64)
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    m = np.ascontiguousarray(frame_normal, dtype=np.float64)
     p = n - np.einsum("ij,ij->i", n, m)[:, None] * m
-    tree = cKDTree(pts)
+    # a grid of cells at least 3 sigma wide: every neighbour is in the 27 cells around
+    lo = pts.min(axis=0)
+    extent = pts.max(axis=0) - lo
+    width = np.maximum(3.0 * float(sigma), extent / FILTER_MAX_CELLS)
+    dims = (np.floor(extent / width).astype(np.int64) + 1).astype(np.int64)
+    cell = np.minimum(np.floor((pts - lo) / width).astype(np.int64), dims - 1)
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.argsort(key, kind="stable")
+    got = np.empty_like(n)
+    _filter_kernel(pts[order], m[order], p[order], cell[order], dims, key[order],
+                   float(sigma), got)  # fmt: skip
     out = np.empty_like(n)
-    k = n.shape[0]
-    # blocks of points against the whole set: memory in the block's pairs, not all pairs
-    for a in range(0, k, int(block)):
-        b = min(a + int(block), k)
-        pr = cKDTree(pts[a:b]).sparse_distance_matrix(tree, 3.0 * float(sigma),
-                                                      output_type="ndarray")  # fmt: skip
-        i, j = pr["i"], pr["j"]  # i into the block, j into the set; i itself included
-        keep = np.einsum("ij,ij->i", m[a + i], m[j]) >= 0.5
-        i, j, d = i[keep], j[keep], pr["v"][keep]
-        w = np.exp(-0.5 * (d / float(sigma)) ** 2)
-        acc = scatter_add(i, w[:, None] * p[j], b - a) / scatter_add(i, w, b - a)[:, None]
-        mb = m[a:b]
-        acc -= np.einsum("ij,ij->i", acc, mb)[:, None] * mb
-        z = np.sqrt(np.maximum(1.0 - np.einsum("ij,ij->i", acc, acc), 0.0))
-        out[a:b] = z[:, None] * mb + acc
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
+    out[order] = got
+    return out
