@@ -45,6 +45,7 @@ shadows (their fraction, our share of the error, our relative RMS were they blac
 from __future__ import annotations
 
 import argparse
+import json
 import time
 import warnings
 from dataclasses import replace
@@ -230,13 +231,18 @@ def main():
     ap.add_argument("--robust-clustering", nargs="+", default=["auto"],
                     choices=("auto", "warm", "fresh"), help="NormalOptions.robust_clustering, "
                     "one run per value (default auto: the library's)")  # fmt: skip
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a NormalOptions field of every run, e.g. pfa_warm_start=true "
+                    "(the value as JSON where it parses, else the string; repeatable)")  # fmt: skip
     ap.add_argument("--no-heldout", action="store_true")
     ap.add_argument("--budget", action="store_true", help="split the held-out error by "
                     "brightness and by the cast shadows of the training fit's height "
                     "field")  # fmt: skip
     args = ap.parse_args()
-    args.no = NormalOptions(**({} if args.round_pfa is None
-                               else {"round_pfa_lumitexels": args.round_pfa}))  # fmt: skip
+    extra = dict(_parse_set(t) for t in args.set)
+    if args.round_pfa is not None:
+        extra["round_pfa_lumitexels"] = args.round_pfa
+    args.no = NormalOptions.resolve(None, extra, where="--set")
     runs = [(q, c) for q in args.quantization for c in args.robust_clustering]
     args.co = {"weighting": args.weighting} if args.weighting else {}
     if args.subset_samples is not None:
@@ -288,6 +294,18 @@ def main():
                 [r["held_ours"] / r["held_ls"] for r in res])  # fmt: skip
             row(f"held-out rel. MAE, ours / Lambertian{tag(run)}",
                 [r["held_ours_mae"] / r["held_ls_mae"] for r in res])  # fmt: skip
+
+
+def _parse_set(text):
+    """``KEY=VALUE`` -> (key, value), the value as JSON where it parses (numbers, true /
+    false) and as the string otherwise."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise SystemExit(f"--set {text!r}: expected KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except ValueError:
+        return key, value
 
 
 def object_line(r, run):

@@ -217,6 +217,34 @@ def test_peak_bound_from_per_lumitexel_maxima_is_observed_fmax():
     assert lumitexel_fmax(m, [0, 1]) == np.inf
 
 
+def test_sample_brdf_values_by_their_definition():
+    """The kernel's ``r / u_z`` (largest channel, samples lit at ``u_z >= 0.1``) equals the
+    numpy form of its definition over gathered copies, for lumitexels in any order (the
+    values follow ``lum``'s order), some of them lit only at grazing angles."""
+    import lumitexel.kernels.lm as lm
+
+    brdfs = [Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0])]
+    lt = synthetic_lumitexels(brdfs, n_lumitexels=400, noise=0.02, seed=7).lumitexels
+    a, b = lt.offsets[0], lt.offsets[5]  # lumitexels 0-4 lit at u_z = 0.05 only
+    n = lt.normal[lt.sample_lumitexel()[a:b]].astype(np.float64)
+    t = np.cross(n, [0.0, 0.0, 1.0] if abs(n[0, 2]) < 0.9 else [1.0, 0.0, 0.0])
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    light = lt.light.copy()
+    light[a:b] = 0.05 * n + np.sqrt(1 - 0.05**2) * t
+    lt = dataclasses.replace(lt, light=light)
+    rng = np.random.default_rng(2)
+    lum = np.r_[3, 0, rng.permutation(np.arange(5, lt.n_lumitexels))[:150]]
+    own = np.repeat(lum, lt.counts[lum])
+    idx = np.concatenate([np.arange(lt.offsets[i], lt.offsets[i + 1]) for i in lum])
+    uz = np.sum(lt.light[idx].astype(np.float64) * lt.normal[own].astype(np.float64), axis=1)
+    keep = uz >= 0.1
+    want = lt.reflectance[idx[keep]].astype(np.float64).max(axis=1) / uz[keep]
+    assert 0 < keep.sum() < keep.size  # both sides of the cut occur
+    got = lm.sample_brdf_values(lt, lum)
+    np.testing.assert_allclose(got, want, rtol=1e-15, atol=0)
+    assert lm.sample_brdf_values(lt, lum[:0]).shape == (0,)
+
+
 def test_observed_fmax_over_blocks_is_the_one_pass_maximum():
     """``observed_fmax`` walks the lumitexels in chunks (memory flat in the samples): the
     same number as the one pass over all their values; no lumitexel at all: inf."""

@@ -37,6 +37,7 @@ from .kernels.samples import (
     BLOCK,
     CHUNK,
     Problem,
+    brdf_values_kernel,
     chunks,
     init_gram,
     lumitexel_errors_kernel,
@@ -357,11 +358,11 @@ def sample_maxima(lumitexels: LumitexelSet, chunk: int = CHUNK) -> np.ndarray:
         if s1 == s0:
             continue
         counts = np.diff(lt.offsets[a : b + 1])
-        own = np.repeat(np.arange(a, b), counts)
-        uz = np.einsum("ij,ij->i", lt.light[s0:s1].astype(np.float64), lt.normal[own])
-        keep = uz >= 0.1
-        vals = np.full(s1 - s0, -np.inf)
-        vals[keep] = lt.reflectance[s0:s1][keep].astype(np.float64).max(axis=1) / uz[keep]
+        vals, keep = np.empty(s1 - s0), np.empty(s1 - s0, dtype=np.bool_)
+        brdf_values_kernel(lt.offsets, lt.light, lt.normal, lt.reflectance,
+                           np.arange(a, b, dtype=np.int64), lt.offsets[a:b] - s0, 0.1,
+                           vals, keep)  # fmt: skip
+        vals[~keep] = -np.inf
         has = counts > 0
         starts = (lt.offsets[a:b] - s0)[has]
         out[a:b][has] = np.maximum.reduceat(vals, starts)

@@ -1089,10 +1089,17 @@ def _recluster_rushmeier(ops, svbrdf, rush, mode, cp, proj, say, auto_samples=0)
 def replace_normals(lumitexels: LumitexelSet, normals) -> LumitexelSet:
     """A copy of the set with other normals (validated; the sample arrays are shared)."""
     nrm = unit_rows(normals)
-    return LumitexelSet(
+    n = lumitexels.n_lumitexels
+    if nrm.shape != (n, 3):
+        raise InputError(f"normals of shape {nrm.shape}, expected ({n}, 3)")
+    if not np.all(np.isfinite(nrm)):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(nrm), axis=1))[0])
+        raise InputError(f"normal {bad} is not finite (or of length 0)")
+    # the other arrays are the (validated) set's own: only the normals are new
+    return LumitexelSet._derived(
         offsets=lumitexels.offsets,
         position=lumitexels.position,
-        normal=nrm,
+        normal=nrm.astype(np.float32),
         light=lumitexels.light,
         view=lumitexels.view,
         reflectance=lumitexels.reflectance,

@@ -50,7 +50,7 @@ from scipy.spatial import cKDTree
 
 from .brdf import from_json
 from .brdf.lafortune import Lafortune, bound_params, predict, stack_params
-from .clustering import Clustering, select_lumitexels
+from .clustering import Clustering, highlight_scores, select_from_scores, select_lumitexels
 from .constants import tol
 from .errors import InputError
 from .files import load_npy, read_json, save_npy, write_json
@@ -851,6 +851,7 @@ class SetOps:
     def __init__(self, lumitexels: LumitexelSet):
         self.lumitexels = lumitexels
         self._split = None  # ((fraction, seed), Split) of the prior's validation
+        self._scores = None  # the set's highlight scores, for select
 
     def validation_split(self, opts):
         """The prior's validation split (:func:`split_samples` with
@@ -899,8 +900,18 @@ class SetOps:
         return _project_all(self.lumitexels, labels, bases, basis_size, s, brdfs)
 
     def select(self, idx, size, seed) -> np.ndarray:
-        """Positions in ``idx`` of ``size`` of its lumitexels (:func:`select_lumitexels`)."""
-        return select_lumitexels(self.lumitexels.subset(idx), size, seed)
+        """Positions in ``idx`` of ``size`` of its lumitexels (:func:`select_lumitexels`).
+
+        The draw is :func:`select_from_scores` from the whole set's highlight scores,
+        computed once: each lumitexel's score is of its own samples, so these are the
+        scores of ``subset(idx)`` without copying its samples (the full-resolution
+        DiLiGenT cat's fit drew 24 such subsets, 8 s of its 122 s before)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if size >= idx.size:
+            return np.arange(idx.size, dtype=np.int64)
+        if self._scores is None:
+            self._scores = highlight_scores(self.lumitexels)
+        return select_from_scores(self._scores[idx], size, seed)
 
     def prior_validation(self, labels, bases, priors, cands, opts):
         """``(sse (len(cands),), held-out samples, split summary)``: every

@@ -449,6 +449,33 @@ def chunks(k, chunk):
         yield start, min(start + chunk, k)
 
 
+@nb.njit(cache=True, parallel=True)
+def brdf_values_kernel(offsets, light, normal, refl, lum, first, min_uz, out, keep):
+    """Per sample of lumitexels ``lum`` (sample ``first[i] + j`` of the output is sample
+    ``j`` of lumitexel ``lum[i]``): ``keep`` where ``u_z = l . n >= min_uz`` (float64)
+    and there ``out`` the largest channel of ``r`` over ``u_z``."""
+    for i in nb.prange(lum.shape[0]):
+        l = lum[i]
+        nx = np.float64(normal[l, 0])
+        ny = np.float64(normal[l, 1])
+        nz = np.float64(normal[l, 2])
+        o = first[i]
+        for k in range(offsets[l], offsets[l + 1]):
+            # the order of numpy's einsum "ij,ij->i" over 3 columns (x + z, then + y):
+            # the values of the numpy form it replaced, bit for bit
+            uz = np.float64(light[k, 0]) * nx + np.float64(light[k, 2]) * nz
+            uz += np.float64(light[k, 1]) * ny
+            ok = uz >= min_uz
+            keep[o] = ok
+            if ok:
+                r = max(max(np.float64(refl[k, 0]), np.float64(refl[k, 1])),
+                        np.float64(refl[k, 2]))  # fmt: skip
+                out[o] = r / uz
+            else:
+                out[o] = 0.0
+            o += 1
+
+
 def sample_index(lt, lum):
     """Indices of the samples of lumitexels ``lum`` (k,), in order: (sum counts[lum],) int."""
     counts = lt.counts[lum]
