@@ -119,22 +119,24 @@ def test_predict_samples_matches_per_row_evaluation():
     assert mad_scale(r) == pytest.approx(median_abs_deviation(r, scale="normal"), rel=1e-3)
 
 
-def test_keep_mask_over_blocks_equals_the_whole_set_ranks():
-    """``_keep_mask`` ranks each lumitexel's samples over blocks of lumitexels: the mask of
-    one stable sort over the whole set (weights with ties, blocks ending inside it)."""
+def test_keep_mask_equals_the_whole_set_ranks():
+    """``_keep_mask`` ranks each lumitexel's samples in its own segment (a numba kernel):
+    the mask of one stable numpy sort over the whole set (weights with ties and NaN,
+    lumitexels with fewer samples than ``min_keep``)."""
     from lumitexel.robust import LEAVE_OUT, _keep_mask
 
     lt = lumitexels(sphere(size=12, k=8, corrupt=False))
     rng = np.random.default_rng(4)
     w = np.round(rng.uniform(0.0, 1.0, lt.n_samples), 1)  # ties in every lumitexel
+    w[rng.choice(lt.n_samples, 20, replace=False)] = np.nan  # sorted last, as numpy does
     owner = lt.sample_lumitexel()
     order = np.lexsort((-w, owner))
     rank = np.empty(lt.n_samples, dtype=np.int64)
     rank[order] = np.arange(lt.n_samples) - lt.offsets[owner[order]]
-    for min_keep in (1, 3):
+    assert lt.counts.min() < 7 < lt.counts.max()
+    for min_keep in (1, 3, 7):
         want = (w >= LEAVE_OUT) | (rank < min_keep)
-        for block in (5, 1 << 17):
-            np.testing.assert_array_equal(_keep_mask(lt, w, min_keep, block), want)
+        np.testing.assert_array_equal(_keep_mask(lt, w, min_keep), want)
 
 
 def test_light_scales_exact_for_a_known_model():

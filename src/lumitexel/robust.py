@@ -49,7 +49,7 @@ from .brdf.lafortune import predict, stack_params
 from .clustering import cluster
 from .depth import cast_shadows
 from .errors import InputError
-from .kernels.samples import CHUNK, chunks
+from .kernels.samples import CHUNK, chunks, segment_top
 from .lumitexels import LumitexelSet
 from .normals import fit_normals, replace_normals, round_projection
 from .options import ClusterOptions, NormalOptions, ProjectOptions
@@ -206,19 +206,13 @@ def robust_weights(r, kind: str = "tukey", scale: float | None = None) -> np.nda
     return 1.0 / (1.0 + u * u)
 
 
-def _keep_mask(lt: LumitexelSet, w, min_keep: int, chunk: int = CHUNK) -> np.ndarray:
-    """``w >= LEAVE_OUT``, plus each lumitexel's ``min_keep`` highest-weight samples (the
-    ranks within each lumitexel, ``chunk`` lumitexels at a time: a stable sort, so the
-    same ranks as over the whole set, with its temporaries a chunk's size)."""
-    keep = np.asarray(w) >= LEAVE_OUT
-    for a, b in chunks(lt.n_lumitexels, chunk):
-        s0, s1 = int(lt.offsets[a]), int(lt.offsets[b])
-        counts = np.diff(lt.offsets[a : b + 1])
-        owner = np.repeat(np.arange(b - a), counts)
-        order = np.lexsort((-np.asarray(w[s0:s1]), owner))
-        rank = np.empty(s1 - s0, dtype=np.int64)
-        rank[order] = np.arange(s1 - s0) - (lt.offsets[a:b] - s0)[owner[order]]
-        keep[s0:s1] |= rank < min_keep
+def _keep_mask(lt: LumitexelSet, w, min_keep: int) -> np.ndarray:
+    """``w >= LEAVE_OUT``, plus each lumitexel's ``min_keep`` highest-weight samples (ties:
+    the earlier sample; the ranks of a stable sort within each lumitexel, by a numba
+    kernel over the CSR segments: no temporaries of the set's size)."""
+    w = np.ascontiguousarray(w, dtype=np.float64)
+    keep = w >= LEAVE_OUT
+    segment_top(lt.offsets, w, int(min_keep), keep)
     return keep
 
 

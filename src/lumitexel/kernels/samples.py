@@ -476,6 +476,25 @@ def brdf_values_kernel(offsets, light, normal, refl, lum, first, min_uz, out, ke
             o += 1
 
 
+@nb.njit(cache=True, parallel=True)
+def segment_top(offsets, w, k, keep):
+    """Set ``keep[i]`` for the ``k`` largest ``w`` of every segment
+    ``offsets[l]:offsets[l + 1]`` (ties: the earlier sample first; NaN last), as the
+    ranks of one stable sort by (segment, ``-w``) give them."""
+    for l in nb.prange(offsets.shape[0] - 1):
+        s0, s1 = offsets[l], offsets[l + 1]
+        if s1 - s0 <= k:
+            for i in range(s0, s1):
+                keep[i] = True
+            continue
+        key = np.empty(s1 - s0)
+        for i in range(s0, s1):
+            key[i - s0] = -w[i] if w[i] == w[i] else np.inf
+        order = np.argsort(key, kind="mergesort")
+        for j in range(k):
+            keep[s0 + order[j]] = True
+
+
 def sample_index(lt, lum):
     """Indices of the samples of lumitexels ``lum`` (k,), in order: (sum counts[lum],) int."""
     counts = lt.counts[lum]
