@@ -234,6 +234,9 @@ def main():
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a NormalOptions field of every run, e.g. pfa_warm_start=true "
                     "(the value as JSON where it parses, else the string; repeatable)")  # fmt: skip
+    ap.add_argument("--project-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a ProjectOptions field of every run's projections, e.g. "
+                    "pfa_samples=500000 (as --set; repeatable)")  # fmt: skip
     ap.add_argument("--no-heldout", action="store_true")
     ap.add_argument("--budget", action="store_true", help="split the held-out error by "
                     "brightness and by the cast shadows of the training fit's height "
@@ -248,7 +251,9 @@ def main():
     if args.subset_samples is not None:
         args.co["subset_samples"] = args.subset_samples
     args.co = args.co or None
-    args.po = {"validation_pfa": True} if args.validation_pfa else None
+    args.po = {"validation_pfa": True} if args.validation_pfa else {}
+    args.po.update(_parse_set(t) for t in args.project_set)
+    args.po = args.po or None
     folders = []
     for obj in args.objects:
         f = ROOT / f"{obj}PNG"
