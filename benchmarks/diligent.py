@@ -27,6 +27,10 @@ are compared in one run: the way of reading the 8-bit codes
 rounds' clustering (``NormalOptions.robust_clustering``; ``auto`` warm-starts on these
 single-view sets, ``fresh`` clusters from scratch as before).
 
+``--set KEY=VALUE`` (a ``NormalOptions`` field) and ``--project-set KEY=VALUE`` (a
+``ProjectOptions`` field, e.g. ``pfa_samples=500000``) change every run's fit, for
+comparing a setting against the defaults in two runs.
+
 ``--stride K`` keeps the pixels with ``row % K == 0`` and ``column % K == 0`` (K^2 fewer)
 for quick runs; ``--robust``, ``--shadows`` and ``--min-code`` select the robust fit, the
 cast shadows of the integrated depth and the dark-sample handling (docs/robust-fitting.md).
