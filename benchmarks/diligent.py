@@ -49,13 +49,13 @@ shadows (their fraction, our share of the error, our relative RMS were they blac
 from __future__ import annotations
 
 import argparse
-import json
 import time
 import warnings
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from _cli import parse_set
 
 from lumitexel.baselines import woodham
 from lumitexel.depth import cast_shadows
@@ -246,17 +246,20 @@ def main():
                     "brightness and by the cast shadows of the training fit's height "
                     "field")  # fmt: skip
     args = ap.parse_args()
-    extra = dict(_parse_set(t) for t in args.set)
+    extra = dict(parse_set(t) for t in args.set)
     if args.round_pfa is not None:
         extra["round_pfa_lumitexels"] = args.round_pfa
-    args.no = NormalOptions.resolve(None, extra, where="--set")
+    try:
+        args.no = NormalOptions.resolve(None, extra, where="--set")
+    except (TypeError, ValueError) as exc:
+        raise SystemExit(f"--set: {exc}") from None
     runs = [(q, c) for q in args.quantization for c in args.robust_clustering]
     args.co = {"weighting": args.weighting} if args.weighting else {}
     if args.subset_samples is not None:
         args.co["subset_samples"] = args.subset_samples
     args.co = args.co or None
     args.po = {"validation_pfa": True} if args.validation_pfa else {}
-    args.po.update(_parse_set(t) for t in args.project_set)
+    args.po.update(parse_set(t) for t in args.project_set)
     args.po = args.po or None
     folders = []
     for obj in args.objects:
@@ -303,18 +306,6 @@ def main():
                 [r["held_ours"] / r["held_ls"] for r in res])  # fmt: skip
             row(f"held-out rel. MAE, ours / Lambertian{tag(run)}",
                 [r["held_ours_mae"] / r["held_ls_mae"] for r in res])  # fmt: skip
-
-
-def _parse_set(text):
-    """``KEY=VALUE`` -> (key, value), the value as JSON where it parses (numbers, true /
-    false) and as the string otherwise."""
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise SystemExit(f"--set {text!r}: expected KEY=VALUE")
-    try:
-        return key, json.loads(value)
-    except ValueError:
-        return key, value
 
 
 def object_line(r, run):

@@ -26,6 +26,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+from _cli import parse_set
 
 
 def main():
@@ -44,7 +45,7 @@ def main():
                     help="a configuration key (public name, e.g. robust=off) for the refined "
                          "runs only; repeatable")  # fmt: skip
     args = ap.parse_args()
-    args.extra = dict(_parse_set(s) for s in args.set)
+    args.extra = dict(parse_set(s) for s in args.set)
     from lumitexel.demo import run_demo
     from lumitexel.model import Model
 
@@ -78,20 +79,6 @@ def main():
     if args.bust:
         bust(args, runs)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
-
-
-def _parse_set(text):
-    """``KEY=VALUE`` -> (key, value), the value as JSON where it parses (numbers, true /
-    false) and as the string otherwise."""
-    import json
-
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise SystemExit(f"--set {text!r}: expected KEY=VALUE")
-    try:
-        return key, json.loads(value)
-    except ValueError:
-        return key, value
 
 
 def bust(args, runs):

@@ -188,6 +188,17 @@ def test_subset_bound_by_samples():
     assert tiny.history[0]["lumitexels"] == 2 * 2 * 10
 
 
+def _lit_at_grazing(lt, k):
+    """The set with every sample of its first ``k`` lumitexels lit at ``u_z = 0.05``."""
+    a, b = lt.offsets[0], lt.offsets[k]
+    n = lt.normal[lt.sample_lumitexel()[a:b]].astype(np.float64)
+    t = np.cross(n, [0.0, 0.0, 1.0] if abs(n[0, 2]) < 0.9 else [1.0, 0.0, 0.0])
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    light = lt.light.copy()
+    light[a:b] = 0.05 * n + np.sqrt(1 - 0.05**2) * t
+    return dataclasses.replace(lt, light=light)
+
+
 def test_peak_bound_from_per_lumitexel_maxima_is_observed_fmax():
     """``lumitexel_fmax`` of :func:`sample_maxima` (computed once per set, in chunks) is
     ``observed_fmax`` of the lumitexels (its numpy pass over their samples) for any subset,
@@ -204,13 +215,7 @@ def test_peak_bound_from_per_lumitexel_maxima_is_observed_fmax():
         idx = np.sort(rng.choice(lt.n_lumitexels, k, replace=False))
         assert lumitexel_fmax(m, idx) == observed_fmax(lt, idx)
     # lumitexels 0 and 1 lit at grazing angles only (u_z = 0.05): no sample bounds them
-    a, b = lt.offsets[0], lt.offsets[2]
-    n = lt.normal[lt.sample_lumitexel()[a:b]].astype(np.float64)
-    t = np.cross(n, [0.0, 0.0, 1.0] if abs(n[0, 2]) < 0.9 else [1.0, 0.0, 0.0])
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    light = lt.light.copy()
-    light[a:b] = 0.05 * n + np.sqrt(1 - 0.05**2) * t
-    lt = dataclasses.replace(lt, light=light)
+    lt = _lit_at_grazing(lt, 2)
     m = sample_maxima(lt, chunk=97)
     for idx in ([0], [0, 1], [0, 1, 7], np.arange(1200)):
         assert lumitexel_fmax(m, idx) == observed_fmax(lt, np.asarray(idx))
@@ -225,13 +230,7 @@ def test_sample_brdf_values_by_their_definition():
 
     brdfs = [Lafortune.modified_phong([0.5, 0.1, 0.1], [20.0])]
     lt = synthetic_lumitexels(brdfs, n_lumitexels=400, noise=0.02, seed=7).lumitexels
-    a, b = lt.offsets[0], lt.offsets[5]  # lumitexels 0-4 lit at u_z = 0.05 only
-    n = lt.normal[lt.sample_lumitexel()[a:b]].astype(np.float64)
-    t = np.cross(n, [0.0, 0.0, 1.0] if abs(n[0, 2]) < 0.9 else [1.0, 0.0, 0.0])
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    light = lt.light.copy()
-    light[a:b] = 0.05 * n + np.sqrt(1 - 0.05**2) * t
-    lt = dataclasses.replace(lt, light=light)
+    lt = _lit_at_grazing(lt, 5)  # lumitexels 0-4 lit at u_z = 0.05 only
     rng = np.random.default_rng(2)
     lum = np.r_[3, 0, rng.permutation(np.arange(5, lt.n_lumitexels))[:150]]
     own = np.repeat(lum, lt.counts[lum])
