@@ -169,6 +169,31 @@ def test_ray_plane_hits_match_the_closed_form():
     np.testing.assert_array_equal(occ, [False, True])
 
 
+def test_many_rays_on_threads_equal_one_thread():
+    """Above ``PARALLEL_RAYS`` rays per thread the casts run in contiguous parts on
+    threads: the same hits, bit for bit, as numba's thread count 1 (one Embree call);
+    misses included."""
+    import numba
+
+    from lumitexel.geometry import PARALLEL_RAYS
+
+    rc = Raycaster(_icosphere(1.0, sub=4))
+    k = 3 * PARALLEL_RAYS + 17
+    rng = np.random.default_rng(8)
+    o = np.tile([0.0, 0.0, 3.0], (k, 1)) + 0.01 * rng.normal(size=(k, 3))
+    d = np.c_[0.5 * rng.normal(size=(k, 2)), -np.ones(k)]  # about a third miss
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        one = rc.intersect(o, d)
+    finally:
+        numba.set_num_threads(threads)
+    many = rc.intersect(o, d)
+    assert 0 < np.mean(one[1] < 0) < 0.9
+    for a, b in zip(one, many, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_ray_sphere_hits_bracketed_by_the_closed_form():
     r, c = 1.7, np.array([0.4, -0.2, 0.9])
     mesh = _icosphere(r, sub=4, centre=c)

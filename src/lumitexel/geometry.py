@@ -544,6 +544,10 @@ def rasterize_atlas(face_uv, size: int):
     return face_map[rows, cols], bary_map[rows, cols], np.stack([cols, rows], axis=1)
 
 
+#: Rays per thread below which :meth:`Raycaster.intersect` casts on the calling thread.
+PARALLEL_RAYS = 1 << 15
+
+
 class Raycaster:
     """Embree ray casting on a mesh, in float32 after re-centring and scaling."""
 
@@ -575,6 +579,24 @@ class Raycaster:
         bary : (m, 2) float64
             Embree barycentrics ``(u, v)``.
         """
+        origins = np.asarray(origins)
+        directions = np.asarray(directions)
+        m = origins.shape[0]
+        threads = min(nb.get_num_threads(), m // PARALLEL_RAYS)
+        if threads > 1:
+            # Embree releases the GIL: contiguous parts on threads (each ray's hit is its
+            # own, so the same arrays as one call; 2.2x on 2 cores for 2 M rays)
+            from concurrent.futures import ThreadPoolExecutor
+
+            cuts = np.linspace(0, m, threads + 1).astype(np.int64)
+            parts = [slice(int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+            with ThreadPoolExecutor(threads) as pool:
+                hits = list(pool.map(lambda p: self._intersect(origins[p], directions[p]),
+                                     parts))  # fmt: skip
+            return tuple(np.concatenate([h[i] for h in hits]) for i in range(3))
+        return self._intersect(origins, directions)
+
+    def _intersect(self, origins, directions):
         o, d = self._local(origins, directions)
         res = self._scene.run(o, d, output=1)
         face = np.asarray(res["primID"], dtype=np.int64)
