@@ -585,7 +585,7 @@ class Raycaster:
         threads = min(nb.get_num_threads(), m // PARALLEL_RAYS)
         if threads > 1:
             # Embree releases the GIL: contiguous parts on threads (each ray's hit is its
-            # own, so the same arrays as one call; 2.2x on 2 cores for 2 M rays)
+            # own, so the same arrays as one call; 1.6x on 2 cores for 2 M rays)
             from concurrent.futures import ThreadPoolExecutor
 
             cuts = np.linspace(0, m, threads + 1).astype(np.int64)

@@ -176,7 +176,8 @@ class LumitexelSet:
     def _derived(cls, **fields) -> LumitexelSet:
         """A set made of a validated set's arrays (rows selected, or shared) without
         validating them again: what :meth:`__init__` would check holds by construction
-        (the cat's fit built 47 sets, 4.1 of its 122 s in their validation).  Every
+        (under cProfile the full-resolution DiLiGenT cat's fit spent 4.1 of 122 s
+        validating the 47 sets it built).  Every
         field must be given, each already of its dtype and contiguous."""
         out = object.__new__(cls)
         for f in dataclasses.fields(cls):

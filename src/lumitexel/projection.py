@@ -905,7 +905,7 @@ class SetOps:
         The draw is :func:`select_from_scores` from the whole set's highlight scores,
         computed once: each lumitexel's score is of its own samples, so these are the
         scores of ``subset(idx)`` without copying its samples (the full-resolution
-        DiLiGenT cat's fit drew 24 such subsets, 8 s of its 122 s before)."""
+        DiLiGenT cat's fit copied and scored 24 such subsets before)."""
         idx = np.asarray(idx, dtype=np.int64)
         if size >= idx.size:
             return np.arange(idx.size, dtype=np.int64)
