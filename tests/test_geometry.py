@@ -177,6 +177,8 @@ def test_many_rays_on_threads_equal_one_thread():
 
     from lumitexel.geometry import PARALLEL_RAYS
 
+    if numba.get_num_threads() < 2:
+        pytest.skip("one thread: the threaded casts are not taken")
     rc = Raycaster(_icosphere(1.0, sub=4))
     k = 3 * PARALLEL_RAYS + 17
     rng = np.random.default_rng(8)

@@ -103,8 +103,8 @@ def test_end_to_end_reconstruction(finished):
     # the validated cluster prior (docs/projection.md) may pull F's weights to the cluster
     # BRDF's blend in the PFA basis (an NNLS fit of the cluster BRDF over 576 direction
     # pairs), which is not the cluster BRDF itself: F can then exceed C by that blend's
-    # misfit. Measured 1.00-1.02x C until session 17, 1.024x with session 18's packages
-    # (numpy 2.4.6, numba 0.68.1; prior 100): the bound is twice that
+    # misfit. Below 1.02x C on the earlier machine (that bound passed there), 1.024x with
+    # session 18's packages (numpy 2.4.6, numba 0.68.1; prior 100): the bound is twice that
     fitted = [st["train"]["rms"] for st in ho["stages"][:4]]
     f_choice = ho["stages"][2].get("choices", {})
     assert fitted[0] > fitted[1] and "cluster_prior" in f_choice

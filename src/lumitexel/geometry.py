@@ -794,7 +794,7 @@ def filter_normals(points, frame_normal, normals, sigma: float):
     lo = pts.min(axis=0)
     extent = pts.max(axis=0) - lo
     width = np.maximum(3.0 * float(sigma), extent / FILTER_MAX_CELLS)
-    dims = (np.floor(extent / width).astype(np.int64) + 1).astype(np.int64)
+    dims = np.floor(extent / width).astype(np.int64) + 1
     cell = np.minimum(np.floor((pts - lo) / width).astype(np.int64), dims - 1)
     key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     order = np.argsort(key, kind="stable")
