@@ -22,7 +22,7 @@ import numba as nb
 import numpy as np
 
 from .nnls import NEGLIGIBLE, drop_negligible, full_rank, nnls_work, solve_nonnegative
-from .samples import BATCH, batch_buffers, batch_normal_eqs, gather
+from .samples import BATCH, batch_buffers, batch_normal_eqs, gather, normal_eq_rows
 
 #: Lumitexels per block of the projection kernel.
 PBLOCK = 128
@@ -40,7 +40,7 @@ def block_normal_eqs(offsets, normal, light, view, refl, lum, basis, alpha, star
     uz, dxy, zz, hm, obs, owner, bufs, _pred = batch_buffers()
     predall = np.empty((nbas, 3, BATCH))
     sums = np.empty((nbas + 1, BATCH))
-    tmp = np.empty(BATCH)
+    prod = np.empty((normal_eq_rows(nbas), BATCH))
     gacc = np.zeros((PBLOCK, nbas, nbas))
     hacc = np.zeros((PBLOCK, nbas))
     racc = np.zeros(PBLOCK)
@@ -52,7 +52,7 @@ def block_normal_eqs(offsets, normal, light, view, refl, lum, basis, alpha, star
             t = gather(light, view, normal, refl, i, l, t, uz, dxy, zz, hm, obs)
             if t == BATCH or (i == offsets[l + 1] - 1 and ii == stop - 1):
                 batch_normal_eqs(basis, alpha, t, uz, dxy, zz, hm, obs, owner, bufs, predall,
-                                 sums, tmp, gacc, hacc, racc)  # fmt: skip
+                                 sums, prod, gacc, hacc, racc)  # fmt: skip
                 t = 0
     return gacc, hacc, racc
 

@@ -80,6 +80,9 @@ def batch_channel(params, c, m, uz, dxy, zz, hm, pred, jac, row0, want_j, bb, lb
     Vectorized over the batch: the lobe powers use :mod:`lumitexel.kernels.vecmath`.
     ``b^N`` is computed as ``b^(N-1) b`` so that ``dl/dCx = N b^(N-1) dxy`` needs no
     division.  Rows ``row0 .. row0 + pc - 1`` of ``jac`` receive the derivatives.
+    Each loop has no branch on ``want_j`` inside it (a loop-invariant test in the loop
+    body cost a third of the time: 3.2 against 2.3 ns per sample and lobe).  ``s2``
+    holds the lobe's mask (1 where its base ``b`` is above :data:`B_MIN`, else 0).
     """
     rho = params[c, 0]
     nl = (params.shape[1] - 1) // 3
@@ -94,21 +97,27 @@ def batch_channel(params, c, m, uz, dxy, zz, hm, pred, jac, row0, want_j, bb, lb
         ne = params[c, 3 + 3 * k]
         for i in range(m):
             b = cx * dxy[i] + cz * zz[i]
-            bb[i] = b if b > B_MIN else 1.0
-        vlog(bb, lb, s1, s2, m)
+            ok = b > B_MIN
+            bb[i] = b if ok else 1.0
+            s2[i] = 1.0 if ok else 0.0
+        vlog(bb, lb, s1, xx, m)
+        nm1 = ne - 1.0
         for i in range(m):
-            xx[i] = min((ne - 1.0) * lb[i], EXP_MAX)
+            xx[i] = min(nm1 * lb[i], EXP_MAX)
         vexp(xx, vob, s1, m)
-        for i in range(m):
-            b = cx * dxy[i] + cz * zz[i]
-            v1 = vob[i] if b > B_MIN else 0.0  # b^(N-1)
-            val = v1 * bb[i]
-            pred[i] += val
-            if want_j:
+        if want_j:
+            jx, jz, jn = jac[row0 + 1 + 3 * k], jac[row0 + 2 + 3 * k], jac[row0 + 3 + 3 * k]
+            for i in range(m):
+                v1 = vob[i] * s2[i]  # b^(N-1), 0 where the lobe is off
+                val = v1 * bb[i]
+                pred[i] += val
                 t = uz[i] * hm[i]
-                jac[row0 + 1 + 3 * k, i] = ne * v1 * dxy[i] * t
-                jac[row0 + 2 + 3 * k, i] = ne * v1 * zz[i] * t
-                jac[row0 + 3 + 3 * k, i] = val * lb[i] * t
+                jx[i] = ne * v1 * dxy[i] * t
+                jz[i] = ne * v1 * zz[i] * t
+                jn[i] = val * lb[i] * t
+        else:
+            for i in range(m):
+                pred[i] += vob[i] * s2[i] * bb[i]
     for i in range(m):
         pred[i] *= uz[i] * hm[i]
 
@@ -150,8 +159,70 @@ def batch_blend(params, blend, owner, m, uz, dxy, zz, hm, pred, predq, tq, jac, 
 
 
 @nb.njit(cache=True, fastmath=FASTMATH)
+def gram_tiled(wjac, jac, rows, n, m, hb):
+    """``hb[a, b] += sum_i wjac[a, i] jac[b, i]`` for ``a = rows[x]``, ``b = rows[y]``,
+    ``y >= x`` (``rows`` ascending, its first ``n`` entries), over the batch's ``m``
+    samples.
+
+    In tiles of 4 x 4 rows: 16 sums per pass over the samples, each row loaded once per
+    tile, instead of one dot product (two loads per multiply-add) per entry.  A diagonal
+    tile also adds its entries below the diagonal (``y < x``), which no caller reads.
+    """
+    n4 = n - n % 4
+    for x in range(0, n4, 4):
+        a0, a1, a2, a3 = rows[x], rows[x + 1], rows[x + 2], rows[x + 3]
+        for y in range(x, n4, 4):
+            b0, b1, b2, b3 = rows[y], rows[y + 1], rows[y + 2], rows[y + 3]
+            s00 = s01 = s02 = s03 = s10 = s11 = s12 = s13 = 0.0
+            s20 = s21 = s22 = s23 = s30 = s31 = s32 = s33 = 0.0
+            for i in range(m):
+                u0, u1, u2, u3 = wjac[a0, i], wjac[a1, i], wjac[a2, i], wjac[a3, i]
+                v0, v1, v2, v3 = jac[b0, i], jac[b1, i], jac[b2, i], jac[b3, i]
+                s00 += u0 * v0
+                s01 += u0 * v1
+                s02 += u0 * v2
+                s03 += u0 * v3
+                s10 += u1 * v0
+                s11 += u1 * v1
+                s12 += u1 * v2
+                s13 += u1 * v3
+                s20 += u2 * v0
+                s21 += u2 * v1
+                s22 += u2 * v2
+                s23 += u2 * v3
+                s30 += u3 * v0
+                s31 += u3 * v1
+                s32 += u3 * v2
+                s33 += u3 * v3
+            hb[a0, b0] += s00
+            hb[a0, b1] += s01
+            hb[a0, b2] += s02
+            hb[a0, b3] += s03
+            hb[a1, b0] += s10
+            hb[a1, b1] += s11
+            hb[a1, b2] += s12
+            hb[a1, b3] += s13
+            hb[a2, b0] += s20
+            hb[a2, b1] += s21
+            hb[a2, b2] += s22
+            hb[a2, b3] += s23
+            hb[a3, b0] += s30
+            hb[a3, b1] += s31
+            hb[a3, b2] += s32
+            hb[a3, b3] += s33
+    for x in range(n):  # the pairs with a row past the last whole tile
+        a = rows[x]
+        for y in range(max(x, n4), n):
+            b = rows[y]
+            acc = 0.0
+            for i in range(m):
+                acc += wjac[a, i] * jac[b, i]
+            hb[a, b] += acc
+
+
+@nb.njit(cache=True, fastmath=FASTMATH)
 def batch_sums(params, blend, hetero, wparams, floor, alpha, mode, m, uz, dxy, zz, hm, obs, w,
-               owner, bufs, jac, wjac, pred, predq, tq, me, hb, gb, glb):  # fmt: skip
+               owner, bufs, jac, wjac, pred, predq, tq, me, hb, gb, glb, rows):  # fmt: skip
     """chi, g, h (and per-lumitexel gradients) of one batch of ``m`` samples."""
     pc = params.shape[2]
     p = 3 * pc
@@ -184,25 +255,19 @@ def batch_sums(params, blend, hetero, wparams, floor, alpha, mode, m, uz, dxy, z
         gb[a] += acc
     # With s = 1 (alpha = 0) M is the identity: the entries of parameters of different
     # channels are multiplied by M = 0 in Problem.reduce (coupling), so they are skipped
-    # (a third of the pairs remain; the kept entries are the same sums, bit for bit).
+    # (a third of the pairs remain): the Gram matrix of each channel's rows alone.
     nbas = params.shape[0]
     if alpha == 0.0:
-        for a in range(ptot):
-            ca = (a % p) // pc
-            for q in range(a // p, nbas):
-                lo = max(a, q * p + ca * pc)
-                for b in range(lo, q * p + ca * pc + pc):
-                    acc = 0.0
-                    for i in range(m):
-                        acc += wjac[a, i] * jac[b, i]
-                    hb[a, b] += acc
+        n = nbas * pc
+        for c in range(3):
+            for q in range(nbas):
+                for j in range(pc):
+                    rows[q * pc + j] = q * p + c * pc + j
+            gram_tiled(wjac, jac, rows, n, m, hb)
     else:
         for a in range(ptot):
-            for b in range(a, ptot):
-                acc = 0.0
-                for i in range(m):
-                    acc += wjac[a, i] * jac[b, i]
-                hb[a, b] += acc
+            rows[a] = a
+        gram_tiled(wjac, jac, rows, ptot, m, hb)
     if mode == 2:
         for a in range(ptot):
             c = (a % p) // pc
@@ -238,6 +303,7 @@ def accumulate(offsets, normal, light, view, refl, lum, lum_w, params, blend, he
         hb = np.zeros((ptot, ptot))
         gb = np.zeros(ptot)
         glb = np.zeros((BLOCK if mode == 2 else 1, ptot))
+        rows = np.empty(ptot, dtype=np.int64)
         cb = 0.0
         t = 0
         start = blk * BLOCK
@@ -252,7 +318,7 @@ def accumulate(offsets, normal, light, view, refl, lum, lum_w, params, blend, he
                 if t == BATCH or (i == offsets[l + 1] - 1 and ii == stop - 1):
                     cb += batch_sums(
                         params, bl, hetero, wparams, floor, alpha, mode, t, uz, dxy, zz, hm,
-                        obs, w, owner, bufs, jac, wjac, pred, predq, tq, me, hb, gb, glb,
+                        obs, w, owner, bufs, jac, wjac, pred, predq, tq, me, hb, gb, glb, rows,
                     )  # fmt: skip
                     t = 0
         chi[blk] = cb
@@ -358,13 +424,17 @@ def init_gram(offsets, normal, light, view, refl, lum, lum_w, exps, gram, rhs, r
 
 
 @nb.njit(cache=True, fastmath=FASTMATH)
-def batch_normal_eqs(basis, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, predall, sums, tmp,
+def batch_normal_eqs(basis, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, predall, sums, prod,
                      gacc, hacc, racc):  # fmt: skip
     """Accumulate the per-lumitexel normal equations of one batch (M-weighted).
 
-    The batch holds the samples of its lumitexels in order (``owner`` non-decreasing),
-    so every sum is a SIMD reduction over one lumitexel's run of samples, added once per
-    run (instead of one indexed add per sample and entry).
+    Every entry's per-sample products are computed over the whole batch first, one
+    SIMD row of ``prod`` ((1 + nb + nb (nb + 1) / 2, BATCH): ``r^T M r``, then per basis
+    BRDF ``q`` its ``h`` entry and ``G[q, q:]``); the batch holds the samples of its
+    lumitexels in order (``owner`` non-decreasing), so each row is then summed over every
+    lumitexel's run of samples, a contiguous SIMD sum added once per run.  (Summing the
+    products inside each run's loop instead was 1.5x slower on one thread: the
+    DiLiGenT cat, runs of ~90 samples.)
     """
     nbas = basis.shape[0]
     bb, lb, xx, vob, s1, s2 = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4], bufs[5]
@@ -374,40 +444,55 @@ def batch_normal_eqs(basis, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, predall
                           bb, lb, xx, vob, s1, s2)  # fmt: skip
         for i in range(m):
             sums[q, i] = predall[q, 0, i] + predall[q, 1, i] + predall[q, 2, i]
+    o0, o1, o2, so = obs[0], obs[1], obs[2], sums[nbas]
     for i in range(m):
-        sums[nbas, i] = obs[0, i] + obs[1, i] + obs[2, i]
+        so[i] = o0[i] + o1[i] + o2[i]
+    pr = prod[0]
+    for i in range(m):
+        pr[i] = o0[i] * o0[i] + o1[i] * o1[i] + o2[i] * o2[i] - alpha * so[i] * so[i]
+    e = 1
+    for q in range(nbas):
+        p0, p1, p2, sq = predall[q, 0], predall[q, 1], predall[q, 2], sums[q]
+        pr = prod[e]
+        for i in range(m):
+            pr[i] = p0[i] * o0[i] + p1[i] * o1[i] + p2[i] * o2[i] - alpha * sq[i] * so[i]
+        e += 1
+        for r in range(q, nbas):
+            r0, r1, r2, sr = predall[r, 0], predall[r, 1], predall[r, 2], sums[r]
+            pr = prod[e]
+            for i in range(m):
+                pr[i] = p0[i] * r0[i] + p1[i] * r1[i] + p2[i] * r2[i] - alpha * sq[i] * sr[i]
+            e += 1
     i0 = 0
     while i0 < m:
         o = owner[i0]
         i1 = i0 + 1
         while i1 < m and owner[i1] == o:
             i1 += 1
-        acc = 0.0
-        for i in range(i0, i1):
-            so = sums[nbas, i]
-            acc += obs[0, i] ** 2 + obs[1, i] ** 2 + obs[2, i] ** 2 - alpha * so * so
-        racc[o] += acc
+        racc[o] += _run_sum(prod[0], i0, i1)
+        e = 1
         for q in range(nbas):
-            acc = 0.0
-            for i in range(i0, i1):
-                acc += (
-                    predall[q, 0, i] * obs[0, i]
-                    + predall[q, 1, i] * obs[1, i]
-                    + predall[q, 2, i] * obs[2, i]
-                    - alpha * sums[q, i] * sums[nbas, i]
-                )
-            hacc[o, q] += acc
+            hacc[o, q] += _run_sum(prod[e], i0, i1)
+            e += 1
             for r in range(q, nbas):
-                acc = 0.0
-                for i in range(i0, i1):
-                    acc += (
-                        predall[q, 0, i] * predall[r, 0, i]
-                        + predall[q, 1, i] * predall[r, 1, i]
-                        + predall[q, 2, i] * predall[r, 2, i]
-                        - alpha * sums[q, i] * sums[r, i]
-                    )
-                gacc[o, q, r] += acc
+                gacc[o, q, r] += _run_sum(prod[e], i0, i1)
+                e += 1
         i0 = i1
+
+
+@nb.njit(cache=True, fastmath=FASTMATH, inline="always")
+def _run_sum(row, i0, i1):
+    """``sum(row[i0:i1])`` (a SIMD reduction)."""
+    acc = 0.0
+    for i in range(i0, i1):
+        acc += row[i]
+    return acc
+
+
+@nb.njit(cache=True, inline="always")
+def normal_eq_rows(nbas):
+    """Rows of :func:`batch_normal_eqs`'s product buffer for ``nbas`` basis BRDFs."""
+    return 1 + nbas + nbas * (nbas + 1) // 2
 
 
 def prepare(lumitexels: LumitexelSet, indices):

@@ -31,7 +31,9 @@ do not depend on the number of threads).
 :class:`KaufmanProblem` is a ``Problem`` whose ``evaluate(params, 1)`` returns ``H_K``.
 
 numba's cache keys a kernel on its own file only: a change to the batch functions of
-:mod:`lumitexel.kernels.samples` that these kernels inline needs this file touched too.
+:mod:`lumitexel.kernels.samples` that these kernels inline needs this file touched too
+(last: :func:`~lumitexel.kernels.samples.batch_channel` without a branch inside its
+loops, 2026-12-24).
 """
 
 from __future__ import annotations
