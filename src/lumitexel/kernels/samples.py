@@ -73,6 +73,15 @@ def gather(light, view, normal, refl, i, l, t, uz, dxy, zz, hm, obs):
     return t + 1
 
 
+@nb.njit(cache=True, fastmath=FASTMATH, inline="always")
+def _run_sum(row, i0, i1):
+    """``sum(row[i0:i1])`` (a SIMD reduction)."""
+    acc = 0.0
+    for i in range(i0, i1):
+        acc += row[i]
+    return acc
+
+
 @nb.njit(cache=True, fastmath=FASTMATH)
 def batch_channel(params, c, m, uz, dxy, zz, hm, pred, jac, row0, want_j, bb, lb, xx, vob, s1, s2):
     """Predicted samples ``f u_z`` of channel ``c`` for a batch; optionally d/dparams[c].
@@ -339,6 +348,9 @@ def batch_errors(params, alpha, floor, m, uz, dxy, zz, hm, obs, owner, bufs, pre
     """Add ``s I + D`` of each batch sample under each BRDF to ``acc[owner, j]``.
 
     With ``floor > 0`` each sample is divided by ``max(ybar_pred, floor)^2`` (relative).
+    The batch holds its lumitexels' samples in order (``owner`` non-decreasing): the
+    errors of a BRDF are computed over the whole batch into one row, then summed over
+    each lumitexel's run (no indexed add per sample, no branch inside the loops).
     """
     bb, lb, xx, vob, s1, s2 = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4], bufs[5]
     for j in range(params.shape[0]):
@@ -346,16 +358,26 @@ def batch_errors(params, alpha, floor, m, uz, dxy, zz, hm, obs, owner, bufs, pre
         for c in range(3):
             batch_channel(pj, c, m, uz, dxy, zz, hm, pred[c], pred, 0, False,
                           bb, lb, xx, vob, s1, s2)  # fmt: skip
+        q = s1  # free again after batch_channel
+        p0, p1, p2, o0, o1, o2 = pred[0], pred[1], pred[2], obs[0], obs[1], obs[2]
         for i in range(m):
-            e0 = pred[0, i] - obs[0, i]
-            e1 = pred[1, i] - obs[1, i]
-            e2 = pred[2, i] - obs[2, i]
+            e0 = p0[i] - o0[i]
+            e1 = p1[i] - o1[i]
+            e2 = p2[i] - o2[i]
             es = e0 + e1 + e2
-            q = e0 * e0 + e1 * e1 + e2 * e2 - alpha * es * es
-            if floor > 0.0:
-                ym = max((pred[0, i] + pred[1, i] + pred[2, i]) / 3.0, floor)
-                q /= ym * ym
-            acc[owner[i], j] += q
+            q[i] = e0 * e0 + e1 * e1 + e2 * e2 - alpha * es * es
+        if floor > 0.0:
+            for i in range(m):
+                ym = max((p0[i] + p1[i] + p2[i]) / 3.0, floor)
+                q[i] /= ym * ym
+        i0 = 0
+        while i0 < m:
+            o = owner[i0]
+            i1 = i0 + 1
+            while i1 < m and owner[i1] == o:
+                i1 += 1
+            acc[o, j] += _run_sum(q, i0, i1)
+            i0 = i1
 
 
 @nb.njit(cache=True, parallel=True)
@@ -478,15 +500,6 @@ def batch_normal_eqs(basis, alpha, m, uz, dxy, zz, hm, obs, owner, bufs, predall
                 gacc[o, q, r] += _run_sum(prod[e], i0, i1)
                 e += 1
         i0 = i1
-
-
-@nb.njit(cache=True, fastmath=FASTMATH, inline="always")
-def _run_sum(row, i0, i1):
-    """``sum(row[i0:i1])`` (a SIMD reduction)."""
-    acc = 0.0
-    for i in range(i0, i1):
-        acc += row[i]
-    return acc
 
 
 @nb.njit(cache=True, inline="always")
