@@ -92,8 +92,13 @@ def test_selection_prefers_highlights():
     mirror = 2 * (lt.view[a:b] @ n)[:, None] * n - lt.view[a:b]
     ref = np.max(np.clip(np.einsum("ij,ij->i", lt.light[a:b], mirror), 0, 1) ** 20)
     np.testing.assert_allclose(scores[i], ref, rtol=1e-5)
-    # in chunks of 7 lumitexels (ending inside the set), the whole set's numbers
-    np.testing.assert_array_equal(highlight_scores(lt, chunk=7), scores)
+    # every lumitexel's score bit for bit as numpy computes it from float64 copies
+    # (einsum's dot products, the power of every sample, the largest per lumitexel)
+    nrm = np.repeat(lt.normal.astype(np.float64), lt.counts, axis=0)
+    light, view = lt.light.astype(np.float64), lt.view.astype(np.float64)
+    uz, vz = np.einsum("ij,ij->i", light, nrm), np.einsum("ij,ij->i", view, nrm)
+    cr = np.clip(2.0 * uz * vz - np.einsum("ij,ij->i", light, view), 0.0, 1.0)
+    np.testing.assert_array_equal(scores, np.maximum.reduceat(cr**20.0, lt.offsets[:-1]))
     sel = select_lumitexels(lt, 300, seed=1)
     assert sel.size == 300 and np.unique(sel).size == 300 and np.all(np.diff(sel) > 0)
     assert scores[sel].mean() > 1.3 * scores.mean()

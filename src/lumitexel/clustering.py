@@ -40,7 +40,7 @@ from .errors import InputError
 from .files import load_npy, read_json, save_npy, write_json
 from .fitting import FitResult, fit_brdf, lumitexel_errors, lumitexel_fmax, sample_maxima
 from .kernels.lm import clamp_params
-from .kernels.samples import CHUNK, chunks, prepare
+from .kernels.samples import mirror_cosines, prepare
 from .lumitexels import LumitexelSet
 from .options import ClusterOptions
 
@@ -164,8 +164,7 @@ class Clustering:
 
 
 # ------------------------------------------------------------------------- selection
-def highlight_scores(lumitexels: LumitexelSet, exponent: float = 20.0,
-                     chunk: int = CHUNK) -> np.ndarray:  # fmt: skip
+def highlight_scores(lumitexels: LumitexelSet, exponent: float = 20.0) -> np.ndarray:
     """Per lumitexel, the largest value of a broad Phong lobe ``cos^p`` over its samples.
 
     ``cos`` is taken between the light and the view mirrored at the normal, i.e. the
@@ -176,20 +175,12 @@ def highlight_scores(lumitexels: LumitexelSet, exponent: float = 20.0,
     scores : (n,) float64 in [0, 1]
     """
     lt = lumitexels
-    out = np.empty(lt.n_lumitexels)
-    # ``chunk`` lumitexels at a time (each score is its own lumitexel's): the float64
-    # copies of a 12 M-sample set's directions would be 1.3 GB
-    for a, b in chunks(lt.n_lumitexels, chunk):
-        s0, s1 = int(lt.offsets[a]), int(lt.offsets[b])
-        nrm = np.repeat(lt.normal[a:b].astype(np.float64), lt.counts[a:b], axis=0)
-        light = lt.light[s0:s1].astype(np.float64)
-        view = lt.view[s0:s1].astype(np.float64)
-        uz = np.einsum("ij,ij->i", light, nrm)
-        vz = np.einsum("ij,ij->i", view, nrm)
-        uv = np.einsum("ij,ij->i", light, view)
-        cr = np.clip(2.0 * uz * vz - uv, 0.0, 1.0)
-        out[a:b] = np.maximum.reduceat(cr**exponent, lt.offsets[a:b] - s0)
-    return out
+    best = np.empty(lt.n_lumitexels)
+    # one pass over the float32 samples, no float64 copies (numba; a 12 M-sample set's
+    # would be 1.3 GB): each lumitexel's largest cosine, then its power (monotone on
+    # [0, 1], so the largest power of its samples', as the numpy form computed it)
+    mirror_cosines(lt.offsets, lt.normal, lt.light, lt.view, best)
+    return best**exponent
 
 
 def select_lumitexels(

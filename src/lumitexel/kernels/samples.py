@@ -348,9 +348,6 @@ def batch_errors(params, alpha, floor, m, uz, dxy, zz, hm, obs, owner, bufs, pre
     """Add ``s I + D`` of each batch sample under each BRDF to ``acc[owner, j]``.
 
     With ``floor > 0`` each sample is divided by ``max(ybar_pred, floor)^2`` (relative).
-    The batch holds its lumitexels' samples in order (``owner`` non-decreasing): the
-    errors of a BRDF are computed over the whole batch into one row, then summed over
-    each lumitexel's run (no indexed add per sample, no branch inside the loops).
     """
     bb, lb, xx, vob, s1, s2 = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4], bufs[5]
     for j in range(params.shape[0]):
@@ -358,26 +355,16 @@ def batch_errors(params, alpha, floor, m, uz, dxy, zz, hm, obs, owner, bufs, pre
         for c in range(3):
             batch_channel(pj, c, m, uz, dxy, zz, hm, pred[c], pred, 0, False,
                           bb, lb, xx, vob, s1, s2)  # fmt: skip
-        q = s1  # free again after batch_channel
-        p0, p1, p2, o0, o1, o2 = pred[0], pred[1], pred[2], obs[0], obs[1], obs[2]
         for i in range(m):
-            e0 = p0[i] - o0[i]
-            e1 = p1[i] - o1[i]
-            e2 = p2[i] - o2[i]
+            e0 = pred[0, i] - obs[0, i]
+            e1 = pred[1, i] - obs[1, i]
+            e2 = pred[2, i] - obs[2, i]
             es = e0 + e1 + e2
-            q[i] = e0 * e0 + e1 * e1 + e2 * e2 - alpha * es * es
-        if floor > 0.0:
-            for i in range(m):
-                ym = max((p0[i] + p1[i] + p2[i]) / 3.0, floor)
-                q[i] /= ym * ym
-        i0 = 0
-        while i0 < m:
-            o = owner[i0]
-            i1 = i0 + 1
-            while i1 < m and owner[i1] == o:
-                i1 += 1
-            acc[o, j] += _run_sum(q, i0, i1)
-            i0 = i1
+            q = e0 * e0 + e1 * e1 + e2 * e2 - alpha * es * es
+            if floor > 0.0:
+                ym = max((pred[0, i] + pred[1, i] + pred[2, i]) / 3.0, floor)
+                q /= ym * ym
+            acc[owner[i], j] += q
 
 
 @nb.njit(cache=True, parallel=True)
@@ -572,6 +559,32 @@ def brdf_values_kernel(offsets, light, normal, refl, lum, first, min_uz, out, ke
             else:
                 out[o] = 0.0
             o += 1
+
+
+@nb.njit(cache=True, parallel=True)
+def mirror_cosines(offsets, normal, light, view, out):
+    """``out[l]``: the largest ``clip(2 (l.n)(v.n) - l.v, 0, 1)`` (the cosine between the
+    light and the view mirrored at the normal) over the samples of lumitexel ``l`` (every
+    lumitexel has one: :class:`~lumitexel.lumitexels.LumitexelSet`), in float64 from the
+    float32 arrays, each dot product in the order of numpy's einsum over 3 columns
+    (x + z, then + y): :func:`lumitexel.clustering.highlight_scores`'s numpy form, bit for
+    bit."""
+    for l in nb.prange(offsets.shape[0] - 1):
+        nx = np.float64(normal[l, 0])
+        ny = np.float64(normal[l, 1])
+        nz = np.float64(normal[l, 2])
+        best = 0.0
+        for k in range(offsets[l], offsets[l + 1]):
+            lx, ly, lz = np.float64(light[k, 0]), np.float64(light[k, 1]), np.float64(light[k, 2])
+            vx, vy, wz = np.float64(view[k, 0]), np.float64(view[k, 1]), np.float64(view[k, 2])
+            uz = lx * nx + lz * nz
+            uz += ly * ny
+            vz = vx * nx + wz * nz
+            vz += vy * ny
+            uv = lx * vx + lz * wz
+            uv += ly * vy
+            best = max(best, min(max(2.0 * uz * vz - uv, 0.0), 1.0))
+        out[l] = best
 
 
 @nb.njit(cache=True, parallel=True)
