@@ -40,6 +40,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/svbrdf_synthetic.py
 	$(BIN)/python benchmarks/lm_throughput.py
 	$(BIN)/python benchmarks/projection_throughput.py
+	$(BIN)/python benchmarks/kernel_sums.py
 	$(BIN)/python benchmarks/normals_synthetic.py
 	$(BIN)/python benchmarks/normals_throughput.py
 	$(BIN)/python benchmarks/normals_studio.py
