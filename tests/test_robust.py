@@ -119,6 +119,40 @@ def test_predict_samples_matches_per_row_evaluation():
     assert mad_scale(r) == pytest.approx(median_abs_deviation(r, scale="normal"), rel=1e-3)
 
 
+def test_predict_samples_kernel_equals_the_numpy_form_bit_for_bit():
+    """``predict_samples``'s numba pass (:func:`lumitexel.kernels.samples.blend_predict_kernel`)
+    gives the numpy form's numbers bit for bit (clusters of several basis BRDFs, weights
+    of 0, a basis BRDF with no weight at all, rows of the SVBRDF mapped), so the robust
+    rounds' residuals and kept samples are unchanged."""
+    from dataclasses import replace
+
+    from lumitexel.brdf.lafortune import stack_params
+    from lumitexel.clustering import cluster
+    from lumitexel.projection import project
+    from lumitexel.robust import _predict_samples_numpy
+
+    lt = lumitexels(sphere(size=12, k=8, corrupt=False))
+    c = cluster(lt, 2)
+    sv = project(lt, c)
+    w = sv.weights.copy()
+    w[::3, 0] = 0.0
+    w[sv.labels == 1, -1] = 0.0  # cluster 1's last basis BRDF predicts nothing
+    sv = replace(sv, weights=w)
+    assert np.any(w == 0.0) and sv.basis_size > 1
+    stacks = [stack_params(b) for b in sv.bases]
+    normals = sv.normals if sv.normals is not None else lt.normal
+    want = _predict_samples_numpy(lt, sv, np.arange(lt.n_lumitexels),
+                                  np.asarray(normals, dtype=np.float64), stacks,
+                                  np.zeros((lt.n_samples, 3)))  # fmt: skip
+    np.testing.assert_array_equal(predict_samples(lt, sv), want)
+    rows = np.arange(lt.n_lumitexels)[::-1].copy()  # lumitexel i is the SVBRDF's row n - 1 - i
+    got = predict_samples(lt, sv, lumitexels_in_svbrdf=rows)
+    normals = sv.normals[rows] if sv.normals is not None else lt.normal
+    want = _predict_samples_numpy(lt, sv, rows, np.asarray(normals, dtype=np.float64), stacks,
+                                  np.zeros((lt.n_samples, 3)))  # fmt: skip
+    np.testing.assert_array_equal(got, want)
+
+
 def test_keep_mask_equals_the_whole_set_ranks():
     """``_keep_mask`` ranks each lumitexel's samples in its own segment (a numba kernel):
     the mask of one stable numpy sort over the whole set (weights with ties and NaN,

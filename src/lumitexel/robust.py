@@ -49,7 +49,7 @@ from .brdf.lafortune import predict, stack_params
 from .clustering import cluster
 from .depth import cast_shadows
 from .errors import InputError
-from .kernels.samples import CHUNK, chunks, segment_top
+from .kernels.samples import CHUNK, blend_predict_kernel, chunks, segment_top
 from .lumitexels import LumitexelSet
 from .normals import fit_normals, replace_normals, round_projection
 from .options import ClusterOptions, NormalOptions, ProjectOptions
@@ -118,16 +118,40 @@ def predict_samples(
         raise InputError(f"lumitexels_in_svbrdf must be ({n},) rows of the SVBRDF")
     if normals is None:
         normals = svbrdf.normals[rows] if svbrdf.normals is not None else lt.normal
-    normals = np.asarray(normals, dtype=np.float64)
+    normals = np.ascontiguousarray(normals, dtype=np.float64)
+    pred = np.zeros((lt.n_samples, 3))
+    stacks = [stack_params(basis) for basis in svbrdf.bases]
+    if len({p.shape[2] for p in stacks}) > 1:  # lobe counts differ between clusters
+        return _predict_samples_numpy(lt, svbrdf, rows, normals, stacks, pred)
+    # one numba pass: per cluster and basis BRDF the same products and sums in the same
+    # order as the numpy form below (a basis BRDF left out where every weight of its
+    # cluster's lumitexels is 0, as there), without its gathered copies
+    nb_max = max(p.shape[0] for p in stacks)
+    params = np.zeros((len(stacks), nb_max, 3, stacks[0].shape[2]))
+    active = np.zeros((len(stacks), nb_max), dtype=np.bool_)
+    lab = svbrdf.labels[rows]
+    for c, p in enumerate(stacks):
+        params[c, : p.shape[0]] = p
+        mine = rows[lab == c]
+        if mine.size:
+            active[c, : p.shape[0]] = np.any(svbrdf.weights[mine, : p.shape[0]] != 0, axis=0)
+    blend_predict_kernel(lt.offsets, lt.light, lt.view, normals, np.ascontiguousarray(rows),
+                         np.ascontiguousarray(svbrdf.labels), svbrdf.weights, params, active,
+                         pred)  # fmt: skip
+    return pred
+
+
+def _predict_samples_numpy(lt, svbrdf, rows, normals, stacks, pred):
+    """:func:`predict_samples` cluster by cluster in numpy (clusters with different lobe
+    counts)."""
     owner = lt.sample_lumitexel()
     srow = rows[owner]
     lab = svbrdf.labels[srow]
-    pred = np.zeros((lt.n_samples, 3))
     for c, basis in enumerate(svbrdf.bases):
         sel = np.flatnonzero(lab == c)
         if sel.size == 0:
             continue
-        params = stack_params(basis)
+        params = stacks[c]
         for k in range(len(basis)):
             w = svbrdf.weights[srow[sel], k].astype(np.float64)
             if not np.any(w):

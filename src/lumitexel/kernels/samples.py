@@ -26,7 +26,7 @@ import math
 import numba as nb
 import numpy as np
 
-from ..brdf.lafortune import geometry
+from ..brdf.lafortune import channel_predict, geometry
 from ..constants import tol
 from ..errors import InputError
 from ..lumitexels import LumitexelSet
@@ -585,6 +585,27 @@ def mirror_cosines(offsets, normal, light, view, out):
             uv += ly * vy
             best = max(best, min(max(2.0 * uz * vz - uv, 0.0), 1.0))
         out[l] = best
+
+
+@nb.njit(cache=True, parallel=True)
+def blend_predict_kernel(offsets, light, view, normal, rows, labels, weights, params, active,
+                         out):  # fmt: skip
+    """``out[i] += t_k f_k u_z`` of every sample ``i`` of lumitexel ``l``, for the basis
+    BRDFs ``k`` of its cluster ``c = labels[rows[l]]`` with ``active[c, k]``, in the order
+    of ``k`` (``t = weights[rows[l]]``; ``params`` (clusters, bases, 3, pc), ``normal``
+    (n, 3) per lumitexel): :func:`lumitexel.robust.predict_samples`'s sums, bit for bit
+    (no fast-math: the products and sums of :func:`~lumitexel.brdf.lafortune.predict`)."""
+    for l in nb.prange(offsets.shape[0] - 1):
+        r = rows[l]
+        c = labels[r]
+        for i in range(offsets[l], offsets[l + 1]):
+            uz, vz, uv = geometry(light, view, normal, i, l)
+            for k in range(params.shape[1]):
+                if active[c, k]:
+                    w = np.float64(weights[r, k])
+                    pk = params[c, k]
+                    for ch in range(3):
+                        out[i, ch] += w * channel_predict(pk, ch, uz, vz, uv)
 
 
 @nb.njit(cache=True, parallel=True)
