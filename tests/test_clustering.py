@@ -99,6 +99,8 @@ def test_selection_prefers_highlights():
     uz, vz = np.einsum("ij,ij->i", light, nrm), np.einsum("ij,ij->i", view, nrm)
     cr = np.clip(2.0 * uz * vz - np.einsum("ij,ij->i", light, view), 0.0, 1.0)
     np.testing.assert_array_equal(scores, np.maximum.reduceat(cr**20.0, lt.offsets[:-1]))
+    with pytest.raises(InputError, match="exponent"):
+        highlight_scores(lt, -1.0)
     sel = select_lumitexels(lt, 300, seed=1)
     assert sel.size == 300 and np.unique(sel).size == 300 and np.all(np.diff(sel) > 0)
     assert scores[sel].mean() > 1.3 * scores.mean()

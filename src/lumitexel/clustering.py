@@ -170,10 +170,18 @@ def highlight_scores(lumitexels: LumitexelSet, exponent: float = 20.0) -> np.nda
     ``cos`` is taken between the light and the view mirrored at the normal, i.e. the
     score is near 1 where some sample lies in a highlight (§7.1).
 
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+    exponent : float
+        The lobe's ``p`` (>= 0).
+
     Returns
     -------
     scores : (n,) float64 in [0, 1]
     """
+    if not exponent >= 0.0:  # the power of the largest cosine is the largest power
+        raise InputError(f"highlight_scores: exponent must be >= 0, got {exponent!r}")
     lt = lumitexels
     best = np.empty(lt.n_lumitexels)
     # one pass over the float32 samples, no float64 copies (numba; a 12 M-sample set's
