@@ -136,9 +136,10 @@ def test_predict_samples_kernel_equals_the_numpy_form_bit_for_bit():
     sv = project(lt, c)
     w = sv.weights.copy()
     w[::3, 0] = 0.0
-    w[sv.labels == 1, -1] = 0.0  # cluster 1's last basis BRDF predicts nothing
+    last = len(sv.bases[1]) - 1
+    w[sv.labels == 1, last] = 0.0  # cluster 1's last basis BRDF predicts nothing
     sv = replace(sv, weights=w)
-    assert np.any(w == 0.0) and sv.basis_size > 1
+    assert np.any(sv.labels == 1) and last > 0 and np.any(w[sv.labels == 0] == 0.0)
     stacks = [stack_params(b) for b in sv.bases]
     normals = sv.normals if sv.normals is not None else lt.normal
     want = _predict_samples_numpy(lt, sv, np.arange(lt.n_lumitexels),
