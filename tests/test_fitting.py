@@ -6,6 +6,7 @@ from scipy.optimize import least_squares
 from lumitexel import InputError, Lafortune
 from lumitexel.brdf.lafortune import param_jacobian, predict
 from lumitexel.fitting import fit_brdf, initial_brdf, lumitexel_errors, rms_error
+from lumitexel.kernels.lm import lm_solve
 from lumitexel.kernels.samples import Problem, prepare
 
 
@@ -236,3 +237,52 @@ def test_bound_constrained_optimum_matches_scipy_trf():
     np.testing.assert_allclose(res.brdf.to_params().ravel(), ref.x, rtol=1e-4, atol=1e-7)
     plain = fit_brdf(lt, init=Lafortune.modified_phong([0.1, 0.1, 0.1], [4.0]), active_set=False)
     assert plain.error >= res.error * (1.0 - 1e-12)
+
+
+def test_shared_shape_parameters_and_their_jacobian():
+    """SharedShape: theta -> params -> theta is the identity; the params of any theta share
+    N and the direction of (Cx, Cz) across channels; the Jacobian equals central finite
+    differences."""
+    from lumitexel.kernels.lm import SharedShape
+
+    rng = np.random.default_rng(3)
+    sh = SharedShape((3, 3, 7))  # 3 BRDFs, 2 lobes
+    p = rng.normal(size=(3, 3, 7))
+    p[:, :, 2::3] = np.abs(p[:, :, 2::3]) + 0.1  # Cz > 0
+    p[:, :, 3::3] = rng.uniform(2.0, 80.0, size=(3, 3, 2))
+    th = sh.theta(p)
+    q = sh.params(th)
+    np.testing.assert_allclose(sh.theta(q), th, rtol=1e-13, atol=1e-14)
+    for j in range(2):
+        cx, cz, n = q[:, :, 1 + 3 * j], q[:, :, 2 + 3 * j], q[:, :, 3 + 3 * j]
+        np.testing.assert_array_equal(n, n[:, :1].repeat(3, axis=1))
+        ang = np.arctan2(cz, cx)
+        np.testing.assert_allclose(ang, ang[:, :1].repeat(3, axis=1), rtol=0, atol=1e-14)
+        # the magnitudes are the input's own
+        np.testing.assert_allclose(np.hypot(cx, cz), np.hypot(p[:, :, 1 + 3 * j],
+                                   p[:, :, 2 + 3 * j]), rtol=1e-14)  # fmt: skip
+    np.testing.assert_array_equal(q[:, :, 0], p[:, :, 0])
+    d = sh.jacobian(th)
+    eps = 1e-6
+    fd = np.stack([(sh.params(th + eps * e) - sh.params(th - eps * e)).ravel() / (2 * eps)
+                   for e in np.eye(th.size)], axis=1)  # fmt: skip
+    # central differences: O(eps^2 |p'''|) error, the parameters are O(1)
+    np.testing.assert_allclose(d, fd, rtol=0, atol=1e-8)
+
+
+def test_lm_over_a_shared_shape_recovers_a_shared_shape_brdf(small_set, phong20):
+    """A modified Phong BRDF has one lobe shape in every channel; LM over SharedShape's
+    parameters from a start with a channel-dependent shape finds it on its noise-free
+    samples, as the per-channel LM does."""
+    from lumitexel.kernels.lm import SharedShape
+
+    lum, lum_w = prepare(small_set, None)
+    prob = Problem(small_set, lum, lum_w, 1.0, 1 << 16)
+    prob.fmax = float("inf")
+    start = phong20.to_params()[None].copy()
+    start[0, :, 3] = [14.0, 25.0, 31.0]  # N per channel
+    start[0, :, 1] *= [0.9, 1.0, 1.1]
+    start[0, :, 0] *= 1.3
+    p, chi, *_ = lm_solve(prob, start, 200, 1e-14, 1e-12, [], shape=SharedShape(start.shape))
+    np.testing.assert_allclose(p[0], phong20.to_params(), rtol=1e-6, atol=1e-9)
+    assert chi < 1e-12

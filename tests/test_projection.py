@@ -440,3 +440,24 @@ def test_pfa_bases_respect_the_lobe_bounds(varying):
     # off: the LM's own clamp only (a different result, the same chain keys)
     off = project(lt, c, basis_size=4, pfa=True, pfa_iterations=15, lobe_bounds="off")
     assert off.rms.keys() == sv.rms.keys() and off.parameters["lobe_bounds"] == "off"
+
+
+def test_pfa_shared_lobe_shape(varying):
+    """lobe_shape="shared": every PFA basis lobe has one exponent and one direction of
+    (Cx, Cz) in the three channels (so no channel's lobe is turned around); "channel", the
+    default, leaves them free per channel; both are recorded."""
+    vs, c = varying
+    lt = vs.lumitexels
+    shared = project(lt, c, basis_size=4, pfa=True, pfa_iterations=10, lobe_shape="shared")
+    assert shared.parameters["lobe_shape"] == "shared"
+    for basis in shared.bases:
+        for b in basis:
+            np.testing.assert_array_equal(b.n, b.n[:, :1].repeat(3, axis=1))
+            ang = np.arctan2(b.cz, b.cx)
+            np.testing.assert_allclose(ang, ang[:, :1].repeat(3, axis=1), atol=1e-12)
+    free = project(lt, c, basis_size=4, pfa=True, pfa_iterations=10)
+    assert free.parameters["lobe_shape"] == "channel"
+    n = np.concatenate([b.n for basis in free.bases for b in basis])
+    assert np.any(np.ptp(n, axis=1) > 1e-6)  # some lobe's channels went apart
+    with pytest.raises(InputError, match="lobe_shape"):
+        project(lt, c, basis_size=4, pfa=True, lobe_shape="grey")

@@ -444,6 +444,13 @@ class ProjectOptions(Options):
         "<= 1, in the data's units when uncalibrated, and N no sharper than the angular "
         "sampling resolves or the cluster BRDFs' lobes), energy (the albedo bound alone) or "
         "off (docs/projection.md)", choices=("on", "energy", "off"))  # fmt: skip
+    lobe_shape: str = option(
+        "channel", "the PFA bases' lobe shape: channel (each channel its own lobe, the paper) "
+        "or shared (one exponent N and one direction of (Cx, Cz) for the three channels, a "
+        "magnitude per channel: a lobe's shape is the surface's microgeometry, its colour the "
+        "Fresnel term and albedo; better normals on four of five DiLiGenT objects, but not a "
+        "default: held-out relighting worse on the ball and one demo seed, docs/projection.md)",
+        choices=("channel", "shared"))  # fmt: skip
     validation_fraction: float = option(0.2, "share of the views (lights of a single-view "
                                         "set) held out to choose smoothness auto", low=0.0,
                                         high=1.0, low_open=True, high_open=True,

@@ -55,7 +55,7 @@ from .constants import tol
 from .errors import InputError
 from .files import load_npy, read_json, save_npy, write_json
 from .fitting import fit_brdf
-from .kernels.lm import clamp_params, lm_solve, observed_fmax, sample_brdf_values
+from .kernels.lm import SharedShape, clamp_params, lm_solve, observed_fmax, sample_brdf_values
 from .kernels.nnls import nnls
 from .kernels.projection import (
     FEW_SAMPLES,
@@ -624,7 +624,7 @@ def lobe_bounds(lt, lum, basis, values=None) -> dict:
     }
 
 
-def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on", step="fixed"):
+def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on", step="fixed", shape="channel"):
     """Principal function analysis of one cluster: LM on all basis BRDFs at once
     (``bounded``: every trial kept within :func:`lobe_bounds`, ``"on"``; ``"energy"``: the
     albedo bound alone; ``"off"``: the LM's own clamp only; ``step``: the Gauss–Newton
@@ -661,8 +661,11 @@ def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on", step="fixed"):
         return float(np.sum(err))
 
     history = []
+    if shape not in ("shared", "channel"):
+        raise InputError(f"lobe_shape must be 'shared' or 'channel', got {shape!r}")
+    rp = SharedShape(params.shape) if shape == "shared" else None
     params, _, _, _, iterations, _ = lm_solve(
-        prob, params, max_iter, 1e-9, 1e-8, history, reproject, active=active
+        prob, params, max_iter, 1e-9, 1e-8, history, reproject, active=active, shape=rp
     )
     if bound is not None:
         params = bound(params)  # idempotent on the bounded iterates
@@ -800,10 +803,10 @@ def project_with(
             jobs.append((idx, basis if start_bases is None else start_bases[c]))
         if opts.lobe_bounds == "on":
             new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set,
-                                step=opts.pfa_step)  # fmt: skip
+                                step=opts.pfa_step, shape=opts.lobe_shape)  # fmt: skip
         elif isinstance(ops, SetOps):
             new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set, opts.lobe_bounds,
-                                step=opts.pfa_step)  # fmt: skip
+                                step=opts.pfa_step, shape=opts.lobe_shape)  # fmt: skip
         else:
             raise InputError("project.lobe_bounds: a chunked PFA always bounds the lobes")
         for c, (idx, _) in enumerate(jobs):
@@ -939,19 +942,22 @@ class SetOps:
             train_jobs.append((rows[rows >= 0], start))
         return SetOps(split.train).pfa(train_jobs, opts.s, opts.pfa_iterations,
                                        opts.pfa_active_set, opts.lobe_bounds,
-                                       step=opts.pfa_step)  # fmt: skip
+                                       step=opts.pfa_step, shape=opts.lobe_shape)  # fmt: skip
 
     def prior_refit(self, labels, bases, start, lam, mu, kind, priors, opts):
         """(n, m) weights of every lumitexel with the chosen smoothness ``lam``, cluster
         prior ``mu`` and ``kind`` on all its samples (:func:`prior_refit`)."""
         return prior_refit(self.lumitexels, labels, bases, start, lam, mu, kind, priors, opts)
 
-    def pfa(self, jobs, s, max_iter, active=False, bounded="on", step="fixed") -> list:
+    def pfa(
+        self, jobs, s, max_iter, active=False, bounded="on", step="fixed", shape="channel"
+    ) -> list:
         """The PFA bases of every ``(indices, start basis)`` of ``jobs`` (indices None:
         all lumitexels; ``active``: the active-set LM step; ``bounded``: the lobes kept
         within :func:`lobe_bounds`, ``on`` / ``energy`` / ``off`` as ``lobe_bounds``;
-        ``step``: the LM's Gauss–Newton matrix, ``fixed`` / ``kaufman`` as ``pfa_step``)."""
-        return [_pfa(self.lumitexels, idx, start, s, max_iter, active, bounded, step)[0]
+        ``step``: the LM's Gauss–Newton matrix, ``fixed`` / ``kaufman`` as ``pfa_step``;
+        ``shape``: ``shared`` / ``channel`` as ``lobe_shape``)."""
+        return [_pfa(self.lumitexels, idx, start, s, max_iter, active, bounded, step, shape)[0]
                 for idx, start in jobs]  # fmt: skip
 
 

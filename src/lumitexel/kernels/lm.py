@@ -45,6 +45,87 @@ def clamp_params(params, fmax=None):
     return p
 
 
+class SharedShape:
+    """Lafortune lobes with one shape in the three channels: the parameters ``theta`` of
+    :func:`lm_solve` for a stack ``(nb, 3, 1 + 3L)``.
+
+    Per basis BRDF ``rho_d`` per channel, and per lobe the exponent ``N`` and the
+    direction ``phi`` of ``(Cx, Cz)`` shared by the channels, with a magnitude ``a_c``
+    per channel: ``Cx_c = a_c cos phi``, ``Cz_c = a_c sin phi``, ``N_c = N``.  The lobe's
+    angular shape is a property of the surface's microgeometry, the same at every
+    wavelength (microfacet theory: one distribution of facet normals); only its
+    magnitude (the Fresnel term, the albedo) has a colour.  ``theta`` per basis:
+    ``[rho_r, rho_g, rho_b, (a_r, a_g, a_b, phi, N) per lobe]``.
+    """
+
+    def __init__(self, pshape):
+        self.pshape = tuple(pshape)
+        nb, _, pc = self.pshape
+        self.lobes = (pc - 1) // 3
+        self.q = 3 + 5 * self.lobes
+
+    def theta(self, params) -> np.ndarray:
+        """(nb q,) the shared-shape parameters nearest ``params``: each channel's
+        magnitude ``|(Cx_c, Cz_c)|``, the direction of their sum, the mean exponent."""
+        p = np.asarray(params, dtype=np.float64).reshape(self.pshape)
+        nb = p.shape[0]
+        t = np.empty((nb, self.q))
+        t[:, :3] = p[:, :, 0]
+        for j in range(self.lobes):
+            cx, cz, n = p[:, :, 1 + 3 * j], p[:, :, 2 + 3 * j], p[:, :, 3 + 3 * j]
+            o = 3 + 5 * j
+            t[:, o : o + 3] = np.hypot(cx, cz)
+            t[:, o + 3] = np.arctan2(cz.sum(axis=1), cx.sum(axis=1))
+            t[:, o + 4] = n.mean(axis=1)
+        return t.ravel()
+
+    def params(self, theta) -> np.ndarray:
+        """(nb, 3, 1 + 3L) the Lafortune parameters of ``theta``."""
+        t = np.asarray(theta, dtype=np.float64).reshape(-1, self.q)
+        p = np.empty((t.shape[0], 3, 1 + 3 * self.lobes))
+        p[:, :, 0] = t[:, :3]
+        for j in range(self.lobes):
+            o = 3 + 5 * j
+            a, phi = t[:, o : o + 3], t[:, o + 3 : o + 4]
+            p[:, :, 1 + 3 * j] = a * np.cos(phi)
+            p[:, :, 2 + 3 * j] = a * np.sin(phi)
+            p[:, :, 3 + 3 * j] = t[:, o + 4 : o + 5]
+        return p
+
+    def jacobian(self, theta) -> np.ndarray:
+        """(P, nb q) ``dp / dtheta`` (``P`` the flat size of the parameter stack)."""
+        t = np.asarray(theta, dtype=np.float64).reshape(-1, self.q)
+        nb, pc = t.shape[0], 1 + 3 * self.lobes
+        d = np.zeros((nb, 3, pc, nb, self.q))
+        for b in range(nb):
+            for c in range(3):
+                d[b, c, 0, b, c] = 1.0
+                for j in range(self.lobes):
+                    o = 3 + 5 * j
+                    a, phi = t[b, o + c], t[b, o + 3]
+                    d[b, c, 1 + 3 * j, b, o + c] = math.cos(phi)
+                    d[b, c, 1 + 3 * j, b, o + 3] = -a * math.sin(phi)
+                    d[b, c, 2 + 3 * j, b, o + c] = math.sin(phi)
+                    d[b, c, 2 + 3 * j, b, o + 3] = a * math.cos(phi)
+                    d[b, c, 3 + 3 * j, b, o + 4] = 1.0
+        return d.reshape(nb * 3 * pc, nb * self.q)
+
+    def bounds(self, theta):
+        """``lo, hi`` of ``theta``: ``rho_d >= 0``, ``a_c >= 0``, ``0 <= phi <= pi`` (``Cz >=
+        0``), ``n_min <= N <= n_max``."""
+        t = np.asarray(theta).reshape(-1, self.q)
+        lo = np.full(t.shape, -np.inf)
+        hi = np.full(t.shape, np.inf)
+        lo[:, :3] = 0.0
+        for j in range(self.lobes):
+            o = 3 + 5 * j
+            lo[:, o : o + 3] = 0.0
+            lo[:, o + 3], hi[:, o + 3] = 0.0, math.pi
+            lo[:, o + 4] = tol.n_min
+            hi[:, o + 4] = tol.n_max
+        return lo.ravel(), hi.ravel()
+
+
 def sample_brdf_values(lt, lum) -> np.ndarray:
     """BRDF values ``r / u_z`` (the largest channel) of the samples of lumitexels ``lum``
     lit at ``u_z >= 0.1``: (k,) float64, empty when none is."""
@@ -95,7 +176,7 @@ def active_set(params, g, lo, hi):
     return ((p <= lo.ravel()) & (g > 0.0)) | ((p >= hi.ravel()) & (g < 0.0))
 
 
-def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active=True):
+def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active=True, shape=None):
     """Projected Levenberg–Marquardt with Marquardt scaling and Nielsen's damping update.
 
     ``reproject(params)``, if given, recomputes ``prob.blend`` for trial parameters
@@ -139,6 +220,11 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
     iterations : int
     converged : bool
     """
+    if shape is not None:  # the LM runs over shape's parameters theta, p = shape.params(theta)
+        tied = shape.params(shape.theta(params))
+        if not np.allclose(tied, params, rtol=1e-12, atol=0.0):  # else: already of that form
+            params = clamp_params(tied, prob.fmax)
+        theta = shape.theta(params)
     chi_r = reproject(params) if reproject is not None else None
     chi, g, h, _ = prob.evaluate(params, 1)
     if chi_r is not None and np.isfinite(chi):
@@ -148,22 +234,34 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
     converged = False
     it = 0
     pshape = params.shape
-    lo, hi = bounds(params)
+    lo, hi = bounds(params) if shape is None else shape.bounds(theta)
     # a stack of basis BRDFs (PFA): the normal equations cost many times chi and about
     # half of the trials are rejected, so a trial is scored by chi alone first
     chi_first = params.shape[0] > 1
     while it < max_iter:
         it += 1
-        d = np.maximum(np.diag(h), 1e-12 * max(np.max(np.diag(h)), 1e-300))
-        a = h + lam * np.diag(d)
-        free = ~active_set(params, g, lo, hi) if active else np.ones(g.size, dtype=bool)
-        step = np.zeros(g.size)
-        af, gf = a[np.ix_(free, free)], g[free]
+        if shape is None:
+            hq, gq, at = h, g, params
+        else:  # the chain rule: J_theta = J D, D = dp / dtheta
+            dmat = shape.jacobian(theta)
+            hq, gq, at = dmat.T @ h @ dmat, dmat.T @ g, theta
+        d = np.maximum(np.diag(hq), 1e-12 * max(np.max(np.diag(hq)), 1e-300))
+        a = hq + lam * np.diag(d)
+        free = ~active_set(at, gq, lo, hi) if active else np.ones(gq.size, dtype=bool)
+        step = np.zeros(gq.size)
+        af, gf = a[np.ix_(free, free)], gq[free]
         try:
             step[free] = -np.linalg.solve(af, gf)
         except np.linalg.LinAlgError:
             step[free] = -np.linalg.lstsq(af, gf, rcond=None)[0]
-        trial = clamp_params(params + step.reshape(pshape), prob.fmax)
+        if shape is None:
+            trial = clamp_params(params + step.reshape(pshape), prob.fmax)
+        else:
+            # projected onto theta's own bounds first: a negative magnitude would turn
+            # the channel's lobe around (Cx and Cz both change sign)
+            tt = np.clip(theta + step, lo, hi)
+            trial = clamp_params(shape.params(tt), prob.fmax)
+            theta_t = shape.theta(trial)
         delta = (trial - params).ravel()
         if not np.all(np.isfinite(delta)):
             lam *= nu
@@ -189,6 +287,9 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
             rel_change = np.max(np.abs(delta) / (np.abs(params.ravel()) + 1e-12))
             rho = actual / predicted if predicted > 0 else 1.0
             params, chi, g, h = trial, chi_t, g_t, h_t
+            if shape is not None:
+                theta = theta_t
+                lo, hi = shape.bounds(theta)
             lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0
             history.append(chi)
