@@ -241,3 +241,32 @@ def test_bound_params_respects_bounds_numerically():
     q3 = bound_params(p, n_max=80.0, albedo_max=3.0)
     assert np.all(lobe_albedo_bound(q3) <= 3.0 + 1e-9)
     assert np.any(lobe_albedo_bound(q3) > 1.0 + 1e-6)
+
+
+def test_bound_params_incidence_bound_against_the_lobes_values():
+    """incidence_max: a lobe's value with light and view along the normal (its peak at
+    normal incidence, Cz^N) is at most incidence_max times its value at the mirror
+    configuration 89 degrees from the normal (about |Cx|^N), evaluated with predict; lobes
+    already within it (e.g. modified Phong, Cz = |Cx|) are left as they are."""
+    rng = np.random.default_rng(11)
+    p = np.empty((30, 3, 4))
+    p[..., 0] = 0.0
+    p[..., 1] = -rng.uniform(0.5, 1.0, size=(30, 3))
+    p[..., 2] = rng.uniform(0.5, 1.1, size=(30, 3))
+    p[..., 3] = rng.uniform(1.0, 900.0, size=(30, 3))
+    r = 10.0
+    q = bound_params(p, incidence_max=r)
+    n = np.array([[0.0, 0.0, 1.0]])
+    t = np.radians(89.0)
+    u = np.array([[np.sin(t), 0.0, np.cos(t)]])
+    v = np.array([[-np.sin(t), 0.0, np.cos(t)]])
+    for j in range(30):
+        b = Lafortune.from_params(q[j])
+        head_on = b.predict(n, n, n)[0]  # f u_z, u_z = 1
+        grazing = b.predict(u, v, n)[0] / np.cos(t)
+        assert np.all(head_on <= r * grazing * (1 + 1e-6) + 1e-300)
+    within = (p[..., 2] / np.abs(p[..., 1])) ** p[..., 3] <= r
+    np.testing.assert_array_equal(q[within], p[within])  # untouched where within
+    assert np.any(~within) and np.all(q[..., 1] == p[..., 1])  # Cx is never changed
+    ok = Lafortune.modified_phong([0.1, 0.2, 0.3], [300.0], ks=0.5).to_params()
+    np.testing.assert_array_equal(bound_params(ok, incidence_max=1.0), ok)

@@ -448,9 +448,15 @@ class ProjectOptions(Options):
         "channel", "the PFA bases' lobe shape: channel (each channel its own lobe, the paper) "
         "or shared (one exponent N and one direction of (Cx, Cz) for the three channels, a "
         "magnitude per channel: a lobe's shape is the surface's microgeometry, its colour the "
-        "Fresnel term and albedo; better normals on four of five DiLiGenT objects, but not a "
-        "default: held-out relighting worse on the ball and one demo seed, docs/projection.md)",
+        "Fresnel term and albedo; on DiLiGenT better on some objects and worse on others, "
+        "docs/projection.md)",
         choices=("channel", "shared"))  # fmt: skip
+    lobe_incidence: float = option(
+        0.0, "with lobe_bounds on, every PFA basis lobe's peak at normal incidence (Cz^N) at "
+        "most this many times its peak towards grazing incidence (|Cx|^N): no spike that only "
+        "the texels seen and lit head-on show (0: no bound; 10 on DiLiGenT: the ball's held-out "
+        "error 1.10 -> 0.79x Lambertian's, the goblet's normals 11.1 -> 16.9 deg, "
+        "docs/projection.md)", low=0.0, cli=False)  # fmt: skip
     validation_fraction: float = option(0.2, "share of the views (lights of a single-view "
                                         "set) held out to choose smoothness auto", low=0.0,
                                         high=1.0, low_open=True, high_open=True,

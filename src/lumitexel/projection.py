@@ -624,15 +624,19 @@ def lobe_bounds(lt, lum, basis, values=None) -> dict:
     }
 
 
-def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on", step="fixed", shape="channel"):
+def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on", step="fixed",
+         shape="channel", incidence=0.0):  # fmt: skip
     """Principal function analysis of one cluster: LM on all basis BRDFs at once
-    (``bounded``: every trial kept within :func:`lobe_bounds`, ``"on"``; ``"energy"``: the
-    albedo bound alone; ``"off"``: the LM's own clamp only; ``step``: the Gauss–Newton
-    matrix of the LM, ``"fixed"`` (the weights held) or ``"kaufman"`` (variable
-    projection, :mod:`lumitexel.kernels.varpro`)).
+    (``bounded``: every trial kept within :func:`lobe_bounds`, ``"on"``, and with
+    ``incidence > 0`` within ``lobe_incidence``'s bound; ``"energy"``: the albedo bound
+    alone; ``"off"``: the LM's own clamp only; ``step``: the Gauss–Newton matrix of the
+    LM, ``"fixed"`` (the weights held) or ``"kaufman"`` (variable projection,
+    :mod:`lumitexel.kernels.varpro`); ``shape``: ``lobe_shape``).
 
     Returns the bases (list of Lafortune), the objective after every accepted step and
     the iterations run."""
+    if incidence != 0 and not incidence >= 1.0:
+        raise InputError(f"lobe_incidence must be 0 (off) or >= 1, got {incidence!r}")
     lum, lum_w = prepare(lt, idx)
     params = clamp_params(stack_params(basis))
     kind = {"fixed": Problem, "kaufman": KaufmanProblem}[step]
@@ -645,8 +649,10 @@ def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on", step="fixed", 
         lim = lobe_bounds(lt, lum, basis, values)
         n_max = lim["n_max"] if bounded == "on" else None
 
+        inc = float(incidence) if bounded == "on" and incidence > 0 else None
+
         def bound(p):
-            return bound_params(p, n_max, lim["albedo_max"])
+            return bound_params(p, n_max, lim["albedo_max"], inc)
 
         params = bound(params)
 
@@ -803,10 +809,12 @@ def project_with(
             jobs.append((idx, basis if start_bases is None else start_bases[c]))
         if opts.lobe_bounds == "on":
             new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set,
-                                step=opts.pfa_step, shape=opts.lobe_shape)  # fmt: skip
+                                step=opts.pfa_step, shape=opts.lobe_shape,
+                                incidence=opts.lobe_incidence)  # fmt: skip
         elif isinstance(ops, SetOps):
             new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set, opts.lobe_bounds,
-                                step=opts.pfa_step, shape=opts.lobe_shape)  # fmt: skip
+                                step=opts.pfa_step, shape=opts.lobe_shape,
+                                incidence=opts.lobe_incidence)  # fmt: skip
         else:
             raise InputError("project.lobe_bounds: a chunked PFA always bounds the lobes")
         for c, (idx, _) in enumerate(jobs):
@@ -942,23 +950,24 @@ class SetOps:
             train_jobs.append((rows[rows >= 0], start))
         return SetOps(split.train).pfa(train_jobs, opts.s, opts.pfa_iterations,
                                        opts.pfa_active_set, opts.lobe_bounds,
-                                       step=opts.pfa_step, shape=opts.lobe_shape)  # fmt: skip
+                                       step=opts.pfa_step, shape=opts.lobe_shape,
+                                incidence=opts.lobe_incidence)  # fmt: skip
 
     def prior_refit(self, labels, bases, start, lam, mu, kind, priors, opts):
         """(n, m) weights of every lumitexel with the chosen smoothness ``lam``, cluster
         prior ``mu`` and ``kind`` on all its samples (:func:`prior_refit`)."""
         return prior_refit(self.lumitexels, labels, bases, start, lam, mu, kind, priors, opts)
 
-    def pfa(
-        self, jobs, s, max_iter, active=False, bounded="on", step="fixed", shape="channel"
-    ) -> list:
+    def pfa(self, jobs, s, max_iter, active=False, bounded="on", step="fixed",
+            shape="channel", incidence=0.0) -> list:  # fmt: skip
         """The PFA bases of every ``(indices, start basis)`` of ``jobs`` (indices None:
         all lumitexels; ``active``: the active-set LM step; ``bounded``: the lobes kept
         within :func:`lobe_bounds`, ``on`` / ``energy`` / ``off`` as ``lobe_bounds``;
         ``step``: the LM's Gauss–Newton matrix, ``fixed`` / ``kaufman`` as ``pfa_step``;
-        ``shape``: ``shared`` / ``channel`` as ``lobe_shape``)."""
-        return [_pfa(self.lumitexels, idx, start, s, max_iter, active, bounded, step, shape)[0]
-                for idx, start in jobs]  # fmt: skip
+        ``shape``: ``shared`` / ``channel`` as ``lobe_shape``; ``incidence``:
+        ``lobe_incidence``)."""
+        return [_pfa(self.lumitexels, idx, start, s, max_iter, active, bounded, step, shape,
+                     incidence)[0] for idx, start in jobs]  # fmt: skip
 
 
 def _one_rms(lt, samples=200000, seed=0):

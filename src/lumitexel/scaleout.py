@@ -436,12 +436,14 @@ def _t_prior_refit(path, a, b, normals, labels, bases, start, mu, kind, priors, 
                        priors, opts, scales)  # fmt: skip
 
 
-def _t_pfa(path, idx, normals, basis, s, max_iter, active, step="fixed", shape="channel"):
+def _t_pfa(path, idx, normals, basis, s, max_iter, active, step="fixed", shape="channel",
+           incidence=0.0):  # fmt: skip
     """PFA of one cluster on its selected lumitexels, gathered from the store
     (:meth:`lumitexel.projection.SetOps.pfa` on the same lumitexels, in the same order)."""
     _test_kill_worker()
     lt = _store(path).take(idx, normals)
-    return SetOps(lt).pfa([(None, basis)], s, max_iter, active, step=step, shape=shape)[0]
+    return SetOps(lt).pfa([(None, basis)], s, max_iter, active, step=step, shape=shape,
+                          incidence=incidence)[0]  # fmt: skip
 
 
 def _t_normal_fit(path, a, b, labels, bases, weights, starts, opts, sample_weights=None):
@@ -954,10 +956,11 @@ class ChunkedOps:
                                      strict=True)]  # fmt: skip
         return np.concatenate(ch.map(_t_prior_refit, args))
 
-    def pfa(self, jobs, s, max_iter, active=False, step="fixed", shape="channel") -> list:
+    def pfa(self, jobs, s, max_iter, active=False, step="fixed", shape="channel",
+            incidence=0.0) -> list:  # fmt: skip
         nrm = self._nrm
         args = [(self.ch.path, idx, None if nrm is None else nrm[idx], start, s, max_iter,
-                 active, step, shape) for idx, start in jobs]  # fmt: skip
+                 active, step, shape, incidence) for idx, start in jobs]  # fmt: skip
         return self.ch.map(_t_pfa, args)  # one task per cluster, in parallel
 
     def photometric(self, which, check_faces):

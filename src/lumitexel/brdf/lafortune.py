@@ -500,7 +500,7 @@ def lobe_albedo_bound(params) -> np.ndarray:
     return np.max(np.exp(e) * j, axis=-1)
 
 
-def bound_params(params, n_max=None, albedo_max=None) -> np.ndarray:
+def bound_params(params, n_max=None, albedo_max=None, incidence_max=None) -> np.ndarray:
     """Keep lobes physically plausible: ``N <= n_max`` and every lobe's directional albedo
     (:func:`lobe_albedo_bound`) ``<= albedo_max`` (energy conservation).
 
@@ -520,6 +520,12 @@ def bound_params(params, n_max=None, albedo_max=None) -> np.ndarray:
         Largest lobe exponent (None: ``tol.n_max``).
     albedo_max : float, optional
         Largest directional albedo of a lobe, in the units of the samples (None: no bound).
+    incidence_max : float, optional
+        Largest ratio of a lobe's peak at normal incidence, ``Cz^N`` (light and view along
+        the normal), to its peak towards grazing incidence, ``|Cx|^N``: ``Cz`` is lowered
+        to ``|Cx| incidence_max^(1 / N)`` where it is above (applied last; None: no bound).
+        A lobe with ``Cz > |Cx|`` and a large ``N`` is a spike at normal incidence that
+        only texels seen and lit head-on show (docs/projection.md).
 
     Returns
     -------
@@ -537,6 +543,12 @@ def bound_params(params, n_max=None, albedo_max=None) -> np.ndarray:
         scale = np.exp(-np.maximum(excess, 0.0) / n)
         p[..., 1::3] = cx * scale
         p[..., 2::3] = np.maximum(cz * scale, tol.cz_min)
+    if incidence_max is not None:
+        # the lobe's peak at normal incidence, Cz^N, at most incidence_max times its peak
+        # towards grazing incidence, |Cx|^N: Cz <= |Cx| incidence_max^(1 / N)
+        cx, cz, n = p[..., 1::3], p[..., 2::3], p[..., 3::3]
+        lim = np.abs(cx) * np.exp(math.log(float(incidence_max)) / n)
+        p[..., 2::3] = np.maximum(np.minimum(cz, lim), tol.cz_min)
     return p
 
 

@@ -261,7 +261,6 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
             # the channel's lobe around (Cx and Cz both change sign)
             tt = np.clip(theta + step, lo, hi)
             trial = clamp_params(shape.params(tt), prob.fmax)
-            theta_t = shape.theta(trial)
         delta = (trial - params).ravel()
         if not np.all(np.isfinite(delta)):
             lam *= nu
@@ -287,9 +286,8 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
             rel_change = np.max(np.abs(delta) / (np.abs(params.ravel()) + 1e-12))
             rho = actual / predicted if predicted > 0 else 1.0
             params, chi, g, h = trial, chi_t, g_t, h_t
-            if shape is not None:
-                theta = theta_t
-                lo, hi = shape.bounds(theta)
+            if shape is not None:  # from the point scored (reproject may bound it further)
+                theta = shape.theta(params)
             lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0
             history.append(chi)
