@@ -24,7 +24,7 @@ ten training lights would choose (``select_stage``; the pipeline's ``--select-by
 
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
       [--stride 2] [--seeds 0 1 2] [--select]
-      [--configs today plain new scales vpfa round0 warm fresh xcal]
+      [--configs today plain new scales vpfa round0 warm fresh shared incidence xcal]
 """
 
 from __future__ import annotations
@@ -68,6 +68,10 @@ CONFIGS = {
     # the robust rounds' clustering warm-started from the previous fit's clusters
     "warm": ({}, {"robust_clustering": "warm"}),
     "fresh": ({}, {"robust_clustering": "fresh"}),
+    # the PFA's bases with one lobe shape for the three channels (docs/projection.md)
+    "shared": ({"lobe_shape": "shared"}, {}),
+    # the PFA's lobes' normal-incidence peak at most 10x their grazing one
+    "incidence": ({"lobe_incidence": 10.0}, {}),
     # the current defaults on images whose lights are calibrated on the *other* objects
     # (``cross_light_scales``: per light the median, over the other objects, of observed /
     # Lambertian prediction from their other eleven lights), training and held-out images

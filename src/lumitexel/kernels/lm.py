@@ -204,6 +204,12 @@ def lm_solve(prob, params, max_iter, ftol, xtol, history, reproject=None, active
         outwards (an active-set projected LM: the step of the free parameters is solved
         alone instead of being clamped afterwards, which crawls along a bound with many
         rejected trials); False: the plain clamped step.
+    shape : SharedShape, optional
+        Run the LM over ``shape``'s parameters ``theta`` instead (the PFA's
+        ``lobe_shape = shared``): the system ``D^T H D``, ``D^T g`` with ``D = dp / dtheta``,
+        each trial projected onto ``theta``'s bounds before :func:`clamp_params`, and
+        ``theta`` of an accepted point read back from the point scored; the start is mapped
+        to the nearest such point unless it is one already (to 1e-12).
 
     For a stack of several BRDFs (PFA) without a ``chi`` from ``reproject`` every trial
     is scored by ``chi`` alone (mode 0) and the normal equations are accumulated only for
