@@ -637,6 +637,8 @@ def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on", step="fixed",
     the iterations run."""
     if incidence != 0 and not incidence >= 1.0:
         raise InputError(f"lobe_incidence must be 0 (off) or >= 1, got {incidence!r}")
+    if shape not in ("shared", "channel"):
+        raise InputError(f"lobe_shape must be 'shared' or 'channel', got {shape!r}")
     lum, lum_w = prepare(lt, idx)
     params = clamp_params(stack_params(basis))
     kind = {"fixed": Problem, "kaufman": KaufmanProblem}[step]
@@ -667,8 +669,6 @@ def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on", step="fixed",
         return float(np.sum(err))
 
     history = []
-    if shape not in ("shared", "channel"):
-        raise InputError(f"lobe_shape must be 'shared' or 'channel', got {shape!r}")
     rp = SharedShape(params.shape) if shape == "shared" else None
     params, _, _, _, iterations, _ = lm_solve(
         prob, params, max_iter, 1e-9, 1e-8, history, reproject, active=active, shape=rp
@@ -951,7 +951,7 @@ class SetOps:
         return SetOps(split.train).pfa(train_jobs, opts.s, opts.pfa_iterations,
                                        opts.pfa_active_set, opts.lobe_bounds,
                                        step=opts.pfa_step, shape=opts.lobe_shape,
-                                incidence=opts.lobe_incidence)  # fmt: skip
+                                       incidence=opts.lobe_incidence)  # fmt: skip
 
     def prior_refit(self, labels, bases, start, lam, mu, kind, priors, opts):
         """(n, m) weights of every lumitexel with the chosen smoothness ``lam``, cluster
