@@ -31,6 +31,11 @@ single-view sets, ``fresh`` clusters from scratch as before).
 ``ProjectOptions`` field, e.g. ``pfa_samples=500000``) change every run's fit, for
 comparing a setting against the defaults in two runs.
 
+``--heldout-seeds S ...`` fits the held-out model once per clustering seed and reports the
+mean ratios beside each seed's: on the ball at full resolution the seed alone moves the
+held-out RMS ratio from 0.78 to 1.10 (seeds 3 and 0; MAE 0.81-0.84), more than most
+settings do, so one fit per object decides little (docs/projection.md).
+
 ``--stride K`` keeps the pixels with ``row % K == 0`` and ``column % K == 0`` (K^2 fewer)
 for quick runs; ``--robust``, ``--shadows`` and ``--min-code`` select the robust fit, the
 cast shadows of the integrated depth and the dark-sample handling (docs/robust-fitting.md).
@@ -38,7 +43,8 @@ cast shadows of the integrated depth and the dark-sample handling (docs/robust-f
 Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
       [--folders PATH ...] [--robust off|cauchy|tukey] [--shadows] [--min-code K]
       [--subset-samples N] [--quantization auto round floor]
-      [--robust-clustering auto warm fresh] [--no-heldout] [--budget]
+      [--robust-clustering auto warm fresh] [--heldout-seeds 0 1 2] [--no-heldout]
+      [--budget]
 
 ``--budget`` splits each object's held-out error: by the observed brightness (below the
 median ... the brightest 1 %: our share of the squared error, Lambertian's, and our sum
@@ -159,39 +165,59 @@ def run_object(folder, args, quantization="auto", normal_options=None):
     if not args.no_heldout:
         held = np.isin(lt.image, HELDOUT)
         train, tr_idx = lt.select_samples(~held)
-        sv_tr, _ = fit_photometric(train, args.materials, robust=args.robust,
-                                   normal_options=no, shadows=args.shadows,
-                                   cluster_options=args.co, project_options=args.po)  # fmt: skip
-        has = np.zeros(lt.n_lumitexels, bool)
-        has[tr_idx] = True
-        val_mask = held & has[lt.sample_lumitexel()]
-        val, val_idx = lt.select_samples(val_mask)
-        pos = np.full(lt.n_lumitexels, -1)
-        pos[tr_idx] = np.arange(tr_idx.size)
-        pred = predict_samples(val, sv_tr, lumitexels_in_svbrdf=pos[val_idx])
-        # Lambertian on the training lights of the flat set, looked up by pixel
-        fl_train, fl_idx = flat.select_samples(~np.isin(flat.image, HELDOUT))
-        n_l, a_l, _ = woodham(fl_train)
-        lookup = {p: i for i, p in enumerate(pixel_of(fl_train, shape))}
-        li = np.array([lookup.get(p, -1) for p in pixel_of(val, shape)])
-        ok = li >= 0
-        obs = val.reflectance.astype(np.float64)
-        owner_ok = ok[val.sample_lumitexel()]
-        lam = lambert_predict(val, np.where(ok[:, None], n_l[np.maximum(li, 0)], 0.0),
-                              np.where(ok[:, None], a_l[np.maximum(li, 0)], 0.0))  # fmt: skip
-        res["held_ours"] = rel_rms(pred[owner_ok], obs[owner_ok])
-        res["held_ls"] = rel_rms(lam[owner_ok], obs[owner_ok])
-        res["held_ours_mae"] = rel_mae(pred[owner_ok], obs[owner_ok])
-        res["held_ls_mae"] = rel_mae(lam[owner_ok], obs[owner_ok])
-        res["held_samples"] = int(owner_ok.sum())
-        if args.budget:
-            # cast shadows of the height field of the training fit's normals, over the
-            # pixels it fitted; their held-out samples are val's, in the same order
-            seen = lt.subset(tr_idx)
-            shadowed = cast_shadows(seen, sv_tr.normals)[0][np.isin(seen.image, HELDOUT)]
-            res["budget"] = error_budget(pred[owner_ok], lam[owner_ok], obs[owner_ok],
-                                         shadowed[owner_ok])  # fmt: skip
+        seeds = args.heldout_seeds or [None]
+        each = []
+        for seed in seeds:  # the held-out fit once per clustering seed (None: the default)
+            co = dict(args.co or {}, **({} if seed is None else {"seed": seed}))
+            sv_tr, _ = fit_photometric(train, args.materials, robust=args.robust,
+                                       normal_options=no, shadows=args.shadows,
+                                       cluster_options=co or None,
+                                       project_options=args.po)  # fmt: skip
+            each.append(_heldout(lt, flat, shape, train, tr_idx, held, sv_tr, args))
+        res.update(each[0])
+        if len(seeds) > 1:  # the mean over the seeds, and every seed's own ratios
+            for key in ("held_ours", "held_ls", "held_ours_mae", "held_ls_mae"):
+                res[key] = float(np.mean([e[key] for e in each]))
+            res["held_seeds"] = [(seed, e["held_ours"] / e["held_ls"],
+                                  e["held_ours_mae"] / e["held_ls_mae"])
+                                 for seed, e in zip(seeds, each, strict=True)]  # fmt: skip
     res["t_total"] = time.perf_counter() - t0
+    return res
+
+
+def _heldout(lt, flat, shape, train, tr_idx, held, sv_tr, args):
+    """The held-out figures of ``sv_tr``, fitted to the samples ``train`` of ``lt`` (its
+    lumitexels ``tr_idx``) without the held-out lights' samples ``held``."""
+    res = {}
+    has = np.zeros(lt.n_lumitexels, bool)
+    has[tr_idx] = True
+    val_mask = held & has[lt.sample_lumitexel()]
+    val, val_idx = lt.select_samples(val_mask)
+    pos = np.full(lt.n_lumitexels, -1)
+    pos[tr_idx] = np.arange(tr_idx.size)
+    pred = predict_samples(val, sv_tr, lumitexels_in_svbrdf=pos[val_idx])
+    # Lambertian on the training lights of the flat set, looked up by pixel
+    fl_train, fl_idx = flat.select_samples(~np.isin(flat.image, HELDOUT))
+    n_l, a_l, _ = woodham(fl_train)
+    lookup = {p: i for i, p in enumerate(pixel_of(fl_train, shape))}
+    li = np.array([lookup.get(p, -1) for p in pixel_of(val, shape)])
+    ok = li >= 0
+    obs = val.reflectance.astype(np.float64)
+    owner_ok = ok[val.sample_lumitexel()]
+    lam = lambert_predict(val, np.where(ok[:, None], n_l[np.maximum(li, 0)], 0.0),
+                          np.where(ok[:, None], a_l[np.maximum(li, 0)], 0.0))  # fmt: skip
+    res["held_ours"] = rel_rms(pred[owner_ok], obs[owner_ok])
+    res["held_ls"] = rel_rms(lam[owner_ok], obs[owner_ok])
+    res["held_ours_mae"] = rel_mae(pred[owner_ok], obs[owner_ok])
+    res["held_ls_mae"] = rel_mae(lam[owner_ok], obs[owner_ok])
+    res["held_samples"] = int(owner_ok.sum())
+    if args.budget:
+        # cast shadows of the height field of the training fit's normals, over the
+        # pixels it fitted; their held-out samples are val's, in the same order
+        seen = lt.subset(tr_idx)
+        shadowed = cast_shadows(seen, sv_tr.normals)[0][np.isin(seen.image, HELDOUT)]
+        res["budget"] = error_budget(pred[owner_ok], lam[owner_ok], obs[owner_ok],
+                                     shadowed[owner_ok])  # fmt: skip
     return res
 
 
@@ -242,6 +268,10 @@ def main():
                     help="a ProjectOptions field of every run's projections, e.g. "
                     "pfa_samples=500000 (as --set; repeatable)")  # fmt: skip
     ap.add_argument("--no-heldout", action="store_true")
+    ap.add_argument("--heldout-seeds", type=int, nargs="+", default=None,
+                    help="run the held-out fit once per clustering seed and report the mean "
+                    "ratios and each seed's (the ball's RMS ratio moves 0.78-1.10 with the "
+                    "seed alone; default: one fit, the library's seed)")  # fmt: skip
     ap.add_argument("--budget", action="store_true", help="split the held-out error by "
                     "brightness and by the cast shadows of the training fit's height "
                     "field")  # fmt: skip
@@ -313,6 +343,10 @@ def object_line(r, run):
     line = (f"{r['name']} ({run}): {r['pixels']} pixels; Lambertian "
             f"mean {r['ls'].mean():.2f} median {np.median(r['ls']):.2f}; ours mean "
             f"{r['ours'].mean():.2f} median {np.median(r['ours']):.2f} deg")  # fmt: skip
+    if "held_seeds" in r:
+        line += "; held-out ratios per seed (RMS / MAE): " + ", ".join(
+            f"{sd}: {a:.3f} / {b:.3f}" for sd, a, b in r["held_seeds"]
+        )
     if "held_ours" in r:
         line += (f"; held-out rel. RMS ours {r['held_ours']:.4f}, Lambertian "
                  f"{r['held_ls']:.4f}, ratio {r['held_ours'] / r['held_ls']:.3f}; rel. MAE ours "
