@@ -467,18 +467,26 @@ def test_pfa_shared_lobe_shape(varying):
 def test_pfa_lobe_incidence_bound(varying, shape):
     """lobe_incidence R > 0: every PFA basis lobe's peak at normal incidence is at most R
     times its grazing one, (Cz / |Cx|)^N <= R, with either lobe shape; 0 is the PFA without
-    it; a value in (0, 1) is refused."""
+    it (which here exceeds both R tried, so the bound binds); a value in (0, 1) is
+    refused."""
     from lumitexel.brdf.lafortune import stack_params
+
+    def worst(sv):  # the largest N log(Cz / |Cx|) of any lobe
+        logs = []
+        for basis in sv.bases:
+            p = stack_params(basis)
+            cx, cz, n = np.abs(p[..., 1::3]), p[..., 2::3], p[..., 3::3]
+            logs.append(np.max(n * np.log(cz / cx)))
+        return max(logs)
 
     vs, c = varying
     lt = vs.lumitexels
     kw = {"basis_size": 4, "pfa": True, "pfa_iterations": 10, "lobe_shape": shape}
-    for r in (1.0, 3.0):
+    free = worst(project(lt, c, **kw))
+    for r in (1.0, 1.1):
+        assert free > math.log(r)  # without the bound some lobe is above it
         sv = project(lt, c, lobe_incidence=r, **kw)
         assert sv.parameters["lobe_incidence"] == r
-        for basis in sv.bases:
-            p = stack_params(basis)
-            cx, cz, n = np.abs(p[..., 1::3]), p[..., 2::3], p[..., 3::3]
-            assert np.all(n * np.log(cz / cx) <= math.log(r) + 1e-9)
+        assert worst(sv) <= math.log(r) + 1e-9
     with pytest.raises(InputError, match="lobe_incidence"):
         project(lt, c, lobe_incidence=0.5, **kw)

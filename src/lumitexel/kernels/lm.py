@@ -60,8 +60,7 @@ class SharedShape:
 
     def __init__(self, pshape):
         self.pshape = tuple(pshape)
-        nb, _, pc = self.pshape
-        self.lobes = (pc - 1) // 3
+        self.lobes = (self.pshape[2] - 1) // 3
         self.q = 3 + 5 * self.lobes
 
     def theta(self, params) -> np.ndarray:
