@@ -161,7 +161,8 @@ def run_object(folder, args, quantization="auto", normal_options=None):
     t_fit = time.perf_counter() - t
     e_ours = angular(sv.normals.astype(np.float64), gt_flat[pixel_of(lt, shape)])
     res = {"name": ps.name, "pixels": lt.n_lumitexels, "ls": e_ls, "ours": e_ours,
-           "t_fit": t_fit, "info": info, "quantization": ps.quantization}  # fmt: skip
+           "t_fit": t_fit, "info": info, "quantization": ps.quantization,
+           "incidence": [sv.parameters.get("lobe_incidence")]}  # fmt: skip
     if not args.no_heldout:
         held = np.isin(lt.image, HELDOUT)
         train, tr_idx = lt.select_samples(~held)
@@ -174,6 +175,7 @@ def run_object(folder, args, quantization="auto", normal_options=None):
                                        cluster_options=co or None,
                                        project_options=args.po)  # fmt: skip
             each.append(_heldout(lt, flat, shape, train, tr_idx, held, sv_tr, args))
+            res["incidence"].append(sv_tr.parameters.get("lobe_incidence"))
         res.update(each[0])
         if len(seeds) > 1:  # the mean over the seeds, and every seed's own ratios
             for key in ("held_ours", "held_ls", "held_ours_mae", "held_ls_mae"):
@@ -361,6 +363,8 @@ def object_line(r, run):
                  f"{b['shadowed_share']:.2%} of our error, ours with them black "
                  f"{b['ours_shadows_black']:.4f}")  # fmt: skip
     line += f"; fit {r['t_fit']:.0f} s, total {r['t_total']:.0f} s"
+    # lobe_incidence of the all-lights fit, then of each held-out fit (auto: the choice)
+    line += "; lobe_incidence " + " / ".join(str(x) for x in r.get("incidence", []))
     if r["info"]:
         info = {k: v for k, v in r["info"].items() if k not in ("left_out_per_lumitexel", "plain")}
         line += f"; robust {info}"

@@ -24,7 +24,7 @@ ten training lights would choose (``select_stage``; the pipeline's ``--select-by
 
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
       [--stride 2] [--seeds 0 1 2] [--select]
-      [--configs today plain new scales vpfa round0 warm fresh shared incidence xcal]
+      [--configs today plain new scales vpfa round0 warm fresh shared incidence incauto xcal]
 """
 
 from __future__ import annotations
@@ -72,6 +72,8 @@ CONFIGS = {
     "shared": ({"lobe_shape": "shared"}, {}),
     # the PFA's lobes' normal-incidence peak at most 10x their grazing one
     "incidence": ({"lobe_incidence": 10.0}, {}),
+    # the bound chosen by held-out lights at the normal fit's last projection (0 or 10)
+    "incauto": ({"lobe_incidence": "auto"}, {}),
     # the current defaults on images whose lights are calibrated on the *other* objects
     # (``cross_light_scales``: per light the median, over the other objects, of observed /
     # Lambertian prediction from their other eleven lights), training and held-out images

@@ -486,7 +486,108 @@ def test_pfa_lobe_incidence_bound(varying, shape):
     for r in (1.0, 1.1):
         assert free > math.log(r)  # without the bound some lobe is above it
         sv = project(lt, c, lobe_incidence=r, **kw)
-        assert sv.parameters["lobe_incidence"] == r
+        assert float(sv.parameters["lobe_incidence"]) == r
         assert worst(sv) <= math.log(r) + 1e-9
     with pytest.raises(InputError, match="lobe_incidence"):
         project(lt, c, lobe_incidence=0.5, **kw)
+
+
+@pytest.fixture(scope="module")
+def imaged():
+    """The varying set with 8 "views": every sample the id of the image it came from."""
+    vs = varying_lumitexels(n_lumitexels=1500, samples=(3, 6), seed=2)
+    lt = vs.lumitexels
+    lt.image = np.random.default_rng(5).integers(0, 8, lt.n_samples).astype(np.int32)
+    return lt, cluster(lt, 3)
+
+
+def test_lobe_incidence_auto_is_chosen_by_held_out_images(imaged):
+    """choose_incidence: every candidate's per-cluster error is that of a PFA fitted
+    without the held-out images, predicting them (recomputed here through another
+    predictor, robust.predict_samples); the chosen value is the lowest (a bound only with
+    INCIDENCE_MIN_GAIN).  A projection with auto alone takes no bound (the normal fit
+    chooses)."""
+    from lumitexel.brdf.lafortune import stack_params
+    from lumitexel.options import ProjectOptions
+    from lumitexel.projection import (
+        INCIDENCE_GRID,
+        INCIDENCE_MIN_GAIN,
+        SetOps,
+        choose_incidence,
+    )
+    from lumitexel.robust import predict_samples
+    from lumitexel.validation import heldout_images
+
+    lt, c = imaged
+    kw = {"basis_size": 4, "pfa": True, "pfa_iterations": 8, "pfa_lumitexels": 300}
+    opts = ProjectOptions(**kw)
+    ops = SetOps(lt)
+    value, rec = choose_incidence(ops, c, opts)
+    held = heldout_images(np.unique(lt.image), 0.2, 0)
+    assert rec["validation"]["heldout_images"] == [int(i) for i in held]
+    # the PFA jobs: the lumitexels project() selects per cluster (pfa_lumitexels)
+    errors = np.zeros((len(c.brdfs), len(INCIDENCE_GRID)))
+    initial = initial_bases(lt, c, 4, opts.variant, opts.neighbours)
+    for k, basis in enumerate(initial):
+        idx = np.flatnonzero(c.labels == k)
+        if idx.size > opts.pfa_lumitexels:
+            idx = idx[ops.select(idx, opts.pfa_lumitexels, opts.seed)]
+        sub = lt.subset(idx)
+        val_mask = np.isin(sub.image, held)
+        train, tr_idx = sub.select_samples(~val_mask)
+        pos = np.full(sub.n_lumitexels, -1)
+        pos[tr_idx] = np.arange(tr_idx.size)
+        val, val_idx = sub.select_samples(val_mask & (pos >= 0)[sub.sample_lumitexel()])
+        for j, inc in enumerate(INCIDENCE_GRID):
+            bases = _pfa(train, None, basis, opts.s, 8, opts.pfa_active_set, "on", "fixed",
+                         "channel", inc)[0]  # fmt: skip
+            w, _, _ = project_weights(train, bases, None, opts.s)
+            model = SVBRDF(np.zeros(tr_idx.size, np.int32), [bases], w.astype(np.float32))
+            pred = predict_samples(val, model, lumitexels_in_svbrdf=pos[val_idx])
+            errors[k, j] = np.sum((pred - val.reflectance.astype(np.float64)) ** 2)
+    got = np.array([cand["cluster_sse"] for cand in rec["candidates"]]).T
+    np.testing.assert_allclose(got, errors, rtol=1e-4)  # float32 weights in predict_samples
+    total = errors.sum(axis=0)
+    assert value == INCIDENCE_GRID[int(total[1] < total[0] * (1.0 - INCIDENCE_MIN_GAIN))]
+    auto, off = project(lt, c, lobe_incidence="auto", **kw), project(lt, c, **kw)
+    assert auto.parameters["lobe_incidence"] == "auto"
+    for a, b in zip(auto.bases, off.bases, strict=True):
+        np.testing.assert_array_equal(stack_params(a), stack_params(b))
+
+
+def test_lobe_incidence_auto_without_image_ids(varying):
+    """No image ids: nothing to hold out, so auto keeps the PFA without the bound (0) and
+    says why."""
+    from lumitexel.options import ProjectOptions
+    from lumitexel.projection import SetOps, choose_incidence
+
+    vs, c = varying
+    value, rec = choose_incidence(SetOps(vs.lumitexels), c, ProjectOptions(pfa_iterations=3))
+    assert value == 0.0 and "image ids" in rec["validation"]
+
+
+def test_lobe_incidence_auto_is_chosen_by_the_normal_fit_and_held(imaged, monkeypatch):
+    """The normal fit chooses once, for its last projection (under the fitted normals), and
+    records the choice; a later fit of its result holds it and does not validate again."""
+    import lumitexel.normals as normals
+    from lumitexel import fit_normals
+
+    lt, c = imaged
+    kw = {"basis_size": 3, "pfa_iterations": 4, "pfa_lumitexels": 200}
+    seen = []
+    choose = normals.choose_incidence
+
+    def spy(ops, clus, opts, say=None):
+        seen.append(choose(ops, clus, opts, say))
+        return seen[-1]
+
+    monkeypatch.setattr(normals, "choose_incidence", spy)
+    out = fit_normals(lt, project(lt, c, lobe_incidence="auto", **kw), iterations=2)
+    assert len(seen) == 1
+    value, rec = seen[0]
+    assert float(out.parameters["lobe_incidence"]) == value
+    assert out.parameters["incidence_choice"] == {**rec, "chosen_on": "normal fit"}
+    monkeypatch.setattr(normals, "choose_incidence",
+                        lambda *a: pytest.fail("validated again"))  # fmt: skip
+    held = fit_normals(lt, out, iterations=1)
+    assert held.parameters["lobe_incidence"] == out.parameters["lobe_incidence"]

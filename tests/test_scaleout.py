@@ -456,6 +456,34 @@ def test_chunked_stages_take_the_single_process_steps(client, tmp_path):
     assert np.array_equal(ref_n.normals, got_n.normals)
 
 
+def test_chunked_lobe_incidence_auto_takes_the_single_process_steps(client, tmp_path):
+    """choose_incidence over the store: the same held-out images, the same candidates'
+    errors and the same choice as in memory; the normal fit that makes it, bit for bit."""
+    from lumitexel import cluster, fit_normals, project
+    from lumitexel.options import ProjectOptions
+    from lumitexel.projection import SetOps, choose_incidence
+    from lumitexel.scaleout import ChunkedOps, fit_normals_chunked
+
+    lt = make_set(Lafortune.modified_phong([0.15, 0.3, 0.1], [20.0]), n=500, k=8, seed=3,
+                  noise=0.01)  # fmt: skip
+    lt.image = np.random.default_rng(4).integers(0, 6, lt.n_samples).astype(np.int32)
+    ch = Chunked(client, write_store(lt, tmp_path / "s.zarr", block=64), 64)
+    clus = cluster(lt, 2, seed=1)
+    popts = dict(basis_size=3, pfa_iterations=5, pfa_lumitexels=150, cluster_prior="0",
+                 lobe_incidence="auto")  # fmt: skip
+    opts = ProjectOptions(**popts)
+    ref, got = (
+        choose_incidence(SetOps(lt), clus, opts),
+        choose_incidence(ChunkedOps(ch), clus, opts),
+    )
+    assert len(ref[1]["candidates"]) == 2 and ref[1]["validation"]["validation_samples"] > 0
+    assert ref == got
+    a = fit_normals(lt, project(lt, clus, **popts), iterations=1)
+    b = fit_normals_chunked(ch, project_chunked(ch, clus, **popts), iterations=1)
+    assert a.parameters == b.parameters and "incidence_choice" in a.parameters
+    assert np.array_equal(a.weights, b.weights) and np.array_equal(a.normals, b.normals)
+
+
 def test_options_the_chunked_normal_fit_cannot_honour_are_refused():
     from lumitexel.errors import InputError
     from lumitexel.options import NormalOptions

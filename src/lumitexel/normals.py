@@ -73,10 +73,11 @@ from .kernels.normal_fit import FAILED, FEW, FITTED, KEPT, held_kernel, vp_kerne
 from .kernels.samples import CHUNK, chunks
 from .kernels.smooth import greedy_colours
 from .lumitexels import LumitexelSet
-from .options import ClusterOptions, NormalOptions, ProjectOptions
+from .options import ClusterOptions, NormalOptions, ProjectOptions, incidence_value
 from .projection import (
     SVBRDF,
     SetOps,
+    choose_incidence,
     cluster_prior_weights,
     neighbour_graph,
     normal_equations,
@@ -819,12 +820,21 @@ def fit_normals_with(
                 np.zeros(len(brdfs)),
                 np.bincount(current.labels, minlength=len(brdfs)),
             )
+        last = it == iterations - 1
+        if last and use_pfa and proj.get("lobe_incidence") == "auto":
+            # lobe_incidence auto: chosen under the fitted normals for the fit's output; the
+            # projections before took no bound, the later ones (robust rounds) hold it
+            value, record = choose_incidence(
+                fitted, clus, ProjectOptions.resolve(None, proj, where="project"), say
+            )
+            proj = {**proj, "lobe_incidence": incidence_value(value)}
+            params["lobe_incidence"] = proj["lobe_incidence"]
+            params["incidence_choice"] = {**record, "chosen_on": "normal fit"}
         warm = opts.pfa_warm_start and use_pfa and not recluster
         if warm:  # PFA goes on from the previous round's bases (the same labels)
             kw = {**proj, "pfa_iterations": opts.warm_pfa_iterations}
             current = fitted.project(clus, kw, start_bases=current.bases)
         else:  # only the last round's projection is the fit's output
-            last = it == iterations - 1
             current = fitted.project(clus, proj if last else round_projection(proj, opts))
     rms = dict(svbrdf.rms)
     if not normals_only:

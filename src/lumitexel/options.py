@@ -451,12 +451,13 @@ class ProjectOptions(Options):
         "Fresnel term and albedo; on DiLiGenT better on some objects and worse on others, "
         "docs/projection.md)",
         choices=("channel", "shared"))  # fmt: skip
-    lobe_incidence: float = option(
-        0.0, "with lobe_bounds on, every PFA basis lobe's peak at normal incidence (Cz^N) at "
+    lobe_incidence: str = option(
+        "0", "with lobe_bounds on, every PFA basis lobe's peak at normal incidence (Cz^N) at "
         "most this many times its peak towards grazing incidence (|Cx|^N): no spike that only "
         "the texels seen and lit head-on show (0: no bound; 10 on DiLiGenT: the ball's held-out "
-        "error 1.10 -> 0.79x Lambertian's, the goblet's normals 11.1 -> 16.9 deg, "
-        "docs/projection.md)", low=0.0, cli=False)  # fmt: skip
+        "error 1.10 -> 0.79x Lambertian's, the goblet's normals 11.1 -> 16.9 deg); auto: 0 or "
+        "10, whichever predicts held-out views (lights) better, chosen at a fit's first "
+        "projection and held by its later ones (docs/projection.md)")  # fmt: skip
     validation_fraction: float = option(0.2, "share of the views (lights of a single-view "
                                         "set) held out to choose smoothness auto", low=0.0,
                                         high=1.0, low_open=True, high_open=True,
@@ -480,9 +481,23 @@ class ProjectOptions(Options):
 
     @classmethod
     def check(cls, name: str, value, label: str):
+        if name == "lobe_incidence":
+            return incidence_value(value, label)
         if name not in ("smoothness", "cluster_prior"):
             return super().check(name, value, label)
         return smoothness_value(value, label)
+
+
+def incidence_value(value, label: str = "lobe_incidence") -> str:
+    """``value`` of ``lobe_incidence`` ("auto", 0 or a number >= 1, or its text) as the
+    option's canonical text."""
+    try:
+        text = smoothness_value(value, label) if not isinstance(value, bool) else None
+    except InputError:
+        text = None
+    if text is None or (text not in ("auto", "0") and float(text) < 1.0):
+        raise InputError(f"{label}: 'auto', 0 (off) or a number >= 1, got {value!r}")
+    return text
 
 
 def smoothness_value(value, label: str = "smoothness") -> str:

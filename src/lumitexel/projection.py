@@ -69,13 +69,14 @@ from .kernels.smooth import greedy_colours, regularized_weights, smooth_weights
 from .kernels.varpro import KaufmanProblem
 from .lumitexels import LumitexelSet, hemisphere_pairs
 from .options import ProjectOptions, smoothness_value
-from .validation import split_samples
+from .validation import heldout_images, split_samples
 
 __all__ = [
     "SVBRDF",
     "SetOps",
     "albedo_unit",
     "brdf_distance",
+    "choose_incidence",
     "cluster_scales",
     "coupled_weights",
     "initial_bases",
@@ -89,6 +90,7 @@ __all__ = [
     "project_weights",
     "project_with",
     "sampling_spacing",
+    "incidence_sse",
     "validation_sse",
 ]
 
@@ -97,6 +99,14 @@ SMOOTHNESS_GRID = (0.0, 0.03, 0.3, 3.0)
 PRIOR_GRID = (0.0, 0.1, 1.0, 10.0)
 #: Cluster-prior strengths tried by ``cluster_prior="auto"`` (a numeric smoothness).
 PRIOR_AUTO_GRID = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 1e4)
+
+#: ``lobe_incidence`` values ``"auto"`` tries, the first the unbounded PFA: a bound must lower
+#: the validation error by :data:`INCIDENCE_MIN_GAIN` (relative) to be chosen.
+INCIDENCE_GRID = (0.0, 10.0)
+INCIDENCE_MIN_GAIN = 0.01
+#: Lumitexels per cluster of the PFAs ``lobe_incidence="auto"`` validates (a selection of
+#: the PFA's own, as the normal rounds' projections take ``round_pfa_lumitexels``).
+INCIDENCE_LUMITEXELS = 5000
 
 #: Lumitexels of a cluster whose sampling sets the lobe-exponent bound (:func:`lobe_bounds`).
 BOUND_LUMITEXELS = 2000
@@ -773,7 +783,6 @@ def project_with(
     """
     basis_size, pfa, s, variant = opts.basis_size, opts.pfa, opts.s, opts.variant
     neighbours, pfa_iterations = opts.neighbours, opts.pfa_iterations
-    pfa_lumitexels, seed = opts.pfa_lumitexels, opts.seed
     labels = np.asarray(clustering.labels)
     say = progress or (lambda msg: None)
     rms = {}
@@ -799,22 +808,17 @@ def project_with(
         say(f"P-RMS {rms['P']:.5g} ({fallback['few_samples']} + {fallback['rank_deficient']} "
             "fallbacks)")  # fmt: skip
     if pfa:
-        counts = ops.counts
-        jobs = []
-        for c, basis in enumerate(bases):
-            idx = np.flatnonzero(labels == c)
-            size = _pfa_size(counts[idx], pfa_lumitexels, opts.pfa_samples)
-            if idx.size > size:
-                idx = idx[ops.select(idx, size, seed)]
-            jobs.append((idx, basis if start_bases is None else start_bases[c]))
+        jobs = _pfa_jobs(ops, labels, bases, opts, start_bases)
+        # auto: no bound until the normal fit chooses one (choose_incidence)
+        inc = 0.0 if opts.lobe_incidence == "auto" else float(opts.lobe_incidence)
         if opts.lobe_bounds == "on":
             new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set,
                                 step=opts.pfa_step, shape=opts.lobe_shape,
-                                incidence=opts.lobe_incidence)  # fmt: skip
+                                incidence=inc)  # fmt: skip
         elif isinstance(ops, SetOps):
             new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set, opts.lobe_bounds,
                                 step=opts.pfa_step, shape=opts.lobe_shape,
-                                incidence=opts.lobe_incidence)  # fmt: skip
+                                incidence=inc)  # fmt: skip
         else:
             raise InputError("project.lobe_bounds: a chunked PFA always bounds the lobes")
         for c, (idx, _) in enumerate(jobs):
@@ -951,7 +955,25 @@ class SetOps:
         return SetOps(split.train).pfa(train_jobs, opts.s, opts.pfa_iterations,
                                        opts.pfa_active_set, opts.lobe_bounds,
                                        step=opts.pfa_step, shape=opts.lobe_shape,
-                                       incidence=opts.lobe_incidence)  # fmt: skip
+                                       incidence=float(opts.lobe_incidence))  # fmt: skip
+
+    def incidence_validation(self, jobs, cands, opts):
+        """``(sse (len(jobs), len(cands)), held-out samples, split summary)``: the PFA of
+        every job (``(indices, start basis)``) fitted without the images the prior's
+        validation split holds out (:func:`lumitexel.validation.heldout_images` with
+        ``opts.validation_fraction``, ``opts.seed``) once per ``lobe_incidence`` of
+        ``cands``, and its squared error on the held-out samples of the job's lumitexels
+        (:func:`incidence_sse`)."""
+        lt = self.lumitexels
+        if lt.image is None:
+            raise InputError("split_samples: the lumitexel set has no per-sample image ids")
+        held = heldout_images(np.unique(lt.image), opts.validation_fraction, opts.seed)
+        rows = [incidence_sse(lt if idx is None else lt.subset(idx), start, held, cands, opts)
+                for idx, start in jobs]  # fmt: skip
+        sse = np.array([r[0] for r in rows]).reshape(len(jobs), len(cands))
+        n_val = int(sum(r[1] for r in rows))
+        return sse, n_val, {"heldout_images": [int(i) for i in held],
+                            "validation_samples": n_val}  # fmt: skip
 
     def prior_refit(self, labels, bases, start, lam, mu, kind, priors, opts):
         """(n, m) weights of every lumitexel with the chosen smoothness ``lam``, cluster
@@ -968,6 +990,117 @@ class SetOps:
         ``lobe_incidence``)."""
         return [_pfa(self.lumitexels, idx, start, s, max_iter, active, bounded, step, shape,
                      incidence)[0] for idx, start in jobs]  # fmt: skip
+
+
+def incidence_sse(lt, basis, held_images, cands, opts):
+    """Validation of ``lobe_incidence`` on one PFA job.
+
+    The samples of ``lt`` (the job's lumitexels) taken under the images ``held_images``
+    are held out; for every value of ``cands`` the PFA runs from ``basis`` on the rest
+    (``opts``' ``s``, ``pfa_iterations``, ``pfa_active_set``, ``pfa_step``,
+    ``lobe_shape``; the lobes bounded), the lumitexels are projected into its bases on
+    their training samples and predict their held-out ones.
+
+    Returns ``(sse (len(cands),), held-out samples)``: sums over the held-out samples and
+    channels of the squared errors (zeros and 0 where no held-out sample belongs to a
+    lumitexel with training samples)."""
+    val_mask = np.isin(lt.image, held_images)
+    train, train_idx = lt.select_samples(~val_mask)
+    position = np.full(lt.n_lumitexels, -1, dtype=np.int64)
+    position[train_idx] = np.arange(train_idx.size)
+    predictable = val_mask & (position >= 0)[lt.sample_lumitexel()]
+    if not predictable.any():
+        return np.zeros(len(cands)), 0
+    val, val_idx = lt.select_samples(predictable)
+    rows = position[val_idx]
+    out = []
+    for inc in cands:
+        bases = _pfa(train, None, basis, opts.s, opts.pfa_iterations, opts.pfa_active_set,
+                     "on", opts.pfa_step, opts.lobe_shape, float(inc))[0]  # fmt: skip
+        params = stack_params(bases)
+        w, _, _ = project_weights(train, params, None, opts.s)
+        out.append(_blend_sse(val, np.arange(val.n_lumitexels), params, w[rows]))
+    return np.asarray(out, dtype=np.float64), int(val.n_samples)
+
+
+def _pfa_jobs(ops, labels, bases, opts, start_bases=None) -> list:
+    """``(indices, start basis)`` of every cluster's PFA: at most ``pfa_lumitexels`` (and
+    ``pfa_samples``) of its lumitexels, a highlight-preferring draw (``ops.select``)."""
+    counts, jobs = ops.counts, []
+    for c, basis in enumerate(bases):
+        idx = np.flatnonzero(labels == c)
+        size = _pfa_size(counts[idx], opts.pfa_lumitexels, opts.pfa_samples)
+        if idx.size > size:
+            idx = idx[ops.select(idx, size, opts.seed)]
+        jobs.append((idx, basis if start_bases is None else start_bases[c]))
+    return jobs
+
+
+def choose_incidence(ops, clustering: Clustering, opts: ProjectOptions, say=None):
+    """``lobe_incidence = "auto"``: the bound chosen by held-out images.
+
+    The normal fit calls it for its last projection, under the fitted normals
+    (:func:`lumitexel.fit_normals`; the projections before it take no bound), and the fit's
+    later projections hold the value (the robust rounds'): chosen at the first projection,
+    under the start normals, it kept 0 on the DiLiGenT ball, whose held-out error the bound
+    lowers (docs/projection.md).
+
+    The clusters' PFA jobs are those :func:`project_with` makes for ``clustering``, each
+    cut to at most :data:`INCIDENCE_LUMITEXELS` lumitexels; every value of
+    :data:`INCIDENCE_GRID` is validated on them (:meth:`SetOps.incidence_validation`:
+    fitted without the images :func:`lumitexel.validation.heldout_images` holds out,
+    ``opts.validation_fraction`` and ``opts.seed``), and the lowest error summed over the
+    clusters wins (a bound must gain :data:`INCIDENCE_MIN_GAIN`).
+
+    Parameters
+    ----------
+    ops : SetOps or lumitexel.scaleout.ChunkedOps
+        The lumitexels (with the normals to choose under).
+    clustering : Clustering
+    opts : ProjectOptions
+    say : callable, optional
+
+    Returns
+    -------
+    value : float
+        The chosen ``lobe_incidence`` (the first of the grid without a split: no image ids,
+        or one image).
+    record : dict
+        ``requested``, the split, and every candidate's validation RMS and per-cluster
+        squared error.
+    """
+    say = say or (lambda msg: None)
+    cands = INCIDENCE_GRID
+    labels = np.asarray(clustering.labels)
+    bases = initial_bases(ops.positions(), clustering, opts.basis_size, opts.variant,
+                          opts.neighbours)  # fmt: skip
+    small = []
+    for idx, start in _pfa_jobs(ops, labels, bases, opts):
+        if idx.size > INCIDENCE_LUMITEXELS:
+            idx = idx[ops.select(idx, INCIDENCE_LUMITEXELS, opts.seed)]
+        small.append((idx, start))
+    try:
+        sse, n_val, summary = ops.incidence_validation(small, cands, opts)
+    except InputError as exc:  # no image ids, or a single image: nothing to hold out
+        say(f"lobe_incidence {cands[0]:g} (no validation: {exc})")
+        return float(cands[0]), {"requested": "auto", "validation": str(exc)}
+    total = sse.sum(axis=0)
+    best = 0
+    for i in range(1, len(cands)):
+        if total[i] < total[best] * (1.0 - INCIDENCE_MIN_GAIN):
+            best = i
+    rms = np.sqrt(total / max(3.0 * n_val, 1.0))
+    record = {
+        "requested": "auto", "validation": summary,
+        "candidates": [
+            {"lobe_incidence": float(c), "validation_rms": float(r),
+             "cluster_sse": [float(x) for x in sse[:, i]]}
+            for i, (c, r) in enumerate(zip(cands, rms, strict=True))
+        ],
+    }  # fmt: skip
+    say("lobe_incidence " + f"{cands[best]:g} (by validation: " + ", ".join(
+        f"{c:g} {r:.5g}" for c, r in zip(cands, rms, strict=True)) + ")")  # fmt: skip
+    return float(cands[best]), record
 
 
 def _one_rms(lt, samples=200000, seed=0):

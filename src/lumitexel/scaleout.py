@@ -108,6 +108,7 @@ from .projection import (
     SVBRDF,
     SetOps,
     cluster_scales,
+    incidence_sse,
     prior_refit,
     prior_traces,
     project_with,
@@ -126,6 +127,7 @@ from .robust import (
     single_view,
 )
 from .store import SetAppender, open_store
+from .validation import heldout_images
 
 __all__ = [
     "Chunked",
@@ -444,6 +446,14 @@ def _t_pfa(path, idx, normals, basis, s, max_iter, active, step="fixed", shape="
     lt = _store(path).take(idx, normals)
     return SetOps(lt).pfa([(None, basis)], s, max_iter, active, step=step, shape=shape,
                           incidence=incidence)[0]  # fmt: skip
+
+
+def _t_incidence(path, idx, normals, basis, held, cands, opts):
+    """:func:`lumitexel.projection.incidence_sse` of one PFA job, its lumitexels gathered
+    from the store (:meth:`lumitexel.projection.SetOps.incidence_validation` on the same
+    lumitexels, in the same order)."""
+    _test_kill_worker()
+    return incidence_sse(_store(path).take(idx, normals), basis, held, cands, opts)
 
 
 def _t_normal_fit(path, a, b, labels, bases, weights, starts, opts, sample_weights=None):
@@ -956,6 +966,25 @@ class ChunkedOps:
                                      strict=True)]  # fmt: skip
         return np.concatenate(ch.map(_t_prior_refit, args))
 
+    def incidence_validation(self, jobs, cands, opts):
+        """:meth:`lumitexel.projection.SetOps.incidence_validation` over the store: the
+        held-out images drawn from the blocks' image ids as ``split_samples`` draws them,
+        then one task per job on its lumitexels gathered from the store."""
+        ch = self.ch
+        images = ch.map(_t_images, [(ch.path, a, b) for a, b in ch.ranges])
+        if any(x is None for x in images):
+            raise InputError("split_samples: the lumitexel set has no per-sample image ids")
+        held = heldout_images(np.unique(np.concatenate(images)), opts.validation_fraction,
+                              opts.seed)  # fmt: skip
+        nrm = self._nrm
+        args = [(ch.path, idx, None if nrm is None else nrm[idx], start, held, cands, opts)
+                for idx, start in jobs]  # fmt: skip
+        rows = ch.map(_t_incidence, args)
+        sse = np.array([r[0] for r in rows]).reshape(len(jobs), len(cands))
+        summary = {"heldout_images": [int(i) for i in held],
+                   "validation_samples": int(sum(r[1] for r in rows))}  # fmt: skip
+        return sse, summary["validation_samples"], summary
+
     def pfa(self, jobs, s, max_iter, active=False, step="fixed", shape="channel",
             incidence=0.0) -> list:  # fmt: skip
         nrm = self._nrm
@@ -1054,17 +1083,6 @@ def cluster_chunked(
     if opts.weighting == "relative":  # set-wide floors: one task (ChunkedOps.cluster_relative)
         return ops.cluster_relative(opts, None, ch.say, start)
     return cluster_with(ops, opts, None, ch.say, start=start)
-
-
-def heldout_images(images, fraction: float, seed: int) -> np.ndarray:
-    """The image ids :func:`lumitexel.validation.split_samples` holds out of the distinct
-    (sorted) ``images``: the same checks and the same draw."""
-    if not 0.0 < fraction < 1.0:
-        raise InputError(f"split_samples: fraction must be in (0, 1), got {fraction!r}")
-    if images.size < 2:
-        raise InputError(f"split_samples: {images.size} image(s), at least 2 needed")
-    n_hold = min(max(1, int(round(fraction * images.size))), images.size - 1)
-    return np.sort(np.random.default_rng(seed).permutation(images)[:n_hold])
 
 
 def _t_stage_sums(path, a, b, labels, bases, weights, normals):

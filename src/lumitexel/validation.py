@@ -28,7 +28,7 @@ import numpy as np
 from .errors import InputError
 from .lumitexels import LumitexelSet
 
-__all__ = ["Split", "sample_subset", "split_samples"]
+__all__ = ["Split", "heldout_images", "sample_subset", "split_samples"]
 
 
 @dataclass
@@ -84,8 +84,7 @@ def split_samples(lumitexels: LumitexelSet, fraction: float = 0.2, seed: int = 0
     images = np.unique(lt.image)
     if images.size < 2:
         raise InputError(f"split_samples: {images.size} image(s), at least 2 needed")
-    n_hold = min(max(1, int(round(fraction * images.size))), images.size - 1)
-    held = np.sort(np.random.default_rng(seed).permutation(images)[:n_hold])
+    held = heldout_images(images, fraction, seed)
     val_mask = np.isin(lt.image, held)
     train_mask = ~val_mask
     train, train_idx = sample_subset(lt, train_mask)
@@ -102,3 +101,14 @@ def split_samples(lumitexels: LumitexelSet, fraction: float = 0.2, seed: int = 0
     position[train_idx] = np.arange(train_idx.size)
     return Split(train_mask, val_mask, held, train, validation, train_idx, val_idx,
                  position[val_idx], unpredictable)  # fmt: skip
+
+
+def heldout_images(images, fraction: float, seed: int) -> np.ndarray:
+    """The image ids :func:`lumitexel.validation.split_samples` holds out of the distinct
+    (sorted) ``images``: the same checks and the same draw."""
+    if not 0.0 < fraction < 1.0:
+        raise InputError(f"split_samples: fraction must be in (0, 1), got {fraction!r}")
+    if images.size < 2:
+        raise InputError(f"split_samples: {images.size} image(s), at least 2 needed")
+    n_hold = min(max(1, int(round(fraction * images.size))), images.size - 1)
+    return np.sort(np.random.default_rng(seed).permutation(images)[:n_hold])
