@@ -811,6 +811,8 @@ def project_with(
         jobs = _pfa_jobs(ops, labels, bases, opts, start_bases)
         # auto: no bound until the normal fit chooses one (choose_incidence)
         inc = 0.0 if opts.lobe_incidence == "auto" else float(opts.lobe_incidence)
+        if opts.lobe_incidence == "auto":
+            say("lobe_incidence auto: no bound until the normal fit chooses it")
         if opts.lobe_bounds == "on":
             new_bases = ops.pfa(jobs, s, pfa_iterations, opts.pfa_active_set,
                                 step=opts.pfa_step, shape=opts.lobe_shape,

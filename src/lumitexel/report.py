@@ -260,8 +260,12 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     summary["cluster_weighting"] = {"weighting": cw.get("weighting", "uniform"),
                                     **({"test": cw["weighting_test"]}
                                        if "weighting_test" in cw else {})}  # fmt: skip
+    inc = sv.parameters.get("incidence_choice")
+    if inc is not None:  # lobe_incidence auto: the bound and every candidate's error
+        summary["lobe_incidence"] = {"value": float(sv.parameters["lobe_incidence"]), **inc}
     sections.append(_clusters_section(v0, res0["cluster"], summary["clusters"], sv.bases,
-                                      summary["cluster_weighting"]))  # fmt: skip
+                                      summary["cluster_weighting"],
+                                      summary.get("lobe_incidence")))  # fmt: skip
     say("report: re-renderings")
     pick = np.unique(np.linspace(0, len(cap.views) - 1, max(1, views)).round().astype(int))
     chosen = [int(i) for i in pick[: max(views, 0)]]
@@ -454,10 +458,11 @@ def _capture_section(cap, photos, expo):
     return (f"Capture ({len(cap.views)} views)", f'<div class="row">{thumbs}</div>')
 
 
-def _clusters_section(view, cluster, counts, bases, weighting=None):
+def _clusters_section(view, cluster, counts, bases, weighting=None, incidence=None):
     """A view in cluster colours (Fig. 8), the clustering's sample weighting (with the
-    likelihood test of ``weighting="auto"``) and per cluster its basis BRDFs as a
-    parameter table and polar plots."""
+    likelihood test of ``weighting="auto"``), the basis lobes' normal-incidence bound
+    chosen by ``lobe_incidence="auto"`` (``incidence``: the value and the choice's record)
+    and per cluster its basis BRDFs as a parameter table and polar plots."""
     cimg = cluster_image(cluster)
     legend = "".join(
         f'<span class="sw" style="background:rgb{tuple(int(x) for x in _COLOURS[c % 10])}">'
@@ -474,6 +479,21 @@ def _clusters_section(view, cluster, counts, bases, weighting=None):
                 " (weighting auto: log-likelihood per value of the uniform clustering's "
                 f"residuals {ll['uniform']:.4f} uniform, {ll['relative']:.4f} relative)"
             )
+        parts.append(f"<p>{line}</p>")
+    if incidence:
+        value = incidence["value"]
+        line = ("normal-incidence bound of the basis lobes (lobe_incidence auto): "
+                + (f"peak at normal incidence at most {value:g} times the grazing one"
+                   if value > 0 else "none"))  # fmt: skip
+        cands = incidence.get("candidates") or []
+        if cands:
+            line += (
+                " (validation RMS on held-out images: "
+                + ", ".join(f"{c['lobe_incidence']:g}: {c['validation_rms']:.5g}" for c in cands)
+                + ")"
+            )
+        else:
+            line += f" (no validation: {html.escape(str(incidence.get('validation', '')))})"
         parts.append(f"<p>{line}</p>")
     for c, basis in enumerate(bases):
         rows = []
