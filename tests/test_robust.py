@@ -427,3 +427,46 @@ def test_the_rushmeier_projection_of_the_normal_fit_runs_pfa_on_fewer_lumitexels
     auto = replace(opts, cluster_normals="auto", auto_samples=lt.n_samples // 2)
     fit_normals(lt, sv, auto, clustering=c.parameters)
     assert len(caps) in (3, 4) and caps[-1] == full and all(k == 40 for k in caps[:-1])
+
+
+def test_the_plain_fits_lobe_incidence_choice_holds_for_the_robust_rounds(monkeypatch):
+    """lobe_incidence auto: the plain fit chooses once (for its last projection); every
+    projection of the robust rounds takes that value, none validates again, and the
+    result records the choice."""
+    from dataclasses import replace
+
+    import lumitexel.normals as normals_mod
+    import lumitexel.robust as robust_mod
+    from lumitexel.clustering import cluster
+    from lumitexel.options import NormalOptions
+    from lumitexel.projection import project
+    from lumitexel.robust import fit_normals_robust
+
+    lt = lumitexels(sphere(size=12, k=10))
+    assert lt.image is not None
+    c = cluster(lt, 1)
+    sv = project(lt, c, lobe_incidence="auto")
+    assert sv.parameters["lobe_incidence"] == "auto"
+    seen, record = [], {"requested": "auto", "candidates": []}
+
+    def choose(ops, clus, opts, say=None):  # the choice made: the bound
+        seen.append(opts.lobe_incidence)
+        return 10.0, record
+
+    asked = []
+
+    def spy(lumitexels, clustering, **kw):
+        asked.append(kw.get("lobe_incidence"))
+        return project(lumitexels, clustering, **kw)
+
+    monkeypatch.setattr(normals_mod, "choose_incidence", choose)
+    monkeypatch.setattr(normals_mod, "project", spy)
+    monkeypatch.setattr(robust_mod, "project", spy)
+    opts = replace(NormalOptions(), cluster_normals="mesh", robust_rounds=2)
+    out, _ = fit_normals_robust(lt, sv, opts, clustering=c.parameters)
+    assert seen == ["auto"]  # once, in the plain fit
+    # plain fit: rounds 1, 2 without a bound, the last with the choice; then every
+    # projection of the two robust rounds (its first and its three rounds') with it
+    assert asked == ["auto", "auto", "10.0"] + ["10.0"] * 8
+    assert out.parameters["lobe_incidence"] == "10.0"
+    assert out.parameters["incidence_choice"] == {**record, "chosen_on": "plain fit"}

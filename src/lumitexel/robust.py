@@ -651,6 +651,9 @@ def fit_normals_robust_with(
         sv.parameters["few_sample_normals"] = {
             **few, **sv.parameters.get("few_sample_normals", {}), "chosen_on": "plain fit"
         }  # fmt: skip
+    if "incidence_choice" in plain.parameters:  # lobe_incidence auto: the plain fit's choice
+        sv.parameters["incidence_choice"] = {**plain.parameters["incidence_choice"],
+                                             "chosen_on": "plain fit"}  # fmt: skip
     info["left_out_per_lumitexel"] = per
     info["plain"] = plain  # step 1, the plain fit: the held-out stage scores it too
     return sv, info
