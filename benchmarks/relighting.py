@@ -15,7 +15,7 @@ coupled to their neighbours with the strength chosen by held-out views), with th
 ``project`` and the prior / smoothness the validation chose.
 
 Run:  .venv/bin/python benchmarks/relighting.py [--views 16] [--heldout 4] [--drift 0.25]
-      [--configs today new auto vpfa]
+      [--configs today new auto vpfa incauto]
 """
 
 from __future__ import annotations
@@ -42,6 +42,8 @@ CONFIGS = {
     "auto": {"smoothness": "auto"},
     # the prior's validation with PFA bases fitted on its training split only
     "vpfa": {"validation_pfa": True},
+    # the lobes' normal-incidence bound chosen by held-out views at the normal fit
+    "incauto": {"lobe_incidence": "auto"},
 }
 
 

@@ -173,6 +173,7 @@ def test_fit_normals_calls_sibling_stages_only_through_public_functions():
     # the calls that remain are the stages' public entry points and their result types
     allowed = {"fit_brdf", "project", "cluster", "lumitexel_errors", "rms_error", "initial_brdf",
                "initial_bases", "select_lumitexels", "brdf_distance", "cluster_adjacency",
+               "choose_incidence",
                "__init__", "__post_init__", "n_clusters", "basis_size"}  # fmt: skip
     unexpected = {k: v for k, v in calls.items() if k[2] not in allowed}
     assert not unexpected, unexpected

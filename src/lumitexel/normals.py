@@ -731,6 +731,10 @@ def fit_normals(
                             normals_only=normals_only)  # fmt: skip
 
 
+#: ``lobe_incidence`` of an SVBRDF whose parameters do not name it (one saved before it).
+INCIDENCE_DEFAULT = ProjectOptions().lobe_incidence
+
+
 def round_projection(proj: dict, opts: NormalOptions) -> dict:
     """The options ``proj`` of :func:`lumitexel.project` for a projection inside the
     normal rounds whose result only feeds the next normal fit: PFA on at most
@@ -821,11 +825,11 @@ def fit_normals_with(
                 np.bincount(current.labels, minlength=len(brdfs)),
             )
         last = it == iterations - 1
-        if last and use_pfa and proj.get("lobe_incidence") == "auto":
+        if last and use_pfa and proj.get("lobe_incidence", INCIDENCE_DEFAULT) == "auto":
             # lobe_incidence auto: chosen under the fitted normals for the fit's output; the
             # projections before took no bound, the later ones (robust rounds) hold it
             value, record = choose_incidence(
-                fitted, clus, ProjectOptions.resolve(None, proj, where="project"), say
+                fitted, clus, ProjectOptions.resolve(None, proj, where="project"), progress
             )
             proj = {**proj, "lobe_incidence": incidence_value(value)}
             params["lobe_incidence"] = proj["lobe_incidence"]

@@ -452,12 +452,13 @@ class ProjectOptions(Options):
         "docs/projection.md)",
         choices=("channel", "shared"))  # fmt: skip
     lobe_incidence: str = option(
-        "0", "with lobe_bounds on, every PFA basis lobe's peak at normal incidence (Cz^N) at "
+        "auto", "with lobe_bounds on, every PFA basis lobe's peak at normal incidence (Cz^N) at "
         "most this many times its peak towards grazing incidence (|Cx|^N): no spike that only "
-        "the texels seen and lit head-on show (0: no bound; 10 on DiLiGenT: the ball's held-out "
-        "error 1.10 -> 0.79x Lambertian's, the goblet's normals 11.1 -> 16.9 deg); auto: 0 or "
-        "10, whichever predicts held-out views (lights) better, chosen at a fit's first "
-        "projection and held by its later ones (docs/projection.md)")  # fmt: skip
+        "the texels seen and lit head-on show; 0: no bound; auto: 0 or 10, whichever "
+        "predicts held-out views (lights) better under the fitted normals, chosen at the "
+        "normal fit's last projection (before it: 0) and held by a robust fit's rounds "
+        "(DiLiGenT ball: held-out error 1.10 -> 0.73x Lambertian's; 10 everywhere would "
+        "take the goblet's normals from 11.1 to 16.9 deg, docs/projection.md)")  # fmt: skip
     validation_fraction: float = option(0.2, "share of the views (lights of a single-view "
                                         "set) held out to choose smoothness auto", low=0.0,
                                         high=1.0, low_open=True, high_open=True,

@@ -809,8 +809,7 @@ def project_with(
             "fallbacks)")  # fmt: skip
     if pfa:
         jobs = _pfa_jobs(ops, labels, bases, opts, start_bases)
-        # auto: no bound until the normal fit chooses one (choose_incidence)
-        inc = 0.0 if opts.lobe_incidence == "auto" else float(opts.lobe_incidence)
+        inc = _incidence(opts)
         if opts.lobe_incidence == "auto":
             say("lobe_incidence auto: no bound until the normal fit chooses it")
         if opts.lobe_bounds == "on":
@@ -957,7 +956,7 @@ class SetOps:
         return SetOps(split.train).pfa(train_jobs, opts.s, opts.pfa_iterations,
                                        opts.pfa_active_set, opts.lobe_bounds,
                                        step=opts.pfa_step, shape=opts.lobe_shape,
-                                       incidence=float(opts.lobe_incidence))  # fmt: skip
+                                       incidence=_incidence(opts))  # fmt: skip
 
     def incidence_validation(self, jobs, cands, opts):
         """``(sse (len(jobs), len(cands)), held-out samples, split summary)``: the PFA of
@@ -1023,6 +1022,12 @@ def incidence_sse(lt, basis, held_images, cands, opts):
         w, _, _ = project_weights(train, params, None, opts.s)
         out.append(_blend_sse(val, np.arange(val.n_lumitexels), params, w[rows]))
     return np.asarray(out, dtype=np.float64), int(val.n_samples)
+
+
+def _incidence(opts) -> float:
+    """The ``lobe_incidence`` bound a projection's PFA takes: ``auto`` none until the normal
+    fit chooses one (:func:`choose_incidence`)."""
+    return 0.0 if opts.lobe_incidence == "auto" else float(opts.lobe_incidence)
 
 
 def _pfa_jobs(ops, labels, bases, opts, start_bases=None) -> list:

@@ -593,7 +593,7 @@ def fit_normals_robust_with(
         # demo and "off" -> 10 -> 10 on the bust, docs/normals.md)
         chosen = few["strength"]
         ropts = replace(ropts, few_sample_normals="off" if chosen == "off" else repr(chosen))
-    if proj.get("lobe_incidence") == "auto" and "incidence_choice" in plain.parameters:
+    if "incidence_choice" in plain.parameters:
         # the plain fit's choice of the lobes' normal-incidence bound holds for the rounds
         # (their projections and normal fits take it): on the DiLiGenT ball, choosing again
         # in each round's fit gave held-out 0.734 / 0.713 x Lambertian at clustering seeds
