@@ -57,6 +57,18 @@ def make_set(brdf: Lafortune, n=400, k=10, seed=0, noise=0.0):
     )
 
 
+def imaged_varying():
+    """The varying set (1500 lumitexels, 3-6 samples each, seed 2) with 8 "views": every
+    sample gets the id of the image it came from; and its clustering into 3."""
+    from lumitexel.clustering import cluster
+    from lumitexel.synthetic import varying_lumitexels
+
+    vs = varying_lumitexels(n_lumitexels=1500, samples=(3, 6), seed=2)
+    lt = vs.lumitexels
+    lt.image = np.random.default_rng(5).integers(0, 8, lt.n_samples).astype(np.int32)
+    return vs, cluster(lt, 3)
+
+
 @pytest.fixture
 def phong20():
     return Lafortune.modified_phong([0.15, 0.3, 0.1], [20.0])

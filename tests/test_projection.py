@@ -2,6 +2,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import imaged_varying
 from scipy.optimize import nnls as scipy_nnls
 
 from lumitexel import InputError, Lafortune
@@ -494,11 +495,9 @@ def test_pfa_lobe_incidence_bound(varying, shape):
 
 @pytest.fixture(scope="module")
 def imaged():
-    """The varying set with 8 "views": every sample the id of the image it came from."""
-    vs = varying_lumitexels(n_lumitexels=1500, samples=(3, 6), seed=2)
-    lt = vs.lumitexels
-    lt.image = np.random.default_rng(5).integers(0, 8, lt.n_samples).astype(np.int32)
-    return lt, cluster(lt, 3)
+    """The varying set with 8 "views" (conftest.imaged_varying) and its clustering."""
+    vs, c = imaged_varying()
+    return vs.lumitexels, c
 
 
 def test_lobe_incidence_auto_is_chosen_by_held_out_images(imaged):

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+from conftest import imaged_varying
 from scipy.optimize import nnls as scipy_nnls
 
 from lumitexel import InputError
-from lumitexel.clustering import cluster
 from lumitexel.options import ProjectOptions
 from lumitexel.projection import (
     PRIOR_AUTO_GRID,
@@ -16,17 +16,12 @@ from lumitexel.projection import (
     project,
     project_weights,
 )
-from lumitexel.synthetic import varying_lumitexels
 from lumitexel.validation import split_samples
 
 
 @pytest.fixture(scope="module")
 def varying():
-    vs = varying_lumitexels(n_lumitexels=1500, samples=(3, 6), seed=2)
-    lt = vs.lumitexels
-    # 8 "views": every sample gets the id of the image it came from
-    lt.image = np.random.default_rng(5).integers(0, 8, lt.n_samples).astype(np.int32)
-    return vs, cluster(lt, 3)
+    return imaged_varying()
 
 
 # ------------------------------------------------------------------- split
