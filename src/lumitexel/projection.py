@@ -101,9 +101,12 @@ PRIOR_GRID = (0.0, 0.1, 1.0, 10.0)
 PRIOR_AUTO_GRID = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 1e4)
 
 #: ``lobe_incidence`` values ``"auto"`` tries, the first the unbounded PFA: a bound must lower
-#: the validation error by :data:`INCIDENCE_MIN_GAIN` (relative) to be chosen.
+#: the validation error (the sum of squares) by :data:`INCIDENCE_MIN_GAIN` (relative) to be
+#: chosen.  The gains measured: DiLiGenT ball 30-47 %, demo seed 0 14 %, both held-out
+#: lights / views better; DiLiGenT reading at every 2nd pixel 3.6 %, its held-out lights
+#: worse (0.981 -> 1.005x Lambertian), so 5 % (docs/projection.md).
 INCIDENCE_GRID = (0.0, 10.0)
-INCIDENCE_MIN_GAIN = 0.01
+INCIDENCE_MIN_GAIN = 0.05
 #: Lumitexels per cluster of the PFAs ``lobe_incidence="auto"`` validates (a selection of
 #: the PFA's own, as the normal rounds' projections take ``round_pfa_lumitexels``).
 INCIDENCE_LUMITEXELS = 5000
