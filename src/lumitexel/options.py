@@ -452,14 +452,13 @@ class ProjectOptions(Options):
         "docs/projection.md)",
         choices=("channel", "shared"))  # fmt: skip
     lobe_incidence: str = option(
-        "auto", "with lobe_bounds on, every PFA basis lobe's peak at normal incidence (Cz^N) at "
+        "0", "with lobe_bounds on, every PFA basis lobe's peak at normal incidence (Cz^N) at "
         "most this many times its peak towards grazing incidence (|Cx|^N): no spike that only "
         "the texels seen and lit head-on show; 0: no bound; auto: 0 or 10, whichever "
         "predicts held-out views (lights) better (10 by 5 %) under the fitted normals, "
-        "chosen at the "
-        "normal fit's last projection (before it: 0) and held by a robust fit's rounds "
-        "(DiLiGenT ball: held-out error 1.10 -> 0.73x Lambertian's; 10 everywhere would "
-        "take the goblet's normals from 11.1 to 16.9 deg, docs/projection.md)")  # fmt: skip
+        "chosen at the normal fit's last projection (before it: 0) and held by a robust "
+        "fit's rounds (DiLiGenT ball at full resolution: held-out error 1.10 -> 0.73x "
+        "Lambertian's, at every 2nd pixel 0.88 -> 1.13x; docs/projection.md)")  # fmt: skip
     validation_fraction: float = option(0.2, "share of the views (lights of a single-view "
                                         "set) held out to choose smoothness auto", low=0.0,
                                         high=1.0, low_open=True, high_open=True,
