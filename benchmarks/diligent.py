@@ -36,6 +36,11 @@ mean ratios beside each seed's: on the ball at full resolution the seed alone mo
 held-out RMS ratio from 0.78 to 1.10 (seeds 3 and 0; MAE 0.81-0.84), more than most
 settings do, so one fit per object decides little (docs/projection.md).
 
+``--heldout-first K ...`` holds out every 8th light from ``K`` instead of from 3, once
+per ``K``: the same comparison over other light splits (on the ball the split of the
+training lights that ``lobe_incidence auto`` validates on and the benchmark's split
+disagreed by a factor of two, docs/projection.md).
+
 ``--stride K`` keeps the pixels with ``row % K == 0`` and ``column % K == 0`` (K^2 fewer)
 for quick runs; ``--robust``, ``--shadows`` and ``--min-code`` select the robust fit, the
 cast shadows of the integrated depth and the dark-sample handling (docs/robust-fitting.md).
@@ -43,7 +48,8 @@ cast shadows of the integrated depth and the dark-sample handling (docs/robust-f
 Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
       [--folders PATH ...] [--robust off|cauchy|tukey] [--shadows] [--min-code K]
       [--subset-samples N] [--quantization auto round floor]
-      [--robust-clustering auto warm fresh] [--heldout-seeds 0 1 2] [--no-heldout]
+      [--robust-clustering auto warm fresh] [--heldout-seeds 0 1 2] [--heldout-first 3 5 7]
+      [--no-heldout]
       [--budget]
 
 ``--budget`` splits each object's held-out error: by the observed brightness (below the
@@ -164,32 +170,37 @@ def run_object(folder, args, quantization="auto", normal_options=None):
            "t_fit": t_fit, "info": info, "quantization": ps.quantization,
            "incidence": [sv.parameters.get("lobe_incidence")]}  # fmt: skip
     if not args.no_heldout:
-        held = np.isin(lt.image, HELDOUT)
-        train, tr_idx = lt.select_samples(~held)
         seeds = args.heldout_seeds or [None]
-        each = []
-        for seed in seeds:  # the held-out fit once per clustering seed (None: the default)
+        firsts = args.heldout_first or [int(HELDOUT[0])]
+        n_lights = int(lt.image.max()) + 1
+        runs, each = [(f, seed) for f in firsts for seed in seeds], []
+        for first, seed in runs:  # per light split, the held-out fit per clustering seed
+            lights = np.arange(first, n_lights, 8)
+            held = np.isin(lt.image, lights)
+            train, tr_idx = lt.select_samples(~held)
             co = dict(args.co or {}, **({} if seed is None else {"seed": seed}))
             sv_tr, _ = fit_photometric(train, args.materials, robust=args.robust,
                                        normal_options=no, shadows=args.shadows,
                                        cluster_options=co or None,
                                        project_options=args.po)  # fmt: skip
-            each.append(_heldout(lt, flat, shape, train, tr_idx, held, sv_tr, args))
+            each.append(_heldout(lt, flat, shape, train, tr_idx, held, sv_tr, args, lights))
             res["incidence"].append(sv_tr.parameters.get("lobe_incidence"))
         res.update(each[0])
-        if len(seeds) > 1:  # the mean over the seeds, and every seed's own ratios
+        if len(runs) > 1:  # the mean over the fits, and every fit's own ratios
             for key in ("held_ours", "held_ls", "held_ours_mae", "held_ls_mae"):
                 res[key] = float(np.mean([e[key] for e in each]))
-            res["held_seeds"] = [(seed, e["held_ours"] / e["held_ls"],
-                                  e["held_ours_mae"] / e["held_ls_mae"])
-                                 for seed, e in zip(seeds, each, strict=True)]  # fmt: skip
+            res["held_seeds"] = [
+                (f"lights {f}::8, seed {sd}" if len(firsts) > 1 else sd,
+                 e["held_ours"] / e["held_ls"], e["held_ours_mae"] / e["held_ls_mae"])
+                for (f, sd), e in zip(runs, each, strict=True)
+            ]  # fmt: skip
     res["t_total"] = time.perf_counter() - t0
     return res
 
 
-def _heldout(lt, flat, shape, train, tr_idx, held, sv_tr, args):
+def _heldout(lt, flat, shape, train, tr_idx, held, sv_tr, args, lights=HELDOUT):
     """The held-out figures of ``sv_tr``, fitted to the samples ``train`` of ``lt`` (its
-    lumitexels ``tr_idx``) without the held-out lights' samples ``held``."""
+    lumitexels ``tr_idx``) without the samples ``held`` of the held-out ``lights``."""
     res = {}
     has = np.zeros(lt.n_lumitexels, bool)
     has[tr_idx] = True
@@ -199,7 +210,7 @@ def _heldout(lt, flat, shape, train, tr_idx, held, sv_tr, args):
     pos[tr_idx] = np.arange(tr_idx.size)
     pred = predict_samples(val, sv_tr, lumitexels_in_svbrdf=pos[val_idx])
     # Lambertian on the training lights of the flat set, looked up by pixel
-    fl_train, fl_idx = flat.select_samples(~np.isin(flat.image, HELDOUT))
+    fl_train, fl_idx = flat.select_samples(~np.isin(flat.image, lights))
     n_l, a_l, _ = woodham(fl_train)
     lookup = {p: i for i, p in enumerate(pixel_of(fl_train, shape))}
     li = np.array([lookup.get(p, -1) for p in pixel_of(val, shape)])
@@ -217,7 +228,7 @@ def _heldout(lt, flat, shape, train, tr_idx, held, sv_tr, args):
         # cast shadows of the height field of the training fit's normals, over the
         # pixels it fitted; their held-out samples are val's, in the same order
         seen = lt.subset(tr_idx)
-        shadowed = cast_shadows(seen, sv_tr.normals)[0][np.isin(seen.image, HELDOUT)]
+        shadowed = cast_shadows(seen, sv_tr.normals)[0][np.isin(seen.image, lights)]
         res["budget"] = error_budget(pred[owner_ok], lam[owner_ok], obs[owner_ok],
                                      shadowed[owner_ok])  # fmt: skip
     return res
@@ -274,6 +285,10 @@ def main():
                     help="run the held-out fit once per clustering seed and report the mean "
                     "ratios and each seed's (the ball's RMS ratio moves 0.78-1.10 with the "
                     "seed alone; default: one fit, the library's seed)")  # fmt: skip
+    ap.add_argument("--heldout-first", type=int, nargs="+", default=None, metavar="K",
+                    help="hold out every 8th light from K (default 3: the issue's split), "
+                    "once per K given: the held-out fits over several light splits (with "
+                    "--heldout-seeds, every split with every seed)")  # fmt: skip
     ap.add_argument("--budget", action="store_true", help="split the held-out error by "
                     "brightness and by the cast shadows of the training fit's height "
                     "field")  # fmt: skip
