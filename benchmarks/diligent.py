@@ -49,8 +49,7 @@ Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
       [--folders PATH ...] [--robust off|cauchy|tukey] [--shadows] [--min-code K]
       [--subset-samples N] [--quantization auto round floor]
       [--robust-clustering auto warm fresh] [--heldout-seeds 0 1 2] [--heldout-first 3 5 7]
-      [--no-heldout]
-      [--budget]
+      [--no-heldout] [--budget]
 
 ``--budget`` splits each object's held-out error: by the observed brightness (below the
 median ... the brightest 1 %: our share of the squared error, Lambertian's, and our sum
@@ -176,14 +175,13 @@ def run_object(folder, args, quantization="auto", normal_options=None):
         runs, each = [(f, seed) for f in firsts for seed in seeds], []
         for first, seed in runs:  # per light split, the held-out fit per clustering seed
             lights = np.arange(first, n_lights, 8)
-            held = np.isin(lt.image, lights)
-            train, tr_idx = lt.select_samples(~held)
+            train, tr_idx = lt.select_samples(~np.isin(lt.image, lights))
             co = dict(args.co or {}, **({} if seed is None else {"seed": seed}))
             sv_tr, _ = fit_photometric(train, args.materials, robust=args.robust,
                                        normal_options=no, shadows=args.shadows,
                                        cluster_options=co or None,
                                        project_options=args.po)  # fmt: skip
-            each.append(_heldout(lt, flat, shape, train, tr_idx, held, sv_tr, args, lights))
+            each.append(_heldout(lt, flat, shape, train, tr_idx, sv_tr, args, lights))
             res["incidence"].append(sv_tr.parameters.get("lobe_incidence"))
         res.update(each[0])
         if len(runs) > 1:  # the mean over the fits, and every fit's own ratios
@@ -198,19 +196,19 @@ def run_object(folder, args, quantization="auto", normal_options=None):
     return res
 
 
-def _heldout(lt, flat, shape, train, tr_idx, held, sv_tr, args, lights=HELDOUT):
+def _heldout(lt, flat, shape, train, tr_idx, sv_tr, args, lights=HELDOUT):
     """The held-out figures of ``sv_tr``, fitted to the samples ``train`` of ``lt`` (its
-    lumitexels ``tr_idx``) without the samples ``held`` of the held-out ``lights``."""
+    lumitexels ``tr_idx``) without the samples of the held-out ``lights``."""
     res = {}
     has = np.zeros(lt.n_lumitexels, bool)
     has[tr_idx] = True
-    val_mask = held & has[lt.sample_lumitexel()]
+    val_mask = np.isin(lt.image, lights) & has[lt.sample_lumitexel()]
     val, val_idx = lt.select_samples(val_mask)
     pos = np.full(lt.n_lumitexels, -1)
     pos[tr_idx] = np.arange(tr_idx.size)
     pred = predict_samples(val, sv_tr, lumitexels_in_svbrdf=pos[val_idx])
     # Lambertian on the training lights of the flat set, looked up by pixel
-    fl_train, fl_idx = flat.select_samples(~np.isin(flat.image, lights))
+    fl_train, _ = flat.select_samples(~np.isin(flat.image, lights))
     n_l, a_l, _ = woodham(fl_train)
     lookup = {p: i for i, p in enumerate(pixel_of(fl_train, shape))}
     li = np.array([lookup.get(p, -1) for p in pixel_of(val, shape)])

@@ -648,10 +648,6 @@ def _pfa(lt, idx, basis, s, max_iter, active=False, bounded="on", step="fixed",
 
     Returns the bases (list of Lafortune), the objective after every accepted step and
     the iterations run."""
-    if incidence != 0 and not incidence >= 1.0:
-        raise InputError(f"lobe_incidence must be 0 (off) or >= 1, got {incidence!r}")
-    if shape not in ("shared", "channel"):
-        raise InputError(f"lobe_shape must be 'shared' or 'channel', got {shape!r}")
     lum, lum_w = prepare(lt, idx)
     params = clamp_params(stack_params(basis))
     kind = {"fixed": Problem, "kaufman": KaufmanProblem}[step]

@@ -81,10 +81,7 @@ def split_samples(lumitexels: LumitexelSet, fraction: float = 0.2, seed: int = 0
         raise InputError(f"split_samples: fraction must be in (0, 1), got {fraction!r}")
     if lt.image is None:
         raise InputError("split_samples: the lumitexel set has no per-sample image ids")
-    images = np.unique(lt.image)
-    if images.size < 2:
-        raise InputError(f"split_samples: {images.size} image(s), at least 2 needed")
-    held = heldout_images(images, fraction, seed)
+    held = heldout_images(np.unique(lt.image), fraction, seed)
     val_mask = np.isin(lt.image, held)
     train_mask = ~val_mask
     train, train_idx = sample_subset(lt, train_mask)
