@@ -24,7 +24,8 @@ ten training lights would choose (``select_stage``; the pipeline's ``--select-by
 
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
       [--stride 2] [--seeds 0 1 2] [--select]
-      [--configs today plain new scales vpfa round0 warm fresh shared incidence incauto xcal]
+      [--configs today plain new scales vpfa round0 warm fresh shared incidence incauto xcal
+                 notint chroma diffuse]
 """
 
 from __future__ import annotations
@@ -80,6 +81,12 @@ CONFIGS = {
     # alike, the Lambertian baseline on the same rescaled images: the lamps as a
     # calibration target would give them, no image of this object under a held-out light
     "xcal": ({}, {}),
+    # the current defaults without the per-lumitexel tint (lumitexel.tint: the defaults
+    # before session 22)
+    "notint": ({}, {"tint": "off"}),
+    # the tint's modes alone (their prior chosen by validation)
+    "chroma": ({}, {"tint": "chroma"}),
+    "diffuse": ({}, {"tint": "diffuse"}),
 }
 
 

@@ -49,6 +49,7 @@ from .normals import replace_normals
 from .options import ClusterOptions, NormalOptions, ProjectOptions
 from .projection import SVBRDF, project
 from .robust import fit_normals_robust
+from .tint import expand_tint
 from .validation import split_samples
 
 __all__ = [
@@ -275,7 +276,9 @@ def heldout_with(
     add("F" if pr_opts.pfa else "P", sv.labels, sv.bases, sv.weights, choices=choices)
     if normals:
         sv_n = ops.fit_normals(sv, normal_options, clus.parameters)
-        add("NF", sv_n.labels, sv_n.bases, sv_n.weights, sv_n.normals, choices=choices)
+        tinted = expand_tint(sv_n)  # a tint (lumitexel.tint) as its untinted equivalent
+        add("NF", tinted.labels, tinted.bases, tinted.weights, sv_n.normals,
+            choices=_tint_choice(choices, sv_n))  # fmt: skip
         plain = ops.plain_normals()
         if plain is not None:  # the robust fit's step 1: scored at the cost of its sums
             add("NF0", plain.labels, plain.bases, plain.weights, plain.normals,
@@ -302,13 +305,30 @@ def _choices(sv) -> dict | None:
     return out
 
 
+def _tint_choice(choices, sv) -> dict | None:
+    """The projection's choices with the normal fit's tint choice (``tint``) added."""
+    rec = sv.parameters.get("tint")
+    if not rec:
+        return choices
+    return {**(choices or {}), "tint": {k: rec[k] for k in ("mode", "prior") if k in rec}}
+
+
 def _choice_note(ch: dict) -> str:
     """`` (cluster prior 1e+04 value, by validation of 21)``: the choice in a stage's name."""
+    tint = ch.get("tint")
+    tint = (
+        ""
+        if not tint
+        else (f"tint {tint['mode']}" + (f" {tint['prior']:g}" if tint["mode"] != "off" else ""))
+    )
+    if "lobe_bounds" not in ch:  # the tint alone (a projection without choices)
+        return f" ({tint})"
     how = f"by validation of {len(ch['candidates'])}" if "candidates" in ch else "no validation"
     lam = f"smoothness {ch['smoothness']:g}, " if ch.get("smoothness") else ""
     return (
         f" ({lam}cluster prior {ch.get('cluster_prior', 0.0):g} "
-        f"{ch.get('prior_kind', 'value')}, {how}; lobe bounds {ch.get('lobe_bounds')})"
+        f"{ch.get('prior_kind', 'value')}, {how}; lobe bounds {ch.get('lobe_bounds')}"
+        + (f"; {tint})" if tint else ")")
     )
 
 

@@ -56,6 +56,7 @@ from .geometry import (
 from .imageio import read_exr_channels, write_exr_channels
 from .lumitexels import tangent_frame
 from .projection import parse_bases
+from .tint import expand_tint
 
 __all__ = ["FORMAT", "VERSION", "Model", "build_model", "corner_tangents", "texel_frames"]
 
@@ -460,6 +461,9 @@ def build_model(
             f"the SVBRDF has {svbrdf.labels.size} labels, the lumitexel set "
             f"{lumitexels.n_lumitexels} lumitexels"
         )
+    # a per-lumitexel tint as its untinted equivalent: per cluster the basis BRDFs' lobes
+    # and three one-channel diffuse BRDFs weighted by the tinted albedo (lumitexel.tint)
+    svbrdf = expand_tint(svbrdf)
     size = int(texture_size)
     face, bary, tx = rasterize_atlas(mesh.face_uvs, size)
     if face.size == 0:

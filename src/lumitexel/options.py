@@ -619,9 +619,18 @@ class NormalOptions(Options):
         "chosen by held-out views, or off), or off (as the rounds leave them: the mesh "
         "normal below min_samples, else the free fit; before 2026-12-24)",
     )  # fmt: skip
+    tint: str = option(
+        "auto", "per-lumitexel diffuse colour (lumitexel.tint), fitted after the normals "
+        "with them and the weights held: a factor per channel of the blend's diffuse "
+        "albedo; chroma (the colour alone, the brightness stays), diffuse (colour and "
+        "brightness), auto (off, chroma or diffuse and the prior's strength chosen by "
+        "held-out views, or lights of a single-view set; on psmImages it lowered the "
+        "held-out error of 8 of 12 splits, docs/heldout.md) or off (the paper's blend)",
+        choices=("auto", "off", "chroma", "diffuse"),
+    )  # fmt: skip
     normal_validation_fraction: float = option(
         0.2, "share of the views (lights of a single-view set) held out to choose "
-        "normal_smoothness and few_sample_normals auto", low=0.0, high=1.0, low_open=True,
+        "normal_smoothness, few_sample_normals and tint auto", low=0.0, high=1.0, low_open=True,
         high_open=True, cli=False,
     )  # fmt: skip
     normal_seed: int = option(0, "seed of the validation split of normal_smoothness auto",

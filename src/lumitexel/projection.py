@@ -69,6 +69,7 @@ from .kernels.smooth import greedy_colours, regularized_weights, smooth_weights
 from .kernels.varpro import KaufmanProblem
 from .lumitexels import LumitexelSet, hemisphere_pairs
 from .options import ProjectOptions, smoothness_value
+from .tint import expand_tint
 from .validation import heldout_images, split_samples
 
 __all__ = [
@@ -420,6 +421,9 @@ class SVBRDF:
     parameters : dict
     cluster_brdfs : list of Lafortune or None
         The per-cluster BRDFs the bases were built from (refitted after normal fitting).
+    tint : (n, 3) float32 or None
+        Per-lumitexel factor of the blend's diffuse albedo, channel by channel
+        (:mod:`lumitexel.tint`; None: 1).
     """
 
     labels: np.ndarray
@@ -430,6 +434,7 @@ class SVBRDF:
     normals: np.ndarray | None = None
     parameters: dict = field(default_factory=dict)
     cluster_brdfs: list | None = None
+    tint: np.ndarray | None = None
 
     @property
     def basis_size(self) -> int:
@@ -453,12 +458,17 @@ class SVBRDF:
         }
 
     def save(self, out_dir) -> Path:
-        """Write ``svbrdf.json``, ``labels.npy`` (int32), ``weights.npy`` (float32)."""
+        """Write ``svbrdf.json``, ``labels.npy`` (int32), ``weights.npy`` (float32), and
+        ``normals.npy`` / ``tint.npy`` (float32) where present."""
         out = Path(out_dir)
         save_npy(out / "labels.npy", self.labels.astype(np.int32))
         save_npy(out / "weights.npy", self.weights.astype(np.float32))
         if self.normals is not None:
             save_npy(out / "normals.npy", self.normals.astype(np.float32))
+        if self.tint is not None:
+            save_npy(out / "tint.npy", self.tint.astype(np.float32))
+        elif (out / "tint.npy").exists():  # an earlier fit's tint in this directory
+            (out / "tint.npy").unlink()
         write_json(out / "svbrdf.json", self.to_json())
         return out
 
@@ -468,7 +478,8 @@ class SVBRDF:
 
         ``labels.npy`` 1-D integers indexing the clusters; ``weights.npy`` (n, m) finite,
         ``>= 0``, ``m`` at least the largest basis, 0 in a lumitexel's unused slots;
-        ``normals.npy`` (optional) (n, 3) finite unit vectors; ``rms`` and ``fallback``
+        ``normals.npy`` (optional) (n, 3) finite unit vectors; ``tint.npy`` (optional)
+        (n, 3) finite and ``>= 0``; ``rms`` and ``fallback``
         objects of numbers.  Errors name the file, the field and the first bad index.
         """
         out = Path(out_dir)
@@ -540,6 +551,17 @@ class SVBRDF:
                     f"{npath}: normals[{i}] is not a finite unit vector (length {length[i]:g})"
                 )
             normals = normals.astype(np.float32)
+        tint, tpath = None, out / "tint.npy"
+        if tpath.exists():
+            tint = array(tpath, "f", "a float array")
+            if tint.shape != (labels.size, 3):
+                raise InputError(f"{tpath}: shape {tint.shape}, expected ({labels.size}, 3)")
+            bad = ~(tint.astype(np.float64) >= 0.0) | ~np.isfinite(tint)
+            if np.any(bad):
+                i, k = np.unravel_index(first(bad.ravel()), bad.shape)
+                raise InputError(f"{tpath}: tint[{i}, {k}] = {tint[i, k]!r} is not a finite "
+                                 "number >= 0")  # fmt: skip
+            tint = tint.astype(np.float32)
         return cls(
             labels.astype(np.int32),
             bases,
@@ -549,6 +571,7 @@ class SVBRDF:
             normals,
             meta["parameters"],
             cluster_brdfs if len(cluster_brdfs) == len(bases) else None,
+            tint,
         )
 
     def lumitexel_brdfs(self, i: int) -> tuple[list, np.ndarray]:
@@ -562,7 +585,8 @@ class SVBRDF:
             raise InputError(
                 f"the set has {lumitexels.n_lumitexels} lumitexels, the SVBRDF {self.labels.size}"
             )
-        sse = SetOps(lumitexels).sse(self.bases, self.labels, self.weights)
+        sv = expand_tint(self)
+        sse = SetOps(lumitexels).sse(sv.bases, sv.labels, sv.weights)
         return math.sqrt(sse / (3.0 * lumitexels.n_samples))
 
 

@@ -263,9 +263,12 @@ def write_report(work_dir, capture_doc, out_dir, *, views: int = 3, manifests=No
     inc = sv.parameters.get("incidence_choice")
     if inc is not None:  # lobe_incidence auto: the bound and every candidate's error
         summary["lobe_incidence"] = {"value": float(sv.parameters["lobe_incidence"]), **inc}
+    if sv.parameters.get("tint"):  # the per-lumitexel tint: its choice, the candidates
+        summary["tint"] = dict(sv.parameters["tint"])
     sections.append(_clusters_section(v0, res0["cluster"], summary["clusters"], sv.bases,
                                       summary["cluster_weighting"],
-                                      summary.get("lobe_incidence")))  # fmt: skip
+                                      summary.get("lobe_incidence"),
+                                      summary.get("tint")))  # fmt: skip
     say("report: re-renderings")
     pick = np.unique(np.linspace(0, len(cap.views) - 1, max(1, views)).round().astype(int))
     chosen = [int(i) for i in pick[: max(views, 0)]]
@@ -458,10 +461,17 @@ def _capture_section(cap, photos, expo):
     return (f"Capture ({len(cap.views)} views)", f'<div class="row">{thumbs}</div>')
 
 
-def _clusters_section(view, cluster, counts, bases, weighting=None, incidence=None):
+def _tint_name(c) -> str:
+    """``off`` or ``chroma 0``: a tint candidate (mode and prior)."""
+    return c["mode"] if c["mode"] == "off" else f"{c['mode']} {c['prior']:g}"
+
+
+def _clusters_section(view, cluster, counts, bases, weighting=None, incidence=None,
+                      tint=None):  # fmt: skip
     """A view in cluster colours (Fig. 8), the clustering's sample weighting (with the
     likelihood test of ``weighting="auto"``), the basis lobes' normal-incidence bound
-    chosen by ``lobe_incidence="auto"`` (``incidence``: the value and the choice's record)
+    chosen by ``lobe_incidence="auto"`` (``incidence``: the value and the choice's record),
+    the per-lumitexel diffuse tint (``tint``: :func:`lumitexel.tint.fit_tint`'s record)
     and per cluster its basis BRDFs as a parameter table and polar plots."""
     cimg = cluster_image(cluster)
     legend = "".join(
@@ -494,6 +504,23 @@ def _clusters_section(view, cluster, counts, bases, weighting=None, incidence=No
             )
         else:
             line += f" (no validation: {html.escape(str(incidence.get('validation', '')))})"
+        parts.append(f"<p>{line}</p>")
+    if tint:
+        mode = tint.get("mode", "off")
+        line = (f"per-lumitexel diffuse tint (tint {html.escape(tint.get('requested', ''))}): "
+                + (f"{mode}, prior {tint['prior']:g}" if mode != "off" else "none"))  # fmt: skip
+        cands = tint.get("candidates") or []
+        if cands:
+            line += (
+                " (validation RMS on held-out images: "
+                + ", ".join(_tint_name(c) + f": {c['validation_rms']:.5g}" for c in cands)
+                + ")"
+            )  # fmt: skip
+        elif tint.get("note"):
+            line += f" ({html.escape(tint['note'])})"
+        if tint.get("spread"):
+            line += "; spread of the tint per channel " + ", ".join(
+                f"{x:.3f}" for x in tint["spread"])  # fmt: skip
         parts.append(f"<p>{line}</p>")
     for c, basis in enumerate(bases):
         rows = []

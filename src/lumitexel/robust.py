@@ -54,6 +54,7 @@ from .lumitexels import LumitexelSet
 from .normals import fit_normals, replace_normals, round_projection
 from .options import ClusterOptions, NormalOptions, ProjectOptions
 from .projection import SVBRDF, project
+from .tint import choose_tint, diffuse_part, expand_tint
 
 __all__ = [
     "FLOOR",
@@ -113,6 +114,7 @@ def predict_samples(
     """
     lt = lumitexels
     n = lt.n_lumitexels
+    svbrdf = expand_tint(svbrdf)  # a tint as its untinted equivalent (lumitexel.tint)
     rows = np.arange(n) if lumitexels_in_svbrdf is None else np.asarray(lumitexels_in_svbrdf)
     if rows.shape != (n,) or rows.min() < 0 or rows.max() >= svbrdf.labels.size:
         raise InputError(f"lumitexels_in_svbrdf must be ({n},) rows of the SVBRDF")
@@ -564,11 +566,11 @@ def fit_normals_robust_with(
     cp.setdefault("materials", len(svbrdf.bases))
     proj = {**ProjectOptions.pick(svbrdf.parameters), "basis_size": svbrdf.basis_size,
             "pfa": bool(svbrdf.parameters.get("pfa", True))}  # fmt: skip
-    sv = ops.fit_normals(svbrdf, opts, cp, progress)
+    sv = ops.fit_normals(replace(svbrdf, tint=None), opts, cp, progress)
     plain = sv
     shadows = bool(opts.robust_shadows)
     if (robust == "off" and not shadows) or rounds == 0:
-        return sv, {}
+        return _tinted(ops, sv, opts, "off", say), {}
     if shadows and not ops.single_view():
         raise InputError("robust_shadows needs a single-view photometric-stereo set "
                          "(every view direction (0, 0, -1))")  # fmt: skip
@@ -656,7 +658,85 @@ def fit_normals_robust_with(
                                              "chosen_on": "plain fit"}  # fmt: skip
     info["left_out_per_lumitexel"] = per
     info["plain"] = plain  # step 1, the plain fit: the held-out stage scores it too
-    return sv, info
+    return _tinted(ops, sv, opts, robust, say), info
+
+
+def _tinted(ops, sv: SVBRDF, opts: NormalOptions, robust: str, say) -> SVBRDF:
+    """The fit's result with its per-lumitexel tint (:func:`lumitexel.tint.fit_tint`,
+    ``opts.tint``) fitted under the final normals and weights, on the whole set. A chunked
+    run (``ops`` holds no set in memory) fits none under ``auto`` and refuses a given mode."""
+    if opts.tint == "off":
+        return sv
+    lt = getattr(ops, "lumitexels", None)
+    if lt is None:
+        if opts.tint != "auto":
+            raise InputError(f"tint {opts.tint!r}: not available in a chunked (--workers / "
+                             "--scheduler) run; use tint auto or off")  # fmt: skip
+        sv.parameters = {
+            **sv.parameters,
+            "tint": {"requested": "auto", "mode": "off", "note": "not fitted in a chunked run"},
+        }
+        return sv
+    return fit_tint(lt, sv, opts.tint, robust, opts.normal_validation_fraction,
+                    opts.normal_seed, say)  # fmt: skip
+
+
+#: Samples every lumitexel keeps in the tint fit's robust weights (as the robust rounds').
+TINT_MIN_KEEP = 6
+
+
+def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
+             robust: str = "auto", fraction: float = 0.2, seed: int = 0,
+             progress=None) -> SVBRDF:  # fmt: skip
+    """Fit the per-lumitexel diffuse tint of ``svbrdf`` with its normals and weights held
+    (:mod:`lumitexel.tint`; the normal fit's last step with ``NormalOptions.tint``).
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+        The samples ``svbrdf`` was fitted to (per-sample image ids for the validated
+        choice).
+    svbrdf : SVBRDF
+        A tint it carries is replaced.
+    tint : {"auto", "off", "chroma", "diffuse"}
+    robust : str
+        The fit's robust loss: the samples' weights are its weight (``auto``: Cauchy) of
+        the relative residuals under ``svbrdf`` with a fresh MAD scale, those below
+        :data:`LEAVE_OUT` left out (at least :data:`TINT_MIN_KEEP` kept per lumitexel);
+        ``off``: every sample weight 1.
+    fraction, seed : float, int
+        The validation split of the images.
+    progress : callable, optional
+
+    Returns
+    -------
+    SVBRDF
+        With ``tint`` (n, 3) float32 (None where ``off`` is asked for or chosen) and
+        ``parameters["tint"]``: the choice and every candidate's validation RMS.
+    """
+    say = progress or (lambda msg: None)
+    sv = replace(svbrdf, tint=None)
+    if tint == "off":
+        return sv
+    lt = lumitexels
+    base = replace(sv, parameters={})
+    pred = predict_samples(lt, base)
+    kind = AUTO if robust == "auto" else robust
+    w = np.ones(lt.n_samples)
+    if kind in ROBUST:
+        r = relative_residuals(lt, pred)
+        w = robust_weights(r, kind, mad_scale(r))
+        w = np.where(_keep_mask(lt, w, TINT_MIN_KEEP), w, 0.0)
+    tau, record = choose_tint(lt, pred, predict_samples(lt, diffuse_part(base)), w, tint,
+                              fraction, seed)  # fmt: skip
+    cands = ", ".join(f"{c['mode']} {c['prior']:g}: {c['validation_rms']:.4g}"
+                      for c in record.get("candidates", []))  # fmt: skip
+    say(f"tint: {record['mode']}" + (f", prior {record['prior']:g}" if tau is not None else "")
+        + (f" (validation RMS {cands})" if cands else ""))  # fmt: skip
+    sv.parameters = {**sv.parameters, "tint": record}
+    if tau is not None:
+        sv.tint = tau.astype(np.float32)
+    return sv
 
 
 def fit_photometric(

@@ -1,0 +1,239 @@
+"""Per-lumitexel diffuse colour: a tint of the blend's diffuse term.
+
+The paper's blend gives a lumitexel one weight per basis BRDF, shared by the three colour
+channels (Eq. 12: ``f = sum_k t_k f_k``), so its colour is a mix of its cluster's basis
+colours. Real surfaces vary in colour within a material (a painted rock, a glazed pot),
+which least-squares photometric stereo fits per pixel and the blend cannot: on the
+psmImages rock that colour was most of the held-out error above Lambertian photometric
+stereo's (docs/heldout.md). A tint ``tau`` (3,) per lumitexel scales the blend's diffuse
+albedo channel by channel:
+
+    f_c = sum_k t_k (tau_c rho_d,kc + lobes_kc)
+
+and leaves the lobes (highlights of dielectrics are the light's colour) as they are.
+
+Fit (:func:`solve_tint`, normals and weights held): with ``p`` the model's prediction of
+every sample and ``d`` its diffuse part (``sum_k t_k rho_d,k u_z``), ``delta = tau - 1``
+minimises, per lumitexel and channel,
+
+    sum_s w_s (p_sc + delta_c d_sc - y_sc)^2 + lam delta_c^2,
+    lam = mu * mean_c sum_s w_s d_sc^2,
+
+a ridge towards no tint of relative strength ``mu`` (the prior). Mode ``diffuse`` takes
+that ``delta``; mode ``chroma`` the same under the constraint ``sum_c D_c delta_c = 0``
+(``D_c = sum_s w_s d_sc^2``): the colour changes, the lumitexel's diffuse brightness stays
+what the weights and the normal fit made it. ``tau`` is clamped at 0 (a non-negative
+albedo). ``w`` is the robust fit's loss on the final model (the Cauchy weight of the
+relative residual, :mod:`lumitexel.robust`; samples below its ``LEAVE_OUT`` left out, at
+least 6 kept per lumitexel) so cast shadows and interreflections do not colour a texel;
+with ``robust = off`` every sample has weight 1.
+
+Choice (``tint = auto``, :func:`choose_tint`; :func:`lumitexel.robust.fit_tint` runs it on
+a fit): the images of the cluster prior's split
+(:func:`lumitexel.validation.heldout_images`) are held out; each candidate of
+:data:`CANDIDATES` is fitted on the other images' samples and scored by the summed squared
+error of the held-out images' samples under the final model; ``off`` stays unless a
+candidate gains :data:`MIN_GAIN`. The chosen tint is then fitted on all samples. The
+model (normals, weights) was fitted to every image, the held-out ones included; the tint,
+three numbers per lumitexel the channel-shared weights cannot take up, is the only thing
+the split keeps away from them.
+
+Everything downstream sees an ordinary SVBRDF: :func:`expand_tint` writes a tinted
+SVBRDF as an untinted one with the same predictions, per cluster the basis BRDFs' lobes
+alone (``rho_d = 0``) and three one-channel Lambertian BRDFs weighted by the tinted
+albedo ``tau_c sum_k t_k rho_d,kc >= 0`` (all weights non-negative). The model's textures,
+the renderer, the viewer and the glTF export take that form (:func:`lumitexel.build_model`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from .brdf.lafortune import Lafortune
+from .errors import InputError
+from .validation import heldout_images
+
+__all__ = ["CANDIDATES", "MIN_GAIN", "MODES", "choose_tint", "diffuse_part", "expand_tint",
+           "solve_tint", "tint_value"]  # fmt: skip
+
+#: Tint modes (module docstring).
+MODES = ("chroma", "diffuse")
+#: (mode, prior mu) candidates of ``tint = auto``, ``("off", 0)`` first.
+CANDIDATES = (("off", 0.0), ("chroma", 0.0), ("chroma", 1.0), ("diffuse", 0.0),
+              ("diffuse", 1.0))  # fmt: skip
+#: Priors a given mode is validated over (``tint = chroma`` / ``diffuse``).
+PRIORS = (0.0, 1.0)
+#: Relative decrease of the held-out sum of squares a tint must bring over ``off``.
+MIN_GAIN = 0.01
+
+
+def tint_value(value, label: str = "tint") -> str:
+    """Canonical ``tint`` option: ``auto``, ``off``, ``chroma`` or ``diffuse``."""
+    text = str(value).strip().lower()
+    if text not in ("auto", "off", *MODES):
+        raise InputError(f"{label}: 'auto', 'off', 'chroma' or 'diffuse', got {value!r}")
+    return text
+
+
+def _colour_bases(lobes: int) -> list:
+    """Three one-channel Lambertian BRDFs (``rho_d`` the unit vectors; lobes of zero
+    magnitude, ``N = 1``: a value of 0 everywhere)."""
+    zero = np.zeros((lobes, 3))
+    return [Lafortune(np.eye(3)[c], zero, zero, np.ones((lobes, 3))) for c in range(3)]
+
+
+def _lobes_alone(b: Lafortune) -> Lafortune:
+    return Lafortune(np.zeros(3), b.cx, b.cz, b.n)
+
+
+def diffuse_part(svbrdf):
+    """The SVBRDF with every basis BRDF's lobes removed (its diffuse terms alone), untinted."""
+    zero = [[Lafortune(b.rho_d, np.zeros_like(b.cx), np.zeros_like(b.cz), b.n) for b in basis]
+            for basis in svbrdf.bases]  # fmt: skip
+    return replace(svbrdf, bases=zero, tint=None)
+
+
+def expand_tint(svbrdf):
+    """An untinted SVBRDF with the predictions of the tinted ``svbrdf`` (module docstring);
+    ``svbrdf`` itself where it has no tint.
+
+    Cluster ``c``'s basis becomes its ``m_c`` BRDFs' lobes alone, then the three colour
+    BRDFs; lumitexel ``i``'s weights ``t`` become ``(t, tau_i * (t @ rho_d))``.
+    """
+    tau = svbrdf.tint
+    if tau is None:
+        return svbrdf
+    labels = svbrdf.labels.astype(np.int64)
+    sizes = np.array([len(b) for b in svbrdf.bases])
+    m = int(sizes.max())
+    w = np.zeros((labels.size, max(m + 3, svbrdf.weights.shape[1])), dtype=np.float32)
+    w[:, : svbrdf.weights.shape[1]] = svbrdf.weights
+    bases = []
+    for c, basis in enumerate(svbrdf.bases):
+        bases.append([_lobes_alone(b) for b in basis] + _colour_bases(basis[0].lobes))
+        mine = np.flatnonzero(labels == c)
+        rho = np.stack([b.rho_d for b in basis])  # (m_c, 3)
+        albedo = svbrdf.weights[mine, : len(basis)].astype(np.float64) @ rho
+        w[mine, len(basis) : len(basis) + 3] = np.maximum(albedo * tau[mine], 0.0)
+    params = dict(svbrdf.parameters)
+    params["tint_expanded"] = True
+    return replace(svbrdf, bases=bases, weights=w, tint=None, parameters=params)
+
+
+def _seg_sums(x, offsets) -> np.ndarray:
+    """Per lumitexel sums of the rows of ``x`` (S, 3) over its samples."""
+    c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    return c[offsets[1:]] - c[offsets[:-1]]
+
+
+def solve_tint(offsets, obs, pred, diffuse, mode: str, prior: float, weights=None):
+    """The tint of every lumitexel (module docstring).
+
+    Parameters
+    ----------
+    offsets : (n + 1,) int
+        The set's CSR offsets.
+    obs, pred, diffuse : (S, 3) float
+        Observed samples, the model's prediction and its diffuse part.
+    mode : {"chroma", "diffuse"}
+    prior : float
+        The ridge's relative strength ``mu >= 0``.
+    weights : (S,) float, optional
+        Per-sample weights (0: left out).
+
+    Returns
+    -------
+    tau : (n, 3) float64
+        1 where a lumitexel has no diffuse signal.
+    """
+    if mode not in MODES:
+        raise InputError(f"tint mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if not prior >= 0.0:
+        raise InputError(f"tint prior must be >= 0, got {prior!r}")
+    d = np.asarray(diffuse, dtype=np.float64)
+    res = np.asarray(obs, dtype=np.float64) - np.asarray(pred, dtype=np.float64)
+    if weights is not None:
+        w = np.asarray(weights, dtype=np.float64)[:, None]
+        dd, dr = _seg_sums(w * d * d, offsets), _seg_sums(w * d * res, offsets)
+    else:
+        dd, dr = _seg_sums(d * d, offsets), _seg_sums(d * res, offsets)
+    lam = prior * dd.mean(axis=1, keepdims=True)
+    den = dd + lam
+    ok = den > 0.0
+    delta = np.where(ok, dr / np.where(ok, den, 1.0), 0.0)
+    if mode == "chroma":  # least squares under sum_c D_c delta_c = 0 (metric D_c + lam)
+        q = np.where(ok, dd * dd / np.where(ok, den, 1.0), 0.0).sum(axis=1, keepdims=True)
+        kappa = np.where(q > 0.0, -(dd * delta).sum(axis=1, keepdims=True)
+                         / np.where(q > 0.0, q, 1.0), 0.0)  # fmt: skip
+        delta = delta + kappa * np.where(ok, dd / np.where(ok, den, 1.0), 0.0)
+    return np.maximum(1.0 + delta, 0.0)
+
+
+def choose_tint(lumitexels, pred, diffuse, weights, tint: str = "auto",
+                fraction: float = 0.2, seed: int = 0):  # fmt: skip
+    """The tint of every lumitexel, its mode and prior chosen on held-out images (module
+    docstring; :func:`lumitexel.robust.fit_tint` computes the inputs from a fit).
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+        The samples (``reflectance``, ``offsets``; ``image`` ids for a validated choice).
+    pred, diffuse : (S, 3) float
+        The untinted model's prediction of every sample and its diffuse part.
+    weights : (S,) float
+        Per-sample weights of the fit (0: left out).
+    tint : {"auto", "off", "chroma", "diffuse"}
+    fraction, seed : float, int
+        The validation split of the images (:func:`lumitexel.validation.heldout_images`).
+
+    Returns
+    -------
+    tau : (n, 3) float64 or None
+        None where ``off`` is asked for or chosen.
+    record : dict
+        ``requested``, ``mode``, ``prior``, every candidate's ``validation_rms`` (RMS of
+        the held-out samples), ``spread`` (standard deviation of ``tau`` per channel).
+    """
+    mode = tint_value(tint)
+    record = {"requested": mode}
+    if mode == "off":
+        return None, {**record, "mode": "off"}
+    lt = lumitexels
+    obs = lt.reflectance.astype(np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    cands = CANDIDATES if mode == "auto" else tuple((mode, mu) for mu in PRIORS)
+    images = None if lt.image is None else np.unique(lt.image)
+    if images is not None and images.size >= 2:
+        held = np.isin(lt.image, heldout_images(images, fraction, seed))
+        owner = lt.sample_lumitexel()[held]
+        scores = []
+        for m, mu in cands:
+            r = pred[held] - obs[held]
+            if m != "off":
+                tau = solve_tint(lt.offsets, obs, pred, diffuse, m, mu, np.where(held, 0.0, w))
+                r = r + (tau[owner] - 1.0) * diffuse[held]
+            scores.append(float(np.sum(r * r)))
+        best = int(np.argmin(scores))
+        if cands[0][0] == "off" and scores[best] > (1.0 - MIN_GAIN) * scores[0]:
+            best = 0
+        n_held = max(1, 3 * int(held.sum()))
+        record["candidates"] = [
+            {"mode": m, "prior": mu, "validation_rms": float(np.sqrt(sc / n_held))}
+            for (m, mu), sc in zip(cands, scores, strict=True)
+        ]
+        record["validation_images"] = int(np.unique(lt.image[held]).size)
+        chosen = cands[best]
+    elif mode == "auto":  # nothing to hold out: no evidence for a tint
+        chosen = ("off", 0.0)
+        record["note"] = "a single image: nothing to validate on"
+    else:
+        chosen = (mode, PRIORS[-1])
+        record["note"] = "a single image: the prior not validated"
+    record.update({"mode": chosen[0], "prior": chosen[1]})
+    if chosen[0] == "off":
+        return None, record
+    tau = solve_tint(lt.offsets, obs, pred, diffuse, chosen[0], chosen[1], w)
+    record["spread"] = [float(x) for x in np.std(tau, axis=0)]
+    return tau, record

@@ -1,0 +1,171 @@
+"""Per-lumitexel diffuse tint (lumitexel.tint): closed form, equivalence, fit, choice, IO."""
+
+import numpy as np
+import pytest
+from conftest import random_hemisphere
+
+from lumitexel import Lafortune
+from lumitexel.errors import InputError
+from lumitexel.lumitexels import LumitexelSet
+from lumitexel.projection import SVBRDF
+from lumitexel.robust import fit_tint, predict_samples
+from lumitexel.tint import diffuse_part, expand_tint, solve_tint
+
+A = Lafortune.modified_phong([0.30, 0.20, 0.10], [25.0])
+B = Lafortune.modified_phong([0.10, 0.25, 0.30], [8.0], ks=0.5)
+C = Lafortune.modified_phong([0.20, 0.20, 0.20], [60.0])
+
+
+def tinted_set(n=300, k=12, seed=0, tint=True, noise=0.0):
+    """Lumitexels of two clusters (bases [A, B] and [C]) under random weights; the
+    observations are the model's with a per-lumitexel diffuse tint (or none); per-sample
+    image ids 0..9."""
+    rng = np.random.default_rng(seed)
+    nrm = rng.normal(size=(n, 3))
+    nrm[:, 2] = np.abs(nrm[:, 2]) + 1.0
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    per = np.repeat(nrm, k, axis=0)
+    light = random_hemisphere(per, rng).astype(np.float32)
+    view = random_hemisphere(per, rng).astype(np.float32)
+    image = np.tile(np.arange(10), n * k // 10 + 1)[: n * k].astype(np.int32)
+    lt = LumitexelSet(offsets=np.arange(0, n * k + 1, k), position=nrm, normal=nrm,
+                      light=light, view=view, reflectance=np.zeros((n * k, 3), np.float32),
+                      image=image)  # fmt: skip
+    labels = (np.arange(n) % 2).astype(np.int32)
+    w = rng.uniform(0.3, 1.2, (n, 2)).astype(np.float32)
+    w[labels == 1, 1] = 0.0
+    sv = SVBRDF(labels, [[A, B], [C]], w, normals=nrm.astype(np.float32))
+    tau = rng.uniform(0.6, 1.5, (n, 3)) if tint else None
+    obs = predict_samples(lt, SVBRDF(labels, sv.bases, w, normals=sv.normals, tint=tau))
+    if noise:
+        obs = obs * (1.0 + noise * rng.standard_normal(obs.shape))
+    lt.reflectance = obs.astype(np.float32)
+    return lt, sv, tau
+
+
+def test_solve_tint_is_the_ridge_least_squares_of_each_lumitexel_and_channel():
+    rng = np.random.default_rng(1)
+    counts = rng.integers(1, 9, 40)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    s = offsets[-1]
+    obs, pred, d = rng.uniform(0, 1, (3, s, 3))
+    w = rng.uniform(0, 2, s)
+    for mu in (0.0, 0.7):
+        tau = solve_tint(offsets, obs, pred, d, "diffuse", mu, w)
+        for i in range(counts.size):
+            sl = slice(offsets[i], offsets[i + 1])
+            lam = mu * np.mean([np.sum(w[sl] * d[sl, c] ** 2) for c in range(3)])
+            for c in range(3):
+                a = np.concatenate([np.sqrt(w[sl]) * d[sl, c], [np.sqrt(lam)]])[:, None]
+                b = np.concatenate([np.sqrt(w[sl]) * (obs[sl, c] - pred[sl, c]), [0.0]])
+                delta = np.linalg.lstsq(a, b, rcond=None)[0][0]
+                assert tau[i, c] == pytest.approx(max(1.0 + delta, 0.0), rel=1e-10, abs=1e-12)
+
+
+def test_chroma_tint_solves_the_constrained_least_squares():
+    """``chroma``: the same objective under ``sum_c D_c delta_c = 0``, against the KKT
+    system solved by numpy per lumitexel."""
+    rng = np.random.default_rng(2)
+    counts = rng.integers(2, 9, 30)
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    s = offsets[-1]
+    obs, pred, d = rng.uniform(0.2, 1, (3, s, 3))
+    w = rng.uniform(0, 2, s)
+    for mu in (0.0, 0.5):
+        tau = solve_tint(offsets, obs, pred, d, "chroma", mu, w)
+        for i in range(counts.size):
+            sl = slice(offsets[i], offsets[i + 1])
+            dd = np.array([np.sum(w[sl] * d[sl, c] ** 2) for c in range(3)])
+            dr = np.array([np.sum(w[sl] * d[sl, c] * (obs[sl, c] - pred[sl, c])) for c in range(3)])
+            lam = mu * dd.mean()
+            kkt = np.zeros((4, 4))
+            kkt[:3, :3] = 2 * np.diag(dd + lam)
+            kkt[:3, 3] = kkt[3, :3] = dd
+            delta = np.linalg.solve(kkt, np.concatenate([2 * dr, [0.0]]))[:3]
+            np.testing.assert_allclose(tau[i], np.maximum(1.0 + delta, 0.0), rtol=1e-9)
+            assert np.dot(dd, tau[i] - 1.0) == pytest.approx(0.0, abs=1e-9 * dd.sum())
+
+
+def test_expanded_svbrdf_predicts_the_tinted_blend():
+    """``expand_tint``: lobes alone plus three colour BRDFs, all weights >= 0, equal to
+    ``sum_k t_k (lobes_k + tau rho_d,k) u_z`` evaluated sample by sample here."""
+    lt, sv, _ = tinted_set(n=60, k=6, tint=False)
+    tau = np.random.default_rng(3).uniform(0.5, 1.5, (60, 3))
+    tinted = SVBRDF(sv.labels, sv.bases, sv.weights, normals=sv.normals, tint=tau)
+    ex = expand_tint(tinted)
+    assert ex.tint is None and np.all(ex.weights >= 0)
+    assert [len(b) for b in ex.bases] == [5, 4]
+    got = predict_samples(lt, tinted)
+    np.testing.assert_allclose(predict_samples(lt, ex), got, rtol=0, atol=0)
+    owner = lt.sample_lumitexel()
+    n = sv.normals[owner].astype(np.float64)
+    light, view = lt.light.astype(np.float64), lt.view.astype(np.float64)
+    uz = np.einsum("ij,ij->i", light, n)
+    vz = np.einsum("ij,ij->i", view, n)
+    lit = (uz > 0) & (vz > 0)
+    want = np.zeros_like(got)
+    for i in range(lt.n_samples):
+        lum = owner[i]
+        basis, t = sv.lumitexel_brdfs(lum)
+        for b, tk in zip(basis, t, strict=True):
+            f = b.predict(light[i : i + 1], view[i : i + 1], n[i : i + 1])[0]
+            f = f - b.rho_d * uz[i] * lit[i] + tau[lum] * b.rho_d * uz[i] * lit[i]
+            want[i] += tk * f
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+    # the diffuse part alone: the untinted blend without its lobes
+    d = predict_samples(lt, diffuse_part(sv))
+    rho = np.stack([np.stack([b.rho_d for b in basis]) for basis in [[A, B], [C, C]]])
+    alb = np.einsum("ik,ikc->ic", sv.weights.astype(np.float64), rho[sv.labels])
+    np.testing.assert_allclose(d, alb[owner] * (uz * lit)[:, None], rtol=1e-5, atol=1e-7)
+
+
+def test_fit_recovers_a_diffuse_tint_from_exact_samples():
+    lt, sv, tau = tinted_set(seed=4)
+    out = fit_tint(lt, sv, "diffuse", robust="off")
+    rec = out.parameters["tint"]
+    assert (rec["mode"], rec["prior"]) == ("diffuse", 0.0)
+    np.testing.assert_allclose(out.tint, tau, rtol=2e-4)
+    # the prior chosen by the held-out images: 0 fits exact data best
+    rms = {c["prior"]: c["validation_rms"] for c in rec["candidates"]}
+    assert rms[0.0] < 1e-3 * rms[1.0]
+
+
+def test_auto_chooses_a_tint_where_colour_varies_and_off_where_it_does_not():
+    lt, sv, _ = tinted_set(seed=5, noise=0.01)
+    on = fit_tint(lt, sv, "auto")
+    rec = on.parameters["tint"]
+    assert rec["mode"] in ("chroma", "diffuse") and on.tint is not None
+    cands = {(c["mode"], c["prior"]): c["validation_rms"] for c in rec["candidates"]}
+    assert cands[(rec["mode"], rec["prior"])] == min(cands.values()) < 0.99 * cands[("off", 0.0)]
+    # the same set without colour variation (1 % noise): nothing to gain, no tint
+    plain, sv0, _ = tinted_set(seed=5, noise=0.01, tint=False)
+    off = fit_tint(plain, sv0, "auto")
+    assert off.tint is None and off.parameters["tint"]["mode"] == "off"
+
+
+def test_off_leaves_the_svbrdf_untinted_and_a_single_image_chooses_off():
+    lt, sv, _ = tinted_set(n=40, seed=6)
+    assert fit_tint(lt, sv, "off").tint is None
+    lt.image = np.zeros(lt.n_samples, np.int32)
+    out = fit_tint(lt, sv, "auto")
+    assert out.tint is None and "single image" in out.parameters["tint"]["note"]
+    with pytest.raises(InputError, match="tint: 'auto', 'off'"):
+        fit_tint(lt, sv, "blue")
+
+
+def test_svbrdf_round_trip_keeps_the_tint_and_names_a_bad_one(tmp_path):
+    lt, sv, tau = tinted_set(n=20, k=2, seed=7)
+    tinted = SVBRDF(sv.labels, sv.bases, sv.weights, normals=sv.normals, tint=tau)
+    tinted.save(tmp_path)
+    back = SVBRDF.load(tmp_path)
+    np.testing.assert_array_equal(back.tint, tau.astype(np.float32))
+    bad = tau.astype(np.float32)
+    bad[4, 2] = -0.5
+    np.save(tmp_path / "tint.npy", bad)
+    with pytest.raises(InputError, match=r"tint\.npy: tint\[4, 2\]"):
+        SVBRDF.load(tmp_path)
+    np.save(tmp_path / "tint.npy", bad[:5])
+    with pytest.raises(InputError, match=r"tint\.npy: shape \(5, 3\), expected \(20, 3\)"):
+        SVBRDF.load(tmp_path)
+    sv.save(tmp_path)  # an untinted fit in the same directory: no stale tint
+    assert SVBRDF.load(tmp_path).tint is None
