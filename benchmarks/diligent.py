@@ -167,7 +167,8 @@ def run_object(folder, args, quantization="auto", normal_options=None):
     e_ours = angular(sv.normals.astype(np.float64), gt_flat[pixel_of(lt, shape)])
     res = {"name": ps.name, "pixels": lt.n_lumitexels, "ls": e_ls, "ours": e_ours,
            "t_fit": t_fit, "info": info, "quantization": ps.quantization,
-           "incidence": [sv.parameters.get("lobe_incidence")]}  # fmt: skip
+           "incidence": [sv.parameters.get("lobe_incidence")],
+           "tint": [_tint(sv)]}  # fmt: skip
     if not args.no_heldout:
         seeds = args.heldout_seeds or [None]
         firsts = args.heldout_first or [int(HELDOUT[0])]
@@ -183,9 +184,17 @@ def run_object(folder, args, quantization="auto", normal_options=None):
                                        project_options=args.po)  # fmt: skip
             each.append(_heldout(lt, flat, shape, train, tr_idx, sv_tr, args, lights))
             res["incidence"].append(sv_tr.parameters.get("lobe_incidence"))
+            res["tint"].append(_tint(sv_tr))
         res.update(each[0])
         if len(runs) > 1:  # the mean over the fits, and every fit's own ratios
-            for key in ("held_ours", "held_ls", "held_ours_mae", "held_ls_mae"):
+            for key in (
+                "held_ours",
+                "held_ls",
+                "held_ours_mae",
+                "held_ls_mae",
+                "held_untinted",
+                "held_untinted_mae",
+            ):
                 res[key] = float(np.mean([e[key] for e in each]))
             res["held_seeds"] = [
                 (f"lights {f}::8, seed {sd}" if len(firsts) > 1 else sd,
@@ -194,6 +203,12 @@ def run_object(folder, args, quantization="auto", normal_options=None):
             ]  # fmt: skip
     res["t_total"] = time.perf_counter() - t0
     return res
+
+
+def _tint(sv) -> str:
+    """``off`` or ``chroma 0``: the tint a fit chose (lumitexel.tint)."""
+    t = sv.parameters.get("tint") or {"mode": "off"}
+    return t["mode"] + (f" {t['prior']:g}" if t["mode"] != "off" else "")
 
 
 def _heldout(lt, flat, shape, train, tr_idx, sv_tr, args, lights=HELDOUT):
@@ -218,6 +233,11 @@ def _heldout(lt, flat, shape, train, tr_idx, sv_tr, args, lights=HELDOUT):
     lam = lambert_predict(val, np.where(ok[:, None], n_l[np.maximum(li, 0)], 0.0),
                           np.where(ok[:, None], a_l[np.maximum(li, 0)], 0.0))  # fmt: skip
     res["held_ours"] = rel_rms(pred[owner_ok], obs[owner_ok])
+    # the same fit without its per-lumitexel tint (lumitexel.tint): the model before it
+    plain = pred if sv_tr.tint is None else predict_samples(
+        val, replace(sv_tr, tint=None), lumitexels_in_svbrdf=pos[val_idx])  # fmt: skip
+    res["held_untinted"] = rel_rms(plain[owner_ok], obs[owner_ok])
+    res["held_untinted_mae"] = rel_mae(plain[owner_ok], obs[owner_ok])
     res["held_ls"] = rel_rms(lam[owner_ok], obs[owner_ok])
     res["held_ours_mae"] = rel_mae(pred[owner_ok], obs[owner_ok])
     res["held_ls_mae"] = rel_mae(lam[owner_ok], obs[owner_ok])
@@ -351,6 +371,8 @@ def main():
                 [r["held_ours"] / r["held_ls"] for r in res])  # fmt: skip
             row(f"held-out rel. MAE, ours / Lambertian{tag(run)}",
                 [r["held_ours_mae"] / r["held_ls_mae"] for r in res])  # fmt: skip
+            row(f"held-out rel. RMS, ours without the tint / Lambertian{tag(run)}",
+                [r["held_untinted"] / r["held_ls"] for r in res])  # fmt: skip
 
 
 def object_line(r, run):
@@ -366,7 +388,9 @@ def object_line(r, run):
         line += (f"; held-out rel. RMS ours {r['held_ours']:.4f}, Lambertian "
                  f"{r['held_ls']:.4f}, ratio {r['held_ours'] / r['held_ls']:.3f}; rel. MAE ours "
                  f"{r['held_ours_mae']:.4f}, Lambertian {r['held_ls_mae']:.4f}, ratio "
-                 f"{r['held_ours_mae'] / r['held_ls_mae']:.3f}")  # fmt: skip
+                 f"{r['held_ours_mae'] / r['held_ls_mae']:.3f}; without the tint: RMS ratio "
+                 f"{r['held_untinted'] / r['held_ls']:.3f}, MAE ratio "
+                 f"{r['held_untinted_mae'] / r['held_ls_mae']:.3f}")  # fmt: skip
     if "budget" in r:
         b = r["budget"]
         bands = ", ".join(f"{k} {v[0]:.2f}/{v[1]:.2f}/{v[2]:.2f}"
@@ -378,6 +402,8 @@ def object_line(r, run):
     line += f"; fit {r['t_fit']:.0f} s, total {r['t_total']:.0f} s"
     # lobe_incidence of the all-lights fit, then of each held-out fit (auto: the choice)
     line += "; lobe_incidence " + " / ".join(str(x) for x in r.get("incidence", []))
+    # the per-lumitexel tint's choice (lumitexel.tint) of the same fits
+    line += "; tint " + " / ".join(r.get("tint", []))
     if r["info"]:
         info = {k: v for k, v in r["info"].items() if k not in ("left_out_per_lumitexel", "plain")}
         line += f"; robust {info}"

@@ -230,6 +230,9 @@ def main():
             ch = st["NF"].get("choices") or {}
             prior = (f"; prior {ch['cluster_prior']:g} {ch.get('prior_kind', '')}"
                      if "cluster_prior" in ch else "")  # fmt: skip
+            if ch.get("tint"):  # the per-lumitexel tint's choice (lumitexel.tint)
+                t = ch["tint"]
+                prior += f"; tint {t['mode']}" + (f" {t['prior']:g}" if t["mode"] != "off" else "")
             print(f"  {name:<5} fitted / held out: {line}; NF/Lambertian "
                   f"{held['NF'] / base:.3f}" + (f"; inner split picks {chosen}: "
                   f"{held[chosen]:.2%} = {held[chosen] / base:.3f}x" if chosen else "")

@@ -361,3 +361,29 @@ def test_normal_filter_option_names_its_values(bad):
     assert ModelOptions(normal_filter=" AUTO ").normal_filter == "auto"
     assert ReconstructConfig(normal_filter=1.5).model.normal_filter == "1.5"
     assert BakeOptions(normal_filter=0).normal_filter == "0"
+
+
+def test_bake_of_a_tinted_fit_gives_every_texel_the_tinted_blend(baked):
+    """A per-lumitexel tint (lumitexel.tint) bakes into ordinary textures: each texel's
+    blend of the model's bases (lobes alone + three colour BRDFs, weights >= 0) equals
+    ``sum_k t_k (lobes_k + tau rho_d,k)`` of its lumitexel, at random direction pairs."""
+    from lumitexel.lumitexels import hemisphere_pairs
+
+    lt, sv, _, _ = baked
+    tau = np.random.default_rng(1).uniform(0.5, 1.5, (lt.n_lumitexels, 3))
+    tinted = SVBRDF(sv.labels, sv.bases, sv.weights, normals=sv.normals, tint=tau)
+    model = build_model(lt, tinted, baked[2].mesh, baked[2].texture_size)
+    assert model.basis_size == 5 and np.all(model.weights >= 0)
+    tx = np.rint(lt.texel).astype(np.int64)
+    u, v = hemisphere_pairs(16)
+    z = np.tile([0.0, 0.0, 1.0], (u.shape[0], 1))
+    m = model.basis_size
+    for i in np.random.default_rng(2).choice(lt.n_lumitexels, 25, replace=False):
+        c = int(sv.labels[i])
+        w = model.weights[tx[i, 1], tx[i, 0], c * m : (c + 1) * m].astype(np.float64)
+        got = sum(wk * b.predict(u, v, z) for wk, b in zip(w, model.bases[c], strict=True))
+        want = np.zeros_like(got)
+        basis, t = sv.lumitexel_brdfs(i)
+        for b, tk in zip(basis, t, strict=True):
+            want += tk * (b.predict(u, v, z) + (tau[i] - 1.0) * b.rho_d * u[:, 2:3])
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)

@@ -125,9 +125,10 @@ def test_fit_recovers_a_diffuse_tint_from_exact_samples():
     rec = out.parameters["tint"]
     assert (rec["mode"], rec["prior"]) == ("diffuse", 0.0)
     np.testing.assert_allclose(out.tint, tau, rtol=2e-4)
-    # the prior chosen by the held-out images: 0 fits exact data best
+    # the prior chosen by the held-out images (scored under weights solved again without
+    # them, which take up part of the tint: not exact there): 0 fits exact data best
     rms = {c["prior"]: c["validation_rms"] for c in rec["candidates"]}
-    assert rms[0.0] < 1e-3 * rms[1.0]
+    assert rms[0.0] < rms[1.0]
 
 
 def test_auto_chooses_a_tint_where_colour_varies_and_off_where_it_does_not():
@@ -169,3 +170,41 @@ def test_svbrdf_round_trip_keeps_the_tint_and_names_a_bad_one(tmp_path):
         SVBRDF.load(tmp_path)
     sv.save(tmp_path)  # an untinted fit in the same directory: no stale tint
     assert SVBRDF.load(tmp_path).tint is None
+
+
+def test_choice_scores_each_candidate_on_the_held_out_images_of_the_refit_model():
+    """``choose_tint``: a candidate's validation RMS is that of the held-out images'
+    samples under the refitted model's prediction plus the tint fitted on the other
+    images (recomputed here with ``solve_tint`` and the same split)."""
+    from lumitexel.tint import CANDIDATES, choose_tint
+    from lumitexel.validation import heldout_images
+
+    lt, sv, _ = tinted_set(n=80, seed=8, noise=0.02)
+    pred = predict_samples(lt, sv)
+    diff = predict_samples(lt, diffuse_part(sv))
+    rng = np.random.default_rng(9)
+    vp, vd = pred * rng.uniform(0.9, 1.1, pred.shape), diff * 1.05
+    seen = {}
+
+    def refit(held):
+        seen["held"] = held
+        return vp, vd
+
+    w = rng.uniform(0.5, 1.0, lt.n_samples)
+    tau, rec = choose_tint(lt, pred, diff, w, "auto", 0.2, 3, refit)
+    held = np.isin(lt.image, heldout_images(np.arange(10), 0.2, 3))
+    np.testing.assert_array_equal(seen["held"], held)
+    obs = lt.reflectance.astype(np.float64)
+    owner = lt.sample_lumitexel()
+    for (mode, mu), c in zip(CANDIDATES, rec["candidates"], strict=True):
+        p = vp.copy()
+        if mode != "off":
+            t = solve_tint(lt.offsets, obs, vp, vd, mode, mu, np.where(held, 0.0, w))
+            p = p + (t[owner] - 1.0) * vd
+        want = np.sqrt(np.mean((p[held] - obs[held]) ** 2))
+        assert c["validation_rms"] == pytest.approx(want, rel=1e-12)
+    # the chosen tint is fitted on every sample with the model's own prediction
+    best = min(rec["candidates"], key=lambda c: c["validation_rms"])
+    assert (rec["mode"], rec["prior"]) == (best["mode"], best["prior"])
+    np.testing.assert_array_equal(tau, solve_tint(lt.offsets, obs, pred, diff, rec["mode"],
+                                                  rec["prior"], w))  # fmt: skip

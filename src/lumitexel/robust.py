@@ -53,7 +53,7 @@ from .kernels.samples import CHUNK, blend_predict_kernel, chunks, segment_top
 from .lumitexels import LumitexelSet
 from .normals import fit_normals, replace_normals, round_projection
 from .options import ClusterOptions, NormalOptions, ProjectOptions
-from .projection import SVBRDF, project
+from .projection import SVBRDF, project, project_weights
 from .tint import choose_tint, diffuse_part, expand_tint
 
 __all__ = [
@@ -727,8 +727,26 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
         r = relative_residuals(lt, pred)
         w = robust_weights(r, kind, mad_scale(r))
         w = np.where(_keep_mask(lt, w, TINT_MIN_KEEP), w, 0.0)
+
+    def refit(held):
+        """The fit's weights solved again without the held-out images' samples (and the
+        robust fit's left-out ones): the plain NNLS of Eq. 12 per cluster under the fitted
+        normals, so that the weights do not already fit the images the tint is scored on;
+        its predictions of every sample."""
+        sub, idx = lt.select_samples(~held & (w > 0.0))
+        sub = replace_normals(sub, base.normals[idx] if base.normals is not None
+                              else sub.normal)  # fmt: skip
+        wt = base.weights.copy()
+        lab = base.labels[idx]
+        for c, basis in enumerate(base.bases):
+            mine = np.flatnonzero(lab == c)
+            if mine.size:
+                wt[idx[mine], : len(basis)] = project_weights(sub, basis, mine)[0]
+        again = replace(base, weights=wt.astype(np.float32))
+        return predict_samples(lt, again), predict_samples(lt, diffuse_part(again))
+
     tau, record = choose_tint(lt, pred, predict_samples(lt, diffuse_part(base)), w, tint,
-                              fraction, seed)  # fmt: skip
+                              fraction, seed, refit)  # fmt: skip
     cands = ", ".join(f"{c['mode']} {c['prior']:g}: {c['validation_rms']:.4g}"
                       for c in record.get("candidates", []))  # fmt: skip
     say(f"tint: {record['mode']}" + (f", prior {record['prior']:g}" if tau is not None else "")

@@ -172,7 +172,7 @@ def solve_tint(offsets, obs, pred, diffuse, mode: str, prior: float, weights=Non
 
 
 def choose_tint(lumitexels, pred, diffuse, weights, tint: str = "auto",
-                fraction: float = 0.2, seed: int = 0):  # fmt: skip
+                fraction: float = 0.2, seed: int = 0, refit=None):  # fmt: skip
     """The tint of every lumitexel, its mode and prior chosen on held-out images (module
     docstring; :func:`lumitexel.robust.fit_tint` computes the inputs from a fit).
 
@@ -187,6 +187,10 @@ def choose_tint(lumitexels, pred, diffuse, weights, tint: str = "auto",
     tint : {"auto", "off", "chroma", "diffuse"}
     fraction, seed : float, int
         The validation split of the images (:func:`lumitexel.validation.heldout_images`).
+    refit : callable, optional
+        ``refit(held) -> (pred, diffuse)``: the predictions of a model refitted without
+        the samples ``held`` (S,) bool, on which the candidates are scored (default: the
+        model's, ``pred`` and ``diffuse``).
 
     Returns
     -------
@@ -208,12 +212,13 @@ def choose_tint(lumitexels, pred, diffuse, weights, tint: str = "auto",
     if images is not None and images.size >= 2:
         held = np.isin(lt.image, heldout_images(images, fraction, seed))
         owner = lt.sample_lumitexel()[held]
+        vp, vd = (pred, diffuse) if refit is None else refit(held)
         scores = []
         for m, mu in cands:
-            r = pred[held] - obs[held]
+            r = vp[held] - obs[held]
             if m != "off":
-                tau = solve_tint(lt.offsets, obs, pred, diffuse, m, mu, np.where(held, 0.0, w))
-                r = r + (tau[owner] - 1.0) * diffuse[held]
+                tau = solve_tint(lt.offsets, obs, vp, vd, m, mu, np.where(held, 0.0, w))
+                r = r + (tau[owner] - 1.0) * vd[held]
             scores.append(float(np.sum(r * r)))
         best = int(np.argmin(scores))
         if cands[0][0] == "off" and scores[best] > (1.0 - MIN_GAIN) * scores[0]:
