@@ -271,6 +271,15 @@ def test_reconstruct_a_photometric_stereo_folder(tmp_path):
     # a Lambertian sphere re-renders under the photographs' lights to 0.02 % (masked)
     s = json.loads((tmp_path / "w" / "summary.json").read_text())
     assert max(s["input_view_rms"].values()) < 0.002, s["input_view_rms"]
+    # the normals stage's per-lumitexel tint (lumitexel.tint), chosen on held-out lights:
+    # one uniform colour, nothing for a tint to gain; every candidate recorded
+    rec = json.loads((tmp_path / "w" / "normals" / "svbrdf.json").read_text())
+    tint = rec["parameters"]["tint"]
+    assert tint["requested"] == "auto" and tint["mode"] == "off"
+    modes = [(c["mode"], c["prior"]) for c in tint["candidates"]]
+    assert modes == [("off", 0.0), ("chroma", 0.0), ("chroma", 1.0), ("diffuse", 0.0),
+                     ("diffuse", 1.0)]  # fmt: skip
+    assert not (tmp_path / "w" / "normals" / "tint.npy").exists()
 
 
 def test_reconstruct_reads_a_photometric_folder_by_its_options(tmp_path):

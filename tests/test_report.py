@@ -372,3 +372,22 @@ def test_report_with_no_input_views(reconstruction, tmp_path):
     assert ret["input_view_rms_mean"] is None
     summary = json.loads((tmp_path / "rep" / "summary.json").read_text())
     assert summary["input_view_rms"] == {}
+
+
+def test_materials_section_names_the_tint_and_its_candidates():
+    """The report's materials section: the tint's choice, every candidate's validation RMS
+    and the fitted tint's spread (lumitexel.tint's record)."""
+    from lumitexel import Lafortune
+    from lumitexel.report import _clusters_section
+
+    class View:
+        id = "v0"
+
+    rec = {"requested": "auto", "mode": "diffuse", "prior": 0.0, "spread": [0.05, 0.02, 0.1],
+           "candidates": [{"mode": "off", "prior": 0.0, "validation_rms": 0.02},
+                          {"mode": "diffuse", "prior": 0.0, "validation_rms": 0.015}]}  # fmt: skip
+    b = Lafortune.modified_phong([0.2, 0.2, 0.2], [10.0])
+    _, html = _clusters_section(View(), np.zeros((4, 4), np.int32), [16], [[b]], tint=rec)
+    assert ("per-lumitexel diffuse tint (tint auto): diffuse, prior 0 (validation RMS on "
+            "held-out images: off: 0.02, diffuse 0: 0.015); spread of the tint per channel "
+            "0.050, 0.020, 0.100") in html  # fmt: skip

@@ -7,6 +7,8 @@ the samples left out (in all and per lumitexel) bit for bit, the kept samples' m
 weight (a mean of block sums) and the RMS figures (sums per block) to 1e-12 relative;
 the chain's measures (NF and NF0) to 1e-12 relative; the scratch stores removed."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from conftest import make_set
@@ -91,10 +93,12 @@ def test_the_chunked_heldout_chain_runs_the_robust_fit_of_the_single_process(
 
     lt = _set()
     ch = Chunked(client, write_store(lt, tmp_path / "s.zarr", block=150), 150)
+    # tint off: the per-lumitexel tint is fitted in memory only (the test below)
     args = (ClusterOptions(materials=2, seed=1),
             ProjectOptions(basis_size=2, pfa_iterations=2, cluster_prior="0"),
             NormalOptions(iterations=1, cluster_normals="mesh", robust="auto",
-                          robust_rounds=2, robust_clustering=clustering))  # fmt: skip
+                          robust_rounds=2, robust_clustering=clustering,
+                          tint="off"))  # fmt: skip
     fits = {}
 
     def recording(name, fit):
@@ -143,3 +147,24 @@ def test_single_view_of_a_store_is_the_sets(client, tmp_path):
         ch = Chunked(client, write_store(lt, tmp_path / f"{name}.zarr", block=150), 150)
         assert RobustOps(lt).single_view() is want
         assert ChunkedRobust(ch, tmp_path / name).single_view() is want
+
+
+def test_a_chunked_fit_records_no_tint_and_refuses_a_given_mode(client, tmp_path):
+    """The per-lumitexel tint (lumitexel.tint) is fitted in memory only: a chunked robust
+    fit under ``tint auto`` records it as not fitted, a given mode is an InputError."""
+    from lumitexel import cluster, project
+    from lumitexel.errors import InputError
+    from lumitexel.scaleout import Chunked, fit_normals_robust_chunked
+    from lumitexel.store import write_store
+
+    lt = _set()
+    ch = Chunked(client, write_store(lt, tmp_path / "s.zarr", block=150), 150)
+    c = cluster(lt, 2, seed=1)
+    sv = project(lt, c, basis_size=2, pfa_iterations=2, cluster_prior="0")
+    opts = NormalOptions(iterations=1, cluster_normals="mesh", robust="auto", robust_rounds=1)
+    out, _ = fit_normals_robust_chunked(ch, sv, opts, clustering=c.parameters,
+                                        directory=tmp_path / "r")  # fmt: skip
+    assert out.tint is None and out.parameters["tint"]["note"] == "not fitted in a chunked run"
+    with pytest.raises(InputError, match="tint 'chroma': not available in a chunked"):
+        fit_normals_robust_chunked(ch, sv, replace(opts, tint="chroma"), clustering=c.parameters,
+                                   directory=tmp_path / "r2")  # fmt: skip
