@@ -208,3 +208,20 @@ def test_choice_scores_each_candidate_on_the_held_out_images_of_the_refit_model(
     assert (rec["mode"], rec["prior"]) == (best["mode"], best["prior"])
     np.testing.assert_array_equal(tau, solve_tint(lt.offsets, obs, pred, diff, rec["mode"],
                                                   rec["prior"], w))  # fmt: skip
+
+
+def test_a_large_set_is_validated_on_a_draw_and_solved_block_by_block(monkeypatch):
+    """Above ``TINT_LUMITEXELS`` the choice is made on a seeded draw of lumitexels and the
+    chosen tint solved block by block: equal to one solve over the whole set."""
+    from lumitexel import robust
+
+    monkeypatch.setattr(robust, "TINT_LUMITEXELS", 120)
+    monkeypatch.setattr(robust, "TINT_BLOCK", 64)
+    lt, sv, _ = tinted_set(n=300, seed=10, noise=0.01)
+    out = fit_tint(lt, sv, "diffuse", robust="off")
+    rec = out.parameters["tint"]
+    assert rec["lumitexels"] == 120 and rec["mode"] == "diffuse"
+    whole = solve_tint(lt.offsets, lt.reflectance, predict_samples(lt, sv),
+                       predict_samples(lt, diffuse_part(sv)), "diffuse", rec["prior"])  # fmt: skip
+    np.testing.assert_allclose(out.tint, whole, rtol=1e-6)
+    assert rec["spread"] == pytest.approx(np.std(whole, axis=0).tolist(), rel=1e-5)

@@ -54,7 +54,7 @@ from .lumitexels import LumitexelSet
 from .normals import fit_normals, replace_normals, round_projection
 from .options import ClusterOptions, NormalOptions, ProjectOptions
 from .projection import SVBRDF, project, project_weights
-from .tint import choose_tint, diffuse_part, expand_tint
+from .tint import choose_tint, diffuse_part, expand_tint, solve_tint
 
 __all__ = [
     "FLOOR",
@@ -683,6 +683,27 @@ def _tinted(ops, sv: SVBRDF, opts: NormalOptions, robust: str, say) -> SVBRDF:
 
 #: Samples every lumitexel keeps in the tint fit's robust weights (as the robust rounds').
 TINT_MIN_KEEP = 6
+#: Lumitexels (a seeded draw) the tint's choice is validated on; the chosen tint is then
+#: solved for every lumitexel, :data:`TINT_BLOCK` at a time (memory flat in the set's size).
+TINT_LUMITEXELS = 20000
+TINT_BLOCK = 1 << 15
+
+
+def _rows(sv: SVBRDF, rows) -> SVBRDF:
+    """The SVBRDF of the lumitexels ``rows`` (labels, weights, normals; no tint)."""
+    return replace(sv, labels=sv.labels[rows], weights=sv.weights[rows],
+                   normals=None if sv.normals is None else sv.normals[rows],
+                   tint=None)  # fmt: skip
+
+
+def _tint_weights(lt: LumitexelSet, pred, kind: str, sigma: float) -> np.ndarray:
+    """The tint fit's sample weights: ``kind``'s robust weight of the relative residuals at
+    scale ``sigma``, below :data:`LEAVE_OUT` left out (0), at least
+    :data:`TINT_MIN_KEEP` kept per lumitexel; 1 everywhere without a robust loss."""
+    if kind not in ROBUST:
+        return np.ones(lt.n_samples)
+    w = robust_weights(relative_residuals(lt, pred), kind, sigma)
+    return np.where(_keep_mask(lt, w, TINT_MIN_KEEP), w, 0.0)
 
 
 def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
@@ -690,6 +711,12 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
              progress=None) -> SVBRDF:  # fmt: skip
     """Fit the per-lumitexel diffuse tint of ``svbrdf`` with its normals and weights held
     (:mod:`lumitexel.tint`; the normal fit's last step with ``NormalOptions.tint``).
+
+    The choice (:func:`lumitexel.tint.choose_tint`) is made on at most
+    :data:`TINT_LUMITEXELS` lumitexels drawn with ``seed``, each candidate scored under
+    the fit's weights solved again without the validation images (plain NNLS of Eq. 12
+    per cluster under the fitted normals: the fit's own weights had fitted those images);
+    the chosen tint is then solved for every lumitexel, block by block.
 
     Parameters
     ----------
@@ -701,11 +728,11 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
     tint : {"auto", "off", "chroma", "diffuse"}
     robust : str
         The fit's robust loss: the samples' weights are its weight (``auto``: Cauchy) of
-        the relative residuals under ``svbrdf`` with a fresh MAD scale, those below
-        :data:`LEAVE_OUT` left out (at least :data:`TINT_MIN_KEEP` kept per lumitexel);
-        ``off``: every sample weight 1.
+        the relative residuals under ``svbrdf`` (the MAD scale of the drawn lumitexels'),
+        those below :data:`LEAVE_OUT` left out (at least :data:`TINT_MIN_KEEP` kept per
+        lumitexel); ``off``: every sample weight 1.
     fraction, seed : float, int
-        The validation split of the images.
+        The validation split of the images, and the draw of the lumitexels.
     progress : callable, optional
 
     Returns
@@ -719,38 +746,50 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
     if tint == "off":
         return sv
     lt = lumitexels
+    n = lt.n_lumitexels
     base = replace(sv, parameters={})
-    pred = predict_samples(lt, base)
     kind = AUTO if robust == "auto" else robust
-    w = np.ones(lt.n_samples)
-    if kind in ROBUST:
-        r = relative_residuals(lt, pred)
-        w = robust_weights(r, kind, mad_scale(r))
-        w = np.where(_keep_mask(lt, w, TINT_MIN_KEEP), w, 0.0)
+    pick = np.arange(n)
+    if n > TINT_LUMITEXELS:
+        pick = np.sort(np.random.default_rng(seed).choice(n, TINT_LUMITEXELS, replace=False))
+    few = lt if pick.size == n else lt.subset(pick)
+    few_sv = _rows(base, pick)
+    pred = predict_samples(few, few_sv)
+    sigma = mad_scale(relative_residuals(few, pred)) if kind in ROBUST else 1.0
+    w = _tint_weights(few, pred, kind, sigma)
 
     def refit(held):
-        """The fit's weights solved again without the held-out images' samples (and the
-        robust fit's left-out ones): the plain NNLS of Eq. 12 per cluster under the fitted
-        normals, so that the weights do not already fit the images the tint is scored on;
-        its predictions of every sample."""
-        sub, idx = lt.select_samples(~held & (w > 0.0))
-        sub = replace_normals(sub, base.normals[idx] if base.normals is not None
+        """The drawn lumitexels' weights solved again without the held-out images' samples
+        (and the robust fit's left-out ones); the predictions of all their samples."""
+        sub, idx = few.select_samples(~held & (w > 0.0))
+        sub = replace_normals(sub, few_sv.normals[idx] if few_sv.normals is not None
                               else sub.normal)  # fmt: skip
-        wt = base.weights.copy()
-        lab = base.labels[idx]
-        for c, basis in enumerate(base.bases):
+        wt = few_sv.weights.copy()
+        lab = few_sv.labels[idx]
+        for c, basis in enumerate(few_sv.bases):
             mine = np.flatnonzero(lab == c)
             if mine.size:
                 wt[idx[mine], : len(basis)] = project_weights(sub, basis, mine)[0]
-        again = replace(base, weights=wt.astype(np.float32))
-        return predict_samples(lt, again), predict_samples(lt, diffuse_part(again))
+        again = replace(few_sv, weights=wt.astype(np.float32))
+        return predict_samples(few, again), predict_samples(few, diffuse_part(again))
 
-    tau, record = choose_tint(lt, pred, predict_samples(lt, diffuse_part(base)), w, tint,
+    tau, record = choose_tint(few, pred, predict_samples(few, diffuse_part(few_sv)), w, tint,
                               fraction, seed, refit)  # fmt: skip
+    record["lumitexels"] = int(pick.size)
     cands = ", ".join(f"{c['mode']} {c['prior']:g}: {c['validation_rms']:.4g}"
                       for c in record.get("candidates", []))  # fmt: skip
     say(f"tint: {record['mode']}" + (f", prior {record['prior']:g}" if tau is not None else "")
         + (f" (validation RMS {cands})" if cands else ""))  # fmt: skip
+    if tau is not None and pick.size < n:  # every lumitexel, block by block
+        tau = np.empty((n, 3))
+        for a, b in chunks(n, TINT_BLOCK):
+            rows = np.arange(a, b)
+            blk, blk_sv = lt.subset(rows), _rows(base, rows)
+            p = predict_samples(blk, blk_sv)
+            tau[a:b] = solve_tint(blk.offsets, blk.reflectance, p,
+                                  predict_samples(blk, diffuse_part(blk_sv)), record["mode"],
+                                  record["prior"], _tint_weights(blk, p, kind, sigma))  # fmt: skip
+        record["spread"] = [float(x) for x in np.std(tau, axis=0)]
     sv.parameters = {**sv.parameters, "tint": record}
     if tau is not None:
         sv.tint = tau.astype(np.float32)
