@@ -225,3 +225,22 @@ def test_a_large_set_is_validated_on_a_draw_and_solved_block_by_block(monkeypatc
                        predict_samples(lt, diffuse_part(sv)), "diffuse", rec["prior"])  # fmt: skip
     np.testing.assert_allclose(out.tint, whole, rtol=1e-6)
     assert rec["spread"] == pytest.approx(np.std(whole, axis=0).tolist(), rel=1e-5)
+
+
+def test_the_svbrdf_renderer_shades_the_tinted_blend():
+    """``SVBRDFRenderer.shade`` of a tinted SVBRDF: the tinted blend of the nearest
+    lumitexel, as ``predict_samples`` gives it for the same directions."""
+    import trimesh
+
+    from lumitexel.geometry import Mesh
+    from lumitexel.render import SVBRDFRenderer
+
+    lt, sv, _ = tinted_set(n=50, k=4, seed=11, tint=False)
+    tau = np.random.default_rng(12).uniform(0.5, 1.5, (50, 3))
+    tinted = SVBRDF(sv.labels, sv.bases, sv.weights, normals=sv.normals, tint=tau)
+    tm = trimesh.creation.icosphere(subdivisions=1)
+    rend = SVBRDFRenderer(Mesh(tm.vertices, tm.faces, tm.vertices), lt, tinted)
+    owner = lt.sample_lumitexel()
+    got = rend.shade(lt.position[owner], lt.normal[owner], None, lt.light.astype(np.float64),
+                     lt.view.astype(np.float64))  # fmt: skip
+    np.testing.assert_allclose(got, predict_samples(lt, tinted), rtol=1e-6, atol=1e-9)

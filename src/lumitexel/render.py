@@ -29,6 +29,7 @@ from .lumitexels import LumitexelSet
 from .model import COVERED, Model, corner_tangents, texel_frames
 from .options import AOVS, MAX_IMAGE_SIDE, MAX_PIXELS
 from .projection import SVBRDF
+from .tint import expand_tint
 
 __all__ = ["AOVS", "ModelRenderer", "SVBRDFRenderer", "check_render_size", "mip_pyramid",
            "trace_image"]  # fmt: skip
@@ -98,6 +99,7 @@ class SVBRDFRenderer:
         self.mesh = mesh
         self.raycaster = Raycaster(mesh)
         self.tree = cKDTree(lumitexels.position.astype(np.float64))
+        svbrdf = expand_tint(svbrdf)  # a tint as its untinted equivalent (lumitexel.tint)
         self.svbrdf = svbrdf
         self.normals = None if svbrdf.normals is None else svbrdf.normals.astype(np.float64)
         self.params = [stack_params(b) for b in svbrdf.bases]

@@ -117,9 +117,7 @@ def expand_tint(svbrdf):
         rho = np.stack([b.rho_d for b in basis])  # (m_c, 3)
         albedo = svbrdf.weights[mine, : len(basis)].astype(np.float64) @ rho
         w[mine, len(basis) : len(basis) + 3] = np.maximum(albedo * tau[mine], 0.0)
-    params = dict(svbrdf.parameters)
-    params["tint_expanded"] = True
-    return replace(svbrdf, bases=bases, weights=w, tint=None, parameters=params)
+    return replace(svbrdf, bases=bases, weights=w, tint=None)
 
 
 def _seg_sums(x, offsets) -> np.ndarray:
