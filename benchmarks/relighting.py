@@ -12,7 +12,8 @@ once per ``--configs`` entry (default ``today new``: the projection options befo
 15's lobe bounds and validated cluster prior, ``lobe_bounds="off", cluster_prior=0``,
 beside the current defaults; ``auto``: the defaults with ``smoothness=auto``, the weights
 coupled to their neighbours with the strength chosen by held-out views), with the time of
-``project`` and the prior / smoothness the validation chose.
+``project`` and the prior / smoothness the validation chose; ``NFT``: the normal fit with
+its per-lumitexel diffuse tint (``lumitexel.tint``, ``auto``: the pipeline's default).
 
 Run:  .venv/bin/python benchmarks/relighting.py [--views 16] [--heldout 4] [--drift 0.25]
       [--configs today new auto vpfa incauto]
@@ -34,6 +35,7 @@ from lumitexel.normals import fit_normals
 from lumitexel.projection import SVBRDF, project
 from lumitexel.render import SVBRDFRenderer
 from lumitexel.resample import resample
+from lumitexel.robust import fit_tint
 from lumitexel.studio import builtin_scene, look_at, render_view, studio_capture
 
 CONFIGS = {
@@ -92,7 +94,17 @@ def main():
         t2 = time.perf_counter()
         models[f"P+F {sm}"] = sv
         models[f"NF  {sm}"] = nf
+        # the normal fit with its per-lumitexel tint (lumitexel.tint; NormalOptions.tint
+        # auto: the pipeline's normals stage fits it last), chosen by held-out views
+        nft = fit_tint(lt, nf, "auto", robust="off")
+        models[f"NFT {sm}"] = nft
+        tint = nft.parameters["tint"]
         rec = sv.parameters.get("smoothing", {})
+        notes.append(f"  {sm}: tint {tint['mode']}"
+                     + (f" {tint['prior']:g}" if tint["mode"] != "off" else "")
+                     + " (validation RMS " + ", ".join(
+                         f"{x['mode']} {x['prior']:g}: {x['validation_rms']:.4g}"
+                         for x in tint.get("candidates", [])) + ")")  # fmt: skip
         notes.append(f"  {sm}: project {t1 - t0:.1f} s, fit_normals {t2 - t1:.1f} s"
                      + (f"; chose smoothness {rec['smoothness']:g} / prior "
                         f"{rec['cluster_prior']:g} {rec.get('prior_kind', 'value')}, "

@@ -760,7 +760,10 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
 
     def refit(held):
         """The drawn lumitexels' weights solved again without the held-out images' samples
-        (and the robust fit's left-out ones); the predictions of all their samples."""
+        (and the robust fit's left-out ones); the predictions of all their samples. A
+        lumitexel the plain NNLS cannot determine there (fewer samples than basis BRDFs,
+        or rank deficient: the projection's fallback, whose weights went up to 2e4 times
+        the fit's on the demo) keeps the fit's weights."""
         sub, idx = few.select_samples(~held & (w > 0.0))
         sub = replace_normals(sub, few_sv.normals[idx] if few_sv.normals is not None
                               else sub.normal)  # fmt: skip
@@ -769,7 +772,9 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
         for c, basis in enumerate(few_sv.bases):
             mine = np.flatnonzero(lab == c)
             if mine.size:
-                wt[idx[mine], : len(basis)] = project_weights(sub, basis, mine)[0]
+                again, _, status = project_weights(sub, basis, mine)
+                ok = status == 0
+                wt[idx[mine[ok]], : len(basis)] = again[ok]
         again = replace(few_sv, weights=wt.astype(np.float32))
         return predict_samples(few, again), predict_samples(few, diffuse_part(again))
 
