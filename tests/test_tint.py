@@ -9,7 +9,7 @@ from lumitexel.errors import InputError
 from lumitexel.lumitexels import LumitexelSet
 from lumitexel.projection import SVBRDF
 from lumitexel.robust import fit_tint, predict_samples
-from lumitexel.tint import diffuse_part, expand_tint, solve_tint
+from lumitexel.tint import diffuse_part, expand_tint, solve_tint, stiffness
 
 A = Lafortune.modified_phong([0.30, 0.20, 0.10], [25.0])
 B = Lafortune.modified_phong([0.10, 0.25, 0.30], [8.0], ks=0.5)
@@ -50,11 +50,16 @@ def test_solve_tint_is_the_ridge_least_squares_of_each_lumitexel_and_channel():
     s = offsets[-1]
     obs, pred, d = rng.uniform(0, 1, (3, s, 3))
     w = rng.uniform(0, 2, s)
+    # the prior's unit: the median over lumitexels of the channels' mean sum w d^2
+    unit = np.median([np.mean([np.sum(w[a:b] * d[a:b, c] ** 2) for c in range(3)])
+                      for a, b in zip(offsets[:-1], offsets[1:], strict=True)])  # fmt: skip
     for mu in (0.0, 0.7):
         tau = solve_tint(offsets, obs, pred, d, "diffuse", mu, w)
+        np.testing.assert_allclose(tau, solve_tint(offsets, obs, pred, d, "diffuse", mu, w,
+                                                   unit), rtol=1e-13)  # fmt: skip
         for i in range(counts.size):
             sl = slice(offsets[i], offsets[i + 1])
-            lam = mu * np.mean([np.sum(w[sl] * d[sl, c] ** 2) for c in range(3)])
+            lam = mu * unit
             for c in range(3):
                 a = np.concatenate([np.sqrt(w[sl]) * d[sl, c], [np.sqrt(lam)]])[:, None]
                 b = np.concatenate([np.sqrt(w[sl]) * (obs[sl, c] - pred[sl, c]), [0.0]])
@@ -71,13 +76,14 @@ def test_chroma_tint_solves_the_constrained_least_squares():
     s = offsets[-1]
     obs, pred, d = rng.uniform(0.2, 1, (3, s, 3))
     w = rng.uniform(0, 2, s)
+    unit = stiffness(offsets, d, w)
     for mu in (0.0, 0.5):
         tau = solve_tint(offsets, obs, pred, d, "chroma", mu, w)
         for i in range(counts.size):
             sl = slice(offsets[i], offsets[i + 1])
             dd = np.array([np.sum(w[sl] * d[sl, c] ** 2) for c in range(3)])
             dr = np.array([np.sum(w[sl] * d[sl, c] * (obs[sl, c] - pred[sl, c])) for c in range(3)])
-            lam = mu * dd.mean()
+            lam = mu * unit
             kkt = np.zeros((4, 4))
             kkt[:3, :3] = 2 * np.diag(dd + lam)
             kkt[:3, 3] = kkt[3, :3] = dd
@@ -221,8 +227,14 @@ def test_a_large_set_is_validated_on_a_draw_and_solved_block_by_block(monkeypatc
     out = fit_tint(lt, sv, "diffuse", robust="off")
     rec = out.parameters["tint"]
     assert rec["lumitexels"] == 120 and rec["mode"] == "diffuse"
+    # the prior's unit of the drawn lumitexels (the seed's draw; robust off: weights 1)
+    few = np.sort(np.random.default_rng(0).choice(300, 120, replace=False))
+    sub = lt.subset(few)
+    sub_sv = SVBRDF(sv.labels[few], sv.bases, sv.weights[few], normals=sv.normals[few])
+    unit = stiffness(sub.offsets, predict_samples(sub, diffuse_part(sub_sv)))
     whole = solve_tint(lt.offsets, lt.reflectance, predict_samples(lt, sv),
-                       predict_samples(lt, diffuse_part(sv)), "diffuse", rec["prior"])  # fmt: skip
+                       predict_samples(lt, diffuse_part(sv)), "diffuse", rec["prior"],
+                       scale=unit)  # fmt: skip
     np.testing.assert_allclose(out.tint, whole, rtol=1e-6)
     assert rec["spread"] == pytest.approx(np.std(whole, axis=0).tolist(), rel=1e-5)
 

@@ -54,7 +54,7 @@ from .lumitexels import LumitexelSet
 from .normals import fit_normals, replace_normals, round_projection
 from .options import ClusterOptions, NormalOptions, ProjectOptions
 from .projection import SVBRDF, project, project_weights
-from .tint import choose_tint, diffuse_part, expand_tint, solve_tint
+from .tint import choose_tint, diffuse_part, expand_tint, solve_tint, stiffness
 
 __all__ = [
     "FLOOR",
@@ -786,6 +786,8 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
     say(f"tint: {record['mode']}" + (f", prior {record['prior']:g}" if tau is not None else "")
         + (f" (validation RMS {cands})" if cands else ""))  # fmt: skip
     if tau is not None and pick.size < n:  # every lumitexel, block by block
+        # the prior's unit of the drawn lumitexels, as their own solve took it
+        unit = stiffness(few.offsets, predict_samples(few, diffuse_part(few_sv)), w)
         tau = np.empty((n, 3))
         for a, b in chunks(n, TINT_BLOCK):
             rows = np.arange(a, b)
@@ -793,7 +795,8 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
             p = predict_samples(blk, blk_sv)
             tau[a:b] = solve_tint(blk.offsets, blk.reflectance, p,
                                   predict_samples(blk, diffuse_part(blk_sv)), record["mode"],
-                                  record["prior"], _tint_weights(blk, p, kind, sigma))  # fmt: skip
+                                  record["prior"], _tint_weights(blk, p, kind, sigma),
+                                  unit)  # fmt: skip
         record["spread"] = [float(x) for x in np.std(tau, axis=0)]
     sv.parameters = {**sv.parameters, "tint": record}
     if tau is not None:

@@ -17,9 +17,13 @@ every sample and ``d`` its diffuse part (``sum_k t_k rho_d,k u_z``), ``delta = t
 minimises, per lumitexel and channel,
 
     sum_s w_s (p_sc + delta_c d_sc - y_sc)^2 + lam delta_c^2,
-    lam = mu * mean_c sum_s w_s d_sc^2,
+    lam = mu * median_L (mean_c sum_s w_s d_sc^2),
 
-a ridge towards no tint of relative strength ``mu`` (the prior). Mode ``diffuse`` takes
+a ridge towards no tint of strength ``mu`` (the prior) relative to the median
+lumitexel's diffuse stiffness: a lumitexel whose diffuse part is well observed keeps its
+colour, one seen in a few dim or grazing samples stays near ``tau = 1`` (without a prior
+those reached ``tau`` of 10-100 on the demo's few-sample lumitexels, and its held-out
+views' error 10x). Mode ``diffuse`` takes
 that ``delta``; mode ``chroma`` the same under the constraint ``sum_c D_c delta_c = 0``
 (``D_c = sum_s w_s d_sc^2``): the colour changes, the lumitexel's diffuse brightness stays
 what the weights and the normal fit made it. ``tau`` is clamped at 0 (a non-negative
@@ -56,15 +60,14 @@ from .errors import InputError
 from .validation import heldout_images
 
 __all__ = ["CANDIDATES", "MIN_GAIN", "MODES", "choose_tint", "diffuse_part", "expand_tint",
-           "solve_tint", "tint_value"]  # fmt: skip
+           "solve_tint", "stiffness", "tint_value"]  # fmt: skip
 
 #: Tint modes (module docstring).
 MODES = ("chroma", "diffuse")
 #: (mode, prior mu) candidates of ``tint = auto``, ``("off", 0)`` first.
-CANDIDATES = (("off", 0.0), ("chroma", 0.0), ("chroma", 1.0), ("diffuse", 0.0),
-              ("diffuse", 1.0))  # fmt: skip
 #: Priors a given mode is validated over (``tint = chroma`` / ``diffuse``).
-PRIORS = (0.0, 1.0)
+PRIORS = (0.0, 0.1, 1.0)
+CANDIDATES = (("off", 0.0), *((m, mu) for m in ("chroma", "diffuse") for mu in PRIORS))
 #: Relative decrease of the held-out sum of squares a tint must bring over ``off``.
 MIN_GAIN = 0.01
 
@@ -126,7 +129,22 @@ def _seg_sums(x, offsets) -> np.ndarray:
     return c[offsets[1:]] - c[offsets[:-1]]
 
 
-def solve_tint(offsets, obs, pred, diffuse, mode: str, prior: float, weights=None):
+def _median_stiffness(dd) -> float:
+    """The median over lumitexels with a diffuse signal of ``mean_c D_c`` (0 if none)."""
+    m = dd.mean(axis=1)
+    m = m[m > 0.0]
+    return float(np.median(m)) if m.size else 0.0
+
+
+def stiffness(offsets, diffuse, weights=None) -> float:
+    """The prior's unit: the median over lumitexels of ``mean_c sum_s w_s d_sc^2``."""
+    d = np.asarray(diffuse, dtype=np.float64)
+    w = 1.0 if weights is None else np.asarray(weights, dtype=np.float64)[:, None]
+    return _median_stiffness(_seg_sums(w * d * d, offsets))
+
+
+def solve_tint(offsets, obs, pred, diffuse, mode: str, prior: float, weights=None,
+               scale: float | None = None):  # fmt: skip
     """The tint of every lumitexel (module docstring).
 
     Parameters
@@ -140,6 +158,9 @@ def solve_tint(offsets, obs, pred, diffuse, mode: str, prior: float, weights=Non
         The ridge's relative strength ``mu >= 0``.
     weights : (S,) float, optional
         Per-sample weights (0: left out).
+    scale : float, optional
+        The stiffness the prior is relative to (default: :func:`stiffness` of these
+        lumitexels).
 
     Returns
     -------
@@ -157,7 +178,7 @@ def solve_tint(offsets, obs, pred, diffuse, mode: str, prior: float, weights=Non
         dd, dr = _seg_sums(w * d * d, offsets), _seg_sums(w * d * res, offsets)
     else:
         dd, dr = _seg_sums(d * d, offsets), _seg_sums(d * res, offsets)
-    lam = prior * dd.mean(axis=1, keepdims=True)
+    lam = prior * (_median_stiffness(dd) if scale is None else float(scale))
     den = dd + lam
     ok = den > 0.0
     delta = np.where(ok, dr / np.where(ok, den, 1.0), 0.0)
