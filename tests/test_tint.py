@@ -43,13 +43,18 @@ def tinted_set(n=300, k=12, seed=0, tint=True, noise=0.0):
     return lt, sv, tau
 
 
-def test_solve_tint_is_the_ridge_least_squares_of_each_lumitexel_and_channel():
-    rng = np.random.default_rng(1)
-    counts = rng.integers(1, 9, 40)
+def _random_sums(seed, fewest, n, low):
+    """Random lumitexels of ``fewest``..8 samples: counts, offsets, observed, predicted and
+    diffuse samples (uniform in [low, 1)) and sample weights (in [0, 2))."""
+    rng = np.random.default_rng(seed)
+    counts = rng.integers(fewest, 9, n)
     offsets = np.concatenate([[0], np.cumsum(counts)])
-    s = offsets[-1]
-    obs, pred, d = rng.uniform(0, 1, (3, s, 3))
-    w = rng.uniform(0, 2, s)
+    obs, pred, d = rng.uniform(low, 1, (3, offsets[-1], 3))
+    return counts, offsets, obs, pred, d, rng.uniform(0, 2, offsets[-1])
+
+
+def test_solve_tint_is_the_ridge_least_squares_of_each_lumitexel_and_channel():
+    counts, offsets, obs, pred, d, w = _random_sums(1, 1, 40, 0.0)
     # the prior's unit: the median over lumitexels of the channels' mean sum w d^2
     unit = np.median([np.mean([np.sum(w[a:b] * d[a:b, c] ** 2) for c in range(3)])
                       for a, b in zip(offsets[:-1], offsets[1:], strict=True)])  # fmt: skip
@@ -70,12 +75,7 @@ def test_solve_tint_is_the_ridge_least_squares_of_each_lumitexel_and_channel():
 def test_chroma_tint_solves_the_constrained_least_squares():
     """``chroma``: the same objective under ``sum_c D_c delta_c = 0``, against the KKT
     system solved by numpy per lumitexel."""
-    rng = np.random.default_rng(2)
-    counts = rng.integers(2, 9, 30)
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    s = offsets[-1]
-    obs, pred, d = rng.uniform(0.2, 1, (3, s, 3))
-    w = rng.uniform(0, 2, s)
+    counts, offsets, obs, pred, d, w = _random_sums(2, 2, 30, 0.2)
     unit = stiffness(offsets, d, w)
     for mu in (0.0, 0.5):
         tau = solve_tint(offsets, obs, pred, d, "chroma", mu, w)
