@@ -180,8 +180,9 @@ def test_svbrdf_round_trip_keeps_the_tint_and_names_a_bad_one(tmp_path):
 
 def test_choice_scores_each_candidate_on_the_held_out_images_of_the_refit_model():
     """``choose_tint``: a candidate's validation RMS is that of the held-out images'
-    samples under the refitted model's prediction plus the tint fitted on the other
-    images (recomputed here with ``solve_tint`` and the same split)."""
+    samples of the lumitexels the refit determined, under the refitted model's prediction
+    plus the tint fitted on the other images (recomputed here with ``solve_tint`` and the
+    same split)."""
     from lumitexel.tint import CANDIDATES, choose_tint
     from lumitexel.validation import heldout_images
 
@@ -190,11 +191,12 @@ def test_choice_scores_each_candidate_on_the_held_out_images_of_the_refit_model(
     diff = predict_samples(lt, diffuse_part(sv))
     rng = np.random.default_rng(9)
     vp, vd = pred * rng.uniform(0.9, 1.1, pred.shape), diff * 1.05
+    scored = rng.random(lt.n_lumitexels) < 0.7  # the lumitexels the refit determined
     seen = {}
 
     def refit(held):
         seen["held"] = held
-        return vp, vd
+        return vp, vd, scored
 
     w = rng.uniform(0.5, 1.0, lt.n_samples)
     tau, rec = choose_tint(lt, pred, diff, w, "auto", 0.2, 3, refit)
@@ -202,12 +204,14 @@ def test_choice_scores_each_candidate_on_the_held_out_images_of_the_refit_model(
     np.testing.assert_array_equal(seen["held"], held)
     obs = lt.reflectance.astype(np.float64)
     owner = lt.sample_lumitexel()
+    sel = held & scored[owner]
+    assert rec["validation_samples"] == sel.sum() < held.sum()
     for (mode, mu), c in zip(CANDIDATES, rec["candidates"], strict=True):
         p = vp.copy()
         if mode != "off":
             t = solve_tint(lt.offsets, obs, vp, vd, mode, mu, np.where(held, 0.0, w))
             p = p + (t[owner] - 1.0) * vd
-        want = np.sqrt(np.mean((p[held] - obs[held]) ** 2))
+        want = np.sqrt(np.mean((p[sel] - obs[sel]) ** 2))
         assert c["validation_rms"] == pytest.approx(want, rel=1e-12)
     # the chosen tint is fitted on every sample with the model's own prediction
     best = min(rec["candidates"], key=lambda c: c["validation_rms"])

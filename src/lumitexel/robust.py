@@ -760,23 +760,25 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
 
     def refit(held):
         """The drawn lumitexels' weights solved again without the held-out images' samples
-        (and the robust fit's left-out ones); the predictions of all their samples. A
-        lumitexel the plain NNLS cannot determine there (fewer samples than basis BRDFs,
-        or rank deficient: the projection's fallback, whose weights went up to 2e4 times
-        the fit's on the demo) keeps the fit's weights."""
+        (and the robust fit's left-out ones); the predictions of all their samples, and
+        the lumitexels the plain NNLS determines there: one it cannot (fewer samples than
+        basis BRDFs, or rank deficient: the projection's fallback, whose weights went up
+        to 2e4 times the fit's on the demo) is not scored."""
         sub, idx = few.select_samples(~held & (w > 0.0))
         sub = replace_normals(sub, few_sv.normals[idx] if few_sv.normals is not None
                               else sub.normal)  # fmt: skip
         wt = few_sv.weights.copy()
         lab = few_sv.labels[idx]
+        scored = np.zeros(few.n_lumitexels, dtype=bool)
         for c, basis in enumerate(few_sv.bases):
             mine = np.flatnonzero(lab == c)
             if mine.size:
                 again, _, status = project_weights(sub, basis, mine)
-                ok = status == 0
-                wt[idx[mine[ok]], : len(basis)] = again[ok]
+                wt[idx[mine], : len(basis)] = again
+                scored[idx[mine]] = status == 0
         again = replace(few_sv, weights=wt.astype(np.float32))
-        return predict_samples(few, again), predict_samples(few, diffuse_part(again))
+        return (predict_samples(few, again), predict_samples(few, diffuse_part(again)),
+                scored)  # fmt: skip
 
     tau, record = choose_tint(few, pred, predict_samples(few, diffuse_part(few_sv)), w, tint,
                               fraction, seed, refit)  # fmt: skip

@@ -207,9 +207,10 @@ def choose_tint(lumitexels, pred, diffuse, weights, tint: str = "auto",
     fraction, seed : float, int
         The validation split of the images (:func:`lumitexel.validation.heldout_images`).
     refit : callable, optional
-        ``refit(held) -> (pred, diffuse)``: the predictions of a model refitted without
-        the samples ``held`` (S,) bool, on which the candidates are scored (default: the
-        model's, ``pred`` and ``diffuse``).
+        ``refit(held) -> (pred, diffuse, scored)``: the predictions of a model refitted
+        without the samples ``held`` (S,) bool, on which the candidates are scored, and
+        the lumitexels (n,) bool whose held-out samples are scored (those the refit could
+        determine; default: the model's ``pred`` and ``diffuse``, every lumitexel).
 
     Returns
     -------
@@ -230,24 +231,27 @@ def choose_tint(lumitexels, pred, diffuse, weights, tint: str = "auto",
     images = None if lt.image is None else np.unique(lt.image)
     if images is not None and images.size >= 2:
         held = np.isin(lt.image, heldout_images(images, fraction, seed))
-        owner = lt.sample_lumitexel()[held]
-        vp, vd = (pred, diffuse) if refit is None else refit(held)
+        vp, vd, scored = (pred, diffuse, None) if refit is None else refit(held)
+        owner = lt.sample_lumitexel()
+        sel = held if scored is None else held & np.asarray(scored)[owner]
+        owner = owner[sel]
         scores = []
         for m, mu in cands:
-            r = vp[held] - obs[held]
+            r = vp[sel] - obs[sel]
             if m != "off":
                 tau = solve_tint(lt.offsets, obs, vp, vd, m, mu, np.where(held, 0.0, w))
-                r = r + (tau[owner] - 1.0) * vd[held]
+                r = r + (tau[owner] - 1.0) * vd[sel]
             scores.append(float(np.sum(r * r)))
         best = int(np.argmin(scores))
         if cands[0][0] == "off" and scores[best] > (1.0 - MIN_GAIN) * scores[0]:
             best = 0
-        n_held = max(1, 3 * int(held.sum()))
+        n_held = max(1, 3 * int(sel.sum()))
         record["candidates"] = [
             {"mode": m, "prior": mu, "validation_rms": float(np.sqrt(sc / n_held))}
             for (m, mu), sc in zip(cands, scores, strict=True)
         ]
         record["validation_images"] = int(np.unique(lt.image[held]).size)
+        record["validation_samples"] = int(sel.sum())
         chosen = cands[best]
     elif mode == "auto":  # nothing to hold out: no evidence for a tint
         chosen = ("off", 0.0)
