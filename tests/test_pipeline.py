@@ -277,8 +277,8 @@ def test_reconstruct_a_photometric_stereo_folder(tmp_path):
     tint = rec["parameters"]["tint"]
     assert tint["requested"] == "auto" and tint["mode"] == "off"
     modes = [(c["mode"], c["prior"]) for c in tint["candidates"]]
-    assert modes == [("off", 0.0), ("chroma", 0.0), ("chroma", 1.0), ("diffuse", 0.0),
-                     ("diffuse", 1.0)]  # fmt: skip
+    assert modes == [("off", 0.0)] + [(m, mu) for m in ("chroma", "diffuse")
+                                      for mu in (0.0, 0.1, 1.0)]  # fmt: skip
     assert not (tmp_path / "w" / "normals" / "tint.npy").exists()
 
 
