@@ -21,26 +21,28 @@ minimises, per lumitexel and channel,
 
 a ridge towards no tint of strength ``mu`` (the prior) relative to the median
 lumitexel's diffuse stiffness: a lumitexel whose diffuse part is well observed keeps its
-colour, one seen in a few dim or grazing samples stays near ``tau = 1`` (without a prior
-those reached ``tau`` of 10-100 on the demo's few-sample lumitexels, and its held-out
-views' error 10x). Mode ``diffuse`` takes
-that ``delta``; mode ``chroma`` the same under the constraint ``sum_c D_c delta_c = 0``
-(``D_c = sum_s w_s d_sc^2``): the colour changes, the lumitexel's diffuse brightness stays
-what the weights and the normal fit made it. ``tau`` is clamped at 0 (a non-negative
-albedo). ``w`` is the robust fit's loss on the final model (the Cauchy weight of the
-relative residual, :mod:`lumitexel.robust`; samples below its ``LEAVE_OUT`` left out, at
-least 6 kept per lumitexel) so cast shadows and interreflections do not colour a texel;
-with ``robust = off`` every sample has weight 1.
+colour, one seen in a few dim or grazing samples stays near ``tau = 1`` (on the demo's
+seed 1, whose lumitexels have 1-7 samples: validation RMS 0.022 without a tint, 0.201
+for ``chroma`` without a prior, 0.058 with ``mu = 1`` in each lumitexel's own units,
+0.0217 with ``mu = 0.1`` in these). Mode ``diffuse``
+takes that ``delta``; mode ``chroma`` the same under the constraint
+``sum_c D_c delta_c = 0`` (``D_c = sum_s w_s d_sc^2``): the colour changes, the
+lumitexel's diffuse brightness stays what the weights and the normal fit made it. ``tau``
+is clamped at 0 (a non-negative albedo). ``w`` is the robust fit's loss on the final model
+(the Cauchy weight of the relative residual, :mod:`lumitexel.robust`; samples below its
+``LEAVE_OUT`` left out, at least 6 kept per lumitexel) so cast shadows and
+interreflections do not colour a texel; with ``robust = off`` every sample has weight 1.
 
 Choice (``tint = auto``, :func:`choose_tint`; :func:`lumitexel.robust.fit_tint` runs it on
-a fit): the images of the cluster prior's split
+a fit): the images of the normal fit's validation split
 (:func:`lumitexel.validation.heldout_images`) are held out; each candidate of
 :data:`CANDIDATES` is fitted on the other images' samples and scored by the summed squared
-error of the held-out images' samples under the final model; ``off`` stays unless a
-candidate gains :data:`MIN_GAIN`. The chosen tint is then fitted on all samples. The
-model (normals, weights) was fitted to every image, the held-out ones included; the tint,
-three numbers per lumitexel the channel-shared weights cannot take up, is the only thing
-the split keeps away from them.
+error of the held-out images' samples under a model refitted without them (``refit``:
+``fit_tint`` solves the weights again, over the lumitexels that solve determines; the
+fit's own weights had fitted those images' brightness, and under them the choice
+preferred ``chroma`` where ``diffuse`` generalized better); ``off`` stays unless a
+candidate gains :data:`MIN_GAIN`. The chosen tint is then fitted on all samples under the
+fit's own weights.
 
 Everything downstream sees an ordinary SVBRDF: :func:`expand_tint` writes a tinted
 SVBRDF as an untinted one with the same predictions, per cluster the basis BRDFs' lobes
