@@ -373,7 +373,7 @@ def test_bake_of_a_tinted_fit_gives_every_texel_the_tinted_blend(baked):
     tau = np.random.default_rng(1).uniform(0.5, 1.5, (lt.n_lumitexels, 3))
     tinted = SVBRDF(sv.labels, sv.bases, sv.weights, normals=sv.normals, tint=tau)
     model = build_model(lt, tinted, baked[2].mesh, baked[2].texture_size)
-    assert model.basis_size == 5 and np.all(model.weights >= 0)
+    assert model.basis_size == 7 and np.all(model.weights >= 0)
     tx = np.rint(lt.texel).astype(np.int64)
     u, v = hemisphere_pairs(16)
     z = np.tile([0.0, 0.0, 1.0], (u.shape[0], 1))
@@ -387,3 +387,24 @@ def test_bake_of_a_tinted_fit_gives_every_texel_the_tinted_blend(baked):
         for b, tk in zip(basis, t, strict=True):
             want += tk * (b.predict(u, v, z) + (tau[i] - 1.0) * b.rho_d * u[:, 2:3])
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+
+
+def test_gltf_base_colour_of_a_tinted_fit_follows_the_tint(baked):
+    """The glTF export's base colour (per-basis fits blended by the weights) of a tinted
+    fit: close to the untinted fit's times the tint (median relative difference under 6 %
+    per channel; the per-basis glTF fits of a basis's lobes alone and of a diffuse colour
+    do not add up exactly to the fit of the whole basis)."""
+    from lumitexel.export import material_maps
+
+    lt, sv, model, _ = baked
+    red = Lafortune.modified_phong(np.array([0.5, 0.15, 0.1]) / 3.2, [30.0], ks=0.2)
+    blue = Lafortune.modified_phong(np.array([0.1, 0.2, 0.5]) / 3.2, [10.0], ks=0.2)
+    tau = np.random.default_rng(1).uniform(0.5, 1.5, (lt.n_lumitexels, 3))
+    tx = np.rint(lt.texel).astype(np.int64)
+    base = []
+    for tint in (None, tau):
+        fit = SVBRDF(sv.labels, [[red, red], [blue, blue]], sv.weights, tint=tint)
+        maps = material_maps(build_model(lt, fit, model.mesh, model.texture_size))
+        base.append(maps["base"][tx[:, 1], tx[:, 0]])
+    rel = np.abs(base[1] / (base[0] * tau) - 1.0)
+    assert np.all(np.median(rel, axis=0) < 0.06), np.median(rel, axis=0)

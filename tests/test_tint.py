@@ -100,7 +100,7 @@ def test_expanded_svbrdf_predicts_the_tinted_blend():
     tinted = SVBRDF(sv.labels, sv.bases, sv.weights, normals=sv.normals, tint=tau)
     ex = expand_tint(tinted)
     assert ex.tint is None and np.all(ex.weights >= 0)
-    assert [len(b) for b in ex.bases] == [5, 4]
+    assert [len(b) for b in ex.bases] == [7, 5]
     got = predict_samples(lt, tinted)
     np.testing.assert_allclose(predict_samples(lt, ex), got, rtol=0, atol=0)
     owner = lt.sample_lumitexel()

@@ -45,10 +45,11 @@ candidate gains :data:`MIN_GAIN`. The chosen tint is then fitted on all samples 
 fit's own weights.
 
 Everything downstream sees an ordinary SVBRDF: :func:`expand_tint` writes a tinted
-SVBRDF as an untinted one with the same predictions, per cluster the basis BRDFs' lobes
-alone (``rho_d = 0``) and three one-channel Lambertian BRDFs weighted by the tinted
-albedo ``tau_c sum_k t_k rho_d,kc >= 0`` (all weights non-negative). The model's textures,
-the renderer, the viewer and the glTF export take that form (:func:`lumitexel.build_model`).
+SVBRDF as an untinted one with the same predictions, per cluster the basis BRDFs, their
+lobes alone (``rho_d = 0``) and three one-channel Lambertian BRDFs of albedo 1, every
+weight non-negative (the tint's departure from the untinted blend on the last ones). The
+model's textures, the renderer, the viewer and the glTF export take that form
+(:func:`lumitexel.build_model`).
 """
 
 from __future__ import annotations
@@ -82,11 +83,18 @@ def tint_value(value, label: str = "tint") -> str:
     return text
 
 
+#: ``rho_d`` of the three one-channel diffuse BRDFs of :func:`expand_tint`: ``1 / pi``, an
+#: albedo of 1 (glTF's base colour 1, so the export's per-basis fits, bounded to [0, 1],
+#: blend to the tinted albedo; the weights carry ``pi`` times the albedo term).
+COLOUR_RHO = 1.0 / np.pi
+
+
 def _colour_bases(lobes: int) -> list:
-    """Three one-channel Lambertian BRDFs (``rho_d`` the unit vectors; lobes of zero
-    magnitude, ``N = 1``: a value of 0 everywhere)."""
+    """Three one-channel Lambertian BRDFs (``rho_d`` :data:`COLOUR_RHO` in one channel;
+    lobes of zero magnitude, ``N = 1``: a value of 0 everywhere)."""
     zero = np.zeros((lobes, 3))
-    return [Lafortune(np.eye(3)[c], zero, zero, np.ones((lobes, 3))) for c in range(3)]
+    return [Lafortune(COLOUR_RHO * np.eye(3)[c], zero, zero, np.ones((lobes, 3)))
+            for c in range(3)]  # fmt: skip
 
 
 def _lobes_alone(b: Lafortune) -> Lafortune:
@@ -104,24 +112,36 @@ def expand_tint(svbrdf):
     """An untinted SVBRDF with the predictions of the tinted ``svbrdf`` (module docstring);
     ``svbrdf`` itself where it has no tint.
 
-    Cluster ``c``'s basis becomes its ``m_c`` BRDFs' lobes alone, then the three colour
-    BRDFs; lumitexel ``i``'s weights ``t`` become ``(t, tau_i * (t @ rho_d))``.
+    With ``s = min(1, min_c tau_c)`` per lumitexel,
+
+        sum_k t_k (lobes_k + tau rho_d,k)
+            = sum_k s t_k f_k + sum_k (1 - s) t_k lobes_k + sum_c (tau_c - s) D_c e_c
+
+    (``D = sum_k t_k rho_d,k``): cluster ``c``'s basis becomes its ``m_c`` BRDFs, their
+    lobes alone, then three one-channel diffuse BRDFs of albedo 1 (``rho_d``
+    :data:`COLOUR_RHO`), every weight ``>= 0``. A lumitexel with ``tau = 1`` keeps its
+    own weights on its own basis BRDFs (so the glTF export's per-basis fits see the
+    untinted blend there), and the colour BRDFs carry only the tint's departure from it.
     """
     tau = svbrdf.tint
     if tau is None:
         return svbrdf
     labels = svbrdf.labels.astype(np.int64)
-    sizes = np.array([len(b) for b in svbrdf.bases])
-    m = int(sizes.max())
-    w = np.zeros((labels.size, max(m + 3, svbrdf.weights.shape[1])), dtype=np.float32)
-    w[:, : svbrdf.weights.shape[1]] = svbrdf.weights
+    m = max(len(b) for b in svbrdf.bases)
+    w = np.zeros((labels.size, max(2 * m + 3, svbrdf.weights.shape[1])), dtype=np.float32)
+    tau = np.asarray(tau, dtype=np.float64)
+    s = np.minimum(1.0, tau.min(axis=1))[:, None]
     bases = []
     for c, basis in enumerate(svbrdf.bases):
-        bases.append([_lobes_alone(b) for b in basis] + _colour_bases(basis[0].lobes))
+        k = len(basis)
+        bases.append(list(basis) + [_lobes_alone(b) for b in basis]
+                     + _colour_bases(basis[0].lobes))  # fmt: skip
         mine = np.flatnonzero(labels == c)
-        rho = np.stack([b.rho_d for b in basis])  # (m_c, 3)
-        albedo = svbrdf.weights[mine, : len(basis)].astype(np.float64) @ rho
-        w[mine, len(basis) : len(basis) + 3] = np.maximum(albedo * tau[mine], 0.0)
+        t = svbrdf.weights[mine, :k].astype(np.float64)
+        albedo = t @ np.stack([b.rho_d for b in basis])  # (., 3)
+        w[mine, :k] = s[mine] * t
+        w[mine, k : 2 * k] = (1.0 - s[mine]) * t
+        w[mine, 2 * k : 2 * k + 3] = np.maximum((tau[mine] - s[mine]) * albedo, 0.0) / COLOUR_RHO
     return replace(svbrdf, bases=bases, weights=w, tint=None)
 
 
