@@ -7,8 +7,6 @@ the samples left out (in all and per lumitexel) bit for bit, the kept samples' m
 weight (a mean of block sums) and the RMS figures (sums per block) to 1e-12 relative;
 the chain's measures (NF and NF0) to 1e-12 relative; the scratch stores removed."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 from conftest import make_set
@@ -93,12 +91,10 @@ def test_the_chunked_heldout_chain_runs_the_robust_fit_of_the_single_process(
 
     lt = _set()
     ch = Chunked(client, write_store(lt, tmp_path / "s.zarr", block=150), 150)
-    # tint off: the per-lumitexel tint is fitted in memory only (the test below)
     args = (ClusterOptions(materials=2, seed=1),
             ProjectOptions(basis_size=2, pfa_iterations=2, cluster_prior="0"),
             NormalOptions(iterations=1, cluster_normals="mesh", robust="auto",
-                          robust_rounds=2, robust_clustering=clustering,
-                          tint="off"))  # fmt: skip
+                          robust_rounds=2, robust_clustering=clustering))  # fmt: skip
     fits = {}
 
     def recording(name, fit):
@@ -149,22 +145,31 @@ def test_single_view_of_a_store_is_the_sets(client, tmp_path):
         assert ChunkedRobust(ch, tmp_path / name).single_view() is want
 
 
-def test_a_chunked_fit_records_no_tint_and_refuses_a_given_mode(client, tmp_path):
-    """The per-lumitexel tint (lumitexel.tint) is fitted in memory only: a chunked robust
-    fit under ``tint auto`` records it as not fitted, a given mode is an InputError."""
-    from lumitexel import cluster, project
-    from lumitexel.errors import InputError
+def test_a_chunked_fit_fits_the_tint_of_the_single_process(client, tmp_path, monkeypatch):
+    """The per-lumitexel tint (lumitexel.tint) of a chunked robust fit: the choice on the
+    drawn lumitexels (120 of 300 here) read from the store, the chosen tint solved per
+    block of 150 on the workers: bit for bit the in-memory fit's (its blocks of 64)."""
+    from lumitexel import cluster, project, robust
+    from lumitexel.robust import fit_normals_robust
     from lumitexel.scaleout import Chunked, fit_normals_robust_chunked
     from lumitexel.store import write_store
 
+    monkeypatch.setattr(robust, "TINT_LUMITEXELS", 120)
+    monkeypatch.setattr(robust, "TINT_BLOCK", 64)
     lt = _set()
     ch = Chunked(client, write_store(lt, tmp_path / "s.zarr", block=150), 150)
     c = cluster(lt, 2, seed=1)
     sv = project(lt, c, basis_size=2, pfa_iterations=2, cluster_prior="0")
-    opts = NormalOptions(iterations=1, cluster_normals="mesh", robust="auto", robust_rounds=1)
-    out, _ = fit_normals_robust_chunked(ch, sv, opts, clustering=c.parameters,
-                                        directory=tmp_path / "r")  # fmt: skip
-    assert out.tint is None and out.parameters["tint"]["note"] == "not fitted in a chunked run"
-    with pytest.raises(InputError, match="tint 'chroma': not available in a chunked"):
-        fit_normals_robust_chunked(ch, sv, replace(opts, tint="chroma"), clustering=c.parameters,
-                                   directory=tmp_path / "r2")  # fmt: skip
+    for tint in ("diffuse", "auto"):
+        opts = NormalOptions(iterations=1, cluster_normals="mesh", robust="auto",
+                             robust_rounds=1, tint=tint)  # fmt: skip
+        one, _ = fit_normals_robust(lt, sv, opts, clustering=c.parameters)
+        got, _ = fit_normals_robust_chunked(ch, sv, opts, clustering=c.parameters,
+                                            directory=tmp_path / tint)  # fmt: skip
+        _same_svbrdf(one, got)
+        assert got.parameters["tint"] == one.parameters["tint"]
+        assert (got.tint is None) == (one.tint is None)
+        if tint == "diffuse":
+            assert one.parameters["tint"]["lumitexels"] == 120 and one.tint is not None
+        if one.tint is not None:
+            np.testing.assert_array_equal(got.tint, one.tint)

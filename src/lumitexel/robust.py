@@ -663,21 +663,14 @@ def fit_normals_robust_with(
 
 def _tinted(ops, sv: SVBRDF, opts: NormalOptions, robust: str, say) -> SVBRDF:
     """The fit's result with its per-lumitexel tint (:func:`lumitexel.tint.fit_tint`,
-    ``opts.tint``) fitted under the final normals and weights, on the whole set. A chunked
-    run (``ops`` holds no set in memory) fits none under ``auto`` and refuses a given mode."""
+    ``opts.tint``) fitted under the final normals and weights, on the whole set (a chunked
+    run's ``ops.fit_tint``: the same steps over its store)."""
     if opts.tint == "off":
         return sv
-    lt = getattr(ops, "lumitexels", None)
-    if lt is None:
-        if opts.tint != "auto":
-            raise InputError(f"tint {opts.tint!r}: not available in a chunked (--workers / "
-                             "--scheduler) run; use tint auto or off")  # fmt: skip
-        sv.parameters = {
-            **sv.parameters,
-            "tint": {"requested": "auto", "mode": "off", "note": "not fitted in a chunked run"},
-        }
-        return sv
-    return fit_tint(lt, sv, opts.tint, robust, opts.normal_validation_fraction,
+    if hasattr(ops, "fit_tint"):  # a chunked run: its store's blocks on the workers
+        return ops.fit_tint(sv, opts.tint, robust, opts.normal_validation_fraction,
+                            opts.normal_seed, say)  # fmt: skip
+    return fit_tint(ops.lumitexels, sv, opts.tint, robust, opts.normal_validation_fraction,
                     opts.normal_seed, say)  # fmt: skip
 
 
@@ -741,18 +734,46 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
         With ``tint`` (n, 3) float32 (None where ``off`` is asked for or chosen) and
         ``parameters["tint"]``: the choice and every candidate's validation RMS.
     """
+    lt = lumitexels
+    return fit_tint_with(lt.n_lumitexels, lt.subset, lambda a, b: lt.subset(np.arange(a, b)),
+                         chunks(lt.n_lumitexels, TINT_BLOCK), svbrdf, tint, robust, fraction,
+                         seed, progress)  # fmt: skip
+
+
+def tint_draw(n: int, seed: int) -> np.ndarray:
+    """The lumitexels (sorted) the tint's choice is made on: all of ``n``, or
+    :data:`TINT_LUMITEXELS` of them drawn with ``seed``."""
+    if n <= TINT_LUMITEXELS:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, TINT_LUMITEXELS, replace=False))
+
+
+def tint_block(blk: LumitexelSet, labels, bases, weights, normals, mode: str, prior: float,
+               kind: str, sigma: float, unit: float) -> np.ndarray:  # fmt: skip
+    """The chosen tint (:func:`lumitexel.tint.solve_tint`) of a block of lumitexels
+    under their fit (labels, bases, weights, normals), the robust weights at the drawn
+    lumitexels' scale ``sigma``, the prior in the drawn lumitexels' unit ``unit``: (k, 3)."""
+    sv = SVBRDF(labels, bases, weights, normals=normals)
+    p = predict_samples(blk, sv)
+    return solve_tint(blk.offsets, blk.reflectance, p, predict_samples(blk, diffuse_part(sv)),
+                      mode, prior, _tint_weights(blk, p, kind, sigma), unit)  # fmt: skip
+
+
+def fit_tint_with(n: int, take, block, ranges, svbrdf: SVBRDF, tint: str, robust: str,
+                  fraction: float, seed: int, progress=None,
+                  solve_blocks=None) -> SVBRDF:  # fmt: skip
+    """The steps of :func:`fit_tint` over ``n`` lumitexels read by ``take(indices)`` (the
+    drawn ones) and ``block(a, b)`` (lumitexels ``a:b``, for ``ranges``); a chunked run
+    gives ``solve_blocks(args) -> [tau per range]`` instead (its workers run
+    :func:`tint_block` on the store's blocks: the same per-lumitexel sums, bit for bit)."""
     say = progress or (lambda msg: None)
     sv = replace(svbrdf, tint=None)
     if tint == "off":
         return sv
-    lt = lumitexels
-    n = lt.n_lumitexels
     base = replace(sv, parameters={})
     kind = AUTO if robust == "auto" else robust
-    pick = np.arange(n)
-    if n > TINT_LUMITEXELS:
-        pick = np.sort(np.random.default_rng(seed).choice(n, TINT_LUMITEXELS, replace=False))
-    few = lt if pick.size == n else lt.subset(pick)
+    pick = tint_draw(n, seed)
+    few = take(pick)
     few_sv = _rows(base, pick)
     pred = predict_samples(few, few_sv)
     sigma = mad_scale(relative_residuals(few, pred)) if kind in ROBUST else 1.0
@@ -780,25 +801,27 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
         return (predict_samples(few, again), predict_samples(few, diffuse_part(again)),
                 scored)  # fmt: skip
 
-    tau, record = choose_tint(few, pred, predict_samples(few, diffuse_part(few_sv)), w, tint,
-                              fraction, seed, refit)  # fmt: skip
+    diff = predict_samples(few, diffuse_part(few_sv))
+    tau, record = choose_tint(few, pred, diff, w, tint, fraction, seed, refit)
     record["lumitexels"] = int(pick.size)
     cands = ", ".join(f"{c['mode']} {c['prior']:g}: {c['validation_rms']:.4g}"
                       for c in record.get("candidates", []))  # fmt: skip
     say(f"tint: {record['mode']}" + (f", prior {record['prior']:g}" if tau is not None else "")
         + (f" (validation RMS {cands})" if cands else ""))  # fmt: skip
-    if tau is not None and pick.size < n:  # every lumitexel, block by block
-        # the prior's unit of the drawn lumitexels, as their own solve took it
-        unit = stiffness(few.offsets, predict_samples(few, diffuse_part(few_sv)), w)
-        tau = np.empty((n, 3))
-        for a, b in chunks(n, TINT_BLOCK):
-            rows = np.arange(a, b)
-            blk, blk_sv = lt.subset(rows), _rows(base, rows)
-            p = predict_samples(blk, blk_sv)
-            tau[a:b] = solve_tint(blk.offsets, blk.reflectance, p,
-                                  predict_samples(blk, diffuse_part(blk_sv)), record["mode"],
-                                  record["prior"], _tint_weights(blk, p, kind, sigma),
-                                  unit)  # fmt: skip
+    if tau is not None and (pick.size < n or solve_blocks is not None):
+        # every lumitexel, block by block; the prior's unit of the drawn lumitexels, as
+        # their own solve took it
+        unit = stiffness(few.offsets, diff, w)
+        nrm = base.normals
+        args = [(a, b, base.labels[a:b], base.weights[a:b],
+                 None if nrm is None else nrm[a:b]) for a, b in ranges]  # fmt: skip
+        extra = (record["mode"], record["prior"], kind, sigma, unit)
+        if solve_blocks is not None:
+            parts = solve_blocks([(*x, *extra) for x in args])
+        else:
+            parts = [tint_block(block(a, b), lab, base.bases, wt, nm, *extra)
+                     for a, b, lab, wt, nm in args]  # fmt: skip
+        tau = np.concatenate(parts)
         record["spread"] = [float(x) for x in np.std(tau, axis=0)]
     sv.parameters = {**sv.parameters, "tint": record}
     if tau is not None:

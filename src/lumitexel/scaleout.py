@@ -119,12 +119,14 @@ from .robust import (
     Kept,
     first_queries,
     fit_normals_robust_with,
+    fit_tint_with,
     keep_samples,
     mad_scale_of_blocks,
     predict_samples,
     rank_pass,
     relative_residuals,
     single_view,
+    tint_block,
 )
 from .store import SetAppender, open_store
 from .validation import heldout_images
@@ -480,6 +482,12 @@ def _t_residuals(path, a, b, labels, bases, weights, normals, out, first):
     np.save(tmp, r)
     os.replace(tmp, out)
     return rank_pass(r, None, first)
+
+
+def _t_tint(path, a, b, labels, weights, normals, bases, mode, prior, kind, sigma, unit):
+    """The chosen tint of lumitexels ``a:b`` (:func:`lumitexel.robust.tint_block`)."""
+    return tint_block(_block(path, a, b, None), labels, bases, weights, normals, mode, prior,
+                      kind, sigma, unit)  # fmt: skip
 
 
 def _t_rank_pass(file, center, queries):
@@ -1286,6 +1294,19 @@ class ChunkedRobust:
 
     def project(self, clustering, options: dict) -> SVBRDF:
         return project_chunked(self.ch, clustering, **options)
+
+    def fit_tint(self, svbrdf, tint, robust, fraction, seed, say) -> SVBRDF:
+        """The fit's per-lumitexel tint (:func:`lumitexel.robust.fit_tint`): the choice
+        on the drawn lumitexels read from the store on the client, the chosen tint solved
+        per block on the workers (bit for bit the in-memory fit's)."""
+        ch = self.ch
+
+        def solve(args):
+            return ch.map(_t_tint, [(ch.path, a, b, lab, wt, nm, svbrdf.bases, *rest)
+                                    for a, b, lab, wt, nm, *rest in args])  # fmt: skip
+
+        return fit_tint_with(ch.store.n_lumitexels, ch.store.take, None, ch.ranges, svbrdf,
+                             tint, robust, fraction, seed, say, solve)  # fmt: skip
 
     def residual_scale(self, svbrdf: SVBRDF) -> float:
         ch = self.ch

@@ -146,9 +146,14 @@ def expand_tint(svbrdf):
 
 
 def _seg_sums(x, offsets) -> np.ndarray:
-    """Per lumitexel sums of the rows of ``x`` (S, 3) over its samples."""
-    c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
-    return c[offsets[1:]] - c[offsets[:-1]]
+    """Per lumitexel sums of the rows of ``x`` (S, 3) over its samples, each in sample
+    order (the same sums however the lumitexels are cut into blocks); 0 for none."""
+    offsets = np.asarray(offsets, dtype=np.int64)
+    out = np.zeros((offsets.size - 1, x.shape[1]))
+    full = offsets[1:] > offsets[:-1]
+    if full.any():
+        out[full] = np.add.reduceat(x, offsets[:-1][full], axis=0)
+    return out
 
 
 def _median_stiffness(dd) -> float:
