@@ -564,3 +564,48 @@ def test_cli_view_takes_the_capture_the_model_records(model_dir, capture_doc, tm
     # a capture given that is not there is an input error (exit 2), not a silent default
     assert main(["view", str(model_dir), "--capture", str(tmp_path / "nope.json"), "--export",
                  str(tmp_path / "e"), "-q"]) == 2  # fmt: skip
+
+
+def test_browser_renders_a_tinted_model_as_the_cpu(page, tmp_path):
+    """A tinted fit's model (lumitexel.tint.expand_tint: per cluster the basis BRDFs,
+    their lobes alone and three colour BRDFs; 14 weight channels here) renders in the
+    browser as the CPU renderer renders it, and differs from the untinted model."""
+    from lumitexel.projection import SVBRDF
+    from lumitexel.tint import expand_tint
+
+    model = _model(64)
+    s, m = model.texture_size, model.basis_size
+    cl = model.cluster.ravel()
+    own = np.maximum(cl, 0)
+    flat = model.weights.reshape(s * s, -1)
+    w = np.stack([flat[np.arange(s * s), own * m + k] for k in range(m)], axis=1)
+    v, u = np.mgrid[0:s, 0:s] / s
+    tau = np.stack([1 + 0.4 * np.sin(6 * u), 1 - 0.3 * np.cos(5 * v), 0.8 + 0.4 * u], -1)
+    ex = expand_tint(SVBRDF(own.astype(np.int32), model.bases, w.astype(np.float32),
+                            tint=tau.reshape(-1, 3)))  # fmt: skip
+    k = ex.weights.shape[1]
+    wt = np.zeros((s * s, len(ex.bases) * k), np.float32)
+    for c in range(len(ex.bases)):
+        wt[own == c, c * k : (c + 1) * k] = ex.weights[own == c]
+    tinted = Model(model.mesh, ex.bases, wt.reshape(s, s, -1), model.cluster, model.normal,
+                   model.coverage)  # fmt: skip
+    assert tinted.basis_size == 2 * m + 3
+    d = tmp_path / "model"
+    tinted.save(d)
+    srv = make_server(build_bundle(Model.load(d), title="tinted"), 0)
+    th = threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    th.start()
+    try:
+        ref, target, hit = _reference(d)
+        frag = fragment(EYE, target, LIGHT, INTENSITY, (W, H), FOV, exposure=1.5, ui=False)
+        _load(page, url_of(srv, frag))
+        mad, _, _ = _compare(_linear(page), ref, hit)
+    finally:
+        srv.shutdown()
+        srv.server_close()
+    plain = tmp_path / "plain"
+    model.save(plain)
+    untinted, _, _ = _reference(plain)
+    change = float(np.mean(np.abs(untinted[hit] - ref[hit]))) / float(np.mean(ref[hit]))
+    print(f"\ntinted model, browser vs CPU: {100 * mad:.3f} %; the tint changes it {change:.1%}")
+    assert mad < 0.02 and change > 0.05
