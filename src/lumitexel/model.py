@@ -461,8 +461,8 @@ def build_model(
             f"the SVBRDF has {svbrdf.labels.size} labels, the lumitexel set "
             f"{lumitexels.n_lumitexels} lumitexels"
         )
-    # a per-lumitexel tint as its untinted equivalent: per cluster the basis BRDFs' lobes
-    # and three one-channel diffuse BRDFs weighted by the tinted albedo (lumitexel.tint)
+    # a per-lumitexel tint as its untinted equivalent: per cluster the basis BRDFs, their
+    # lobes alone and three one-channel diffuse BRDFs (lumitexel.tint.expand_tint)
     svbrdf = expand_tint(svbrdf)
     size = int(texture_size)
     face, bary, tx = rasterize_atlas(mesh.face_uvs, size)

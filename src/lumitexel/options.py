@@ -625,7 +625,8 @@ class NormalOptions(Options):
         "albedo; chroma (the colour alone, the brightness stays), diffuse (colour and "
         "brightness), auto (off, chroma or diffuse and the prior's strength chosen by "
         "held-out views, or lights of a single-view set; on psmImages it lowered the "
-        "held-out error of 8 of 12 splits, docs/heldout.md) or off (the paper's blend)",
+        "held-out error of 9 of 12 splits, the mean 1.025 -> 0.990x Lambertian's, "
+        "docs/heldout.md) or off (the paper's blend)",
         choices=("auto", "off", "chroma", "diffuse"),
     )  # fmt: skip
     normal_validation_fraction: float = option(

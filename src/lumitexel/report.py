@@ -471,7 +471,7 @@ def _clusters_section(view, cluster, counts, bases, weighting=None, incidence=No
     """A view in cluster colours (Fig. 8), the clustering's sample weighting (with the
     likelihood test of ``weighting="auto"``), the basis lobes' normal-incidence bound
     chosen by ``lobe_incidence="auto"`` (``incidence``: the value and the choice's record),
-    the per-lumitexel diffuse tint (``tint``: :func:`lumitexel.tint.fit_tint`'s record)
+    the per-lumitexel diffuse tint (``tint``: :func:`lumitexel.robust.fit_tint`'s record)
     and per cluster its basis BRDFs as a parameter table and polar plots."""
     cimg = cluster_image(cluster)
     legend = "".join(

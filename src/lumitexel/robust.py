@@ -765,7 +765,8 @@ def fit_tint_with(n: int, take, block, ranges, svbrdf: SVBRDF, tint: str, robust
     """The steps of :func:`fit_tint` over ``n`` lumitexels read by ``take(indices)`` (the
     drawn ones) and ``block(a, b)`` (lumitexels ``a:b``, for ``ranges``); a chunked run
     gives ``solve_blocks(args) -> [tau per range]`` instead (its workers run
-    :func:`tint_block` on the store's blocks: the same per-lumitexel sums, bit for bit)."""
+    :func:`tint_block` on the store's blocks: the same per-lumitexel sums, bit for bit).
+    Where the draw is every lumitexel, the choice's own solve is the tint."""
     say = progress or (lambda msg: None)
     sv = replace(svbrdf, tint=None)
     if tint == "off":
@@ -808,9 +809,10 @@ def fit_tint_with(n: int, take, block, ranges, svbrdf: SVBRDF, tint: str, robust
                       for c in record.get("candidates", []))  # fmt: skip
     say(f"tint: {record['mode']}" + (f", prior {record['prior']:g}" if tau is not None else "")
         + (f" (validation RMS {cands})" if cands else ""))  # fmt: skip
-    if tau is not None and (pick.size < n or solve_blocks is not None):
-        # every lumitexel, block by block; the prior's unit of the drawn lumitexels, as
-        # their own solve took it
+    if tau is not None and pick.size < n:
+        # every lumitexel, block by block (where the draw is every lumitexel, the choice's
+        # own solve is the tint); the prior's unit of the drawn lumitexels, as their own
+        # solve took it
         unit = stiffness(few.offsets, diff, w)
         nrm = base.normals
         args = [(a, b, base.labels[a:b], base.weights[a:b],
