@@ -168,7 +168,7 @@ def run_object(folder, args, quantization="auto", normal_options=None):
     res = {"name": ps.name, "pixels": lt.n_lumitexels, "ls": e_ls, "ours": e_ours,
            "t_fit": t_fit, "info": info, "quantization": ps.quantization,
            "incidence": [sv.parameters.get("lobe_incidence")],
-           "tint": [_tint(sv)]}  # fmt: skip
+           "tint": [_tint(sv)], "coupling": [_coupling(sv)]}  # fmt: skip
     if not args.no_heldout:
         seeds = args.heldout_seeds or [None]
         firsts = args.heldout_first or [int(HELDOUT[0])]
@@ -185,6 +185,7 @@ def run_object(folder, args, quantization="auto", normal_options=None):
             each.append(_heldout(lt, flat, shape, train, tr_idx, sv_tr, args, lights))
             res["incidence"].append(sv_tr.parameters.get("lobe_incidence"))
             res["tint"].append(_tint(sv_tr))
+            res["coupling"].append(_coupling(sv_tr))
         res.update(each[0])
         if len(runs) > 1:  # the mean over the fits, and every fit's own ratios
             for key in (
@@ -209,6 +210,12 @@ def _tint(sv) -> str:
     """``off`` or ``chroma 0``: the tint a fit chose (lumitexel.tint)."""
     t = sv.parameters.get("tint") or {"mode": "off"}
     return t["mode"] + (f" {t['prior']:g}" if t["mode"] != "off" else "")
+
+
+def _coupling(sv) -> str:
+    """The normal coupling's strength of a fit's last normal fit (``normal_smoothness``;
+    ``auto``: the validation's choice, docs/normals.md)."""
+    return f"{(sv.parameters.get('normal_coupling') or {}).get('smoothness', 0.0):g}"
 
 
 def _heldout(lt, flat, shape, train, tr_idx, sv_tr, args, lights=HELDOUT):
@@ -404,6 +411,8 @@ def object_line(r, run):
     line += "; lobe_incidence " + " / ".join(str(x) for x in r.get("incidence", []))
     # the per-lumitexel tint's choice (lumitexel.tint) of the same fits
     line += "; tint " + " / ".join(r.get("tint", []))
+    # the normal coupling of the same fits (normal_smoothness; auto: the choice)
+    line += "; normal smoothness " + " / ".join(r.get("coupling", []))
     if r["info"]:
         info = {k: v for k, v in r["info"].items() if k not in ("left_out_per_lumitexel", "plain")}
         line += f"; robust {info}"
