@@ -25,7 +25,7 @@ ten training lights would choose (``select_stage``; the pipeline's ``--select-by
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
       [--stride 2] [--seeds 0 1 2] [--select]
       [--configs today plain new scales vpfa round0 warm fresh shared incidence incauto xcal
-                 notint chroma diffuse]
+                 notint chroma diffuse angle]
 """
 
 from __future__ import annotations
@@ -83,6 +83,9 @@ CONFIGS = {
     "xcal": ({}, {}),
     # the current defaults without the per-lumitexel tint (lumitexel.tint: the defaults
     # before session 22)
+    # the cluster prior validated on the samples of the widest light-view angles (the most
+    # oblique lights of a single view) instead of two drawn lights
+    "angle": ({"validation_split": "angle"}, {}),
     "notint": ({}, {"tint": "off"}),
     # the tint's modes alone (their prior chosen by validation)
     "chroma": ({}, {"tint": "chroma"}),

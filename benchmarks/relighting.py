@@ -12,11 +12,17 @@ once per ``--configs`` entry (default ``today new``: the projection options befo
 15's lobe bounds and validated cluster prior, ``lobe_bounds="off", cluster_prior=0``,
 beside the current defaults; ``auto``: the defaults with ``smoothness=auto``, the weights
 coupled to their neighbours with the strength chosen by held-out views), with the time of
-``project`` and the prior / smoothness the validation chose; ``NFT``: the normal fit with
+``project`` and the prior / smoothness the validation chose; ``angle``: the cluster
+prior validated on the samples of the widest light-view angles instead of held-out views
+(``ProjectOptions.validation_split``); ``NFT``: the normal fit with
 its per-lumitexel diffuse tint (``lumitexel.tint``, ``auto``: the pipeline's default).
+``--select`` adds the model ``lumitexel reconstruct`` builds by default: the stage (C, F,
+NF or NF0) whose fit on a split of the capture's own views (``heldout_chain``, 20 % of
+the views held out, the defaults) predicts its held-out views best (``select_stage``),
+fitted on all views (NF / NF0: the default normal fit, robust rounds and tint included).
 
 Run:  .venv/bin/python benchmarks/relighting.py [--views 16] [--heldout 4] [--drift 0.25]
-      [--configs today new auto vpfa incauto]
+      [--configs today new auto vpfa incauto angle] [--select]
 """
 
 from __future__ import annotations
@@ -31,11 +37,13 @@ import numpy as np
 from lumitexel.clustering import cluster
 from lumitexel.fitting import fit_brdf
 from lumitexel.geometry import Raycaster
+from lumitexel.heldout import cluster_svbrdf, heldout_chain, select_stage
 from lumitexel.normals import fit_normals
+from lumitexel.options import ClusterOptions, NormalOptions, ProjectOptions
 from lumitexel.projection import SVBRDF, project
 from lumitexel.render import SVBRDFRenderer
 from lumitexel.resample import resample
-from lumitexel.robust import fit_tint
+from lumitexel.robust import fit_normals_robust, fit_tint
 from lumitexel.studio import builtin_scene, look_at, render_view, studio_capture
 
 CONFIGS = {
@@ -46,6 +54,8 @@ CONFIGS = {
     "vpfa": {"validation_pfa": True},
     # the lobes' normal-incidence bound chosen by held-out views at the normal fit
     "incauto": {"lobe_incidence": "auto"},
+    # the cluster prior validated on the samples of the widest light-view angles
+    "angle": {"validation_split": "angle"},
 }
 
 
@@ -69,6 +79,11 @@ def main():
     ap.add_argument("--size", type=int, nargs=2, default=(160, 120))
     ap.add_argument("--drift", type=float, default=0.0, help="within-material variation")
     ap.add_argument("--configs", nargs="+", default=["today", "new"], choices=list(CONFIGS))
+    ap.add_argument(
+        "--select",
+        action="store_true",
+        help="also the model reconstruct builds: the stage chosen by held-out views",
+    )
     args = ap.parse_args()
     w, h = args.size
     scene = builtin_scene("sphere", 2, drift=args.drift)
@@ -113,6 +128,23 @@ def main():
                             f"{x.get('prior_kind', 'value')}: {x['validation_rms']:.4g}"
                             for x in rec["candidates"])
                         if "candidates" in rec else ""))  # fmt: skip
+    if args.select:  # reconstruct's default model: the stage its held-out split prefers
+        t0 = time.perf_counter()
+        chain = heldout_chain(lt, ClusterOptions(materials=2), ProjectOptions(basis_size=4),
+                              NormalOptions())  # fmt: skip
+        stage, errs = select_stage(chain)
+        if stage == "C":
+            model = cluster_svbrdf(c)
+        elif stage in ("F", "P"):
+            model = project(lt, c, basis_size=4)
+        else:
+            nf, info = fit_normals_robust(lt, project(lt, c, basis_size=4), NormalOptions(),
+                                          clustering=c.parameters)  # fmt: skip
+            model = info["plain"] if stage == "NF0" and info.get("plain") is not None else nf
+        models[f"selected ({stage})"] = model
+        notes.append(f"  selected: stage {stage} (split held-out relative RMS "
+                     + ", ".join(f"{k} {v:.4g}" for k, v in errs.items())
+                     + f"), {time.perf_counter() - t0:.1f} s")  # fmt: skip
     rc = Raycaster(scene.mesh)
     truth = [render_view(scene, rc, cam, w2c, light, intensity)[0]
              for w2c, light in heldout_views(args.heldout)]  # fmt: skip

@@ -497,3 +497,18 @@ def test_options_the_chunked_normal_fit_cannot_honour_are_refused():
             fit_normals_chunked(None, sv, opts)
     with pytest.raises(InputError, match="normal_fit.robust_shadows: not with"):
         fit_normals_chunked(None, sv, NormalOptions(robust_shadows=True))
+
+
+def test_the_angle_validation_split_is_refused_in_a_chunked_projection(client, tmp_path):
+    """``validation_split="angle"`` needs every sample's angle at once (a global
+    quantile): a chunked projection refuses it instead of validating on views."""
+    from lumitexel import cluster
+    from lumitexel.errors import InputError
+
+    lt = make_set(Lafortune.modified_phong([0.15, 0.3, 0.1], [20.0]), n=200, k=8, seed=3,
+                  noise=0.01)  # fmt: skip
+    lt.image = np.random.default_rng(4).integers(0, 6, lt.n_samples).astype(np.int32)
+    ch = Chunked(client, write_store(lt, tmp_path / "s.zarr", block=64), 64)
+    clus = cluster(lt, 2, seed=1)
+    with pytest.raises(InputError, match="validation_split"):
+        project_chunked(ch, clus, basis_size=3, pfa=False, validation_split="angle")

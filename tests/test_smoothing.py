@@ -337,3 +337,23 @@ def test_validation_pfa_bases_never_see_the_held_out_samples(varying):
                  validation_pfa=True)  # fmt: skip
     errs = [x["validation_rms"] for x in sv.parameters["smoothing"]["candidates"]]
     np.testing.assert_allclose(errs[0], _zero_candidate_rms(split, c.labels, a), rtol=1e-9)
+
+
+def test_angle_validation_scores_the_widest_light_view_angles(varying):
+    """``validation_split="angle"``: the prior's candidates are scored on the samples of
+    the widest light-view angles (``split_samples(by="angle")``), recorded as such; the
+    prior-free candidate's validation RMS is that split's, recomputed in numpy."""
+    vs, c = varying
+    lt = vs.lumitexels
+    sv = project(lt, c, basis_size=3, pfa=False, cluster_prior="auto", validation_split="angle")
+    rec = sv.parameters["smoothing"]
+    assert rec["validation"]["by"] == "angle"
+    split = split_samples(lt, 0.2, by="angle")
+    assert rec["validation"]["validation_samples"] == split.validation.n_samples
+    errs = [x["validation_rms"] for x in rec["candidates"]]
+    np.testing.assert_allclose(errs[0], _zero_candidate_rms(split, c.labels, sv.bases),
+                               rtol=1e-9)  # fmt: skip
+    views = project(lt, c, basis_size=3, pfa=False, cluster_prior="auto")
+    assert "by" not in views.parameters["smoothing"]["validation"]
+    with pytest.raises(InputError, match="validation_split"):
+        ProjectOptions(validation_split="light")

@@ -463,6 +463,13 @@ class ProjectOptions(Options):
                                         "set) held out to choose smoothness auto", low=0.0,
                                         high=1.0, low_open=True, high_open=True,
                                         cli=False)  # fmt: skip
+    validation_split: str = option(
+        "views", "what the cluster prior's (and smoothness auto's) validation holds out: views "
+        "(whole views, lights of a single-view set, drawn with the seed) or angle (the "
+        "samples whose light and view directions are furthest apart: a relighting from a "
+        "new light-camera geometry: benchmarks/relighting.py held-out views 3.32 -> 2.05 %, "
+        "but DiLiGenT reading's held-out lights 0.98 -> 1.60x Lambertian's, "
+        "docs/projection.md; in memory only)", choices=("views", "angle"))  # fmt: skip
     smoothing_sweeps: int = option(10, "block Gauss-Seidel sweeps of the coupled solve", low=1,
                                    cli=False)  # fmt: skip
     validation_pfa: bool = option(

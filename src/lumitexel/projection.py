@@ -95,6 +95,8 @@ __all__ = [
     "validation_sse",
 ]
 
+#: ``split_samples``' ``by`` of each ``validation_split`` (the cluster prior's validation).
+SPLIT_BY = {"views": "images", "angle": "angle"}
 #: Relative coupling strengths (smoothness, cluster prior) tried by ``smoothness="auto"``.
 SMOOTHNESS_GRID = (0.0, 0.03, 0.3, 3.0)
 PRIOR_GRID = (0.0, 0.1, 1.0, 10.0)
@@ -896,7 +898,7 @@ class SetOps:
         """The prior's validation split (:func:`split_samples` with
         ``opts.validation_fraction``, ``opts.seed``): :meth:`validation_bases` draws it,
         :meth:`prior_validation` uses the same one and lets it go."""
-        key = (opts.validation_fraction, opts.seed)
+        key = (opts.validation_fraction, opts.seed, SPLIT_BY[opts.validation_split])
         if self._split is None or self._split[0] != key:
             self._split = (key, split_samples(self.lumitexels, *key))
         return self._split[1]
@@ -1287,6 +1289,10 @@ def _smoothing(ops, labels, bases, weights, opts, say, brdfs=None, jobs=None):
         vbases, vpriors = bases, priors
         if opts.validation_pfa and jobs is not None and not hasattr(ops, "validation_bases"):
             raise InputError("project.validation_pfa: not with --workers/--scheduler")
+        if opts.validation_split != "views" and not hasattr(ops, "validation_split"):
+            raise InputError(f"project.validation_split: {opts.validation_split!r} not "
+                             "with --workers/--scheduler (a chunked split holds out "
+                             "views)")  # fmt: skip
         try:
             if opts.validation_pfa and jobs is not None:
                 # bases that have not seen the validation samples: PFA on the training split

@@ -17,6 +17,16 @@ least one training sample (``train_lumitexels`` indexes them in the full set);
 training set).  Held-out samples of lumitexels with no training sample cannot be
 predicted by a model fitted to the training set; they are counted
 (``unpredictable_samples``) and left out of both.
+
+``by="angle"`` holds out by geometry instead: the ``fraction`` of the samples whose
+light and view directions are furthest apart (lowest ``l . v``; ties at the threshold
+held out too, so a single-view set, whose samples of one light share the angle, loses
+whole lights).  A model relit from a new light-camera geometry is asked for reflectance
+at half vectors and difference angles the capture did not sample; a split of the
+capture's own views, each of whose lights sits where the others' do, does not ask that
+(``benchmarks/relighting.py``: the cluster prior chosen on the views' split gave
+held-out views 3.32 % where the angle split's choice gives 2.05 %; on single-view
+DiLiGenT reading it lost, docs/projection.md).
 """
 
 from __future__ import annotations
@@ -33,7 +43,9 @@ __all__ = ["Split", "heldout_images", "sample_subset", "split_samples"]
 
 @dataclass
 class Split:
-    """A train / validation split by whole images (see the module docstring)."""
+    """A train / validation split by whole images, or by the light-view angle (see the
+    module docstring; ``heldout_images``: the images held out whole, ``max_cos``: the
+    angle split's threshold on ``l . v``, None for the images split)."""
 
     train_mask: np.ndarray
     validation_mask: np.ndarray
@@ -44,14 +56,18 @@ class Split:
     validation_lumitexels: np.ndarray
     validation_in_train: np.ndarray
     unpredictable_samples: int
+    max_cos: float | None = None
 
     def summary(self) -> dict:
-        return {
+        out = {
             "heldout_images": [int(i) for i in self.heldout_images],
             "train_samples": int(self.train_mask.sum()),
             "validation_samples": int(self.validation.n_samples),
             "unpredictable_samples": int(self.unpredictable_samples),
         }
+        if self.max_cos is not None:
+            out.update(by="angle", max_cos=float(self.max_cos))
+        return out
 
 
 def sample_subset(lumitexels: LumitexelSet, mask) -> tuple[LumitexelSet, np.ndarray]:
@@ -60,17 +76,22 @@ def sample_subset(lumitexels: LumitexelSet, mask) -> tuple[LumitexelSet, np.ndar
     return lumitexels.select_samples(mask)
 
 
-def split_samples(lumitexels: LumitexelSet, fraction: float = 0.2, seed: int = 0) -> Split:
-    """Hold out whole images (views, or lights of a single-view set) for validation.
+def split_samples(lumitexels: LumitexelSet, fraction: float = 0.2, seed: int = 0,
+                  by: str = "images") -> Split:  # fmt: skip
+    """Hold out whole images (views, or lights of a single-view set) for validation, or
+    the samples of the widest light-view angles (``by="angle"``).
 
     Parameters
     ----------
     lumitexels : LumitexelSet
-        Must carry the per-sample image ids (``image``) of at least two images.
+        With ``by="images"``: must carry the per-sample image ids (``image``) of at least
+        two images.
     fraction : float
         Share of the distinct images held out, in (0, 1); at least one is held out and
-        at least one kept.
+        at least one kept.  With ``by="angle"``: the share of the samples.
     seed : int
+        The draw of the images (unused by the angle split, which draws nothing).
+    by : {"images", "angle"}
 
     Returns
     -------
@@ -79,10 +100,18 @@ def split_samples(lumitexels: LumitexelSet, fraction: float = 0.2, seed: int = 0
     lt = lumitexels
     if not 0.0 < fraction < 1.0:
         raise InputError(f"split_samples: fraction must be in (0, 1), got {fraction!r}")
-    if lt.image is None:
-        raise InputError("split_samples: the lumitexel set has no per-sample image ids")
-    held = heldout_images(np.unique(lt.image), fraction, seed)
-    val_mask = np.isin(lt.image, held)
+    max_cos = None
+    if by == "angle":
+        val_mask, max_cos = _widest_angles(lt, fraction)
+        held = (np.array([], dtype=np.int64) if lt.image is None
+                else np.setdiff1d(np.unique(lt.image[val_mask]), lt.image[~val_mask]))  # fmt: skip
+    elif by == "images":
+        if lt.image is None:
+            raise InputError("split_samples: the lumitexel set has no per-sample image ids")
+        held = heldout_images(np.unique(lt.image), fraction, seed)
+        val_mask = np.isin(lt.image, held)
+    else:
+        raise InputError(f"split_samples: by must be 'images' or 'angle', got {by!r}")
     train_mask = ~val_mask
     train, train_idx = sample_subset(lt, train_mask)
     owner = lt.sample_lumitexel()
@@ -97,7 +126,23 @@ def split_samples(lumitexels: LumitexelSet, fraction: float = 0.2, seed: int = 0
     position = np.full(lt.n_lumitexels, -1, dtype=np.int64)
     position[train_idx] = np.arange(train_idx.size)
     return Split(train_mask, val_mask, held, train, validation, train_idx, val_idx,
-                 position[val_idx], unpredictable)  # fmt: skip
+                 position[val_idx], unpredictable, max_cos)  # fmt: skip
+
+
+def _widest_angles(lt: LumitexelSet, fraction: float) -> tuple[np.ndarray, float]:
+    """``(mask (S,) bool, threshold)``: the samples with ``l . v`` at most the value of
+    rank ``max(1, round(fraction S))`` in ascending order (ties held out too), and that
+    value; at least one sample is kept."""
+    cos = np.einsum("ij,ij->i", lt.light.astype(np.float64), lt.view.astype(np.float64))
+    if cos.size < 2:
+        raise InputError(f"split_samples: {cos.size} sample(s), at least 2 needed")
+    k = min(max(1, int(round(fraction * cos.size))), cos.size - 1)
+    threshold = float(np.partition(cos, k - 1)[k - 1])
+    mask = cos <= threshold
+    if mask.all():
+        raise InputError("split_samples: every sample has the same light-view angle; "
+                         "nothing to hold out by angle")  # fmt: skip
+    return mask, threshold
 
 
 def heldout_images(images, fraction: float, seed: int) -> np.ndarray:
