@@ -735,7 +735,11 @@ def fit_tint(lumitexels: LumitexelSet, svbrdf: SVBRDF, tint: str = "auto",
         ``parameters["tint"]``: the choice and every candidate's validation RMS.
     """
     lt = lumitexels
-    return fit_tint_with(lt.n_lumitexels, lt.subset, lambda a, b: lt.subset(np.arange(a, b)),
+
+    def take(idx):  # the drawn lumitexels: the set itself where the draw is all of them
+        return lt if idx.size == lt.n_lumitexels else lt.subset(idx)
+
+    return fit_tint_with(lt.n_lumitexels, take, lambda a, b: lt.subset(np.arange(a, b)),
                          chunks(lt.n_lumitexels, TINT_BLOCK), svbrdf, tint, robust, fraction,
                          seed, progress)  # fmt: skip
 

@@ -67,9 +67,9 @@ __all__ = ["CANDIDATES", "MIN_GAIN", "MODES", "choose_tint", "diffuse_part", "ex
 
 #: Tint modes (module docstring).
 MODES = ("chroma", "diffuse")
-#: (mode, prior mu) candidates of ``tint = auto``, ``("off", 0)`` first.
 #: Priors a given mode is validated over (``tint = chroma`` / ``diffuse``).
 PRIORS = (0.0, 0.1, 1.0)
+#: (mode, prior mu) candidates of ``tint = auto``, ``("off", 0)`` first.
 CANDIDATES = (("off", 0.0), *((m, mu) for m in ("chroma", "diffuse") for mu in PRIORS))
 #: Relative decrease of the held-out sum of squares a tint must bring over ``off``.
 MIN_GAIN = 0.01
