@@ -16,8 +16,8 @@ coupled to their neighbours with the strength chosen by held-out views), with th
 prior validated on the samples of the widest light-view angles instead of held-out views
 (``ProjectOptions.validation_split``); ``NFT``: the normal fit with
 its per-lumitexel diffuse tint (``lumitexel.tint``, ``auto``: the pipeline's default).
-``--select`` adds the model ``lumitexel reconstruct`` builds by default: the stage (C, F,
-NF or NF0) whose fit on a split of the capture's own views (``heldout_chain``, 20 % of
+``--select`` adds the model ``lumitexel reconstruct`` builds by default: the stage (C, P,
+F, NF or NF0) whose fit on a split of the capture's own views (``heldout_chain``, 20 % of
 the views held out, the defaults) predicts its held-out views best (``select_stage``),
 fitted on all views (NF / NF0: the default normal fit, robust rounds and tint included).
 
@@ -135,8 +135,8 @@ def main():
         stage, errs = select_stage(chain)
         if stage == "C":
             model = cluster_svbrdf(c)
-        elif stage in ("F", "P"):
-            model = project(lt, c, basis_size=4)
+        elif stage in ("F", "P"):  # P: the initial bases, no PFA
+            model = project(lt, c, basis_size=4, pfa=stage == "F")
         else:
             nf, info = fit_normals_robust(lt, project(lt, c, basis_size=4), NormalOptions(),
                                           clustering=c.parameters)  # fmt: skip

@@ -40,11 +40,12 @@ def test_exact_data_is_predicted_on_held_out_images():
     the cluster BRDFs on predicts held-out images as well as the fitted ones."""
     lt, _ = _set(0.0)
     r = heldout_chain(lt, CL, PR, NF)
-    # NF0: the plain normal fit, the first step of the robust (default) one
-    assert [st["stage"] for st in r["stages"]] == ["1", "C", "F", "NF", "NF0"]
+    # P: the initial bases beside PFA's; NF0: the plain normal fit, the first step of the
+    # robust (default) one
+    assert [st["stage"] for st in r["stages"]] == ["1", "C", "P", "F", "NF", "NF0"]
     held = _by_stage(r, "heldout")
     # float32 samples, LM to its tolerances: 1e-3 relative is far below the 1-BRDF error
-    for stage in ("C", "F", "NF"):
+    for stage in ("C", "P", "F", "NF"):
         assert held[stage] < 2e-3, (stage, held[stage])
     assert held["1"] > 0.1  # one BRDF for two colours cannot predict either
     assert r["split"]["heldout_images"] == [int(i) for i in r["split"]["heldout_images"]]
@@ -99,6 +100,22 @@ def test_measures_equal_an_independent_evaluation():
     assert c["relative_rms"] == pytest.approx(math.sqrt(np.sum(res**2) / np.sum(obs**2)),
                                               rel=1e-6)  # fmt: skip
     assert c["relative_mae"] == pytest.approx(np.abs(res).sum() / np.abs(obs).sum(), rel=1e-6)
+
+
+def test_the_initial_bases_are_scored_beside_pfas():
+    """With PFA (the default) the chain scores the projection on the initial bases (P) as
+    well: the same measures, bit for bit, as the P stage of a chain with PFA off (the
+    same split and clustering), and without PFA there is no F."""
+    lt, _ = _set(0.05, seed=7, n=600)
+    on = heldout_chain(lt, CL, PR, normals=False, seed=1)
+    off = heldout_chain(lt, CL, ProjectOptions(basis_size=2, pfa=False), normals=False, seed=1)
+    assert [s["stage"] for s in on["stages"]] == ["1", "C", "P", "F"]
+    assert [s["stage"] for s in off["stages"]] == ["1", "C", "P"]
+    p_on, p_off = on["stages"][2], off["stages"][2]
+    assert p_on["train"] == p_off["train"] and p_on["heldout"] == p_off["heldout"]
+    assert p_on["choices"] == p_off["choices"]
+    # PFA fits the bases to the training samples: its fitted error is the lower one
+    assert on["stages"][3]["train"]["rms"] < p_on["train"]["rms"]
 
 
 def test_deterministic_for_a_seed_and_needs_images():

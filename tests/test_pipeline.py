@@ -93,8 +93,9 @@ def test_end_to_end_reconstruction(finished):
     assert s["error_chain"] == summary["error_chain"] and "stages" in s
     # the held-out stage: the same stages refitted without 20 % of the 12 views (2 views)
     ho = s["heldout_chain"]
-    # (NF0: the plain normal fit, the first step of the default robust one)
-    assert [st["stage"] for st in ho["stages"]] == ["1", "C", "F", "NF", "NF0"]
+    # (P: the initial bases beside PFA's; NF0: the plain normal fit, the first step of the
+    # default robust one)
+    assert [st["stage"] for st in ho["stages"]] == ["1", "C", "P", "F", "NF", "NF0"]
     assert (work / "normals" / "plain" / "svbrdf.json").is_file()  # a model NF0 can build
     assert len(ho["split"]["heldout_images"]) == 2
     for st in ho["stages"]:
@@ -105,10 +106,12 @@ def test_end_to_end_reconstruction(finished):
     # pairs), which is not the cluster BRDF itself: F can then exceed C by that blend's
     # misfit. Below 1.02x C on the earlier machine (that bound passed there), 1.024x with
     # session 18's packages (numpy 2.4.6, numba 0.68.1; prior 100): the bound is twice that
-    fitted = [st["train"]["rms"] for st in ho["stages"][:4]]
-    f_choice = ho["stages"][2].get("choices", {})
-    assert fitted[0] > fitted[1] and "cluster_prior" in f_choice
-    assert fitted[2] < (1.05 if f_choice["cluster_prior"] > 0 else 1.0) * fitted[1]
+    fitted = {st["stage"]: st["train"]["rms"] for st in ho["stages"]}
+    assert fitted["1"] > fitted["C"]
+    for stage in ("P", "F"):  # each projection's prior chosen by its own validation
+        choice = ho["stages"][["P", "F"].index(stage) + 2].get("choices", {})
+        assert "cluster_prior" in choice
+        assert fitted[stage] < (1.05 if choice["cluster_prior"] > 0 else 1.0) * fitted["C"]
     # the model is built from the stage with the lowest held-out error
     held = {st["stage"]: st["heldout"]["relative_rms"] for st in ho["stages"][1:]}
     assert s["model_stage"] == min(held, key=held.get)
@@ -181,6 +184,47 @@ def test_turning_off_the_selection_keeps_the_held_out_fit(finished, capture, tmp
     assert "model_stage" not in summary or summary.get("model_stage") is None
     man = json.loads((work / "model" / "manifest.json").read_text())
     assert "model_stage" not in json.dumps(man["summary"])
+
+
+def test_a_model_from_the_initial_bases(finished, capture, tmp_path, monkeypatch):
+    """Where the held-out stage chooses P after a projection with PFA, the model stage
+    projects every lumitexel on the initial bases (kept in ``model/initial/``): the same
+    SVBRDF as ``project`` without PFA on the work directory's set and clustering, and the
+    model's weight texels are its weights."""
+    import shutil
+
+    from lumitexel import pipeline
+    from lumitexel.clustering import Clustering
+    from lumitexel.lumitexels import LumitexelSet
+    from lumitexel.model import Model
+    from lumitexel.projection import SVBRDF, project
+
+    work = tmp_path / "w"
+    shutil.copytree(finished[0], work)
+    monkeypatch.setattr(pipeline, "select_stage", lambda doc: ("P", {"P": 0.0}))
+    lines = []
+    summary = reconstruct(capture, work, ReconstructConfig(**CFG), progress=lines.append)
+    assert {m.split(":")[0] for m in lines if ": done" in m} == {"model", "report"}
+    assert summary["model_stage"] == "P"
+    kept = SVBRDF.load(work / "model" / "initial")
+    cfg = ReconstructConfig(**CFG)
+    lt = LumitexelSet.load(work / "resample" / "lumitexels.npz")
+    ref = project(lt, Clustering.load(work / "cluster"), options=cfg.project, pfa=False)
+    assert kept.parameters["pfa"] is False
+    np.testing.assert_array_equal(kept.labels, ref.labels)
+    np.testing.assert_array_equal(kept.weights, ref.weights)
+    for a, b in zip(kept.bases, ref.bases, strict=True):
+        np.testing.assert_array_equal([x.to_params() for x in a], [x.to_params() for x in b])
+    # PFA changed the bases: the model is not the project stage's
+    pfa = SVBRDF.load(work / "project")
+    pairs = [(x, y) for a, b in zip(kept.bases, pfa.bases, strict=True)
+             for x, y in zip(a, b, strict=True)]  # fmt: skip
+    assert any(not np.array_equal(x.to_params(), y.to_params()) for x, y in pairs)
+    model = Model.load(work / "model")
+    assert np.allclose(
+        [b.to_params() for b in model.bases[0]], [b.to_params() for b in kept.bases[0]], rtol=1e-6
+    )
+    assert "built from stage P" in (work / "report.html").read_text()
 
 
 def _cli(capture, work, env):

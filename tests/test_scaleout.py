@@ -392,7 +392,8 @@ def test_a_photometric_stereo_folder_on_the_workers_equals_the_single_run(client
     # the held-out stage ran chunked (the split written block by block) and measured the same
     ha, hb = (json.loads((tmp_path / w / "heldout" / "heldout.json").read_text())
               for w in ("one", "many"))  # fmt: skip
-    assert ha["split"] == hb["split"] and len(ha["stages"]) == len(hb["stages"]) == 4
+    # 1, C, P, F, NF
+    assert ha["split"] == hb["split"] and len(ha["stages"]) == len(hb["stages"]) == 5
     for a, b in zip(ha["stages"], hb["stages"], strict=True):
         for side in ("train", "heldout"):
             for k, v in a[side].items():

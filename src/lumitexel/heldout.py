@@ -271,6 +271,10 @@ def heldout_with(
     clus = ops.cluster(cl_opts)
     add("C", clus.labels, *_single(clus.labels, clus.brdfs))
     # the chain's 1-/C-RMS of the training fit are the rows above: not computed again
+    if pr_opts.pfa:  # the initial bases as well: PFA trades flexibility against noise
+        sv_p = ops.project(clus, replace(pr_opts, error_chain=False, pfa=False))
+        add("P", sv_p.labels, sv_p.bases, sv_p.weights, choices=_choices(sv_p))
+        del sv_p
     sv = ops.project(clus, replace(pr_opts, error_chain=False))
     choices = _choices(sv)
     add("F" if pr_opts.pfa else "P", sv.labels, sv.bases, sv.weights, choices=choices)

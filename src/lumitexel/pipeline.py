@@ -452,8 +452,11 @@ def reconstruct(
         p_mo = cfg.model.asdict()
         k_mo = _key("model", p_mo, k_fit, k_res)
         run.run("model", k_mo, p_mo, {"fit": k_fit, "resample": k_res},
-                lambda out: _model(work / "resample", _fit_svbrdf(work, fit_dir, choice), out,
-                                   cfg, doc_cal))  # fmt: skip
+                lambda out: _model(work / "resample",
+                                   _fit_svbrdf(work, fit_dir, choice, build=(out, lambda d: pr(
+                                       lt_path, work / "cluster", d,
+                                       replace(cfg.project, pfa=False), say))),
+                                   out, cfg, doc_cal))  # fmt: skip
         p_rep = cfg.report.asdict()
         k_rep = _key("report", p_rep, k_mo, up, k_ho if heldout else None)
         truth = None if photometric else doc.parent / "truth"
@@ -576,6 +579,8 @@ LOCK = ".lock"
 #: The normals stage's subdirectory holding the robust fit's first step, the plain fit
 #: (the held-out stage's NF0; the model is built from it where it predicts best).
 PLAIN = "plain"
+#: The model stage's projection on the initial bases (stage P after a projection with PFA).
+INITIAL = "initial"
 
 
 def _pid_alive(pid: int) -> bool:
@@ -839,14 +844,26 @@ def _choose_stage(heldout, say):
     return stage
 
 
-def _fit_svbrdf(work, fit_dir, choice):
+def _fit_svbrdf(work, fit_dir, choice, build=None):
     """The SVBRDF the model is built from: the last stage's (``fit_dir``), or the stage
-    ``choice`` of :func:`lumitexel.heldout.select_stage` (recorded in its parameters)."""
+    ``choice`` of :func:`lumitexel.heldout.select_stage` (recorded in its parameters).
+
+    ``P`` where the project stage ran PFA (its bases are PFA's): the projection of every
+    lumitexel on the initial bases, which the model stage computes and keeps in
+    ``model/initial/`` (``build``: that stage's ``(output directory, projection into a
+    directory)``; without it, the kept one is read)."""
     last = SVBRDF.load(fit_dir)
     if choice is None:
         return last
     if choice == "C":
         sv = cluster_svbrdf(Clustering.load(work / "cluster"))
+    elif choice == "P" and SVBRDF.load(work / "project").parameters.get("pfa", True):
+        if build is not None:
+            out, project_into = build
+            project_into(out / INITIAL)
+            sv = SVBRDF.load(out / INITIAL)
+        else:
+            sv = SVBRDF.load(work / "model" / INITIAL)
     else:
         where = {"NF": work / "normals", "NF0": work / "normals" / PLAIN}
         sv = SVBRDF.load(where.get(choice, work / "project"))
