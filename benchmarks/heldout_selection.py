@@ -1,12 +1,14 @@
 """Held-out error per stage, and the model chosen by it vs. today's last-stage model.
 
-For each data set the stages (one BRDF, cluster BRDFs, projection after PFA, normal fit;
-``lumitexel.heldout.heldout_chain``) are fitted twice on two different validation splits
-(seeds 0 and 1 of ``lumitexel.validation.split_samples``: different held-out views or
-lights).  Split A chooses the model stage (``select_stage``, what ``reconstruct`` does);
-split B, whose held-out images the choice never saw, scores it: the printed "chosen on
-A, scored on B" is an honest held-out error of the selection, beside the last stage
-(today's model: NF) on the same split B.
+For each data set the stages (one BRDF, cluster BRDFs, projection on the initial bases
+and after PFA, normal fit; ``lumitexel.heldout.heldout_chain``) are fitted twice on two
+different validation splits (seeds 0 and 1 of ``lumitexel.validation.split_samples``:
+different held-out views or lights).  Split A chooses the model stage (``select_stage``,
+what ``reconstruct`` does); split B, whose held-out images the choice never saw, scores
+it: the printed "chosen on A, scored on B" is an honest held-out error of the selection,
+beside the last stage (the model without the selection: NF) on the same split B, and
+the stage split A chooses without P (before session 24 the held-out stage scored P
+only without PFA).
 
 Data sets (all made here or read from ../shared; the psmImages ones skip without it):
 - ``varying``: a synthetic spatially varying set (4 materials, drift 0.25, dust, smooth
@@ -81,8 +83,8 @@ def main():
     ap.add_argument("--sets", nargs="*", default=["varying", "studio", "psm-cat"])
     ap.add_argument("--stride", type=int, default=3, help="psmImages: every n-th mask pixel")
     args = ap.parse_args()
-    print("relative RMS, fitted / held out, per stage (1 one BRDF, C clusters, F after PFA, "
-          "NF normals)")  # fmt: skip
+    print("relative RMS, fitted / held out, per stage (1 one BRDF, C clusters, P initial "
+          "bases, F after PFA, NF normals, NF0 plain normal fit)")  # fmt: skip
     out = []
     for name in args.sets:
         if name.startswith("psm-") and not (ROOT / "lights.txt").is_file():
@@ -99,19 +101,23 @@ def main():
         a = heldout_chain(lt, opts, fraction=frac, seed=0)
         b = heldout_chain(lt, opts, fraction=frac, seed=1)
         chosen, _ = select_stage(a)
+        # the choice before the held-out stage scored P beside F (session 24)
+        before, _ = select_stage({"stages": [x for x in a["stages"] if x["stage"] != "P"]})
         score_b = {st["stage"]: st["heldout"]["relative_rms"] for st in b["stages"]}
         print(f"\n{name}: {lt.n_lumitexels} lumitexels, {lt.n_samples} samples "
               f"({time.perf_counter() - t0:.0f} s)")  # fmt: skip
         print(f"  split A (held out {a['split']['heldout_images']}): {table(a)}")
         print(f"  split B (held out {b['split']['heldout_images']}): {table(b)}")
         print(f"  chosen on A: {chosen}; scored on B: {score_b[chosen]:.2%} "
-              f"(today's last stage NF: {score_b['NF']:.2%}; best on B: "
-              f"{min(score_b, key=score_b.get)})")  # fmt: skip
-        out.append((name, chosen, score_b[chosen], score_b["NF"]))
-    print("\n| set | chosen stage | held-out rel. RMS, chosen | NF (today) | ratio |")
-    print("|---|---|---|---|---|")
-    for name, chosen, new, old in out:
-        print(f"| {name} | {chosen} | {new:.2%} | {old:.2%} | {new / old:.3f} |")
+              f"(without P: {before}, {score_b[before]:.2%}; the last stage NF: "
+              f"{score_b['NF']:.2%}; best on B: {min(score_b, key=score_b.get)})")  # fmt: skip
+        out.append((name, chosen, score_b[chosen], before, score_b[before], score_b["NF"]))
+    print("\n| set | chosen stage | held-out rel. RMS, chosen | chosen without P | NF | "
+          "ratio to NF |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
+    for name, chosen, new, before, was, last in out:
+        print(f"| {name} | {chosen} | {new:.2%} | {before} {was:.2%} | {last:.2%} | "
+              f"{new / last:.3f} |")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -20,7 +20,9 @@ Printed per object: the relative RMS ``sqrt(sum r^2 / sum obs^2)`` over the held
 samples of the Lambertian fit and of every stage (C cluster BRDFs, F projection, NF
 normal fit: the default model), and the ratio NF / Lambertian (target <= 0.95 on every
 object, aim 0.9).  ``--select`` also scores the stage a second, inner split of the
-ten training lights would choose (``select_stage``; the pipeline's ``--select-by-heldout``).
+ten training lights would choose (``select_stage``; the pipeline's ``--select-by-heldout``),
+and beside it the stage the same inner split chooses without P (the projection on the
+initial bases; before session 24 the held-out stage scored it only without PFA).
 
 Run:  .venv/bin/python benchmarks/psm_heldout.py [--objects cat gray horse rock]
       [--stride 2] [--seeds 0 1 2] [--select]
@@ -223,12 +225,15 @@ def main():
             held = {k: v["heldout"]["relative_rms"] for k, v in st.items()}
             line = " | ".join(f"{k} {st[k]['train']['relative_rms']:.2%} / {held[k]:.2%}"
                               for k in st)  # fmt: skip
-            chosen = None
+            chosen = before = None
             if args.select:
                 inner = heldout_chain(split_samples(lt, FRACTION, seed).train,
                                       ClusterOptions(materials=MATERIALS[obj]), opts, nopts,
                                       fraction=1 / 10, seed=seed + 1)  # fmt: skip
                 chosen = select_stage(inner)[0]
+                # the choice before the held-out stage scored P beside F (session 24)
+                inner["stages"] = [x for x in inner["stages"] if x["stage"] != "P"]
+                before = select_stage(inner)[0]
             dt = time.perf_counter() - t0
             ch = st["NF"].get("choices") or {}
             prior = (f"; prior {ch['cluster_prior']:g} {ch.get('prior_kind', '')}"
@@ -238,15 +243,19 @@ def main():
                 prior += f"; tint {t['mode']}" + (f" {t['prior']:g}" if t["mode"] != "off" else "")
             print(f"  {name:<5} fitted / held out: {line}; NF/Lambertian "
                   f"{held['NF'] / base:.3f}" + (f"; inner split picks {chosen}: "
-                  f"{held[chosen]:.2%} = {held[chosen] / base:.3f}x" if chosen else "")
+                  f"{held[chosen]:.2%} = {held[chosen] / base:.3f}x (without P: {before} "
+                  f"{held[before] / base:.3f}x)" if chosen else "")
                   + f"{prior} ({dt:.0f} s)")  # fmt: skip
-            rows.append((f"{obj} s{seed}", name, base, held, chosen))
-    print("\n| object | config | Lambertian PS | C | F | NF | NF / Lambertian | selected |")
-    print("|---|---|---|---|---|---|---|---|")
-    for obj, name, lam, held, chosen in rows:
+            rows.append((f"{obj} s{seed}", name, base, held, chosen, before))
+    print("\n| object | config | Lambertian PS | C | P | F | NF | NF / Lambertian | selected "
+          "| selected without P |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for obj, name, lam, held, chosen, before in rows:
         sel = f"{chosen} {held[chosen] / lam:.3f}x" if chosen else "-"
-        print(f"| {obj} | {name} | {lam:.2%} | {held['C']:.2%} | {held['F']:.2%} | "
-              f"{held['NF']:.2%} | {held['NF'] / lam:.3f} | {sel} |")  # fmt: skip
+        sel0 = f"{before} {held[before] / lam:.3f}x" if chosen else "-"
+        p = f"{held['P']:.2%}" if "P" in held else "-"
+        print(f"| {obj} | {name} | {lam:.2%} | {held['C']:.2%} | {p} | {held['F']:.2%} | "
+              f"{held['NF']:.2%} | {held['NF'] / lam:.3f} | {sel} | {sel0} |")  # fmt: skip
 
 
 if __name__ == "__main__":

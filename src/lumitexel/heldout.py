@@ -17,10 +17,12 @@ stage     prediction of a held-out sample of lumitexel ``i``
 ``NF``    ``i``'s blend after the normal fit (§9), under ``i``'s fitted normal
 ========  ==========================================================================
 
-(``P`` is reported only when PFA is off: with PFA the final weights are of the optimized
-bases.)  A stage that lowers the training error but raises the held-out one overfits: the
-report shows both columns side by side, so a user sees where generalization is lost, and
-:func:`select_stage` picks the stage whose model predicts the held-out images best (the
+(With PFA on, the default, ``P`` is a projection of its own: the same options without
+PFA, its cluster prior validated anew.  PFA fits the bases to the training samples, and
+on sparse captures that can lose more on new views than it gains: ``P`` is then the
+better model.)  A stage that lowers the training error but raises the held-out one
+overfits: the report shows both columns side by side, so a user sees where generalization
+is lost, and :func:`select_stage` picks the stage whose model predicts the held-out images best (the
 pipeline then builds the model from that stage of the fit on all samples).
 Held-out samples of lumitexels that kept no training sample are predicted by no model
 and are counted, not scored.
