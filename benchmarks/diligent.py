@@ -44,12 +44,15 @@ disagreed by a factor of two, docs/projection.md).
 ``--stride K`` keeps the pixels with ``row % K == 0`` and ``column % K == 0`` (K^2 fewer)
 for quick runs; ``--robust``, ``--shadows`` and ``--min-code`` select the robust fit, the
 cast shadows of the integrated depth and the dark-sample handling (docs/robust-fitting.md).
+``--light-tilt S`` scales every light's x and y by ``S`` (then unit length): a diagnostic
+of the calibration (docs/photometric-stereo.md: a 6-8 % tilt lowers the ball's and pot1's
+angular errors, while neither the held-out lights nor the fit's residual prefer it).
 
 Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
       [--folders PATH ...] [--robust off|cauchy|tukey] [--shadows] [--min-code K]
       [--subset-samples N] [--quantization auto round floor]
       [--robust-clustering auto warm fresh] [--heldout-seeds 0 1 2] [--heldout-first 3 5 7]
-      [--no-heldout] [--budget]
+      [--no-heldout] [--budget] [--light-tilt S]
 
 ``--budget`` splits each object's held-out error: by the observed brightness (below the
 median ... the brightest 1 %: our share of the squared error, Lambertian's, and our sum
@@ -146,6 +149,10 @@ def error_budget(pred, lam, obs, shadowed):
 def run_object(folder, args, quantization="auto", normal_options=None):
     t0 = time.perf_counter()
     ps = subsample(load_photometric_stereo(folder, quantization=quantization), args.stride)
+    if args.light_tilt != 1.0:  # the lights' lateral components scaled, renormalized
+        lights = ps.lights.copy()
+        lights[:, :2] *= args.light_tilt
+        ps.lights = lights / np.linalg.norm(lights, axis=1, keepdims=True)
     if ps.normals is None:
         raise SystemExit(f"{folder}: no Normal_gt.mat / normal.txt")
     with warnings.catch_warnings():
@@ -305,6 +312,10 @@ def main():
     ap.add_argument("--project-set", action="append", default=[], metavar="KEY=VALUE",
                     help="a ProjectOptions field of every run's projections, e.g. "
                     "pfa_samples=500000 (as --set; repeatable)")  # fmt: skip
+    ap.add_argument("--light-tilt", type=float, default=1.0, metavar="S",
+                    help="scale the lights' x and y components by S (then unit length): "
+                    "their angles from the view axis tan-scaled by S (default 1: the "
+                    "calibration as given)")  # fmt: skip
     ap.add_argument("--no-heldout", action="store_true")
     ap.add_argument("--heldout-seeds", type=int, nargs="+", default=None,
                     help="run the held-out fit once per clustering seed and report the mean "
