@@ -27,8 +27,9 @@ are compared in one run: the way of reading the 8-bit codes
 rounds' clustering (``NormalOptions.robust_clustering``; ``auto`` warm-starts on these
 single-view sets, ``fresh`` clusters from scratch as before).
 
-``--set KEY=VALUE`` (a ``NormalOptions`` field) and ``--project-set KEY=VALUE`` (a
-``ProjectOptions`` field, e.g. ``pfa_samples=500000``) change every run's fit, for
+``--set KEY=VALUE`` (a ``NormalOptions`` field), ``--project-set KEY=VALUE`` (a
+``ProjectOptions`` field, e.g. ``pfa_samples=500000``) and ``--cluster-set KEY=VALUE`` (a
+``ClusterOptions`` field, e.g. ``lobes=2``) change every run's fit, for
 comparing a setting against the defaults in two runs.
 
 ``--heldout-seeds S ...`` fits the held-out model once per clustering seed and reports the
@@ -312,6 +313,9 @@ def main():
     ap.add_argument("--project-set", action="append", default=[], metavar="KEY=VALUE",
                     help="a ProjectOptions field of every run's projections, e.g. "
                     "pfa_samples=500000 (as --set; repeatable)")  # fmt: skip
+    ap.add_argument("--cluster-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a ClusterOptions field of every run's clustering, e.g. lobes=2 "
+                    "(as --set; repeatable)")  # fmt: skip
     ap.add_argument("--light-tilt", type=float, default=1.0, metavar="S",
                     help="scale the lights' x and y components by S (then unit length): "
                     "their angles from the view axis tan-scaled by S (default 1: the "
@@ -340,6 +344,7 @@ def main():
     args.co = {"weighting": args.weighting} if args.weighting else {}
     if args.subset_samples is not None:
         args.co["subset_samples"] = args.subset_samples
+    args.co.update(parse_set(t) for t in args.cluster_set)
     args.co = args.co or None
     args.po = {"validation_pfa": True} if args.validation_pfa else {}
     args.po.update(parse_set(t) for t in args.project_set)
