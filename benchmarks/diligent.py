@@ -53,7 +53,7 @@ Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
       [--folders PATH ...] [--robust off|cauchy|tukey] [--shadows] [--min-code K]
       [--subset-samples N] [--quantization auto round floor]
       [--robust-clustering auto warm fresh] [--heldout-seeds 0 1 2] [--heldout-first 3 5 7]
-      [--no-heldout] [--budget] [--light-tilt S]
+      [--no-heldout] [--budget] [--light-tilt S] [--cluster-set KEY=VALUE]
 
 ``--budget`` splits each object's held-out error: by the observed brightness (below the
 median ... the brightest 1 %: our share of the squared error, Lambertian's, and our sum
@@ -333,6 +333,8 @@ def main():
                     "brightness and by the cast shadows of the training fit's height "
                     "field")  # fmt: skip
     args = ap.parse_args()
+    if not args.light_tilt > 0:
+        raise SystemExit(f"--light-tilt must be positive, got {args.light_tilt}")
     extra = dict(parse_set(t) for t in args.set)
     if args.round_pfa is not None:
         extra["round_pfa_lumitexels"] = args.round_pfa
