@@ -54,6 +54,13 @@ Run:  .venv/bin/python benchmarks/diligent.py [--stride 1] [--objects cat pot1]
       [--subset-samples N] [--quantization auto round floor]
       [--robust-clustering auto warm fresh] [--heldout-seeds 0 1 2] [--heldout-first 3 5 7]
       [--no-heldout] [--budget] [--light-tilt S] [--cluster-set KEY=VALUE]
+      [--select]
+
+``--select`` adds the model ``lumitexel reconstruct`` builds: every stage of the held-out
+chain (one BRDF, cluster BRDFs, projection on the initial bases and after PFA, normals,
+the plain normal fit) fitted on the 84 training lights and scored on the 12 held-out
+ones, over Lambertian's held-out error, and the stage an inner split of the training
+lights (20 %, seed 0, as the pipeline's held-out stage) chooses.
 
 ``--budget`` splits each object's held-out error: by the observed brightness (below the
 median ... the brightest 1 %: our share of the squared error, Lambertian's, and our sum
@@ -74,9 +81,11 @@ from _cli import parse_set
 
 from lumitexel.baselines import woodham
 from lumitexel.depth import cast_shadows
-from lumitexel.options import NormalOptions
+from lumitexel.heldout import heldout_chain, select_stage
+from lumitexel.options import ClusterOptions, NormalOptions, ProjectOptions
 from lumitexel.photometric import load_photometric_stereo, photometric_lumitexels
 from lumitexel.robust import fit_photometric, predict_samples
+from lumitexel.validation import split_samples
 
 ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "DiLiGenT"
 OBJECTS = ("ball", "cat", "pot1", "goblet", "reading")
@@ -210,8 +219,29 @@ def run_object(folder, args, quantization="auto", normal_options=None):
                  e["held_ours"] / e["held_ls"], e["held_ours_mae"] / e["held_ls_mae"])
                 for (f, sd), e in zip(runs, each, strict=True)
             ]  # fmt: skip
+    if args.select and "held_ls" in res:
+        res["select"] = _selection(lt, args, no, res["held_ls"])
     res["t_total"] = time.perf_counter() - t0
     return res
+
+
+def _selection(lt, args, no, held_ls):
+    """The model ``lumitexel reconstruct`` would build (``--select``): every stage of the
+    held-out chain (``heldout_chain``) fitted on the training lights and scored on the
+    benchmark's held-out ones, over Lambertian's held-out relative RMS ``held_ls``, and
+    the stage an inner split of the training lights chooses (the pipeline's held-out
+    stage: 20 % of them, seed 0; ``select_stage``)."""
+    lights = np.arange(int(HELDOUT[0]), int(lt.image.max()) + 1, 8)
+    co = ClusterOptions(materials=args.materials, **(args.co or {}))
+    po = ProjectOptions(**(args.po or {}))
+    nf = NormalOptions.resolve(no, {"robust": args.robust, "robust_rounds": 2,
+                               "robust_shadows": args.shadows})  # fmt: skip
+    outer = heldout_chain(lt, co, po, nf, images=lights)
+    inner = heldout_chain(split_samples(lt, images=lights).train, co, po, nf)
+    chosen, _ = select_stage(inner)
+    ratios = {st["stage"]: st["heldout"]["relative_rms"] / held_ls for st in outer["stages"]}
+    inner_rms = {st["stage"]: st["heldout"]["relative_rms"] for st in inner["stages"]}
+    return {"ratios": ratios, "chosen": chosen, "inner": inner_rms}
 
 
 def _tint(sv) -> str:
@@ -321,6 +351,10 @@ def main():
                     "their angles from the view axis tan-scaled by S (default 1: the "
                     "calibration as given)")  # fmt: skip
     ap.add_argument("--no-heldout", action="store_true")
+    ap.add_argument("--select", action="store_true",
+                    help="also every stage of the held-out chain on the held-out lights, "
+                    "and the stage reconstruct's held-out stage (an inner split of the "
+                    "training lights) chooses: the model reconstruct builds")  # fmt: skip
     ap.add_argument("--heldout-seeds", type=int, nargs="+", default=None,
                     help="run the held-out fit once per clustering seed and report the mean "
                     "ratios and each seed's (the ball's RMS ratio moves 0.78-1.10 with the "
@@ -398,6 +432,13 @@ def main():
                 [r["held_ours_mae"] / r["held_ls_mae"] for r in res])  # fmt: skip
             row(f"held-out rel. RMS, ours without the tint / Lambertian{tag(run)}",
                 [r["held_untinted"] / r["held_ls"] for r in res])  # fmt: skip
+        if all("select" in r for r in res):
+            for stage in res[0]["select"]["ratios"]:
+                row(f"held-out rel. RMS / Lambertian, stage {stage}{tag(run)}",
+                    [r["select"]["ratios"].get(stage) for r in res])  # fmt: skip
+            row(f"held-out rel. RMS / Lambertian, the stage the inner split chooses "
+                f"({', '.join(r['select']['chosen'] for r in res)}){tag(run)}",
+                [r["select"]["ratios"][r["select"]["chosen"]] for r in res])  # fmt: skip
 
 
 def object_line(r, run):
@@ -416,6 +457,12 @@ def object_line(r, run):
                  f"{r['held_ours_mae'] / r['held_ls_mae']:.3f}; without the tint: RMS ratio "
                  f"{r['held_untinted'] / r['held_ls']:.3f}, MAE ratio "
                  f"{r['held_untinted_mae'] / r['held_ls_mae']:.3f}")  # fmt: skip
+    if "select" in r:
+        sel = r["select"]
+        line += ("; stages over Lambertian (held-out lights) " + ", ".join(
+            f"{k} {v:.3f}" for k, v in sel["ratios"].items()) + f"; the inner split chooses "
+            f"{sel['chosen']} (its held-out RMS " + ", ".join(
+            f"{k} {v:.4f}" for k, v in sel["inner"].items()) + ")")  # fmt: skip
     if "budget" in r:
         b = r["budget"]
         bands = ", ".join(f"{k} {v[0]:.2f}/{v[1]:.2f}/{v[2]:.2f}"

@@ -170,3 +170,16 @@ def test_cluster_svbrdf_predicts_the_cluster_brdfs():
     sv = cluster_svbrdf(clus, {"C": 1.0})
     assert sv.basis_size == 1 and sv.rms == {"C": 1.0}
     assert sv.rms_error(lt) == pytest.approx(rms_error(lt, clus.brdfs, clus.labels), rel=1e-9)
+
+
+def test_given_held_out_images_give_the_seeded_splits_chain():
+    """``images``: the chain of a split given by its image ids is the chain of the
+    seeded split that holds out the same images, measure for measure."""
+    lt, _ = _set(0.05, seed=4, n=400)
+    r = heldout_chain(lt, CL, PR, normals=False, seed=5)
+    held = list(r["split"]["heldout_images"])
+    g = heldout_chain(lt, CL, PR, normals=False, images=held[::-1])
+    assert list(g["split"]["heldout_images"]) == held
+    assert [st["stage"] for st in g["stages"]] == [st["stage"] for st in r["stages"]]
+    for a, b in zip(g["stages"], r["stages"], strict=True):
+        assert a["heldout"] == b["heldout"] and a["train"] == b["train"]

@@ -74,3 +74,25 @@ def test_split_checks():
                         up[:1], up, up, np.full((4, 3), 0.2, np.float32))  # fmt: skip
     with pytest.raises(InputError, match="same light-view angle"):
         split_samples(same, 0.2, by="angle")
+
+
+def test_given_images_are_held_out_whole():
+    """``images``: exactly those ids are held out (sorted, duplicates once), whatever
+    ``fraction`` and ``seed`` say; the masks are the ids' samples and the rest."""
+    lt = _multi_view()
+    split = split_samples(lt, 0.9, seed=11, images=[5, 2, 5])
+    np.testing.assert_array_equal(split.heldout_images, [2, 5])
+    np.testing.assert_array_equal(split.validation_mask, np.isin(lt.image, [2, 5]))
+    np.testing.assert_array_equal(split.train_mask, ~np.isin(lt.image, [2, 5]))
+    np.testing.assert_array_equal(split.train.reflectance, lt.reflectance[split.train_mask])
+
+
+def test_given_images_checks():
+    lt = _multi_view(n=50)
+    with pytest.raises(InputError, match=r"image id\(s\) \[9\] not in the set"):
+        split_samples(lt, images=[1, 9])
+    with pytest.raises(InputError, match="at least one must be kept"):
+        split_samples(lt, images=list(range(8)))
+    for bad in ([], [1.5], [[1, 2]]):
+        with pytest.raises(InputError, match="non-empty list of image ids"):
+            split_samples(lt, images=bad)

@@ -140,6 +140,7 @@ def heldout_chain(
     fraction: float = 0.2,
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
+    images=None,
 ) -> dict:
     """Fit the stages on a training split and measure each on the held-out images.
 
@@ -156,6 +157,9 @@ def heldout_chain(
     seed : int
         Seed of the split.
     progress : callable, optional
+    images : (k,) int, optional
+        The image ids to hold out instead of a seeded draw
+        (:func:`lumitexel.validation.split_samples`).
 
     Returns
     -------
@@ -173,7 +177,7 @@ def heldout_chain(
         lumitexel.
     """
     t0 = time.perf_counter()
-    split = split_samples(lumitexels, fraction, seed)
+    split = split_samples(lumitexels, fraction, seed, images=images)
     return heldout_with(SplitOps(split), cluster_options, project_options, normal_options,
                         normals=normals, fraction=fraction, seed=seed, progress=progress,
                         t0=t0)  # fmt: skip

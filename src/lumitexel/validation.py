@@ -77,7 +77,7 @@ def sample_subset(lumitexels: LumitexelSet, mask) -> tuple[LumitexelSet, np.ndar
 
 
 def split_samples(lumitexels: LumitexelSet, fraction: float = 0.2, seed: int = 0,
-                  by: str = "images") -> Split:  # fmt: skip
+                  by: str = "images", images=None) -> Split:  # fmt: skip
     """Hold out whole images (views, or lights of a single-view set) for validation, or
     the samples of the widest light-view angles (``by="angle"``).
 
@@ -92,6 +92,11 @@ def split_samples(lumitexels: LumitexelSet, fraction: float = 0.2, seed: int = 0
     seed : int
         The draw of the images (unused by the angle split, which draws nothing).
     by : {"images", "angle"}
+    images : (k,) int, optional
+        With ``by="images"``: the image ids to hold out, instead of a draw of
+        ``fraction`` of them (``fraction`` and ``seed`` are then unused; e.g. a
+        benchmark's fixed held-out lights).  Each must be an image of the set, and at
+        least one image must be kept.
 
     Returns
     -------
@@ -108,7 +113,8 @@ def split_samples(lumitexels: LumitexelSet, fraction: float = 0.2, seed: int = 0
     elif by == "images":
         if lt.image is None:
             raise InputError("split_samples: the lumitexel set has no per-sample image ids")
-        held = heldout_images(np.unique(lt.image), fraction, seed)
+        held = (heldout_images(np.unique(lt.image), fraction, seed) if images is None
+                else _given_images(np.unique(lt.image), images))  # fmt: skip
         val_mask = np.isin(lt.image, held)
     else:
         raise InputError(f"split_samples: by must be 'images' or 'angle', got {by!r}")
@@ -143,6 +149,25 @@ def _widest_angles(lt: LumitexelSet, fraction: float) -> tuple[np.ndarray, float
         raise InputError("split_samples: every sample has the same light-view angle; "
                          "nothing to hold out by angle")  # fmt: skip
     return mask, threshold
+
+
+def _given_images(images, held) -> np.ndarray:
+    """The sorted distinct ids of ``held`` after the checks of :func:`split_samples`'s
+    ``images``: integers, each one of the set's distinct ``images``, not all of them."""
+    arr = np.asarray(held)
+    if arr.ndim != 1 or arr.size == 0 or not np.issubdtype(arr.dtype, np.integer):
+        raise InputError("split_samples: images must be a non-empty list of image ids "
+                         f"(integers), got {held!r}")  # fmt: skip
+    out = np.unique(arr.astype(np.int64))
+    missing = np.setdiff1d(out, images)
+    if missing.size:
+        raise InputError(f"split_samples: image id(s) {missing.tolist()} not in the set "
+                         f"(its images: {images.min()}..{images.max()}, {images.size} of "
+                         "them)")  # fmt: skip
+    if out.size >= images.size:
+        raise InputError(f"split_samples: images holds out all {images.size} images; at "
+                         "least one must be kept")  # fmt: skip
+    return out
 
 
 def heldout_images(images, fraction: float, seed: int) -> np.ndarray:
