@@ -180,6 +180,7 @@ def test_given_held_out_images_give_the_seeded_splits_chain():
     held = list(r["split"]["heldout_images"])
     g = heldout_chain(lt, CL, PR, normals=False, images=held[::-1])
     assert list(g["split"]["heldout_images"]) == held
+    assert g["split"]["given"] and "given" not in r["split"]
     assert [st["stage"] for st in g["stages"]] == [st["stage"] for st in r["stages"]]
     for a, b in zip(g["stages"], r["stages"], strict=True):
         assert a["heldout"] == b["heldout"] and a["train"] == b["train"]

@@ -178,9 +178,12 @@ def heldout_chain(
     """
     t0 = time.perf_counter()
     split = split_samples(lumitexels, fraction, seed, images=images)
-    return heldout_with(SplitOps(split), cluster_options, project_options, normal_options,
-                        normals=normals, fraction=fraction, seed=seed, progress=progress,
-                        t0=t0)  # fmt: skip
+    out = heldout_with(SplitOps(split), cluster_options, project_options, normal_options,
+                       normals=normals, fraction=fraction, seed=seed, progress=progress,
+                       t0=t0)  # fmt: skip
+    if images is not None:  # no draw: the fraction and seed were not used
+        out["split"]["given"] = True
+    return out
 
 
 class SplitOps:
