@@ -228,10 +228,12 @@ def run_object(folder, args, quantization="auto", normal_options=None):
 def _selection(lt, args, no, held_ls):
     """The model ``lumitexel reconstruct`` would build (``--select``): every stage of the
     held-out chain (``heldout_chain``) fitted on the training lights and scored on the
-    benchmark's held-out ones, over Lambertian's held-out relative RMS ``held_ls``, and
+    benchmark's held-out ones (every 8th from the first ``--heldout-first``), over
+    Lambertian's held-out relative RMS ``held_ls`` (of the same lights), and
     the stage an inner split of the training lights chooses (the pipeline's held-out
     stage: 20 % of them, seed 0; ``select_stage``)."""
-    lights = np.arange(int(HELDOUT[0]), int(lt.image.max()) + 1, 8)
+    first = args.heldout_first[0] if args.heldout_first else int(HELDOUT[0])
+    lights = np.arange(first, int(lt.image.max()) + 1, 8)
     co = ClusterOptions(materials=args.materials, **(args.co or {}))
     po = ProjectOptions(**(args.po or {}))
     nf = NormalOptions.resolve(no, {"robust": args.robust, "robust_rounds": 2,
