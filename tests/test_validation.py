@@ -93,6 +93,8 @@ def test_given_images_checks():
         split_samples(lt, images=[1, 9])
     with pytest.raises(InputError, match="at least one must be kept"):
         split_samples(lt, images=list(range(8)))
+    with pytest.raises(InputError, match="with by='images', not 'angle'"):
+        split_samples(lt, by="angle", images=[1])
     for bad in ([], [1.5], [[1, 2]]):
         with pytest.raises(InputError, match="non-empty list of image ids"):
             split_samples(lt, images=bad)

@@ -21,9 +21,10 @@ stage     prediction of a held-out sample of lumitexel ``i``
 PFA, its cluster prior validated anew.  PFA fits the bases to the training samples, and
 on sparse captures that can lose more on new views than it gains: ``P`` is then the
 better model.)  A stage that lowers the training error but raises the held-out one
-overfits: the report shows both columns side by side, so a user sees where generalization
-is lost, and :func:`select_stage` picks the stage whose model predicts the held-out images best (the
-pipeline then builds the model from that stage of the fit on all samples).
+overfits: the report shows both columns side by side, so a user sees where
+generalization is lost, and :func:`select_stage` picks the stage whose model predicts
+the held-out images best (the pipeline then builds the model from that stage of the fit
+on all samples).
 Held-out samples of lumitexels that kept no training sample are predicted by no model
 and are counted, not scored.
 

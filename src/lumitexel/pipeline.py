@@ -857,16 +857,17 @@ def _fit_svbrdf(work, fit_dir, choice, build=None):
         return last
     if choice == "C":
         sv = cluster_svbrdf(Clustering.load(work / "cluster"))
-    elif choice == "P" and SVBRDF.load(work / "project").parameters.get("pfa", True):
-        if build is not None:
-            out, project_into = build
-            project_into(out / INITIAL)
-            sv = SVBRDF.load(out / INITIAL)
-        else:
-            sv = SVBRDF.load(work / "model" / INITIAL)
-    else:
-        where = {"NF": work / "normals", "NF0": work / "normals" / PLAIN}
-        sv = SVBRDF.load(where.get(choice, work / "project"))
+    elif choice in ("NF", "NF0"):
+        sv = SVBRDF.load(work / "normals" / ("" if choice == "NF" else PLAIN))
+    else:  # P or F: the project stage's, unless P is the initial bases of a PFA run
+        sv = SVBRDF.load(work / "project")
+        if choice == "P" and sv.parameters.get("pfa", True):
+            if build is not None:
+                out, project_into = build
+                project_into(out / INITIAL)
+                sv = SVBRDF.load(out / INITIAL)
+            else:
+                sv = SVBRDF.load(work / "model" / INITIAL)
     # the error chain stays that of every stage run (Table II), whichever the model uses
     sv.rms = dict(last.rms)
     sv.parameters = {**sv.parameters, "model_stage": choice}

@@ -106,6 +106,8 @@ def split_samples(lumitexels: LumitexelSet, fraction: float = 0.2, seed: int = 0
     if not 0.0 < fraction < 1.0:
         raise InputError(f"split_samples: fraction must be in (0, 1), got {fraction!r}")
     max_cos = None
+    if images is not None and by != "images":
+        raise InputError(f"split_samples: images are held out with by='images', not {by!r}")
     if by == "angle":
         val_mask, max_cos = _widest_angles(lt, fraction)
         held = (np.array([], dtype=np.int64) if lt.image is None
