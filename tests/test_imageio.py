@@ -137,10 +137,27 @@ def test_dequantize_truncated_codes_is_the_mean_of_each_codes_interval():
     np.testing.assert_array_equal(dequantize(img, 8, "round"), img)
     f32 = np.array([[[0.3, 0.2, 0.1]]], np.float32)
     np.testing.assert_array_equal(dequantize(f32, 32, "floor"), f32)  # a float image
-    v = np.array([[[0, 1, 65535]]]) / 65535.0
-    np.testing.assert_allclose(dequantize(v, 16, "floor")[0, 0], [0, 1.5 / 65536, 65535.5 / 65536])
+    # a zero channel of a lit pixel is half a code; a black pixel stays black
+    v = np.array([[[0, 1, 65535], [0, 0, 0]]]) / 65535.0
+    want = [[0.5 / 65536, 1.5 / 65536, 65535.5 / 65536], [0, 0, 0]]
+    np.testing.assert_allclose(dequantize(v, 16, "floor")[0], want)
     with pytest.raises(InputError, match="quantization must be one of round, floor"):
         dequantize(img, 8, "ceil")
+
+
+def test_dequantize_reads_a_dark_channel_of_a_lit_pixel_without_bias():
+    # a red surface: 16-bit blue values 0 .. 255 (code 0 after the shift) beside a bright
+    # red; the truth is the 16-bit value, the reading's bias over those pixels must be a
+    # small fraction of a code (reading the zero channel as 0: low by half a code)
+    rng = np.random.default_rng(3)
+    v16 = np.stack([rng.integers(20000, 60000, 4000), rng.integers(256, 3000, 4000),
+                    rng.integers(0, 256, 4000)], axis=1)[None]  # fmt: skip
+    img = ((v16 >> 8) / 255.0).astype(np.float32)
+    out = dequantize(img, 8, "floor").astype(np.float64)
+    code = 1.0 / 256.0
+    bias = np.mean(out[0, :, 2] - v16[0, :, 2] / 65535.0) / code
+    assert abs(bias) < 0.05  # sampling error of 4000 uniform values: ~0.005 codes
+    assert np.mean(0.0 - v16[0, :, 2] / 65535.0) / code < -0.45  # what a 0 would be
 
 
 def test_write_png_is_rgb_for_pillow(tmp_path):

@@ -460,12 +460,16 @@ def dequantize(img, bit_depth: int, quantization: str = "round") -> np.ndarray:
         ``[c, c + 1) / 2^b``, whose mean ``(c + 1/2) / 2^b`` is returned.  Reading such an
         image as ``c / (2^b - 1)`` biases every value low by half a code: 5 % at code 10,
         so dark samples (grazing light) pull photometric-stereo normals towards the
-        brighter lights.  Code 0 stays 0 (below one code: mostly shadow, left out as
-        black by the photometric loaders).
+        brighter lights.  A black pixel (code 0 in every channel) stays 0: below one
+        code, mostly shadow, left out as black by the photometric loaders.  A zero
+        channel of a pixel that is lit in another channel is a value below one code
+        like any other, and reads as half a code: as 0 it would be low by half a code
+        (a red surface's blue channel under grazing light).
 
     Returns
     -------
     (H, W, 3) float32
+        (an (H, W) gray image: each pixel its own channel, code 0 black)
     """
     if quantization not in QUANTIZATIONS:
         raise InputError(
@@ -475,7 +479,8 @@ def dequantize(img, bit_depth: int, quantization: str = "round") -> np.ndarray:
         return np.asarray(img, dtype=np.float32)
     top = 2.0 ** int(bit_depth)
     code = np.rint(np.asarray(img, dtype=np.float64) * (top - 1.0))
-    return np.where(code > 0.0, (code + 0.5) / top, 0.0).astype(np.float32)
+    lit = code > 0.0 if code.ndim < 3 else np.max(code, axis=-1, keepdims=True) > 0.0
+    return np.where(lit, (code + 0.5) / top, 0.0).astype(np.float32)
 
 
 def write_png(path, img) -> Path:
