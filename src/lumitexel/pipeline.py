@@ -674,7 +674,11 @@ def _refine(doc, out, cfg, say):
         lt, summary = _resample_set(doc, rd / "resample", cfg.resample, say, mesh_path)
         lt_path = rd / "resample" / "lumitexels.npz"
         _cluster(lt_path, rd / "cluster", cfg.cluster, say)
-        _project(lt_path, rd / "cluster", rd / "project", cfg.project, say)
+        # the plain fit reads the projection's bases and weights, not its error chain
+        # (the one-BRDF fit, the initial projection and four RMS passes: about 2 s of
+        # the demo's refine stage; the normals the same bit for bit)
+        pr = cfg.project if opts.first_fit == "full" else replace(cfg.project, error_chain=False)
+        _project(lt_path, rd / "cluster", rd / "project", pr, say)
         if opts.first_fit == "full":
             _normals(lt_path, rd / "project", rd / "cluster", rd / "normals", cfg.normal_fit,
                      say)  # fmt: skip
