@@ -174,18 +174,30 @@ def run_object(folder, args, quantization="auto", normal_options=None):
     # (a) least squares Lambertian on every light
     n_ls, _, _ = woodham(flat)
     e_ls = angular(n_ls, gt_flat[pixel_of(flat, shape)])
-    # (b) ours, every light in the fit
-    t = time.perf_counter()
+    # (b) ours, every light in the fit (once per --fit-seeds clustering seed: the first
+    # seed's fit is the object's row, the others give the spread of one fit)
     no = args.no if normal_options is None else normal_options
-    sv, info = fit_photometric(lt, args.materials, robust=args.robust, normal_options=no,
-                               shadows=args.shadows, cluster_options=args.co,
-                               project_options=args.po)  # fmt: skip
-    t_fit = time.perf_counter() - t
-    e_ours = angular(sv.normals.astype(np.float64), gt_flat[pixel_of(lt, shape)])
+    fits = []
+    for seed in args.fit_seeds or [None]:
+        co = dict(args.co or {}, **({} if seed is None else {"seed": seed}))
+        t = time.perf_counter()
+        sv_k, info_k = fit_photometric(lt, args.materials, robust=args.robust,
+                                       normal_options=no, shadows=args.shadows,
+                                       cluster_options=co or None,
+                                       project_options=args.po)  # fmt: skip
+        t_k = time.perf_counter() - t
+        e_k = angular(sv_k.normals.astype(np.float64), gt_flat[pixel_of(lt, shape)])
+        first = not fits  # only the first fit's SVBRDF is kept
+        fits.append((sv_k if first else None, info_k if first else None, t_k, e_k))
+        del sv_k, info_k
+    sv, info, t_fit, e_ours = fits[0]
     res = {"name": ps.name, "pixels": lt.n_lumitexels, "ls": e_ls, "ours": e_ours,
            "t_fit": t_fit, "info": info, "quantization": ps.quantization,
            "incidence": [sv.parameters.get("lobe_incidence")],
            "tint": [_tint(sv)], "coupling": [_coupling(sv)]}  # fmt: skip
+    if len(fits) > 1:
+        res["fit_seeds"] = [(sd, float(f[3].mean())) for sd, f in
+                            zip(args.fit_seeds, fits, strict=True)]  # fmt: skip
     if not args.no_heldout:
         seeds = args.heldout_seeds or [None]
         firsts = args.heldout_first or [int(HELDOUT[0])]
@@ -361,6 +373,12 @@ def main():
                     help="run the held-out fit once per clustering seed and report the mean "
                     "ratios and each seed's (the ball's RMS ratio moves 0.78-1.10 with the "
                     "seed alone; default: one fit, the library's seed)")  # fmt: skip
+    ap.add_argument("--fit-seeds", type=int, nargs="+", default=None, metavar="S",
+                    help="fit every light once per clustering seed S and print the mean and "
+                    "spread of the mean angular error over them beside the first seed's "
+                    "row (one fit's figure moves by several tenths of a degree with the "
+                    "seed alone: docs/projection.md; default: one fit, the library's "
+                    "seed)")  # fmt: skip
     ap.add_argument("--heldout-first", type=int, nargs="+", default=None, metavar="K",
                     help="hold out every 8th light from K (default 3: the issue's split), "
                     "once per K given: the held-out fits over several light splits (with "
@@ -423,6 +441,16 @@ def main():
         row(f"least squares (measured here{tag(run)})", [r["ls"].mean() for r in res])
         row(f"**ours**{tag(run)}", [r["ours"].mean() for r in res])
         row(f"ours, median{tag(run)}", [float(np.median(r["ours"])) for r in res])
+        if all("fit_seeds" in r for r in res):
+            seeds = " ".join(str(sd) for sd, _ in res[0]["fit_seeds"])
+            row(f"ours, mean over clustering seeds {seeds}{tag(run)}",
+                [np.mean([m for _, m in r["fit_seeds"]]) for r in res])  # fmt: skip
+            row(f"ours, standard deviation over the seeds{tag(run)}",
+                [np.std([m for _, m in r["fit_seeds"]], ddof=1) for r in res])  # fmt: skip
+            row(f"ours, least over the seeds{tag(run)}",
+                [min(m for _, m in r["fit_seeds"]) for r in res])  # fmt: skip
+            row(f"ours, largest over the seeds{tag(run)}",
+                [max(m for _, m in r["fit_seeds"]) for r in res])  # fmt: skip
     for label, vals in PUBLISHED.items():
         pub = dict(zip(OBJECTS, vals, strict=True))
         row(f"{label} (published, 16-bit)", [pub.get(n) for n in names])
@@ -448,6 +476,10 @@ def object_line(r, run):
     line = (f"{r['name']} ({run}): {r['pixels']} pixels; Lambertian "
             f"mean {r['ls'].mean():.2f} median {np.median(r['ls']):.2f}; ours mean "
             f"{r['ours'].mean():.2f} median {np.median(r['ours']):.2f} deg")  # fmt: skip
+    if "fit_seeds" in r:
+        line += "; ours mean per clustering seed: " + ", ".join(
+            f"{sd}: {m:.2f}" for sd, m in r["fit_seeds"]
+        )
     if "held_seeds" in r:
         line += "; held-out ratios per seed (RMS / MAE): " + ", ".join(
             f"{sd}: {a:.3f} / {b:.3f}" for sd, a, b in r["held_seeds"]
