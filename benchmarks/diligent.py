@@ -182,6 +182,7 @@ def run_object(folder, args, quantization="auto", normal_options=None):
         co = dict(args.co or {}, **({} if seed is None else {"seed": seed}))
         t = time.perf_counter()
         sv_k, info_k = fit_photometric(lt, args.materials, robust=args.robust,
+                                       rounds=args.robust_rounds,
                                        normal_options=no, shadows=args.shadows,
                                        cluster_options=co or None,
                                        project_options=args.po)  # fmt: skip
@@ -208,6 +209,7 @@ def run_object(folder, args, quantization="auto", normal_options=None):
             train, tr_idx = lt.select_samples(~np.isin(lt.image, lights))
             co = dict(args.co or {}, **({} if seed is None else {"seed": seed}))
             sv_tr, _ = fit_photometric(train, args.materials, robust=args.robust,
+                                       rounds=args.robust_rounds,
                                        normal_options=no, shadows=args.shadows,
                                        cluster_options=co or None,
                                        project_options=args.po)  # fmt: skip
@@ -248,7 +250,7 @@ def _selection(lt, args, no, held_ls):
     lights = np.arange(first, int(lt.image.max()) + 1, 8)
     co = ClusterOptions(materials=args.materials, **(args.co or {}))
     po = ProjectOptions(**(args.po or {}))
-    nf = NormalOptions.resolve(no, {"robust": args.robust, "robust_rounds": 2,
+    nf = NormalOptions.resolve(no, {"robust": args.robust, "robust_rounds": args.robust_rounds,
                                "robust_shadows": args.shadows})  # fmt: skip
     outer = heldout_chain(lt, co, po, nf, images=lights)
     inner = heldout_chain(split_samples(lt, images=lights).train, co, po, nf)
@@ -327,6 +329,12 @@ def main():
         default="auto",
         choices=("off", "cauchy", "tukey", "auto"),
         help="robust loss (default auto: the pipeline's default, cauchy)",
+    )
+    ap.add_argument(
+        "--robust-rounds",
+        type=int,
+        default=2,
+        help="rounds of the robust fit (default 2: the library's)",
     )
     ap.add_argument(
         "--min-code",
