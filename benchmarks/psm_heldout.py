@@ -92,6 +92,9 @@ CONFIGS = {
     # the tint's modes alone (their prior chosen by validation)
     "chroma": ({}, {"tint": "chroma"}),
     "diffuse": ({}, {"tint": "diffuse"}),
+    # three robust rounds instead of two (session 26: lower angular error on all five
+    # DiLiGenT objects at every 2nd pixel)
+    "rounds3": ({}, {"robust_rounds": 3}),
 }
 
 
