@@ -250,8 +250,10 @@ def _selection(lt, args, no, held_ls):
     lights = np.arange(first, int(lt.image.max()) + 1, 8)
     co = ClusterOptions(materials=args.materials, **(args.co or {}))
     po = ProjectOptions(**(args.po or {}))
-    nf = NormalOptions.resolve(no, {"robust": args.robust, "robust_rounds": args.robust_rounds,
-                               "robust_shadows": args.shadows})  # fmt: skip
+    over = {"robust": args.robust, "robust_shadows": args.shadows}
+    if args.robust_rounds is not None:
+        over["robust_rounds"] = args.robust_rounds
+    nf = NormalOptions.resolve(no, over)
     outer = heldout_chain(lt, co, po, nf, images=lights)
     inner = heldout_chain(split_samples(lt, images=lights).train, co, po, nf)
     chosen, _ = select_stage(inner)
@@ -333,8 +335,8 @@ def main():
     ap.add_argument(
         "--robust-rounds",
         type=int,
-        default=2,
-        help="rounds of the robust fit (default 2: the library's)",
+        default=None,
+        help="rounds of the robust fit (default: the library's, 3)",
     )
     ap.add_argument(
         "--min-code",

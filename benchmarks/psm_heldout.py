@@ -92,8 +92,8 @@ CONFIGS = {
     # the tint's modes alone (their prior chosen by validation)
     "chroma": ({}, {"tint": "chroma"}),
     "diffuse": ({}, {"tint": "diffuse"}),
-    # three robust rounds instead of two (session 26: lower angular error on all five
-    # DiLiGenT objects at every 2nd pixel)
+    # two robust rounds (the default before session 26) and three (the default since)
+    "rounds2": ({}, {"robust_rounds": 2}),
     "rounds3": ({}, {"robust_rounds": 3}),
 }
 

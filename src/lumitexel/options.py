@@ -567,8 +567,11 @@ class NormalOptions(Options):
         "docs/robust-fitting.md; chunked in a --workers/--scheduler run)",
         choices=("off", "tukey", "cauchy", "auto"),
     )  # fmt: skip
-    robust_rounds: int = option(2, "reweighting rounds of the robust fit (each: cluster, "
-                                "project, normal fit again)", low=0, high=10)  # fmt: skip
+    robust_rounds: int = option(3, "reweighting rounds of the robust fit (each: cluster, "
+                                "project, normal fit again; 3 against 2: DiLiGenT's mean "
+                                "angular error 7.65 -> 7.21 deg, the demo's held-out error "
+                                "7.33 -> 6.84 %, docs/robust-fitting.md)", low=0,
+                                high=10)  # fmt: skip
     robust_clustering: str = option("auto", "clustering of each robust round's kept "
                                     "samples: warm (from the previous fit's labels and "
                                     "cluster BRDFs: refit and global reclustering, no "

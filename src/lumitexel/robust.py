@@ -840,7 +840,7 @@ def fit_photometric(
     materials: int = 3,
     robust: str = "off",
     normal_options: NormalOptions | None = None,
-    rounds: int = 2,
+    rounds: int | None = None,
     shadows: bool = False,
     cluster_options: dict | None = None,
     project_options: dict | None = None,
@@ -857,9 +857,10 @@ def fit_photometric(
     info : dict
         See :func:`fit_normals_robust`.
     """
-    opts = NormalOptions.resolve(normal_options, {"robust": robust, "robust_rounds": rounds,
-                                 "robust_shadows": shadows},
-                                 where="fit_photometric")  # fmt: skip
+    over = {"robust": robust, "robust_shadows": shadows}
+    if rounds is not None:  # else normal_options' (the library's default: 3)
+        over["robust_rounds"] = rounds
+    opts = NormalOptions.resolve(normal_options, over, where="fit_photometric")
     c = cluster(lumitexels, materials, **(cluster_options or {}))
     sv = project(lumitexels, c, **(project_options or {}))
     sv.parameters["clustering"] = c.parameters
