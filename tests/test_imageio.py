@@ -141,6 +141,8 @@ def test_dequantize_truncated_codes_is_the_mean_of_each_codes_interval():
     v = np.array([[[0, 1, 65535], [0, 0, 0]]]) / 65535.0
     want = [[0.5 / 65536, 1.5 / 65536, 65535.5 / 65536], [0, 0, 0]]
     np.testing.assert_allclose(dequantize(v, 16, "floor")[0], want)
+    gray = np.array([[0, 3, 255]]) / 255.0  # a gray image: each pixel on its own
+    np.testing.assert_allclose(dequantize(gray, 8, "floor"), [[0, 3.5 / 256, 255.5 / 256]])
     with pytest.raises(InputError, match="quantization must be one of round, floor"):
         dequantize(img, 8, "ceil")
 

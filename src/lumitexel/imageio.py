@@ -469,7 +469,7 @@ def dequantize(img, bit_depth: int, quantization: str = "round") -> np.ndarray:
     Returns
     -------
     (H, W, 3) float32
-        (an (H, W) gray image: each pixel its own channel, code 0 black)
+        (or (H, W) for a gray image, where a pixel is black at code 0)
     """
     if quantization not in QUANTIZATIONS:
         raise InputError(

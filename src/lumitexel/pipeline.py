@@ -675,8 +675,8 @@ def _refine(doc, out, cfg, say):
         lt_path = rd / "resample" / "lumitexels.npz"
         _cluster(lt_path, rd / "cluster", cfg.cluster, say)
         # the plain fit reads the projection's bases and weights, not its error chain
-        # (the one-BRDF fit, the initial projection and four RMS passes: about 2 s of
-        # the demo's refine stage; the normals the same bit for bit)
+        # (the one-BRDF fit, the initial projection and RMS passes: 0.5-1.5 s of the
+        # demo's refine stage, docs/performance.md; the normals the same bit for bit)
         pr = cfg.project if opts.first_fit == "full" else replace(cfg.project, error_chain=False)
         _project(lt_path, rd / "cluster", rd / "project", pr, say)
         if opts.first_fit == "full":
