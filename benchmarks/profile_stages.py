@@ -199,12 +199,12 @@ def wrapped(prof, module, names, label):
             setattr(module, n, fn)
 
 
-def run_pipeline(lt, materials, prof, cluster_only=False, robust=True):
+def run_pipeline(lt, materials, prof, cluster_only=False, robust=True, fit_lumitexels=None):
     """``fit --normals``: cluster, project + PFA, fit_normals (auto clustering normals)
     and, with ``robust`` (the default of ``fit --normals``), the robust rounds
     (``fit_normals_robust``: each a clustering, a projection and the normal rounds on the
     kept samples); ``cluster_only``: the clustering alone (returns ``(clustering, None,
-    None)``)."""
+    None)``); ``fit_lumitexels``: ``NormalOptions.fit_lumitexels`` (None: the default)."""
 
     from lumitexel import baselines, clustering, normals, projection
     from lumitexel import robust as robust_mod
@@ -298,8 +298,10 @@ def run_pipeline(lt, materials, prof, cluster_only=False, robust=True):
             prof.stage("normals"),
         ):
             if robust:
-                nf, _ = robust_mod.fit_normals_robust(lt, sv, NormalOptions(cluster_normals="auto"),
-                                                      clustering=c.parameters)  # fmt: skip
+                no = NormalOptions(cluster_normals="auto")
+                if fit_lumitexels is not None:
+                    no = NormalOptions(cluster_normals="auto", fit_lumitexels=fit_lumitexels)
+                nf, _ = robust_mod.fit_normals_robust(lt, sv, no, clustering=c.parameters)
             else:
                 nf = fit_normals(lt, sv, cluster_normals="auto")
     finally:
@@ -542,6 +544,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--lumitexels", type=int, default=150_000)
     ap.add_argument("--bird", action="store_true", help=f"{BIRD} lumitexels (the paper's bird)")
+    ap.add_argument("--fit-lumitexels", type=int, default=None, metavar="N",
+                    help="NormalOptions.fit_lumitexels of the synthetic set's fit (default: "
+                         "the library's; 0: every round on every lumitexel, as before "
+                         "session 27)")  # fmt: skip
     ap.add_argument("--materials", type=int, default=5)
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-cat", action="store_true")
@@ -585,7 +591,8 @@ def main():
         prof = Profile()
         unit = numpy_pass(lt)
         load0 = os.getloadavg()[0]
-        c, sv, nf = run_pipeline(lt, args.materials, prof, args.cluster_only, not args.no_robust)
+        c, sv, nf = run_pipeline(lt, args.materials, prof, args.cluster_only, not args.no_robust,
+                                 args.fit_lumitexels)  # fmt: skip
         print_table(f"synthetic ({args.materials} materials)", prof, unit, lt)
         print(f"load average (1 min) {load0:.2f} at the start, {os.getloadavg()[0]:.2f} "
               f"at the end; peak memory (max RSS) {_max_rss_gb():.2f} GB")  # fmt: skip

@@ -91,6 +91,7 @@ __all__ = [
     "coupling_strength",
     "fit_normals",
     "fit_normals_with",
+    "few_sample_normals",
     "held_normals",
     "held_unit",
     "choose_held_strength",
@@ -937,6 +938,21 @@ def _coupling(ops, svbrdf, opts, starts, sample_weights, say):
     say(f"normal smoothness {lam:g}, mesh-normal prior {mu:g} (by validation)")
     chosen = NormalOptions.resolve(opts, {"normal_smoothness": lam, "normal_prior": mu})
     return chosen, {"smoothness": lam, "prior": mu, **record}
+
+
+def few_sample_normals(start: LumitexelSet, fitted: LumitexelSet, svbrdf: SVBRDF,
+                       options: NormalOptions | None = None, sample_weights=None,
+                       progress=None):  # fmt: skip
+    """The last step of :func:`fit_normals`: the normals of the lumitexels with fewer
+    samples than basis BRDFs refitted with their weights held and a pull towards the
+    ``start`` set's normals (``options.few_sample_normals``: a strength, ``"auto"``
+    chosen by held-out views, or ``"off"``; :func:`held_normals`).
+
+    Returns ``(set, record)``: ``fitted`` with those normals, and the choice made."""
+    opts = NormalOptions.resolve(options, {}, where="few_sample_normals")
+    out, record = _few_sample_step(NormalOps(start), NormalOps(fitted), svbrdf, opts,
+                                   sample_weights, progress or (lambda msg: None))  # fmt: skip
+    return out.lumitexels, record
 
 
 def _few_sample_step(ops, fitted, svbrdf, opts, sample_weights, say):

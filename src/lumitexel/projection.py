@@ -93,6 +93,7 @@ __all__ = [
     "sampling_spacing",
     "incidence_sse",
     "validation_sse",
+    "weights_in_bases",
 ]
 
 #: ``split_samples``' ``by`` of each ``validation_split`` (the cluster prior's validation).
@@ -1155,6 +1156,52 @@ def _cluster_rms(lt, clustering):
         if idx.size:
             sse += _blend_sse(lt, idx, b.to_params()[None], np.ones((idx.size, 1)))
     return math.sqrt(sse / (3.0 * lt.n_samples))
+
+
+def weights_in_bases(lumitexels: LumitexelSet, labels, svbrdf: SVBRDF,
+                     options: ProjectOptions | None = None, progress=None):  # fmt: skip
+    """Every lumitexel's weights in its cluster's basis of ``svbrdf``, the bases held:
+    the projection's NNLS (Eq. 12) with its few-sample prior (``options.few_sample_prior``,
+    the cluster BRDFs ``svbrdf.cluster_brdfs``), then the cluster prior / coupling that
+    ``svbrdf``'s projection chose (``svbrdf.parameters["smoothing"]``), not validated
+    again.
+
+    Parameters
+    ----------
+    lumitexels : LumitexelSet
+    labels : (n,) int
+        Each lumitexel's cluster (need not be ``svbrdf``'s: the rows are ``lumitexels``').
+    svbrdf : SVBRDF
+        Bases, cluster BRDFs and the recorded choice of the prior.
+    options : ProjectOptions, optional
+        ``s`` and ``few_sample_prior`` (default: those recorded in ``svbrdf.parameters``).
+
+    Returns
+    -------
+    weights : (n, basis_size) float32
+    fallback : dict
+        Lumitexels projected with the fallback (few samples, rank deficient).
+    """
+    say = progress or (lambda msg: None)
+    if options is None:
+        options = ProjectOptions.resolve(None, ProjectOptions.pick(svbrdf.parameters),
+                                         where="project")  # fmt: skip
+    labels = np.asarray(labels, dtype=np.int64)
+    if labels.shape != (lumitexels.n_lumitexels,):
+        raise InputError(f"weights_in_bases: {labels.shape[0]} labels for "
+                         f"{lumitexels.n_lumitexels} lumitexels")  # fmt: skip
+    brdfs = svbrdf.cluster_brdfs if options.few_sample_prior else None
+    w, fallback = _project_all(lumitexels, labels, svbrdf.bases, svbrdf.basis_size, options.s,
+                               brdfs)  # fmt: skip
+    sm = svbrdf.parameters.get("smoothing") or {}
+    lam, mu = float(sm.get("smoothness", 0.0)), float(sm.get("cluster_prior", 0.0))
+    if lam or mu:
+        fixed = ProjectOptions.resolve(options, {
+            "smoothness": smoothness_value(lam), "cluster_prior": smoothness_value(mu),
+            "prior_kind": sm.get("prior_kind", "value")}, where="project")  # fmt: skip
+        w = _smoothing(SetOps(lumitexels), labels, svbrdf.bases, w, fixed, say,
+                       svbrdf.cluster_brdfs)["weights"]  # fmt: skip
+    return np.asarray(w, dtype=np.float32), fallback
 
 
 def _project_all(lt, labels, bases, basis_size, s, brdfs=None):

@@ -30,6 +30,10 @@ weights and keep masks are per lumitexel and run per block; the scale ``sigma`` 
 global median, computed over blocks exactly (:func:`mad_scale_of_blocks`: a radix
 selection on the float64 order keys, per-block histograms narrowing the bracket of the
 middle values until few enough are gathered), so both runs leave out the same samples.
+A set in memory larger than ``NormalOptions.fit_lumitexels`` runs the loop on a seeded
+draw of that many lumitexels and then gives every lumitexel its cluster, weights and
+normal under the draw's bases in one pass (:func:`assign_clusters`, the comment before
+``_fit_on_draw``; the bird-size set's normal stage in a fraction of the time).
 
 Per-light scales (:func:`light_scales`): data without calibrated light intensities
 (psmImages) are fitted, then each light's RGB scale is the least-squares ratio of the
@@ -49,11 +53,19 @@ from .brdf.lafortune import predict, stack_params
 from .clustering import cluster
 from .depth import cast_shadows
 from .errors import InputError
+from .fitting import lumitexel_errors
 from .kernels.samples import CHUNK, blend_predict_kernel, chunks, segment_top
 from .lumitexels import LumitexelSet
-from .normals import fit_normals, replace_normals, round_projection
-from .options import ClusterOptions, NormalOptions, ProjectOptions
-from .projection import SVBRDF, project, project_weights
+from .normals import (
+    NormalOps,
+    few_sample_normals,
+    fit_normals,
+    fit_normals_with,
+    replace_normals,
+    round_projection,
+)
+from .options import ClusterOptions, NormalOptions, ProjectOptions, smoothness_value
+from .projection import SVBRDF, project, project_weights, weights_in_bases
 from .tint import choose_tint, diffuse_part, expand_tint, solve_tint, stiffness
 
 __all__ = [
@@ -62,10 +74,12 @@ __all__ = [
     "ROBUST",
     "Kept",
     "RobustOps",
+    "assign_clusters",
     "block_residuals",
     "estimate_light_scales",
     "fit_normals_robust",
     "fit_normals_robust_with",
+    "draw_lumitexels",
     "first_queries",
     "fit_photometric",
     "keep_samples",
@@ -535,6 +549,9 @@ def fit_normals_robust(
         fit, which :mod:`lumitexel.heldout` scores beside the robust one).
     """
     opts = NormalOptions.resolve(options, {}, where="fit_normals_robust")
+    if 0 < opts.fit_lumitexels < lumitexels.n_lumitexels and not opts.robust_shadows:
+        return _fit_on_draw(lumitexels, svbrdf, opts, clustering=clustering, progress=progress,
+                           restart=restart, min_keep=min_keep)  # fmt: skip
     return fit_normals_robust_with(RobustOps(lumitexels), svbrdf, opts, clustering=clustering,
                                    progress=progress, restart=restart,
                                    min_keep=min_keep)  # fmt: skip
@@ -659,6 +676,174 @@ def fit_normals_robust_with(
     info["left_out_per_lumitexel"] = per
     info["plain"] = plain  # step 1, the plain fit: the held-out stage scores it too
     return _tinted(ops, sv, opts, robust, say), info
+
+
+# The normal stage of a large set: its rounds on a draw, then every lumitexel (issue 18).
+#
+# The rounds of :func:`fit_normals_robust` (the plain fit's normal fits,
+# cluster refits and projections with PFA, then each robust round's clustering, projection
+# and normal fits) estimate a few shared parameters: the cluster BRDFs, the basis BRDFs,
+# the robust scale and the choices made by validation.  A few hundred thousand lumitexels
+# determine those as well as two million do (the paper's bird, Table I, has 1.9 M), while
+# the rounds' cost grows with the set.  So with ``NormalOptions.fit_lumitexels`` below the
+# set's size, :func:`_fit_on_draw`
+#
+# 1. draws that many lumitexels (``normal_seed``) and runs the whole robust fit on them;
+# 2. then gives every lumitexel of the set, drawn or not, its label, weights and normal
+#    under the draw's shared parameters, in one pass:
+#
+#    a. its cluster: the lowest Eq. 6 error of the cluster BRDFs (the clustering's
+#       growth step, §7) under the input normals or the start candidates (Rushmeier et
+#       al.'s), whichever fits each cluster better (under the input normals alone, a
+#       bumpy set's labels were right on 57 % of the lumitexels, 94 % with the candidates);
+#       its weights in that cluster's basis (Eq. 12, the projection's prior as the draw's
+#       fit chose it: :func:`lumitexel.projection.weights_in_bases`);
+#    b. a normal fit from the input normals (§9, the rounds' starts and bounds), the
+#       cluster again under the fitted normals and the weights again: this is the pass's
+#       plain fit (``info["plain"]``, the held-out stage's NF0);
+#    c. the robust weights of its residuals (the draw's loss, the pass's own MAD scale,
+#       the rounds' kept samples) and the normal fit again on the kept samples, from the
+#       plain normals, then the weights under those normals and the few-sample normals as
+#       the draw's fit chose them;
+#
+#    and finally the tint (``NormalOptions.tint``) on the whole set.
+#
+# The error chain's 1-/C-/P-/F-RMS are the draw's (its last projection, on its kept
+# samples); NF is the pass's, on the kept samples of every lumitexel.
+# ``svbrdf.parameters["fit_lumitexels"]`` records the draw.
+
+#: Lumitexels per block of the Eq. 6 assignment (its (block, k) float64 errors).
+ASSIGN_BLOCK = 1 << 18
+
+
+def draw_lumitexels(n: int, size: int, seed: int) -> np.ndarray:
+    """(size,) int64 sorted indices of ``size`` of ``n`` lumitexels drawn with ``seed``."""
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(n, size, replace=False)).astype(np.int64)
+
+
+def assign_clusters(lumitexels: LumitexelSet, brdfs, s: float = 1.0,
+                    relative_floor: float = 0.0, normals=()) -> np.ndarray:  # fmt: skip
+    """(n,) int32: each lumitexel's cluster, the BRDF of ``brdfs`` with the lowest Eq. 6
+    error (:func:`lumitexel.fitting.lumitexel_errors`; the growth step of
+    :func:`lumitexel.cluster`), in blocks of :data:`ASSIGN_BLOCK`.
+
+    The error of a BRDF is the lowest under the set's normals and each (n, 3) array of
+    ``normals`` (candidates such as photometric-stereo normals: a cluster is judged by
+    the best normal it is offered)."""
+    n = lumitexels.n_lumitexels
+    sets = [lumitexels] + [replace_normals(lumitexels, nrm) for nrm in normals]
+    out = np.empty(n, dtype=np.int32)
+    for a in range(0, n, ASSIGN_BLOCK):
+        idx = np.arange(a, min(n, a + ASSIGN_BLOCK), dtype=np.int64)
+        err = lumitexel_errors(sets[0], brdfs, idx, s, relative_floor)
+        for other in sets[1:]:
+            np.minimum(err, lumitexel_errors(other, brdfs, idx, s, relative_floor), out=err)
+        out[idx] = np.argmin(err, axis=1)
+    return out
+
+
+def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, *,
+                clustering=None, progress=None, restart: str = "fitted",
+                min_keep: int = 6):  # fmt: skip
+    """:func:`fit_normals_robust` of a set larger than ``opts.fit_lumitexels``: the rounds
+    on a draw, then every lumitexel in one pass (the comment above).  Same arguments and
+    returns."""
+    say = progress or (lambda msg: None)
+    lt = lumitexels
+    n, size = lt.n_lumitexels, int(opts.fit_lumitexels)
+    draw = draw_lumitexels(n, size, opts.normal_seed)
+    say(f"fit_lumitexels: the rounds on {size} of {n} lumitexels (seed {opts.normal_seed}), "
+        "then every lumitexel under their bases")  # fmt: skip
+    inner = replace(opts, fit_lumitexels=0, tint="off")
+    fit, info = fit_normals_robust_with(RobustOps(lt.subset(draw)), _rows(svbrdf, draw), inner,
+                                        clustering=clustering, progress=progress,
+                                        restart=restart, min_keep=min_keep)  # fmt: skip
+    robust = AUTO if opts.robust == "auto" else opts.robust
+    cp = ClusterOptions.pick(clustering or svbrdf.parameters.get("clustering") or {})
+    weighting = cp.get("weighting", "uniform")
+    if weighting == "auto":
+        weighting = (svbrdf.parameters.get("clustering") or {}).get("weighting", "uniform")
+    floor = 0.0
+    if weighting == "relative":  # the clustering's relative floor (lumitexel.cluster)
+        floor = max(0.05 * float(np.mean(lt.reflectance, dtype=np.float64)), 1e-12)
+    popts = ProjectOptions.resolve(None, ProjectOptions.pick(fit.parameters), where="project")
+    s = float(opts.s)
+    # the rounds' normal-fit options: their few-sample pull and coupling as the draw's fit
+    # chose them, one normal fit (no refit, no projection: the bases are the draw's)
+    few = fit.parameters.get("few_sample_normals", {})
+    strength = few.get("strength", "off")
+    coupling = fit.parameters.get("normal_coupling", {})
+    nopts = replace(opts, iterations=1, cluster_normals="mesh", fit_lumitexels=0,
+                    starts=opts.starts or "rushmeier",
+                    few_sample_normals="off" if strength == "off" else repr(float(strength)),
+                    normal_smoothness=smoothness_value(coupling.get("smoothness", 0.0)),
+                    normal_prior=float(coupling.get("prior", 0.0)))  # fmt: skip
+
+    def normals_pass(ops, sv, sample_weights=None):
+        out = fit_normals_with(ops, sv, nopts, progress=progress, sample_weights=sample_weights,
+                               normals_only=True)  # fmt: skip
+        return np.asarray(out.normals, dtype=np.float64), out.parameters.get("normal_fit", {})
+
+    def model(lab, w, normals, fallback):
+        sv = SVBRDF(lab, fit.bases, w, dict(fit.rms), fallback, normals=normals)
+        sv.cluster_brdfs = list(fit.cluster_brdfs)
+        sv.parameters = dict(fit.parameters)
+        return sv
+
+    # a. clusters under the input normals or the start candidates (Rushmeier et al.'s,
+    # where they face every light and view), whichever fits a cluster better; weights
+    starts, ok = NormalOps(lt).photometric(nopts.starts, True)
+    cands = [np.where(ok[:, None], starts, lt.normal)]
+    labels0 = assign_clusters(lt, fit.cluster_brdfs, s, floor, cands)
+    w, fb = weights_in_bases(lt, labels0, fit, popts, say)
+    # b. the plain pass: normal fit, clusters and weights again under the fitted normals
+    n1, _ = normals_pass(NormalOps(lt), model(labels0, w, None, fb))
+    lt1 = replace_normals(lt, n1)
+    labels = assign_clusters(lt1, fit.cluster_brdfs, s, floor, cands)
+    w, fb = weights_in_bases(lt1, labels, fit, popts, say)
+    plain = model(labels, w, n1.astype(np.float32), fb)
+    plain.rms["NF"] = SVBRDF(labels, fit.bases, w).rms_error(lt1)
+    changed = float(np.mean(labels != labels0))
+    record = {"drawn": size, "lumitexels": n, "seed": int(opts.normal_seed),
+              "clusters_changed_by_normals": round(changed, 5)}  # fmt: skip
+    if robust not in ROBUST or not info:
+        sv = plain
+        info_out = {}
+        final_lt = lt1
+    else:
+        # c. robust weights of the plain pass's residuals, the kept samples' normal fit
+        ops = RobustOps(lt)
+        sigma = ops.residual_scale(plain)
+        kept = ops.keep(plain, robust, sigma, min_keep, restart, False)
+        say(f"fit_lumitexels pass: scale {sigma:.4g}, {kept.left_out:.1%} of the samples "
+            "left out")  # fmt: skip
+        klt = kept.ops.lumitexels
+        n2, counts = normals_pass(NormalOps(klt), plain, kept.sample_weights)
+        final_lt = replace_normals(klt, n2)
+        w, fb = weights_in_bases(final_lt, labels, fit, popts, say)
+        sv = model(labels, w, None, fb)
+        final_lt, few_rec = few_sample_normals(klt, final_lt, sv, nopts, kept.sample_weights,
+                                               say)  # fmt: skip
+        per = 1.0 - kept.kept / ops.counts
+        info_out = {k: v for k, v in info.items() if k not in ("plain", "left_out_per_lumitexel")}
+        info_out.update({
+            "left_out": kept.left_out, "mean_weight": kept.mean_weight,
+            "left_out_per_lumitexel_quantiles": {
+                q: float(np.quantile(per, float(q))) for q in ("0.1", "0.5", "0.9", "0.99")},
+            "scales": [*info.get("scales", []), round(float(sigma), 5)]})  # fmt: skip
+        sv.parameters["robust"] = dict(info_out)
+        sv.parameters["normal_fit"] = {**fit.parameters.get("normal_fit", {}), **counts}
+        info_out["left_out_per_lumitexel"] = per
+        info_out["plain"] = plain
+        if few_rec.get("strength", "off") != "off":
+            sv.parameters["few_sample_normals"] = {**few, **few_rec}
+    sv.normals = np.asarray(final_lt.normal, dtype=np.float32)
+    sv.rms["NF"] = SVBRDF(sv.labels, sv.bases, sv.weights).rms_error(final_lt)
+    say(f"fit_lumitexels pass: NF-RMS {sv.rms['NF']:.5g} on all {n} lumitexels "
+        f"({changed:.1%} changed cluster under the fitted normals)")  # fmt: skip
+    sv.parameters["fit_lumitexels"] = record
+    return _tinted(RobustOps(lt), sv, opts, robust, say), info_out
 
 
 def _tinted(ops, sv: SVBRDF, opts: NormalOptions, robust: str, say) -> SVBRDF:

@@ -1,0 +1,145 @@
+"""The normal stage of a large set on a draw (lumitexel.robust: NormalOptions.fit_lumitexels)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from lumitexel import robust
+from lumitexel.clustering import cluster
+from lumitexel.fitting import lumitexel_errors
+from lumitexel.normals import few_sample_normals, fit_normals, replace_normals
+from lumitexel.options import NormalOptions
+from lumitexel.projection import project, weights_in_bases
+from lumitexel.robust import assign_clusters, draw_lumitexels, fit_normals_robust
+from lumitexel.synthetic import varying_lumitexels
+
+
+def angles(a, b):
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=1), -1.0, 1.0)))
+
+
+@pytest.fixture(scope="module")
+def bumpy():
+    """2400 glossy lumitexels of two materials, true normals 5-15 deg off the stored
+    ones; ~11 samples each."""
+    vs = varying_lumitexels(n_lumitexels=2400, materials=2, drift=0.1, transition=0.0,
+                            dust=0.0, bumps=(5.0, 15.0), seed=3)  # fmt: skip
+    lt = vs.lumitexels
+    cl = cluster(lt, 2, seed=0)
+    sv = project(lt, cl, basis_size=3)
+    return vs, lt, cl, sv
+
+
+@pytest.fixture(scope="module")
+def fits(bumpy):
+    vs, lt, cl, sv = bumpy
+    full = fit_normals_robust(lt, sv, NormalOptions(fit_lumitexels=0), clustering=cl.parameters)
+    drawn = fit_normals_robust(lt, sv, NormalOptions(fit_lumitexels=1000),
+                               clustering=cl.parameters)  # fmt: skip
+    return full, drawn
+
+
+def test_draw_is_seeded_sorted_and_distinct():
+    a = draw_lumitexels(1000, 300, 5)
+    assert a.shape == (300,) and np.all(np.diff(a) > 0) and a.min() >= 0 and a.max() < 1000
+    assert np.array_equal(a, draw_lumitexels(1000, 300, 5))
+    assert not np.array_equal(a, draw_lumitexels(1000, 300, 6))
+
+
+def test_assignment_is_the_lowest_eq6_error_block_by_block(bumpy, monkeypatch):
+    _, lt, cl, _ = bumpy
+    direct = np.argmin(lumitexel_errors(lt, cl.brdfs, None, 1.0), axis=1)
+    monkeypatch.setattr(robust, "ASSIGN_BLOCK", 333)  # blocks that end mid-set
+    assert np.array_equal(assign_clusters(lt, cl.brdfs), direct)
+    floor = 0.05 * float(lt.reflectance.mean())
+    rel = np.argmin(lumitexel_errors(lt, cl.brdfs, None, 1.0, floor), axis=1)
+    assert np.array_equal(assign_clusters(lt, cl.brdfs, 1.0, floor), rel)
+
+
+def test_a_set_within_the_bound_takes_the_full_path_bit_for_bit(bumpy, fits):
+    vs, lt, cl, sv = bumpy
+    full, _ = fits
+    same, _ = fit_normals_robust(lt, sv, NormalOptions(fit_lumitexels=lt.n_lumitexels),
+                                 clustering=cl.parameters)  # fmt: skip
+    assert "fit_lumitexels" not in same.parameters
+    assert np.array_equal(same.normals, full[0].normals)
+    assert np.array_equal(same.weights, full[0].weights)
+
+
+def test_every_lumitexel_gets_a_fit_as_good_as_the_full_rounds(bumpy, fits):
+    """The draw's bases and one pass over all lumitexels: normals as close to the truth
+    as the full rounds' (measured 2.15 against 2.22 deg mean, the mesh 10.05; on a second
+    set, seed 4, 1.79 against 1.69: hence the 15 % margin), NF-RMS within 15 % as well
+    (0.0274 / 0.0313; seed 4 0.0264 / 0.0235), the materials as well separated."""
+    vs, lt, _, _ = bumpy
+    (full, finfo), (drawn, dinfo) = fits
+    n = lt.n_lumitexels
+    assert drawn.labels.shape == (n,) and drawn.weights.shape == full.weights.shape
+    assert drawn.normals.shape == (n, 3)
+    assert np.allclose(np.linalg.norm(drawn.normals, axis=1), 1.0, atol=1e-5)
+    rec = drawn.parameters["fit_lumitexels"]
+    assert rec["drawn"] == 1000 and rec["lumitexels"] == n
+    e_full = angles(full.normals.astype(np.float64), vs.true_normals).mean()
+    e_draw = angles(drawn.normals.astype(np.float64), vs.true_normals).mean()
+    e_mesh = angles(lt.normal.astype(np.float64), vs.true_normals).mean()
+    assert e_draw < 0.25 * e_mesh
+    assert e_draw < 1.15 * e_full
+    assert drawn.rms["NF"] < 1.15 * full.rms["NF"]
+    # the robust outputs the pipeline saves, for every lumitexel
+    assert dinfo["left_out_per_lumitexel"].shape == (n,)
+    assert 0.0 <= dinfo["left_out"] < 0.2
+    assert dinfo["plain"].labels.shape == (n,) and dinfo["plain"].normals.shape == (n, 3)
+    # the labels: the true materials as often as the full fit's (measured 97.6 % against
+    # 93.3 %), mostly the same as its (93.2 %; clusters may be numbered apart)
+
+    def agree(a, b):
+        m = np.zeros((2, 2))
+        np.add.at(m, (a, b), 1)
+        return max(np.trace(m), m[0, 1] + m[1, 0]) / n
+
+    assert agree(vs.labels, drawn.labels) > agree(vs.labels, full.labels) - 0.02
+    assert agree(full.labels, drawn.labels) > 0.9
+
+
+def test_the_draw_is_deterministic(bumpy, fits):
+    _, lt, cl, sv = bumpy
+    _, (drawn, _) = fits
+    again, _ = fit_normals_robust(lt, sv, NormalOptions(fit_lumitexels=1000),
+                                  clustering=cl.parameters)  # fmt: skip
+    assert np.array_equal(again.normals, drawn.normals)
+    assert np.array_equal(again.labels, drawn.labels)
+
+
+@pytest.mark.parametrize("prior", ["0", "3", "auto"])
+def test_weights_in_given_bases_are_the_projections_bit_for_bit(bumpy, prior):
+    """The projection's own weights (NNLS, few-sample prior, the cluster prior it chose),
+    recomputed from its bases and recorded choice alone."""
+    vs, lt, cl, _ = bumpy
+    sv = project(lt, cl, basis_size=3, cluster_prior=prior)
+    w, fallback = weights_in_bases(lt, sv.labels, sv)
+    assert np.array_equal(w, sv.weights)
+    assert fallback == sv.fallback
+
+
+def test_few_sample_normals_is_the_normal_fits_last_step(bumpy):
+    """The public step gives the normals that fit_normals' last step gave (a fixed pull;
+    the moved normals differ from the rounds' by far more than the tolerance)."""
+    _, lt, _, _ = bumpy
+    owner = lt.sample_lumitexel()
+    rank = np.arange(lt.n_samples) - lt.offsets[owner]
+    few, _ = lt.select_samples((owner % 4 != 0) | (rank < 2))  # a quarter with 2 samples
+    opts = NormalOptions(iterations=1, few_sample_normals="1", robust="off", tint="off",
+                         cluster_normals="mesh", fit_lumitexels=0)  # fmt: skip
+    svf = project(few, cluster(few, 2, seed=0), basis_size=3)
+    out = fit_normals(few, svf, opts)
+    rounds = fit_normals(few, svf, replace(opts, few_sample_normals="off"))
+    assert np.max(np.abs(out.normals - rounds.normals)) > 1e-3
+    mine, record = few_sample_normals(few, replace_normals(few, rounds.normals), rounds, opts)
+    assert record["strength"] == 1.0 and record["lumitexels"] == np.sum(few.counts < 3)
+    # to float32's resolution: the rounds' normals were normalized again on the way in
+    np.testing.assert_allclose(mine.normal, out.normals, rtol=0, atol=5e-7)
