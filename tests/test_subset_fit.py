@@ -143,3 +143,17 @@ def test_few_sample_normals_is_the_normal_fits_last_step(bumpy):
     assert record["strength"] == 1.0 and record["lumitexels"] == np.sum(few.counts < 3)
     # to float32's resolution: the rounds' normals were normalized again on the way in
     np.testing.assert_allclose(mine.normal, out.normals, rtol=0, atol=5e-7)
+
+
+def test_the_draw_without_the_robust_loss(bumpy, fits):
+    """robust off: the plain fit's rounds on the draw, then the plain pass alone (measured
+    2.21 deg against 2.57 for the plain rounds on every lumitexel and 2.22 for the full
+    robust fit, the margin's reference)."""
+    vs, lt, cl, sv = bumpy
+    (full, _), _ = fits
+    out, info = fit_normals_robust(lt, sv, NormalOptions(robust="off", fit_lumitexels=1000),
+                                   clustering=cl.parameters)  # fmt: skip
+    assert info == {}
+    assert out.normals.shape == (lt.n_lumitexels, 3) and "robust" not in out.parameters
+    e = angles(out.normals.astype(np.float64), vs.true_normals).mean()
+    assert e < 1.5 * angles(full.normals.astype(np.float64), vs.true_normals).mean()
