@@ -783,7 +783,9 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
     def normals_pass(ops, sv, sample_weights=None):
         out = fit_normals_with(ops, sv, nopts, progress=progress, sample_weights=sample_weights,
                                normals_only=True)  # fmt: skip
-        return np.asarray(out.normals, dtype=np.float64), out.parameters.get("normal_fit", {})
+        done = out.parameters.get("normal_fit", {})
+        outcome = {k: done[k] for k in ("fitted", "kept", "few_samples", "failed") if k in done}
+        return np.asarray(out.normals, dtype=np.float64), outcome
 
     def model(lab, w, normals, fallback):
         sv = SVBRDF(lab, fit.bases, w, dict(fit.rms), fallback, normals=normals)
@@ -798,7 +800,7 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
     labels0 = assign_clusters(lt, fit.cluster_brdfs, s, floor, cands)
     w, fb = weights_in_bases(lt, labels0, fit, popts, say)
     # b. the plain pass: normal fit, clusters and weights again under the fitted normals
-    n1, _ = normals_pass(NormalOps(lt), model(labels0, w, None, fb))
+    n1, counts = normals_pass(NormalOps(lt), model(labels0, w, None, fb))
     lt1 = replace_normals(lt, n1)
     labels = assign_clusters(lt1, fit.cluster_brdfs, s, floor, cands)
     w, fb = weights_in_bases(lt1, labels, fit, popts, say)
@@ -833,11 +835,13 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
                 q: float(np.quantile(per, float(q))) for q in ("0.1", "0.5", "0.9", "0.99")},
             "scales": [*info.get("scales", []), round(float(sigma), 5)]})  # fmt: skip
         sv.parameters["robust"] = dict(info_out)
-        sv.parameters["normal_fit"] = {**fit.parameters.get("normal_fit", {}), **counts}
         info_out["left_out_per_lumitexel"] = per
         info_out["plain"] = plain
         if few_rec.get("strength", "off") != "off":
             sv.parameters["few_sample_normals"] = {**few, **few_rec}
+    # the user's options (not the draw's or the pass's own), the pass's last outcome counts
+    sv.parameters["normal_fit"] = {**fit.parameters.get("normal_fit", {}), **opts.asdict(),
+                                   **counts}  # fmt: skip
     sv.normals = np.asarray(final_lt.normal, dtype=np.float32)
     sv.rms["NF"] = SVBRDF(sv.labels, sv.bases, sv.weights).rms_error(final_lt)
     say(f"fit_lumitexels pass: NF-RMS {sv.rms['NF']:.5g} on all {n} lumitexels "
