@@ -157,3 +157,18 @@ def test_the_draw_without_the_robust_loss(bumpy, fits):
     assert out.normals.shape == (lt.n_lumitexels, 3) and "robust" not in out.parameters
     e = angles(out.normals.astype(np.float64), vs.true_normals).mean()
     assert e < 1.5 * angles(full.normals.astype(np.float64), vs.true_normals).mean()
+
+
+def test_the_drawn_fit_saves_as_the_normals_stage_does(bumpy, fits, tmp_path):
+    """svbrdf.json (the draw's record, the robust summary) and the plain fit for NF0."""
+    from lumitexel.projection import SVBRDF
+
+    _, lt, _, _ = bumpy
+    _, (drawn, info) = fits
+    drawn.save(tmp_path / "fit")
+    info["plain"].save(tmp_path / "plain")
+    back = SVBRDF.load(tmp_path / "fit")
+    assert back.parameters["fit_lumitexels"]["drawn"] == 1000
+    assert back.parameters["normal_fit"]["fit_lumitexels"] == 1000  # the user's option
+    assert np.array_equal(back.normals, drawn.normals)
+    assert np.array_equal(SVBRDF.load(tmp_path / "plain").labels, info["plain"].labels)
