@@ -75,7 +75,7 @@ def test_every_lumitexel_gets_a_fit_as_good_as_the_full_rounds(bumpy, fits):
     """The draw's bases and one pass over all lumitexels: normals as close to the truth
     as the full rounds' (measured 2.15 against 2.22 deg mean, the mesh 10.05; on a second
     set, seed 4, 1.79 against 1.69: hence the 15 % margin), NF-RMS within 15 % as well
-    (0.0274 / 0.0313; seed 4 0.0264 / 0.0235), the materials as well separated."""
+    (0.0269 / 0.0313; seed 4 0.0261 / 0.0235), the materials as well separated."""
     vs, lt, _, _ = bumpy
     (full, finfo), (drawn, dinfo) = fits
     n = lt.n_lumitexels

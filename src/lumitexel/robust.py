@@ -699,12 +699,13 @@ def fit_normals_robust_with(
 #       its weights in that cluster's basis (Eq. 12, the projection's prior as the draw's
 #       fit chose it: :func:`lumitexel.projection.weights_in_bases`);
 #    b. a normal fit from the input normals (§9, the rounds' starts and bounds), the
-#       cluster again under the fitted normals and the weights again: this is the pass's
-#       plain fit (``info["plain"]``, the held-out stage's NF0);
-#    c. the robust weights of its residuals (the draw's loss, the pass's own MAD scale,
-#       the rounds' kept samples) and the normal fit again on the kept samples, from the
-#       plain normals, then the weights under those normals and the few-sample normals as
-#       the draw's fit chose them;
+#       cluster again under the fitted normals, the weights again, the few-sample normals
+#       (as the draw's fit chose their pull; every fit of the rounds ends so): this is the
+#       pass's plain fit (``info["plain"]``, the held-out stage's NF0);
+#    c. as many robust rounds as the draw's fit ran, each: the robust weights of the
+#       current fit's residuals (the draw's loss, the pass's own MAD scale, the rounds'
+#       kept samples), the normal fit on the kept samples from (and bounded around) the
+#       current normals, the weights under the new normals, the few-sample normals;
 #
 #    and finally the tint (``NormalOptions.tint``) on the whole set.
 #
@@ -799,12 +800,14 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
     cands = [np.where(ok[:, None], starts, lt.normal)]
     labels0 = assign_clusters(lt, fit.cluster_brdfs, s, floor, cands)
     w, fb = weights_in_bases(lt, labels0, fit, popts, say)
-    # b. the plain pass: normal fit, clusters and weights again under the fitted normals
+    # b. the plain pass: normal fit, clusters and weights again under the fitted normals,
+    # the few-sample normals (as every fit of the rounds ends)
     n1, counts = normals_pass(NormalOps(lt), model(labels0, w, None, fb))
     lt1 = replace_normals(lt, n1)
     labels = assign_clusters(lt1, fit.cluster_brdfs, s, floor, cands)
     w, fb = weights_in_bases(lt1, labels, fit, popts, say)
-    plain = model(labels, w, n1.astype(np.float32), fb)
+    lt1, few_rec = few_sample_normals(lt, lt1, model(labels, w, None, fb), nopts, None, say)
+    plain = model(labels, w, lt1.normal, fb)
     plain.rms["NF"] = SVBRDF(labels, fit.bases, w).rms_error(lt1)
     changed = float(np.mean(labels != labels0))
     record = {"drawn": size, "lumitexels": n, "seed": int(opts.normal_seed),
@@ -814,31 +817,36 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
         info_out = {}
         final_lt = lt1
     else:
-        # c. robust weights of the plain pass's residuals, the kept samples' normal fit
+        # c. as many robust rounds as the fit's: the weights of the current fit's
+        # residuals, the kept samples' normal fit from (and bounded around) its normals,
+        # the weights under the new normals
         ops = RobustOps(lt)
-        sigma = ops.residual_scale(plain)
-        kept = ops.keep(plain, robust, sigma, min_keep, restart, False)
-        say(f"fit_lumitexels pass: scale {sigma:.4g}, {kept.left_out:.1%} of the samples "
-            "left out")  # fmt: skip
-        klt = kept.ops.lumitexels
-        n2, counts = normals_pass(NormalOps(klt), plain, kept.sample_weights)
-        final_lt = replace_normals(klt, n2)
-        w, fb = weights_in_bases(final_lt, labels, fit, popts, say)
-        sv = model(labels, w, None, fb)
-        final_lt, few_rec = few_sample_normals(klt, final_lt, sv, nopts, kept.sample_weights,
-                                               say)  # fmt: skip
+        sv, sigmas = plain, []
+        for it in range(int(info.get("rounds", opts.robust_rounds))):
+            sigma = ops.residual_scale(sv)
+            sigmas.append(round(float(sigma), 5))
+            kept = ops.keep(sv, robust, sigma, min_keep, restart, False)
+            say(f"fit_lumitexels pass, robust round {it + 1}: scale {sigma:.4g}, "
+                f"{kept.left_out:.1%} of the samples left out")  # fmt: skip
+            klt = kept.ops.lumitexels
+            n2, counts = normals_pass(NormalOps(klt), sv, kept.sample_weights)
+            final_lt = replace_normals(klt, n2)
+            w, fb = weights_in_bases(final_lt, labels, fit, popts, say)
+            final_lt, few_rec = few_sample_normals(klt, final_lt, model(labels, w, None, fb),
+                                                   nopts, kept.sample_weights, say)  # fmt: skip
+            sv = model(labels, w, final_lt.normal, fb)
         per = 1.0 - kept.kept / ops.counts
         info_out = {k: v for k, v in info.items() if k not in ("plain", "left_out_per_lumitexel")}
         info_out.update({
             "left_out": kept.left_out, "mean_weight": kept.mean_weight,
             "left_out_per_lumitexel_quantiles": {
                 q: float(np.quantile(per, float(q))) for q in ("0.1", "0.5", "0.9", "0.99")},
-            "scales": [*info.get("scales", []), round(float(sigma), 5)]})  # fmt: skip
+            "scales": info.get("scales", []), "pass_scales": sigmas})  # fmt: skip
         sv.parameters["robust"] = dict(info_out)
         info_out["left_out_per_lumitexel"] = per
         info_out["plain"] = plain
-        if few_rec.get("strength", "off") != "off":
-            sv.parameters["few_sample_normals"] = {**few, **few_rec}
+    if few_rec.get("strength", "off") != "off":
+        sv.parameters["few_sample_normals"] = {**few, **few_rec}
     # the user's options (not the draw's or the pass's own), the pass's last outcome counts
     sv.parameters["normal_fit"] = {**fit.parameters.get("normal_fit", {}), **opts.asdict(),
                                    **counts}  # fmt: skip
