@@ -61,10 +61,12 @@ def test_assignment_is_the_lowest_eq6_error_block_by_block(bumpy, monkeypatch):
     assert np.array_equal(assign_clusters(lt, cl.brdfs, 1.0, floor), rel)
 
 
-def test_a_set_within_the_bound_takes_the_full_path_bit_for_bit(bumpy, fits):
+def test_a_set_within_twice_the_bound_takes_the_full_path_bit_for_bit(bumpy, fits):
+    """2400 lumitexels and a bound of 1200: no draw (it would save little)."""
     vs, lt, cl, sv = bumpy
     full, _ = fits
-    same, _ = fit_normals_robust(lt, sv, NormalOptions(fit_lumitexels=lt.n_lumitexels),
+    assert robust.DRAW_FACTOR * 1200 >= lt.n_lumitexels
+    same, _ = fit_normals_robust(lt, sv, NormalOptions(fit_lumitexels=1200),
                                  clustering=cl.parameters)  # fmt: skip
     assert "fit_lumitexels" not in same.parameters
     assert np.array_equal(same.normals, full[0].normals)

@@ -647,8 +647,9 @@ class NormalOptions(Options):
     normal_seed: int = option(0, "seed of the validation split of normal_smoothness auto",
                               low=0, cli=False)  # fmt: skip
     fit_lumitexels: int = option(
-        250000, "a set in memory with more lumitexels runs the fit's rounds (normal fits, "
-        "cluster refits, projections, the robust rounds) on a seeded draw of this many, "
+        250000, "a set in memory with more than twice this many lumitexels runs the fit's "
+        "rounds (normal fits, cluster refits, projections, the robust rounds) on a seeded "
+        "draw of this many, "
         "then gives every lumitexel its cluster, weights and normal under the draw's bases "
         "in one pass (0: every round on every lumitexel, as a chunked --workers run and "
         "--robust-shadows do; lumitexel.robust, docs/performance.md)",

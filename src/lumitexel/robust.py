@@ -30,8 +30,8 @@ weights and keep masks are per lumitexel and run per block; the scale ``sigma`` 
 global median, computed over blocks exactly (:func:`mad_scale_of_blocks`: a radix
 selection on the float64 order keys, per-block histograms narrowing the bracket of the
 middle values until few enough are gathered), so both runs leave out the same samples.
-A set in memory larger than ``NormalOptions.fit_lumitexels`` runs the loop on a seeded
-draw of that many lumitexels and then gives every lumitexel its cluster, weights and
+A set in memory with more than twice ``NormalOptions.fit_lumitexels`` lumitexels runs the
+loop on a seeded draw of that many and then gives every lumitexel its cluster, weights and
 normal under the draw's bases in one pass (:func:`assign_clusters`, the comment before
 ``_fit_on_draw``; the bird-size set's normal stage in a fraction of the time).
 
@@ -549,7 +549,7 @@ def fit_normals_robust(
         fit, which :mod:`lumitexel.heldout` scores beside the robust one).
     """
     opts = NormalOptions.resolve(options, {}, where="fit_normals_robust")
-    if 0 < opts.fit_lumitexels < lumitexels.n_lumitexels and not opts.robust_shadows:
+    if 0 < DRAW_FACTOR * opts.fit_lumitexels < lumitexels.n_lumitexels and not opts.robust_shadows:
         return _fit_on_draw(lumitexels, svbrdf, opts, clustering=clustering, progress=progress,
                            restart=restart, min_keep=min_keep)  # fmt: skip
     return fit_normals_robust_with(RobustOps(lumitexels), svbrdf, opts, clustering=clustering,
@@ -685,8 +685,8 @@ def fit_normals_robust_with(
 # and normal fits) estimate a few shared parameters: the cluster BRDFs, the basis BRDFs,
 # the robust scale and the choices made by validation.  A few hundred thousand lumitexels
 # determine those as well as two million do (the paper's bird, Table I, has 1.9 M), while
-# the rounds' cost grows with the set.  So with ``NormalOptions.fit_lumitexels`` below the
-# set's size, :func:`_fit_on_draw`
+# the rounds' cost grows with the set.  So with ``NormalOptions.fit_lumitexels`` below half
+# the set's size (:data:`DRAW_FACTOR`), :func:`_fit_on_draw`
 #
 # 1. draws that many lumitexels (``normal_seed``) and runs the whole robust fit on them;
 # 2. then gives every lumitexel of the set, drawn or not, its label, weights and normal
@@ -715,6 +715,11 @@ def fit_normals_robust_with(
 
 #: Lumitexels per block of the Eq. 6 assignment (its (block, k) float64 errors).
 ASSIGN_BLOCK = 1 << 18
+#: A set is fitted on a draw of ``fit_lumitexels`` only when it holds more than this many
+#: times as many: on the bird-size set the pass over all lumitexels cost about 0.19 of what
+#: the rounds cost per lumitexel (85 of 455 s), so a draw of half the set saves about 30 %
+#: and a draw of most of it nothing, while it still moves the fit.
+DRAW_FACTOR = 2
 
 
 def draw_lumitexels(n: int, size: int, seed: int) -> np.ndarray:
@@ -747,9 +752,9 @@ def assign_clusters(lumitexels: LumitexelSet, brdfs, s: float = 1.0,
 def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, *,
                 clustering=None, progress=None, restart: str = "fitted",
                 min_keep: int = 6):  # fmt: skip
-    """:func:`fit_normals_robust` of a set larger than ``opts.fit_lumitexels``: the rounds
-    on a draw, then every lumitexel in one pass (the comment above).  Same arguments and
-    returns."""
+    """:func:`fit_normals_robust` of a set larger than ``DRAW_FACTOR * opts.fit_lumitexels``:
+    the rounds on a draw, then every lumitexel in one pass (the comment above).  Same
+    arguments and returns."""
     say = progress or (lambda msg: None)
     lt = lumitexels
     n, size = lt.n_lumitexels, int(opts.fit_lumitexels)
