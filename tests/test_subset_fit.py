@@ -68,7 +68,7 @@ def test_a_set_within_twice_the_bound_takes_the_full_path_bit_for_bit(bumpy, fit
     assert robust.DRAW_FACTOR * 1200 >= lt.n_lumitexels
     same, _ = fit_normals_robust(lt, sv, NormalOptions(fit_lumitexels=1200),
                                  clustering=cl.parameters)  # fmt: skip
-    assert "fit_lumitexels" not in same.parameters
+    assert "final_pass" not in same.parameters
     assert np.array_equal(same.normals, full[0].normals)
     assert np.array_equal(same.weights, full[0].weights)
 
@@ -84,7 +84,7 @@ def test_every_lumitexel_gets_a_fit_as_good_as_the_full_rounds(bumpy, fits):
     assert drawn.labels.shape == (n,) and drawn.weights.shape == full.weights.shape
     assert drawn.normals.shape == (n, 3)
     assert np.allclose(np.linalg.norm(drawn.normals, axis=1), 1.0, atol=1e-5)
-    rec = drawn.parameters["fit_lumitexels"]
+    rec = drawn.parameters["final_pass"]
     assert rec["drawn"] == 1000 and rec["lumitexels"] == n
     e_full = angles(full.normals.astype(np.float64), vs.true_normals).mean()
     e_draw = angles(drawn.normals.astype(np.float64), vs.true_normals).mean()
@@ -170,7 +170,30 @@ def test_the_drawn_fit_saves_as_the_normals_stage_does(bumpy, fits, tmp_path):
     drawn.save(tmp_path / "fit")
     info["plain"].save(tmp_path / "plain")
     back = SVBRDF.load(tmp_path / "fit")
-    assert back.parameters["fit_lumitexels"]["drawn"] == 1000
+    assert back.parameters["final_pass"]["drawn"] == 1000
     assert back.parameters["normal_fit"]["fit_lumitexels"] == 1000  # the user's option
     assert np.array_equal(back.normals, drawn.normals)
     assert np.array_equal(SVBRDF.load(tmp_path / "plain").labels, info["plain"].labels)
+
+
+def test_final_pass_after_the_rounds_on_every_lumitexel(bumpy, fits):
+    """final_pass: the rounds on every lumitexel (no draw), then the pass (measured 2.21 /
+    1.50 deg mean / median against the rounds' 2.22 / 1.54, NF 0.0304 against 0.0313)."""
+    vs, lt, cl, sv = bumpy
+    (full, _), _ = fits
+    out, info = fit_normals_robust(lt, sv, NormalOptions(final_pass=True),
+                                   clustering=cl.parameters)  # fmt: skip
+    assert out.parameters["final_pass"]["drawn"] == lt.n_lumitexels
+    assert info["plain"].normals.shape == (lt.n_lumitexels, 3)
+    e_pass = angles(out.normals.astype(np.float64), vs.true_normals).mean()
+    e_full = angles(full.normals.astype(np.float64), vs.true_normals).mean()
+    assert e_pass < 1.15 * e_full
+    assert not np.array_equal(out.normals, full.normals)
+
+
+def test_a_chunked_run_refuses_the_final_pass():
+    from lumitexel.errors import InputError
+    from lumitexel.scaleout import _refuse_normal_options
+
+    with pytest.raises(InputError, match="final_pass"):
+        _refuse_normal_options(NormalOptions(final_pass=True))

@@ -655,6 +655,13 @@ class NormalOptions(Options):
         "--robust-shadows do; lumitexel.robust, docs/performance.md)",
         low=0,
     )  # fmt: skip
+    final_pass: bool = option(
+        False, "after the rounds, every lumitexel's cluster, weights and normal once more "
+        "under the final bases: the plain normal fit from the input normals, then the "
+        "robust rounds' normal fits (as a fit_lumitexels draw always does; the demo, seeds "
+        "0-2: held-out RMS 6.84 -> 6.61 %, MAE 3.41 -> 3.26 %, normal map 1.238 -> 1.232 deg; "
+        "the DiLiGenT ball 1.79 -> 1.88 deg; not with --workers; docs/performance.md)",
+    )  # fmt: skip
 
     @classmethod
     def check(cls, name: str, value, label: str):

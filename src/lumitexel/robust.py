@@ -549,9 +549,11 @@ def fit_normals_robust(
         fit, which :mod:`lumitexel.heldout` scores beside the robust one).
     """
     opts = NormalOptions.resolve(options, {}, where="fit_normals_robust")
-    if 0 < DRAW_FACTOR * opts.fit_lumitexels < lumitexels.n_lumitexels and not opts.robust_shadows:
-        return _fit_on_draw(lumitexels, svbrdf, opts, clustering=clustering, progress=progress,
-                           restart=restart, min_keep=min_keep)  # fmt: skip
+    drawn = 0 < DRAW_FACTOR * opts.fit_lumitexels < lumitexels.n_lumitexels
+    if (drawn or opts.final_pass) and not opts.robust_shadows:
+        size = opts.fit_lumitexels if drawn else lumitexels.n_lumitexels
+        return _fit_on_draw(lumitexels, svbrdf, opts, size, clustering=clustering,
+                            progress=progress, restart=restart, min_keep=min_keep)  # fmt: skip
     return fit_normals_robust_with(RobustOps(lumitexels), svbrdf, opts, clustering=clustering,
                                    progress=progress, restart=restart,
                                    min_keep=min_keep)  # fmt: skip
@@ -711,7 +713,10 @@ def fit_normals_robust_with(
 #
 # The error chain's 1-/C-/P-/F-RMS are the draw's (its last projection, on its kept
 # samples); NF is the pass's, on the kept samples of every lumitexel.
-# ``svbrdf.parameters["fit_lumitexels"]`` records the draw.
+# ``svbrdf.parameters["final_pass"]`` records the draw.  ``NormalOptions.final_pass`` runs
+# the same pass after the rounds on every lumitexel (no draw): on the demo it lowered the
+# held-out error of every seed (docs/performance.md), on the DiLiGenT ball it raised the
+# angular error, so it is an option, off by default.
 
 #: Lumitexels per block of the Eq. 6 assignment (its (block, k) float64 errors).
 ASSIGN_BLOCK = 1 << 18
@@ -749,22 +754,26 @@ def assign_clusters(lumitexels: LumitexelSet, brdfs, s: float = 1.0,
     return out
 
 
-def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, *,
-                clustering=None, progress=None, restart: str = "fitted",
-                min_keep: int = 6):  # fmt: skip
-    """:func:`fit_normals_robust` of a set larger than ``DRAW_FACTOR * opts.fit_lumitexels``:
-    the rounds on a draw, then every lumitexel in one pass (the comment above).  Same
-    arguments and returns."""
+def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, size: int,
+                 *, clustering=None, progress=None, restart: str = "fitted",
+                 min_keep: int = 6):  # fmt: skip
+    """:func:`fit_normals_robust` of a set larger than ``DRAW_FACTOR * opts.fit_lumitexels``
+    (the rounds on a draw of ``size``) or with ``opts.final_pass`` (``size``: all), then
+    every lumitexel in one pass (the comment above).  Same arguments and returns."""
     say = progress or (lambda msg: None)
     lt = lumitexels
-    n, size = lt.n_lumitexels, int(opts.fit_lumitexels)
-    draw = draw_lumitexels(n, size, opts.normal_seed)
-    say(f"fit_lumitexels: the rounds on {size} of {n} lumitexels (seed {opts.normal_seed}), "
-        "then every lumitexel under their bases")  # fmt: skip
-    inner = replace(opts, fit_lumitexels=0, tint="off")
-    fit, info = fit_normals_robust_with(RobustOps(lt.subset(draw)), _rows(svbrdf, draw), inner,
-                                        clustering=clustering, progress=progress,
-                                        restart=restart, min_keep=min_keep)  # fmt: skip
+    n = lt.n_lumitexels
+    inner = replace(opts, fit_lumitexels=0, final_pass=False, tint="off")
+    if size < n:
+        draw = draw_lumitexels(n, size, opts.normal_seed)
+        say(f"fit_lumitexels: the rounds on {size} of {n} lumitexels (seed "
+            f"{opts.normal_seed}), then every lumitexel under their bases")  # fmt: skip
+        sub, sub_sv = lt.subset(draw), _rows(svbrdf, draw)
+    else:  # final_pass: the rounds on every lumitexel, then the pass
+        sub, sub_sv = lt, replace(svbrdf, tint=None)
+    fit, info = fit_normals_robust_with(RobustOps(sub), sub_sv, inner, clustering=clustering,
+                                        progress=progress, restart=restart,
+                                        min_keep=min_keep)  # fmt: skip
     robust = AUTO if opts.robust == "auto" else opts.robust
     cp = ClusterOptions.pick(clustering or svbrdf.parameters.get("clustering") or {})
     weighting = cp.get("weighting", "uniform")
@@ -780,7 +789,7 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
     few = fit.parameters.get("few_sample_normals", {})
     strength = few.get("strength", "off")
     coupling = fit.parameters.get("normal_coupling", {})
-    nopts = replace(opts, iterations=1, cluster_normals="mesh", fit_lumitexels=0,
+    nopts = replace(opts, iterations=1, cluster_normals="mesh", fit_lumitexels=0, final_pass=False,
                     starts=opts.starts or "rushmeier",
                     few_sample_normals="off" if strength == "off" else repr(float(strength)),
                     normal_smoothness=smoothness_value(coupling.get("smoothness", 0.0)),
@@ -831,7 +840,7 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
             sigma = ops.residual_scale(sv)
             sigmas.append(round(float(sigma), 5))
             kept = ops.keep(sv, robust, sigma, min_keep, restart, False)
-            say(f"fit_lumitexels pass, robust round {it + 1}: scale {sigma:.4g}, "
+            say(f"final pass, robust round {it + 1}: scale {sigma:.4g}, "
                 f"{kept.left_out:.1%} of the samples left out")  # fmt: skip
             klt = kept.ops.lumitexels
             n2, counts = normals_pass(NormalOps(klt), sv, kept.sample_weights)
@@ -857,9 +866,9 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
                                    **counts}  # fmt: skip
     sv.normals = np.asarray(final_lt.normal, dtype=np.float32)
     sv.rms["NF"] = SVBRDF(sv.labels, sv.bases, sv.weights).rms_error(final_lt)
-    say(f"fit_lumitexels pass: NF-RMS {sv.rms['NF']:.5g} on all {n} lumitexels "
+    say(f"final pass: NF-RMS {sv.rms['NF']:.5g} on all {n} lumitexels "
         f"({changed:.1%} changed cluster under the fitted normals)")  # fmt: skip
-    sv.parameters["fit_lumitexels"] = record
+    sv.parameters["final_pass"] = record
     return _tinted(RobustOps(lt), sv, opts, robust, say), info_out
 
 

@@ -1229,6 +1229,9 @@ def _refuse_normal_options(opts: NormalOptions):
     if opts.robust_shadows:
         raise InputError("normal_fit.robust_shadows: not with --workers/--scheduler (the "
                          "height field is integrated over the whole image)")  # fmt: skip
+    if opts.final_pass:
+        raise InputError("normal_fit.final_pass: not with --workers/--scheduler (the pass "
+                         "over every lumitexel runs in memory)")  # fmt: skip
 
 
 def fit_normals_chunked(
