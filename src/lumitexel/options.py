@@ -660,7 +660,8 @@ class NormalOptions(Options):
         "under the final bases: the plain normal fit from the input normals, then the "
         "robust rounds' normal fits (as a fit_lumitexels draw always does; the demo, seeds "
         "0-2: held-out RMS 6.84 -> 6.61 %, MAE 3.41 -> 3.26 %, normal map 1.238 -> 1.232 deg; "
-        "the DiLiGenT ball 1.79 -> 1.88 deg; not with --workers; docs/performance.md)",
+        "but the studio bust 9.07 -> 9.73 % and the DiLiGenT ball 1.79 -> 1.88 deg; not "
+        "with --workers; docs/performance.md)",
     )  # fmt: skip
 
     @classmethod
