@@ -837,6 +837,9 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
         ops = RobustOps(lt)
         sv, sigmas = plain, []
         for it in range(int(info.get("rounds", opts.robust_rounds))):
+            # the previous round's kept set (a copy of most samples) is freed before the
+            # next is built, as the rounds' (the bird-size command peaked 2.68 GB without)
+            kept = klt = final_lt = None
             sigma = ops.residual_scale(sv)
             sigmas.append(round(float(sigma), 5))
             kept = ops.keep(sv, robust, sigma, min_keep, restart, False)
