@@ -721,9 +721,10 @@ def fit_normals_robust_with(
 #: Lumitexels per block of the Eq. 6 assignment (its (block, k) float64 errors).
 ASSIGN_BLOCK = 1 << 18
 #: A set is fitted on a draw of ``fit_lumitexels`` only when it holds more than this many
-#: times as many: on the bird-size set the pass over all lumitexels cost about 0.19 of what
-#: the rounds cost per lumitexel (85 of 455 s), so a draw of half the set saves about 30 %
-#: and a draw of most of it nothing, while it still moves the fit.
+#: times as many: on the bird-size set the pass over all 1.9 M lumitexels took 82 s (the
+#: draw's rounds 78 s) against 455 s for the rounds on all of them, about 0.18 of their cost
+#: per lumitexel, so a draw of half the set saves about 30 % and a draw of most of it
+#: nothing, while it still moves the fit.
 DRAW_FACTOR = 2
 
 
@@ -777,7 +778,7 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
     robust = AUTO if opts.robust == "auto" else opts.robust
     cp = ClusterOptions.pick(clustering or svbrdf.parameters.get("clustering") or {})
     weighting = cp.get("weighting", "uniform")
-    if weighting == "auto":
+    if weighting == "auto":  # the clustering records its choice (uniform or relative)
         weighting = (svbrdf.parameters.get("clustering") or {}).get("weighting", "uniform")
     floor = 0.0
     if weighting == "relative":  # the clustering's relative floor (lumitexel.cluster)
@@ -820,8 +821,9 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
     lt1 = replace_normals(lt, n1)
     labels = assign_clusters(lt1, fit.cluster_brdfs, s, floor, cands)
     w, fb = weights_in_bases(lt1, labels, fit, popts, say)
-    lt1, few_rec = few_sample_normals(lt, lt1, model(labels, w, None, fb), nopts, None, say)
-    plain = model(labels, w, lt1.normal, fb)
+    plain = model(labels, w, None, fb)
+    lt1, few_rec = few_sample_normals(lt, lt1, plain, nopts, None, say)
+    plain.normals = lt1.normal
     plain.rms["NF"] = SVBRDF(labels, fit.bases, w).rms_error(lt1)
     changed = float(np.mean(labels != labels0))
     record = {"drawn": size, "lumitexels": n, "seed": int(opts.normal_seed),
@@ -849,9 +851,10 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
             n2, counts = normals_pass(NormalOps(klt), sv, kept.sample_weights)
             final_lt = replace_normals(klt, n2)
             w, fb = weights_in_bases(final_lt, labels, fit, popts, say)
-            final_lt, few_rec = few_sample_normals(klt, final_lt, model(labels, w, None, fb),
-                                                   nopts, kept.sample_weights, say)  # fmt: skip
-            sv = model(labels, w, final_lt.normal, fb)
+            sv = model(labels, w, None, fb)
+            final_lt, few_rec = few_sample_normals(klt, final_lt, sv, nopts,
+                                                   kept.sample_weights, say)  # fmt: skip
+            sv.normals = final_lt.normal
         per = 1.0 - kept.kept / ops.counts
         info_out = {k: v for k, v in info.items() if k not in ("plain", "left_out_per_lumitexel")}
         info_out.update({
