@@ -199,12 +199,14 @@ def wrapped(prof, module, names, label):
             setattr(module, n, fn)
 
 
-def run_pipeline(lt, materials, prof, cluster_only=False, robust=True, fit_lumitexels=None):
+def run_pipeline(lt, materials, prof, cluster_only=False, robust=True, fit_lumitexels=None,
+                 fit_samples=None):  # fmt: skip
     """``fit --normals``: cluster, project + PFA, fit_normals (auto clustering normals)
     and, with ``robust`` (the default of ``fit --normals``), the robust rounds
     (``fit_normals_robust``: each a clustering, a projection and the normal rounds on the
     kept samples); ``cluster_only``: the clustering alone (returns ``(clustering, None,
-    None)``); ``fit_lumitexels``: ``NormalOptions.fit_lumitexels`` (None: the default)."""
+    None)``); ``fit_lumitexels``, ``fit_samples``: those ``NormalOptions`` fields (None: the
+    default)."""
 
     from lumitexel import baselines, clustering, normals, projection
     from lumitexel import robust as robust_mod
@@ -298,9 +300,12 @@ def run_pipeline(lt, materials, prof, cluster_only=False, robust=True, fit_lumit
             prof.stage("normals"),
         ):
             if robust:
-                no = NormalOptions(cluster_normals="auto")
-                if fit_lumitexels is not None:
-                    no = NormalOptions(cluster_normals="auto", fit_lumitexels=fit_lumitexels)
+                draw = {
+                    k: v
+                    for k, v in (("fit_lumitexels", fit_lumitexels), ("fit_samples", fit_samples))
+                    if v is not None
+                }
+                no = NormalOptions(cluster_normals="auto", **draw)
                 nf, _ = robust_mod.fit_normals_robust(lt, sv, no, clustering=c.parameters)
             else:
                 nf = fit_normals(lt, sv, cluster_normals="auto")
@@ -548,6 +553,10 @@ def main():
                     help="NormalOptions.fit_lumitexels of the synthetic set's fit (default: "
                          "the library's; 0: every round on every lumitexel, as before "
                          "session 27)")  # fmt: skip
+    ap.add_argument("--fit-samples", type=int, default=None, metavar="S",
+                    help="NormalOptions.fit_samples of both sets' fits (default: the "
+                         "library's, 0: no draw by samples; 1700000 draws the cat's "
+                         "rounds on about 18 800 of its 45 200 pixels)")  # fmt: skip
     ap.add_argument("--materials", type=int, default=5)
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-cat", action="store_true")
@@ -592,7 +601,7 @@ def main():
         unit = numpy_pass(lt)
         load0 = os.getloadavg()[0]
         c, sv, nf = run_pipeline(lt, args.materials, prof, args.cluster_only, not args.no_robust,
-                                 args.fit_lumitexels)  # fmt: skip
+                                 args.fit_lumitexels, args.fit_samples)  # fmt: skip
         print_table(f"synthetic ({args.materials} materials)", prof, unit, lt)
         print(f"load average (1 min) {load0:.2f} at the start, {os.getloadavg()[0]:.2f} "
               f"at the end; peak memory (max RSS) {_max_rss_gb():.2f} GB")  # fmt: skip
@@ -609,7 +618,8 @@ def main():
             prof = Profile()
             unit = numpy_pass(lt)
             load0 = os.getloadavg()[0]
-            c, sv, nf = run_pipeline(lt, 3, prof, args.cluster_only, not args.no_robust)
+            c, sv, nf = run_pipeline(lt, 3, prof, args.cluster_only, not args.no_robust,
+                                     fit_samples=args.fit_samples)  # fmt: skip
             step = f", every {args.cat_step}th pixel" if args.cat_step > 1 else ""
             title = f"DiLiGenT cat{step} (3 materials, Woodham normals as mesh normals)"
             print_table(title, prof, unit, lt)

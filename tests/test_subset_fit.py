@@ -1,4 +1,5 @@
-"""The normal stage of a large set on a draw (lumitexel.robust: NormalOptions.fit_lumitexels)."""
+"""The normal stage of a large set on a draw (lumitexel.robust: NormalOptions.fit_lumitexels
+and fit_samples)."""
 
 from __future__ import annotations
 
@@ -49,6 +50,35 @@ def test_draw_is_seeded_sorted_and_distinct():
     assert a.shape == (300,) and np.all(np.diff(a) > 0) and a.min() >= 0 and a.max() < 1000
     assert np.array_equal(a, draw_lumitexels(1000, 300, 5))
     assert not np.array_equal(a, draw_lumitexels(1000, 300, 6))
+
+
+def test_draw_size_by_lumitexels_and_by_samples():
+    """Each bound draws only past DRAW_FACTOR times itself; the smaller draw wins; 0: off."""
+    f = robust.DRAW_FACTOR
+    assert robust.draw_size(1000, 5000, 0, 0) == 1000
+    assert robust.draw_size(f * 400, 10**6, 400, 0) == f * 400  # not past the bound
+    assert robust.draw_size(f * 400 + 1, 10**6, 400, 0) == 400
+    # 1000 lumitexels of 100 samples, 20 000 samples wanted: the 200 that hold them
+    assert robust.draw_size(1000, 100_000, 0, 20_000) == 200
+    assert robust.draw_size(1000, 100_000, 0, 50_000) == 1000  # 100 000 = 2 x 50 000
+    assert robust.draw_size(1000, 100_000, 300, 20_000) == 200  # the smaller draw
+    assert robust.draw_size(1000, 100_000, 150, 20_000) == 150
+    assert robust.draw_size(10, 10**9, 0, 1) == 1  # at least one lumitexel
+
+
+def test_a_dense_set_is_drawn_by_its_samples(bumpy, fits):
+    """fit_samples alone: the draw of the lumitexels holding that many samples, the same
+    seeded draw (and so the same fit, bit for bit) as fit_lumitexels of that size."""
+    _, lt, cl, sv = bumpy
+    _, (drawn, _) = fits
+    n, samples = lt.n_lumitexels, lt.n_samples
+    fs = -(-1000 * samples // n)  # the fewest samples that 1000 lumitexels hold
+    assert robust.draw_size(n, samples, 0, fs) == 1000
+    dense, _ = fit_normals_robust(lt, sv, NormalOptions(fit_lumitexels=0, fit_samples=fs),
+                                  clustering=cl.parameters)  # fmt: skip
+    assert dense.parameters["final_pass"]["drawn"] == 1000
+    assert np.array_equal(dense.normals, drawn.normals)
+    assert np.array_equal(dense.labels, drawn.labels)
 
 
 def test_assignment_is_the_lowest_eq6_error_block_by_block(bumpy, monkeypatch):

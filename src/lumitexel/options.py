@@ -655,6 +655,16 @@ class NormalOptions(Options):
         "--robust-shadows do; lumitexel.robust, docs/performance.md)",
         low=0,
     )  # fmt: skip
+    fit_samples: int = option(
+        0, "the same draw for a set with more than twice this many samples (dense "
+        "photometric data): the rounds on the lumitexels that hold about this many (the "
+        "smaller draw where both bounds hold; 0: no bound by samples, the default). "
+        "1700000 on the DiLiGenT cat (45200 pixels, 4.1 M samples): fit 139 -> 114 s, "
+        "normals 5.51 -> 4.95 deg, but held-out relighting 0.699 -> 0.715 x Lambertian "
+        "(mean of 3 seeds); pot1 138 -> 104 s, 6.21 -> 5.86 deg, 0.892 -> 0.890 x "
+        "(docs/performance.md)",
+        low=0,
+    )  # fmt: skip
     final_pass: bool = option(
         False, "after the rounds, every lumitexel's cluster, weights and normal once more "
         "under the final bases: the plain normal fit from the input normals, then the "

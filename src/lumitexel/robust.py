@@ -30,10 +30,12 @@ weights and keep masks are per lumitexel and run per block; the scale ``sigma`` 
 global median, computed over blocks exactly (:func:`mad_scale_of_blocks`: a radix
 selection on the float64 order keys, per-block histograms narrowing the bracket of the
 middle values until few enough are gathered), so both runs leave out the same samples.
-A set in memory with more than twice ``NormalOptions.fit_lumitexels`` lumitexels runs the
-loop on a seeded draw of that many and then gives every lumitexel its cluster, weights and
-normal under the draw's bases in one pass (:func:`assign_clusters`, the comment before
-``_fit_on_draw``; the bird-size set's normal stage in a fraction of the time).
+A set in memory with more than twice ``NormalOptions.fit_lumitexels`` lumitexels, or more
+than twice ``NormalOptions.fit_samples`` samples (dense photometric data: DiLiGenT's 96
+samples per pixel), runs the loop on a seeded draw (:func:`draw_size`) and then gives
+every lumitexel its cluster, weights and normal under the draw's bases in one pass
+(:func:`assign_clusters`, the comment before ``_fit_on_draw``; the bird-size set's normal
+stage in a fraction of the time).
 
 Per-light scales (:func:`light_scales`): data without calibrated light intensities
 (psmImages) are fitted, then each light's RGB scale is the least-squares ratio of the
@@ -549,9 +551,10 @@ def fit_normals_robust(
         fit, which :mod:`lumitexel.heldout` scores beside the robust one).
     """
     opts = NormalOptions.resolve(options, {}, where="fit_normals_robust")
-    drawn = 0 < DRAW_FACTOR * opts.fit_lumitexels < lumitexels.n_lumitexels
+    size = draw_size(lumitexels.n_lumitexels, lumitexels.n_samples, opts.fit_lumitexels,
+                     opts.fit_samples)  # fmt: skip
+    drawn = size < lumitexels.n_lumitexels
     if (drawn or opts.final_pass) and not opts.robust_shadows:
-        size = opts.fit_lumitexels if drawn else lumitexels.n_lumitexels
         return _fit_on_draw(lumitexels, svbrdf, opts, size, clustering=clustering,
                             progress=progress, restart=restart, min_keep=min_keep)  # fmt: skip
     return fit_normals_robust_with(RobustOps(lumitexels), svbrdf, opts, clustering=clustering,
@@ -688,9 +691,12 @@ def fit_normals_robust_with(
 # the robust scale and the choices made by validation.  A few hundred thousand lumitexels
 # determine those as well as two million do (the paper's bird, Table I, has 1.9 M), while
 # the rounds' cost grows with the set.  So with ``NormalOptions.fit_lumitexels`` below half
-# the set's size (:data:`DRAW_FACTOR`), :func:`_fit_on_draw`
+# the set's size, or ``NormalOptions.fit_samples`` below half its samples (dense
+# photometric data, where the rounds' LM and PFA work grows with the samples; the
+# DiLiGenT cat holds 4.1 M in 45 200 pixels), :func:`_fit_on_draw`
 #
-# 1. draws that many lumitexels (``normal_seed``) and runs the whole robust fit on them;
+# 1. draws that many lumitexels (:func:`draw_size`, ``normal_seed``) and runs the whole
+#    robust fit on them;
 # 2. then gives every lumitexel of the set, drawn or not, its label, weights and normal
 #    under the draw's shared parameters, in one pass:
 #
@@ -726,6 +732,32 @@ ASSIGN_BLOCK = 1 << 18
 #: per lumitexel, so a draw of half the set saves about 30 % and a draw of most of it
 #: nothing, while it still moves the fit.
 DRAW_FACTOR = 2
+
+
+def draw_size(n: int, samples: int, fit_lumitexels: int, fit_samples: int) -> int:
+    """Lumitexels the normal stage's rounds run on (``n``: all, no draw).
+
+    A set of ``n`` lumitexels holding ``samples`` samples is drawn when it has more than
+    :data:`DRAW_FACTOR` times ``fit_lumitexels`` lumitexels (a draw of that many) or more
+    than :data:`DRAW_FACTOR` times ``fit_samples`` samples (a draw of the lumitexels that
+    hold about that many: ``n * fit_samples / samples``); the smaller draw where both
+    hold, and 0 turns either bound off.
+
+    Examples
+    --------
+    >>> draw_size(1_900_000, 12_400_000, 250_000, 1_700_000)  # the paper's bird
+    250000
+    >>> draw_size(45_200, 4_340_000, 250_000, 1_700_000)  # DiLiGenT cat, 96 lights
+    17705
+    >>> draw_size(135_000, 580_000, 250_000, 1_700_000)  # the demo: every lumitexel
+    135000
+    """
+    size = int(n)
+    if 0 < DRAW_FACTOR * fit_lumitexels < n:
+        size = int(fit_lumitexels)
+    if 0 < DRAW_FACTOR * fit_samples < samples:
+        size = min(size, max(1, int(n * float(fit_samples) / float(samples))))
+    return size
 
 
 def draw_lumitexels(n: int, size: int, seed: int) -> np.ndarray:
