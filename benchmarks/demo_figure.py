@@ -3,7 +3,9 @@
 Runs (or reuses) the demo in ``--demo DIR`` and writes ``docs/images/demo.png``: top row,
 a held-out view (camera and light not in the capture): true image, re-rendering of the
 reconstructed model, 4x absolute difference; bottom row, the same view in cluster
-colours, the scan's normals and the fitted normal map (normals as RGB = (n + 1) / 2).
+colours, the normals of the model's mesh (the scan, or with the default refine stage the
+scan displaced by the first fit's normal map) and the fitted normal map (normals as RGB =
+(n + 1) / 2).
 Prints the relative RMS of the view and the normal-map error against the truth.
 
 Run:  .venv/bin/python benchmarks/demo_figure.py [--demo lumitexel-demo] [-o docs/images/demo.png]

@@ -287,9 +287,14 @@ def test_demo_quick_runs(tmp_path, capsys):
     summary, lines = run_demo(tmp_path / "demo", quick=True)
     assert (tmp_path / "demo" / "work" / "report.html").is_file()
     nerr = summary["normal_error_deg"]
-    # the fitted normal map is closer to the true bumps than the smooth scan
+    # the fitted normal map is closer to the true bumps than the model's mesh
     assert nerr["fitted_median"] < nerr["scan_median"]
     assert np.isfinite(summary["heldout_rms_mean"])
+    # the mesh's line names the mesh the model was built on: the scan or the refined one
+    refined = (tmp_path / "demo" / "work" / "refine" / "mesh.obj").is_file()
+    assert nerr["mesh"] == ("refined" if refined else "scan")
+    line = next(x for x in lines if "normal map vs true normals" in x)
+    assert ("refined mesh" in line) == refined and ("the scan's normals" in line) != refined
 
 
 def test_reconstruct_a_photometric_stereo_folder(tmp_path):

@@ -26,7 +26,8 @@ __all__ = ["run_demo", "normal_errors"]
 
 def normal_errors(model, true_normals: Callable) -> dict:
     """Mean / median angle (degrees) between a model's normal map at its covered texels
-    and ``true_normals(points)``, and the same for the mesh's own normals."""
+    and ``true_normals(points)``, and the same for the mesh's own normals (the model's
+    mesh: the scan, or after the refine stage the refined mesh)."""
 
     face, bary, tx = model.atlas_texels()
     cov = model.coverage[tx[:, 1], tx[:, 0]] == COVERED
@@ -117,6 +118,12 @@ def run_demo(
     summary = reconstruct(cap_dir, work, cfg, progress=say)
     model = Model.load(work / "model")
     nerr = normal_errors(model, bump_normals)
+    # the model's mesh: the scan, or the scan displaced by the refine stage's normal map
+    refined = (work / "refine" / "mesh.obj").is_file()
+    nerr["mesh"] = "refined" if refined else "scan"
+    mesh_label = "the scan's normals"
+    if refined:
+        mesh_label = "the refined mesh's normals, the scan displaced by the first fit's map"
     summary["normal_error_deg"] = nerr
     lines = []
     if (work / "calibrate" / "capture.json").is_file():
@@ -130,7 +137,7 @@ def run_demo(
         )
     lines += [
         f"  normal map vs true normals: mean {nerr['fitted_mean']:.2f}°, median "
-        f"{nerr['fitted_median']:.2f}° (the scan's normals: {nerr['scan_mean']:.2f}° / "
+        f"{nerr['fitted_median']:.2f}° ({mesh_label}: {nerr['scan_mean']:.2f}° / "
         f"{nerr['scan_median']:.2f}°)",
         f"  capture: {cap_dir} (truth in {cap_dir / 'truth'})",
     ]
