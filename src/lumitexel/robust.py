@@ -31,7 +31,7 @@ global median, computed over blocks exactly (:func:`mad_scale_of_blocks`: a radi
 selection on the float64 order keys, per-block histograms narrowing the bracket of the
 middle values until few enough are gathered), so both runs leave out the same samples.
 A set in memory with more than twice ``NormalOptions.fit_lumitexels`` lumitexels, or more
-than twice ``NormalOptions.fit_samples`` samples (dense photometric data: DiLiGenT's 96
+than twice ``NormalOptions.fit_samples`` samples (dense photometric data: DiLiGenT's 90
 samples per pixel), runs the loop on a seeded draw (:func:`draw_size`) and then gives
 every lumitexel its cluster, weights and normal under the draw's bases in one pass
 (:func:`assign_clusters`, the comment before ``_fit_on_draw``; the bird-size set's normal
@@ -747,8 +747,8 @@ def draw_size(n: int, samples: int, fit_lumitexels: int, fit_samples: int) -> in
     --------
     >>> draw_size(1_900_000, 12_400_000, 250_000, 1_700_000)  # the paper's bird
     250000
-    >>> draw_size(45_200, 4_340_000, 250_000, 1_700_000)  # DiLiGenT cat, 96 lights
-    17705
+    >>> draw_size(45_200, 4_091_650, 250_000, 1_700_000)  # DiLiGenT cat, 96 lights
+    18779
     >>> draw_size(135_000, 580_000, 250_000, 1_700_000)  # the demo: every lumitexel
     135000
     """
