@@ -418,3 +418,23 @@ def test_a_dead_runs_lock_is_taken_over_and_released(tmp_path):
     assert not (work / ".lock").exists()
     log = (work / "reconstruct.log").read_text()
     assert f"no longer running ({gone.pid}) taken over" in log
+
+
+def test_sampled_refined_mesh_follows_the_resample_stages_input(tmp_path):
+    """The refine stage's mesh counts only when the resample stage's input key is the
+    refine stage's: a refine/ left by an earlier run with other options does not."""
+    import json
+
+    from lumitexel.pipeline import sampled_refined_mesh
+
+    (tmp_path / "refine").mkdir()
+    (tmp_path / "resample").mkdir()
+    (tmp_path / "refine" / "manifest.json").write_text(json.dumps({"key": "abc"}))
+    assert not sampled_refined_mesh(tmp_path)  # no mesh.obj: the scan was kept
+    (tmp_path / "refine" / "mesh.obj").write_text("v 0 0 0\n")
+    man = tmp_path / "resample" / "manifest.json"
+    assert not sampled_refined_mesh(tmp_path)  # no resample stage yet
+    man.write_text(json.dumps({"inputs": {"capture": "def"}}))  # sampled the capture
+    assert not sampled_refined_mesh(tmp_path)
+    man.write_text(json.dumps({"inputs": {"capture": "abc"}}))
+    assert sampled_refined_mesh(tmp_path)

@@ -18,7 +18,7 @@ import numpy as np
 
 from .capture import load_capture
 from .model import COVERED, Model
-from .pipeline import ReconstructConfig, reconstruct
+from .pipeline import ReconstructConfig, reconstruct, sampled_refined_mesh
 from .studio import builtin_scene, bump_normals, studio_capture, write_truth
 
 __all__ = ["run_demo", "normal_errors"]
@@ -119,7 +119,7 @@ def run_demo(
     model = Model.load(work / "model")
     nerr = normal_errors(model, bump_normals)
     # the model's mesh: the scan, or the scan displaced by the refine stage's normal map
-    refined = (work / "refine" / "mesh.obj").is_file()
+    refined = sampled_refined_mesh(work)
     nerr["mesh"] = "refined" if refined else "scan"
     mesh_label = "the scan's normals"
     if refined:

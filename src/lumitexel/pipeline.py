@@ -654,6 +654,21 @@ def _resample(doc, out, opts, say, mesh=None):
             "texture_size": summary.texture_size}  # fmt: skip
 
 
+def sampled_refined_mesh(work) -> bool:
+    """Whether the resample stage in ``work`` sampled the refine stage's mesh (its input
+    key is the refine stage's) rather than the capture's: a ``refine/`` left by an earlier
+    run with other options does not count."""
+    work = Path(work)
+    if not (work / "refine" / "mesh.obj").is_file():
+        return False
+    try:
+        res = read_json(work / "resample" / "manifest.json")
+        ref = read_json(work / "refine" / "manifest.json")
+    except (OSError, ValueError, InputError):
+        return False
+    return res.get("inputs", {}).get("capture") == ref.get("key")
+
+
 def _refine(doc, out, cfg, say):
     """The refine stage: ``cfg.refine.rounds`` rounds, each resampling the capture on the
     current mesh, clustering, projecting and fitting normals with the run's options

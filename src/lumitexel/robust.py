@@ -790,16 +790,16 @@ def assign_clusters(lumitexels: LumitexelSet, brdfs, s: float = 1.0,
 def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, size: int,
                  *, clustering=None, progress=None, restart: str = "fitted",
                  min_keep: int = 6):  # fmt: skip
-    """:func:`fit_normals_robust` of a set larger than ``DRAW_FACTOR * opts.fit_lumitexels``
-    (the rounds on a draw of ``size``) or with ``opts.final_pass`` (``size``: all), then
+    """:func:`fit_normals_robust` of a set that :func:`draw_size` draws (the rounds on
+    ``size`` of its lumitexels) or with ``opts.final_pass`` (``size``: all), then
     every lumitexel in one pass (the comment above).  Same arguments and returns."""
     say = progress or (lambda msg: None)
     lt = lumitexels
     n = lt.n_lumitexels
-    inner = replace(opts, fit_lumitexels=0, final_pass=False, tint="off")
+    inner = replace(opts, fit_lumitexels=0, fit_samples=0, final_pass=False, tint="off")
     if size < n:
         draw = draw_lumitexels(n, size, opts.normal_seed)
-        say(f"fit_lumitexels: the rounds on {size} of {n} lumitexels (seed "
+        say(f"normal stage on a draw: the rounds on {size} of {n} lumitexels (seed "
             f"{opts.normal_seed}), then every lumitexel under their bases")  # fmt: skip
         sub, sub_sv = lt.subset(draw), _rows(svbrdf, draw)
     else:  # final_pass: the rounds on every lumitexel, then the pass
@@ -822,7 +822,8 @@ def _fit_on_draw(lumitexels: LumitexelSet, svbrdf: SVBRDF, opts: NormalOptions, 
     few = fit.parameters.get("few_sample_normals", {})
     strength = few.get("strength", "off")
     coupling = fit.parameters.get("normal_coupling", {})
-    nopts = replace(opts, iterations=1, cluster_normals="mesh", fit_lumitexels=0, final_pass=False,
+    nopts = replace(opts, iterations=1, cluster_normals="mesh", fit_lumitexels=0, fit_samples=0,
+                    final_pass=False,
                     starts=opts.starts or "rushmeier",
                     few_sample_normals="off" if strength == "off" else repr(float(strength)),
                     normal_smoothness=smoothness_value(coupling.get("smoothness", 0.0)),
